@@ -1,0 +1,1 @@
+"""client package; see README.md for what is in it so far."""

@@ -1,0 +1,1 @@
+"""Subcommands of ``sgi``; each module has ``register(subparsers)``."""

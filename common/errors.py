@@ -1,0 +1,17 @@
+"""One exception family for everything a user or a peer can get wrong."""
+
+
+class SGIError(Exception):
+    """Base class of the errors this project raises for bad input.
+
+    The command line turns any of these into a one-line message on stderr and
+    exit status 2.
+    """
+
+
+class MeshError(SGIError):
+    """A mesh file cannot be read, or the surface in it is not one SGI accepts."""
+
+
+class SpectrumError(SGIError):
+    """The eigen-solve or the tolerance rule cannot deliver what was asked."""

@@ -1,0 +1,1 @@
+"""netem package; see README.md for what is in it so far."""

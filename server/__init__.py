@@ -1,0 +1,1 @@
+"""server package; see README.md for what is in it so far."""
