@@ -15,3 +15,15 @@ class MeshError(SGIError):
 
 class SpectrumError(SGIError):
     """The eigen-solve or the tolerance rule cannot deliver what was asked."""
+
+
+class FECError(SGIError):
+    """A forward-error-correction block cannot be laid out, encoded or decoded as asked."""
+
+
+class ChannelError(SGIError):
+    """Loss-model parameters that do not describe a valid Gilbert-Elliott channel."""
+
+
+class AllocationError(SGIError):
+    """No protection allocation satisfies the budget and ordering constraints."""
