@@ -118,7 +118,7 @@ def gf_matrix_inverse(a: np.ndarray) -> np.ndarray:
         pivot = col + nonzero[0]
         if pivot != col:
             work[[col, pivot]] = work[[pivot, col]]
-        work[col] = GF_MUL[gf_inv(work[col, col]), work[col]]
+        work[col] = GF_MUL[GF_EXP[255 - GF_LOG[work[col, col]]], work[col]]
         factors = work[:, col].copy()
         factors[col] = 0
         # Row reduction of every other row at once: row ^= factor * pivot_row.
