@@ -172,3 +172,33 @@ def test_inputs_are_validated():
         allocate_unequal_protection([1], [-1.0], 8, packet_size=4, channel=ch)
     with pytest.raises(AllocationError, match="law over 0..8"):
         allocate_unequal_protection([1], [1.0], 8, packet_size=4, loss_pmf=np.ones(9))
+
+
+def test_allocation_predicts_decoding_under_sampled_gilbert_elliott_loss():
+    # End to end: allocate, lay out a real block, lose packets by the channel, decode.
+    ch = GilbertElliott.from_loss_and_burst(0.2, 3.0)
+    sizes, gains, n, m = [120, 200, 300], [5.0, 2.0, 1.0], 32, 30
+    alloc = allocate_unequal_protection(sizes, gains, n, packet_size=m, channel=ch)
+    plan = fec.plan_block(sizes, alloc.source_rows, n, m)
+    rng = np.random.default_rng(42)
+    layers = [rng.integers(0, 256, s, dtype=np.uint8).tobytes() for s in sizes]
+    block = fec.pack_block(plan, layers)
+
+    lost = ch.sample_losses(rng, n, 50_000)
+    received_count = n - lost.sum(axis=1)
+    w = np.array(alloc.source_rows)
+    empirical = (received_count[:, None] >= np.maximum.accumulate(w)[None, :]).mean(axis=0)
+    predicted = np.array(alloc.decodable)
+    sigma = np.sqrt(predicted * (1 - predicted) / lost.shape[0])
+    assert np.all(np.abs(empirical - predicted) <= 5 * sigma + 1e-9)
+
+    # Layer 3 (decodable w.p. ~0.64) fails in many of these, layer 1 in a few.
+    flags = []
+    for pattern in lost[:200]:
+        received = ~pattern
+        garbled = np.where(received[:, None], block, 0xFF).astype(np.uint8)
+        out, ok = fec.unpack_block(plan, garbled, received)
+        assert ok.tolist() == [received.sum() >= wi for wi in alloc.source_rows]
+        assert all(o == layer for o, layer, good in zip(out, layers, ok, strict=True) if good)
+        flags.append(ok)
+    assert 0 < np.mean(flags, axis=0)[2] < 1
