@@ -126,7 +126,9 @@ def gf_matrix_inverse(a: np.ndarray) -> np.ndarray:
     return work[:, n:].copy()
 
 
-@lru_cache(maxsize=4096)
+# Schedules of a 255-symbol code can reach megabytes, so keep only recent ones:
+# the block's encoders plus the erasure patterns of the last few blocks.
+@lru_cache(maxsize=128)
 def _xor_schedule(a_bytes: bytes, rows: int, cols: int) -> tuple[np.ndarray, ...]:
     """For each output row, the rows of the bit-sliced operand to XOR together."""
     a = np.frombuffer(a_bytes, dtype=np.uint8).reshape(rows, cols)
@@ -260,7 +262,7 @@ def rs_encode(data: np.ndarray, nsym: int) -> np.ndarray:
     return out
 
 
-@lru_cache(maxsize=4096)
+@lru_cache(maxsize=256)
 def _decoding_plan(k: int, nsym: int, received: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(missing, used, matrix)``: ``data[missing] = matrix @ codeword[used]``."""
     mask = np.frombuffer(received, dtype=bool)
