@@ -118,7 +118,9 @@ def vertex_areas(vertices: np.ndarray, faces: np.ndarray, kind: str = "barycentr
     return np.bincount(faces.ravel(), weights=share.ravel(), minlength=n)
 
 
-def mass_matrix(vertices: np.ndarray, faces: np.ndarray, kind: str = "barycentric") -> sp.dia_matrix:
+def mass_matrix(
+    vertices: np.ndarray, faces: np.ndarray, kind: str = "barycentric"
+) -> sp.dia_matrix:
     """Diagonal lumped mass matrix ``M : (n, n)``."""
     return sp.diags(vertex_areas(vertices, faces, kind))
 

@@ -282,9 +282,7 @@ def analyze(vertices: np.ndarray, faces: np.ndarray) -> MeshReport:
     report.components = len(np.unique(label[referenced]))
     b = np.flatnonzero(counts == 1)
     if len(b):
-        bgraph = sp.coo_matrix(
-            (np.ones(len(b)), (edges[b, 0], edges[b, 1])), shape=(n, n)
-        )
+        bgraph = sp.coo_matrix((np.ones(len(b)), (edges[b, 0], edges[b, 1])), shape=(n, n))
         _, blabel = connected_components(bgraph, directed=False)
         report.boundary_loops = len(np.unique(blabel[np.unique(edges[b])]))
     chi = int(referenced.sum()) - len(edges) + m
@@ -302,12 +300,12 @@ def analyze(vertices: np.ndarray, faces: np.ndarray) -> MeshReport:
         )
     if report.degenerate_faces:
         problems.append(
-            f"mesh has {report.degenerate_faces} degenerate (zero-area) faces; "
-            "--repair drops them"
+            f"mesh has {report.degenerate_faces} degenerate (zero-area) faces; --repair drops them"
         )
     if report.non_manifold_edges:
         problems.append(
-            f"mesh has {report.non_manifold_edges} non-manifold edges (shared by more than two faces)"
+            f"mesh has {report.non_manifold_edges} non-manifold edges "
+            "(shared by more than two faces)"
         )
     if report.non_manifold_vertices:
         problems.append(
@@ -326,13 +324,9 @@ def analyze(vertices: np.ndarray, faces: np.ndarray) -> MeshReport:
             + (f"; --repair fills holes of up to {constants.MAX_REPAIR_HOLE_EDGES} edges")
         )
     if report.components > 1:
-        problems.append(
-            f"mesh has {report.components} connected components; SGI needs exactly one"
-        )
+        problems.append(f"mesh has {report.components} connected components; SGI needs exactly one")
     if report.genus is not None and report.genus != 0 and not report.boundary_loops:
-        problems.append(
-            f"mesh has genus {report.genus}; SGI needs genus 0 (a topological sphere)"
-        )
+        problems.append(f"mesh has genus {report.genus}; SGI needs genus 0 (a topological sphere)")
     return report
 
 
@@ -390,7 +384,7 @@ def _fill_small_holes(vertices, faces):
     tails, heads = _boundary_successors(half, inverse, counts)
     if len(tails) == 0 or len(np.unique(tails)) != len(tails):
         return vertices, faces, []  # none, or a non-manifold boundary we leave alone
-    successor = dict(zip(tails.tolist(), heads.tolist()))
+    successor = dict(zip(tails.tolist(), heads.tolist(), strict=True))
     seen: set[int] = set()
     new_vertices, new_faces, sizes = [], [], []
     for start in tails.tolist():

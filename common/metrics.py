@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .laplacian import mean_curvature_normal
+from .laplacian import stiffness_matrix
 
 
 def rms_error(reference: np.ndarray, other: np.ndarray) -> float:
@@ -23,16 +23,28 @@ def rms_error(reference: np.ndarray, other: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum((reference - other) ** 2, axis=1))))
 
 
-def mean_curvature_error(
-    reference: np.ndarray, other: np.ndarray, faces: np.ndarray, mass: str = "barycentric"
-) -> float:
-    """d_H: RMS difference of the mean-curvature normals ``Delta v`` of both meshes.
+def cotangent_laplacian_vectors(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """``K v``: the cotangent-Laplacian vector of every vertex, ``(n, 3) float64``.
+
+    ``(K v)_i = 1/2 sum_j (cot a_ij + cot b_ij)(v_i - v_j) = A_i (2 H n)_i``, the
+    mean-curvature normal integrated over the vertex's area.
+    """
+    return stiffness_matrix(vertices, faces) @ vertices
+
+
+def mean_curvature_error(reference: np.ndarray, other: np.ndarray, faces: np.ndarray) -> float:
+    """d_H: RMS difference of the cotangent-Laplacian vectors of both meshes.
 
     Each mesh's Laplacian is built from its own geometry on the shared
-    ``faces : (m, 3) int64``.
+    ``faces : (m, 3) int64``.  We compare ``K v`` (the area-integrated
+    mean-curvature normal) rather than the pointwise ``M^{-1} K v``: the
+    pointwise one grows like 1 / (edge length) and puts 10 log10(1/d_H) far
+    below zero on unit-cube models, while ``K v`` gives the 20-40 dB scale of
+    the paper's Table 1 (35.8 dB, i.e. d_H = 2.6e-4, for Bimba).  The
+    pointwise vector is :func:`common.laplacian.mean_curvature_normal`.
     """
-    a = mean_curvature_normal(np.asarray(reference, float), faces, mass)
-    b = mean_curvature_normal(np.asarray(other, float), faces, mass)
+    a = cotangent_laplacian_vectors(np.asarray(reference, float), faces)
+    b = cotangent_laplacian_vectors(np.asarray(other, float), faces)
     return rms_error(a, b)
 
 

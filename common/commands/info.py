@@ -17,11 +17,18 @@ def register(sub) -> None:
             "and 2 when it cannot (the report is still printed)."
         ),
     )
-    p.add_argument("mesh", nargs="?", default=str(DEFAULT_MESH),
-                   help="OBJ, PLY, OFF, STL or GLB file (default: the bundled Spot)")
-    p.add_argument("--repair", action="store_true",
-                   help="report on the mesh after the safe repairs (merge duplicate vertices, "
-                        "drop degenerate faces, fill small holes)")
+    p.add_argument(
+        "mesh",
+        nargs="?",
+        default=str(DEFAULT_MESH),
+        help="OBJ, PLY, OFF, STL or GLB file (default: the bundled Spot)",
+    )
+    p.add_argument(
+        "--repair",
+        action="store_true",
+        help="report on the mesh after the safe repairs (merge duplicate vertices, "
+        "drop degenerate faces, fill small holes)",
+    )
     p.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
     p.set_defaults(func=run)
 
@@ -35,8 +42,7 @@ def run(args):
     result = {"mesh": args.mesh, **report.to_dict(), "repairs": actions}
     if not args.json:
         lines = [
-            f"{args.mesh}: {report.vertices} vertices, {report.faces} faces, "
-            f"{report.edges} edges",
+            f"{args.mesh}: {report.vertices} vertices, {report.faces} faces, {report.edges} edges",
             f"  components {report.components}, boundary loops {report.boundary_loops}, "
             f"genus {report.genus if report.genus is not None else 'undefined'}",
             f"  bounding box {report.bbox_min} .. {report.bbox_max}",
