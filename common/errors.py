@@ -27,3 +27,7 @@ class ChannelError(SGIError):
 
 class AllocationError(SGIError):
     """No protection allocation satisfies the budget and ordering constraints."""
+
+
+class ParameterizationError(SGIError):
+    """The cuts, the Ricci flow or the layout cannot give a valid parameterization."""
