@@ -23,6 +23,8 @@ from .errors import SGIError
 #: Modules that contribute subcommands, in the order ``sgi --help`` lists them.
 COMMAND_MODULES = [
     "common.commands.info",
+    "common.commands.param",
+    "common.commands.gi",
     "common.commands.spectrum",
 ]
 

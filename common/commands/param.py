@@ -1,0 +1,136 @@
+"""``sgi param MESH``: conformal parameterization to the periodic rectangle, and its quality."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from .. import constants
+from ..errors import SGIError
+from ..mesh import DEFAULT_MESH, load_mesh
+from ..param import CUT_AXES, Parameterization, parameterize, quality
+from ..progress import Progress
+
+
+def add_cut_arguments(p) -> None:
+    """The cut options shared by ``sgi param`` and ``sgi gi``."""
+    p.add_argument("mesh", nargs="?", default=str(DEFAULT_MESH),
+                   help="OBJ, PLY, OFF, STL or GLB file (default: the bundled Spot)")
+    p.add_argument("--repair", action="store_true", help="apply the safe repairs first")
+    p.add_argument("--cut-axis", choices=CUT_AXES, default="pca",
+                   help="cut at the two extremes of this axis (default: the principal axis)")
+    p.add_argument("--cut-vertices", type=int, nargs=2, metavar=("A", "B"),
+                   help="cut around these two vertex indices instead")
+    p.add_argument("--cut-area", type=float, default=constants.DEFAULT_CUT_AREA,
+                   help="fraction of the surface area each cut removes "
+                        f"(default {constants.DEFAULT_CUT_AREA})")
+    p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
+
+
+def parameterize_from_args(args):
+    """Load the mesh and parameterize it as the cut options say; progress on stderr."""
+    mesh = load_mesh(args.mesh, repair_mesh=args.repair)
+    progress = Progress("ricci flow")
+    param = parameterize(
+        mesh.unit_vertices, mesh.faces,
+        ends=tuple(args.cut_vertices) if args.cut_vertices else None,
+        cut_area=args.cut_area, axis=args.cut_axis, progress=progress,
+    )
+    progress.done(f"{param.flow.iterations} Newton steps, curvature error "
+                  f"{param.flow.curvature_error:.2e}")
+    return mesh, param
+
+
+def prepare_out_dir(out: str | None) -> Path | None:
+    """Check (before any work is written) that ``out`` is or can be a directory."""
+    if out is None:
+        return None
+    path = Path(out)
+    if path.exists() and not path.is_dir():
+        raise SGIError(f"--out {out}: exists and is not a directory")
+    return path
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "param",
+        help="parameterize a mesh conformally onto a periodic rectangle",
+        description=(
+            "Cut MESH at both ends, compute the flat metric by discrete Ricci flow (Newton), "
+            "and map it to a rectangle periodic around the model (the paper, section 3.2). "
+            "Reports flipped triangles, conformal and area distortion, Newton iterations, "
+            "time and the conformal modulus."
+        ),
+    )
+    add_cut_arguments(p)
+    p.add_argument("--out", metavar="DIR",
+                   help="write rectangle.png (the parameter domain coloured by normal) and "
+                        "checkerboard.png (a checkerboard-textured render, Fig. 3e-f)")
+    p.add_argument("--width", type=int, default=512,
+                   help="width of rectangle.png and the render in pixels (default 512)")
+    p.set_defaults(func=run)
+
+
+def rectangle_image(param: Parameterization, unit_vertices: np.ndarray, width: int) -> np.ndarray:
+    """``(h, w, 3) uint8``: the rectangle with square pixels, coloured by the surface normal."""
+    from ..geometry_image import normal_map, resample
+
+    height = max(2, int(round(width * param.modulus)))
+    image = resample(param, unit_vertices[param.cut.kept], width, height)
+    # Flip rows so v = 1 (the cut at the second end) is at the top.
+    return normal_map(image)[::-1]
+
+
+def checkerboard_render(param: Parameterization, unit_vertices: np.ndarray, faces: np.ndarray,
+                        width: int, checks: int = 24) -> np.ndarray:
+    """``(h, w, 3) uint8``: the model with a conformal checkerboard, cut disks in grey.
+
+    ``unit_vertices : (n, 3)`` and ``faces : (m, 3)`` are the input mesh.
+    """
+    from ..render import checkerboard_texture, render_mesh
+
+    uv = param.face_uv.copy()
+    # Square checks in the conformal strip: `checks` around, modulus * checks along.
+    uv[..., 0] *= checks / 2
+    uv[..., 1] *= param.modulus * checks / 2
+    disks = faces[param.cut.removed_faces]
+    extra = [(unit_vertices, disks, (0.6, 0.6, 0.6))] if len(disks) else None
+    # Look at the model from the side, across the axis through the two cuts.
+    axis = unit_vertices[param.cut.ends[1]] - unit_vertices[param.cut.ends[0]]
+    side = np.cross(axis, [0.0, 1.0, 0.0])
+    if np.linalg.norm(side) < 1e-6 * np.linalg.norm(axis):
+        side = np.cross(axis, [1.0, 0.0, 0.0])
+    return render_mesh(unit_vertices[param.cut.kept], param.cut.faces, size=(width, width),
+                       corner_uv=uv, texture=checkerboard_texture(), extra=extra,
+                       view_direction=tuple(side))
+
+
+def run(args):
+    out = prepare_out_dir(args.out)
+    if args.width < 16:
+        raise SGIError(f"--width must be at least 16, not {args.width}")
+    mesh, param = parameterize_from_args(args)
+    V = mesh.unit_vertices
+    result = {"mesh": args.mesh, **quality(param, V)}
+    if out is not None:
+        from ..geometry_image import png_bytes_rgb8, write_atomic
+
+        rect = rectangle_image(param, V, args.width)
+        render = checkerboard_render(param, V, mesh.faces, args.width)
+        out.mkdir(parents=True, exist_ok=True)
+        write_atomic(out / "rectangle.png", png_bytes_rgb8(rect))
+        write_atomic(out / "checkerboard.png", png_bytes_rgb8(render))
+        result["files"] = [str(out / "rectangle.png"), str(out / "checkerboard.png")]
+    if not args.json:
+        q = result
+        print(
+            f"{args.mesh}: {q['flipped_triangles']} flipped triangles, quasi-conformal ratio "
+            f"mean {q['quasi_conformal']['mean']:.4f} max {q['quasi_conformal']['max']:.3f}, "
+            f"area log ratio p5 {q['area_log_ratio']['p5']:.2f} p95 "
+            f"{q['area_log_ratio']['p95']:.2f}, modulus {q['modulus']:.4f}, "
+            f"{q['newton_iterations']} Newton steps in {q['seconds']:.2f} s",
+            file=sys.stderr,
+        )
+    return result
