@@ -84,7 +84,7 @@ def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
     bnd = half[counts[inverse.ravel()] == 1]
     if len(bnd) == 0:
         return []
-    succ = dict(zip(bnd[:, 0].tolist(), bnd[:, 1].tolist()))
+    succ = dict(zip(bnd[:, 0].tolist(), bnd[:, 1].tolist(), strict=True))
     loops, seen = [], set()
     for start in bnd[:, 0].tolist():
         if start in seen:
@@ -564,7 +564,9 @@ def _corner_of_edge(face_edges: np.ndarray, f: np.ndarray, e: np.ndarray) -> np.
     return np.argmax(face_edges[f] == e[:, None], axis=1)
 
 
-def layout_faces(mesh: IntrinsicTriangulation, edge_lengths: np.ndarray) -> tuple[np.ndarray, complex]:
+def layout_faces(
+    mesh: IntrinsicTriangulation, edge_lengths: np.ndarray
+) -> tuple[np.ndarray, complex]:
     """Place every face in the plane, consistently along a dual spanning tree.
 
     Returns ``corners : (m, 3) complex`` and the period: neighbours in the

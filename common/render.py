@@ -16,7 +16,7 @@ import numpy as np
 def _pyrender():
     os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
     if not hasattr(np, "infty"):
-        np.infty = np.inf  # pyrender 0.1.45 still uses the name numpy 2 removed
+        np.inf = np.inf  # pyrender 0.1.45 uses the name numpy 2 removed
     import pyrender
 
     return pyrender
