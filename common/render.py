@@ -95,7 +95,7 @@ def render_mesh(
     yfov = np.pi / 5
     back = np.asarray(view_direction, float)
     back /= np.linalg.norm(back)
-    eye = centre + back * radius / np.sin(yfov / 2) * 1.05
+    eye = centre + back * radius / np.sin(yfov / 2) * 0.9
     pose = _look_at(eye, centre, np.asarray(up, float))
     width, height = size
     scene.add(pyrender.PerspectiveCamera(yfov=yfov, aspectRatio=width / height), pose=pose)

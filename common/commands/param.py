@@ -66,7 +66,8 @@ def register(sub) -> None:
     )
     add_cut_arguments(p)
     p.add_argument("--out", metavar="DIR",
-                   help="write rectangle.png (the parameter domain coloured by normal) and "
+                   help="write rectangle.png (the parameter domain coloured by the normal, "
+                        "Fig. 3d), annulus.png (its exp, the canonical annulus, Fig. 3c) and "
                         "checkerboard.png (a checkerboard-textured render, Fig. 3e-f)")
     p.add_argument("--width", type=int, default=512,
                    help="width of rectangle.png and the render in pixels (default 512)")
@@ -81,6 +82,28 @@ def rectangle_image(param: Parameterization, unit_vertices: np.ndarray, width: i
     image = resample(param, unit_vertices[param.cut.kept], width, height)
     # Flip rows so v = 1 (the cut at the second end) is at the top.
     return normal_map(image)[::-1]
+
+
+def annulus_image(rectangle: np.ndarray, modulus: float, size: int) -> np.ndarray:
+    """``(size, size, 3) uint8``: the canonical annulus of Fig. 3c, ``exp`` of the rectangle.
+
+    ``rectangle : (h, w, 3) uint8`` as from :func:`rectangle_image` (v = 1 at
+    the top row).  The cut at the first end is the inner circle, of radius
+    ``exp(-2 pi modulus)``; outside the annulus is white.
+    """
+    from ..geometry_image import sample_bilinear
+
+    t = (np.arange(size) + 0.5) / size * 2 - 1
+    x, y = np.meshgrid(t, -t)
+    r = np.hypot(x, y)
+    inside = (r <= 1) & (r >= np.exp(-2 * np.pi * modulus))
+    with np.errstate(divide="ignore"):
+        v = 1 + np.log(np.where(inside, r, 1.0)) / (2 * np.pi * modulus)
+    u = np.mod(np.arctan2(y, x) / (2 * np.pi), 1.0)
+    rows_up = rectangle[::-1].astype(float)
+    colours = sample_bilinear(rows_up, np.stack([u.ravel(), v.ravel()], axis=1))
+    out = np.where(inside.ravel()[:, None], colours, 255.0)
+    return np.round(out).astype(np.uint8).reshape(size, size, 3)
 
 
 def checkerboard_render(param: Parameterization, unit_vertices: np.ndarray, faces: np.ndarray,
@@ -119,10 +142,12 @@ def run(args):
 
         rect = rectangle_image(param, V, args.width)
         render = checkerboard_render(param, V, mesh.faces, args.width)
+        annulus = annulus_image(rect, param.modulus, args.width)
         out.mkdir(parents=True, exist_ok=True)
-        write_atomic(out / "rectangle.png", png_bytes_rgb8(rect))
-        write_atomic(out / "checkerboard.png", png_bytes_rgb8(render))
-        result["files"] = [str(out / "rectangle.png"), str(out / "checkerboard.png")]
+        names = ("rectangle.png", "annulus.png", "checkerboard.png")
+        for name, image in zip(names, (rect, annulus, render), strict=True):
+            write_atomic(out / name, png_bytes_rgb8(image))
+        result["files"] = [str(out / name) for name in names]
     if not args.json:
         q = result
         print(

@@ -1,0 +1,198 @@
+"""Benchmark: conformal parameterization and resampling, against the MHT baseline.
+
+    python -m bench.param                       # timing, 35k and 140k meshes
+    python -m bench.param --cut-study           # cut size vs distortion and GI error
+
+Timing: on nefertiti (35k vertices) and on nefertiti subdivided once (140k),
+the whole parameterization (cuts, Ricci flow to 1e-8, layout) and the
+resampling of the positions at 512 x 512, each in a fresh subprocess so
+its peak memory is its own.  The baseline, in the same run and on the same
+35k mesh, is scipy's ``eigsh(K, k=300, M=M, sigma=-1e-3)`` on the cotangent
+stiffness and lumped mass in unit-cube units (the MHT at m = 300); the
+issue's target is ``parameterization <= 0.25 x eigsh``.
+
+Cut study: for each shared mesh and each cut area, the area distortion and
+the lossless 16-bit GI error at 256 x 256, from which
+``constants.DEFAULT_CUT_AREA`` was chosen.
+
+Prints one JSON object on stdout; progress on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import resource
+import sys
+import time
+from pathlib import Path
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
+NEFERTITI = SHARED / "nefertiti-35k.ply"
+
+
+def _mesh(path, subdivide: int):
+    import numpy as np
+    import trimesh
+
+    from common.mesh import load_mesh
+
+    mesh = load_mesh(path)
+    V, F = mesh.unit_vertices, mesh.faces
+    for _ in range(subdivide):
+        V, F = trimesh.remesh.subdivide(V, F)
+    return np.asarray(V, float), np.asarray(F, np.int64)
+
+
+def _peak_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def _param_job(path, subdivide, res, queue):
+    import tracemalloc
+
+    from common.geometry_image import resample
+    from common.param import parameterize, quality
+
+    V, F = _mesh(path, subdivide)
+    base = _peak_mb()
+    tracemalloc.start()
+    start = time.perf_counter()
+    param = parameterize(V, F)
+    seconds = time.perf_counter() - start
+    _, traced_peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    param_peak = _peak_mb()
+    q = quality(param, V)
+    start = time.perf_counter()
+    resample(param, V[param.cut.kept], res, res)
+    resample_seconds = time.perf_counter() - start
+    queue.put({
+        "vertices": len(V),
+        "faces": len(F),
+        "parameterization_seconds": seconds,
+        "newton_iterations": param.flow.iterations,
+        "seconds_per_newton_iteration": param.flow.seconds / max(1, param.flow.iterations),
+        "flow_seconds": param.flow.seconds,
+        "factorization_seconds": param.flow.factor_seconds,
+        "ptolemy_flips": param.flow.flips,
+        "curvature_error": param.flow.curvature_error,
+        "flipped_triangles": q["flipped_triangles"],
+        "quasi_conformal_mean": q["quasi_conformal"]["mean"],
+        "modulus": param.modulus,
+        "peak_numpy_mb": traced_peak / 2**20,
+        "peak_rss_mb": param_peak,
+        "rss_growth_mb": param_peak - base,
+        f"resample_{res}_seconds": resample_seconds,
+    })
+
+
+def _eigsh_job(path, k, queue):
+    import scipy.sparse.linalg as spla
+
+    from common.laplacian import mass_matrix, stiffness_matrix
+
+    V, F = _mesh(path, 0)
+    K, M = stiffness_matrix(V, F), mass_matrix(V, F)
+    base = _peak_mb()
+    start = time.perf_counter()
+    spla.eigsh(K, k=k, M=M, sigma=-1e-3)
+    seconds = time.perf_counter() - start
+    queue.put({"vertices": len(V), "k": k, "seconds": seconds,
+               "peak_rss_mb": _peak_mb(), "rss_growth_mb": _peak_mb() - base})
+
+
+def _in_subprocess(target, *args):
+    ctx = mp.get_context("spawn")
+    queue = ctx.Queue()
+    proc = ctx.Process(target=target, args=(*args, queue))
+    proc.start()
+    result = queue.get()
+    proc.join()
+    return result
+
+
+def timing(path: Path, k: int, res: int) -> dict:
+    print(f"bench.param: parameterizing {path.name}", file=sys.stderr)
+    p35 = _in_subprocess(_param_job, str(path), 0, res)
+    print(f"bench.param: {p35['parameterization_seconds']:.1f} s; subdivided once",
+          file=sys.stderr)
+    p140 = _in_subprocess(_param_job, str(path), 1, res)
+    print(f"bench.param: {p140['parameterization_seconds']:.1f} s; eigsh k={k}",
+          file=sys.stderr)
+    eig = _in_subprocess(_eigsh_job, str(path), k)
+    print(f"bench.param: eigsh {eig['seconds']:.1f} s", file=sys.stderr)
+    ratio = p35["parameterization_seconds"] / eig["seconds"]
+    return {
+        "mesh": str(path),
+        "parameterization_35k": p35,
+        "parameterization_140k": p140,
+        f"eigsh_k{k}_35k": eig,
+        "ratio_param_over_eigsh": ratio,
+        "target_ratio": 0.25,
+        "meets_target": ratio <= 0.25,
+    }
+
+
+def cut_study(areas: list[float], res: int) -> dict:
+    import numpy as np
+
+    from common.geometry_image import geometry_image
+    from common.mesh import load_mesh
+    from common.metrics import compare
+    from common.param import parameterize, quality
+
+    rows = []
+    for path in sorted(SHARED.glob("*.ply")):
+        mesh = load_mesh(path)
+        V = mesh.unit_vertices
+        diag = float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
+        for area in areas:
+            print(f"bench.param: {path.name} cut area {area}", file=sys.stderr)
+            param = parameterize(V, mesh.faces, cut_area=area)
+            q = quality(param, V)
+            gi = geometry_image(param, V, res, res)
+            err = compare(V, gi.reconstruction, mesh.faces)
+            rows.append({
+                "mesh": path.name,
+                "cut_area": area,
+                "removed_vertices": q["removed_vertices"],
+                "modulus": q["modulus"],
+                "area_log_ratio_mean": q["area_log_ratio"]["mean"],
+                "area_log_ratio_p5": q["area_log_ratio"]["p5"],
+                "area_log_ratio_p95": q["area_log_ratio"]["p95"],
+                "quasi_conformal_mean": q["quasi_conformal"]["mean"],
+                f"gi{res}_d_r_over_diagonal": err["d_r"] / diag,
+                f"gi{res}_d_H": err["d_H"],
+                "flipped_triangles": q["flipped_triangles"],
+            })
+    return {"resolution": res, "rows": rows}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m bench.param", description=__doc__.split("\n\n")[0]
+    )
+    parser.add_argument("--mesh", type=Path, default=NEFERTITI)
+    parser.add_argument("--k", type=int, default=300, help="eigenpairs for the eigsh baseline")
+    parser.add_argument("--res", type=int, default=512, help="resampling resolution")
+    parser.add_argument("--cut-study", action="store_true",
+                        help="measure distortion and GI error against the cut size instead")
+    parser.add_argument("--cut-areas", type=float, nargs="+",
+                        default=[0.0, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05])
+    args = parser.parse_args(argv)
+    if args.cut_study:
+        result = cut_study(args.cut_areas, 256)
+    else:
+        if not args.mesh.is_file():
+            print(f"bench.param: {args.mesh} not found", file=sys.stderr)
+            return 2
+        result = timing(args.mesh, args.k, args.res)
+    json.dump(result, sys.stdout, indent=2)
+    sys.stdout.write("\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
