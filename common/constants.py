@@ -20,9 +20,15 @@ COT_SINE_FLOOR = 1e-12
 #: Ricci flow stops when every vertex's curvature error is at most this (radians).
 RICCI_CURVATURE_TOL = 1e-8
 
-#: Fraction of the surface area removed by the cut at each end (measured: see
-#: the cut-size study in bench/param.py and common/param.py).
-DEFAULT_CUT_AREA = 0.005
+#: Fraction of the surface area removed by the cut at each end.  Chosen by
+#: ``python -m bench.param --cut-study`` (lossless 16-bit GI at 256 x 256,
+#: d_r / bbox diagonal, for cut areas 0, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05):
+#: spot 1.82e-3 .. 1.37e-3 (0.005), 1.17e-3 (0.01), 1.04e-3 (0.02), 1.31e-3 (0.05);
+#: nefertiti 1.02e-3 .. 6.2e-4 (0.005), 4.8e-4 (0.01), 5.4e-4 (0.02), 4.6e-4 (0.05);
+#: armadillo 0.049 .. 0.055 throughout (its limbs, not the cuts, dominate).
+#: 0.01 is at or near the best on all three while the disks carry only
+#: 2-4.5 % of the vertices outside the image (0.02 doubles that for little).
+DEFAULT_CUT_AREA = 0.01
 
 #: An edge is flipped during the Ricci flow when ``cos a + cos b`` of its two
 #: opposite angles is below minus this (0 would flip back and forth on
