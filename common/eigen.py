@@ -38,7 +38,7 @@ from .errors import SpectrumError
 
 #: Eigenpairs per band.  Measured on nefertiti (35k vertices), m = 1000:
 #: see bench/mht.py and the closing note of issue 2.
-DEFAULT_BAND = 160
+DEFAULT_BAND = 100
 
 
 @dataclass
@@ -130,31 +130,30 @@ def banded_eigenpairs(
     sigma = -1e-3
     covered_high = -np.inf  # top of the complete interval already accepted
     prev_vals = None
+    k = band
     while count < m:
-        k = min(band, n - 1)
         vals, vecs = _band(K, M, sigma, k, tol, rng)
         lo, hi = _complete_interval(vals, sigma)
         if count and lo >= covered_high:
             # No overlap with what we have: the shift went too far.  Step back.
             sigma = 0.5 * (sigma + values[count - 1])
             continue
+        if count and hi <= covered_high:
+            # No progress: a cluster wider than the band sits at its edge.
+            if k >= n - 1:
+                raise SpectrumError(f"eigensolver made no progress past {count} eigenpairs")
+            k = min(2 * k, n - 1)
+            continue
         if prev_vals is None:
             keep = vals < hi
         else:
             # Split inside the overlap (lo, covered_high) at its widest gap.
-            both = np.sort(
-                np.concatenate(
-                    [
-                        prev_vals[(prev_vals > lo) & (prev_vals < covered_high)],
-                        [lo, covered_high],
-                    ]
-                )
-            )
+            inside = prev_vals[(prev_vals > lo) & (prev_vals < covered_high)]
+            both = np.sort(np.concatenate([inside, [lo, covered_high]]))
             gaps = np.diff(both)
             split = both[np.argmax(gaps)] + gaps.max() / 2
             # Undo what the previous band contributed above the split.
-            drop = np.count_nonzero(values[:count] >= split)
-            count -= drop
+            count -= np.count_nonzero(values[:count] >= split)
             keep = (vals >= split) & (vals < hi)
         take = min(int(keep.sum()), m - count)
         idx = np.flatnonzero(keep)[:take]
@@ -166,11 +165,11 @@ def banded_eigenpairs(
             progress(count, m, f"{count}/{m} eigenpairs, band {len(stats)}")
         covered_high = hi
         prev_vals = vals
+        k = band
         if count >= m:
             break
-        # Place the next band so its lower half overlaps the top of this one:
-        # half a band above the highest accepted eigenvalue, by measured density.
+        # Place the next band so its lower part overlaps the top of this one:
+        # 0.4 band widths above the highest accepted eigenvalue, by measured density.
         density = max(count - 1, 1) / max(values[count - 1] - values[0], 1e-300)
-        width = k / density
-        sigma = values[count - 1] + 0.4 * width
+        sigma = values[count - 1] + 0.4 * k / density
     return values, vectors, stats

@@ -166,12 +166,22 @@ def run(args):
             (scratch / "spectrum.json").write_text(json.dumps(report, indent=2))
         report["out"] = str(args.out)
 
-    if not quiet and not args.json:
-        _print_report(report)
+    if not quiet:
+        _print_report(report, warnings_only=args.json)
     return report
 
 
-def _print_report(report) -> None:
+def _print_report(report, warnings_only: bool = False) -> None:
+    """The report on stderr; with ``--json`` only what needs the user's attention."""
+    if warnings_only:
+        for lv in report["tolerances"]:
+            if lv["m"] is None:
+                print(
+                    f"sgi spectrum: warning: eps {lv['eps']:g} not reached with "
+                    f"{report['eigenfunctions']} eigenfunctions; raise --m",
+                    file=sys.stderr,
+                )
+        return
     ev = report["eigenvalues"]
     lines = [
         f"{report['mesh']}: {report['vertices']} vertices, {report['eigenfunctions']} "
