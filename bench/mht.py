@@ -22,21 +22,26 @@ import time
 from pathlib import Path
 
 
-def _operator(mesh_path):
+def _operator(mesh_path, subdivide=0):
     from common.laplacian import stiffness_matrix, vertex_areas
     from common.mesh import load_mesh
 
     mesh = load_mesh(mesh_path)
-    V = mesh.unit_vertices
-    return stiffness_matrix(V, mesh.faces), vertex_areas(V, mesh.faces)
+    V, F = mesh.unit_vertices, mesh.faces
+    if subdivide:
+        import trimesh.remesh
+
+        for _ in range(subdivide):  # midpoint subdivision: 4x the faces, ~4x the vertices
+            V, F = trimesh.remesh.subdivide(V, F)
+    return stiffness_matrix(V, F), vertex_areas(V, F)
 
 
-def _run(solver, mesh_path, m, band, queue):
+def _run(solver, mesh_path, subdivide, m, band, queue):
     import numpy as np
     import scipy.sparse as sp
     import scipy.sparse.linalg as spla
 
-    K, mass = _operator(mesh_path)
+    K, mass = _operator(mesh_path, subdivide)
     base_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     start = time.perf_counter()
     if solver == "banded":
@@ -67,10 +72,10 @@ def _run(solver, mesh_path, m, band, queue):
     )
 
 
-def measure(solver, mesh_path, m, band):
+def measure(solver, mesh_path, subdivide, m, band):
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
-    proc = ctx.Process(target=_run, args=(solver, mesh_path, m, band, queue))
+    proc = ctx.Process(target=_run, args=(solver, mesh_path, subdivide, m, band, queue))
     proc.start()
     result = queue.get()
     proc.join()
@@ -83,6 +88,12 @@ def main(argv=None) -> int:
     parser.add_argument("--m", type=int, nargs="+", default=[100, 500, 1000])
     parser.add_argument("--band", type=int, default=None, help="pairs per band (default: ours)")
     parser.add_argument("--repeat", type=int, default=1, help="runs per solver and m (median)")
+    parser.add_argument(
+        "--subdivide",
+        type=int,
+        default=0,
+        help="midpoint-subdivide the mesh this many times first (35k -> 140k)",
+    )
     parser.add_argument("--skip-baseline", action="store_true", help="time only our solver")
     args = parser.parse_args(argv)
     if not Path(args.mesh).is_file():
@@ -91,8 +102,14 @@ def main(argv=None) -> int:
     from common.eigen import DEFAULT_BAND
 
     band = args.band or DEFAULT_BAND
-    K, _ = _operator(args.mesh)
-    report = {"mesh": args.mesh, "vertices": K.shape[0], "band": band, "runs": []}
+    K, _ = _operator(args.mesh, args.subdivide)
+    report = {
+        "mesh": args.mesh,
+        "subdivide": args.subdivide,
+        "vertices": K.shape[0],
+        "band": band,
+        "runs": [],
+    }
     for m in args.m:
         row = {"m": m}
         for solver in ("banded", "eigsh"):
@@ -101,7 +118,7 @@ def main(argv=None) -> int:
             runs = []
             for i in range(args.repeat):
                 print(f"bench.mht: m={m} {solver} run {i + 1}/{args.repeat}", file=sys.stderr)
-                runs.append(measure(solver, args.mesh, m, band))
+                runs.append(measure(solver, args.mesh, args.subdivide, m, band))
             best = dict(runs[-1])
             best["seconds"] = statistics.median(r["seconds"] for r in runs)
             best["all_seconds"] = [r["seconds"] for r in runs]

@@ -184,6 +184,9 @@ def solve_harmonics(
     if n <= DENSE_LIMIT or m >= n - 1:
         import scipy.linalg
 
+        if progress is not None:
+            progress(0, m, f"dense solve of all {n} eigenpairs")
+
         # The paper's symmetric form D^{-1/2} K D^{-1/2}; its eigenvectors y
         # give H = D^{-1/2} y, M-orthonormal.
         scale = 1.0 / np.sqrt(areas)

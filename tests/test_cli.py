@@ -1,0 +1,44 @@
+"""Every ``sgi`` subcommand explains itself and refuses unknown options cleanly."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from common.cli import build_parser
+
+
+def _subcommands():
+    parser = build_parser()
+    action = next(a for a in parser._actions if a.dest == "command")
+    return sorted(action.choices)
+
+
+def sgi(*args):
+    return subprocess.run(
+        [sys.executable, "-m", "common.cli", *args], capture_output=True, text=True, timeout=120
+    )
+
+
+def test_top_level_help_lists_every_subcommand():
+    proc = sgi("--help")
+    assert proc.returncode == 0
+    for name in _subcommands():
+        assert name in proc.stdout
+
+
+@pytest.mark.parametrize("name", _subcommands())
+def test_subcommand_help_and_json_option(name):
+    proc = sgi(name, "--help")
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.startswith(f"usage: sgi {name}")
+    assert "--json" in proc.stdout
+
+
+@pytest.mark.parametrize("name", _subcommands())
+def test_unknown_option_exits_2(name):
+    proc = sgi(name, "--no-such-option")
+    assert proc.returncode == 2
+    assert "unrecognized arguments" in proc.stderr or "error" in proc.stderr
