@@ -40,8 +40,14 @@ stamp="$venv/.sgi-bootstrap"
 want="$(cat "$root/pyproject.toml" "$root/scripts/bootstrap.sh" | sha256sum | cut -d' ' -f1)"
 if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
   echo "bootstrap: installing Python packages into $venv" >&2
-  "$venv/bin/python" -m pip install -q --disable-pip-version-check --upgrade pip >&2
-  "$venv/bin/python" -m pip install -q --disable-pip-version-check -e "$root[dev]" >&2
-  "$venv/bin/python" -m pip install -q --disable-pip-version-check --no-deps "pyrender==0.1.45" >&2
+  log="$venv/bootstrap.log"
+  pip=("$venv/bin/python" -m pip install -q --disable-pip-version-check)
+  if ! { "${pip[@]}" --upgrade pip &&
+         "${pip[@]}" -e "$root[dev]" &&
+         "${pip[@]}" --no-deps "pyrender==0.1.45"; } >"$log" 2>&1; then
+    cat "$log" >&2
+    echo "bootstrap: pip failed; the log above is also in $log" >&2
+    exit 1
+  fi
   echo "$want" >"$stamp"
 fi
