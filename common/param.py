@@ -67,12 +67,16 @@ CUT_AXES = ("pca", "x", "y", "z")
 def edge_table(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Undirected edges and, per corner, the edge opposite it.
 
-    Returns ``edges : (e, 2) int64`` (sorted pairs) and
-    ``face_edges : (m, 3) int64`` with ``face_edges[f, i]`` the edge joining
-    corners i+1 and i+2 of face f.
+    Returns ``edges : (e, 2) int64`` (sorted pairs, in lexicographic order)
+    and ``face_edges : (m, 3) int64`` with ``face_edges[f, i]`` the edge
+    joining corners i+1 and i+2 of face f.
     """
-    pairs = np.stack([faces[:, [1, 2, 0]], faces[:, [2, 0, 1]]], axis=-1).reshape(-1, 2)
-    edges, inverse = np.unique(np.sort(pairs, axis=1), axis=0, return_inverse=True)
+    a = faces[:, [1, 2, 0]].ravel()
+    b = faces[:, [2, 0, 1]].ravel()
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    n = int(faces.max()) + 1 if faces.size else 1
+    keys, inverse = np.unique(lo * n + hi, return_inverse=True)
+    edges = np.stack([keys // n, keys % n], axis=1)
     return edges, inverse.reshape(faces.shape)
 
 
@@ -173,11 +177,37 @@ def _disk_faces(faces, areas, end, cut_area, graph, star):
     while count >= len(star):
         # Take whole distance shells so the disk is round.
         radius = face_dist[order[count - 1]]
-        chosen = np.flatnonzero(face_dist <= radius)
+        chosen = _without_chords(faces, np.flatnonzero(face_dist <= radius))
         if _is_disk(faces[chosen]):
             return chosen
         count = int(np.searchsorted(face_dist[order], radius, side="left"))
-    return np.asarray(star)
+    return _without_chords(faces, np.asarray(star))
+
+
+def _without_chords(faces: np.ndarray, chosen: np.ndarray, max_rounds: int = 100) -> np.ndarray:
+    """Grow a disk of faces until no remaining edge is a chord of its boundary.
+
+    An edge of the remaining surface whose two ends lie on the cut but which
+    is not a cut edge itself (an "ear" triangle has one) must be straight
+    *along* the cut in the flat cylinder, which degenerates or flips the
+    faces beside it.  Adding those faces to the disk removes the chord.
+    """
+    m = len(faces)
+    for _ in range(max_rounds):
+        in_disk = np.zeros(m, bool)
+        in_disk[chosen] = True
+        edges, face_edges = edge_table(faces)
+        disk_edge_count = np.bincount(face_edges[in_disk].ravel(), minlength=len(edges))
+        kept_edge_count = np.bincount(face_edges[~in_disk].ravel(), minlength=len(edges))
+        cut_edge = (disk_edge_count == 1) & (kept_edge_count == 1)
+        on_cut = np.zeros(faces.max() + 1, bool)
+        on_cut[edges[cut_edge].ravel()] = True
+        chord = (kept_edge_count == 2) & on_cut[edges[:, 0]] & on_cut[edges[:, 1]]
+        if not chord.any():
+            return chosen
+        add = np.flatnonzero(~in_disk & chord[face_edges].any(axis=1))
+        chosen = np.union1d(chosen, add)
+    return chosen
 
 
 def _is_disk(faces: np.ndarray) -> bool:
@@ -346,6 +376,7 @@ class FlowResult:
     seconds: float = 0.0
     factor_seconds: float = 0.0
     flips: int = 0
+    factorizations: int = 0
 
 
 class IntrinsicTriangulation:
@@ -409,31 +440,39 @@ class IntrinsicTriangulation:
             out += (lb * lb + lc * lc - le * le) / (lb * lc)
         return out
 
+    def _delaunay_margin_one(self, e: int, lengths: np.ndarray) -> float:
+        """:meth:`_delaunay_margin` of one edge, in plain Python (the flip loop's hot path)."""
+        le = lengths[e]
+        total = 0.0
+        for f in self.edge_faces[e].tolist():
+            row = self.face_edges[f].tolist()
+            i = row.index(e)
+            lb, lc = lengths[row[(i + 1) % 3]], lengths[row[(i + 2) % 3]]
+            total += (lb * lb + lc * lc - le * le) / (lb * lc)
+        return total
+
     def make_delaunay(self, u: np.ndarray) -> int:
         """Flip (Ptolemy) until every interior edge is Delaunay for the metric u."""
         lengths = self.scaled_lengths(u)
         interior = np.flatnonzero(self.edge_faces[:, 1] >= 0)
         tol = constants.DELAUNAY_FLIP_TOL
-        queue = list(interior[self._delaunay_margin(interior, lengths) < -tol])
+        queue = interior[self._delaunay_margin(interior, lengths) < -tol].tolist()
         done = 0
-        ef, fe, F = self.edge_faces, self.face_edges, self.faces
+        ef, fe, F, L = self.edge_faces, self.face_edges, self.faces, self.log_lengths
         while queue:
             e = queue.pop()
-            f, g = ef[e]
-            if g < 0:
+            f, g = ef[e].tolist()
+            if g < 0 or self._delaunay_margin_one(e, lengths) >= -tol:
                 continue
-            if self._delaunay_margin(np.array([e]), lengths)[0] >= -tol:
-                continue
-            i = int(np.flatnonzero(fe[f] == e)[0])
-            j = int(np.flatnonzero(fe[g] == e)[0])
+            rf, rg = fe[f].tolist(), fe[g].tolist()
+            i, j = rf.index(e), rg.index(e)
             a, b, c = F[f, i], F[f, (i + 1) % 3], F[f, (i + 2) % 3]
             d = F[g, j]
-            e_ca, e_ab = fe[f, (i + 1) % 3], fe[f, (i + 2) % 3]
-            e_bd, e_dc = fe[g, (j + 1) % 3], fe[g, (j + 2) % 3]
+            e_ca, e_ab = rf[(i + 1) % 3], rf[(i + 2) % 3]
+            e_bd, e_dc = rg[(j + 1) % 3], rg[(j + 2) % 3]
             # Ptolemy on the base lengths (the relation is homogeneous, so it
             # holds for the scaled ones too).
-            L = self.log_lengths
-            log_new = np.logaddexp(L[e_ab] + L[e_dc], L[e_bd] + L[e_ca]) - L[e]
+            log_new = float(np.logaddexp(L[e_ab] + L[e_dc], L[e_bd] + L[e_ca]) - L[e])
             F[f] = (a, b, d)
             fe[f] = (e_bd, e, e_ab)
             F[g] = (a, d, c)
@@ -443,7 +482,7 @@ class IntrinsicTriangulation:
             self.edge_ends[e] = (min(a, d), max(a, d))
             L[e] = log_new
             lengths[e] = np.exp(log_new + 0.5 * (u[a] + u[d]))
-            queue += [int(e_ab), int(e_bd), int(e_dc), int(e_ca)]
+            queue += [e_ab, e_bd, e_dc, e_ca]
             done += 1
         self.flips += done
         return done
@@ -508,13 +547,28 @@ def ricci_flow(
     history = [float(np.abs(grad).max())]
     factor_seconds = 0.0
     iterations = 0
+    factorizations = 0
+    lu = None
     while history[-1] > tol and iterations < max_iterations:
         iterations += 1
         t0 = time.perf_counter()
         hess = _hessian(mesh.faces, _cotangents_from_angles(angles, valid), n)
-        # COLAMD: SuperLU's MMD_AT_PLUS_A ordering stalls for minutes on
-        # nefertiti's Laplacian; COLAMD takes under a second.
-        step = spla.splu(hess, permc_spec="COLAMD").solve(-grad)
+        step = None
+        if lu is not None:
+            # Inexact Newton: conjugate gradients preconditioned by an earlier
+            # factorization, which stays good as the metric settles.  The
+            # forcing term min(0.1, |g|) keeps the convergence quadratic.
+            forcing = min(0.1, float(np.linalg.norm(grad)))
+            precond = spla.LinearOperator(hess.shape, matvec=lu.solve, dtype=float)
+            step, info = spla.cg(hess, -grad, rtol=forcing, maxiter=30, M=precond)
+            if info != 0:
+                step = None
+        if step is None:
+            # COLAMD: SuperLU's MMD_AT_PLUS_A ordering stalls for minutes on
+            # nefertiti's Laplacian; COLAMD takes under a second.
+            lu = spla.splu(hess, permc_spec="COLAMD")
+            factorizations += 1
+            step = lu.solve(-grad)
         factor_seconds += time.perf_counter() - t0
         step -= step.mean()
         norm0 = np.linalg.norm(grad)
@@ -545,6 +599,7 @@ def ricci_flow(
         seconds=time.perf_counter() - start,
         factor_seconds=factor_seconds,
         flips=mesh.flips,
+        factorizations=factorizations,
     )
 
 
@@ -856,6 +911,7 @@ def quality(param: Parameterization, vertices: np.ndarray) -> dict:
         },
         "newton_iterations": param.flow.iterations,
         "ptolemy_flips": param.flow.flips,
+        "factorizations": param.flow.factorizations,
         "curvature_error": param.flow.curvature_error,
         "curvature_history": param.flow.history,
         "boundary_straightness": param.boundary_straightness,

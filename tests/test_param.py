@@ -101,6 +101,22 @@ def test_cut_makes_a_cylinder_and_keeps_every_vertex():
     assert len(small.removed) == 2
 
 
+@pytest.mark.parametrize("cut_area", [0.0, 0.01, 0.05])
+def test_cut_leaves_no_chords(load_shared, cut_area):
+    # No edge of the cylinder joins two cut vertices unless it is a cut edge:
+    # in the flat cylinder such a chord would lie along the cut and flip its faces.
+    from common.param import edge_table
+
+    mesh = load_shared("armadillo")
+    cut = cut_disks(mesh.unit_vertices, mesh.faces, cut_area=cut_area)
+    edges, face_edges = edge_table(cut.faces)
+    count = np.bincount(face_edges.ravel(), minlength=len(edges))
+    on_cut = np.zeros(len(cut.kept), bool)
+    on_cut[np.concatenate(cut.loops)] = True
+    chords = (count == 2) & on_cut[edges[:, 0]] & on_cut[edges[:, 1]]
+    assert not chords.any()
+
+
 def test_cut_rejects_bad_ends():
     V, F = icosphere(2)
     with pytest.raises(ParameterizationError, match="different vertex"):
