@@ -560,7 +560,7 @@ def ricci_flow(
             # forcing term min(0.1, |g|) keeps the convergence quadratic.
             forcing = min(0.1, float(np.linalg.norm(grad)))
             precond = spla.LinearOperator(hess.shape, matvec=lu.solve, dtype=float)
-            step, info = spla.cg(hess, -grad, rtol=forcing, maxiter=30, M=precond)
+            step, info = spla.cg(hess, -grad, rtol=forcing, maxiter=10, M=precond)
             if info != 0:
                 step = None
         if step is None:
