@@ -57,13 +57,16 @@ def _param_job(path, subdivide, res, queue):
 
     V, F = _mesh(path, subdivide)
     base = _peak_mb()
-    tracemalloc.start()
     start = time.perf_counter()
     param = parameterize(V, F)
     seconds = time.perf_counter() - start
+    param_peak = _peak_mb()
+    # Again under tracemalloc for the numpy peak (it slows allocation, so
+    # not in the timed run).
+    tracemalloc.start()
+    parameterize(V, F)
     _, traced_peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
-    param_peak = _peak_mb()
     q = quality(param, V)
     start = time.perf_counter()
     resample(param, V[param.cut.kept], res, res)

@@ -171,6 +171,18 @@ def test_sgi_gi_writes_its_files(tmp_path):
     grid = load_mesh(out / "grid.ply")  # validates: closed, genus 0, manifold
     assert len(grid.vertices) == 128 * 96 + 2
     assert (out / "normals.png").stat().st_size > 0
+    # The side information and the image alone rebuild every input vertex.
+    from common.geometry_image import sample_bilinear
+
+    side = np.load(out / "sideinfo.npz")
+    n = len(side["kept"]) + len(side["removed"])
+    rebuilt = np.empty((n, 3))
+    rebuilt[side["kept"]] = sample_bilinear(gi.positions(), side["vertex_uv"])
+    rebuilt[side["removed"]] = side["removed_positions_unit"]
+    original = load_mesh(sys.modules["common.mesh"].DEFAULT_MESH).unit_vertices
+    assert np.sqrt(np.mean(np.sum((rebuilt - original) ** 2, axis=1))) == pytest.approx(
+        result["d_r"], rel=1e-9
+    )
 
 
 def test_sgi_gi_rejects_bad_resolution(tmp_path):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import sys
 
 import numpy as np
@@ -28,12 +29,20 @@ def register(sub) -> None:
             "quantize to 16 bits per channel and reconstruct. Reports d_r and d_H of the "
             "lossless GI against the input (unit-cube units). With --out writes gi.png "
             "(16-bit RGB, range in a private header chunk), normals.png and grid.ply "
-            "(the image's closed grid mesh, in the input's units)."
+            "(the image's closed grid mesh, in the input's units) and sideinfo.npz (what the "
+            "decoder needs besides the image to rebuild the input's connectivity: each "
+            "vertex's (u, v), the cut-disk vertices and their quantized positions)."
         ),
     )
     add_cut_arguments(p)
-    p.add_argument("--res", type=int, nargs=2, default=(512, 512), metavar=("W", "H"),
-                   help="image width (around the model) and height (along it); default 512 512")
+    p.add_argument(
+        "--res",
+        type=int,
+        nargs=2,
+        default=(512, 512),
+        metavar=("W", "H"),
+        help="image width (around the model) and height (along it); default 512 512",
+    )
     p.add_argument("--out", metavar="DIR", help="write gi.png, normals.png and grid.ply here")
     p.set_defaults(func=run)
 
@@ -63,11 +72,19 @@ def run(args):
         png = gi.gi.to_png()
         normals = png_bytes_rgb8(normal_map(gi.positions))
         GV, GF = grid_mesh(gi.positions)
+        side = io.BytesIO()
+        np.savez_compressed(
+            side, kept=param.cut.kept, vertex_uv=param.vertex_uv, removed=param.cut.removed,
+            removed_positions_unit=gi.removed_positions, faces=mesh.faces,
+            ends=np.array(param.cut.ends), modulus=param.modulus,
+        )
         out.mkdir(parents=True, exist_ok=True)
         write_atomic(out / "gi.png", png)
         write_atomic(out / "normals.png", normals)
+        write_atomic(out / "sideinfo.npz", side.getvalue())
         save_mesh(out / "grid.ply", mesh.normalization.from_unit(GV), GF)
-        result["files"] = [str(out / n) for n in ("gi.png", "normals.png", "grid.ply")]
+        names = ("gi.png", "normals.png", "grid.ply", "sideinfo.npz")
+        result["files"] = [str(out / n) for n in names]
     if not args.json:
         print(
             f"{args.mesh}: {width} x {height} 16-bit GI, d_r {errors['d_r']:.3e} "
