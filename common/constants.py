@@ -34,3 +34,17 @@ DEFAULT_CUT_AREA = 0.01
 #: opposite angles is below minus this (0 would flip back and forth on
 #: cocircular quads).
 DELAUNAY_FLIP_TOL = 1e-12
+
+#: JPEG 2000 rate control: a lossy codestream may miss its byte target by at
+#: most this fraction (either way); issue 4 asks for 5 %.
+JP2K_RATE_TOLERANCE = 0.05
+
+#: Encodes the rate-control search may spend on one image before it gives up.
+JP2K_MAX_RATE_ITERATIONS = 12
+
+#: Wavelet resolution levels at most (fewer when a tile is smaller than 2**(n-1)).
+JP2K_MAX_RESOLUTIONS = 6
+
+#: A lossy decode must beat the per-channel-mean image by this many dB, or the
+#: encode counts as OpenJPEG's rate-allocation collapse.
+JP2K_MIN_PSNR_GAIN_DB = 0.0

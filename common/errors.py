@@ -31,3 +31,7 @@ class AllocationError(SGIError):
 
 class ParameterizationError(SGIError):
     """The cuts, the Ricci flow or the layout cannot give a valid parameterization."""
+
+
+class CodecError(SGIError):
+    """A JPEG 2000 codestream cannot be encoded to its target, parsed or spliced."""

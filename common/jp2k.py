@@ -1,0 +1,684 @@
+"""JPEG 2000 layer codec: 16-bit quantization, rate-controlled encoding, tile slicing.
+
+Every layer image (a geometry image or a spectral layer, ``(h, w, 3)``) is
+quantized to 16 bits per channel with its own per-channel range and coded as
+one raw JPEG 2000 codestream (``.j2k``, no JP2 boxes: the ``.sgi`` container
+carries the metadata) by OpenJPEG through glymur:
+
+- irreversible 9/7 wavelet, no multi-component transform (x, y, z are not
+  colours), one or more quality layers, tiles of ``tile_size`` pixels; or the
+  reversible 5/3 wavelet for the lossless mode;
+- rate control to a byte target: OpenJPEG's own allocation misses small-tile
+  targets (its ratio ignores marker and packet-header overhead), so
+  :func:`encode_lossy` searches the compression ratio by the secant method on
+  log(size) until the codestream is within :data:`~common.constants.JP2K_RATE_TOLERANCE`
+  of the target, and checks that the decoded PSNR is plausible;
+- slicing: :func:`split_slices` cuts a codestream into its main header and one
+  slice per tile (the tile's whole tile-parts, the GOM slices of section 6 of
+  the paper), :func:`splice_slices` puts any subset back into a decodable
+  codestream and returns the mask of pixels whose tile is missing.
+
+The codestream parser is this module's own (struct, big-endian, every length
+checked against the buffer); malformed input raises :class:`CodecError`.
+OpenJPEG decodes a tile whose tile-parts are absent as zeros and every other
+tile exactly as before (tiles are coded independently), which the tests check.
+
+SOP/EPH markers are never written: OpenJPEG does not count them in its rate
+allocation, so with small tiles and several quality layers they overshoot the
+target several times over and the image collapses to 13-18 dB (measured with
+``python -m bench.jp2k_tiles``); slices are recovered whole by the FEC layer
+or not at all, so the markers would buy nothing.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+import tempfile
+import warnings
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .constants import (
+    JP2K_MAX_RATE_ITERATIONS,
+    JP2K_MAX_RESOLUTIONS,
+    JP2K_MIN_PSNR_GAIN_DB,
+    JP2K_RATE_TOLERANCE,
+)
+from .errors import CodecError
+
+#: Largest quantized value: 16 bits per channel.
+QUANT_MAX = 65535
+
+# Marker codes (ITU-T T.800 Table A.2).
+SOC, SOT, SOD, EOC = 0xFF4F, 0xFF90, 0xFF93, 0xFFD9
+SIZ, COD, QCD = 0xFF51, 0xFF52, 0xFF5C
+TLM, PLM, PPM = 0xFF55, 0xFF57, 0xFF60
+#: Main-header markers that index tile-parts and so go stale when some are removed.
+_TILE_INDEXING_MARKERS = (TLM, PLM)
+#: Markers without a length field (T.800 A.1.3; 0xFF30-0xFF3F are reserved ones).
+_MARKERS_WITHOUT_LENGTH = {SOC, SOD, EOC} | set(range(0xFF30, 0xFF40))
+
+_SOT_LENGTH = 12  # marker (2) + Lsot (2) + Isot (2) + Psot (4) + TPsot (1) + TNsot (1)
+
+
+# --------------------------------------------------------------------------- #
+# Quantization
+
+
+def quantize(image: np.ndarray) -> tuple[np.ndarray, dict]:
+    """Quantize a float image to 16 bits per channel, each channel with its own range.
+
+    Parameters
+    ----------
+    image : (h, w, c) float
+        Finite values.
+
+    Returns
+    -------
+    quantized : (h, w, c) uint16
+        ``round((x - min_c) / (max_c - min_c) * 65535)``; a constant channel
+        quantizes to 0.
+    header : dict
+        ``{"min": [c floats], "max": [c floats]}``, what :func:`dequantize` needs.
+        The rounding error is at most ``(max_c - min_c) / 65535 / 2``.
+    """
+    image = np.asarray(image, dtype=np.float64)
+    if image.ndim != 3 or image.shape[0] == 0 or image.shape[1] == 0:
+        raise CodecError(f"expected an (h, w, c) image, got shape {image.shape}")
+    if not np.all(np.isfinite(image)):
+        raise CodecError("image has NaN or infinite values")
+    low = image.min(axis=(0, 1))
+    high = image.max(axis=(0, 1))
+    span = high - low
+    scale = np.divide(QUANT_MAX, span, out=np.zeros_like(span), where=span > 0)
+    quantized = np.rint((image - low) * scale).clip(0, QUANT_MAX).astype(np.uint16)
+    return quantized, {"min": low.tolist(), "max": high.tolist()}
+
+
+def dequantize(quantized: np.ndarray, header: dict) -> np.ndarray:
+    """Inverse of :func:`quantize`: ``(h, w, c) uint16`` and its header to ``float64``."""
+    quantized = np.asarray(quantized)
+    try:
+        low = np.asarray(header["min"], dtype=np.float64)
+        high = np.asarray(header["max"], dtype=np.float64)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CodecError(f"bad quantization header: {exc!r}") from None
+    channels = quantized.shape[-1] if quantized.ndim == 3 else -1
+    if low.shape != (channels,) or high.shape != (channels,):
+        raise CodecError(
+            f"quantization header has {low.shape} / {high.shape} ranges "
+            f"for an image of shape {quantized.shape}"
+        )
+    if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high)) and np.all(high >= low)):
+        raise CodecError("quantization header ranges must be finite with max >= min")
+    return low + quantized.astype(np.float64) * ((high - low) / QUANT_MAX)
+
+
+def psnr_uint16(reference: np.ndarray, other: np.ndarray) -> float:
+    """PSNR in dB of two ``(h, w, c) uint16`` images, peak 65535 (inf when equal)."""
+    diff = reference.astype(np.float64) - other.astype(np.float64)
+    mse = float(np.mean(diff * diff))
+    return math.inf if mse == 0 else 10.0 * math.log10(QUANT_MAX**2 / mse)
+
+
+def flat_psnr_uint16(image: np.ndarray) -> float:
+    """PSNR of the image against its own per-channel mean: what sending nothing but
+    three numbers achieves, the floor any working encode must beat."""
+    mean = image.reshape(-1, image.shape[-1]).mean(axis=0)
+    mse = float(np.mean((image.astype(np.float64) - mean) ** 2))
+    return math.inf if mse == 0 else 10.0 * math.log10(QUANT_MAX**2 / mse)
+
+
+# --------------------------------------------------------------------------- #
+# Encoding and decoding through glymur
+
+
+def _check_uint16_image(image: np.ndarray) -> np.ndarray:
+    image = np.asarray(image)
+    if image.dtype != np.uint16 or image.ndim != 3 or image.shape[2] != 3:
+        raise CodecError(f"expected an (h, w, 3) uint16 image, got {image.dtype} {image.shape}")
+    if min(image.shape[:2]) < 1:
+        raise CodecError(f"empty image {image.shape}")
+    return np.ascontiguousarray(image)
+
+
+def resolutions_for(shape: tuple[int, int], tile_size: int | None) -> int:
+    """Wavelet resolution levels: as many as the smallest of tile and image allows
+    (at least one sample at the coarsest level), at most JP2K_MAX_RESOLUTIONS."""
+    side = min(shape) if tile_size is None else min(min(shape), tile_size)
+    return int(max(1, min(JP2K_MAX_RESOLUTIONS, math.floor(math.log2(side)) + 1)))
+
+
+def _write_codestream(
+    image: np.ndarray,
+    tile_size: int | None,
+    cratios: Sequence[float] | None,
+    irreversible: bool,
+) -> bytes:
+    import glymur
+
+    with tempfile.TemporaryDirectory(prefix="sgi-jp2k-") as scratch:
+        path = Path(scratch) / "layer.j2k"
+        kwargs = {}
+        if tile_size is not None:
+            kwargs["tilesize"] = (tile_size, tile_size)
+        if cratios is not None:
+            kwargs["cratios"] = [float(c) for c in cratios]
+        try:
+            glymur.Jp2k(
+                str(path),
+                data=image,
+                irreversible=irreversible,
+                mct=False,
+                numres=resolutions_for(image.shape[:2], tile_size),
+                prog="LRCP",
+                **kwargs,
+            )
+        except Exception as exc:  # glymur raises bare Exception subclasses of several kinds
+            raise CodecError(f"OpenJPEG could not encode the image: {exc}") from None
+        return path.read_bytes()
+
+
+def encode_lossless(image: np.ndarray, tile_size: int | None = None) -> bytes:
+    """Lossless codestream (reversible 5/3 wavelet) of an ``(h, w, 3) uint16`` image.
+
+    ``tile_size`` is the side of the square tiles in pixels (None: one tile).
+    """
+    image = _check_uint16_image(image)
+    _check_tile_size(tile_size)
+    return _write_codestream(image, tile_size, None, irreversible=False)
+
+
+def encode_with_cratios(
+    image: np.ndarray, cratios: Sequence[float], tile_size: int | None = None
+) -> bytes:
+    """One OpenJPEG encode (9/7, no MCT) with the given per-layer compression ratios.
+
+    ``cratios`` are decreasing, one per quality layer, relative to the raw
+    16-bit samples (``h * w * 3 * 2`` bytes): 120 is 0.4 bits per pixel.  No
+    rate check: :func:`encode_lossy` is the one to use.
+    """
+    image = _check_uint16_image(image)
+    _check_tile_size(tile_size)
+    cratios = [float(c) for c in cratios]
+    if not cratios or any(c <= 1 for c in cratios) or any(np.diff(cratios) >= 0):
+        raise CodecError(f"compression ratios must be > 1 and decreasing, got {cratios}")
+    return _write_codestream(image, tile_size, cratios, irreversible=True)
+
+
+def _check_tile_size(tile_size: int | None) -> None:
+    if tile_size is not None and (int(tile_size) != tile_size or tile_size < 1):
+        raise CodecError(f"tile size must be a positive integer, got {tile_size!r}")
+
+
+@dataclass(frozen=True)
+class LossyEncoding:
+    """Result of :func:`encode_lossy`.
+
+    ``codestream`` is the ``.j2k`` bytes, ``decoded`` its full decode
+    ``(h, w, 3) uint16``, ``psnr_db`` against the input, ``cratios`` the ratios
+    of the accepted encode, ``encodes`` how many encodes the search took.
+    """
+
+    codestream: bytes
+    decoded: np.ndarray
+    psnr_db: float
+    target_bytes: int
+    cratios: tuple[float, ...]
+    encodes: int
+
+    @property
+    def size_error(self) -> float:
+        """Relative miss of the target, ``len / target - 1``."""
+        return len(self.codestream) / self.target_bytes - 1.0
+
+
+def encode_lossy(
+    image: np.ndarray,
+    target_bytes: int,
+    tile_size: int | None = None,
+    layer_fractions: Sequence[float] = (1.0,),
+    tolerance: float = JP2K_RATE_TOLERANCE,
+    max_encodes: int = JP2K_MAX_RATE_ITERATIONS,
+    min_psnr_gain_db: float = JP2K_MIN_PSNR_GAIN_DB,
+) -> LossyEncoding:
+    """Encode to ``target_bytes`` within ``tolerance`` (relative), checking the decode.
+
+    Parameters
+    ----------
+    image : (h, w, 3) uint16
+    target_bytes : int
+        Size of the whole codestream (headers included).
+    tile_size : int or None
+        Side of the square tiles (GOM slices); None is one tile.
+    layer_fractions : increasing floats ending in 1.0
+        Cumulative share of the target taken by each quality layer: (0.25, 0.5,
+        1.0) asks for three layers at a quarter, a half and all of the bytes.
+        The ratios keep these proportions while the total is searched.
+    tolerance : float
+        Accepted ``|size / target - 1|``.
+    max_encodes : int
+        Encodes the search may spend before giving up.
+    min_psnr_gain_db : float
+        The decode must beat the per-channel-mean image (:func:`flat_psnr_uint16`)
+        by this much; OpenJPEG's collapsed encodes do not.
+
+    Raises
+    ------
+    CodecError
+        When no encode within ``max_encodes`` lands within the tolerance (for
+        instance a target below the headers' own size), or the accepted one
+        decodes implausibly.
+    """
+    image = _check_uint16_image(image)
+    fractions = np.asarray(layer_fractions, dtype=np.float64)
+    if (
+        fractions.ndim != 1
+        or fractions.size == 0
+        or not np.isclose(fractions[-1], 1.0)
+        or np.any(fractions <= 0)
+        or np.any(np.diff(fractions) <= 0)
+    ):
+        raise CodecError(f"layer fractions must increase to 1.0, got {list(layer_fractions)}")
+    raw_bytes = image.size * 2
+    if not 0 < target_bytes < raw_bytes:
+        raise CodecError(f"target {target_bytes} bytes is not below the raw {raw_bytes} bytes")
+
+    def ratios(log_ratio: float) -> list[float]:
+        return [math.exp(log_ratio) / f for f in fractions]
+
+    log_target = math.log(target_bytes)
+    # Secant search on g(x) = log size(exp x) - log target, x = log of the last
+    # layer's ratio.  Size is close to raw / ratio, so the first step uses slope -1.
+    x = math.log(raw_bytes / target_bytes)
+    tried: list[tuple[float, float, bytes]] = []  # (x, g, codestream)
+    for _ in range(max_encodes):
+        if ratios(x)[-1] <= 1.0:
+            break
+        codestream = encode_with_cratios(image, ratios(x), tile_size)
+        g = math.log(len(codestream)) - log_target
+        tried.append((x, g, codestream))
+        if abs(len(codestream) / target_bytes - 1.0) <= tolerance:
+            break
+        below = [t for t in tried if t[1] < 0]
+        above = [t for t in tried if t[1] > 0]
+        if below and above:
+            # Bracketed: secant between the closest pair, kept inside the bracket.
+            xa, ga, _ = max(below, key=lambda t: t[1])
+            xb, gb, _ = min(above, key=lambda t: t[1])
+            step = xb - gb * (xa - xb) / (ga - gb) if ga != gb else 0.5 * (xa + xb)
+            lo, hi = min(xa, xb), max(xa, xb)
+            x = step if lo < step < hi else 0.5 * (xa + xb)
+        elif len(tried) >= 2 and tried[-1][1] != tried[-2][1]:
+            (x0, g0, _), (x1, g1, _) = tried[-2], tried[-1]
+            slope = (g1 - g0) / (x1 - x0)
+            x = x1 - g1 / slope if slope < 0 else x1 + (1.0 if g1 > 0 else -1.0)
+        else:
+            x = x + g  # slope -1
+    best = min(tried, key=lambda t: abs(t[1]), default=None)
+    if best is None or abs(len(best[2]) / target_bytes - 1.0) > tolerance:
+        got = "no encode" if best is None else f"closest {len(best[2])} bytes"
+        raise CodecError(
+            f"cannot meet {target_bytes} bytes within {tolerance:.0%} "
+            f"(tile {tile_size}, {len(fractions)} layers, {len(tried)} encodes, {got})"
+        )
+    codestream = best[2]
+    decoded = decode(codestream)
+    quality = psnr_uint16(image, decoded)
+    floor = flat_psnr_uint16(image) + min_psnr_gain_db
+    if quality < floor:
+        raise CodecError(
+            f"encode at {len(codestream)} bytes decodes at {quality:.1f} dB, below the "
+            f"{floor:.1f} dB of the per-channel mean image (tile {tile_size}, "
+            f"{len(fractions)} layers): OpenJPEG's rate allocation collapsed"
+        )
+    return LossyEncoding(
+        codestream=codestream,
+        decoded=decoded,
+        psnr_db=quality,
+        target_bytes=int(target_bytes),
+        cratios=tuple(ratios(best[0])),
+        encodes=len(tried),
+    )
+
+
+def decode(codestream: bytes, layers: int | None = None) -> np.ndarray:
+    """Decode a codestream to ``(h, w, 3) uint16``.
+
+    ``layers`` decodes only the first that many quality layers (None: all).
+    The codestream is parsed (and so validated) by this module first; tiles
+    with no tile-part decode as zeros.
+    """
+    import glymur
+
+    parsed = Codestream.parse(codestream)
+    if parsed.grid.components != 3 or any(d != 16 or s for d, s in parsed.grid.depths):
+        raise CodecError(f"expected 3 unsigned 16-bit components, got {parsed.grid.depths}")
+    if layers is not None and layers < 1:
+        raise CodecError(f"quality layers to decode must be >= 1, got {layers}")
+    with tempfile.TemporaryDirectory(prefix="sgi-jp2k-") as scratch:
+        path = Path(scratch) / "layer.j2k"
+        path.write_bytes(bytes(codestream))
+        try:
+            with warnings.catch_warnings():
+                # glymur warns (UserWarning) about what OpenJPEG then fails on.
+                warnings.simplefilter("ignore", UserWarning)
+                jp2 = glymur.Jp2k(str(path))
+                total = parsed.quality_layers
+                if layers is not None and layers < total:
+                    jp2.layer = layers  # OpenJPEG's cp_layer: decode this many layers
+                image = jp2[:]
+        except Exception as exc:  # OpenJPEG errors surface as several exception types
+            raise CodecError(f"OpenJPEG could not decode the codestream: {exc}") from None
+    expected = (parsed.grid.height, parsed.grid.width, 3)
+    if image.shape != expected or image.dtype != np.uint16:
+        raise CodecError(f"decoded {image.dtype} {image.shape}, expected uint16 {expected}")
+    return image
+
+
+# --------------------------------------------------------------------------- #
+# Codestream parsing
+
+
+@dataclass(frozen=True)
+class TileGrid:
+    """Image and tile geometry from the SIZ marker (T.800 B.3), in image pixels.
+
+    ``depths`` is ``((bits, signed), ...)`` per component.
+    """
+
+    width: int
+    height: int
+    x_offset: int
+    y_offset: int
+    tile_width: int
+    tile_height: int
+    tile_x_offset: int
+    tile_y_offset: int
+    components: int
+    depths: tuple[tuple[int, bool], ...]
+
+    @property
+    def tiles_across(self) -> int:
+        return -(-(self.x_offset + self.width - self.tile_x_offset) // self.tile_width)
+
+    @property
+    def tiles_down(self) -> int:
+        return -(-(self.y_offset + self.height - self.tile_y_offset) // self.tile_height)
+
+    @property
+    def tile_count(self) -> int:
+        return self.tiles_across * self.tiles_down
+
+    def tile_bounds(self, tile: int) -> tuple[int, int, int, int]:
+        """``(row0, row1, col0, col1)`` of tile ``tile`` in image pixels (half-open)."""
+        p, q = tile % self.tiles_across, tile // self.tiles_across
+        x0 = max(self.tile_x_offset + p * self.tile_width, self.x_offset) - self.x_offset
+        x1 = min(self.tile_x_offset + (p + 1) * self.tile_width, self.x_offset + self.width)
+        y0 = max(self.tile_y_offset + q * self.tile_height, self.y_offset) - self.y_offset
+        y1 = min(self.tile_y_offset + (q + 1) * self.tile_height, self.y_offset + self.height)
+        return y0, y1 - self.y_offset, x0, x1 - self.x_offset
+
+    def tile_index_map(self) -> np.ndarray:
+        """``(height, width) int64``: the tile index of every pixel."""
+        rows = (np.arange(self.height) + self.y_offset - self.tile_y_offset) // self.tile_height
+        cols = (np.arange(self.width) + self.x_offset - self.tile_x_offset) // self.tile_width
+        return rows[:, None] * self.tiles_across + cols[None, :]
+
+    def missing_mask(self, present_tiles: Iterable[int]) -> np.ndarray:
+        """``(height, width) bool``: True where the pixel's tile is not in ``present_tiles``."""
+        present = np.zeros(self.tile_count, dtype=bool)
+        present[np.fromiter(present_tiles, dtype=np.int64)] = True
+        return ~present[self.tile_index_map()]
+
+
+@dataclass(frozen=True)
+class TilePart:
+    """One tile-part: its SOT fields and its bytes from SOT to the end of its data."""
+
+    tile: int
+    part: int
+    parts: int  # TNsot: 0 when the encoder did not say
+    data: bytes
+
+
+@dataclass(frozen=True)
+class Codestream:
+    """A parsed codestream: main header (SOC .. before the first SOT), tile-parts.
+
+    ``bytes(Codestream.parse(b)) == b`` for a codestream whose tile-parts all
+    give their length (Psot != 0) and which ends in EOC.
+    """
+
+    main_header: bytes
+    grid: TileGrid
+    quality_layers: int
+    tile_parts: tuple[TilePart, ...]
+
+    def __bytes__(self) -> bytes:
+        return self.main_header + b"".join(p.data for p in self.tile_parts) + struct.pack(">H", EOC)
+
+    @classmethod
+    def parse(cls, data: bytes) -> Codestream:
+        """Parse and validate; raises :class:`CodecError` on anything malformed."""
+        data = bytes(data)
+        main_end, grid, layers = _parse_main_header(data)
+        parts = []
+        offset = main_end
+        seen_parts: dict[int, int] = {}
+        while True:
+            if offset + 2 > len(data):
+                raise CodecError(f"codestream ends at byte {len(data)} without an EOC marker")
+            (marker,) = struct.unpack_from(">H", data, offset)
+            if marker == EOC:
+                if offset + 2 != len(data):
+                    raise CodecError(f"{len(data) - offset - 2} bytes after the EOC marker")
+                break
+            if marker != SOT:
+                raise CodecError(f"expected SOT or EOC at byte {offset}, found 0x{marker:04X}")
+            part = _parse_tile_part(data, offset, grid)
+            expected = seen_parts.get(part.tile, 0)
+            if part.part != expected:
+                raise CodecError(
+                    f"tile {part.tile}: tile-part {part.part} where {expected} was expected"
+                )
+            seen_parts[part.tile] = expected + 1
+            parts.append(part)
+            offset += len(part.data)
+        return cls(main_header=data[:main_end], grid=grid, quality_layers=layers,
+                   tile_parts=tuple(parts))  # fmt: skip
+
+
+def _segment(data: bytes, offset: int, limit: int) -> tuple[int, int]:
+    """Marker and total size (marker included) of the marker segment at ``offset``."""
+    if offset + 2 > limit:
+        raise CodecError(f"truncated marker at byte {offset}")
+    (marker,) = struct.unpack_from(">H", data, offset)
+    if marker < 0xFF01:
+        raise CodecError(f"expected a marker at byte {offset}, found 0x{marker:04X}")
+    if marker in _MARKERS_WITHOUT_LENGTH:
+        return marker, 2
+    if offset + 4 > limit:
+        raise CodecError(f"truncated length of marker 0x{marker:04X} at byte {offset}")
+    (length,) = struct.unpack_from(">H", data, offset + 2)
+    if length < 2 or offset + 2 + length > limit:
+        raise CodecError(
+            f"marker 0x{marker:04X} at byte {offset}: length {length} runs past byte {limit}"
+        )
+    return marker, 2 + length
+
+
+def _parse_siz(data: bytes, offset: int, size: int) -> TileGrid:
+    if size < 2 + 38:
+        raise CodecError(f"SIZ marker too short ({size - 2} bytes)")
+    (_, _, xsiz, ysiz, xo, yo, xt, yt, xto, yto, csiz) = struct.unpack_from(
+        ">HHIIIIIIIIH", data, offset + 2
+    )
+    if size != 2 + 38 + 3 * csiz or csiz < 1:
+        raise CodecError(f"SIZ length {size - 2} does not match {csiz} components")
+    if not (xsiz > xo and ysiz > yo and xt > 0 and yt > 0):
+        raise CodecError(f"SIZ describes an empty image or tile ({xsiz}x{ysiz}, tile {xt}x{yt})")
+    if not (xto <= xo and yto <= yo and xto + xt > xo and yto + yt > yo):
+        raise CodecError("SIZ tile offsets do not cover the image origin")
+    comps = struct.unpack_from(f">{3 * csiz}B", data, offset + 40)
+    depths = []
+    for ssiz, dx, dy in zip(comps[0::3], comps[1::3], comps[2::3], strict=True):
+        bits = (ssiz & 0x7F) + 1
+        if bits > 38 or dx != 1 or dy != 1:
+            raise CodecError(f"unsupported component: {bits} bits, subsampling {dx}x{dy}")
+        depths.append((bits, bool(ssiz & 0x80)))
+    grid = TileGrid(
+        width=xsiz - xo, height=ysiz - yo, x_offset=xo, y_offset=yo,
+        tile_width=xt, tile_height=yt, tile_x_offset=xto, tile_y_offset=yto,
+        components=csiz, depths=tuple(depths),
+    )  # fmt: skip
+    if grid.tile_count > 65535:
+        raise CodecError(f"{grid.tile_count} tiles, more than a codestream can index")
+    return grid
+
+
+def _parse_main_header(data: bytes) -> tuple[int, TileGrid, int]:
+    """End offset of the main header, its tile grid and number of quality layers."""
+    if len(data) < 2 or struct.unpack_from(">H", data, 0)[0] != SOC:
+        raise CodecError("not a JPEG 2000 codestream: no SOC marker")
+    offset = 2
+    grid = None
+    layers = None
+    have_qcd = False
+    while True:
+        marker, size = _segment(data, offset, len(data))
+        if marker == SOT:
+            break
+        if marker in (SOC, SOD, EOC):
+            raise CodecError(f"marker 0x{marker:04X} inside the main header at byte {offset}")
+        if grid is None and marker != SIZ:
+            raise CodecError(f"first main-header marker is 0x{marker:04X}, not SIZ")
+        if marker == SIZ:
+            if grid is not None:
+                raise CodecError("second SIZ marker")
+            grid = _parse_siz(data, offset, size)
+        elif marker == COD:
+            if size < 2 + 12:
+                raise CodecError(f"COD marker too short ({size - 2} bytes)")
+            (layers,) = struct.unpack_from(">H", data, offset + 6)
+            if layers < 1:
+                raise CodecError("COD says zero quality layers")
+        elif marker == QCD:
+            have_qcd = True
+        elif marker == PPM:
+            # Packed packet headers for all tiles: removing tile-parts would leave
+            # them pointing at the wrong packets.  OpenJPEG never writes PPM here.
+            raise CodecError("codestreams with PPM (packed packet headers) are not supported")
+        offset += size
+    if layers is None or not have_qcd:
+        raise CodecError("main header lacks a COD or QCD marker")
+    return offset, grid, layers
+
+
+def _parse_tile_part(data: bytes, offset: int, grid: TileGrid) -> TilePart:
+    if offset + _SOT_LENGTH > len(data):
+        raise CodecError(f"truncated SOT marker at byte {offset}")
+    _, lsot, isot, psot, tpsot, tnsot = struct.unpack_from(">HHHIBB", data, offset)
+    if lsot != 10:
+        raise CodecError(f"SOT at byte {offset} has length {lsot}, not 10")
+    if isot >= grid.tile_count:
+        raise CodecError(f"SOT at byte {offset}: tile {isot} of {grid.tile_count}")
+    if tnsot and tpsot >= tnsot:
+        raise CodecError(f"SOT at byte {offset}: tile-part {tpsot} of {tnsot}")
+    if psot == 0:
+        # "Until EOC": only legal for the last tile-part of the codestream.
+        end = len(data) - 2
+        if end < offset or struct.unpack_from(">H", data, end)[0] != EOC:
+            raise CodecError("last tile-part runs to the end but the codestream lacks EOC")
+        psot = end - offset
+    if psot < _SOT_LENGTH + 2 or offset + psot > len(data):
+        raise CodecError(
+            f"tile-part at byte {offset} claims {psot} bytes, {len(data) - offset} remain"
+        )
+    end = offset + psot
+    cursor = offset + _SOT_LENGTH
+    while True:
+        marker, size = _segment(data, cursor, end)
+        if marker == SOD:
+            break
+        if marker in (SOC, SOT, EOC, SIZ):
+            raise CodecError(f"marker 0x{marker:04X} inside a tile-part header at byte {cursor}")
+        cursor += size
+    part_bytes = bytearray(data[offset:end])
+    struct.pack_into(">I", part_bytes, 6, psot)  # a Psot of 0 becomes the real length
+    return TilePart(tile=isot, part=tpsot, parts=tnsot, data=bytes(part_bytes))
+
+
+# --------------------------------------------------------------------------- #
+# Slices: one per tile, any subset back into a codestream
+
+
+def _strip_tile_indexing(main_header: bytes) -> bytes:
+    """The main header without TLM/PLM, which index tile-parts that may be removed."""
+    kept = [main_header[:2]]
+    offset = 2
+    while offset < len(main_header):
+        marker, size = _segment(main_header, offset, len(main_header))
+        if marker not in _TILE_INDEXING_MARKERS:
+            kept.append(main_header[offset : offset + size])
+        offset += size
+    return b"".join(kept)
+
+
+def split_slices(codestream: bytes) -> tuple[bytes, list[bytes]]:
+    """Cut a codestream into its main header and one slice per tile present.
+
+    Returns
+    -------
+    main_header : bytes
+        SOC through the last main-header marker (TLM/PLM dropped).
+    slices : list of bytes
+        In tile order; each is that tile's tile-parts (SOT .. data), whole and
+        in order, so it names its own tile and can be spliced back alone.
+    """
+    parsed = Codestream.parse(codestream)
+    by_tile: dict[int, list[bytes]] = {}
+    for part in parsed.tile_parts:
+        by_tile.setdefault(part.tile, []).append(part.data)
+    slices = [b"".join(by_tile[t]) for t in sorted(by_tile)]
+    return _strip_tile_indexing(parsed.main_header), slices
+
+
+def slice_tile(slice_bytes: bytes) -> int:
+    """Tile index a slice carries (from its first SOT), checked only that far."""
+    if len(slice_bytes) < _SOT_LENGTH or struct.unpack_from(">H", slice_bytes, 0)[0] != SOT:
+        raise CodecError("a slice must start with an SOT marker")
+    return struct.unpack_from(">H", slice_bytes, 4)[0]
+
+
+def splice_slices(main_header: bytes, slices: Iterable[bytes]) -> tuple[bytes, np.ndarray]:
+    """Rebuild a decodable codestream from the main header and any subset of slices.
+
+    Parameters
+    ----------
+    main_header : bytes
+        As returned by :func:`split_slices`.
+    slices : iterable of bytes
+        Any subset, in any order, without duplicates.
+
+    Returns
+    -------
+    codestream : bytes
+        Main header, the slices' tile-parts in tile order, EOC.
+    missing : (h, w) bool
+        True on the pixels of tiles with no slice, which decode as zeros.
+    """
+    slices = list(slices)
+    # Parse the assembled stream as a whole: that checks every slice's lengths,
+    # its tile index against the grid and the order of its tile-parts.
+    ordered = sorted(slices, key=slice_tile)
+    codestream = bytes(main_header) + b"".join(ordered) + struct.pack(">H", EOC)
+    parsed = Codestream.parse(codestream)
+    tiles = [p.tile for p in parsed.tile_parts if p.part == 0]
+    if len(set(tiles)) != len(tiles) or len(tiles) != len(slices):
+        raise CodecError("duplicate tiles or tile-parts split across slices")
+    return codestream, parsed.grid.missing_mask(tiles)
