@@ -91,7 +91,8 @@ def _param_job(path, subdivide, res, queue):
     })
 
 
-def _eigsh_job(path, k, queue):
+def _eigsh_job(path, k, seed, queue):
+    import numpy as np
     import scipy.sparse.linalg as spla
 
     from common.laplacian import mass_matrix, stiffness_matrix
@@ -100,7 +101,10 @@ def _eigsh_job(path, k, queue):
     K, M = stiffness_matrix(V, F), mass_matrix(V, F)
     base = _peak_mb()
     start = time.perf_counter()
-    spla.eigsh(K, k=k, M=M, sigma=-1e-3)
+    # A seeded start vector: ARPACK's own random one makes the time vary
+    # between runs (19 s to 78 s seen on this machine for the same call).
+    v0 = np.random.default_rng(seed).standard_normal(K.shape[0])
+    spla.eigsh(K, k=k, M=M, sigma=-1e-3, v0=v0)
     seconds = time.perf_counter() - start
     queue.put({"vertices": len(V), "k": k, "seconds": seconds,
                "peak_rss_mb": _peak_mb(), "rss_growth_mb": _peak_mb() - base})
@@ -116,7 +120,7 @@ def _in_subprocess(target, *args):
     return result
 
 
-def timing(path: Path, k: int, res: int) -> dict:
+def timing(path: Path, k: int, res: int, seed: int) -> dict:
     print(f"bench.param: parameterizing {path.name}", file=sys.stderr)
     p35 = _in_subprocess(_param_job, str(path), 0, res)
     print(f"bench.param: {p35['parameterization_seconds']:.1f} s; subdivided once",
@@ -124,7 +128,7 @@ def timing(path: Path, k: int, res: int) -> dict:
     p140 = _in_subprocess(_param_job, str(path), 1, res)
     print(f"bench.param: {p140['parameterization_seconds']:.1f} s; eigsh k={k}",
           file=sys.stderr)
-    eig = _in_subprocess(_eigsh_job, str(path), k)
+    eig = _in_subprocess(_eigsh_job, str(path), k, seed)
     print(f"bench.param: eigsh {eig['seconds']:.1f} s", file=sys.stderr)
     ratio = p35["parameterization_seconds"] / eig["seconds"]
     return {
@@ -180,6 +184,7 @@ def main(argv=None) -> int:
     parser.add_argument("--mesh", type=Path, default=NEFERTITI)
     parser.add_argument("--k", type=int, default=300, help="eigenpairs for the eigsh baseline")
     parser.add_argument("--res", type=int, default=512, help="resampling resolution")
+    parser.add_argument("--seed", type=int, default=0, help="seed of eigsh's start vector")
     parser.add_argument("--cut-study", action="store_true",
                         help="measure distortion and GI error against the cut size instead")
     parser.add_argument("--cut-areas", type=float, nargs="+",
@@ -191,7 +196,7 @@ def main(argv=None) -> int:
         if not args.mesh.is_file():
             print(f"bench.param: {args.mesh} not found", file=sys.stderr)
             return 2
-        result = timing(args.mesh, args.k, args.res)
+        result = timing(args.mesh, args.k, args.res, args.seed)
     json.dump(result, sys.stdout, indent=2)
     sys.stdout.write("\n")
     return 0
