@@ -130,7 +130,11 @@ def banded_eigenpairs(
     sigma = -1e-3
     covered_high = -np.inf  # top of the complete interval already accepted
     prev_vals = None
-    k = band
+    def band_size(wanted: int) -> int:
+        # Finish in one band when what is left is at most a quarter more than a band.
+        return min(wanted if wanted <= 1.25 * band else band, n - 1)
+
+    k = band_size(m + 8)
     while count < m:
         vals, vecs = _band(K, M, sigma, k, tol, rng)
         lo, hi = _complete_interval(vals, sigma)
@@ -165,11 +169,13 @@ def banded_eigenpairs(
             progress(count, m, f"{count}/{m} eigenpairs, band {len(stats)}")
         covered_high = hi
         prev_vals = vals
-        k = band
         if count >= m:
             break
-        # Place the next band so its lower part overlaps the top of this one:
-        # 0.4 band widths above the highest accepted eigenvalue, by measured density.
+        # The next band spans about k eigenvalues, its lowest tenth overlapping
+        # this one's top; the last band asks only for what is left, plus the
+        # overlap and a margin for the cluster at its far edge.
+        remaining = m - count
+        k = band_size(int(1.15 * remaining) + 8)
         density = max(count - 1, 1) / max(values[count - 1] - values[0], 1e-300)
         sigma = values[count - 1] + 0.4 * k / density
     return values, vectors, stats
