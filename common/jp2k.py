@@ -306,6 +306,12 @@ def encode_lossy(
             break
         below = [t for t in tried if t[1] < 0]
         above = [t for t in tried if t[1] > 0]
+        if not below and len(above) >= 2:
+            # A ratio four times higher that saves under 1 %: the headers alone
+            # (SOT, SOD, empty packets of every tile) are above the target.
+            (xl, gl, _), (xh, gh, _) = min(above), max(above)
+            if xh - xl >= math.log(4) and gl - gh < 0.01:
+                break
         if below and above:
             # Bracketed: secant between the closest pair, kept inside the bracket.
             xa, ga, _ = max(below, key=lambda t: t[1])
@@ -671,8 +677,17 @@ def splice_slices(main_header: bytes, slices: Iterable[bytes]) -> tuple[bytes, n
         Main header, the slices' tile-parts in tile order, EOC.
     missing : (h, w) bool
         True on the pixels of tiles with no slice, which decode as zeros.
+
+    Raises
+    ------
+    CodecError
+        For an empty subset (OpenJPEG cannot decode a codestream without
+        tile-parts), duplicate tiles, or malformed slices.
     """
     slices = list(slices)
+    if not slices:
+        # OpenJPEG rejects a codestream without a tile-part ("Stream too short").
+        raise CodecError("no slices to splice: the whole image is missing")
     # Parse the assembled stream as a whole: that checks every slice's lengths,
     # its tile index against the grid and the order of its tile-parts.
     ordered = sorted(slices, key=slice_tile)
