@@ -71,24 +71,26 @@ def _param_job(path, subdivide, res, queue):
     start = time.perf_counter()
     resample(param, V[param.cut.kept], res, res)
     resample_seconds = time.perf_counter() - start
-    queue.put({
-        "vertices": len(V),
-        "faces": len(F),
-        "parameterization_seconds": seconds,
-        "newton_iterations": param.flow.iterations,
-        "seconds_per_newton_iteration": param.flow.seconds / max(1, param.flow.iterations),
-        "flow_seconds": param.flow.seconds,
-        "factorization_seconds": param.flow.factor_seconds,
-        "ptolemy_flips": param.flow.flips,
-        "curvature_error": param.flow.curvature_error,
-        "flipped_triangles": q["flipped_triangles"],
-        "quasi_conformal_mean": q["quasi_conformal"]["mean"],
-        "modulus": param.modulus,
-        "peak_numpy_mb": traced_peak / 2**20,
-        "peak_rss_mb": param_peak,
-        "rss_growth_mb": param_peak - base,
-        f"resample_{res}_seconds": resample_seconds,
-    })
+    queue.put(
+        {
+            "vertices": len(V),
+            "faces": len(F),
+            "parameterization_seconds": seconds,
+            "newton_iterations": param.flow.iterations,
+            "seconds_per_newton_iteration": param.flow.seconds / max(1, param.flow.iterations),
+            "flow_seconds": param.flow.seconds,
+            "factorization_seconds": param.flow.factor_seconds,
+            "ptolemy_flips": param.flow.flips,
+            "curvature_error": param.flow.curvature_error,
+            "flipped_triangles": q["flipped_triangles"],
+            "quasi_conformal_mean": q["quasi_conformal"]["mean"],
+            "modulus": param.modulus,
+            "peak_numpy_mb": traced_peak / 2**20,
+            "peak_rss_mb": param_peak,
+            "rss_growth_mb": param_peak - base,
+            f"resample_{res}_seconds": resample_seconds,
+        }
+    )
 
 
 def _eigsh_job(path, k, seed, queue):
@@ -106,8 +108,15 @@ def _eigsh_job(path, k, seed, queue):
     v0 = np.random.default_rng(seed).standard_normal(K.shape[0])
     spla.eigsh(K, k=k, M=M, sigma=-1e-3, v0=v0)
     seconds = time.perf_counter() - start
-    queue.put({"vertices": len(V), "k": k, "seconds": seconds,
-               "peak_rss_mb": _peak_mb(), "rss_growth_mb": _peak_mb() - base})
+    queue.put(
+        {
+            "vertices": len(V),
+            "k": k,
+            "seconds": seconds,
+            "peak_rss_mb": _peak_mb(),
+            "rss_growth_mb": _peak_mb() - base,
+        }
+    )
 
 
 def _in_subprocess(target, *args):
@@ -123,11 +132,9 @@ def _in_subprocess(target, *args):
 def timing(path: Path, k: int, res: int, seed: int) -> dict:
     print(f"bench.param: parameterizing {path.name}", file=sys.stderr)
     p35 = _in_subprocess(_param_job, str(path), 0, res)
-    print(f"bench.param: {p35['parameterization_seconds']:.1f} s; subdivided once",
-          file=sys.stderr)
+    print(f"bench.param: {p35['parameterization_seconds']:.1f} s; subdivided once", file=sys.stderr)
     p140 = _in_subprocess(_param_job, str(path), 1, res)
-    print(f"bench.param: {p140['parameterization_seconds']:.1f} s; eigsh k={k}",
-          file=sys.stderr)
+    print(f"bench.param: {p140['parameterization_seconds']:.1f} s; eigsh k={k}", file=sys.stderr)
     eig = _in_subprocess(_eigsh_job, str(path), k, seed)
     print(f"bench.param: eigsh {eig['seconds']:.1f} s", file=sys.stderr)
     ratio = p35["parameterization_seconds"] / eig["seconds"]
@@ -161,19 +168,21 @@ def cut_study(areas: list[float], res: int) -> dict:
             q = quality(param, V)
             gi = geometry_image(param, V, res, res)
             err = compare(V, gi.reconstruction, mesh.faces)
-            rows.append({
-                "mesh": path.name,
-                "cut_area": area,
-                "removed_vertices": q["removed_vertices"],
-                "modulus": q["modulus"],
-                "area_log_ratio_mean": q["area_log_ratio"]["mean"],
-                "area_log_ratio_p5": q["area_log_ratio"]["p5"],
-                "area_log_ratio_p95": q["area_log_ratio"]["p95"],
-                "quasi_conformal_mean": q["quasi_conformal"]["mean"],
-                f"gi{res}_d_r_over_diagonal": err["d_r"] / diag,
-                f"gi{res}_d_H": err["d_H"],
-                "flipped_triangles": q["flipped_triangles"],
-            })
+            rows.append(
+                {
+                    "mesh": path.name,
+                    "cut_area": area,
+                    "removed_vertices": q["removed_vertices"],
+                    "modulus": q["modulus"],
+                    "area_log_ratio_mean": q["area_log_ratio"]["mean"],
+                    "area_log_ratio_p5": q["area_log_ratio"]["p5"],
+                    "area_log_ratio_p95": q["area_log_ratio"]["p95"],
+                    "quasi_conformal_mean": q["quasi_conformal"]["mean"],
+                    f"gi{res}_d_r_over_diagonal": err["d_r"] / diag,
+                    f"gi{res}_d_H": err["d_H"],
+                    "flipped_triangles": q["flipped_triangles"],
+                }
+            )
     return {"resolution": res, "rows": rows}
 
 
@@ -185,10 +194,14 @@ def main(argv=None) -> int:
     parser.add_argument("--k", type=int, default=300, help="eigenpairs for the eigsh baseline")
     parser.add_argument("--res", type=int, default=512, help="resampling resolution")
     parser.add_argument("--seed", type=int, default=0, help="seed of eigsh's start vector")
-    parser.add_argument("--cut-study", action="store_true",
-                        help="measure distortion and GI error against the cut size instead")
-    parser.add_argument("--cut-areas", type=float, nargs="+",
-                        default=[0.0, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05])
+    parser.add_argument(
+        "--cut-study",
+        action="store_true",
+        help="measure distortion and GI error against the cut size instead",
+    )
+    parser.add_argument(
+        "--cut-areas", type=float, nargs="+", default=[0.0, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05]
+    )
     args = parser.parse_args(argv)
     if args.cut_study:
         result = cut_study(args.cut_areas, 256)

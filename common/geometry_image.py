@@ -317,8 +317,9 @@ class GeometryImage:
             )
         magic, version, w, h, *rng = _HEADER.unpack(data)
         if magic != _MAGIC or version != _VERSION:
-            raise GeometryImageError(f"not an SGI geometry image header (magic {magic!r}, "
-                                     f"version {version})")
+            raise GeometryImageError(
+                f"not an SGI geometry image header (magic {magic!r}, version {version})"
+            )
         return w, h, np.array(rng[:3]), np.array(rng[3:])
 
     def to_png(self) -> bytes:

@@ -401,8 +401,12 @@ class IntrinsicTriangulation:
     flips : the number of Ptolemy flips done so far.
     """
 
-    def __init__(self, faces: np.ndarray, lengths: np.ndarray | None = None,
-                 vertices: np.ndarray | None = None):
+    def __init__(
+        self,
+        faces: np.ndarray,
+        lengths: np.ndarray | None = None,
+        vertices: np.ndarray | None = None,
+    ):
         self.faces = faces.copy()
         self.edge_ends, self.face_edges = edge_table(faces)
         if lengths is None:
@@ -587,8 +591,12 @@ def ricci_flow(
         u = u + t * step
         grad, angles, valid, lengths = g_new, a_new, v_new, l_new
         history.append(float(np.abs(grad).max()))
-        progress(iterations, None, f"Newton step {iterations}: curvature error "
-                 f"{history[-1]:.2e}, step {t:g}, {mesh.flips} flips")
+        progress(
+            iterations,
+            None,
+            f"Newton step {iterations}: curvature error "
+            f"{history[-1]:.2e}, step {t:g}, {mesh.flips} flips",
+        )
     return FlowResult(
         u=u,
         edge_lengths=lengths,

@@ -86,8 +86,11 @@ def render_mesh(
     scene.add(mesh)
     for ev, ef, rgb in extra or []:
         material = pyrender.MetallicRoughnessMaterial(baseColorFactor=[*rgb, 1.0])
-        scene.add(pyrender.Mesh.from_trimesh(trimesh.Trimesh(ev, ef, process=False),
-                                             material=material, smooth=False))
+        scene.add(
+            pyrender.Mesh.from_trimesh(
+                trimesh.Trimesh(ev, ef, process=False), material=material, smooth=False
+            )
+        )
 
     lo, hi = V.min(axis=0), V.max(axis=0)
     centre = (lo + hi) / 2

@@ -102,8 +102,10 @@ def test_lossless_gi_round_trip_on_spot(spot_param):
 def test_gi_error_falls_with_resolution_up_to_1024(spot_param):
     mesh, param = spot_param
     V = mesh.unit_vertices
-    d_r = [compare(V, geometry_image(param, V, r, r).reconstruction, mesh.faces)["d_r"]
-           for r in (256, 512, 1024)]
+    d_r = [
+        compare(V, geometry_image(param, V, r, r).reconstruction, mesh.faces)["d_r"]
+        for r in (256, 512, 1024)
+    ]
     assert d_r[0] > d_r[1] > d_r[2]
     # Bilinear resampling of a piecewise-linear surface: about first order.
     assert d_r[2] < 0.7 * d_r[1]
@@ -159,9 +161,20 @@ def test_normal_map_of_a_cylinder_points_outward():
 def test_sgi_gi_writes_its_files(tmp_path):
     out = tmp_path / "gi"
     r = subprocess.run(
-        [sys.executable, "-m", "common.cli", "gi", "--res", "128", "96", "--out", str(out),
-         "--json"],
-        capture_output=True, text=True,
+        [
+            sys.executable,
+            "-m",
+            "common.cli",
+            "gi",
+            "--res",
+            "128",
+            "96",
+            "--out",
+            str(out),
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
     )
     assert r.returncode == 0, r.stderr
     result = json.loads(r.stdout)
@@ -189,7 +202,8 @@ def test_sgi_gi_rejects_bad_resolution(tmp_path):
     out = tmp_path / "gi"
     r = subprocess.run(
         [sys.executable, "-m", "common.cli", "gi", "--res", "1", "96", "--out", str(out)],
-        capture_output=True, text=True,
+        capture_output=True,
+        text=True,
     )
     assert r.returncode == 2 and "--res" in r.stderr
     assert not out.exists()

@@ -74,9 +74,14 @@ def run(args):
         GV, GF = grid_mesh(gi.positions)
         side = io.BytesIO()
         np.savez_compressed(
-            side, kept=param.cut.kept, vertex_uv=param.vertex_uv, removed=param.cut.removed,
-            removed_positions_unit=gi.removed_positions, faces=mesh.faces,
-            ends=np.array(param.cut.ends), modulus=param.modulus,
+            side,
+            kept=param.cut.kept,
+            vertex_uv=param.vertex_uv,
+            removed=param.cut.removed,
+            removed_positions_unit=gi.removed_positions,
+            faces=mesh.faces,
+            ends=np.array(param.cut.ends),
+            modulus=param.modulus,
         )
         out.mkdir(parents=True, exist_ok=True)
         write_atomic(out / "gi.png", png)

@@ -16,16 +16,33 @@ from ..progress import Progress
 
 def add_cut_arguments(p) -> None:
     """The cut options shared by ``sgi param`` and ``sgi gi``."""
-    p.add_argument("mesh", nargs="?", default=str(DEFAULT_MESH),
-                   help="OBJ, PLY, OFF, STL or GLB file (default: the bundled Spot)")
+    p.add_argument(
+        "mesh",
+        nargs="?",
+        default=str(DEFAULT_MESH),
+        help="OBJ, PLY, OFF, STL or GLB file (default: the bundled Spot)",
+    )
     p.add_argument("--repair", action="store_true", help="apply the safe repairs first")
-    p.add_argument("--cut-axis", choices=CUT_AXES, default="pca",
-                   help="cut at the two extremes of this axis (default: the principal axis)")
-    p.add_argument("--cut-vertices", type=int, nargs=2, metavar=("A", "B"),
-                   help="cut around these two vertex indices instead")
-    p.add_argument("--cut-area", type=float, default=constants.DEFAULT_CUT_AREA,
-                   help="fraction of the surface area each cut removes "
-                        f"(default {constants.DEFAULT_CUT_AREA})")
+    p.add_argument(
+        "--cut-axis",
+        choices=CUT_AXES,
+        default="pca",
+        help="cut at the two extremes of this axis (default: the principal axis)",
+    )
+    p.add_argument(
+        "--cut-vertices",
+        type=int,
+        nargs=2,
+        metavar=("A", "B"),
+        help="cut around these two vertex indices instead",
+    )
+    p.add_argument(
+        "--cut-area",
+        type=float,
+        default=constants.DEFAULT_CUT_AREA,
+        help="fraction of the surface area each cut removes "
+        f"(default {constants.DEFAULT_CUT_AREA})",
+    )
     p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
 
 
@@ -34,12 +51,16 @@ def parameterize_from_args(args):
     mesh = load_mesh(args.mesh, repair_mesh=args.repair)
     progress = Progress("ricci flow")
     param = parameterize(
-        mesh.unit_vertices, mesh.faces,
+        mesh.unit_vertices,
+        mesh.faces,
         ends=tuple(args.cut_vertices) if args.cut_vertices else None,
-        cut_area=args.cut_area, axis=args.cut_axis, progress=progress,
+        cut_area=args.cut_area,
+        axis=args.cut_axis,
+        progress=progress,
     )
-    progress.done(f"{param.flow.iterations} Newton steps, curvature error "
-                  f"{param.flow.curvature_error:.2e}")
+    progress.done(
+        f"{param.flow.iterations} Newton steps, curvature error {param.flow.curvature_error:.2e}"
+    )
     return mesh, param
 
 
@@ -65,12 +86,19 @@ def register(sub) -> None:
         ),
     )
     add_cut_arguments(p)
-    p.add_argument("--out", metavar="DIR",
-                   help="write rectangle.png (the parameter domain coloured by the normal, "
-                        "Fig. 3d), annulus.png (its exp, the canonical annulus, Fig. 3c) and "
-                        "checkerboard.png (a checkerboard-textured render, Fig. 3e-f)")
-    p.add_argument("--width", type=int, default=512,
-                   help="width of rectangle.png and the render in pixels (default 512)")
+    p.add_argument(
+        "--out",
+        metavar="DIR",
+        help="write rectangle.png (the parameter domain coloured by the normal, "
+        "Fig. 3d), annulus.png (its exp, the canonical annulus, Fig. 3c) and "
+        "checkerboard.png (a checkerboard-textured render, Fig. 3e-f)",
+    )
+    p.add_argument(
+        "--width",
+        type=int,
+        default=512,
+        help="width of rectangle.png and the render in pixels (default 512)",
+    )
     p.set_defaults(func=run)
 
 
@@ -106,8 +134,13 @@ def annulus_image(rectangle: np.ndarray, modulus: float, size: int) -> np.ndarra
     return np.round(out).astype(np.uint8).reshape(size, size, 3)
 
 
-def checkerboard_render(param: Parameterization, unit_vertices: np.ndarray, faces: np.ndarray,
-                        width: int, checks: int = 24) -> np.ndarray:
+def checkerboard_render(
+    param: Parameterization,
+    unit_vertices: np.ndarray,
+    faces: np.ndarray,
+    width: int,
+    checks: int = 24,
+) -> np.ndarray:
     """``(h, w, 3) uint8``: the model with a conformal checkerboard, cut disks in grey.
 
     ``unit_vertices : (n, 3)`` and ``faces : (m, 3)`` are the input mesh.
@@ -125,9 +158,15 @@ def checkerboard_render(param: Parameterization, unit_vertices: np.ndarray, face
     side = np.cross(axis, [0.0, 1.0, 0.0])
     if np.linalg.norm(side) < 1e-6 * np.linalg.norm(axis):
         side = np.cross(axis, [1.0, 0.0, 0.0])
-    return render_mesh(unit_vertices[param.cut.kept], param.cut.faces, size=(width, width),
-                       corner_uv=uv, texture=checkerboard_texture(), extra=extra,
-                       view_direction=tuple(side))
+    return render_mesh(
+        unit_vertices[param.cut.kept],
+        param.cut.faces,
+        size=(width, width),
+        corner_uv=uv,
+        texture=checkerboard_texture(),
+        extra=extra,
+        view_direction=tuple(side),
+    )
 
 
 def run(args):
