@@ -48,3 +48,7 @@ JP2K_MAX_RESOLUTIONS = 6
 #: A lossy decode must beat the per-channel-mean image by this many dB, or the
 #: encode counts as OpenJPEG's rate-allocation collapse.
 JP2K_MIN_PSNR_GAIN_DB = 0.0
+
+#: Rungs (log2 of the ratio, relative to the uniform one) of the encodes from
+#: which :func:`common.jp2k.encode_lossy` picks each tile's rate.
+JP2K_TILE_LADDER = (-3.0, -2.0, -1.5, -1.0, -0.5, 0.0, 0.5, 1.0, 2.0)

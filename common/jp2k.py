@@ -13,6 +13,11 @@ carries the metadata) by OpenJPEG through glymur:
   :func:`encode_lossy` searches the compression ratio by the secant method on
   log(size) until the codestream is within :data:`~common.constants.JP2K_RATE_TOLERANCE`
   of the target, and checks that the decoded PSNR is plausible;
+- rate across tiles: OpenJPEG gives every tile the same share of the bytes,
+  which wastes them on flat tiles; :func:`encode_lossy` also builds the
+  codestream from a ladder of encodes, one rate per tile chosen for the least
+  total squared error (0.4-2 dB better at the same bytes with 32-128 pixel
+  tiles on a 256 x 256 geometry-like image), and keeps the better of the two;
 - slicing: :func:`split_slices` cuts a codestream into its main header and one
   slice per tile (the tile's whole tile-parts, the GOM slices of section 6 of
   the paper), :func:`splice_slices` puts any subset back into a decodable
@@ -37,7 +42,7 @@ import struct
 import tempfile
 import warnings
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -47,6 +52,7 @@ from .constants import (
     JP2K_MAX_RESOLUTIONS,
     JP2K_MIN_PSNR_GAIN_DB,
     JP2K_RATE_TOLERANCE,
+    JP2K_TILE_LADDER,
 )
 from .errors import CodecError
 
@@ -220,15 +226,19 @@ class LossyEncoding:
     """Result of :func:`encode_lossy`.
 
     ``codestream`` is the ``.j2k`` bytes, ``decoded`` its full decode
-    ``(h, w, 3) uint16``, ``psnr_db`` against the input, ``cratios`` the ratios
-    of the accepted encode, ``encodes`` how many encodes the search took.
+    ``(h, w, 3) uint16``, ``psnr_db`` against the input.  ``allocation`` is
+    ``"uniform"`` (one OpenJPEG encode, every tile at the same ratio) or
+    ``"tiles"`` (tiles from several encodes, chosen across the image);
+    ``tile_cratios : (tiles,) float64`` is the last layer's ratio each tile was
+    coded at, ``encodes`` how many OpenJPEG encodes it took.
     """
 
     codestream: bytes
     decoded: np.ndarray
     psnr_db: float
     target_bytes: int
-    cratios: tuple[float, ...]
+    allocation: str
+    tile_cratios: np.ndarray
     encodes: int
 
     @property
@@ -237,69 +247,32 @@ class LossyEncoding:
         return len(self.codestream) / self.target_bytes - 1.0
 
 
-def encode_lossy(
+def _layer_ratios(log_ratio: float, fractions: np.ndarray) -> list[float]:
+    """Per-layer ratios keeping the layers' byte shares, last layer at ``exp(log_ratio)``."""
+    return [math.exp(log_ratio) / f for f in fractions]
+
+
+def _search_uniform_ratio(
     image: np.ndarray,
     target_bytes: int,
-    tile_size: int | None = None,
-    layer_fractions: Sequence[float] = (1.0,),
-    tolerance: float = JP2K_RATE_TOLERANCE,
-    max_encodes: int = JP2K_MAX_RATE_ITERATIONS,
-    min_psnr_gain_db: float = JP2K_MIN_PSNR_GAIN_DB,
-) -> LossyEncoding:
-    """Encode to ``target_bytes`` within ``tolerance`` (relative), checking the decode.
+    tile_size: int | None,
+    fractions: np.ndarray,
+    tolerance: float,
+    max_encodes: int,
+) -> tuple[float, bytes, int]:
+    """Secant search of one ratio for all tiles: ``(log ratio, codestream, encodes)``.
 
-    Parameters
-    ----------
-    image : (h, w, 3) uint16
-    target_bytes : int
-        Size of the whole codestream (headers included).
-    tile_size : int or None
-        Side of the square tiles (GOM slices); None is one tile.
-    layer_fractions : increasing floats ending in 1.0
-        Cumulative share of the target taken by each quality layer: (0.25, 0.5,
-        1.0) asks for three layers at a quarter, a half and all of the bytes.
-        The ratios keep these proportions while the total is searched.
-    tolerance : float
-        Accepted ``|size / target - 1|``.
-    max_encodes : int
-        Encodes the search may spend before giving up.
-    min_psnr_gain_db : float
-        The decode must beat the per-channel-mean image (:func:`flat_psnr_uint16`)
-        by this much; OpenJPEG's collapsed encodes do not.
-
-    Raises
-    ------
-    CodecError
-        When no encode within ``max_encodes`` lands within the tolerance (for
-        instance a target below the headers' own size), or the accepted one
-        decodes implausibly.
+    Works on g(x) = log size(exp x) - log target, x the log of the last layer's
+    ratio; size is close to raw / ratio, so the first step uses slope -1.
     """
-    image = _check_uint16_image(image)
-    fractions = np.asarray(layer_fractions, dtype=np.float64)
-    if (
-        fractions.ndim != 1
-        or fractions.size == 0
-        or not np.isclose(fractions[-1], 1.0)
-        or np.any(fractions <= 0)
-        or np.any(np.diff(fractions) <= 0)
-    ):
-        raise CodecError(f"layer fractions must increase to 1.0, got {list(layer_fractions)}")
     raw_bytes = image.size * 2
-    if not 0 < target_bytes < raw_bytes:
-        raise CodecError(f"target {target_bytes} bytes is not below the raw {raw_bytes} bytes")
-
-    def ratios(log_ratio: float) -> list[float]:
-        return [math.exp(log_ratio) / f for f in fractions]
-
     log_target = math.log(target_bytes)
-    # Secant search on g(x) = log size(exp x) - log target, x = log of the last
-    # layer's ratio.  Size is close to raw / ratio, so the first step uses slope -1.
     x = math.log(raw_bytes / target_bytes)
     tried: list[tuple[float, float, bytes]] = []  # (x, g, codestream)
     for _ in range(max_encodes):
-        if ratios(x)[-1] <= 1.0:
+        if _layer_ratios(x, fractions)[-1] <= 1.0:
             break
-        codestream = encode_with_cratios(image, ratios(x), tile_size)
+        codestream = encode_with_cratios(image, _layer_ratios(x, fractions), tile_size)
         g = math.log(len(codestream)) - log_target
         tried.append((x, g, codestream))
         if abs(len(codestream) / target_bytes - 1.0) <= tolerance:
@@ -324,7 +297,7 @@ def encode_lossy(
             slope = (g1 - g0) / (x1 - x0)
             x = x1 - g1 / slope if slope < 0 else x1 + (1.0 if g1 > 0 else -1.0)
         else:
-            x = x + g  # slope -1
+            x = x + g
     best = min(tried, key=lambda t: abs(t[1]), default=None)
     if best is None or abs(len(best[2]) / target_bytes - 1.0) > tolerance:
         got = "no encode" if best is None else f"closest {len(best[2])} bytes"
@@ -332,24 +305,179 @@ def encode_lossy(
             f"cannot meet {target_bytes} bytes within {tolerance:.0%} "
             f"(tile {tile_size}, {len(fractions)} layers, {len(tried)} encodes, {got})"
         )
-    codestream = best[2]
+    return best[0], best[2], len(tried)
+
+
+def _allocate_across_tiles(
+    image: np.ndarray,
+    target_bytes: int,
+    tile_size: int,
+    fractions: np.ndarray,
+    tolerance: float,
+    log_ratio: float,
+    max_bytes: int,
+) -> tuple[bytes, np.ndarray, int] | None:
+    """Choose each tile's ratio from a ladder of encodes to minimize the total error.
+
+    OpenJPEG gives every tile the same share of the budget (its rate
+    allocation is per tile), so flat tiles waste bytes that detailed ones
+    need.  Tiles are coded independently under one main header, so a tile's
+    tile-parts from any encode of the ladder fit any other: we encode the
+    image at :data:`~common.constants.JP2K_TILE_LADDER` ratios around the
+    uniform one, measure every tile's squared error and bytes in each, and
+    pick one rung per tile by a Lagrangian sweep (equal slope) for the least
+    total error with at least ``target * (1 - tolerance)`` and at most
+    ``max_bytes`` bytes.
+
+    Returns ``(codestream, tile_cratios, encodes)``, or None when the rungs'
+    main headers differ or no choice lands within the tolerance.
+    """
+    rungs = log_ratio + np.log(2.0) * np.asarray(JP2K_TILE_LADDER)
+    sizes, errors, parts, header = [], [], [], None
+    tile_map = None
+    for x in rungs:
+        ratios = _layer_ratios(float(x), fractions)
+        if ratios[-1] <= 1.0:
+            continue
+        codestream = encode_with_cratios(image, ratios, tile_size)
+        rung_header, slices = split_slices(codestream)
+        if header is None:
+            header = rung_header
+            grid = Codestream.parse(codestream).grid
+            tile_map = grid.tile_index_map().ravel()
+        if rung_header != header or len(slices) != grid.tile_count:
+            return None
+        diff = decode(codestream).astype(np.float64) - image
+        errors.append(np.bincount(tile_map, (diff * diff).sum(axis=2).ravel(), grid.tile_count))
+        sizes.append([len(s) for s in slices])
+        parts.append(slices)
+    if len(parts) < 2:
+        return None
+    bytes_ = np.array(sizes, dtype=np.float64).T  # (tiles, rungs)
+    sse = np.array(errors).T
+    fixed = len(header) + 2
+    # Sweep lambda over every useful slope; each gives one choice per tile.
+    slopes = np.geomspace(1e-6, 1e12, 721) * (sse.max() / max(bytes_.max(), 1.0))
+    cost = sse[None, :, :] + slopes[:, None, None] * bytes_[None, :, :]
+    choice = np.argmin(cost, axis=2)  # (slopes, tiles)
+    rows = np.arange(bytes_.shape[0])
+    totals = bytes_[rows, choice].sum(axis=1) + fixed
+    total_sse = sse[rows, choice].sum(axis=1)
+    # Never more bytes than the uniform encode spent (or the target, if it spent less).
+    ok = (totals >= target_bytes * (1.0 - tolerance)) & (totals <= max_bytes)
+    if not ok.any():
+        return None
+    best = np.flatnonzero(ok)[np.argmin(total_sse[ok])]
+    picked = choice[best]
+    codestream, _ = splice_slices(header, [parts[k][t] for t, k in enumerate(picked)])
+    used = [x for x in rungs if _layer_ratios(float(x), fractions)[-1] > 1.0]
+    return codestream, np.exp(np.asarray(used))[picked], len(parts)
+
+
+def encode_lossy(
+    image: np.ndarray,
+    target_bytes: int,
+    tile_size: int | None = None,
+    layer_fractions: Sequence[float] = (1.0,),
+    tolerance: float = JP2K_RATE_TOLERANCE,
+    max_encodes: int = JP2K_MAX_RATE_ITERATIONS,
+    min_psnr_gain_db: float = JP2K_MIN_PSNR_GAIN_DB,
+    allocation: str = "tiles",
+) -> LossyEncoding:
+    """Encode to ``target_bytes`` within ``tolerance`` (relative), checking the decode.
+
+    Parameters
+    ----------
+    image : (h, w, 3) uint16
+    target_bytes : int
+        Size of the whole codestream (headers included).
+    tile_size : int or None
+        Side of the square tiles (GOM slices); None is one tile.
+    layer_fractions : increasing floats ending in 1.0
+        Cumulative share of the target taken by each quality layer: (0.25, 0.5,
+        1.0) asks for three layers at a quarter, a half and all of the bytes.
+        The ratios keep these proportions while the total is searched.
+    tolerance : float
+        Accepted ``|size / target - 1|``.
+    max_encodes : int
+        Encodes the uniform-ratio search may spend before giving up.
+    min_psnr_gain_db : float
+        The decode must beat the per-channel-mean image (:func:`flat_psnr_uint16`)
+        by this much; OpenJPEG's collapsed encodes do not.
+    allocation : {"tiles", "uniform"}
+        ``"uniform"``: one ratio for every tile, OpenJPEG's own allocation.
+        ``"tiles"`` (with more than one tile): also try a ratio per tile
+        chosen across the image (:func:`_allocate_across_tiles`) and keep
+        whichever decodes better.
+
+    Raises
+    ------
+    CodecError
+        When no encode lands within the tolerance (for instance a target
+        below the headers' own size), or the accepted one decodes implausibly.
+    """
+    image = _check_uint16_image(image)
+    _check_tile_size(tile_size)
+    fractions = np.asarray(layer_fractions, dtype=np.float64)
+    if (
+        fractions.ndim != 1
+        or fractions.size == 0
+        or not np.isclose(fractions[-1], 1.0)
+        or np.any(fractions <= 0)
+        or np.any(np.diff(fractions) <= 0)
+    ):
+        raise CodecError(f"layer fractions must increase to 1.0, got {list(layer_fractions)}")
+    if allocation not in ("tiles", "uniform"):
+        raise CodecError(f"allocation must be 'tiles' or 'uniform', got {allocation!r}")
+    raw_bytes = image.size * 2
+    if not 0 < target_bytes < raw_bytes:
+        raise CodecError(f"target {target_bytes} bytes is not below the raw {raw_bytes} bytes")
+
+    log_ratio, codestream, encodes = _search_uniform_ratio(
+        image, target_bytes, tile_size, fractions, tolerance, max_encodes
+    )
     decoded = decode(codestream)
     quality = psnr_uint16(image, decoded)
-    floor = flat_psnr_uint16(image) + min_psnr_gain_db
-    if quality < floor:
-        raise CodecError(
-            f"encode at {len(codestream)} bytes decodes at {quality:.1f} dB, below the "
-            f"{floor:.1f} dB of the per-channel mean image (tile {tile_size}, "
-            f"{len(fractions)} layers): OpenJPEG's rate allocation collapsed"
-        )
-    return LossyEncoding(
+    tiles = Codestream.parse(codestream).grid.tile_count
+    result = LossyEncoding(
         codestream=codestream,
         decoded=decoded,
         psnr_db=quality,
         target_bytes=int(target_bytes),
-        cratios=tuple(ratios(best[0])),
-        encodes=len(tried),
+        allocation="uniform",
+        tile_cratios=np.full(tiles, math.exp(log_ratio)),
+        encodes=encodes,
     )
+    if allocation == "tiles" and tiles > 1:
+        cap = max(int(target_bytes), len(codestream))
+        found = _allocate_across_tiles(
+            image, target_bytes, tile_size, fractions, tolerance, log_ratio, cap
+        )
+        if found is not None:
+            codestream, tile_cratios, more = found
+            encodes += more
+            decoded = decode(codestream)
+            quality = psnr_uint16(image, decoded)
+            if quality > result.psnr_db:
+                result = LossyEncoding(
+                    codestream=codestream,
+                    decoded=decoded,
+                    psnr_db=quality,
+                    target_bytes=int(target_bytes),
+                    allocation="tiles",
+                    tile_cratios=tile_cratios,
+                    encodes=encodes,
+                )
+            else:
+                result = replace(result, encodes=encodes)
+    floor = flat_psnr_uint16(image) + min_psnr_gain_db
+    if result.psnr_db < floor:
+        raise CodecError(
+            f"encode at {len(result.codestream)} bytes decodes at {result.psnr_db:.1f} dB, "
+            f"below the {floor:.1f} dB of the per-channel mean image (tile {tile_size}, "
+            f"{len(fractions)} layers): OpenJPEG's rate allocation collapsed"
+        )
+    return result
 
 
 def decode(codestream: bytes, layers: int | None = None) -> np.ndarray:

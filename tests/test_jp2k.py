@@ -342,3 +342,30 @@ def test_fuzz_parses_or_raises_codec_error(small, tiled):
             assert decoded.shape == (128, 128, 3) and decoded.dtype == np.uint16
         except CodecError:
             pass
+
+
+def _tile_psnrs(encoding: jp2k.LossyEncoding, image: np.ndarray) -> np.ndarray:
+    grid = jp2k.Codestream.parse(encoding.codestream).grid
+    labels = grid.tile_index_map().ravel()
+    sse = ((encoding.decoded.astype(np.float64) - image) ** 2).sum(axis=2).ravel()
+    mse = np.bincount(labels, sse) / (np.bincount(labels) * 3)
+    return 10 * np.log10(65535.0**2 / mse)
+
+
+@pytest.mark.parametrize("bpp", [1.0, 2.0])
+def test_rate_across_tiles_beats_openjpegs_equal_share_at_no_more_bytes(smooth, bpp):
+    imagecodecs = pytest.importorskip("imagecodecs")
+    target = round(bpp * smooth.shape[0] * smooth.shape[1] / 8)
+    uniform = jp2k.encode_lossy(smooth, target, 32, allocation="uniform")
+    across = jp2k.encode_lossy(smooth, target, 32)
+    assert uniform.allocation == "uniform" and across.allocation == "tiles"
+    assert len(across.codestream) <= max(target, len(uniform.codestream))
+    assert abs(across.size_error) <= 0.05
+    # Measured +0.6 dB (1 bpp) and +0.5 dB (2 bpp) on this image.
+    assert across.psnr_db > uniform.psnr_db + 0.3
+    # Bytes move from flat tiles to detailed ones, so tile qualities even out
+    # (per-tile PSNR spread 4.7 -> 2.7 dB and 4.7 -> 2.2 dB measured).
+    assert _tile_psnrs(across, smooth).std() < 0.8 * _tile_psnrs(uniform, smooth).std()
+    assert np.ptp(np.log2(across.tile_cratios)) >= 0.5
+    # Tile-parts from different encodes under one main header: still standard.
+    np.testing.assert_array_equal(imagecodecs.jpeg2k_decode(across.codestream), across.decoded)
