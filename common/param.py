@@ -57,7 +57,7 @@ from . import constants
 from .errors import ParameterizationError
 from .progress import Progress
 
-CUT_AXES = ("pca", "x", "y", "z")
+CUT_AXES = ("pca", "x", "y", "z", "geodesic")
 
 
 # --------------------------------------------------------------------------- #
@@ -115,8 +115,14 @@ def _face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 # Cuts
 
 
-def cut_ends(vertices: np.ndarray, axis: str = "pca") -> tuple[int, int]:
+def cut_ends(
+    vertices: np.ndarray, axis: str = "pca", faces: np.ndarray | None = None
+) -> tuple[int, int]:
     """The two end vertices: the extremes of an axis through the centroid.
+
+    ``axis="geodesic"`` instead takes a pair of (approximately) geodesically
+    farthest vertices, by a double sweep of Dijkstra along the edges starting
+    from the first principal-axis end; it needs ``faces``.
 
     ``axis="pca"`` uses the principal axis (largest variance), oriented so
     that the larger coordinate of its largest component is the second end, so
@@ -125,6 +131,14 @@ def cut_ends(vertices: np.ndarray, axis: str = "pca") -> tuple[int, int]:
     """
     if axis not in CUT_AXES:
         raise ParameterizationError(f"cut axis must be one of {', '.join(CUT_AXES)}, not {axis!r}")
+    if axis == "geodesic":
+        if faces is None:
+            raise ParameterizationError("geodesic cut ends need the faces")
+        graph = _edge_graph(vertices, faces)
+        start = cut_ends(vertices, "pca")[0]
+        a = int(np.argmax(dijkstra(graph, indices=start)))
+        b = int(np.argmax(dijkstra(graph, indices=a)))
+        return (a, b) if vertices[a] @ np.ones(3) <= vertices[b] @ np.ones(3) else (b, a)
     centred = vertices - vertices.mean(axis=0)
     if axis == "pca":
         _, vecs = np.linalg.eigh(centred.T @ centred)
@@ -134,6 +148,15 @@ def cut_ends(vertices: np.ndarray, axis: str = "pca") -> tuple[int, int]:
         direction = np.eye(3)[CUT_AXES.index(axis) - 1]
     proj = centred @ direction
     return int(np.argmin(proj)), int(np.argmax(proj))
+
+
+def _edge_graph(vertices: np.ndarray, faces: np.ndarray) -> sp.csr_matrix:
+    """Symmetric ``(n, n)`` graph of the edges weighted by their lengths."""
+    n = len(vertices)
+    edges, _ = edge_table(faces)
+    lengths = np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1)
+    graph = sp.coo_matrix((lengths, (edges[:, 0], edges[:, 1])), shape=(n, n)).tocsr()
+    return graph + graph.T
 
 
 @dataclass(frozen=True)
@@ -247,7 +270,7 @@ def cut_disks(
     """
     n = len(vertices)
     if ends is None:
-        ends = cut_ends(vertices, axis)
+        ends = cut_ends(vertices, axis, faces)
     ends = (int(ends[0]), int(ends[1]))
     if not (0 <= ends[0] < n and 0 <= ends[1] < n) or ends[0] == ends[1]:
         raise ParameterizationError(
@@ -255,10 +278,7 @@ def cut_disks(
         )
     if not 0 <= cut_area < 0.25:
         raise ParameterizationError(f"cut area must be in [0, 0.25), got {cut_area}")
-    edges, _ = edge_table(faces)
-    lengths = np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1)
-    graph = sp.coo_matrix((lengths, (edges[:, 0], edges[:, 1])), shape=(n, n)).tocsr()
-    graph = graph + graph.T
+    graph = _edge_graph(vertices, faces)
     areas = _face_areas(vertices, faces)
     incidence = sp.csr_matrix(
         (np.ones(faces.size), (faces.ravel(), np.repeat(np.arange(len(faces)), 3))),
@@ -399,6 +419,8 @@ class IntrinsicTriangulation:
     log_lengths : (e,) float64, the base (u = 0) log edge lengths.
     edge_ends : (e, 2) int64, the edge's two vertices.
     flips : the number of Ptolemy flips done so far.
+    blocked : non-Delaunay edges left unflipped because their two faces share
+        another edge too.
     """
 
     def __init__(
@@ -423,6 +445,7 @@ class IntrinsicTriangulation:
         self.edge_faces[flat[order][first], 0] = order[first] // 3
         self.edge_faces[flat[order][~first], 1] = order[~first] // 3
         self.flips = 0
+        self.blocked = 0
 
     def scaled_lengths(self, u: np.ndarray) -> np.ndarray:
         """``(e,)``: ``l_ij = exp((u_i + u_j) / 2) l0_ij``."""
@@ -472,6 +495,12 @@ class IntrinsicTriangulation:
             i, j = rf.index(e), rg.index(e)
             a, b, c = F[f, i], F[f, (i + 1) % 3], F[f, (i + 2) % 3]
             d = F[g, j]
+            if f == g or a == d or len(set(rf) | set(rg)) < 5:
+                # The two faces share more than this edge (a vertex of degree
+                # 2 or a self-folded pair): flipping would leave a degenerate
+                # cell this data structure does not represent.
+                self.blocked += 1
+                continue
             e_ca, e_ab = rf[(i + 1) % 3], rf[(i + 2) % 3]
             e_bd, e_dc = rg[(j + 1) % 3], rg[(j + 2) % 3]
             # Ptolemy on the base lengths (the relation is homogeneous, so it
@@ -584,9 +613,16 @@ def ricci_flow(
             t *= 0.5
             if t < 1e-12:
                 mesh.make_delaunay(u)
+                why = (
+                    f"{int((~v_new).sum())} triangles break the triangle inequality, most "
+                    "along a cut (a boundary edge cannot be flipped)"
+                    if not v_new.all()
+                    else "no step decreases it"
+                )
                 raise ParameterizationError(
                     f"Ricci flow stalled after {iterations} Newton steps at curvature "
-                    f"error {history[-1]:.3g}: no step decreases it"
+                    f"error {history[-1]:.3g}: {why}; try other cut ends or a larger "
+                    "--cut-area"
                 )
         u = u + t * step
         grad, angles, valid, lengths = g_new, a_new, v_new, l_new

@@ -272,3 +272,35 @@ def test_sgi_param_bad_input_exits_2_without_output(tmp_path):
         assert r.returncode == 2, (args, r.stderr)
         assert r.stderr.count("\n") == 1 or "error:" in r.stderr.splitlines()[-1]
         assert not out.exists()
+
+
+def _assert_consistent(tri: IntrinsicTriangulation, u: np.ndarray) -> None:
+    """Faces, edges and edge-faces agree, and every interior edge is Delaunay."""
+    F, fe, ef, ends = tri.faces, tri.face_edges, tri.edge_faces, tri.edge_ends
+    for i in range(3):
+        a, b = F[:, (i + 1) % 3], F[:, (i + 2) % 3]
+        np.testing.assert_array_equal(np.minimum(a, b), ends[fe[:, i], 0])
+        np.testing.assert_array_equal(np.maximum(a, b), ends[fe[:, i], 1])
+    for side in range(2):
+        has = ef[:, side] >= 0
+        owners = fe[ef[has, side]]
+        assert (owners == np.flatnonzero(has)[:, None]).any(axis=1).all()
+    assert (ef[:, 0] != ef[:, 1]).all()
+    interior = np.flatnonzero(ef[:, 1] >= 0)
+    margin = tri._delaunay_margin(interior, tri.scaled_lengths(u))
+    assert (margin >= -1e-9).sum() >= len(interior) - tri.blocked
+
+
+@pytest.mark.parametrize("axis", ["pca", "geodesic"])
+def test_intrinsic_triangulation_stays_consistent_through_the_flow(load_shared, axis):
+    mesh = load_shared("spot")
+    V = mesh.unit_vertices
+    cut = cut_disks(V, mesh.faces, axis=axis)
+    tri = IntrinsicTriangulation(cut.faces, vertices=V[cut.kept])
+    target = np.full(len(cut.kept), 2 * np.pi)
+    target[np.concatenate(cut.loops)] = np.pi
+    flow = ricci_flow(tri, target)
+    assert flow.converged and tri.flips > 0
+    _assert_consistent(tri, flow.u)
+    param = parameterize(V, mesh.faces, axis=axis)
+    assert quality(param, V)["flipped_triangles"] == 0

@@ -27,7 +27,8 @@ def add_cut_arguments(p) -> None:
         "--cut-axis",
         choices=CUT_AXES,
         default="pca",
-        help="cut at the two extremes of this axis (default: the principal axis)",
+        help="cut at the two extremes of this axis (default: the principal axis), or at a "
+        "pair of geodesically farthest vertices (geodesic)",
     )
     p.add_argument(
         "--cut-vertices",
