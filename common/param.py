@@ -10,16 +10,26 @@ How this module does each step, and why
 Cuts.  Each cut removes a small geodesic disk around one end of the model
 (:func:`cut_disks`).  The disk's interior vertices are not in the image; the
 decoder carries them explicitly (:attr:`CutMesh.removed`), so every input
-vertex is reconstructed.  A disk rather than a slit: a slit's tips are
-cone points where the flat metric is singular, which a vertex-scaling metric
-resolves badly (large distortion, triangle-inequality failures).  The ends
-are the extremes of the principal axis unless the caller names them.
+vertex is reconstructed.  A disk rather than a slit because then each cut
+is one loop of ordinary boundary vertices with one target each (slits were
+not tried).  The disk is grown until no edge of the remaining surface is a
+chord of its boundary (such an edge would have to lie along the straight
+cut).  The ends are the extremes of the principal axis (or a geodesically
+farthest pair) unless the caller names them.
 
 Metric.  Discrete conformal ("Yamabe") flow with vertex scaling,
 ``l_ij = exp((u_i + u_j) / 2) l0_ij`` (Luo 2004), solved by Newton's method on
 the convex energy of Springborn, Schroeder and Pinkall (2008), whose gradient
 is the curvature error and whose Hessian is the cotangent Laplacian of the
-current metric (the Newton form of Jin, Kim, Luo and Gu 2008).  The target is
+current metric (the Newton form of Jin, Kim, Luo and Gu 2008).  Vertex
+scaling alone cannot reach the flat metric on nefertiti (its 177-degree
+triangles break the triangle inequality on the way), so the flow keeps the
+triangulation intrinsically Delaunay with Ptolemy flips (Gillespie,
+Springborn and Crane 2021, the discrete conformal equivalence of Bobenko,
+Pinkall and Springborn 2015): the curvature error is that of this intrinsic
+triangulation, and the image of the *input* triangles is the straight-line
+map through the flat vertex positions (its flips are counted, and are zero
+on the shared meshes).  The target is
 the *flat cylinder*: Gaussian curvature 0 at interior vertices and geodesic
 curvature 0 at boundary vertices.  This is the uniform flat metric of the
 paper pulled back by the log map: the paper's annulus with total geodesic
@@ -28,9 +38,10 @@ Solving for the cylinder directly has two advantages: the targets are fixed
 numbers (constant geodesic curvature *per unit length* on a circle would make
 the targets depend on u), and the layout is the rectangle itself, with
 straight boundaries, so no curved image of a straight edge has to be
-approximated.  :func:`canonical_annulus` gives the paper's annulus (Fig. 3c),
-and :func:`moebius_to_canonical_annulus` is the paper's Moebius step for a
-layout whose circles are not concentric.
+approximated.  :func:`canonical_annulus` gives the paper's annulus (Fig. 3c);
+:func:`moebius_to_canonical_annulus` is the paper's Moebius step for a
+layout whose circles are not concentric (tested, but not needed by this
+pipeline, whose annulus is canonical by construction).
 
 Note on the paper's last step: it writes ``psi(z) = |z| + i arg z``; the
 conformal map from an annulus to a rectangle is ``log z = log|z| + i arg z``
