@@ -10,8 +10,11 @@ the result is Gaussian-blurred (``--blur`` pixels; periodic across the
 azimuth seam).  That is the kind of image a geometry image of a star-shaped
 surface is, without depending on the parameterization code.
 
-For tile sides 32, 64, 128, 256 and the whole image (one tile), and for one
-and three quality layers (cumulative byte shares 1/4, 1/2, 1), it reports:
+For tile sides 32, 64, 128, 256 and the whole image (one tile), for one
+and three quality layers (cumulative byte shares 1/4, 1/2, 1), and for both
+rate allocations of :func:`common.jp2k.encode_lossy` (``uniform``: OpenJPEG's
+equal share per tile; ``tiles``: a rate per tile from a ladder of encodes),
+it reports:
 
 - ``rd``: PSNR (16-bit peak) of :func:`common.jp2k.encode_lossy` at budgets
   of 0.1 .. 3.2 bits per pixel (bytes = bpp * pixels / 8), with its size
@@ -20,6 +23,7 @@ and three quality layers (cumulative byte shares 1/4, 1/2, 1), it reports:
 - ``bytes_for_equal_psnr``: bytes each tiling needs for the PSNR the whole
   image reaches at 0.2, 0.4 and 1.0 bpp (log-bytes interpolation of ``rd``),
   and the ratio to the whole image's bytes: the rate cost of the tiling;
+- ``psnr_db_table``: the PSNRs of ``rd`` at a glance (columns = budgets);
 - ``openjpeg_raw``: what one plain OpenJPEG encode at the nominal ratio
   (raw / target) gives, with and without SOP/EPH markers: the overshoot and
   the collapse that :func:`~common.jp2k.encode_lossy` guards against.
@@ -44,6 +48,7 @@ TILE_SIZES = (32, 64, 128, 256, None)
 BUDGETS_BPP = (0.1, 0.2, 0.4, 0.8, 1.6, 3.2)
 LAYER_CONFIGS = {"1 layer": (1.0,), "3 layers": (0.25, 0.5, 1.0)}
 EQUAL_PSNR_AT_BPP = (0.2, 0.4, 0.8)
+ALLOCATIONS = ("uniform", "tiles")
 
 
 def smooth_geometry_image(vertices: np.ndarray, size: int, blur: float) -> np.ndarray:
@@ -113,41 +118,45 @@ def run(size: int, blur: float, mesh_path: str | None) -> dict:
         "bytes_for_equal_psnr": {},
         "openjpeg_raw": [],
     }
-    total = len(TILE_SIZES) * (1 + len(LAYER_CONFIGS) * len(BUDGETS_BPP))
-    done = 0
-    t0 = time.perf_counter()
+    runs = [
+        (tile, name, fractions, allocation)
+        for tile in TILE_SIZES
+        for name, fractions in LAYER_CONFIGS.items()
+        for allocation in (ALLOCATIONS if tile is not None else ALLOCATIONS[:1])
+    ]
     for tile in TILE_SIZES:
         result["lossless_bytes"][_tile_name(tile)] = len(jp2k.encode_lossless(image, tile))
-        done += 1
-        for name, fractions in LAYER_CONFIGS.items():
-            rows = []
-            for bpp in BUDGETS_BPP:
-                target = round(bpp * pixels / 8)
-                try:
-                    enc = jp2k.encode_lossy(image, target, tile, fractions)
-                    rows.append(
-                        {
-                            "bpp": bpp,
-                            "target_bytes": target,
-                            "bytes": len(enc.codestream),
-                            "size_error": round(enc.size_error, 4),
-                            "encodes": enc.encodes,
-                            "psnr_db": round(enc.psnr_db, 2),
-                        }
-                    )
-                except CodecError as exc:
-                    rows.append({"bpp": bpp, "target_bytes": target, "error": str(exc)})
-                done += 1
-                elapsed = time.perf_counter() - t0
-                print(
-                    f"jp2k_tiles: {done}/{total} tile {_tile_name(tile)} {name} {bpp} bpp"
-                    f" ({elapsed:.1f} s)",
-                    file=sys.stderr,
+    t0 = time.perf_counter()
+    for done, (tile, name, fractions, allocation) in enumerate(runs, 1):
+        rows = []
+        for bpp in BUDGETS_BPP:
+            target = round(bpp * pixels / 8)
+            start = time.perf_counter()
+            try:
+                enc = jp2k.encode_lossy(image, target, tile, fractions, allocation=allocation)
+                rows.append(
+                    {
+                        "bpp": bpp,
+                        "target_bytes": target,
+                        "bytes": len(enc.codestream),
+                        "size_error": round(enc.size_error, 4),
+                        "encodes": enc.encodes,
+                        "chosen": enc.allocation,
+                        "psnr_db": round(enc.psnr_db, 2),
+                        "seconds": round(time.perf_counter() - start, 3),
+                    }
                 )
-            result["rd"].setdefault(_tile_name(tile), {})[name] = rows
+            except CodecError as exc:
+                rows.append({"bpp": bpp, "target_bytes": target, "error": str(exc)})
+        result["rd"].setdefault(_tile_name(tile), {}).setdefault(name, {})[allocation] = rows
+        print(
+            f"jp2k_tiles: {done}/{len(runs)} tile {_tile_name(tile)} {name} {allocation}"
+            f" ({time.perf_counter() - t0:.1f} s)",
+            file=sys.stderr,
+        )
 
     for name in LAYER_CONFIGS:
-        whole = [r for r in result["rd"]["whole"][name] if "psnr_db" in r]
+        whole = [r for r in result["rd"]["whole"][name]["uniform"] if "psnr_db" in r]
         table = {}
         for bpp in EQUAL_PSNR_AT_BPP:
             ref_row = next((r for r in whole if r["bpp"] == bpp), None)
@@ -156,17 +165,25 @@ def run(size: int, blur: float, mesh_path: str | None) -> dict:
             reference = ref_row["bytes"]
             entry = {"psnr_db": ref_row["psnr_db"], "whole_bytes": reference}
             for tile in TILE_SIZES[:-1]:
-                rows = [r for r in result["rd"][_tile_name(tile)][name] if "psnr_db" in r]
-                needed = _bytes_for_psnr(
-                    [(r["bytes"], r["psnr_db"]) for r in rows], ref_row["psnr_db"]
-                )
-                entry[_tile_name(tile)] = (
-                    None
-                    if needed is None
-                    else {"bytes": round(needed), "ratio": round(needed / reference, 3)}
-                )
+                for allocation in ALLOCATIONS:
+                    curve = result["rd"][_tile_name(tile)][name][allocation]
+                    needed = _bytes_for_psnr(
+                        [(r["bytes"], r["psnr_db"]) for r in curve if "psnr_db" in r],
+                        ref_row["psnr_db"],
+                    )
+                    entry[f"{_tile_name(tile)} {allocation}"] = (
+                        None
+                        if needed is None
+                        else {"bytes": round(needed), "ratio": round(needed / reference, 3)}
+                    )
             table[f"{bpp} bpp"] = entry
         result["bytes_for_equal_psnr"][name] = table
+    result["psnr_db_table"] = {
+        f"{tile} {name} {allocation}": [r.get("psnr_db") for r in rows]
+        for tile, by_layers in result["rd"].items()
+        for name, by_alloc in by_layers.items()
+        for allocation, rows in by_alloc.items()
+    }
 
     # The pitfall itself: one OpenJPEG encode at the nominal ratio, no search.
     target = round(0.4 * pixels / 8)

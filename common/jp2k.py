@@ -20,13 +20,19 @@ carries the metadata) by OpenJPEG through glymur:
   tiles on a 256 x 256 geometry-like image), and keeps the better of the two;
 - slicing: :func:`split_slices` cuts a codestream into its main header and one
   slice per tile (the tile's whole tile-parts, the GOM slices of section 6 of
-  the paper), :func:`splice_slices` puts any subset back into a decodable
-  codestream and returns the mask of pixels whose tile is missing.
+  the paper) or, for ``layer_tile_parts`` encodes (one tile-part per quality
+  layer), one slice per (tile, layer); :func:`splice_slices` puts any subset
+  back into a decodable codestream and returns the mask of pixels whose tile
+  is missing and how many layers every tile kept.
 
 The codestream parser is this module's own (struct, big-endian, every length
 checked against the buffer); malformed input raises :class:`CodecError`.
-OpenJPEG decodes a tile whose tile-parts are absent as zeros and every other
-tile exactly as before (tiles are coded independently), which the tests check.
+Measured with OpenJPEG 2.5 (and checked by the tests): a tile whose
+tile-parts are all absent decodes as zeros and every other tile exactly as
+before (tiles are coded independently); a tile cut after its k-th tile-part
+decodes exactly as the first k quality layers whatever TNsot says; a gap in a
+tile's TPsot sequence makes OpenJPEG fail ("Invalid tile part index"), so the
+splice keeps each tile's leading run of tile-parts and the parser rejects gaps.
 
 SOP/EPH markers are never written: OpenJPEG does not count them in its rate
 allocation, so with small tiles and several quality layers they overshoot the
@@ -159,14 +165,34 @@ def resolutions_for(shape: tuple[int, int], tile_size: int | None) -> int:
     return int(max(1, min(JP2K_MAX_RESOLUTIONS, math.floor(math.log2(side)) + 1)))
 
 
+def _layer_tile_part_writer():
+    """glymur's writer with OpenJPEG's tile-part division by layer (``opj_compress -TP L``).
+
+    glymur does not expose ``tp_on``/``tp_flag`` of ``opj_cparameters_t``, so
+    this sets them after glymur fills the structure (a private hook, checked
+    by the tests: every tile must come out with one tile-part per layer).
+    """
+    import glymur
+
+    class LayerTileParts(glymur.Jp2k):
+        def _populate_cparams(self, img_array):
+            super()._populate_cparams(img_array)
+            self._cparams.tp_on = 1
+            self._cparams.tp_flag = ord("L")
+
+    return LayerTileParts
+
+
 def _write_codestream(
     image: np.ndarray,
     tile_size: int | None,
     cratios: Sequence[float] | None,
     irreversible: bool,
+    layer_tile_parts: bool = False,
 ) -> bytes:
     import glymur
 
+    writer = _layer_tile_part_writer() if layer_tile_parts else glymur.Jp2k
     with tempfile.TemporaryDirectory(prefix="sgi-jp2k-") as scratch:
         path = Path(scratch) / "layer.j2k"
         kwargs = {}
@@ -175,7 +201,7 @@ def _write_codestream(
         if cratios is not None:
             kwargs["cratios"] = [float(c) for c in cratios]
         try:
-            glymur.Jp2k(
+            writer(
                 str(path),
                 data=image,
                 irreversible=irreversible,
@@ -200,12 +226,17 @@ def encode_lossless(image: np.ndarray, tile_size: int | None = None) -> bytes:
 
 
 def encode_with_cratios(
-    image: np.ndarray, cratios: Sequence[float], tile_size: int | None = None
+    image: np.ndarray,
+    cratios: Sequence[float],
+    tile_size: int | None = None,
+    layer_tile_parts: bool = False,
 ) -> bytes:
     """One OpenJPEG encode (9/7, no MCT) with the given per-layer compression ratios.
 
     ``cratios`` are decreasing, one per quality layer, relative to the raw
-    16-bit samples (``h * w * 3 * 2`` bytes): 120 is 0.4 bits per pixel.  No
+    16-bit samples (``h * w * 3 * 2`` bytes): 120 is 0.4 bits per pixel.
+    ``layer_tile_parts`` writes each tile as one tile-part per quality layer
+    (tile-part k holds layer k), so a slice can be a (tile, layer) unit.  No
     rate check: :func:`encode_lossy` is the one to use.
     """
     image = _check_uint16_image(image)
@@ -213,7 +244,12 @@ def encode_with_cratios(
     cratios = [float(c) for c in cratios]
     if not cratios or any(c <= 1 for c in cratios) or any(np.diff(cratios) >= 0):
         raise CodecError(f"compression ratios must be > 1 and decreasing, got {cratios}")
-    return _write_codestream(image, tile_size, cratios, irreversible=True)
+    codestream = _write_codestream(image, tile_size, cratios, True, layer_tile_parts)
+    if layer_tile_parts:
+        parts = Codestream.parse(codestream).tile_parts
+        if any(p.parts != len(cratios) for p in parts):
+            raise CodecError("OpenJPEG did not divide the tiles into one tile-part per layer")
+    return codestream
 
 
 def _check_tile_size(tile_size: int | None) -> None:
@@ -259,6 +295,7 @@ def _search_uniform_ratio(
     fractions: np.ndarray,
     tolerance: float,
     max_encodes: int,
+    layer_tile_parts: bool,
 ) -> tuple[float, bytes, int]:
     """Secant search of one ratio for all tiles: ``(log ratio, codestream, encodes)``.
 
@@ -272,7 +309,9 @@ def _search_uniform_ratio(
     for _ in range(max_encodes):
         if _layer_ratios(x, fractions)[-1] <= 1.0:
             break
-        codestream = encode_with_cratios(image, _layer_ratios(x, fractions), tile_size)
+        codestream = encode_with_cratios(
+            image, _layer_ratios(x, fractions), tile_size, layer_tile_parts
+        )
         g = math.log(len(codestream)) - log_target
         tried.append((x, g, codestream))
         if abs(len(codestream) / target_bytes - 1.0) <= tolerance:
@@ -316,6 +355,7 @@ def _allocate_across_tiles(
     tolerance: float,
     log_ratio: float,
     max_bytes: int,
+    layer_tile_parts: bool,
 ) -> tuple[bytes, np.ndarray, int] | None:
     """Choose each tile's ratio from a ladder of encodes to minimize the total error.
 
@@ -339,7 +379,7 @@ def _allocate_across_tiles(
         ratios = _layer_ratios(float(x), fractions)
         if ratios[-1] <= 1.0:
             continue
-        codestream = encode_with_cratios(image, ratios, tile_size)
+        codestream = encode_with_cratios(image, ratios, tile_size, layer_tile_parts)
         rung_header, slices = split_slices(codestream)
         if header is None:
             header = rung_header
@@ -369,7 +409,7 @@ def _allocate_across_tiles(
         return None
     best = np.flatnonzero(ok)[np.argmin(total_sse[ok])]
     picked = choice[best]
-    codestream, _ = splice_slices(header, [parts[k][t] for t, k in enumerate(picked)])
+    codestream = splice_slices(header, [parts[k][t] for t, k in enumerate(picked)]).codestream
     used = [x for x in rungs if _layer_ratios(float(x), fractions)[-1] > 1.0]
     return codestream, np.exp(np.asarray(used))[picked], len(parts)
 
@@ -383,6 +423,7 @@ def encode_lossy(
     max_encodes: int = JP2K_MAX_RATE_ITERATIONS,
     min_psnr_gain_db: float = JP2K_MIN_PSNR_GAIN_DB,
     allocation: str = "tiles",
+    layer_tile_parts: bool = False,
 ) -> LossyEncoding:
     """Encode to ``target_bytes`` within ``tolerance`` (relative), checking the decode.
 
@@ -409,6 +450,10 @@ def encode_lossy(
         ``"tiles"`` (with more than one tile): also try a ratio per tile
         chosen across the image (:func:`_allocate_across_tiles`) and keep
         whichever decodes better.
+    layer_tile_parts : bool
+        One tile-part per quality layer (see :func:`encode_with_cratios`), so
+        :func:`split_slices` with ``per_tile_part=True`` gives (tile, layer)
+        slices and a tile whose later layers are lost decodes at fewer layers.
 
     Raises
     ------
@@ -434,7 +479,7 @@ def encode_lossy(
         raise CodecError(f"target {target_bytes} bytes is not below the raw {raw_bytes} bytes")
 
     log_ratio, codestream, encodes = _search_uniform_ratio(
-        image, target_bytes, tile_size, fractions, tolerance, max_encodes
+        image, target_bytes, tile_size, fractions, tolerance, max_encodes, layer_tile_parts
     )
     decoded = decode(codestream)
     quality = psnr_uint16(image, decoded)
@@ -451,7 +496,7 @@ def encode_lossy(
     if allocation == "tiles" and tiles > 1:
         cap = max(int(target_bytes), len(codestream))
         found = _allocate_across_tiles(
-            image, target_bytes, tile_size, fractions, tolerance, log_ratio, cap
+            image, target_bytes, tile_size, fractions, tolerance, log_ratio, cap, layer_tile_parts
         )
         if found is not None:
             codestream, tile_cratios, more = found
@@ -675,8 +720,11 @@ def _parse_siz(data: bytes, offset: int, size: int) -> TileGrid:
     return grid
 
 
-def _parse_main_header(data: bytes) -> tuple[int, TileGrid, int]:
-    """End offset of the main header, its tile grid and number of quality layers."""
+def _parse_main_header(data: bytes, standalone: bool = False) -> tuple[int, TileGrid, int]:
+    """End offset of the main header, its tile grid and number of quality layers.
+
+    ``standalone``: ``data`` is a main header alone (it ends where SOT would start).
+    """
     if len(data) < 2 or struct.unpack_from(">H", data, 0)[0] != SOC:
         raise CodecError("not a JPEG 2000 codestream: no SOC marker")
     offset = 2
@@ -684,8 +732,12 @@ def _parse_main_header(data: bytes) -> tuple[int, TileGrid, int]:
     layers = None
     have_qcd = False
     while True:
+        if standalone and offset == len(data):
+            break
         marker, size = _segment(data, offset, len(data))
         if marker == SOT:
+            if standalone:
+                raise CodecError(f"SOT inside a main header at byte {offset}")
             break
         if marker in (SOC, SOD, EOC):
             raise CodecError(f"marker 0x{marker:04X} inside the main header at byte {offset}")
@@ -763,23 +815,33 @@ def _strip_tile_indexing(main_header: bytes) -> bytes:
     return b"".join(kept)
 
 
-def split_slices(codestream: bytes) -> tuple[bytes, list[bytes]]:
-    """Cut a codestream into its main header and one slice per tile present.
+def split_slices(codestream: bytes, per_tile_part: bool = False) -> tuple[bytes, list[bytes]]:
+    """Cut a codestream into its main header and slices of whole tile-parts.
+
+    Parameters
+    ----------
+    codestream : bytes
+    per_tile_part : bool
+        False: one slice per tile present (all its tile-parts, in order).
+        True: one slice per tile-part, in codestream order; with
+        ``layer_tile_parts`` encodes that is one slice per (tile, layer).
 
     Returns
     -------
     main_header : bytes
         SOC through the last main-header marker (TLM/PLM dropped).
     slices : list of bytes
-        In tile order; each is that tile's tile-parts (SOT .. data), whole and
-        in order, so it names its own tile and can be spliced back alone.
+        Each starts with an SOT, so it names its own tile and tile-part and
+        can be spliced back without any other slice.
     """
     parsed = Codestream.parse(codestream)
+    header = _strip_tile_indexing(parsed.main_header)
+    if per_tile_part:
+        return header, [p.data for p in parsed.tile_parts]
     by_tile: dict[int, list[bytes]] = {}
     for part in parsed.tile_parts:
         by_tile.setdefault(part.tile, []).append(part.data)
-    slices = [b"".join(by_tile[t]) for t in sorted(by_tile)]
-    return _strip_tile_indexing(parsed.main_header), slices
+    return header, [b"".join(by_tile[t]) for t in sorted(by_tile)]
 
 
 def slice_tile(slice_bytes: bytes) -> int:
@@ -789,7 +851,25 @@ def slice_tile(slice_bytes: bytes) -> int:
     return struct.unpack_from(">H", slice_bytes, 4)[0]
 
 
-def splice_slices(main_header: bytes, slices: Iterable[bytes]) -> tuple[bytes, np.ndarray]:
+@dataclass(frozen=True)
+class Spliced:
+    """Result of :func:`splice_slices`.
+
+    ``codestream`` decodes with OpenJPEG; ``missing : (h, w) bool`` is True on
+    the pixels of tiles with no usable tile-part (they decode as zeros);
+    ``tile_parts : (tiles,) int64`` is how many leading tile-parts each tile
+    kept (with ``layer_tile_parts`` encodes: its quality layers);
+    ``discarded`` counts tile-parts dropped because an earlier one of their
+    tile was missing (OpenJPEG refuses a gap: "Invalid tile part index").
+    """
+
+    codestream: bytes
+    missing: np.ndarray
+    tile_parts: np.ndarray
+    discarded: int
+
+
+def splice_slices(main_header: bytes, slices: Iterable[bytes]) -> Spliced:
     """Rebuild a decodable codestream from the main header and any subset of slices.
 
     Parameters
@@ -797,31 +877,60 @@ def splice_slices(main_header: bytes, slices: Iterable[bytes]) -> tuple[bytes, n
     main_header : bytes
         As returned by :func:`split_slices`.
     slices : iterable of bytes
-        Any subset, in any order, without duplicates.
+        Any subset of the slices, in any order; a slice received twice is
+        used once.
 
     Returns
     -------
-    codestream : bytes
-        Main header, the slices' tile-parts in tile order, EOC.
-    missing : (h, w) bool
-        True on the pixels of tiles with no slice, which decode as zeros.
+    Spliced
+        Each tile keeps the longest run of its tile-parts from part 0 that is
+        present (measured: OpenJPEG decodes a tile cut after part k exactly
+        as the first k+1 quality layers, whatever TNsot says, and fails on a
+        gap); tiles with no part 0 are missing.
 
     Raises
     ------
     CodecError
-        For an empty subset (OpenJPEG cannot decode a codestream without
-        tile-parts), duplicate tiles, or malformed slices.
+        For malformed slices, two different slices claiming the same
+        tile-part, or no usable tile-part at all (OpenJPEG cannot decode a
+        codestream without one).
     """
-    slices = list(slices)
-    if not slices:
+    main_header = bytes(main_header)
+    _, grid, _ = _parse_main_header(main_header, standalone=True)
+    received: dict[tuple[int, int], TilePart] = {}
+    for piece in slices:
+        piece = bytes(piece)
+        offset = 0
+        if not piece:
+            raise CodecError("empty slice")
+        while offset < len(piece):
+            (marker,) = (
+                struct.unpack_from(">H", piece, offset) if offset + 2 <= len(piece) else (0,)
+            )
+            if marker != SOT:
+                raise CodecError(f"a slice must be whole tile-parts: no SOT at byte {offset}")
+            part = _parse_tile_part(piece, offset, grid)
+            key = (part.tile, part.part)
+            if key in received and received[key].data != part.data:
+                raise CodecError(
+                    f"two different slices carry tile {part.tile} tile-part {part.part}"
+                )
+            received[key] = part
+            offset += len(part.data)
+    kept: list[TilePart] = []
+    counts = np.zeros(grid.tile_count, dtype=np.int64)
+    for tile in range(grid.tile_count):
+        while (tile, counts[tile]) in received:
+            kept.append(received[tile, int(counts[tile])])
+            counts[tile] += 1
+    if not kept:
         # OpenJPEG rejects a codestream without a tile-part ("Stream too short").
-        raise CodecError("no slices to splice: the whole image is missing")
-    # Parse the assembled stream as a whole: that checks every slice's lengths,
-    # its tile index against the grid and the order of its tile-parts.
-    ordered = sorted(slices, key=slice_tile)
-    codestream = bytes(main_header) + b"".join(ordered) + struct.pack(">H", EOC)
-    parsed = Codestream.parse(codestream)
-    tiles = [p.tile for p in parsed.tile_parts if p.part == 0]
-    if len(set(tiles)) != len(tiles) or len(tiles) != len(slices):
-        raise CodecError("duplicate tiles or tile-parts split across slices")
-    return codestream, parsed.grid.missing_mask(tiles)
+        raise CodecError("no usable slices: the whole image is missing")
+    codestream = main_header + b"".join(p.data for p in kept) + struct.pack(">H", EOC)
+    Codestream.parse(codestream)  # the assembled stream passes the same checks as any
+    return Spliced(
+        codestream=codestream,
+        missing=grid.missing_mask(np.flatnonzero(counts)),
+        tile_parts=counts,
+        discarded=len(received) - len(kept),
+    )

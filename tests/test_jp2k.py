@@ -168,7 +168,8 @@ def test_imagecodecs_reads_our_codestreams_pixel_for_pixel(smooth, tiled):
         assert diff.max() <= 1
     # A spliced codestream with a tile missing is standard enough for it too.
     header, slices = jp2k.split_slices(tiled)
-    spliced, missing = jp2k.splice_slices(header, slices[:3] + slices[4:])
+    result = jp2k.splice_slices(header, slices[:3] + slices[4:])
+    spliced, missing = result.codestream, result.missing
     theirs = imagecodecs.jpeg2k_decode(spliced)
     assert np.all(theirs[missing] == 0)
     assert np.abs(theirs.astype(np.int64) - jp2k.decode(spliced)).max() <= 1
@@ -188,7 +189,8 @@ def test_parse_round_trips_and_split_splice_of_all_slices_is_identity(tiled, smo
     assert len(header) + sum(map(len, slices)) + 2 == len(tiled)
     rng = np.random.default_rng(7)
     shuffled = [slices[i] for i in rng.permutation(16)]
-    spliced, missing = jp2k.splice_slices(header, shuffled)
+    result = jp2k.splice_slices(header, shuffled)
+    spliced, missing = result.codestream, result.missing
     assert spliced == tiled and not missing.any() and missing.shape == smooth.shape[:2]
 
 
@@ -197,7 +199,8 @@ def test_dropping_one_slice_zeros_exactly_its_tile(tiled):
     header, slices = jp2k.split_slices(tiled)
     grid = jp2k.Codestream.parse(tiled).grid
     for drop in range(len(slices)):
-        spliced, missing = jp2k.splice_slices(header, slices[:drop] + slices[drop + 1 :])
+        result = jp2k.splice_slices(header, slices[:drop] + slices[drop + 1 :])
+        spliced, missing = result.codestream, result.missing
         r0, r1, c0, c1 = grid.tile_bounds(drop)
         expected = np.zeros(full.shape[:2], dtype=bool)
         expected[r0:r1, c0:c1] = True
@@ -216,16 +219,23 @@ def test_any_subset_of_slices_decodes_and_layers_still_work(tiled):
         keep = np.flatnonzero(rng.random(len(slices)) < 0.5)
         if keep.size == 0:
             continue
-        spliced, missing = jp2k.splice_slices(header, [slices[i] for i in keep])
+        result = jp2k.splice_slices(header, [slices[i] for i in keep])
+        spliced, missing = result.codestream, result.missing
         grid = jp2k.Codestream.parse(spliced).grid
         np.testing.assert_array_equal(missing, grid.missing_mask(keep))
         decoded = jp2k.decode(spliced, 1)
         assert np.all(decoded[missing] == 0)
         np.testing.assert_array_equal(decoded[~missing], full_1[~missing])
-    with pytest.raises(CodecError, match="no slices"):
+    with pytest.raises(CodecError, match="no usable slices"):
         jp2k.splice_slices(header, [])
-    with pytest.raises(CodecError, match="tile-part 0 where 1"):
-        jp2k.splice_slices(header, [slices[2], slices[2]])
+    # A slice received twice is used once; a different one claiming its place is an error.
+    twice = jp2k.splice_slices(header, [slices[2], slices[2]])
+    assert twice.codestream == jp2k.splice_slices(header, [slices[2]]).codestream
+    assert twice.tile_parts.tolist() == [0, 0, 1] + [0] * 13 and twice.discarded == 0
+    forged = bytearray(slices[2])
+    forged[-1] ^= 0xFF
+    with pytest.raises(CodecError, match="two different slices carry tile 2 tile-part 0"):
+        jp2k.splice_slices(header, [slices[2], bytes(forged)])
 
 
 def test_partial_tiles_mask_matches_the_grid():
@@ -233,7 +243,8 @@ def test_partial_tiles_mask_matches_the_grid():
     image = rng.integers(0, 65536, size=(50, 70, 3), dtype=np.uint16)
     header, slices = jp2k.split_slices(jp2k.encode_lossless(image, 32))
     assert len(slices) == 2 * 3
-    spliced, missing = jp2k.splice_slices(header, slices[:5])  # drop the corner tile 5
+    result = jp2k.splice_slices(header, slices[:5])  # drop the corner tile 5
+    spliced, missing = result.codestream, result.missing
     expected = np.zeros((50, 70), dtype=bool)
     expected[32:, 64:] = True
     np.testing.assert_array_equal(missing, expected)
@@ -302,8 +313,14 @@ def test_invalid_variants_raise_their_message(small):
         with pytest.raises(CodecError):
             jp2k.decode(data)
     header, slices = jp2k.split_slices(small)
-    with pytest.raises(CodecError, match="start with an SOT"):
+    with pytest.raises(CodecError, match="whole tile-parts: no SOT at byte 0"):
         jp2k.splice_slices(header, [b"\xff\x93" + slices[0]])
+    with pytest.raises(CodecError, match="whole tile-parts"):
+        jp2k.splice_slices(header, [slices[0] + b"\x00"])
+    with pytest.raises(CodecError, match="claims"):
+        jp2k.splice_slices(header, [slices[0][:-1]])
+    with pytest.raises(CodecError, match="SOT inside a main header"):
+        jp2k.splice_slices(header + slices[1], [slices[0]])
 
 
 def test_psot_zero_last_tile_part_is_read_to_eoc(small):
@@ -337,7 +354,7 @@ def test_fuzz_parses_or_raises_codec_error(small, tiled):
         for position in rng.integers(14, len(piece), size=3):  # keep the SOT intact
             piece[position] = rng.integers(0, 256)
         try:
-            spliced, _ = jp2k.splice_slices(header, [bytes(piece)])
+            spliced = jp2k.splice_slices(header, [bytes(piece)]).codestream
             decoded = jp2k.decode(spliced)
             assert decoded.shape == (128, 128, 3) and decoded.dtype == np.uint16
         except CodecError:
@@ -369,3 +386,40 @@ def test_rate_across_tiles_beats_openjpegs_equal_share_at_no_more_bytes(smooth, 
     assert np.ptp(np.log2(across.tile_cratios)) >= 0.5
     # Tile-parts from different encodes under one main header: still standard.
     np.testing.assert_array_equal(imagecodecs.jpeg2k_decode(across.codestream), across.decoded)
+
+
+def test_layer_tile_parts_make_tile_layer_slices(smooth):
+    enc = jp2k.encode_lossy(smooth, 3000, 64, (0.25, 0.5, 1.0), layer_tile_parts=True)
+    assert abs(enc.size_error) <= 0.05
+    parsed = jp2k.Codestream.parse(enc.codestream)
+    assert [(p.tile, p.part, p.parts) for p in parsed.tile_parts] == [
+        (t, k, 3) for t in range(4) for k in range(3)
+    ]
+    header, slices = jp2k.split_slices(enc.codestream, per_tile_part=True)
+    assert len(slices) == 12
+    by_layers = {q: jp2k.decode(enc.codestream, q) for q in (1, 2, 3)}
+    labels = parsed.grid.tile_index_map()
+    # Tile t keeps its first q_t layers (TNsot still says 3): each tile decodes
+    # exactly as the whole codestream decoded at q_t layers.
+    layers_kept = [1, 3, 2, 0]
+    subset = [slices[3 * t + k] for t, q in enumerate(layers_kept) for k in range(q)]
+    result = jp2k.splice_slices(header, subset[::-1])
+    assert result.tile_parts.tolist() == layers_kept and result.discarded == 0
+    np.testing.assert_array_equal(result.missing, labels == 3)
+    decoded = jp2k.decode(result.codestream)
+    for tile, q in enumerate(layers_kept):
+        here = labels == tile
+        expected = by_layers[q][here] if q else 0
+        np.testing.assert_array_equal(decoded[here], expected)
+    # A gap (layer 2 of tile 0 lost, layer 3 received) cannot be decoded past:
+    # OpenJPEG fails on it, so splicing keeps layer 1 and discards layer 3.
+    raw_gap = header + b"".join(s for i, s in enumerate(slices) if i != 1) + b"\xff\xd9"
+    with pytest.raises(CodecError, match="tile 0: tile-part 2 where 1 was expected"):
+        jp2k.decode(raw_gap)
+    gap = jp2k.splice_slices(header, [s for i, s in enumerate(slices) if i != 1])
+    assert gap.tile_parts.tolist() == [1, 3, 3, 3] and gap.discarded == 1
+    decoded = jp2k.decode(gap.codestream)
+    np.testing.assert_array_equal(decoded[labels == 0], by_layers[1][labels == 0])
+    np.testing.assert_array_equal(decoded[labels != 0], by_layers[3][labels != 0])
+    imagecodecs = pytest.importorskip("imagecodecs")
+    np.testing.assert_array_equal(imagecodecs.jpeg2k_decode(gap.codestream), decoded)
