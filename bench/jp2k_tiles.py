@@ -111,6 +111,9 @@ def run(size: int, blur: float, mesh_path: str | None) -> dict:
             "budgets_bpp": list(BUDGETS_BPP),
             "layers": {k: list(v) for k, v in LAYER_CONFIGS.items()},
             "flat_psnr_db": round(jp2k.flat_psnr_uint16(image), 2),
+            "tile_mean_psnr_db": {
+                _tile_name(t): round(jp2k.tile_mean_psnr_uint16(image, t), 2) for t in TILE_SIZES
+            },
             "ranges": header,
         },
         "lossless_bytes": {},

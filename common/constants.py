@@ -45,9 +45,13 @@ JP2K_MAX_RATE_ITERATIONS = 12
 #: Wavelet resolution levels at most (fewer when a tile is smaller than 2**(n-1)).
 JP2K_MAX_RESOLUTIONS = 6
 
-#: A lossy decode must beat the per-channel-mean image by this many dB, or the
-#: encode counts as OpenJPEG's rate-allocation collapse.
-JP2K_MIN_PSNR_GAIN_DB = 0.0
+#: A lossy decode may fall at most this many dB below the image of per-tile,
+#: per-channel means (a few bytes a tile), or the encode counts as OpenJPEG's
+#: rate-allocation collapse.  Measured (``bench.jp2k_tiles`` image, SOP/EPH
+#: encodes): collapses at 7.2 and 4.1 dB below it with 32 and 64 pixel
+#: tiles; honest encodes at 1.6-2.6 dB above it at the smallest budgets that
+#: fit, and 0.06 dB above it on white noise.
+JP2K_COLLAPSE_MARGIN_DB = 0.5
 
 #: Rungs (log2 of the ratio, relative to the uniform one) of the encodes from
 #: which :func:`common.jp2k.encode_lossy` picks each tile's rate.

@@ -54,9 +54,9 @@ from pathlib import Path
 import numpy as np
 
 from .constants import (
+    JP2K_COLLAPSE_MARGIN_DB,
     JP2K_MAX_RATE_ITERATIONS,
     JP2K_MAX_RESOLUTIONS,
-    JP2K_MIN_PSNR_GAIN_DB,
     JP2K_RATE_TOLERANCE,
     JP2K_TILE_LADDER,
 )
@@ -138,11 +138,50 @@ def psnr_uint16(reference: np.ndarray, other: np.ndarray) -> float:
 
 
 def flat_psnr_uint16(image: np.ndarray) -> float:
-    """PSNR of the image against its own per-channel mean: what sending nothing but
-    three numbers achieves, the floor any working encode must beat."""
+    """PSNR of the image against its own per-channel mean (three numbers' worth)."""
     mean = image.reshape(-1, image.shape[-1]).mean(axis=0)
     mse = float(np.mean((image.astype(np.float64) - mean) ** 2))
     return math.inf if mse == 0 else 10.0 * math.log10(QUANT_MAX**2 / mse)
+
+
+def tile_mean_psnr_uint16(image: np.ndarray, tile_size: int | None) -> float:
+    """PSNR of the image against its per-tile, per-channel means (rounded to uint16).
+
+    What a handful of bytes per tile buys: any working encode at a budget that
+    fits the tiles' headers does better; OpenJPEG's collapsed ones do not.
+    ``image : (h, w, c) uint16``; ``tile_size`` None is one tile.
+    """
+    h, w, c = image.shape
+    side = max(h, w) if tile_size is None else tile_size
+    across = -(-w // side)
+    labels = ((np.arange(h) // side)[:, None] * across + (np.arange(w) // side)[None, :]).ravel()
+    values = image.reshape(-1, c).astype(np.float64)
+    counts = np.bincount(labels)
+    means = np.stack(
+        [np.bincount(labels, values[:, k], counts.size) for k in range(c)], axis=1
+    ) / counts[:, None].clip(1)
+    return psnr_uint16(image, np.rint(means[labels]).reshape(h, w, c).astype(np.uint16))
+
+
+def check_plausible(
+    image: np.ndarray,
+    decoded: np.ndarray,
+    tile_size: int | None,
+    margin_db: float = JP2K_COLLAPSE_MARGIN_DB,
+) -> float:
+    """Raise :class:`CodecError` if a lossy decode looks like OpenJPEG's collapse.
+
+    The decode's PSNR must be at least :func:`tile_mean_psnr_uint16` minus
+    ``margin_db``.  Returns the decode's PSNR.
+    """
+    quality = psnr_uint16(image, decoded)
+    floor = tile_mean_psnr_uint16(image, tile_size) - margin_db
+    if quality < floor:
+        raise CodecError(
+            f"decode at {quality:.1f} dB is below the {floor + margin_db:.1f} dB of the "
+            f"per-tile mean image (tile {tile_size}): OpenJPEG's rate allocation collapsed"
+        )
+    return quality
 
 
 # --------------------------------------------------------------------------- #
@@ -421,7 +460,7 @@ def encode_lossy(
     layer_fractions: Sequence[float] = (1.0,),
     tolerance: float = JP2K_RATE_TOLERANCE,
     max_encodes: int = JP2K_MAX_RATE_ITERATIONS,
-    min_psnr_gain_db: float = JP2K_MIN_PSNR_GAIN_DB,
+    collapse_margin_db: float = JP2K_COLLAPSE_MARGIN_DB,
     allocation: str = "tiles",
     layer_tile_parts: bool = False,
 ) -> LossyEncoding:
@@ -442,9 +481,9 @@ def encode_lossy(
         Accepted ``|size / target - 1|``.
     max_encodes : int
         Encodes the uniform-ratio search may spend before giving up.
-    min_psnr_gain_db : float
-        The decode must beat the per-channel-mean image (:func:`flat_psnr_uint16`)
-        by this much; OpenJPEG's collapsed encodes do not.
+    collapse_margin_db : float
+        The decode must be at most this far below the per-tile-mean image
+        (:func:`check_plausible`); OpenJPEG's collapsed encodes are far below.
     allocation : {"tiles", "uniform"}
         ``"uniform"``: one ratio for every tile, OpenJPEG's own allocation.
         ``"tiles"`` (with more than one tile): also try a ratio per tile
@@ -515,13 +554,7 @@ def encode_lossy(
                 )
             else:
                 result = replace(result, encodes=encodes)
-    floor = flat_psnr_uint16(image) + min_psnr_gain_db
-    if result.psnr_db < floor:
-        raise CodecError(
-            f"encode at {len(result.codestream)} bytes decodes at {result.psnr_db:.1f} dB, "
-            f"below the {floor:.1f} dB of the per-channel mean image (tile {tile_size}, "
-            f"{len(fractions)} layers): OpenJPEG's rate allocation collapsed"
-        )
+    check_plausible(image, result.decoded, tile_size, collapse_margin_db)
     return result
 
 

@@ -145,6 +145,25 @@ def test_unreachable_targets_raise_codec_error(smooth):
         jp2k.encode_lossless(smooth.astype(np.int32))
 
 
+def test_openjpegs_silent_collapse_is_caught(smooth):
+    # The pitfall as measured: 64 x 64 tiles, SOP/EPH markers, 3 quality layers
+    # at about 1 bpp.  The size is within 5 % of the target (it is stuck at
+    # 2154 bytes whatever the ratio), yet it decodes at ~13 dB (without the
+    # markers: ~49 dB).
+    from bench.jp2k_tiles import _raw_encode
+
+    target = 2100
+    ratios = [smooth.size * 2 / target / f for f in (0.25, 0.5, 1.0)]
+    collapsed = _raw_encode(smooth, ratios, 64, markers=True)
+    assert abs(len(collapsed) / target - 1) <= 0.05
+    decoded = jp2k.decode(collapsed)
+    assert jp2k.psnr_uint16(smooth, decoded) < 15
+    with pytest.raises(CodecError, match="collapsed"):
+        jp2k.check_plausible(smooth, decoded, 64)
+    honest = jp2k.decode(_raw_encode(smooth, ratios, 64, markers=False))
+    assert jp2k.check_plausible(smooth, honest, 64) > 45
+
+
 def test_collapsed_decode_is_rejected(smooth, monkeypatch):
     # Stand in for OpenJPEG's collapse (right size, ~13 dB) with a decode of zeros.
     monkeypatch.setattr(jp2k, "decode", lambda codestream, layers=None: np.zeros_like(smooth))
