@@ -26,7 +26,10 @@ it reports:
 - ``psnr_db_table``: the PSNRs of ``rd`` at a glance (columns = budgets);
 - ``openjpeg_raw``: what one plain OpenJPEG encode at the nominal ratio
   (raw / target) gives, with and without SOP/EPH markers: the overshoot and
-  the collapse that :func:`~common.jp2k.encode_lossy` guards against.
+  the collapse that :func:`~common.jp2k.encode_lossy` guards against, and
+  whether :func:`~common.jp2k.check_plausible` flags it;
+- ``layer_tile_parts``: bytes and PSNR with one tile-part per tile against one
+  per (tile, quality layer), 3 layers, same target.
 
 Prints one JSON object on stdout; progress on stderr.
 """
@@ -120,6 +123,7 @@ def run(size: int, blur: float, mesh_path: str | None) -> dict:
         "rd": {},
         "bytes_for_equal_psnr": {},
         "openjpeg_raw": [],
+        "layer_tile_parts": [],
     }
     runs = [
         (tile, name, fractions, allocation)
@@ -188,24 +192,53 @@ def run(size: int, blur: float, mesh_path: str | None) -> dict:
         for allocation, rows in by_alloc.items()
     }
 
-    # The pitfall itself: one OpenJPEG encode at the nominal ratio, no search.
-    target = round(0.4 * pixels / 8)
+    # The pitfall itself: one OpenJPEG encode at the nominal ratio, no search,
+    # and whether check_plausible (the per-tile-mean floor) flags it.
+    for bpp in (0.4, 1.0):
+        target = round(bpp * pixels / 8)
+        for tile in (32, 64, 128):
+            for fractions in LAYER_CONFIGS.values():
+                for markers in (False, True):
+                    ratios = [image.size * 2 / target / f for f in fractions]
+                    codestream = _raw_encode(image, ratios, tile, markers)
+                    decoded = jp2k.decode(codestream)
+                    try:
+                        jp2k.check_plausible(image, decoded, tile)
+                        flagged = False
+                    except CodecError:
+                        flagged = True
+                    result["openjpeg_raw"].append(
+                        {
+                            "bpp": bpp,
+                            "tile": tile,
+                            "layers": len(fractions),
+                            "sop_eph": markers,
+                            "target_bytes": target,
+                            "bytes": len(codestream),
+                            "size_error": round(len(codestream) / target - 1, 3),
+                            "psnr_db": round(jp2k.psnr_uint16(image, decoded), 2),
+                            "flagged_collapse": flagged,
+                        }
+                    )
+
+    # Cost of one tile-part per quality layer ((tile, layer) slices), 3 layers.
+    fractions = LAYER_CONFIGS["3 layers"]
     for tile in (32, 64, 128):
-        for fractions in LAYER_CONFIGS.values():
-            for markers in (False, True):
-                ratios = [image.size * 2 / target / f for f in fractions]
-                codestream = _raw_encode(image, ratios, tile, markers)
-                result["openjpeg_raw"].append(
-                    {
-                        "tile": tile,
-                        "layers": len(fractions),
-                        "sop_eph": markers,
-                        "target_bytes": target,
-                        "bytes": len(codestream),
-                        "size_error": round(len(codestream) / target - 1, 3),
-                        "psnr_db": round(jp2k.psnr_uint16(image, jp2k.decode(codestream)), 2),
+        for bpp in (0.4, 0.8):
+            target = round(bpp * pixels / 8)
+            row = {"tile": tile, "bpp": bpp}
+            for split in (False, True):
+                try:
+                    enc = jp2k.encode_lossy(
+                        image, target, tile, fractions, allocation="uniform", layer_tile_parts=split
+                    )
+                    row["per_layer" if split else "per_tile"] = {
+                        "bytes": len(enc.codestream),
+                        "psnr_db": round(enc.psnr_db, 2),
                     }
-                )
+                except CodecError as exc:
+                    row["per_layer" if split else "per_tile"] = {"error": str(exc)}
+            result["layer_tile_parts"].append(row)
     return result
 
 

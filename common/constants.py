@@ -56,3 +56,11 @@ JP2K_COLLAPSE_MARGIN_DB = 0.5
 #: Rungs (log2 of the ratio, relative to the uniform one) of the encodes from
 #: which :func:`common.jp2k.encode_lossy` picks each tile's rate.
 JP2K_TILE_LADDER = (-3.0, -2.0, -1.5, -1.0, -0.5, 0.0, 0.5, 1.0, 2.0)
+
+#: Default side of the square JPEG 2000 tiles (GOM slices).  Chosen by
+#: ``python -m bench.jp2k_tiles`` (spot, 256 x 256, rate per tile): bytes for
+#: the PSNR the untiled image reaches at 0.2 / 0.4 / 0.8 bpp are 1.36 / 1.26 /
+#: 1.18 x with 128-pixel tiles, 2.64 / 2.12 / 1.76 x with 64 and 7.0 / 5.0 /
+#: 3.7 x with 32 (which cannot fit 0.2 bpp at all).  128 keeps the cost near a
+#: quarter while a 256 x 256 layer still has 4 slices and a 512 x 512 one 16.
+JP2K_DEFAULT_TILE_SIZE = 128
