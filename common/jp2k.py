@@ -395,6 +395,7 @@ def _allocate_across_tiles(
     log_ratio: float,
     max_bytes: int,
     layer_tile_parts: bool,
+    uniform: tuple[bytes, np.ndarray],
 ) -> tuple[bytes, np.ndarray, int] | None:
     """Choose each tile's ratio from a ladder of encodes to minimize the total error.
 
@@ -408,17 +409,25 @@ def _allocate_across_tiles(
     total error with at least ``target * (1 - tolerance)`` and at most
     ``max_bytes`` bytes.
 
-    Returns ``(codestream, tile_cratios, encodes)``, or None when the rungs'
-    main headers differ or no choice lands within the tolerance.
+    ``uniform`` is the ``(codestream, decoded)`` of the uniform encode at
+    ``log_ratio``, reused as the ladder's middle rung.  Returns
+    ``(codestream, tile_cratios, encodes)``, or None when the rungs' main
+    headers differ or no choice lands within the tolerance.
     """
     rungs = log_ratio + np.log(2.0) * np.asarray(JP2K_TILE_LADDER)
     sizes, errors, parts, header = [], [], [], None
     tile_map = None
+    encodes = 0
     for x in rungs:
         ratios = _layer_ratios(float(x), fractions)
         if ratios[-1] <= 1.0:
             continue
-        codestream = encode_with_cratios(image, ratios, tile_size, layer_tile_parts)
+        if x == log_ratio:
+            codestream, decoded = uniform
+        else:
+            codestream = encode_with_cratios(image, ratios, tile_size, layer_tile_parts)
+            decoded = decode(codestream)
+            encodes += 1
         rung_header, slices = split_slices(codestream)
         if header is None:
             header = rung_header
@@ -426,7 +435,7 @@ def _allocate_across_tiles(
             tile_map = grid.tile_index_map().ravel()
         if rung_header != header or len(slices) != grid.tile_count:
             return None
-        diff = decode(codestream).astype(np.float64) - image
+        diff = decoded.astype(np.float64) - image
         errors.append(np.bincount(tile_map, (diff * diff).sum(axis=2).ravel(), grid.tile_count))
         sizes.append([len(s) for s in slices])
         parts.append(slices)
@@ -450,7 +459,7 @@ def _allocate_across_tiles(
     picked = choice[best]
     codestream = splice_slices(header, [parts[k][t] for t, k in enumerate(picked)]).codestream
     used = [x for x in rungs if _layer_ratios(float(x), fractions)[-1] > 1.0]
-    return codestream, np.exp(np.asarray(used))[picked], len(parts)
+    return codestream, np.exp(np.asarray(used))[picked], encodes
 
 
 def encode_lossy(
@@ -535,7 +544,15 @@ def encode_lossy(
     if allocation == "tiles" and tiles > 1:
         cap = max(int(target_bytes), len(codestream))
         found = _allocate_across_tiles(
-            image, target_bytes, tile_size, fractions, tolerance, log_ratio, cap, layer_tile_parts
+            image,
+            target_bytes,
+            tile_size,
+            fractions,
+            tolerance,
+            log_ratio,
+            cap,
+            layer_tile_parts,
+            (codestream, decoded),
         )
         if found is not None:
             codestream, tile_cratios, more = found
