@@ -4,7 +4,9 @@
 
 For each m, both solvers run in a fresh subprocess (so peak memory is each
 one's own), on the cotangent stiffness K and lumped mass M of the mesh in
-unit-cube units.  The baseline is ``eigsh(K, k=m, M=M, sigma=-1e-3)``.  Prints
+unit-cube units.  The baseline is ``eigsh(K, k=m, M=M, sigma=-1e-3)`` with scipy's default
+tolerance (machine precision); ``--same-tol-baseline`` adds eigsh at our
+ARPACK tolerance, which isolates what the banding itself buys.  Prints
 one JSON object: per m and solver the wall time (median over --repeat runs),
 peak resident memory, the largest residual ``|K x - lambda M x|_inf``, the
 M-orthonormality error, and the speed-up of ours over eigsh.
@@ -44,16 +46,17 @@ def _run(solver, mesh_path, subdivide, m, band, queue):
     K, mass = _operator(mesh_path, subdivide)
     base_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     start = time.perf_counter()
-    if solver == "banded":
-        from common.eigen import banded_eigenpairs
+    from common.eigen import DEFAULT_TOL, banded_eigenpairs
 
+    if solver == "banded":
         values, vectors, bands = banded_eigenpairs(K, mass, m, band=band)
-        extra = {"bands": len(bands)}
+        extra = {"bands": len(bands), "tol": DEFAULT_TOL}
     else:
-        values, vectors = spla.eigsh(K, k=m, M=sp.diags(mass), sigma=-1e-3)
+        tol = DEFAULT_TOL if solver == "eigsh_same_tol" else 0.0
+        values, vectors = spla.eigsh(K, k=m, M=sp.diags(mass), sigma=-1e-3, tol=tol)
         order = np.argsort(values)
         values, vectors = values[order], vectors[:, order]
-        extra = {}
+        extra = {"tol": tol}
     seconds = time.perf_counter() - start
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     residual = float(np.abs(K @ vectors - (mass[:, None] * vectors) * values).max())
@@ -95,6 +98,11 @@ def main(argv=None) -> int:
         help="midpoint-subdivide the mesh this many times first (35k -> 140k)",
     )
     parser.add_argument("--skip-baseline", action="store_true", help="time only our solver")
+    parser.add_argument(
+        "--same-tol-baseline",
+        action="store_true",
+        help="also time eigsh with our ARPACK tolerance instead of its default 0",
+    )
     args = parser.parse_args(argv)
     if not Path(args.mesh).is_file():
         print(f"bench.mht: error: {args.mesh}: no such file", file=sys.stderr)
@@ -112,9 +120,12 @@ def main(argv=None) -> int:
     }
     for m in args.m:
         row = {"m": m}
-        for solver in ("banded", "eigsh"):
-            if solver == "eigsh" and args.skip_baseline:
-                continue
+        solvers = ["banded"]
+        if not args.skip_baseline:
+            solvers.append("eigsh")
+            if args.same_tol_baseline:
+                solvers.append("eigsh_same_tol")
+        for solver in solvers:
             runs = []
             for i in range(args.repeat):
                 print(f"bench.mht: m={m} {solver} run {i + 1}/{args.repeat}", file=sys.stderr)
@@ -132,7 +143,9 @@ def main(argv=None) -> int:
             )
             row["speedup"] = row["eigsh"]["seconds"] / row["banded"]["seconds"]
             row["memory_ratio"] = row["banded"]["rss_growth_mb"] / row["eigsh"]["rss_growth_mb"]
-        for solver in ("banded", "eigsh"):
+        if "eigsh_same_tol" in row:
+            row["speedup_same_tol"] = row["eigsh_same_tol"]["seconds"] / row["banded"]["seconds"]
+        for solver in solvers:
             row.get(solver, {}).pop("values", None)
         row["result_matrix_mb"] = K.shape[0] * m * 8 / 2**20
         report["runs"].append(row)

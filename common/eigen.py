@@ -36,9 +36,14 @@ import scipy.sparse.linalg as spla
 
 from .errors import SpectrumError
 
-#: Eigenpairs per band.  Measured on nefertiti (35k vertices), m = 1000:
-#: see bench/mht.py and the closing note of issue 2.
+#: Eigenpairs per band.  Measured on nefertiti (35k vertices), m = 500 with
+#: tol 1e-10: 60 -> 9.9 s, 100 -> 9.8 s, 160 -> 12.0 s (bench/mht.py --band).
 DEFAULT_BAND = 100
+
+#: ARPACK's relative tolerance on the shift-inverted eigenvalues.  0 (machine
+#: precision, scipy's default) took 4x longer on nefertiti (40 s against 9.8 s
+#: at m = 500) for residuals |K x - lambda M x| of 1.6e-10 against 1.9e-10.
+DEFAULT_TOL = 1e-10
 
 
 @dataclass
@@ -91,7 +96,7 @@ def banded_eigenpairs(
     m: int,
     *,
     band: int = DEFAULT_BAND,
-    tol: float = 0.0,
+    tol: float = DEFAULT_TOL,
     progress=None,
     seed: int = 0,
 ) -> tuple[np.ndarray, np.ndarray, list[BandStats]]:
@@ -130,6 +135,7 @@ def banded_eigenpairs(
     sigma = -1e-3
     covered_high = -np.inf  # top of the complete interval already accepted
     prev_vals = None
+
     def band_size(wanted: int) -> int:
         # Finish in one band when what is left is at most a quarter more than a band.
         return min(wanted if wanted <= 1.25 * band else band, n - 1)
