@@ -1,1 +1,21 @@
 """Subcommands of ``sgi``; each module has ``register(subparsers)``."""
+
+from __future__ import annotations
+
+from ..mesh import DEFAULT_MESH
+
+
+def add_mesh_arguments(parser) -> None:
+    """The MESH positional and ``--repair``, the same for every command that reads a mesh."""
+    parser.add_argument(
+        "mesh",
+        nargs="?",
+        default=str(DEFAULT_MESH),
+        help="OBJ, PLY, OFF, STL or GLB file (default: the bundled Spot)",
+    )
+    parser.add_argument(
+        "--repair",
+        action="store_true",
+        help="first merge duplicate vertices, drop degenerate and repeated faces and unused "
+        "vertices, and fill small holes; say what was done",
+    )

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import sys
 
-from ..mesh import DEFAULT_MESH, analyze, read_mesh_arrays, repair
+from ..mesh import analyze, read_mesh_arrays, repair
+from . import add_mesh_arguments
 
 
 def register(sub) -> None:
@@ -17,18 +18,7 @@ def register(sub) -> None:
             "and 2 when it cannot (the report is still printed)."
         ),
     )
-    p.add_argument(
-        "mesh",
-        nargs="?",
-        default=str(DEFAULT_MESH),
-        help="OBJ, PLY, OFF, STL or GLB file (default: the bundled Spot)",
-    )
-    p.add_argument(
-        "--repair",
-        action="store_true",
-        help="report on the mesh after the safe repairs (merge duplicate vertices, "
-        "drop degenerate faces, fill small holes)",
-    )
+    add_mesh_arguments(p)
     p.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
     p.set_defaults(func=run)
 

@@ -9,20 +9,15 @@ import numpy as np
 
 from .. import constants
 from ..errors import SGIError
-from ..mesh import DEFAULT_MESH, load_mesh
+from ..mesh import load_mesh
 from ..param import CUT_AXES, Parameterization, parameterize, quality
 from ..progress import Progress
+from . import add_mesh_arguments
 
 
 def add_cut_arguments(p) -> None:
     """The cut options shared by ``sgi param`` and ``sgi gi``."""
-    p.add_argument(
-        "mesh",
-        nargs="?",
-        default=str(DEFAULT_MESH),
-        help="OBJ, PLY, OFF, STL or GLB file (default: the bundled Spot)",
-    )
-    p.add_argument("--repair", action="store_true", help="apply the safe repairs first")
+    add_mesh_arguments(p)
     p.add_argument(
         "--cut-axis",
         choices=CUT_AXES,

@@ -11,7 +11,7 @@ import numpy as np
 
 from ..errors import SGIError
 from ..laplacian import MASS_KINDS
-from ..mesh import DEFAULT_MESH, load_mesh, save_mesh
+from ..mesh import load_mesh, save_mesh
 from ..metrics import compare
 from ..outputs import staged_output
 from ..progress import Progress
@@ -21,6 +21,7 @@ from ..spectrum import (
     manifold_harmonics,
     spectrum_report,
 )
+from . import add_mesh_arguments
 
 
 def register(sub) -> None:
@@ -35,12 +36,7 @@ def register(sub) -> None:
             "the same mesh does not solve again."
         ),
     )
-    p.add_argument(
-        "mesh",
-        nargs="?",
-        default=str(DEFAULT_MESH),
-        help="OBJ, PLY, OFF, STL or GLB file (default: the bundled Spot)",
-    )
+    add_mesh_arguments(p)
     p.add_argument(
         "--m",
         type=int,
@@ -67,11 +63,6 @@ def register(sub) -> None:
         metavar="DIR",
         help="write reconstructions (PLY, input units), a coefficient plot (PNG) "
         "and spectrum.json into DIR",
-    )
-    p.add_argument(
-        "--repair",
-        action="store_true",
-        help="merge duplicate vertices, drop degenerate faces, fill small holes",
     )
     p.add_argument(
         "--cache-dir",
