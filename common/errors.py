@@ -35,3 +35,7 @@ class ParameterizationError(SGIError):
 
 class CodecError(SGIError):
     """A JPEG 2000 codestream cannot be encoded to its target, parsed or spliced."""
+
+
+class ContainerError(SGIError):
+    """An ``.sgi`` file is truncated, corrupt, of an unknown version or inconsistent."""
