@@ -1,0 +1,228 @@
+"""Mesh -> .sgi -> mesh (issue 4): budgets, the split search, decoding, damaged files."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common import codec
+from common.container import Container
+from common.errors import ContainerError, SGIError
+from common.layers import layer_vertex_signals
+from common.metrics import compare, rms_error
+from common.param import parameterize
+from common.spectrum import manifold_harmonics
+
+EPS = (0.04, 0.01)
+SGI_RES = [(64, 64), (64, 64), (128, 128)]
+TILE = 64
+
+
+@pytest.fixture(scope="module")
+def spot(load_shared, tmp_path_factory):
+    mesh = load_shared("spot")
+    cache = tmp_path_factory.getbasetemp() / "issue4-harmonics"
+    basis = manifold_harmonics(mesh, mesh.n_vertices, cache_dir=cache)
+    param = parameterize(mesh.unit_vertices, mesh.faces)
+    return mesh, param, basis
+
+
+@pytest.fixture(scope="module")
+def prepared(spot):
+    mesh, param, basis = spot
+    return {
+        "sgi": codec.prepare_model(mesh, param, SGI_RES, basis, EPS),
+        "gi": codec.prepare_model(mesh, param, [(128, 128)]),
+    }
+
+
+@pytest.fixture(scope="module")
+def encoded(prepared):
+    p = prepared["sgi"]
+    return codec.encode_model(p, codec.budget_bytes(p, bpp=1.0), TILE, split_steps=4)
+
+
+def test_bpp_is_over_the_top_layer_and_bytes_override(prepared):
+    p = prepared["sgi"]
+    assert p.top_pixels == 128 * 128 == prepared["gi"].top_pixels
+    assert codec.budget_bytes(p, bpp=0.4) == round(0.4 * 128 * 128 / 8)
+    assert codec.budget_bytes(p, nbytes=777) == 777
+    for bad in ({"bpp": 0.0}, {"bpp": float("inf")}, {"nbytes": 0}, {}, {"bpp": 1, "nbytes": 5}):
+        with pytest.raises(SGIError):
+            codec.budget_bytes(p, **bad)
+
+
+def test_splits_cover_the_budget_with_a_nonempty_first_layer():
+    splits = codec._splits(3, 4)
+    assert len(splits) == len(set(splits)) == 10  # first >= 1: 4 + 3 + 2 + 1
+    assert all(sum(s) == 4 and s[0] >= 1 for s in splits)
+    assert codec._splits(1, 4) == [(4,)]
+
+
+@pytest.mark.slow
+def test_round_trip_decodes_what_the_encoder_measured(spot, encoded):
+    mesh, _, _ = spot
+    data = bytes(codec.to_container(encoded))
+    decoded = codec.decode_container(Container.parse(data))
+    np.testing.assert_array_equal(decoded.vertices, encoded.vertices)
+    assert decoded.kind == "sgi" and decoded.layers_used == 3
+    assert decoded.layer_bytes == encoded.layer_bytes
+    figures = codec.evaluate(mesh, decoded)
+    best = min(encoded.search.tried, key=lambda t: (t["d_H"], t["d_r"]))
+    assert figures["d_H"] == pytest.approx(best["d_H"], rel=1e-12)
+    assert best["split"] == encoded.split
+    # The budget: every layer within 5 % of its share, so the total too.
+    assert abs(encoded.layer_bytes / encoded.target_bytes - 1) <= 0.05
+    assert encoded.bpp == pytest.approx(8 * encoded.layer_bytes / (128 * 128))
+    header = Container.parse(data).header
+    assert header["spectrum"]["counts"] == [72, 1109]
+    assert header["budget"]["target_bytes"] == encoded.target_bytes
+    # Every tried split stayed within the budget's tolerance.
+    assert all(abs(t["bytes"] / encoded.target_bytes - 1) <= 0.05 for t in encoded.search.tried)
+
+
+@pytest.mark.slow
+def test_decoding_up_to_a_layer_approaches_that_layers_reconstruction(spot, prepared):
+    mesh, _, basis = spot
+    p = prepared["sgi"]
+    enc = codec.encode_model(p, codec.budget_bytes(p, bpp=3.0), TILE, split=(0.25, 0.25, 0.5))
+    container = Container.parse(bytes(codec.to_container(enc)))
+    V = mesh.unit_vertices
+    layers = layer_vertex_signals(V, basis, p.counts)
+    M = np.cumsum(layers, axis=0)  # M_1, M_2, M (= V)
+    # The same layers at 16 bits without JPEG 2000 loss, decoded up to each layer.
+    images = [q.image() for q in p.quantized]
+    removed = [q.removed_values() for q in p.quantized]
+    lossless = [
+        codec.reconstruct_vertices(p.layout, images[:i] + [None] * (3 - i), removed)[0]
+        for i in (1, 2, 3)
+    ]
+    to_m, to_lossless = [], []
+    for i in (1, 2, 3):
+        decoded = codec.decode_container(container, upto_layer=i)
+        to_m.append([rms_error(M[j], decoded.vertices) for j in range(3)])
+        to_lossless.append([rms_error(x, decoded.vertices) for x in lossless])
+        assert decoded.image.shape == (SGI_RES[i - 1][1], SGI_RES[i - 1][0], 3)
+    # Decoding up to layer i is nearest to its own lossless decode, and for
+    # the first two layers to M_i (the 128-pixel top layer cannot resolve
+    # M - M_2, whose largest values are 0.01: spot is resampled with a
+    # d_r of 0.0105 at 128 x 128, more than the layer it would add).
+    assert list(np.argmin(to_lossless, axis=1)) == [0, 1, 2]
+    assert list(np.argmin(to_m, axis=1)[:2]) == [0, 1]
+    with pytest.raises(ContainerError, match="upto-layer"):
+        codec.decode_container(container, upto_layer=4)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["gi", "sgi"])
+def test_budget_met_and_quality_rises_with_budget(prepared, kind):
+    p = prepared[kind]
+    d_h, d_r = [], []
+    for bpp in (0.3, 0.8, 2.0):
+        target = codec.budget_bytes(p, bpp=bpp)
+        enc = codec.encode_model(p, target, TILE, split_steps=4)
+        assert abs(enc.layer_bytes / target - 1) <= 0.05
+        figures = compare(p.mesh.unit_vertices, enc.vertices, p.mesh.faces)
+        d_h.append(figures["d_H"])
+        d_r.append(figures["d_r"])
+    assert np.all(np.diff(d_h) < 0), d_h
+    if kind == "gi":
+        assert np.all(np.diff(d_r) < 0), d_r
+    # And never better than the lossless 16-bit layers.
+    lossless = compare(p.mesh.unit_vertices, p.lossless_reconstruction(), p.mesh.faces)
+    assert lossless["d_H"] < d_h[-1]
+
+
+def test_gi_needs_no_basis_and_sgi_checks_its_resolutions(spot):
+    mesh, param, basis = spot
+    gi = codec.prepare_model(mesh, param, [(32, 32)])
+    assert gi.kind == "gi" and gi.counts == [] and len(gi.quantized) == 1
+    with pytest.raises(SGIError, match="resolutions"):
+        codec.prepare_model(mesh, param, [(32, 32)], basis, EPS)
+    with pytest.raises(SGIError, match="tolerances need"):
+        codec.prepare_model(mesh, param, [(32, 32)], None, EPS)
+
+
+def test_uv_quantization_is_periodic_and_within_half_a_step():
+    rng = np.random.default_rng(11)
+    uv = np.column_stack([rng.random(1000), rng.random(1000)])
+    uv[:3] = [[0.0, 0.0], [1 - 1e-9, 1.0], [0.5, 0.5]]
+    back = codec.dequantize_uv(codec.quantize_uv(uv))
+    du = np.mod(back[:, 0] - uv[:, 0] + 0.5, 1.0) - 0.5
+    assert np.abs(du).max() <= 0.5 / 65536 + 1e-15
+    assert np.abs(back[:, 1] - uv[:, 1]).max() <= 0.5 / 65535 + 1e-15
+    assert back[1, 0] == 0.0 and back[1, 1] == 1.0  # u wraps, v = 1 stays on the cut
+
+
+@pytest.mark.slow
+def test_our_layer_codestreams_decode_with_imagecodecs(encoded):
+    imagecodecs = pytest.importorskip("imagecodecs")
+    from common import jp2k
+
+    for e in encoded.encodings:
+        if e is not None:
+            theirs = imagecodecs.jpeg2k_decode(e.codestream)
+            np.testing.assert_array_equal(theirs, jp2k.decode(e.codestream))
+
+
+def _mutations(header: dict, rng):
+    """Headers with one field damaged but a valid CRC (what a buggy writer might produce)."""
+    import copy
+
+    h = copy.deepcopy(header)
+    choice = rng.integers(12)
+    if choice == 0:
+        h["mesh"]["vertices"] += int(rng.integers(1, 5))
+    elif choice == 1:
+        h["mesh"]["faces"] = int(rng.integers(-5, 10))
+    elif choice == 2:
+        sent = [x for x in h["layers"] if x["bytes"]]  # an absent layer's size is unused
+        sent[int(rng.integers(len(sent)))]["width"] += int(rng.integers(1, 300))
+    elif choice == 3:
+        h["layers"][0]["min"] = [float("nan"), 0.0, 0.0]
+    elif choice == 4:
+        h["layers"][1]["max"] = [-1e9, -1e9, -1e9]
+    elif choice == 5:
+        h["layers"][0]["bytes"] += 1
+    elif choice == 6:
+        h["layers"] = h["layers"][: int(rng.integers(0, 3))]
+    elif choice == 7:
+        h["kind"] = "mesh"
+    elif choice == 8:
+        h["param"]["removed_vertices"] += 1
+    elif choice == 9:
+        h["mesh"]["scale"] = True
+    elif choice == 10:
+        del h["layers"][0]["height"]
+    else:
+        h["mesh"] = "x"
+    return h
+
+
+@pytest.mark.slow
+def test_damaged_files_raise_sgi_errors_never_crash(encoded):
+    container = codec.to_container(encoded)
+    data = bytes(container)
+    rng = np.random.default_rng(4)
+    for _ in range(60):  # byte damage: the CRCs catch it before any decoding
+        case = bytearray(data)
+        for pos in rng.integers(0, len(case), 3):
+            case[pos] ^= 1 << int(rng.integers(8))
+        with pytest.raises(ContainerError):
+            codec.decode_container(Container.parse(bytes(case)))
+    for _ in range(60):  # valid framing around a damaged header
+        header = _mutations(container.header, rng)
+        try:
+            codec.decode_container(Container.parse(bytes(Container(header, container.sections))))
+        except SGIError:
+            continue
+        raise AssertionError(f"damaged header decoded: {header}")
+    # Swapping two layers' codestreams: each is valid JPEG 2000, the shapes are not.
+    sections = dict(container.sections)
+    sections["layer1"], sections["layer3"] = sections["layer3"], sections["layer1"]
+    header = dict(container.header)
+    header["layers"] = [dict(x) for x in header["layers"]]
+    for a in (0, 2):
+        header["layers"][a]["bytes"] = len(sections[f"layer{a + 1}"])
+    with pytest.raises(ContainerError, match="codestream is"):
+        codec.decode_container(Container.parse(bytes(Container(header, sections))))
