@@ -26,6 +26,10 @@ COMMAND_MODULES = [
     "common.commands.param",
     "common.commands.gi",
     "common.commands.spectrum",
+    "common.commands.encode",
+    "common.commands.decode",
+    "common.commands.eval",
+    "common.commands.render",
 ]
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import shared_mesh_path
 
 from common import codec
 from common.container import Container
@@ -226,3 +227,139 @@ def test_damaged_files_raise_sgi_errors_never_crash(encoded):
         header["layers"][a]["bytes"] = len(sections[f"layer{a + 1}"])
     with pytest.raises(ContainerError, match="codestream is"):
         codec.decode_container(Container.parse(bytes(Container(header, sections))))
+
+
+# --------------------------------------------------------------------------- #
+# The commands
+
+
+def _sgi(*args, cache=None):
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ)
+    if cache is not None:
+        env["SGI_CACHE_DIR"] = str(cache)
+    proc = subprocess.run(
+        [sys.executable, "-m", "common.cli", *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=env,
+    )
+    result = json.loads(proc.stdout) if proc.returncode == 0 and "--json" in args else None
+    return proc, result
+
+
+@pytest.fixture(scope="module")
+def cli_model(spot, tmp_path_factory):
+    """One SGI and one GI encoded by the command line (the basis from the shared cache)."""
+    out = tmp_path_factory.mktemp("cli")
+    cache = tmp_path_factory.getbasetemp() / "issue4-harmonics"
+    common = ("--tile-size", 64, "--split-steps", 4, "--json", "--quiet")
+    sgi, sgi_json = _sgi(
+        "encode", "-o", out / "m.sgi", "--res", 64, 64, 128, "--bpp", 0.8, *common, cache=cache
+    )
+    assert sgi.returncode == 0, sgi.stderr
+    gi, gi_json = _sgi(
+        "encode", "--gi", "-o", out / "g.sgi", "--res", 128, 128, "--bpp", 0.8, *common
+    )
+    assert gi.returncode == 0, gi.stderr
+    return out, sgi_json, gi_json
+
+
+@pytest.mark.slow
+def test_encode_eval_decode_commands_agree(cli_model, load_shared):
+    out, sgi_json, gi_json = cli_model
+    for name, enc in (("m.sgi", sgi_json), ("g.sgi", gi_json)):
+        assert abs(enc["layer_bytes"] / enc["target_bytes"] - 1) <= 0.05
+        assert enc["target_bytes"] == round(0.8 * 128 * 128 / 8)
+        assert enc["file_bytes"] == (out / name).stat().st_size
+        proc, ev = _sgi("eval", shared_spot(), out / name, "--json")
+        assert proc.returncode == 0, proc.stderr
+        for key in ("d_r", "d_H", "psnr_db", "curvature_db", "bpp"):
+            assert ev[key] == pytest.approx(enc[key], rel=1e-9)
+        assert ev["bytes"] == enc["layer_bytes"]
+        assert ev["psnr_db"] == pytest.approx(20 * np.log10(1 / ev["d_r"]))
+        assert ev["curvature_db"] == pytest.approx(10 * np.log10(1 / ev["d_H"]))
+    assert sgi_json["kind"] == "sgi" and sgi_json["eigenfunctions"] == [72, 1109]
+    assert gi_json["kind"] == "gi" and len(gi_json["layers"]) == 1
+    # decode: the input's connectivity (and units), or the grid of the image.
+    proc, dec = _sgi("decode", out / "m.sgi", "-o", out / "m.ply", "--json")
+    assert proc.returncode == 0, proc.stderr
+    from common.mesh import load_mesh
+
+    spot = load_shared("spot")
+    back = load_mesh(out / "m.ply")
+    np.testing.assert_array_equal(back.faces, spot.faces)
+    d_r = rms_error(spot.unit_vertices, spot.normalization.to_unit(back.vertices))
+    assert d_r == pytest.approx(sgi_json["d_r"], rel=1e-5)  # PLY stores float32
+    proc, dec = _sgi(
+        "decode", out / "m.sgi", "-o", out / "grid.ply", "--grid", "--upto-layer", 2, "--json"
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert dec["image"] == [64, 64] and dec["vertices"] == 64 * 64 + 2
+
+
+def shared_spot():
+    return shared_mesh_path("spot")
+
+
+@pytest.mark.slow
+def test_corrupt_and_truncated_files_exit_2_with_one_line_and_no_output(cli_model):
+    out, _, _ = cli_model
+    data = (out / "m.sgi").read_bytes()
+    bad = {
+        "truncated.sgi": (data[: len(data) // 2], "file truncated"),
+        "flipped.sgi": (data[:-100] + bytes([data[-100] ^ 4]) + data[-99:], "CRC mismatch"),
+        "empty.sgi": (b"", "shorter than"),
+        "notsgi.sgi": (b"ply\nformat ascii 1.0\n" * 3, "bad magic"),
+    }
+    for name, (body, message) in bad.items():
+        (out / name).write_bytes(body)
+        for command in (
+            ("decode", out / name, "-o", out / f"{name}.ply"),
+            ("eval", shared_spot(), out / name),
+            ("render", out / name, "-o", out / f"{name}.png"),
+        ):
+            proc, _ = _sgi(*command)
+            assert proc.returncode == 2, (command, proc.stderr)
+            lines = proc.stderr.strip().splitlines()
+            assert len(lines) == 1 and message in lines[0], proc.stderr
+        assert not (out / f"{name}.ply").exists() and not (out / f"{name}.png").exists()
+
+
+def test_bad_encode_arguments_exit_2_before_any_work(tmp_path):
+    target = tmp_path / "x.sgi"
+    for args, message in (
+        (("--res", 64, 64), "needs 3 resolutions"),
+        (("--res", "64", "6x"), "not N or WxH"),
+        (("--layers", 4), "give --eps"),
+        (("--eps", 0.01, 0.04), "decrease"),
+        (("--bpp", -1), "positive"),
+        (("--gi", "--eps", 0.01), "no spectral layers"),
+        (("--split-steps", 0), "split-steps"),
+    ):
+        proc, _ = _sgi("encode", "-o", target, *args)
+        assert proc.returncode == 2, (args, proc.stderr)
+        assert message in proc.stderr, (args, proc.stderr)
+        assert not target.exists()
+    proc, _ = _sgi("encode", "-o", tmp_path / "no" / "x.sgi")
+    assert proc.returncode == 2 and "does not exist" in proc.stderr
+
+
+@pytest.mark.slow
+def test_render_writes_a_png_of_a_mesh_and_of_a_model(cli_model):
+    out, _, _ = cli_model
+    from PIL import Image
+
+    for source in (shared_spot(), out / "m.sgi"):
+        png = out / f"{source.stem}-render.png"
+        proc, result = _sgi("render", source, "-o", png, "--size", 96, 64, "--json")
+        assert proc.returncode == 0, proc.stderr
+        image = np.asarray(Image.open(png))
+        assert image.shape == (64, 96, 3)
+        # Something was drawn: not all background.
+        assert (image < 250).any(axis=2).mean() > 0.05
