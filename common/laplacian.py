@@ -20,8 +20,9 @@ per vertex ("barycentric").  We prefer it to the circumcentric Voronoi areas
 of the DEC derivation because those turn negative around obtuse triangles,
 and M must be positive definite for the generalized problem to be well posed.
 The "mixed Voronoi" areas of Meyer et al. (2003) fix that and are offered as
-``mass="voronoi"``; on the shared meshes both give the same spectra to a few
-parts in a thousand, and barycentric is the cheaper and simpler default.
+``mass="voronoi"``; on spot the first 300 eigenvalues of the two differ by
+0.24 % (median) and 1.0 % at most, and barycentric is the cheaper and simpler
+default.
 
 Near-degenerate triangles: ``cot = (u . v) / |u x v|`` with ``|u x v|``
 floored at ``COT_SINE_FLOOR * |u| |v|``, so a 1.2-degree sliver (nefertiti)
