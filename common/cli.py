@@ -30,6 +30,7 @@ COMMAND_MODULES = [
     "common.commands.decode",
     "common.commands.eval",
     "common.commands.render",
+    "common.commands.study",
 ]
 
 

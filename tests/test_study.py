@@ -1,0 +1,74 @@
+"""``sgi study rd`` (issue 4): the rate-distortion sweep writes its table and figures."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from common.commands.study import parse_config
+from common.errors import SGIError
+
+
+def _sgi(*args, cache=None):
+    env = dict(os.environ)
+    if cache is not None:
+        env["SGI_CACHE_DIR"] = str(cache)
+    return subprocess.run(
+        [sys.executable, "-m", "common.cli", *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        env=env,
+    )
+
+
+def test_parse_config():
+    assert parse_config("gi:512") == {
+        "name": "GI-512",
+        "kind": "gi",
+        "eps": [],
+        "res": [(512, 512)],
+    }
+    sgi = parse_config("sgi:0.04,0.01:128/128/256x200")
+    assert sgi["eps"] == [0.04, 0.01] and sgi["res"] == [(128, 128), (128, 128), (256, 200)]
+    for bad in ("gi", "sgi:0.01:64", "sgi:x:64/64", "gi:4", "sgi:-1:64/64", "jpeg:1"):
+        with pytest.raises(SGIError):
+            parse_config(bad)
+
+
+@pytest.mark.slow
+def test_rd_study_on_spot_writes_csv_plots_and_strip(tmp_path, tmp_path_factory):
+    out = tmp_path / "rd"
+    cache = tmp_path_factory.getbasetemp() / "issue4-harmonics"
+    proc = _sgi(
+        "study", "rd", "--out", out, "--configs", "gi:96", "sgi:0.04:48/96",
+        "--bpp", 0.5, 1.5, 3.0, "--tile-size", 48, "--split-steps", 3, "--json", cache=cache,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout)
+    assert sorted(result["files"]) == ["rd.csv", "rd_dH.png", "rd_psnr.png", "strip.png"]
+    for name in result["files"]:
+        assert (out / name).stat().st_size > 0
+    with open(out / "rd.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [r["config"] for r in rows] == ["GI-96"] * 3 + ["SGI-48/96"] * 3
+    for config in ("GI-96", "SGI-48/96"):
+        mine = [r for r in rows if r["config"] == config]
+        assert all(r["error"] == "" for r in mine)
+        for r in mine:
+            assert abs(int(r["layer_bytes"]) / int(r["target_bytes"]) - 1) <= 0.05
+        d_h = [float(r["d_H"]) for r in mine]
+        assert d_h == sorted(d_h, reverse=True)  # quality rises with the budget
+    assert set(result["least_d_H"]) == {"0.5", "1.5", "3"}
+
+
+def test_rd_study_bad_config_leaves_no_directory(tmp_path):
+    out = tmp_path / "rd"
+    proc = _sgi("study", "rd", "--out", out, "--configs", "sgi:0.01:64")
+    assert proc.returncode == 2 and "layers need" in proc.stderr
+    assert not out.exists()
