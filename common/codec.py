@@ -28,8 +28,8 @@ modulus, cut ends), ``spectrum`` (tolerances, m_i, mass kind), ``tile_size``,
 per-channel ``min`` / ``max``, codestream ``bytes`` and ``target_bytes``,
 ``psnr_db``; ``bytes`` 0 means the layer was not sent).  Sections:
 ``faces`` (int32), ``removed`` (int32 cut-disk vertex indices, ascending;
-the cylinder's vertices are the others, ascending), ``vertex_uv`` (uint16
-per cylinder vertex: u * 65536 mod 65536 and v * 65535), ``removed_values``
+the cylinder's vertices are the others, ascending), ``vertex_uv`` (uint32
+per cylinder vertex: u * 2**32 mod 2**32 and v * (2**32 - 1)), ``removed_values``
 (uint16 ``(l, r, 3)``, each layer's quantizer) and ``layer1`` ... ``layerl``.
 """
 
@@ -63,14 +63,17 @@ from .spectrum import HarmonicBasis
 KINDS = ("sgi", "gi")
 #: Default number of budget shares the split search tries per layer.
 DEFAULT_SPLIT_STEPS = 8
-_U_SCALE, _V_SCALE = 65536, 65535
+#: Image coordinates are 32-bit fixed point: 16 bits moved armadillo's vertices in its
+#: thin limbs (squeezed into a few pixels) far enough to fold triangles (lossless GI
+#: 512: d_H 3.7e7 with 16-bit uv, 3.19e-3 with 32-bit or exact uv, 3.25e-3 float32).
+_U_SCALE, _V_SCALE = 1 << 32, (1 << 32) - 1
 
 
 def quantize_uv(vertex_uv: np.ndarray) -> np.ndarray:
-    """``(k, 2) float64`` image coordinates to ``(k, 2) uint16`` (u periodic)."""
+    """``(k, 2) float64`` image coordinates to ``(k, 2) uint32`` (u periodic)."""
     u = np.rint(np.mod(vertex_uv[:, 0], 1.0) * _U_SCALE).astype(np.int64) % _U_SCALE
     v = np.rint(np.clip(vertex_uv[:, 1], 0.0, 1.0) * _V_SCALE).astype(np.int64)
-    return np.stack([u, v], axis=1).astype(np.uint16)
+    return np.stack([u, v], axis=1).astype(np.uint32)
 
 
 def dequantize_uv(quantized: np.ndarray) -> np.ndarray:
@@ -86,7 +89,7 @@ class Layout:
     ``faces : (f, 3) int64`` the input connectivity; ``removed : (r,) int64``
     the cut-disk vertices (ascending); ``kept : (n - r,) int64`` the others
     (ascending); ``vertex_uv : (n - r, 2) float64`` their image coordinates
-    after 16-bit quantization.
+    after 32-bit fixed-point quantization.
     """
 
     n_vertices: int
@@ -367,7 +370,7 @@ def to_container(encoded: EncodedModel) -> Container:
     sections = {
         "faces": pack_array(layout.faces, "<i4"),
         "removed": pack_array(layout.removed, "<i4"),
-        "vertex_uv": pack_array(quantize_uv(p.param.vertex_uv), "<u2"),
+        "vertex_uv": pack_array(quantize_uv(p.param.vertex_uv), "<u4"),
         "removed_values": pack_array(np.stack([q.removed for q in p.quantized]), "<u2"),
     }
     for k, (q, e, (w, h)) in enumerate(
@@ -480,7 +483,7 @@ def read_layout(container: Container) -> tuple[Layout, Normalization]:
     if r and (removed.min() < 0 or removed.max() >= n or np.any(np.diff(removed) <= 0)):
         raise ContainerError("cut-disk vertex indices must ascend within 0..n-1")
     kept = np.setdiff1d(np.arange(n), removed)
-    uv = unpack_array(container.section("vertex_uv"), "<u2", (n_cut, 2), "vertex_uv")
+    uv = unpack_array(container.section("vertex_uv"), "<u4", (n_cut, 2), "vertex_uv")
     if np.any(uv[:, 1] > _V_SCALE):
         raise ContainerError("vertex v coordinates exceed 1")
     norm = Normalization(tuple(float(c) for c in center), float(scale))

@@ -147,11 +147,11 @@ def test_gi_needs_no_basis_and_sgi_checks_its_resolutions(spot):
 def test_uv_quantization_is_periodic_and_within_half_a_step():
     rng = np.random.default_rng(11)
     uv = np.column_stack([rng.random(1000), rng.random(1000)])
-    uv[:3] = [[0.0, 0.0], [1 - 1e-9, 1.0], [0.5, 0.5]]
+    uv[:3] = [[0.0, 0.0], [1 - 1e-11, 1.0], [0.5, 0.5]]
     back = codec.dequantize_uv(codec.quantize_uv(uv))
     du = np.mod(back[:, 0] - uv[:, 0] + 0.5, 1.0) - 0.5
-    assert np.abs(du).max() <= 0.5 / 65536 + 1e-15
-    assert np.abs(back[:, 1] - uv[:, 1]).max() <= 0.5 / 65535 + 1e-15
+    assert np.abs(du).max() <= 0.5 / 2**32 + 1e-16
+    assert np.abs(back[:, 1] - uv[:, 1]).max() <= 0.5 / (2**32 - 1) + 1e-16
     assert back[1, 0] == 0.0 and back[1, 1] == 1.0  # u wraps, v = 1 stays on the cut
 
 
@@ -363,3 +363,21 @@ def test_render_writes_a_png_of_a_mesh_and_of_a_model(cli_model):
         assert image.shape == (64, 96, 3)
         # Something was drawn: not all background.
         assert (image < 250).any(axis=2).mean() > 0.05
+
+
+@pytest.mark.slow
+def test_image_coordinates_are_precise_enough_for_armadillos_limbs(load_shared):
+    # 16-bit (u, v) folded triangles in armadillo's limbs, which the
+    # parameterization squeezes into a few pixels: lossless GI d_H 3.7e7
+    # instead of 3.2e-3.  The carried coordinates must give the d_H of the
+    # exact ones (common.geometry_image.geometry_image samples at float64 uv).
+    from common.geometry_image import geometry_image
+
+    mesh = load_shared("armadillo")
+    param = parameterize(mesh.unit_vertices, mesh.faces)
+    prepared = codec.prepare_model(mesh, param, [(256, 256)])
+    ours = compare(mesh.unit_vertices, prepared.lossless_reconstruction(), mesh.faces)
+    exact = geometry_image(param, mesh.unit_vertices, 256, 256).reconstruction
+    truth = compare(mesh.unit_vertices, exact, mesh.faces)
+    assert ours["d_H"] == pytest.approx(truth["d_H"], rel=1e-3)
+    assert ours["d_r"] == pytest.approx(truth["d_r"], rel=1e-4)
