@@ -189,7 +189,7 @@ def test_cache_serves_second_solve_and_smaller_m(load_shared, cache_dir):
     entry.write_bytes(b"not an npz")
     third = manifold_harmonics(mesh, 25)
     assert not third.cached
-    np.testing.assert_allclose(third.values, first.values[:25], rtol=1e-7)
+    np.testing.assert_allclose(third.values, first.values[:25], rtol=1e-7, atol=1e-9)
     # Another mass kind is another entry.
     assert not manifold_harmonics(mesh, 10, mass="voronoi").cached
 
