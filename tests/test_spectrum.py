@@ -11,7 +11,7 @@ import pytest
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from common.eigen import banded_eigenpairs
+from common.eigen import banded_eigenpairs, count_below
 from common.laplacian import cotangents, stiffness_matrix, vertex_areas
 from common.mesh import mesh_from_arrays
 from common.metrics import curvature_db, mean_curvature_error, psnr, rms_error
@@ -108,6 +108,16 @@ def test_banded_solver_splits_clusters_correctly():
     np.testing.assert_allclose(vectors.T @ (mass[:, None] * vectors), np.eye(120), atol=1e-8)
     residual = K @ vectors - (mass[:, None] * vectors) * values
     assert np.abs(residual).max() < 1e-8
+
+
+def test_inertia_counts_eigenvalues_below_a_shift():
+    V, F = icosphere(3)
+    K, mass = stiffness_matrix(V, F), vertex_areas(V, F)
+    dense = solve_harmonics(V, F, len(V))[0]
+    M = sp.diags(mass)
+    j = 190 + int(np.argmax(np.diff(dense[190:211])))  # a real gap near index 200
+    for x in (-1e-3, 1.0, 3.0, 13.0, 100.5, 0.5 * (dense[j] + dense[j + 1])):
+        assert count_below(K, M, x) == np.count_nonzero(dense < x)
 
 
 @pytest.mark.slow
