@@ -263,6 +263,7 @@ def cli_model(spot, tmp_path_factory):
         "encode", "-o", out / "m.sgi", "--res", 64, 64, 128, "--bpp", 0.8, *common, cache=cache
     )
     assert sgi.returncode == 0, sgi.stderr
+    assert sgi.stderr == ""  # --quiet: no progress, no report
     gi, gi_json = _sgi(
         "encode", "--gi", "-o", out / "g.sgi", "--res", 128, 128, "--bpp", 0.8, *common
     )
