@@ -13,7 +13,7 @@ from ..errors import SGIError
 from ..laplacian import MASS_KINDS
 from ..mesh import load_mesh, save_mesh
 from ..metrics import compare
-from ..outputs import staged_output
+from ..outputs import check_output_dir, staged_output
 from ..progress import Progress
 from ..spectrum import (
     coefficient_magnitudes,
@@ -112,6 +112,8 @@ def _plot_coefficients(path: Path, magnitudes: np.ndarray, values: np.ndarray, r
 
 def run(args):
     _check_args(args)
+    if args.out:
+        check_output_dir(args.out)
     quiet = args.quiet
     mesh = load_mesh(args.mesh, repair_mesh=args.repair)
     progress = Progress("eigen-solve", enabled=not quiet)
