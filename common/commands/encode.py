@@ -13,12 +13,10 @@ from ..container import Container
 from ..errors import SGIError
 from ..geometry_image import write_atomic
 from ..laplacian import MASS_KINDS
-from ..mesh import load_mesh
 from ..metrics import compare
-from ..param import parameterize
 from ..progress import Progress
 from ..spectrum import DENSE_LIMIT, default_cache_dir, manifold_harmonics
-from .param import add_cut_arguments
+from .param import add_cut_arguments, parameterize_from_args
 
 #: Eigenfunctions computed by default above DENSE_LIMIT vertices (below it a
 #: dense solve gives all of them at the same cost).
@@ -173,26 +171,6 @@ def _check_args(args) -> None:
         raise SGIError(f"--bpp must be positive and finite, not {args.bpp}")
 
 
-def _parameterize(args, quiet: bool):
-    """As ``sgi param`` does (common.commands.param), with the progress silenced by --quiet."""
-    mesh = load_mesh(args.mesh, repair_mesh=args.repair)
-    progress = Progress("ricci flow", enabled=not quiet)
-    for action in mesh.repairs:
-        progress.note(f"repair: {action}")
-    param = parameterize(
-        mesh.unit_vertices,
-        mesh.faces,
-        ends=tuple(args.cut_vertices) if args.cut_vertices else None,
-        cut_area=args.cut_area,
-        axis=args.cut_axis,
-        progress=progress,
-    )
-    progress.done(
-        f"{param.flow.iterations} Newton steps, curvature error {param.flow.curvature_error:.2e}"
-    )
-    return mesh, param
-
-
 def run(args):
     _check_args(args)
     out = check_output_file(args.output)
@@ -200,7 +178,7 @@ def run(args):
     quiet = args.quiet
     stages = {}
     start = time.perf_counter()
-    mesh, param = _parameterize(args, quiet)
+    mesh, param = parameterize_from_args(args, quiet)
     stages["parameterization"] = time.perf_counter() - start
     basis, tolerances = None, []
     if not args.gi and args.layers > 1:

@@ -42,10 +42,12 @@ def add_cut_arguments(p) -> None:
     p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
 
 
-def parameterize_from_args(args):
+def parameterize_from_args(args, quiet: bool = False):
     """Load the mesh and parameterize it as the cut options say; progress on stderr."""
     mesh = load_mesh(args.mesh, repair_mesh=args.repair)
-    progress = Progress("ricci flow")
+    progress = Progress("ricci flow", enabled=not quiet)
+    for action in mesh.repairs:
+        progress.note(f"repair: {action}")
     param = parameterize(
         mesh.unit_vertices,
         mesh.faces,
