@@ -10,6 +10,7 @@ import numpy as np
 from .. import constants
 from ..errors import SGIError
 from ..mesh import load_mesh
+from ..outputs import check_output_dir
 from ..param import CUT_AXES, Parameterization, parameterize, quality
 from ..progress import Progress
 from . import add_mesh_arguments
@@ -64,12 +65,7 @@ def parameterize_from_args(args, quiet: bool = False):
 
 def prepare_out_dir(out: str | None) -> Path | None:
     """Check (before any work is written) that ``out`` is or can be a directory."""
-    if out is None:
-        return None
-    path = Path(out)
-    if path.exists() and not path.is_dir():
-        raise SGIError(f"--out {out}: exists and is not a directory")
-    return path
+    return None if out is None else check_output_dir(out)
 
 
 def register(sub) -> None:
