@@ -19,3 +19,14 @@ def add_mesh_arguments(parser) -> None:
         help="first merge duplicate vertices, drop degenerate and repeated faces and unused "
         "vertices, and fill small holes; say what was done",
     )
+
+
+def add_cache_argument(parser) -> None:
+    """``--cache-dir``, for every command that may solve for eigenpairs."""
+    from ..spectrum import default_cache_dir
+
+    parser.add_argument(
+        "--cache-dir",
+        metavar="DIR",
+        help=f"eigenpair cache (default $SGI_CACHE_DIR or {default_cache_dir()})",
+    )

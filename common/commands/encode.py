@@ -15,7 +15,8 @@ from ..geometry_image import write_atomic
 from ..laplacian import MASS_KINDS
 from ..metrics import compare
 from ..progress import Progress
-from ..spectrum import DENSE_LIMIT, default_cache_dir, manifold_harmonics
+from ..spectrum import DENSE_LIMIT, manifold_harmonics
+from . import add_cache_argument
 from .param import add_cut_arguments, parameterize_from_args
 
 #: Eigenfunctions computed by default above DENSE_LIMIT vertices (below it a
@@ -96,11 +97,7 @@ def register(sub) -> None:
         f"else {DEFAULT_BANDED_M})",
     )
     p.add_argument("--mass", choices=MASS_KINDS, default="barycentric", help="lumped mass matrix")
-    p.add_argument(
-        "--cache-dir",
-        metavar="DIR",
-        help=f"eigenpair cache (default $SGI_CACHE_DIR or {default_cache_dir()})",
-    )
+    add_cache_argument(p)
     p.add_argument("--quiet", action="store_true", help="no progress or report on stderr")
     p.set_defaults(func=run)
 

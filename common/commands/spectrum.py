@@ -17,11 +17,10 @@ from ..outputs import check_output_dir, staged_output
 from ..progress import Progress
 from ..spectrum import (
     coefficient_magnitudes,
-    default_cache_dir,
     manifold_harmonics,
     spectrum_report,
 )
-from . import add_mesh_arguments
+from . import add_cache_argument, add_mesh_arguments
 
 
 def register(sub) -> None:
@@ -64,11 +63,7 @@ def register(sub) -> None:
         help="write reconstructions (PLY, input units), a coefficient plot (PNG) "
         "and spectrum.json into DIR",
     )
-    p.add_argument(
-        "--cache-dir",
-        metavar="DIR",
-        help=f"eigenpair cache (default $SGI_CACHE_DIR or {default_cache_dir()})",
-    )
+    add_cache_argument(p)
     p.add_argument("--no-cache", action="store_true", help="always solve; write no cache entry")
     p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
     p.add_argument("--quiet", action="store_true", help="no progress or report on stderr")

@@ -24,7 +24,8 @@ from ..geometry_image import png_bytes_rgb8
 from ..metrics import compare
 from ..outputs import staged_output
 from ..progress import Progress
-from ..spectrum import DENSE_LIMIT, default_cache_dir, manifold_harmonics
+from ..spectrum import DENSE_LIMIT, manifold_harmonics
+from . import add_cache_argument
 from .param import add_cut_arguments, parameterize_from_args
 
 #: The paper's Fig. 8: GI 512 x 512 and two 2-layer SGIs with eps_1 = 0.0075.
@@ -86,11 +87,7 @@ def register(sub) -> None:
         help="split search in multiples of 1/STEPS of the budget (default 4)",
     )
     p.add_argument("--m-max", type=int, help="eigenfunctions to compute (default as `sgi encode`)")
-    p.add_argument(
-        "--cache-dir",
-        metavar="DIR",
-        help=f"eigenpair cache (default $SGI_CACHE_DIR or {default_cache_dir()})",
-    )
+    add_cache_argument(p)
     p.add_argument("--no-renders", action="store_true", help="skip strip.png")
     p.set_defaults(func=run)
 
