@@ -17,8 +17,11 @@ apt_install() {
 }
 
 # libopenjp2-7: JPEG 2000 for glymur; libosmesa6: offscreen OpenGL for pyrender.
+# The tests also use: chromium and its driver (the live preview is checked in a
+# headless browser), docker-compose (validates docker-compose.yml; no engine is
+# needed) and iproute2 (network namespaces for the three-host test).
 missing=()
-for pkg in libopenjp2-7 libosmesa6; do
+for pkg in libopenjp2-7 libosmesa6 chromium chromium-driver docker-compose iproute2; do
   dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || missing+=("$pkg")
 done
 [ ${#missing[@]} -eq 0 ] || apt_install "${missing[@]}"
