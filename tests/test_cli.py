@@ -10,10 +10,20 @@ import pytest
 from common.cli import build_parser
 
 
+def _choices(parser, dest):
+    return next(a for a in parser._actions if a.dest == dest).choices
+
+
 def _subcommands():
-    parser = build_parser()
-    action = next(a for a in parser._actions if a.dest == "command")
-    return sorted(action.choices)
+    """Every leaf command, as a tuple of words (``("study", "rd")`` for a group)."""
+    leaves = []
+    for name, sub in sorted(_choices(build_parser(), "command").items()):
+        group = [a for a in sub._actions if a.dest == name]
+        if group:
+            leaves += [(name, study) for study in sorted(group[0].choices)]
+        else:
+            leaves.append((name,))
+    return leaves
 
 
 def sgi(*args):
@@ -25,20 +35,20 @@ def sgi(*args):
 def test_top_level_help_lists_every_subcommand():
     proc = sgi("--help")
     assert proc.returncode == 0
-    for name in _subcommands():
-        assert name in proc.stdout
+    for words in _subcommands():
+        assert words[0] in proc.stdout
 
 
 @pytest.mark.parametrize("name", _subcommands())
 def test_subcommand_help_and_json_option(name):
-    proc = sgi(name, "--help")
+    proc = sgi(*name, "--help")
     assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.startswith(f"usage: sgi {name}")
+    assert proc.stdout.startswith(f"usage: sgi {' '.join(name)}")
     assert "--json" in proc.stdout
 
 
 @pytest.mark.parametrize("name", _subcommands())
 def test_unknown_option_exits_2(name):
-    proc = sgi(name, "--no-such-option")
+    proc = sgi(*name, "--no-such-option")
     assert proc.returncode == 2
     assert "unrecognized arguments" in proc.stderr or "error" in proc.stderr

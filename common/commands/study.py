@@ -51,18 +51,23 @@ CSV_FIELDS = (
 
 
 def register(sub) -> None:
-    p = sub.add_parser(
+    study = sub.add_parser(
         "study",
-        help="studies: rd = rate-distortion of GI against SGI (the paper's Fig. 7 and 8)",
+        help="studies: rd (rate-distortion, Fig. 7 and 8), table1 (loss and protection, Table 1)",
+        description="The paper's experiments, each writing CSV, tables and plots into --out.",
+    )
+    studies = study.add_subparsers(dest="study", required=True, metavar="STUDY")
+    p = studies.add_parser(
+        "rd",
+        help="rate-distortion of GI against SGI (the paper's Fig. 7 and 8)",
         description=(
-            "rd: encode MESH as every configuration at every budget (bits of all layers per "
+            "Encode MESH as every configuration at every budget (bits of all layers per "
             "pixel of the top layer), decode, and measure d_r, PSNR, d_H and 10 log10(1/d_H) "
             "against MESH. Configurations are gi:N[xM] or sgi:EPS[,EPS...]:R1/R2/... (R as N "
             "or WxH). Writes rd.csv, rd_psnr.png, rd_dH.png and strip.png (renders at the "
             "lowest, a middle and the highest budget) into --out."
         ),
     )
-    p.add_argument("study", choices=["rd"], help="which study")
     add_cut_arguments(p)
     p.add_argument("--out", required=True, metavar="DIR", help="directory for CSV and plots")
     p.add_argument(
