@@ -25,7 +25,7 @@ from ..metrics import compare
 from ..outputs import staged_output
 from ..progress import Progress
 from ..spectrum import DENSE_LIMIT, manifold_harmonics
-from . import add_cache_argument
+from . import add_cache_argument, study_table1
 from .param import add_cut_arguments, parameterize_from_args
 
 #: The paper's Fig. 8: GI 512 x 512 and two 2-layer SGIs with eps_1 = 0.0075.
@@ -95,6 +95,7 @@ def register(sub) -> None:
     add_cache_argument(p)
     p.add_argument("--no-renders", action="store_true", help="skip strip.png")
     p.set_defaults(func=run)
+    study_table1.register(studies)
 
 
 def parse_config(text: str) -> dict:
