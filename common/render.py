@@ -16,7 +16,9 @@ import numpy as np
 def _pyrender():
     os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
     if not hasattr(np, "infty"):
-        np.inf = np.inf  # pyrender 0.1.45 uses the name numpy 2 removed
+        # pyrender 0.1.45 uses the name numpy 2 removed; setattr, because a
+        # plain assignment is what ruff's NPY201 fix rewrites into a no-op.
+        setattr(np, "infty", np.inf)  # noqa: B010
     import pyrender
 
     return pyrender

@@ -1,0 +1,222 @@
+"""What the client leaves behind for every refinement of a model, and at the end.
+
+A refinement is one decode of what has arrived so far (a layer newly
+recovered, or the deadline reached with concealed slices).  For each one
+:class:`RefinementWriter` writes, into the output directory,
+
+- ``refine-NN.png``: an offscreen render (pyrender over OSMesa);
+- ``refine-NN.ply`` and ``refine-NN.glb``: the decoded mesh in the input's units;
+- one line of ``progress.jsonl``: time since the request, layers complete,
+  packets received / lost / recovered, slices concealed, the files written;
+
+and, with :meth:`RefinementWriter.finish`, ``summary.json``: the totals, the
+time to the first preview and the time to the final quality.
+
+Every file is written to a temporary name and renamed, so a reader (a
+browser, a sweep script) never sees half a PNG or half a JSON line.  The
+work is blocking (rendering is about 0.1 s a frame): call it through
+``asyncio.to_thread`` from an event loop.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import threading
+import time
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from common.codec import DecodedModel
+from common.mesh import save_mesh
+
+#: Counters a refinement reports; the session supplies them (missing ones are 0).
+COUNTERS = (
+    "packets_received",
+    "packets_lost",
+    "packets_recovered",
+    "slices_concealed",
+)
+DEFAULT_RENDER_SIZE = (640, 480)
+
+
+@dataclass(frozen=True)
+class Refinement:
+    """One line of ``progress.jsonl``.
+
+    ``seconds`` counts from the request to the moment the files were on disk
+    (so a render's cost is part of it, as it is for a person watching).
+    """
+
+    index: int
+    seconds: float
+    layers_complete: int
+    layers_total: int
+    layers_used: int
+    packets_received: int = 0
+    packets_lost: int = 0
+    packets_recovered: int = 0
+    slices_concealed: int = 0
+    final: bool = False
+    png: str | None = None
+    ply: str | None = None
+    glb: str | None = None
+    decode_seconds: float = 0.0
+    render_seconds: float = 0.0
+    extra: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        record = asdict(self)
+        record.update(record.pop("extra"))
+        return record
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def png_bytes(rgb: np.ndarray) -> bytes:
+    """``(h, w, 3) uint8`` -> PNG file bytes."""
+    from PIL import Image
+
+    buffer = io.BytesIO()
+    Image.fromarray(np.asarray(rgb, np.uint8)).save(buffer, format="PNG")
+    return buffer.getvalue()
+
+
+class RefinementWriter:
+    """Writes the renders, meshes and progress lines of one client run.
+
+    Parameters
+    ----------
+    out_dir : path
+        Created if missing.  Files of an earlier run there are overwritten
+        refinement by refinement; ``progress.jsonl`` is started afresh.
+    started : float
+        ``time.monotonic()`` of the request; every ``seconds`` counts from it.
+    render_size : (width, height), or None to skip the renders.
+    meshes : write the PLY and GLB of every refinement (the final one always).
+    view_direction : camera direction, as in :func:`common.render.render_mesh`.
+    """
+
+    def __init__(
+        self,
+        out_dir: str | os.PathLike,
+        started: float | None = None,
+        render_size: tuple[int, int] | None = DEFAULT_RENDER_SIZE,
+        meshes: bool = True,
+        view_direction: tuple[float, float, float] = (0.0, 0.0, 1.0),
+    ):
+        self.out_dir = Path(out_dir)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.started = time.monotonic() if started is None else started
+        self.render_size = render_size
+        self.meshes = meshes
+        self.view_direction = view_direction
+        self.refinements: list[Refinement] = []
+        self.progress_path = self.out_dir / "progress.jsonl"
+        self.progress_path.write_text("")
+        # One OSMesa context at a time: refinements may come from worker threads.
+        self._lock = threading.Lock()
+
+    def write(
+        self,
+        decoded: DecodedModel,
+        layers_complete: int,
+        counters: Mapping[str, int] | None = None,
+        final: bool = False,
+        decode_seconds: float = 0.0,
+        extra: Mapping | None = None,
+    ) -> tuple[Refinement, bytes | None]:
+        """Write one refinement; returns its record and the PNG bytes (None without renders).
+
+        Parameters
+        ----------
+        decoded : the decode of what has arrived (unit-cube vertices plus normalization).
+        layers_complete : layers fully recovered by the FEC so far.
+        counters : the session's ``packets_received``, ``packets_lost``,
+            ``packets_recovered`` and ``slices_concealed``.
+        final : the last refinement of the run (its meshes are always written).
+        extra : more fields for the progress line (plain JSON values).
+        """
+        counters = dict(counters or {})
+        unknown = set(counters) - set(COUNTERS)
+        if unknown:
+            raise ValueError(f"unknown counters {sorted(unknown)}; known: {COUNTERS}")
+        with self._lock:
+            index = len(self.refinements) + 1
+            stem = f"refine-{index:02d}"
+            vertices = decoded.normalization.from_unit(decoded.vertices)
+            names: dict[str, str | None] = {"png": None, "ply": None, "glb": None}
+            png = None
+            render_seconds = 0.0
+            if self.render_size is not None:
+                from common.render import render_mesh
+
+                t0 = time.perf_counter()
+                rgb = render_mesh(
+                    decoded.vertices,
+                    decoded.faces,
+                    size=self.render_size,
+                    view_direction=self.view_direction,
+                )
+                png = png_bytes(rgb)
+                render_seconds = time.perf_counter() - t0
+                names["png"] = f"{stem}.png"
+                _write_atomic(self.out_dir / names["png"], png)
+                _write_atomic(self.out_dir / "latest.png", png)
+            if self.meshes or final:
+                for suffix in ("ply", "glb"):
+                    names[suffix] = f"{stem}.{suffix}"
+                    save_mesh(self.out_dir / names[suffix], vertices, decoded.faces)
+            record = Refinement(
+                index=index,
+                seconds=time.monotonic() - self.started,
+                layers_complete=int(layers_complete),
+                layers_total=len(decoded.header["layers"]),
+                layers_used=int(decoded.layers_used),
+                final=bool(final),
+                decode_seconds=float(decode_seconds),
+                render_seconds=render_seconds,
+                extra=dict(extra or {}),
+                **{k: int(v) for k, v in counters.items()},
+                **names,
+            )
+            with open(self.progress_path, "a") as f:
+                f.write(json.dumps(record.to_json()) + "\n")
+            self.refinements.append(record)
+            return record, png
+
+    def finish(self, totals: Mapping) -> dict:
+        """Write ``summary.json`` and return it.
+
+        ``totals`` are the session's end figures (packets, bytes, layers,
+        whether the deadline cut the run short, ...).  The summary adds the
+        time to the first preview (the first refinement on disk) and to the
+        final quality (the last one), both in seconds from the request.
+        """
+        with self._lock:
+            first = self.refinements[0] if self.refinements else None
+            last = self.refinements[-1] if self.refinements else None
+            summary = {
+                **dict(totals),
+                "refinements": len(self.refinements),
+                "time_to_first_preview": None if first is None else first.seconds,
+                "time_to_final_quality": None if last is None else last.seconds,
+                "final_layers_used": None if last is None else last.layers_used,
+                "final_mesh": None if last is None else last.ply,
+            }
+            _write_atomic(
+                self.out_dir / "summary.json", (json.dumps(summary, indent=2) + "\n").encode()
+            )
+            return summary
