@@ -39,3 +39,7 @@ class CodecError(SGIError):
 
 class ContainerError(SGIError):
     """An ``.sgi`` file is truncated, corrupt, of an unknown version or inconsistent."""
+
+
+class ConfigError(SGIError, ValueError):
+    """A command-line or configuration value that cannot be parsed or is out of range."""
