@@ -43,3 +43,10 @@ class ContainerError(SGIError):
 
 class ConfigError(SGIError, ValueError):
     """A command-line or configuration value that cannot be parsed or is out of range."""
+
+
+class ProtocolError(SGIError):
+    """A datagram that is truncated, corrupt, of an unknown version or type, or inconsistent.
+
+    The receive path counts and drops it: a peer's bytes never crash a session.
+    """
