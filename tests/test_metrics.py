@@ -1,0 +1,136 @@
+"""Connectivity-free surface distances (issue 4): checked against analytic truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from common.metrics import (
+    closest_points_on_triangles,
+    point_surface_distances,
+    sample_surface,
+    surface_distance,
+)
+from tests.conftest import icosphere
+
+
+def _cube(half: float) -> tuple[np.ndarray, np.ndarray]:
+    box = trimesh.creation.box(extents=[2 * half] * 3)
+    return np.asarray(box.vertices, float), np.asarray(box.faces, np.int64)
+
+
+def _brute_force(points, V, F):
+    """Distance to every triangle, the least of them: (k,)."""
+    tri = V[F]
+    best = np.full(len(points), np.inf)
+    for t in tri:
+        q = closest_points_on_triangles(points, *(np.broadcast_to(c, points.shape) for c in t))
+        best = np.minimum(best, np.linalg.norm(q - points, axis=1))
+    return best
+
+
+def test_closest_point_on_triangle_is_in_it_and_nearest_of_a_fine_grid():
+    rng = np.random.default_rng(7)
+    a, b, c = rng.normal(size=(3, 400, 3))
+    p = rng.normal(size=(400, 3)) * 2.0
+    q = closest_points_on_triangles(p, a, b, c)
+    # q lies in the triangle: barycentric coordinates >= 0 that rebuild it.
+    for i in range(0, 400, 37):
+        M = np.stack([b[i] - a[i], c[i] - a[i]], axis=1)
+        (s, t), *_ = np.linalg.lstsq(M, q[i] - a[i], rcond=None)
+        assert s >= -1e-9 and t >= -1e-9 and s + t <= 1 + 1e-9
+        assert np.allclose(a[i] + M @ [s, t], q[i], atol=1e-9)
+    # and no point of a fine barycentric grid is nearer (up to the grid's spacing).
+    n = 60
+    s, t = np.meshgrid(np.linspace(0, 1, n + 1), np.linspace(0, 1, n + 1))
+    keep = s + t <= 1
+    s, t = s[keep], t[keep]
+    for i in range(0, 400, 23):
+        grid = a[i] + s[:, None] * (b[i] - a[i]) + t[:, None] * (c[i] - a[i])
+        grid_best = np.min(np.linalg.norm(grid - p[i], axis=1))
+        exact = np.linalg.norm(q[i] - p[i])
+        spacing = max(np.linalg.norm(b[i] - a[i]), np.linalg.norm(c[i] - a[i])) / n
+        assert exact <= grid_best + 1e-12
+        assert grid_best <= exact + spacing
+
+
+def test_degenerate_triangle_falls_to_its_edges():
+    a = np.array([[0.0, 0, 0]])
+    b = np.array([[1.0, 0, 0]])
+    c = np.array([[2.0, 0, 0]])  # all on a line
+    q = closest_points_on_triangles(np.array([[1.5, 1.0, 0]]), a, b, c)
+    assert np.allclose(q, [[1.5, 0, 0]])
+
+
+def test_distances_match_brute_force_on_mixed_triangle_sizes():
+    # A fine sphere with a few huge triangles added: the radius groups must
+    # still find every point's nearest triangle.
+    V, F = icosphere(3)
+    extra_v = np.array([[3.0, 0, 0], [0, 3.0, 0], [0, 0, 3.0], [-3.0, -3.0, 0]])
+    V = np.concatenate([V, extra_v])
+    n = len(V) - 4
+    F = np.concatenate([F, [[n, n + 1, n + 2], [n + 3, n, n + 2]]])
+    rng = np.random.default_rng(3)
+    points = rng.normal(size=(300, 3)) * 1.5
+    assert np.allclose(point_surface_distances(points, V, F), _brute_force(points, V, F))
+
+
+def test_concentric_cubes_have_the_analytic_distances():
+    # Inside the outer cube (half side b) the distance to its surface is
+    # b - max|p_i|, so every point of the inner cube (half side a) is exactly
+    # b - a away.  From the outer face z = b: d^2 = (b-a)^2 + (|x|-a)_+^2 +
+    # (|y|-a)_+^2, whose mean over the face is (b-a)^2 + 2 (b-a)^3 / (3 b);
+    # the largest is at the corners, sqrt(3) (b - a).
+    a, b = 0.5, 0.6
+    d = b - a
+    result = surface_distance(*_cube(a), *_cube(b), np.random.default_rng(11), samples=20000)
+    assert result["rms_ab"] == pytest.approx(d, rel=1e-12)
+    assert result["max_ab"] == pytest.approx(d, rel=1e-12)
+    rms_ba = np.sqrt(d**2 + 2 * d**3 / (3 * b))
+    assert result["rms_ba"] == pytest.approx(rms_ba, rel=2e-3)
+    assert result["p2s_rms"] == pytest.approx(np.sqrt((d**2 + rms_ba**2) / 2), rel=2e-3)
+    assert 0.97 * np.sqrt(3) * d <= result["hausdorff"] <= np.sqrt(3) * d + 1e-12
+
+
+def test_concentric_spheres_are_their_radius_difference_apart():
+    # The outer mesh is the inner one scaled by s about the centre, so a point
+    # on a facet at plane distance h from the centre is (s - 1) h from the
+    # scaled facet; h is within the icosphere's faceting of 1.
+    V, F = icosphere(4)
+    s = 1.05
+    tri = V[F]
+    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    h = np.abs(np.einsum("ij,ij->i", normals, tri[:, 0]))
+    result = surface_distance(V, F, s * V, F, np.random.default_rng(5), samples=5000)
+    assert (s - 1) * h.min() - 1e-12 <= result["max_ab"] <= (s - 1) + 1e-12
+    assert result["rms_ab"] == pytest.approx(0.05, rel=5e-3)
+    assert result["p2s_rms"] == pytest.approx(0.05, rel=5e-3)
+
+
+def test_a_mesh_against_itself_is_zero_and_draws_are_seeded(load_shared):
+    mesh = load_shared("spot")
+    V, F = mesh.unit_vertices, mesh.faces
+    result = surface_distance(V, F, V, F, np.random.default_rng(0), samples=4000)
+    assert result["p2s_rms"] < 1e-15 and result["hausdorff"] < 1e-15
+    moved = V + np.array([0.0, 0.0, 1e-3])
+    one = surface_distance(V, F, moved, F, np.random.default_rng(1), samples=3000)
+    two = surface_distance(V, F, moved, F, np.random.default_rng(1), samples=3000)
+    assert one == two
+    # A rigid shift by t moves no point farther than t from the other surface.
+    assert 0 < one["p2s_rms"] <= 1e-3 and one["hausdorff"] <= 1e-3 + 1e-15
+
+
+def test_samples_are_uniform_by_area():
+    V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [2, 0, 0], [5, 0, 0], [5, 3, 0]])
+    F = np.array([[0, 1, 2], [3, 4, 5]])  # disjoint, areas 1/2 and 9/2
+    pts = sample_surface(V, F, 40000, np.random.default_rng(2))
+    assert np.all(pts[:, 2] == 0)
+    in_first = pts[:, 0] < 1.5
+    assert np.all(pts[in_first].sum(axis=1) <= 1 + 1e-12)  # x + y <= 1: inside it
+    assert np.mean(in_first) == pytest.approx(0.1, abs=0.006)  # 3 sigma = 0.0045
+    assert np.allclose(pts[in_first].mean(axis=0), [1 / 3, 1 / 3, 0], atol=0.01)
+    assert np.allclose(pts[~in_first].mean(axis=0), [4, 1, 0], atol=0.02)
+    with pytest.raises(ValueError):
+        sample_surface(V, np.array([[0, 1, 1]]), 10, np.random.default_rng(0))
