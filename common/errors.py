@@ -50,3 +50,7 @@ class ProtocolError(SGIError):
 
     The receive path counts and drops it: a peer's bytes never crash a session.
     """
+
+
+class GOMError(SGIError):
+    """A GOM slice map / FEC plan is malformed, or received packets do not fit it."""
