@@ -140,11 +140,12 @@ def closest_points_on_triangles(
         v, w = vb / denom, vc / denom
         inside = a + v[:, None] * ab + w[:, None] * ac
     rest = ~done
-    if np.any(rest & ~np.all(np.isfinite(inside), axis=1)):
-        # A zero-area triangle that no region test claimed: nearest of its edges.
-        bad = rest & ~np.all(np.isfinite(inside), axis=1)
-        inside[bad] = _nearest_on_edges(p[bad], a[bad], b[bad], c[bad])
     out[rest] = inside[rest]
+    # Only a zero-length edge or zero-area triangle gives 0/0 above; its
+    # nearest point is on its (remaining) edges.
+    bad = ~np.all(np.isfinite(out), axis=1)
+    if np.any(bad):
+        out[bad] = _nearest_on_edges(p[bad], a[bad], b[bad], c[bad])
     return out
 
 

@@ -61,6 +61,12 @@ def test_degenerate_triangle_falls_to_its_edges():
     c = np.array([[2.0, 0, 0]])  # all on a line
     q = closest_points_on_triangles(np.array([[1.5, 1.0, 0]]), a, b, c)
     assert np.allclose(q, [[1.5, 0, 0]])
+    # Two equal corners (Draco's quantization makes these): the segment a-c.
+    p = np.array([[0.5, 0.2, 0.0], [0.1, 0.1, 3.0]])
+    a2 = np.array([[0.0, 0, 0]] * 2)
+    c2 = np.array([[1.0, 1.0, 0]] * 2)
+    q = closest_points_on_triangles(p, a2, a2.copy(), c2)
+    assert np.allclose(q, [[0.35, 0.35, 0], [0.1, 0.1, 0]])
 
 
 def test_distances_match_brute_force_on_mixed_triangle_sizes():
