@@ -116,6 +116,35 @@ def layer_images(
     ]
 
 
+def closed_loop_layer_images(
+    param: Parameterization, vertex_signals: np.ndarray, resolutions: Sequence[tuple[int, int]]
+) -> list[np.ndarray]:
+    """Layer images that add up, as the decoder adds them, to each reconstruction.
+
+    Like :func:`layer_images`, but layer ``i`` is the displacement from what
+    the decoder composes of layers ``1..i-1`` (each upsampled to layer
+    ``i``'s grid, as :func:`compose` does) to the reconstruction ``M_i``
+    resampled at layer ``i``'s resolution.  So decoding layers ``1..i``
+    gives ``M_i`` on that grid exactly (before quantization), the top one
+    the plain geometry image of ``M``.  The layers of :func:`layer_images`
+    instead lose what upsampling a coarse ``M_1`` misses: on spot at
+    32/64 the lossless 2-layer decode had twice the d_r of a 64 x 64 GI.
+    """
+    if len(resolutions) != len(vertex_signals):
+        raise SpectrumError(
+            f"{len(vertex_signals)} layers need {len(vertex_signals)} resolutions, "
+            f"got {len(resolutions)}"
+        )
+    kept = param.cut.kept
+    cumulative = np.cumsum(np.asarray(vertex_signals, dtype=np.float64), axis=0)
+    images: list[np.ndarray] = []
+    for reconstruction, (w, h) in zip(cumulative, resolutions, strict=True):
+        target = resample(param, reconstruction[kept], int(w), int(h))
+        below = sum((upsample(image, int(w), int(h)) for image in images), np.zeros_like(target))
+        images.append(target - below)
+    return images
+
+
 # --------------------------------------------------------------------------- #
 # 16-bit quantization with the carried cut-disk values
 

@@ -9,6 +9,7 @@ from common import jp2k
 from common.errors import SpectrumError
 from common.geometry_image import resample
 from common.layers import (
+    closed_loop_layer_images,
     compose,
     eigenfunction_counts,
     grid_uv,
@@ -140,6 +141,31 @@ def test_mixed_resolutions_decode_by_upsampling_to_the_top_layer(spot):
     full = resample(param, V[param.cut.kept], 256, 256)
     gap = np.sqrt(np.mean(np.sum((top - full) ** 2, axis=2)))
     assert 1e-5 < gap < 0.01
+
+
+@pytest.mark.slow
+def test_closed_loop_layers_decode_to_each_reconstruction_on_its_grid(spot):
+    # The codec's layers: decoding layers 1..i at lossless 16 bits gives M_i
+    # resampled at layer i's resolution, the top one the mesh's own GI, to
+    # quantization error, at mixed resolutions (where open-loop layers do not).
+    mesh, param, basis = spot
+    V = mesh.unit_vertices
+    layers = layer_vertex_signals(V, basis, eigenfunction_counts(basis, V, EPS))
+    res = [(64, 64), (96, 80), (128, 128)]
+    images = closed_loop_layer_images(param, layers, res)
+    quantized = quantize_layers(param, layers, images)
+    decoded = _lossless_decoded_layers(quantized, tile_size=64)
+    reconstructions = np.cumsum(layers, axis=0)
+    for i, (w, h) in enumerate(res):
+        target = resample(param, reconstructions[i][param.cut.kept], w, h)
+        present = decoded[: i + 1] + [None] * (len(res) - i - 1)
+        bound = sum(q.step for q in quantized[: i + 1]) / 2
+        error = np.abs(compose(present) - target).reshape(-1, 3).max(axis=0)
+        assert np.all(error <= bound * (1 + 1e-9) + 1e-15), (i, error, bound)
+    open_loop = compose(layer_images(param, layers, res))
+    full = resample(param, V[param.cut.kept], *res[-1])
+    open_gap = np.abs(open_loop - full).max()
+    assert open_gap > 20 * np.abs(compose(images) - full).max()
 
 
 def test_upsample_is_exact_on_bilinear_signals_and_periodic_in_u():
