@@ -1,0 +1,231 @@
+"""``sgi-netem``: a lossy UDP link between many clients and one server.
+
+Example::
+
+    sgi-netem --listen 127.0.0.1:9001 --upstream 127.0.0.1:9000 --loss 0.05 --burst 2 --seed 1
+
+Every line on stdout is one JSON object: ``{"event": "listening", ...}`` once
+bound (with the actual address, so ``--listen H:0`` can be used), then
+``{"event": "stats", ...}`` every ``--stats-every`` seconds and
+``{"event": "final", ...}`` on SIGINT or SIGTERM, each with, per direction
+(``to_server``, ``to_client``), the packets that came in, those forwarded,
+``lost`` by the Gilbert-Elliott channel, ``overflow`` (a full queue),
+``refused`` (a full flow table), the measured ``loss_rate`` and ``mean_burst``,
+and the configured model for comparison.
+
+Each client and each direction has its own channel, all seeded from
+``--seed`` (see :mod:`common.forwarding`); ``--delay``, ``--jitter`` and
+``--rate`` are one-way and apply to both directions, ``--loss-direction``
+says which directions lose.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import signal
+import sys
+from typing import Any
+
+from common.channel import GilbertElliott
+from common.errors import SGIError
+from common.forwarding import ForwardingConfig, LinkModel
+from common.units import parse_duration, parse_host_port, parse_rate
+from netem.proxy import LossyProxy
+
+PROG = "sgi-netem"
+
+
+def _argtype(parse, what: str):
+    """An argparse ``type=`` that reports the parser's own message."""
+
+    def convert(text: str):
+        try:
+            return parse(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    convert.__name__ = what
+    return convert
+
+
+def _probability(text: str) -> float:
+    value = float(text)
+    if not 0.0 <= value <= 1.0:
+        raise ValueError(f"{text!r} is not a probability in [0, 1]")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog=PROG,
+        description=(
+            "Forward UDP both ways between many clients and one server, dropping with "
+            "a seeded Gilbert-Elliott channel per client and direction; optional delay, "
+            "jitter and rate limit. Prints JSON statistics on exit and every --stats-every."
+        ),
+    )
+    parser.add_argument(
+        "--listen", required=True, type=_argtype(parse_host_port, "HOST:PORT"), metavar="H:P"
+    )
+    parser.add_argument(
+        "--upstream", required=True, type=_argtype(parse_host_port, "HOST:PORT"), metavar="H:P"
+    )
+    loss = parser.add_mutually_exclusive_group()
+    loss.add_argument(
+        "--loss",
+        type=_argtype(_probability, "probability"),
+        default=0.0,
+        help="stationary loss rate, e.g. 0.05 (default 0: no loss)",
+    )
+    loss.add_argument(
+        "--gemodel",
+        nargs="+",
+        metavar="PCT",
+        help="netem's 'loss gemodel p [r [1-h [1-k]]]', in percent (tc's defaults for the rest)",
+    )
+    parser.add_argument(
+        "--burst",
+        type=float,
+        default=None,
+        help="mean loss-burst length in packets with --loss (default: independent losses)",
+    )
+    parser.add_argument(
+        "--loss-direction",
+        choices=("both", "to-server", "to-client"),
+        default="both",
+        help="which directions lose packets (default both, each with its own channel)",
+    )
+    parser.add_argument(
+        "--delay", type=_argtype(parse_duration, "duration"), default=0.0, help="e.g. 20ms"
+    )
+    parser.add_argument(
+        "--jitter",
+        type=_argtype(parse_duration, "duration"),
+        default=0.0,
+        help="uniform +-jitter on the delay; reorders datagrams (e.g. 5ms)",
+    )
+    parser.add_argument(
+        "--rate",
+        type=_argtype(parse_rate, "rate"),
+        default=None,
+        help="token-bucket rate per client and direction, e.g. 2Mbit",
+    )
+    parser.add_argument(
+        "--bucket", type=int, default=1500, help="token-bucket depth in bytes (default 1500)"
+    )
+    parser.add_argument(
+        "--limit",
+        type=int,
+        default=1000,
+        help="datagrams held per client and direction; more are overflow drops (default 1000)",
+    )
+    parser.add_argument("--max-flows", type=int, default=1024, help="clients at once (1024)")
+    parser.add_argument(
+        "--idle-timeout",
+        type=_argtype(parse_duration, "duration"),
+        default=60.0,
+        help="forget a client after this long without traffic (default 60s)",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of every channel (default 0)")
+    parser.add_argument(
+        "--stats-every",
+        type=_argtype(parse_duration, "duration"),
+        default=0.0,
+        help="print statistics this often (default: only on exit)",
+    )
+    return parser
+
+
+def channel_from_args(args: argparse.Namespace) -> GilbertElliott | None:
+    """The channel ``--loss/--burst`` or ``--gemodel`` describe; None for no loss."""
+    if args.gemodel is not None:
+        if args.burst is not None:
+            raise SGIError("--burst goes with --loss, not with --gemodel")
+        if len(args.gemodel) > 4:
+            raise SGIError("--gemodel takes at most 4 numbers: p r 1-h 1-k")
+        return GilbertElliott.parse_netem("gemodel " + " ".join(args.gemodel))
+    if args.loss == 0.0:
+        if args.burst is not None:
+            raise SGIError("--burst needs a --loss above 0")
+        return None
+    burst = 1.0 / (1.0 - args.loss) if args.burst is None else args.burst
+    return GilbertElliott.from_loss_and_burst(args.loss, burst)
+
+
+def config_from_args(args: argparse.Namespace) -> ForwardingConfig:
+    channel = channel_from_args(args)
+
+    def model(lossy: bool) -> LinkModel:
+        return LinkModel(
+            channel=channel if lossy else None,
+            delay=args.delay,
+            jitter=args.jitter,
+            rate=args.rate,
+            bucket=args.bucket,
+            limit=args.limit,
+        )
+
+    return ForwardingConfig(
+        to_server=model(args.loss_direction in ("both", "to-server")),
+        to_client=model(args.loss_direction in ("both", "to-client")),
+        max_flows=args.max_flows,
+        idle_timeout=args.idle_timeout,
+        seed=args.seed,
+    )
+
+
+def _emit(record: dict[str, Any]) -> None:
+    sys.stdout.write(json.dumps(record, allow_nan=False) + "\n")
+    sys.stdout.flush()
+
+
+async def run(
+    config: ForwardingConfig,
+    listen: tuple[str, int],
+    upstream: tuple[str, int],
+    stats_every: float = 0.0,
+) -> int:
+    """Forward until SIGINT or SIGTERM; print the listening line, stats and the final line."""
+    loop = asyncio.get_running_loop()
+    stop = asyncio.Event()
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(signum, stop.set)
+    proxy = LossyProxy(config, listen, upstream)
+    await proxy.start()
+    started = loop.time()
+    host, port = proxy.listen_address[:2]
+    _emit(
+        {
+            "event": "listening",
+            "listen": f"{host}:{port}",
+            "upstream": f"{upstream[0]}:{upstream[1]}",
+            "seed": config.seed,
+        }
+    )
+    try:
+        while not stop.is_set():
+            timeout = stats_every if stats_every > 0 else None
+            try:
+                await asyncio.wait_for(stop.wait(), timeout)
+            except TimeoutError:
+                _emit({"event": "stats", "elapsed": loop.time() - started, **proxy.report()})
+    finally:
+        await proxy.close()
+    _emit({"event": "final", "elapsed": loop.time() - started, **proxy.report()})
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        config = config_from_args(args)
+        return asyncio.run(run(config, args.listen, args.upstream, args.stats_every))
+    except SGIError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,326 @@
+"""The lossy proxy on real loopback sockets: what it measures, what it forwards, its CLI."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import signal
+import socket
+import subprocess
+import sys
+
+import asyncio_dgram
+import numpy as np
+import pytest
+from loss_statistics import batch_means_standard_errors, loss_rate_standard_error, mean_burst
+
+from common.channel import GilbertElliott
+from common.forwarding import TO_CLIENT, TO_SERVER, ForwardingConfig, LinkModel
+from netem.proxy import LossyProxy
+
+LOOPBACK = ("127.0.0.1", 0)
+#: What ``--loss 0.05 --burst 2`` asks for.
+CHANNEL = GilbertElliott.from_loss_and_burst(0.05, 2.0)
+
+
+async def until(condition, timeout=20.0):
+    """Poll ``condition()`` on the event loop; fail the test if it never holds."""
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout
+    while not condition():
+        if loop.time() > deadline:
+            raise AssertionError("condition not reached: the proxy stalled")
+        await asyncio.sleep(0.001)
+
+
+class EchoServer:
+    """A UDP server that records what it gets and sends every datagram back."""
+
+    def __init__(self, echo: bool = True):
+        self.echo = echo
+        self.received: list[tuple[bytes, tuple]] = []
+
+    async def start(self):
+        self.stream = await asyncio_dgram.bind(LOOPBACK)
+        # The test's own loop also sends: a big buffer keeps the kernel from dropping.
+        self.stream.socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+        self.task = asyncio.create_task(self._serve())
+        return self.stream.sockname
+
+    async def _serve(self):
+        while True:
+            data, address = await self.stream.recv()
+            self.received.append((data, address))
+            if self.echo:
+                await self.stream.send(data, address)
+
+    def close(self):
+        self.task.cancel()
+        self.stream.close()
+
+
+def payload(i: int, rng: np.random.Generator) -> bytes:
+    """A sequence number, then random bytes of a random length (the byte-identity check)."""
+    return i.to_bytes(4, "big") + rng.bytes(int(rng.integers(0, 1196)))
+
+
+def sequence(data: bytes) -> int:
+    return int.from_bytes(data[:4], "big")
+
+
+def check_against_model(lost: np.ndarray, channel: GilbertElliott) -> dict:
+    """Measured loss rate and mean burst within 4 standard errors of the model."""
+    n = len(lost)
+    se_loss = loss_rate_standard_error(channel, n)
+    _, se_burst = batch_means_standard_errors(lost)
+    measured = {"loss_rate": lost.mean(), "mean_burst": mean_burst(lost)}
+    assert abs(measured["loss_rate"] - channel.loss_rate) < 4 * se_loss, (measured, se_loss)
+    assert abs(measured["mean_burst"] - channel.mean_burst_length) < 4 * se_burst, (
+        measured,
+        se_burst,
+    )
+    return measured
+
+
+@pytest.mark.timeout(120)
+def test_twenty_thousand_datagrams_both_ways_match_the_model_and_arrive_intact():
+    n, window = 20_000, 100
+    config = ForwardingConfig(
+        to_server=LinkModel(channel=CHANNEL), to_client=LinkModel(channel=CHANNEL), seed=1
+    )
+
+    async def scenario():
+        server = EchoServer()
+        upstream = await server.start()
+        proxy = LossyProxy(config, LOOPBACK, upstream)
+        await proxy.start()
+        client = await asyncio_dgram.connect(proxy.listen_address)
+        echoed = []
+
+        async def receive():
+            while True:
+                echoed.append((await client.recv())[0])
+
+        receiver = asyncio.create_task(receive())
+        rng = np.random.default_rng(7)
+        sent = [payload(i, rng) for i in range(n)]
+        stats = proxy.core.stats
+        try:
+            # Send a window, then wait until every datagram of it has been
+            # decided and everything forwarded has arrived: the kernel's socket
+            # buffers never overflow, so every loss is the channel's.
+            for start in range(0, n, window):
+                for data in sent[start : start + window]:
+                    await client.send(data)
+                await until(
+                    lambda s=start: (
+                        stats[TO_SERVER].packets == s + window
+                        and len(server.received) == stats[TO_SERVER].forwarded
+                        and stats[TO_CLIENT].packets == stats[TO_SERVER].forwarded
+                        and len(echoed) == stats[TO_CLIENT].forwarded
+                    )
+                )
+        finally:
+            receiver.cancel()
+            client.close()
+            await proxy.close()
+            server.close()
+        return sent, server.received, echoed, proxy.report()
+
+    sent, at_server, at_client, report = asyncio.run(scenario())
+    at_server_data = [data for data, _ in at_server]
+    kept_up = np.zeros(n, dtype=bool)
+    kept_up[[sequence(d) for d in at_server_data]] = True
+    # Byte-identical and in order, both ways.
+    assert at_server_data == [sent[i] for i in np.flatnonzero(kept_up)]
+    order_down = [sequence(d) for d in at_client]
+    assert at_client == [sent[i] for i in order_down] and order_down == sorted(order_down)
+    assert len({address for _, address in at_server}) == 1  # one upstream socket for one client
+    # The losses the endpoints see are the ones the proxy reports.
+    lost_up = ~kept_up
+    kept_down = np.isin(np.flatnonzero(kept_up), order_down)
+    lost_down = ~kept_down
+    assert report[TO_SERVER]["lost"] == lost_up.sum() and report[TO_SERVER]["overflow"] == 0
+    assert report[TO_CLIENT]["lost"] == lost_down.sum() and report[TO_CLIENT]["overflow"] == 0
+    assert report[TO_SERVER]["mean_burst"] == pytest.approx(mean_burst(lost_up))
+    assert report[TO_CLIENT]["mean_burst"] == pytest.approx(mean_burst(lost_down))
+    check_against_model(lost_up, CHANNEL)
+    check_against_model(lost_down, CHANNEL)
+    assert report["send_errors"] == 0
+
+
+def test_many_clients_each_get_their_own_upstream_socket_and_their_own_replies():
+    async def scenario():
+        server = EchoServer()
+        upstream = await server.start()
+        proxy = LossyProxy(ForwardingConfig(), LOOPBACK, upstream)
+        await proxy.start()
+        clients = [await asyncio_dgram.connect(proxy.listen_address) for _ in range(8)]
+        for round_ in range(5):
+            for c, client in enumerate(clients):
+                await client.send(bytes([c, round_]) * 50)
+        replies = [[(await client.recv())[0] for _ in range(5)] for client in clients]
+        report = proxy.report()
+        for client in clients:
+            client.close()
+        await proxy.close()
+        server.close()
+        return server.received, replies, report
+
+    at_server, replies, report = asyncio.run(scenario())
+    for c, got in enumerate(replies):
+        assert got == [bytes([c, r]) * 50 for r in range(5)]
+    by_address = {}
+    for data, address in at_server:
+        by_address.setdefault(address, set()).add(data[0])
+    assert len(by_address) == 8 and all(len(ids) == 1 for ids in by_address.values())
+    assert report["flows"]["open"] == 8 and report[TO_CLIENT]["forwarded"] == 40
+
+
+def test_full_queue_drops_are_overflow_not_loss():
+    # 100 bytes/s: the first datagram takes the bucket, 5 wait, the other 14 overflow.
+    config = ForwardingConfig(to_server=LinkModel(rate=800.0, bucket=1000, limit=5))
+
+    async def scenario():
+        server = EchoServer()
+        upstream = await server.start()
+        proxy = LossyProxy(config, LOOPBACK, upstream)
+        await proxy.start()
+        client = await asyncio_dgram.connect(proxy.listen_address)
+        for i in range(20):
+            await client.send(i.to_bytes(4, "big") + bytes(996))
+        await until(lambda: proxy.core.stats[TO_SERVER].packets == 20 and server.received)
+        report = proxy.report()
+        client.close()
+        await proxy.close()
+        server.close()
+        return server.received, report
+
+    at_server, report = asyncio.run(scenario())
+    up = report[TO_SERVER]
+    assert (up["forwarded"], up["overflow"], up["lost"], report["held_bytes"]) == (1, 14, 0, 5000)
+    assert [sequence(d) for d, _ in at_server] == [0]
+
+
+def test_idle_flows_expire_and_the_client_comes_back_as_a_new_flow():
+    config = ForwardingConfig(idle_timeout=0.05)
+
+    async def scenario():
+        server = EchoServer()
+        upstream = await server.start()
+        proxy = LossyProxy(config, LOOPBACK, upstream)
+        await proxy.start()
+        client = await asyncio_dgram.connect(proxy.listen_address)
+        await client.send(b"first")
+        await client.recv()
+        await until(lambda: proxy.core.flows_closed == 1)
+        await client.send(b"second")
+        reply = (await client.recv())[0]
+        report = proxy.report()
+        client.close()
+        await proxy.close()
+        server.close()
+        return reply, server.received, report
+
+    reply, at_server, report = asyncio.run(scenario())
+    assert reply == b"second"
+    assert report["flows"]["opened"] == 2
+    assert at_server[0][1] != at_server[1][1]  # a fresh upstream socket
+
+
+# ---------------------------------------------------------------- the command line
+
+
+def netem_command(*args):
+    return [sys.executable, "-m", "netem.cli", *args]
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_cli_forwards_prints_stats_and_final_json_on_signal(signum):
+    n = 3000
+
+    async def scenario():
+        server = EchoServer(echo=False)
+        host, port = await server.start()
+        proc = await asyncio.create_subprocess_exec(
+            *netem_command(
+                "--listen", "127.0.0.1:0", "--upstream", f"{host}:{port}",
+                "--gemodel", "2", "40", "100", "0", "--loss-direction", "to-server",
+                "--seed", "3", "--stats-every", "0.05",
+            ),
+            stdout=subprocess.PIPE,
+        )  # fmt: skip
+        listening = json.loads(await proc.stdout.readline())
+        proxy_host, proxy_port = listening["listen"].rsplit(":", 1)
+        client = await asyncio_dgram.connect((proxy_host, int(proxy_port)))
+        stats_lines = []
+        while not stats_lines:  # the periodic statistics come while idle too
+            stats_lines.append(json.loads(await proc.stdout.readline()))
+        for i in range(n):
+            await client.send(i.to_bytes(4, "big"))
+            if i % 50 == 49:  # gently: the kernel must not drop at the proxy's socket
+                await asyncio.sleep(0.002)
+        await asyncio.sleep(0.2)
+        proc.send_signal(signum)
+        rest = (await proc.stdout.read()).decode().splitlines()
+        code = await proc.wait()
+        client.close()
+        server.close()
+        return listening, stats_lines, [json.loads(line) for line in rest], code, server.received
+
+    listening, first_stats, rest, code, at_server = asyncio.run(scenario())
+    assert code == 0 and listening["event"] == "listening" and listening["seed"] == 3
+    assert first_stats[0]["event"] == "stats"
+    final = rest[-1]
+    assert final["event"] == "final" and all(r["event"] == "stats" for r in rest[:-1])
+    up, down = final[TO_SERVER], final[TO_CLIENT]
+    channel = GilbertElliott.from_netem(2, 40, 100, 0)
+    assert up["model"]["loss_rate"] == pytest.approx(channel.loss_rate)
+    assert up["model"]["mean_burst"] == pytest.approx(2.5)
+    assert down["model"]["loss_rate"] == 0.0 and down["packets"] == 0
+    assert up["packets"] == n and up["forwarded"] == len(at_server)
+    kept = np.zeros(n, dtype=bool)
+    kept[[sequence(d) for d, _ in at_server]] = True
+    assert up["lost"] == (~kept).sum() and up["mean_burst"] == pytest.approx(mean_burst(~kept))
+    check_against_model(~kept, channel)
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--loss", "1.5"], "probability"),
+        (["--loss", "0.05", "--burst", "0.5"], "mean burst length 0.5"),
+        (["--burst", "2"], "--burst needs a --loss"),
+        (["--gemodel", "1", "2", "3", "4", "5"], "at most 4"),
+        (["--gemodel", "150"], "must be in [0, 1]"),
+        (["--loss", "0.05", "--gemodel", "1"], "not allowed with"),
+        (["--delay", "fast"], "not a duration"),
+        (["--rate", "2Mbitz"], "not a bit rate"),
+        (["--limit", "0"], "at least 1 datagram"),
+    ],
+)
+def test_cli_refuses_bad_input_with_one_line_and_status_2(args, message):
+    proc = subprocess.run(
+        netem_command("--listen", "127.0.0.1:0", "--upstream", "127.0.0.1:9", *args),
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert proc.returncode == 2 and proc.stdout == ""
+    # One error line (argparse's usage before it, for what argparse itself refuses).
+    error = proc.stderr.strip().splitlines()[-1]
+    assert error.startswith("sgi-netem: error: ") and message in error
+
+
+def test_cli_refuses_an_address_it_cannot_listen_on():
+    proc = subprocess.run(
+        netem_command("--listen", "192.0.2.1:9999", "--upstream", "127.0.0.1:9"),
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert proc.stderr.strip() == "sgi-netem: error: cannot listen on 192.0.2.1:9999: " + (
+        "Cannot assign requested address"
+    )
