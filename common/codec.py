@@ -31,6 +31,14 @@ per-channel ``min`` / ``max``, codestream ``bytes`` and ``target_bytes``,
 the cylinder's vertices are the others, ascending), ``vertex_uv`` (uint32
 per cylinder vertex: u * 2**32 mod 2**32 and v * (2**32 - 1)), ``removed_values``
 (uint16 ``(l, r, 3)``, each layer's quantizer) and ``layer1`` ... ``layerl``.
+
+Grid-only files (format version 2, header ``"grid_only": true``) carry only
+the header and the layer codestreams: no ``faces``, ``removed``,
+``vertex_uv`` or ``removed_values``, which are most of a small model's file
+(46 of spot's 53 kB).  They decode to the closed grid mesh of the composed
+top-resolution image (:func:`common.geometry_image.grid_mesh`: two triangles
+per pixel quad, the periodic u seam welded, each end capped by a fan around
+the mean of its row), not to the input's vertices.
 """
 
 from __future__ import annotations
@@ -44,9 +52,9 @@ import numpy as np
 
 from . import jp2k
 from .constants import JP2K_DEFAULT_TILE_SIZE, JP2K_RATE_TOLERANCE
-from .container import Container, header_get, pack_array, unpack_array
+from .container import GRID_ONLY_VERSION, Container, header_get, pack_array, unpack_array
 from .errors import CodecError, ContainerError
-from .geometry_image import sample_bilinear
+from .geometry_image import grid_mesh, sample_bilinear
 from .layers import (
     QuantizedLayer,
     closed_loop_layer_images,
@@ -366,17 +374,24 @@ def _decoded_vertices(prepared: PreparedModel, encs) -> np.ndarray:
 # The container
 
 
-def to_container(encoded: EncodedModel) -> Container:
-    """The ``.sgi`` container of an encoding (header and sections, see the module doc)."""
+def to_container(encoded: EncodedModel, grid_only: bool = False) -> Container:
+    """The ``.sgi`` container of an encoding (header and sections, see the module doc).
+
+    ``grid_only``: leave out the connectivity, image coordinates and cut-disk
+    values (a version-2 file that decodes to the grid mesh).
+    """
     p = encoded.prepared
     mesh, layout = p.mesh, p.layout
     layers = []
-    sections = {
-        "faces": pack_array(layout.faces, "<i4"),
-        "removed": pack_array(layout.removed, "<i4"),
-        "vertex_uv": pack_array(quantize_uv(p.param.vertex_uv), "<u4"),
-        "removed_values": pack_array(np.stack([q.removed for q in p.quantized]), "<u2"),
-    }
+    if grid_only:
+        sections = {}
+    else:
+        sections = {
+            "faces": pack_array(layout.faces, "<i4"),
+            "removed": pack_array(layout.removed, "<i4"),
+            "vertex_uv": pack_array(quantize_uv(p.param.vertex_uv), "<u4"),
+            "removed_values": pack_array(np.stack([q.removed for q in p.quantized]), "<u2"),
+        }
     for k, (q, e, (w, h)) in enumerate(
         zip(p.quantized, encoded.encodings, p.resolutions, strict=True)
     ):
@@ -418,7 +433,33 @@ def to_container(encoded: EncodedModel) -> Container:
         "split": [float(s) for s in encoded.split],
         "layers": layers,
     }
+    if grid_only:
+        header["grid_only"] = True
+        return Container(header, sections, GRID_ONLY_VERSION)
     return Container(header, sections)
+
+
+def is_grid_only(container: Container) -> bool:
+    """Whether the file carries only the layers (checked against its version)."""
+    flag = container.header.get("grid_only", False)
+    if not isinstance(flag, bool):
+        raise ContainerError(f"header['grid_only'] must be a bool, not {type(flag).__name__}")
+    if flag and container.version < GRID_ONLY_VERSION:
+        raise ContainerError(
+            f"grid-only files are format version {GRID_ONLY_VERSION}, this one says "
+            f"{container.version}"
+        )
+    return flag
+
+
+def read_normalization(container: Container) -> Normalization:
+    """The input's normalization (unit cube to its units) from the header alone."""
+    mesh = header_get(container.header, "mesh", dict)
+    scale = header_get(mesh, "scale", (int, float), "mesh")
+    center = _float_list(header_get(mesh, "center", list, "mesh"), 3, "mesh.center")
+    if not (math.isfinite(scale) and scale > 0):
+        raise ContainerError(f"normalization scale must be positive, got {scale}")
+    return Normalization(tuple(float(c) for c in center), float(scale))
 
 
 @dataclass(frozen=True)
@@ -440,6 +481,11 @@ class DecodedModel:
     @property
     def layer_bytes(self) -> int:
         return sum(layer["bytes"] for layer in self.header["layers"])
+
+    @property
+    def grid_only(self) -> bool:
+        """Decoded from a grid-only file: ``vertices``, ``faces`` are the grid mesh."""
+        return self.header.get("grid_only") is True
 
 
 def _int_list(value, length: int, where: str) -> list[int]:
@@ -497,15 +543,22 @@ def read_layout(container: Container) -> tuple[Layout, Normalization]:
 def decode_container(container: Container, upto_layer: int | None = None) -> DecodedModel:
     """Decode the layers (up to ``upto_layer``, 1-based; None: all) into every vertex.
 
-    Raises :class:`ContainerError` for a header or section that does not fit
-    the format, :class:`~common.errors.CodecError` for a codestream OpenJPEG
-    or the parser refuses.
+    A grid-only file (:func:`is_grid_only`) decodes to the grid mesh of the
+    composed image instead: ``vertices`` and ``faces`` are then
+    :func:`common.geometry_image.grid_mesh`'s.  Raises
+    :class:`ContainerError` for a header or section that does not fit the
+    format, :class:`~common.errors.CodecError` for a codestream OpenJPEG or
+    the parser refuses.
     """
     h = container.header
     kind = header_get(h, "kind", str)
     if kind not in KINDS:
         raise ContainerError(f"unknown kind {kind!r}")
-    layout, norm = read_layout(container)
+    grid_only = is_grid_only(container)
+    if grid_only:
+        layout, norm = None, read_normalization(container)
+    else:
+        layout, norm = read_layout(container)
     entries = header_get(h, "layers", list)
     n_layers = len(entries)
     if not 1 <= n_layers <= 16:
@@ -514,10 +567,11 @@ def decode_container(container: Container, upto_layer: int | None = None) -> Dec
         upto_layer = n_layers
     if not 1 <= upto_layer <= n_layers:
         raise ContainerError(f"--upto-layer must be in 1..{n_layers}, got {upto_layer}")
-    r = len(layout.removed)
-    removed_q = unpack_array(
-        container.section("removed_values"), "<u2", (n_layers, r, 3), "removed_values"
-    )
+    if layout is not None:
+        r = len(layout.removed)
+        removed_q = unpack_array(
+            container.section("removed_values"), "<u2", (n_layers, r, 3), "removed_values"
+        )
     images: list[np.ndarray | None] = []
     removed_values = []
     for k, entry in enumerate(entries):
@@ -538,7 +592,8 @@ def decode_container(container: Container, upto_layer: int | None = None) -> Dec
         codestream = container.section(f"layer{k + 1}")
         if len(codestream) != nbytes:
             raise ContainerError(f"{where}: {len(codestream)} codestream bytes, header {nbytes}")
-        removed_values.append(jp2k.dequantize(removed_q[k][None], ranges)[0])
+        if layout is not None:
+            removed_values.append(jp2k.dequantize(removed_q[k][None], ranges)[0])
         if k >= upto_layer or nbytes == 0:
             images.append(None)
             continue
@@ -548,6 +603,10 @@ def decode_container(container: Container, upto_layer: int | None = None) -> Dec
         images.append(jp2k.dequantize(pixels, ranges))
     if images[0] is None:
         raise ContainerError("the first layer is empty")
+    if layout is None:
+        image = compose(images)
+        vertices, faces = grid_mesh(image)
+        return DecodedModel(kind, vertices, faces, image, norm, upto_layer, h)
     vertices, image = reconstruct_vertices(layout, images, removed_values)
     return DecodedModel(kind, vertices, layout.faces, image, norm, upto_layer, h)
 

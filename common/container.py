@@ -5,7 +5,7 @@ Layout (big-endian)::
     offset  size  field
     0       8     magic  b"\\x89SGI\\r\\n\\x1a\\n" (a high byte and line endings,
                   as PNG's, so a text-mode transfer is caught at once)
-    8       1     format version (FORMAT_VERSION)
+    8       1     format version (1, or 2 for grid-only files)
     9       3     reserved, zero
     12      4     header length H
     16      4     CRC-32 of the header
@@ -44,7 +44,13 @@ from .errors import ContainerError
 
 MAGIC = b"\x89SGI\r\n\x1a\n"
 #: Bump when a reader of the previous version could not read the new files.
+#: Full files are written as version 1, so a version-1 reader still reads them.
 FORMAT_VERSION = 1
+#: Version 2 allows files that a version-1 reader could not decode: grid-only
+#: models (header ``"grid_only": true``) without the connectivity sections.
+GRID_ONLY_VERSION = 2
+#: Versions this reader accepts.
+SUPPORTED_VERSIONS = (1, 2)
 _PREFIX = struct.Struct(">8sB3sIII")
 #: Refuse headers above this before unpacking them (a real one is a few kB).
 MAX_HEADER_BYTES = 1 << 24
@@ -97,9 +103,10 @@ class Container:
         magic, version, reserved, header_len, header_crc, payload_len = _PREFIX.unpack_from(data)
         if magic != MAGIC:
             raise ContainerError("not an .sgi file (bad magic)")
-        if version != FORMAT_VERSION:
+        if version not in SUPPORTED_VERSIONS:
             raise ContainerError(
-                f".sgi format version {version} is not supported (this reader: {FORMAT_VERSION})"
+                f".sgi format version {version} is not supported "
+                f"(this reader: {', '.join(map(str, SUPPORTED_VERSIONS))})"
             )
         if reserved != b"\0\0\0":
             raise ContainerError("reserved prefix bytes are not zero")

@@ -382,3 +382,65 @@ def test_image_coordinates_are_precise_enough_for_armadillos_limbs(load_shared):
     truth = compare(mesh.unit_vertices, exact, mesh.faces)
     assert ours["d_H"] == pytest.approx(truth["d_H"], rel=1e-3)
     assert ours["d_r"] == pytest.approx(truth["d_r"], rel=1e-4)
+
+
+# --------------------------------------------------------------------------- #
+# Grid-only files
+
+
+@pytest.mark.slow
+def test_grid_only_file_holds_the_layers_and_decodes_to_the_grid_mesh(encoded):
+    from common.container import GRID_ONLY_VERSION
+    from common.geometry_image import grid_faces
+
+    full = Container.parse(bytes(codec.to_container(encoded)))
+    data = bytes(codec.to_container(encoded, grid_only=True))
+    assert data[8] == GRID_ONLY_VERSION
+    grid = Container.parse(data)
+    assert sorted(grid.sections) == ["layer1", "layer2", "layer3"]
+    assert all(grid.sections[k] == full.sections[k] for k in grid.sections)
+    # The layers are all that is left: the header is a few hundred bytes.
+    assert len(data) - encoded.layer_bytes < 2000 < len(bytes(full)) - encoded.layer_bytes
+    decoded = codec.decode_container(grid)
+    reference = codec.decode_container(full)
+    assert decoded.grid_only and not reference.grid_only
+    np.testing.assert_array_equal(decoded.image, reference.image)
+    h, w = SGI_RES[-1][1], SGI_RES[-1][0]
+    assert decoded.vertices.shape == (h * w + 2, 3)
+    np.testing.assert_array_equal(decoded.faces, grid_faces(w, h))
+    # Pixel (i, j) is vertex i * w + j; the caps are the means of the end rows.
+    np.testing.assert_array_equal(decoded.vertices[: h * w], reference.image.reshape(-1, 3))
+    np.testing.assert_allclose(decoded.vertices[-1], reference.image[-1].mean(axis=0))
+    # Closed: every edge in exactly two faces, seam welded, Euler characteristic 2.
+    F = decoded.faces
+    edges = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    assert np.all(counts == 2)
+    assert len(decoded.vertices) - len(counts) + len(F) == 2
+    # Up to a layer works as for a full file.
+    assert codec.decode_container(grid, upto_layer=1).image.shape == (64, 64, 3)
+
+
+@pytest.mark.slow
+def test_grid_only_flag_needs_version_2_and_truncations_are_refused(encoded):
+    grid = codec.to_container(encoded, grid_only=True)
+    as_v1 = Container(grid.header, grid.sections, version=1)
+    with pytest.raises(ContainerError, match="grid-only files are format version 2"):
+        codec.decode_container(Container.parse(bytes(as_v1)))
+    bad_flag = Container({**grid.header, "grid_only": 1}, grid.sections, version=2)
+    with pytest.raises(ContainerError, match="must be a bool"):
+        codec.decode_container(Container.parse(bytes(bad_flag)))
+    # A version-2 file without the flag is read as a full file: it lacks the faces.
+    no_flag = Container(
+        {k: v for k, v in grid.header.items() if k != "grid_only"}, grid.sections, version=2
+    )
+    with pytest.raises(ContainerError, match="no 'faces' section"):
+        codec.decode_container(Container.parse(bytes(no_flag)))
+    data = bytes(grid)
+    for cut in range(0, len(data), max(1, len(data) // 97)):
+        with pytest.raises(ContainerError):
+            codec.decode_container(Container.parse(data[:cut]))
+    # The normalization is all the header must still hold.
+    header = {**grid.header, "mesh": {**grid.header["mesh"], "scale": -1.0}}
+    with pytest.raises(ContainerError, match="scale must be positive"):
+        codec.decode_container(Container(header, grid.sections, version=2))

@@ -33,7 +33,11 @@ def register(sub) -> None:
     p.add_argument(
         "--upto-layer", type=int, metavar="I", help="decode layers 1..I only (default: all)"
     )
-    p.add_argument("--grid", action="store_true", help="write the image's grid mesh instead")
+    p.add_argument(
+        "--grid",
+        action="store_true",
+        help="write the image's grid mesh instead (what a grid-only file always decodes to)",
+    )
     p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
     p.set_defaults(func=run)
 
@@ -45,7 +49,9 @@ def decode_file(path: str, upto_layer: int | None = None) -> codec.DecodedModel:
 
 def output_mesh(decoded: codec.DecodedModel, grid: bool):
     """``(vertices, faces)`` in the input's units: original connectivity or the grid mesh."""
-    if grid:
+    if decoded.grid_only:
+        V, F = decoded.vertices, decoded.faces  # already the grid mesh
+    elif grid:
         V, F = grid_mesh(decoded.image)
     else:
         V, F = decoded.vertices, decoded.faces
@@ -67,7 +73,8 @@ def run(args):
         "layers": len(decoded.header["layers"]),
         "layers_used": decoded.layers_used,
         "image": [w, h],
-        "grid": bool(args.grid),
+        "grid": bool(args.grid or decoded.grid_only),
+        "grid_only": decoded.grid_only,
         "vertices": int(len(V)),
         "faces": int(len(F)),
     }

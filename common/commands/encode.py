@@ -96,6 +96,12 @@ def register(sub) -> None:
         help=f"eigenfunctions to compute (default: all up to {DENSE_LIMIT} vertices, "
         f"else {DEFAULT_BANDED_M})",
     )
+    p.add_argument(
+        "--grid-only",
+        action="store_true",
+        help="write only the layers and their ranges (no faces, image coordinates or cut-disk "
+        "values): a smaller file that decodes to the grid mesh of the top layer's image",
+    )
     p.add_argument("--mass", choices=MASS_KINDS, default="barycentric", help="lumped mass matrix")
     add_cache_argument(p)
     p.add_argument("--quiet", action="store_true", help="no progress or report on stderr")
@@ -213,18 +219,39 @@ def run(args):
     progress.done(f"{encoded.search.encodes} layer encodes, split {encoded.split}")
     stages["jpeg2000"] = time.perf_counter() - t
     t = time.perf_counter()
-    container = codec.to_container(encoded)
+    container = codec.to_container(encoded, grid_only=args.grid_only)
     data = bytes(container)
     write_atomic(out, data)
     stages["container"] = time.perf_counter() - t
     # What the decoder will produce is what the encoder measured: check it.
     decoded = codec.decode_container(Container.parse(data))
-    figures = compare(mesh.unit_vertices, decoded.vertices, mesh.faces)
+    if args.grid_only:
+        # The grid mesh shares no connectivity with the input: d_r and d_H are
+        # those of the layers decoded at the input's vertices, the surface
+        # distance that of the grid mesh the file decodes to.
+        figures = compare(mesh.unit_vertices, encoded.vertices, mesh.faces)
+        figures.update(grid_surface_figures(mesh, decoded))
+    else:
+        figures = compare(mesh.unit_vertices, decoded.vertices, mesh.faces)
     result = summary(args.mesh, str(out), encoded, len(data), figures)
+    result["grid_only"] = bool(args.grid_only)
     result["seconds"] = stages
     if not quiet:
         print(describe(result), file=sys.stderr)
     return result
+
+
+def grid_surface_figures(mesh, decoded: codec.DecodedModel, samples: int = 20000) -> dict:
+    """Surface distance (unit cube, seed 0) of a grid-only decode to the input mesh."""
+    import numpy as np
+
+    from ..metrics import surface_distance
+
+    V = mesh.normalization.to_unit(decoded.normalization.from_unit(decoded.vertices))
+    d = surface_distance(
+        mesh.unit_vertices, mesh.faces, V, decoded.faces, np.random.default_rng(0), samples
+    )
+    return {"p2s_rms": d["p2s_rms"], "hausdorff": d["hausdorff"]}
 
 
 def summary(mesh_name: str, path: str, encoded: codec.EncodedModel, file_bytes: int, figures):
@@ -286,4 +313,10 @@ def describe(result: dict) -> str:
         f"{[round(s, 3) for s in result['split']]}), file {result['file_bytes']} bytes; "
         f"d_r {result['d_r']:.3e} ({result['psnr_db']:.2f} dB), d_H {result['d_H']:.3e} "
         f"({result['curvature_db']:.2f} dB)"
+        + (
+            f"; grid-only: grid mesh p2s RMS {result['p2s_rms']:.3e}, Hausdorff "
+            f"{result['hausdorff']:.3e}"
+            if result.get("grid_only")
+            else ""
+        )
     )
