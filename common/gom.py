@@ -448,12 +448,15 @@ class RecoveredImage:
     """One layer image's recovered pieces.
 
     ``header`` is its main header (None if lost), ``slices`` the recovered
-    slices, ``complete`` True when every piece of the image arrived.
+    slices, ``complete`` True when every piece of the image arrived,
+    ``decodable`` True when the header and at least one tile's first
+    tile-part arrived (otherwise OpenJPEG has nothing to decode).
     """
 
     header: bytes | None
     slices: tuple[bytes, ...]
     complete: bool
+    decodable: bool
 
 
 @dataclass(frozen=True)
@@ -472,9 +475,8 @@ class RecoveredLayers:
 
     @property
     def first_layer_lost(self) -> bool:
-        """The base layer is not usable at all (no header or no slice of image 0)."""
-        first = self.images[0]
-        return first.header is None or not first.slices
+        """The base layer is not usable at all (no header or no first tile-part of image 0)."""
+        return not self.images[0].decodable
 
 
 def _assemble(slice_map: SliceMap, key: frozenset, piece_bytes) -> RecoveredLayers:
@@ -482,6 +484,7 @@ def _assemble(slice_map: SliceMap, key: frozenset, piece_bytes) -> RecoveredLaye
     slices: list[list[bytes]] = [[] for _ in range(slice_map.images)]
     totals = np.zeros(slice_map.images, dtype=np.int64)
     got = np.zeros(slice_map.images, dtype=np.int64)
+    first_parts = np.zeros(slice_map.images, dtype=bool)
     for i, unit in enumerate(slice_map.units):
         for j, piece in enumerate(unit):
             totals[piece.image] += 1
@@ -493,8 +496,14 @@ def _assemble(slice_map: SliceMap, key: frozenset, piece_bytes) -> RecoveredLaye
                 headers[piece.image] = data
             else:
                 slices[piece.image].append(data)
+                first_parts[piece.image] |= piece.part == 0
     images = tuple(
-        RecoveredImage(headers[k], tuple(slices[k]), bool(totals[k] and got[k] == totals[k]))
+        RecoveredImage(
+            headers[k],
+            tuple(slices[k]),
+            bool(totals[k] and got[k] == totals[k]),
+            bool(headers[k] is not None and first_parts[k]),
+        )
         for k in range(slice_map.images)
     )
     complete = np.array(
@@ -652,7 +661,7 @@ def decode_recovered(
         ranges = {"min": header_get(entry, "min", list, where),
                   "max": header_get(entry, "max", list, where)}  # fmt: skip
         removed_values.append(jp2k.dequantize(removed_q[k][None], ranges)[0])
-        if image.header is None or not image.slices:
+        if not image.decodable:
             images.append(None)
             present.append(False)
             missing_counts.append(0)
