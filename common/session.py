@@ -478,12 +478,15 @@ class ServerEndpoint:
 
     def __init__(
         self,
-        models: dict[str, StreamableModel],
+        models: dict[str, StreamableModel | ServedModel],
         config: ServerConfig | None = None,
         secret: bytes | None = None,
     ):
         self.config = config or ServerConfig()
-        self.models = {name: ServedModel(m, self.config) for name, m in models.items()}
+        self.models = {
+            name: m if isinstance(m, ServedModel) else ServedModel(m, self.config)
+            for name, m in models.items()
+        }
         self.cookies = wire.CookieJar(secret or os.urandom(32), self.config.cookie_lifetime)
         self.sessions: dict[int, ServerSession] = {}
         self._unvalidated: OrderedDict[Address, list[int]] = OrderedDict()

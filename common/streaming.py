@@ -22,8 +22,7 @@ This is the data the protocol of :mod:`common.session` moves:
   :func:`common.codec.decode_container` on the rebuilt container, so it
   equals the offline decode exactly.  Otherwise each layer is spliced from
   the tile-parts that arrived, and the pixels of missing tiles are concealed:
-  zero detail in a detail layer, and in the base layer the value of the
-  nearest received pixel.
+  by :func:`common.conceal.conceal_layer` (harmonic inpainting by default).
 """
 
 from __future__ import annotations
@@ -35,10 +34,10 @@ from dataclasses import dataclass
 
 import msgpack
 import numpy as np
-from scipy import ndimage
 
 from common import codec, jp2k
 from common.channel import GilbertElliott
+from common.conceal import DEFAULT_METHODS, conceal_layer
 from common.container import Container
 from common.errors import AllocationError, CodecError, ContainerError, ProtocolError, SGIError
 from common.fec import BlockPlan, pack_block, plan_block, unpack_block
@@ -508,12 +507,10 @@ def _decode_concealed(
         image = jp2k.dequantize(pixels, ranges)
         missing = spliced.missing
         if missing.any():
-            if k == 0:
-                # Base layer: the nearest received pixel's geometry (no hole in the surface).
-                _, (ii, jj) = ndimage.distance_transform_edt(missing, return_indices=True)
-                image = image[ii, jj]
-            else:
-                image[missing] = 0.0  # detail layer: no detail where it was lost
+            # Harmonic inpainting from the pixels around (periodic in u), the
+            # measured best of common.conceal for every layer.
+            method = DEFAULT_METHODS[min(k, len(DEFAULT_METHODS) - 1)]
+            image = conceal_layer(image, missing, method)
         images.append(image)
         used += 1
     if images[0] is None:

@@ -1,0 +1,286 @@
+"""``sgi-client``: request a model, refine it as its layers arrive, write renders and a summary.
+
+The protocol is :class:`common.session.ClientSession`; this module is its
+asyncio adapter (an asyncio-dgram socket, the session's timer) plus the work
+around it: every time another layer is complete the received units are
+decoded (:func:`common.streaming.decode_units`) and handed to
+:class:`client.refine.RefinementWriter` (render PNG, PLY and GLB, a
+``progress.jsonl`` line), in a worker thread so the socket keeps being read.
+At the deadline, or when the server ends the stream, whatever has arrived is
+decoded with the missing slices concealed, and ``summary.json`` is written.
+With ``--preview-port`` every render is also published to the live MJPEG
+preview of :mod:`client.preview`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import sys
+import time
+
+import asyncio_dgram
+
+from common.errors import SGIError
+from common.outputs import check_output_dir
+from common.session import ClientSession, ServerError, StreamEnded, UnitsRecovered
+from common.streaming import decode_units
+from common.units import parse_duration, parse_host_port
+from common.wire import DEFAULT_MAX_DATAGRAM, MAX_UDP_PAYLOAD
+
+
+def _argtype(parse, what: str):
+    def convert(text: str):
+        try:
+            return parse(text)
+        except (SGIError, ValueError) as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    convert.__name__ = what
+    return convert
+
+
+def _port(text: str) -> int:
+    value = int(text)
+    if not 0 <= value <= 65535:
+        raise ValueError(f"{text} is not a port")
+    return value
+
+
+def _datagram(text: str) -> int:
+    value = int(text)
+    if not 256 <= value <= MAX_UDP_PAYLOAD:
+        raise ValueError(f"{text} is not in 256..{MAX_UDP_PAYLOAD}")
+    return value
+
+
+def _deadline(text: str) -> float:
+    value = parse_duration(text)
+    if not 0.1 <= value <= 3600:
+        raise ValueError(f"deadline {text} not within 0.1 s .. 1 h")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="sgi-client",
+        description=(
+            "Request a model from sgi-server over UDP and refine it progressively: each layer "
+            "is decoded as soon as the FEC blocks carrying it allow, and each refinement "
+            "leaves refine-NN.png (offscreen render), refine-NN.ply and .glb and a line in "
+            "progress.jsonl in --out. At the deadline (or when the server ends the stream) "
+            "what arrived is decoded with lost slices concealed; summary.json has the "
+            "totals, the time to the first preview and to the final quality."
+        ),
+    )
+    p.add_argument(
+        "--server", required=True, type=_argtype(parse_host_port, "HOST:PORT"),
+        help="the server, HOST:PORT",
+    )  # fmt: skip
+    p.add_argument("--model", required=True, help="model name (a file stem in its --models)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p.add_argument(
+        "--deadline", type=_argtype(_deadline, "duration"), default=10.0,
+        help="stop waiting this long after the request, e.g. 10s, 2500ms (default 10s)",
+    )  # fmt: skip
+    p.add_argument(
+        "--preview-port", type=_argtype(_port, "port"),
+        help="serve a live MJPEG preview of the refinements on this HTTP port",
+    )  # fmt: skip
+    p.add_argument("--preview-host", default="127.0.0.1", help="preview address (127.0.0.1)")
+    p.add_argument(
+        "--datagram", type=_argtype(_datagram, "datagram size"), default=DEFAULT_MAX_DATAGRAM,
+        help=f"largest datagram to accept (default {DEFAULT_MAX_DATAGRAM})",
+    )  # fmt: skip
+    p.add_argument(
+        "--no-render", action="store_true", help="write meshes and progress but no renders"
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    return p
+
+
+class StreamClient:
+    """Run one :class:`ClientSession` over a socket and write its refinements."""
+
+    def __init__(self, session: ClientSession, make_writer, preview=None, log=None):
+        self.session, self.preview = session, preview
+        # Made when the manifest arrives, so a refused request leaves no output behind.
+        self.make_writer = make_writer
+        self.writer = None
+        self.log = log or (lambda text: None)
+        self.error: str | None = None
+        self.ended: StreamEnded | None = None
+        self._wake = asyncio.Event()
+        self._refined_layers = 0
+        self._refining: asyncio.Task | None = None
+        self._refine_again = False
+
+    async def run(self, server: tuple[str, int]) -> dict:
+        loop = asyncio.get_running_loop()
+        sock = await asyncio_dgram.connect(server)
+        receiver = asyncio.create_task(self._receive(sock, loop))
+        try:
+            await self._loop(sock, loop)
+        finally:
+            receiver.cancel()
+            sock.close()
+        if self._refining is not None:
+            await self._refining
+        return await self._finish()
+
+    async def _receive(self, sock, loop) -> None:
+        while True:
+            try:
+                data, _ = await sock.recv()
+            except asyncio_dgram.TransportClosed:
+                return
+            except OSError:
+                continue  # ICMP port unreachable before the server is up: keep trying
+            self.session.receive_datagram(data, None, loop.time())
+            self._wake.set()
+
+    async def _loop(self, sock, loop) -> None:
+        s = self.session
+        while True:
+            now = loop.time()
+            timer = s.get_timer()
+            if timer is not None and timer <= now:
+                s.handle_timer(now)
+            for data in s.datagrams_to_send(now):
+                try:
+                    await sock.send(data)
+                except (OSError, asyncio_dgram.TransportClosed):
+                    pass  # retransmission timers cover it
+            while (event := s.next_event()) is not None:
+                if isinstance(event, UnitsRecovered):
+                    if event.layers_complete > self._refined_layers:
+                        self._schedule_refine()
+                elif isinstance(event, ServerError):
+                    self.error = event.message
+                elif isinstance(event, StreamEnded):
+                    self.ended = event
+            if s.state == "closed":
+                return
+            timer = s.get_timer()
+            delay = 0.05 if timer is None else max(0.0, timer - loop.time())
+            self._wake.clear()
+            try:
+                await asyncio.wait_for(self._wake.wait(), delay)
+            except TimeoutError:
+                pass
+
+    def _schedule_refine(self) -> None:
+        if self._refining is not None and not self._refining.done():
+            self._refine_again = True
+            return
+        self._refining = asyncio.create_task(self._refine())
+
+    async def _refine(self, final: bool = False) -> None:
+        while True:
+            self._refine_again = False
+            s = self.session
+            units = dict(s.units)
+            t0 = time.perf_counter()
+            partial = await asyncio.to_thread(decode_units, s.manifest, units)
+            if self.writer is None:
+                self.writer = self.make_writer()
+            better = partial.layers_complete > self._refined_layers
+            final = final or partial.exact  # everything is here: nothing will refine it
+            if partial.decoded is not None and (final or better):
+                self._refined_layers = max(self._refined_layers, partial.layers_complete)
+                counters = {**s.counters(), "slices_concealed": partial.slices_concealed}
+                extra = {"units_received": len(units), "units_total": s.manifest.n_units,
+                         "exact": partial.exact}  # fmt: skip
+                record, png = await asyncio.to_thread(
+                    self.writer.write, partial.decoded, partial.layers_complete, counters,
+                    final, time.perf_counter() - t0, extra,
+                )  # fmt: skip
+                self.log(
+                    f"refinement {record.index}: {record.layers_complete}/{record.layers_total}"
+                    f" layers complete at {record.seconds:.2f} s"
+                )
+                if self.preview is not None and png is not None:
+                    self.preview.publish(png, info={"layers": record.layers_complete})
+            if final or not self._refine_again:
+                return
+
+    async def _finish(self) -> dict:
+        s = self.session
+        if s.manifest is not None and self.writer is None:
+            self.writer = self.make_writer()
+        last = self.writer.refinements[-1] if self.writer and self.writer.refinements else None
+        if s.manifest is not None and (last is None or not last.final):
+            # The final refinement: everything, exact or concealed, marked final.
+            await self._refine(final=True)
+        partial = decode_units(s.manifest, dict(s.units)) if s.manifest is not None else None
+        totals = {
+            "model": s.model,
+            **s.counters(),
+            "slices_concealed": 0 if partial is None else partial.slices_concealed,
+            "units_received": len(s.units),
+            "units_total": 0 if s.manifest is None else s.manifest.n_units,
+            "layers_complete": 0 if partial is None else partial.layers_complete,
+            "layers_total": 0 if s.manifest is None else s.manifest.n_layers,
+            "complete": s.complete,
+            "end": None if self.ended is None else self.ended.reason,
+            "close_acknowledged": None if self.ended is None else self.ended.acknowledged,
+            "deadline_reached": bool(s.close_reason.startswith("deadline")),
+            "datagrams_dropped": s.dropped,
+            "error": self.error,
+        }
+        return totals if self.writer is None else self.writer.finish(totals)
+
+
+async def run(args) -> int:
+    from client.refine import RefinementWriter
+
+    log = (lambda t: None) if args.quiet else (lambda t: print(t, file=sys.stderr, flush=True))
+    loop = asyncio.get_running_loop()
+    started = loop.time()
+    preview = None
+    if args.preview_port is not None:
+        from client.preview import PreviewServer
+
+        preview = PreviewServer(args.preview_host, args.preview_port)
+        await preview.start()
+        log(f"preview on http://{args.preview_host}:{preview.address[1]}/")
+    request_time = time.monotonic()
+
+    def make_writer():
+        return RefinementWriter(
+            args.out, started=request_time, render_size=None if args.no_render else (640, 480)
+        )
+
+    session = ClientSession(args.model, started, max_datagram=args.datagram,
+                            deadline=args.deadline)  # fmt: skip
+    client = StreamClient(session, make_writer, preview, log)
+    try:
+        summary = await client.run(args.server)
+    finally:
+        if preview is not None:
+            await preview.close()
+    print(json.dumps(summary), flush=True)
+    if client.error is not None:
+        print(f"sgi-client: error: the server says: {client.error}", file=sys.stderr)
+        return 2
+    if session.manifest is None:
+        print(f"sgi-client: error: {session.close_reason or 'no manifest'}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        check_output_dir(args.out)
+        return asyncio.run(run(args))
+    except SGIError as exc:
+        print(f"sgi-client: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,251 @@
+"""``sgi-server``: stream every model in a directory over UDP to many clients at once."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import hashlib
+import json
+import signal
+import sys
+from pathlib import Path
+
+from common.container import read_container
+from common.errors import SGIError
+from common.mesh import SUPPORTED_SUFFIXES
+from common.session import ServedModel, ServerConfig, ServerEndpoint
+from common.streaming import StreamableModel
+from common.units import parse_rate
+from common.wire import DEFAULT_MAX_DATAGRAM, MAX_UDP_PAYLOAD
+
+#: Version of the on-disk encode cache; bump when the encode options change meaning.
+CACHE_VERSION = 1
+DEFAULT_CACHE = Path.home() / ".cache" / "sgi" / "server"
+
+
+def _argtype(parse, what: str):
+    def convert(text: str):
+        try:
+            return parse(text)
+        except (SGIError, ValueError) as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    convert.__name__ = what
+    return convert
+
+
+def _fraction(text: str) -> float:
+    value = float(text)
+    if not 0.0 <= value <= 0.5:
+        raise ValueError(f"{text} is not in [0, 0.5]")
+    return value
+
+
+def _burst(text: str) -> float:
+    value = float(text)
+    if not 1.0 <= value <= 16.0:
+        raise ValueError(f"{text} is not in [1, 16]")
+    return value
+
+
+def _int_range(low: int, high: int):
+    def convert(text: str) -> int:
+        value = int(text)
+        if not low <= value <= high:
+            raise ValueError(f"{text} is not in {low}..{high}")
+        return value
+
+    return convert
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="sgi-server",
+        description=(
+            "Stream spectral geometry images over UDP. At start every mesh ("
+            + ", ".join(SUPPORTED_SUFFIXES)
+            + ") in --models is encoded as an SGI (the layers, their JPEG 2000 codestreams; "
+            "cached on disk by content and options), and every .sgi there is loaded as it is; "
+            "the first FEC blocks are protected for the assumed channel. Then each client is "
+            "validated by a stateless cookie (answers to unvalidated addresses stay within 3x "
+            "what they sent), gets the manifest and then its blocks, paced at --rate by its own "
+            "token bucket; its receiver reports set the protection of the blocks still to send "
+            "and which units to repair. One JSON line per finished session on stderr. SIGINT or "
+            "SIGTERM closes every session and exits."
+        ),
+    )
+    p.add_argument("--models", required=True, metavar="DIR", help="directory of meshes / .sgi")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    p.add_argument(
+        "--port", type=_argtype(_int_range(0, 65535), "port"), default=9000,
+        help="UDP port (default 9000; 0 picks a free one, printed on stdout)",
+    )  # fmt: skip
+    p.add_argument(
+        "--rate", type=_argtype(parse_rate, "rate"), default=2e6,
+        help="send rate per client in bits per second, tc units (default 2Mbit)",
+    )  # fmt: skip
+    p.add_argument(
+        "--bpp", type=float, default=1.0,
+        help="budget of meshes encoded at start, bits per top-layer pixel (default 1.0)",
+    )  # fmt: skip
+    p.add_argument(
+        "--res", nargs=3, default=["64", "64", "128"], metavar="N",
+        help="layer resolutions of meshes encoded at start (default 64 64 128)",
+    )  # fmt: skip
+    p.add_argument(
+        "--tile-size", type=_argtype(_int_range(16, 4096), "tile size"), default=32,
+        help="JPEG 2000 tile (GOM slice) side for meshes encoded at start (default 32)",
+    )  # fmt: skip
+    p.add_argument(
+        "--datagram", type=_argtype(_int_range(256, MAX_UDP_PAYLOAD), "datagram size"),
+        default=DEFAULT_MAX_DATAGRAM,
+        help=f"largest datagram sent, bytes (default {DEFAULT_MAX_DATAGRAM})",
+    )  # fmt: skip
+    p.add_argument(
+        "--block-packets", type=_argtype(_int_range(2, 255), "block packets"), default=32,
+        help="packets per FEC block (default 32)",
+    )  # fmt: skip
+    p.add_argument(
+        "--assume-loss", type=_argtype(_fraction, "loss"), default=0.05,
+        help="loss rate assumed until a client reports (default 0.05)",
+    )  # fmt: skip
+    p.add_argument(
+        "--assume-burst", type=_argtype(_burst, "burst"), default=2.0,
+        help="mean burst length assumed until a client reports (default 2)",
+    )  # fmt: skip
+    p.add_argument(
+        "--no-adapt", action="store_true",
+        help="keep the assumed channel for the whole stream (the non-adaptive baseline)",
+    )  # fmt: skip
+    p.add_argument("--eep", action="store_true", help="equal instead of unequal protection")
+    p.add_argument(
+        "--max-sessions", type=_argtype(_int_range(1, 100000), "sessions"), default=256,
+        help="concurrent sessions at most (default 256; more get a busy error)",
+    )  # fmt: skip
+    p.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE, help="encode cache")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    return p
+
+
+def _check(args) -> None:
+    models = Path(args.models)
+    if not models.is_dir():
+        raise SGIError(f"--models {args.models}: not a directory")
+    if not (args.bpp > 0 and args.bpp < 64):
+        raise SGIError(f"--bpp must be in (0, 64), not {args.bpp}")
+    for r in args.res:
+        if not r.isdigit() or not 16 <= int(r) <= 4096:
+            raise SGIError(f"--res: {r} is not a side of 16..4096 pixels")
+    files = model_files(models)
+    if not files:
+        raise SGIError(f"--models {args.models}: no .sgi or mesh files")
+
+
+def model_files(directory: Path) -> list[Path]:
+    suffixes = {*SUPPORTED_SUFFIXES, ".sgi"}
+    return sorted(p for p in directory.iterdir() if p.is_file() and p.suffix.lower() in suffixes)
+
+
+def _encode_options(args) -> list[str]:
+    return ["--res", *args.res, "--bpp", str(args.bpp), "--tile-size", str(args.tile_size)]
+
+
+async def encode_mesh(path: Path, args, log) -> Path:
+    """The mesh's .sgi from the cache, or encoded by ``sgi encode`` in a child process."""
+    options = _encode_options(args)
+    digest = hashlib.sha256(path.read_bytes())
+    digest.update(json.dumps([CACHE_VERSION, options]).encode())
+    out = args.cache_dir / f"{path.stem}-{digest.hexdigest()[:16]}.sgi"
+    if out.exists():
+        log(f"{path.name}: cached encode {out}")
+        return out
+    args.cache_dir.mkdir(parents=True, exist_ok=True)
+    log(f"{path.name}: encoding ({' '.join(options)})")
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "common.cli", "encode", str(path), "-o", str(out), *options,
+        stdout=asyncio.subprocess.DEVNULL,
+        stderr=asyncio.subprocess.DEVNULL if args.quiet else None,
+    )  # fmt: skip
+    if await proc.wait() != 0:
+        raise SGIError(f"{path.name}: sgi encode failed (status {proc.returncode})")
+    return out
+
+
+async def load_models(args, config: ServerConfig, log) -> dict[str, ServedModel]:
+    """Every model in ``--models``, cut into units; first-pass blocks precomputed."""
+    files = model_files(Path(args.models))
+    models: dict[str, ServedModel] = {}
+    for i, path in enumerate(files, 1):
+        log(f"model {i}/{len(files)}: {path.name}")
+        sgi = path if path.suffix.lower() == ".sgi" else await encode_mesh(path, args, log)
+        container = await asyncio.to_thread(read_container, sgi)
+        model = await asyncio.to_thread(StreamableModel.from_container, path.stem, container)
+        if path.stem in models:
+            raise SGIError(f"two models are named {path.stem!r}")
+        served = models[path.stem] = ServedModel(model, config)
+        blocks = await asyncio.to_thread(precompute_first_pass, served, config)
+        log(
+            f"{path.stem}: {len(model.units)} units, {int(model.sizes.sum())} layer bytes, "
+            f"manifest {len(model.manifest)} bytes, {blocks} blocks precomputed"
+        )
+    return models
+
+
+def precompute_first_pass(served: ServedModel, config: ServerConfig) -> int:
+    """Blocks of the first pass at the assumed channel (what every session starts with)."""
+    from common.streaming import channel_key
+
+    cache = served.cache(config.max_datagram)
+    pending = list(range(len(served.model.units)))
+    count = 0
+    while pending:
+        block = cache.compute(cache.key(pending, channel_key(*config.prior), config.equal))
+        sent = set(block.unit_ids)
+        pending = [u for u in pending if u not in sent]
+        count += 1
+    return count
+
+
+async def run(args) -> int:
+    log = (lambda line: None) if args.quiet else (lambda t: print(t, file=sys.stderr, flush=True))
+    config = ServerConfig(
+        rate=args.rate / 8.0,
+        n_packets=args.block_packets,
+        max_datagram=args.datagram,
+        prior=(args.assume_loss, args.assume_burst),
+        adaptive=not args.no_adapt,
+        equal=args.eep,
+        max_sessions=args.max_sessions,
+    )
+    models = await load_models(args, config, log)
+    endpoint = ServerEndpoint(models, config)
+    from server.service import StreamServer
+
+    server = StreamServer(endpoint, log=lambda line: print(line, file=sys.stderr, flush=True))
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, server.stop)
+    started = loop.create_future()
+    task = asyncio.create_task(server.serve(args.host, args.port, started))
+    host, port = await started
+    print(json.dumps({"listening": f"{host}:{port}", "models": sorted(models)}), flush=True)
+    await task
+    print(json.dumps({"stopped": True, "sessions": len(server.sessions_ended)}), flush=True)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        _check(args)
+        return asyncio.run(run(args))
+    except SGIError as exc:
+        print(f"sgi-server: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
