@@ -51,12 +51,31 @@ def test_rd_study_on_spot_writes_csv_plots_and_strip(tmp_path, tmp_path_factory)
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
-    assert sorted(result["files"]) == ["rd.csv", "rd_dH.png", "rd_psnr.png", "strip.png"]
+    assert sorted(result["files"]) == [
+        "rd.csv", "rd_dH.png", "rd_p2s.png", "rd_psnr.png", "strip.png"
+    ]  # fmt: skip
     for name in result["files"]:
         assert (out / name).stat().st_size > 0
     with open(out / "rd.csv") as fh:
         rows = list(csv.DictReader(fh))
-    assert [r["config"] for r in rows] == ["GI-96"] * 3 + ["SGI-48/96"] * 3
+    assert [r["config"] for r in rows] == ["GI-96"] * 3 + ["SGI-48/96"] * 3 + ["Draco"] * 3
+    for r in rows:
+        # Every codec in the connectivity-free measure; Hausdorff >= RMS.
+        assert 0 < float(r["p2s_rms"]) <= float(r["hausdorff"])
+    for r in rows[:6]:
+        # A grid-only file is the layers and a header; the full one adds the
+        # connectivity; the grid mesh is measured too.
+        assert int(r["layer_bytes"]) < int(r["grid_file_bytes"]) < int(r["file_bytes"])
+        assert int(r["grid_file_bytes"]) - int(r["layer_bytes"]) < 2000
+        assert float(r["grid_p2s_rms"]) > 0
+    draco = rows[6:]
+    for r in draco:
+        budget = int(round(float(r["bpp_target"]) * 96 * 96 / 8))
+        assert int(r["file_bytes"]) <= int(r["target_bytes"]) == budget
+        assert r["d_H"] == "" and int(r["draco_bits"]) in (8, 9, 10, 11, 12, 14, 16)
+    p2s = [float(r["p2s_rms"]) for r in draco]
+    assert p2s == sorted(p2s, reverse=True)
+    assert set(result["least_p2s_rms"]) == {"0.5", "1.5", "3"}
     for config in ("GI-96", "SGI-48/96"):
         mine = [r for r in rows if r["config"] == config]
         assert all(r["error"] == "" for r in mine)
