@@ -1,0 +1,225 @@
+"""Datagrams of the streaming protocol: golden bytes, round trips, every truncation, fuzz."""
+
+from __future__ import annotations
+
+import struct
+import zlib
+
+import numpy as np
+import pytest
+
+from common import wire
+from common.errors import ProtocolError, SGIError
+
+CID = 0x0123456789ABCDEF
+
+SAMPLES = [
+    wire.Request(CID, "spot", 1200, 0),
+    wire.Request.padded(CID, "armadillo", 1200, 1000),
+    wire.Challenge(CID, bytes(range(20))),
+    wire.Echo(CID, b"\x01" * 20, "spot", 900),
+    wire.ManifestChunk(CID, 3, 10, 11_000, b"manifest bytes"),
+    wire.Data(CID, 77, 0, 5, 2, 16, 40, 1, 2, ((3, 4), (2, 9)), bytes(range(100))),
+    wire.Report(CID, 100, 25, 125, 0.25, 2.5, (1, 7), (40, 41, 42)),  # f32-exact
+    wire.Report(CID, 0, 0, 0, 0.0, 0.0),
+    wire.Close(CID, wire.CloseReason.DEADLINE, "deadline"),
+    wire.CloseAck(CID),
+    wire.Error(CID, wire.ErrorCode.UNKNOWN_MODEL, "no model 'x'"),
+]
+
+
+def test_header_layout_is_the_documented_one():
+    data = bytes(wire.CloseAck(CID))
+    # magic, version 1, type 8, flags 0, reserved 0, connection id, length 0, CRC-32.
+    assert data[:16] == b"SG\x01\x08\x00\x00" + CID.to_bytes(8, "big") + b"\x00\x00"
+    assert data[16:] == struct.pack(">I", zlib.crc32(data[:16]))
+    assert len(data) == wire.OVERHEAD == 20
+
+
+def test_golden_data_packet():
+    packet = wire.Data(CID, 0x01020304, 7, 0x0A0B, 2, 16, 0x0102, 1, 3, ((5, 4),), b"\xaa\xbb")
+    body = (
+        b"SG\x01\x05\x00\x00" + CID.to_bytes(8, "big") + struct.pack(">H", 15 + 3 + 2)
+        + bytes.fromhex("01020304" "0007" "0a0b" "02" "10" "0102" "01" "03" "01")
+        + bytes.fromhex("0005" "04") + b"\xaa\xbb"
+    )  # fmt: skip
+    golden = body + struct.pack(">I", zlib.crc32(body))
+    assert bytes(packet) == golden
+    assert wire.parse_datagram(golden) == packet
+
+
+@pytest.mark.parametrize("packet", SAMPLES, ids=lambda p: type(p).__name__)
+def test_round_trip(packet):
+    data = bytes(packet)
+    parsed = wire.parse_datagram(data)
+    assert parsed == packet
+    assert bytes(parsed) == data
+
+
+def test_padded_request_is_the_asked_size():
+    assert len(bytes(wire.Request.padded(CID, "spot", 1200, 1200))) == 1200
+
+
+@pytest.mark.parametrize("packet", SAMPLES, ids=lambda p: type(p).__name__)
+def test_every_truncation_and_extension_raises(packet):
+    data = bytes(packet)
+    for n in range(len(data)):
+        with pytest.raises(ProtocolError):
+            wire.parse_datagram(data[:n])
+    with pytest.raises(ProtocolError, match="header says"):
+        wire.parse_datagram(data + b"\0")
+
+
+def _reframe(data: bytes) -> bytes:
+    """Recompute the CRC so a mutation reaches the field checks."""
+    body = data[:-4]
+    return body + struct.pack(">I", zlib.crc32(body))
+
+
+def _with_payload(ptype: int, payload: bytes) -> bytes:
+    head = wire.HEADER.pack(wire.MAGIC, wire.PROTOCOL_VERSION, ptype, 0, 0, CID, len(payload))
+    return head + payload + struct.pack(">I", zlib.crc32(head + payload))
+
+
+def test_invalid_variants_have_exact_messages():
+    good = bytearray(bytes(wire.CloseAck(CID)))
+    cases = []
+    bad = bytearray(good)
+    bad[0] = ord("X")
+    cases.append((_reframe(bytes(bad)), "not an SGI datagram (bad magic)"))
+    bad = bytearray(good)
+    bad[2] = 9
+    cases.append((_reframe(bytes(bad)), "protocol version 9 is not supported (1)"))
+    bad = bytearray(good)
+    bad[3] = 99
+    cases.append((_reframe(bytes(bad)), "unknown datagram type 99"))
+    bad = bytearray(good)
+    bad[4] = 1
+    cases.append((_reframe(bytes(bad)), "unknown flags 0x01"))
+    bad = bytearray(good)
+    bad[5] = 1
+    cases.append((_reframe(bytes(bad)), "reserved header byte is not zero"))
+    bad = bytearray(good)
+    bad[-1] ^= 1
+    cases.append((bytes(bad), "CRC mismatch: the datagram is corrupt"))
+    cases.append((b"\0" * 5, "datagram of 5 bytes is shorter than 20"))
+    # Field checks behind a valid CRC.
+    data_type = wire.PacketType.DATA
+    head = struct.pack(">IHHBBHBBB", 1, 0, 0, 20, 16, 0, 1, 1, 1)
+    cases.append(
+        (_with_payload(data_type, head + b"\x00\x01\x04x"), "data: packet 20 of a 16-packet block")
+    )
+    head = struct.pack(">IHHBBHBBB", 1, 0, 0, 0, 16, 0, 1, 1, 2)
+    cases.append(
+        (
+            _with_payload(data_type, head + b"\x00\x01\x09\x00\x01\x04x"),
+            "data: run of 1 units at w = 4 in a 16-packet block (w must be 1..N and not decrease)",
+        )
+    )
+    cases.append(
+        (
+            _with_payload(wire.PacketType.MANIFEST, struct.pack(">HHI", 5, 5, 10) + b"x"),
+            "manifest chunk 5 of 5",
+        )
+    )
+    cases.append(
+        (_with_payload(wire.PacketType.REQUEST, b"\x00\x03abc"), "request: metadata is not msgpack")
+    )
+    meta = b"\x00\x01\x90"  # msgpack empty array
+    cases.append((_with_payload(wire.PacketType.REQUEST, meta), "request: metadata is not a map"))
+    cases.append(
+        (
+            _with_payload(wire.PacketType.CHALLENGE, b"\x05ab"),
+            "challenge: cookie needs 5 bytes at offset 1, 2 remain",
+        )
+    )
+    report = struct.pack(">IIIffH", 1, 1, 2, float("nan"), 1.0, 0) + b"\x00\x00"
+    cases.append(
+        (_with_payload(wire.PacketType.REPORT, report), "report: loss rate nan not in [0, 1]")
+    )
+    cases.append((_with_payload(wire.PacketType.CLOSE, b"\x00\xff"), "close: message is not UTF-8"))
+    for data, message in cases:
+        with pytest.raises(ProtocolError) as info:
+            wire.parse_datagram(data)
+        assert str(info.value).startswith(message), (str(info.value), message)
+        assert isinstance(info.value, SGIError)
+
+
+def test_request_metadata_is_checked():
+    import msgpack
+
+    def request(meta) -> bytes:
+        body = msgpack.packb(meta)
+        return _with_payload(wire.PacketType.REQUEST, struct.pack(">H", len(body)) + body)
+
+    for meta, message in [
+        ({"model": "spot"}, "request: metadata keys must be model and datagram"),
+        ({"model": "", "datagram": 1200}, "request: model name must be 1..200 characters"),
+        ({"model": "s", "datagram": 10}, "request: datagram size 10 not in 256..65507"),
+        ({"model": "s", "datagram": True}, "request: datagram size must be an int"),
+    ]:
+        with pytest.raises(ProtocolError, match="^" + message.replace(".", r"\.")):
+            wire.parse_datagram(request(meta))
+    with pytest.raises(ProtocolError, match="padding is not zero"):
+        wire.parse_datagram(
+            _reframe(bytes(wire.Request.padded(CID, "s", 300, 1200))[:-5] + b"\x01" + b"\0" * 4)
+        )
+
+
+def test_writers_refuse_what_the_parser_would():
+    for packet in [
+        wire.Data(CID, 0, 0, 0, 0, 16, 0, 1, 1, ((1, 17),), b"x"),
+        wire.Data(CID, 0, 0, 0, 0, 16, 0, 2, 1, ((1, 1),), b"x"),
+        wire.Data(CID, 0, 0, 0, 0, 16, 0, 1, 1, (), b"x"),
+        wire.Report(CID, 1, 1, 1, 1.5, 1.0),
+        wire.ManifestChunk(CID, 0, 1, 5, b"too long"),
+        wire.Challenge(CID, b"x" * 65),
+        wire.Close(CID, 300),
+        wire.CloseAck(1 << 64),
+    ]:
+        with pytest.raises(ProtocolError):
+            bytes(packet)
+
+
+def test_cookie_binds_address_connection_and_time():
+    jar = wire.CookieJar(b"k" * 32, lifetime=10.0)
+    addr = ("127.0.0.1", 5000)
+    cookie = jar.issue(addr, CID, now=100.0)
+    assert len(cookie) == 20
+    assert jar.valid(cookie, addr, CID, now=105.0)
+    assert not jar.valid(cookie, ("127.0.0.1", 5001), CID, now=105.0)
+    assert not jar.valid(cookie, ("127.0.0.2", 5000), CID, now=105.0)
+    assert not jar.valid(cookie, addr, CID + 1, now=105.0)
+    assert not jar.valid(cookie, addr, CID, now=110.5)  # expired
+    assert not jar.valid(cookie[:-1] + bytes([cookie[-1] ^ 1]), addr, CID, now=101.0)
+    assert not wire.CookieJar(b"j" * 32).valid(cookie, addr, CID, now=101.0)
+
+
+def test_fuzz_parses_or_raises_protocol_error():
+    rng = np.random.default_rng(20261212)
+    seeds = [bytes(p) for p in SAMPLES]
+    parsed = 0
+    for i in range(6000):
+        base = bytearray(seeds[i % len(seeds)])
+        kind = i % 4
+        if kind == 0:  # random bytes with a valid frame
+            payload = rng.integers(0, 256, int(rng.integers(0, 80)), dtype=np.uint8).tobytes()
+            data = _with_payload(int(rng.integers(1, 11)), payload)
+        elif kind == 1:  # flips, CRC fixed so the field checks are reached
+            for _ in range(int(rng.integers(1, 4))):
+                base[int(rng.integers(0, len(base) - 4))] ^= 1 << int(rng.integers(0, 8))
+            data = _reframe(bytes(base))
+        elif kind == 2:  # truncate the payload, CRC and length fixed
+            cut = int(rng.integers(16, len(base) - 3))
+            body = bytearray(base[:cut])
+            struct.pack_into(">H", body, 14, cut - 16)
+            data = bytes(body) + struct.pack(">I", zlib.crc32(bytes(body)))
+        else:  # pure noise
+            data = rng.integers(0, 256, int(rng.integers(0, 200)), dtype=np.uint8).tobytes()
+        try:
+            packet = wire.parse_datagram(data)
+        except ProtocolError:
+            continue
+        parsed += 1
+        assert bytes(packet) == data  # whatever parses is canonical
+    assert parsed > 100
