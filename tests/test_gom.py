@@ -19,7 +19,9 @@ TILE = 32
 @pytest.fixture(scope="module")
 def spot(load_shared, tmp_path_factory):
     mesh = load_shared("spot")
-    basis = manifold_harmonics(mesh, 120, cache_dir=tmp_path_factory.mktemp("gom-harmonics"))
+    # Shared with test_codec and test_table1: one eigen-solve of spot per session.
+    cache = tmp_path_factory.getbasetemp() / "issue4-harmonics"
+    basis = manifold_harmonics(mesh, 120, cache_dir=cache)
     param = parameterize(mesh.unit_vertices, mesh.faces)
     return mesh, param, basis
 

@@ -1,0 +1,94 @@
+"""``sgi study table1`` (issue 5) on a small configuration: files, ranges, constraints."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from common.channel import GilbertElliott
+from common.cli import main
+
+SMALL = [
+    "--gi-size", "128", "--sgi-sizes", "64", "64", "128", "--tile-size", "64",
+    "--packet-size", "16", "--bpp", "0.4", "0.55", "--loss", "0.02", "0.2",
+    "--source-bpp", "0.2", "0.3", "0.4", "--tolerances", "0.04", "0.03", "--m-max", "120",
+]  # fmt: skip
+RUNS = 60
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    base = tmp_path_factory.mktemp("table1")
+    # Shared with test_codec and test_gom: one eigen-solve of spot per session.
+    cache = tmp_path_factory.getbasetemp() / "issue4-harmonics"
+    out = base / "out"
+    capture = base / "stdout.json"
+    import contextlib
+    import io
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        code = main(
+            ["study", "table1", "--out", str(out), "--runs", str(RUNS), "--seed", "3",
+             "--cache-dir", str(cache), "--json", *SMALL]
+        )  # fmt: skip
+    capture.write_text(buf.getvalue())
+    assert code == 0
+    return out, json.loads(buf.getvalue())
+
+
+def test_writes_its_files_and_one_row_per_cell(study):
+    out, result = study
+    assert sorted(p.name for p in out.iterdir()) == ["table1.csv", "table1.md", "table1.png"]
+    rows = list(csv.DictReader((out / "table1.csv").open()))
+    assert len(rows) == 2 * 2 * 2 * 2
+    assert {(r["codec"], r["scheme"]) for r in rows} == {
+        (c, s) for c in ("GI", "SGI") for s in ("EEP", "UEP")
+    }
+    table = (out / "table1.md").read_text()
+    assert "| 0.40 (SGI) |" in table and "| UEP bpp |" in table
+    assert (out / "table1.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert set(result["findings"]) >= {"sgi_above_gi_cells", "uep_at_least_eep_cells"}
+
+
+def test_allocations_respect_the_order_and_the_budget(study):
+    _, result = study
+    for row in result["cells"]:
+        assert row["runs"] == RUNS
+        w = [int(x) for x in row["source_rows"].split("/")]
+        sent = [x for x in w if x]
+        assert w[: len(sent)] == sent, "only a suffix of units may be left out"
+        assert sent == sorted(sent), "r_1 >= r_2 >= ...: w must not decrease"
+        if row["scheme"] == "EEP":
+            assert len(set(w)) == 1
+        n, m = row["n_packets"], row["packet_size"]
+        sizes = [int(x) for x in row["unit_bytes"].split("/")]
+        columns = sum(-(-s // x) for s, x in zip(sizes, w, strict=True) if x)
+        assert row["used_bytes"] == n * columns <= n * m <= row["budget_bytes"]
+
+
+def test_numbers_are_in_range_and_agree_with_the_channel(study):
+    _, result = study
+    levels = result["unit_levels_db"]
+    for row in result["cells"]:
+        level = levels[row["codec"]][f"{row['source_bpp']:g}"]["db"]
+        assert row["min_db"] - 1e-9 <= row["mean_db"] <= max(level) + 1e-9
+        assert row["std_db"] >= 0 and 0 <= row["layer1_lost"] <= 1
+        assert row["lossless_db"] == pytest.approx(level[-1])
+        if row["codec"] == "SGI":
+            # Layer 1 is one tile: it is lost exactly when more than N - w_1 packets are.
+            w1 = int(row["source_rows"].split("/")[0])
+            channel = GilbertElliott.from_loss_and_burst(row["loss"], row["burst"])
+            p = 1.0 - np.cumsum(channel.loss_pmf(row["n_packets"]))[row["n_packets"] - w1]
+            assert abs(row["layer1_lost"] - p) <= 4 * np.sqrt(p * (1 - p) / RUNS) + 0.02
+
+
+def test_bad_arguments_exit_2_and_write_nothing(tmp_path, capsys):
+    out = tmp_path / "never"
+    for bad in (["--packet-size", "1"], ["--loss", "1.5"], ["--runs", "0"], ["--burst", "0.5"]):
+        assert main(["study", "table1", "--out", str(out), *bad]) == 2
+        assert "error" in capsys.readouterr().err
+        assert not out.exists()
