@@ -41,6 +41,7 @@ does; with everything received it gives exactly the same vertices.
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -61,6 +62,9 @@ MAX_PIECES = 1 << 17
 DEFAULT_TARGET_PACKETS = 48
 #: Piece ``tile`` value of a main header.
 HEADER_TILE = -1
+#: JPEG 2000 COM (comment) marker: OpenJPEG's "Created by OpenJPEG version 2.5.0",
+#: 39 of the 141 bytes of a main header, which no decoder needs.
+COM_MARKER = 0xFF64
 #: Concealment methods :func:`decode_recovered` knows (see :mod:`common.conceal`).
 CONCEAL_METHODS = ("harmonic", "zero", "none")
 
@@ -127,6 +131,21 @@ class GOMUnits:
         return self.payloads[unit][piece.offset : piece.offset + piece.length]
 
 
+def strip_comments(main_header: bytes) -> bytes:
+    """A validated main header (from :func:`common.jp2k.split_slices`) without COM markers.
+
+    At Table 1's budgets a layer is 0.5-2 kB, so the 39 bytes of OpenJPEG's
+    comment are 2-8 % of it; the decode is the same without them.
+    """
+    kept, offset = [main_header[:2]], 2
+    while offset + 4 <= len(main_header):
+        marker, length = struct.unpack_from(">HH", main_header, offset)
+        if marker != COM_MARKER:
+            kept.append(main_header[offset : offset + 2 + length])
+        offset += 2 + length
+    return b"".join(kept)
+
+
 def gom_units(container: Container, by_quality_layer: bool = False) -> GOMUnits:
     """Cut the container's layer codestreams into slices and gather them into units.
 
@@ -143,7 +162,8 @@ def gom_units(container: Container, by_quality_layer: bool = False) -> GOMUnits:
     -------
     GOMUnits
         Images with no codestream (a dropped layer) give no unit.  Unit order:
-        image by image, quality layer by quality layer.
+        image by image, quality layer by quality layer.  Main headers lose
+        their COM markers (:func:`strip_comments`).
 
     Raises
     ------
@@ -159,7 +179,7 @@ def gom_units(container: Container, by_quality_layer: bool = False) -> GOMUnits:
             continue
         try:
             parsed = jp2k.Codestream.parse(codestream)
-            header, _ = jp2k.split_slices(codestream)
+            header = strip_comments(jp2k.split_slices(codestream)[0])
         except CodecError as exc:
             raise GOMError(f"layer {k + 1}: {exc}") from None
         if by_quality_layer:

@@ -75,14 +75,16 @@ def test_units_cover_the_codestreams(sgi_container, gi_container):
     for k, unit in enumerate(units.slice_map.units):
         codestream = sgi_container.section(f"layer{k + 1}")
         header, slices = jp2k.split_slices(codestream)
-        assert unit[0].is_header and units.piece_bytes(k, 0) == header
+        assert unit[0].is_header and units.piece_bytes(k, 0) == gom.strip_comments(header)
         assert [units.piece_bytes(k, j) for j in range(1, len(unit))] == slices
-        # header + slices + EOC is the codestream (OpenJPEG writes no TLM here)
-        assert len(units.payloads[k]) == len(codestream) - 2
+        # header + slices + EOC is the codestream (OpenJPEG writes no TLM here),
+        # less OpenJPEG's 39-byte comment
+        assert b"OpenJPEG" in header and len(header) - len(gom.strip_comments(header)) == 39
+        assert len(units.payloads[k]) == len(codestream) - 2 - 39
     tiles = [len(u) - 1 for u in units.slice_map.units]
     assert tiles == [4, 4, 16]
     q = gom.gom_units(gi_container, by_quality_layer=True)
-    assert len(q.sizes) == 3 and sum(q.sizes) == len(gi_container.section("layer1")) - 2
+    assert len(q.sizes) == 3 and sum(q.sizes) == len(gi_container.section("layer1")) - 2 - 39
     assert [p.part for p in q.slice_map.units[2]] == [2] * 16
     with pytest.raises(GOMError, match="layer_tile_parts"):
         pixels = jp2k.decode(gi_container.section("layer1"))
