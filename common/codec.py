@@ -317,8 +317,13 @@ def encode_model(
         if key not in cache:
             layer = prepared.quantized[k]
             target = int(round(share * target_bytes))
+            # A layer that fits in one tile is one tile (OpenJPEG refuses a tile
+            # larger than the image), e.g. the 128-pixel layers with 256 tiles.
+            tile = (
+                None if tile_size is None or tile_size >= max(layer.pixels.shape[:2]) else tile_size
+            )
             try:
-                cache[key] = jp2k.encode_lossy(layer.pixels, target, tile_size)
+                cache[key] = jp2k.encode_lossy(layer.pixels, target, tile)
                 search.encodes += 1
             except CodecError as exc:
                 cache[key] = str(exc)

@@ -444,3 +444,12 @@ def test_grid_only_flag_needs_version_2_and_truncations_are_refused(encoded):
     header = {**grid.header, "mesh": {**grid.header["mesh"], "scale": -1.0}}
     with pytest.raises(ContainerError, match="scale must be positive"):
         codec.decode_container(Container(header, grid.sections, version=2))
+
+
+def test_a_layer_smaller_than_the_tile_is_one_tile(prepared):
+    # SGI_RES has 64-pixel layers under a 128 top: 128-pixel tiles must still code.
+    p = prepared["sgi"]
+    enc = codec.encode_model(p, codec.budget_bytes(p, bpp=1.0), 128, split=(0.25, 0.25, 0.5))
+    whole = codec.encode_model(p, codec.budget_bytes(p, bpp=1.0), None, split=(0.25, 0.25, 0.5))
+    for a, b in zip(enc.encodings, whole.encodings, strict=True):
+        assert a.codestream == b.codestream  # every layer fits one 128 tile
