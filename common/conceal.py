@@ -31,8 +31,12 @@ import scipy.sparse.linalg as spla
 from .errors import GOMError
 
 #: Per layer (the last entry repeats for higher layers): harmonic inpainting.
-#: ``python -m bench.conceal`` on spot (see its JSON): harmonic gave lower d_H
-#: than dropping the displacement on the higher layers too.
+#: ``python -m bench.conceal`` on spot (64-pixel tiles, 1 bpp, 8 seeded trials):
+#: 10 log10(1/d_H) with 1 / 2 lost slices of SGI layer 2 is 22.85 / 22.57 dB
+#: harmonic against 22.64 / 22.28 dB dropping the displacement (20.44 / 19.97
+#: unconcealed, 23.17 with nothing lost); layer 3 with 1 / 2 / 4 lost: 23.13 /
+#: 23.05 / 22.91 against 23.12 / 23.04 / 22.89; GI layer 1 with 1 / 2 / 4 lost:
+#: 24.17 / 23.24 / 21.78 harmonic, 12.08 / 10.37 / 9.10 unconcealed (25.25 whole).
 DEFAULT_METHODS = ("harmonic", "harmonic")
 
 
