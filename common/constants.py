@@ -64,3 +64,16 @@ JP2K_TILE_LADDER = (-3.0, -2.0, -1.5, -1.0, -0.5, 0.0, 0.5, 1.0, 2.0)
 #: 3.7 x with 32 (which cannot fit 0.2 bpp at all).  128 keeps the cost near a
 #: quarter while a 256 x 256 layer still has 4 slices and a 512 x 512 one 16.
 JP2K_DEFAULT_TILE_SIZE = 128
+
+#: Tile side for ``.sgi`` files and the rate-distortion study, where nothing
+#: is lost in transit (0: each layer is one tile).  Measured on the real layer
+#: images by ``python -m bench.layer_tiles`` (spot; bytes for the untiled
+#: image's PSNR at 0.2 / 0.4 / 0.8 bpp): 128-pixel tiles cost 1.61 / 1.57 /
+#: 1.37 x on a 256 x 256 GI, 2.10 / 1.72 / 1.42 x on a 512 x 512 GI, 1.29 /
+#: 1.21 / 1.17 x on SGI 128/128/256's top layer and 1.40 / 1.26 / 1.19 x on
+#: SGI 256/512's; 256-pixel tiles 1.37 / 1.24 / 1.14 x on the 512 GI.  End
+#: to end that is GI-512's d_H at 0.1 bpp 2.65 x (128 tiles) and 1.47 x (256)
+#: the untiled one's.  Streaming keeps JP2K_DEFAULT_TILE_SIZE (128): the GOM
+#: slices that loss conceals need several tiles per layer, and 256 would make
+#: every 256 x 256 layer a single slice.
+FILE_TILE_SIZE = 0

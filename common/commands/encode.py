@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 
 from .. import codec
-from ..constants import JP2K_DEFAULT_TILE_SIZE
+from ..constants import FILE_TILE_SIZE
 from ..container import Container
 from ..errors import SGIError
 from ..geometry_image import write_atomic
@@ -72,8 +72,9 @@ def register(sub) -> None:
     p.add_argument(
         "--tile-size",
         type=int,
-        default=JP2K_DEFAULT_TILE_SIZE,
-        help=f"JPEG 2000 tile side (GOM slices), 0 for one tile (default {JP2K_DEFAULT_TILE_SIZE})",
+        default=FILE_TILE_SIZE,
+        help=f"JPEG 2000 tile side, 0 for one tile per layer (default {FILE_TILE_SIZE}: a file "
+        "loses nothing in transit; tiles cost rate, see common/constants.py)",
     )
     p.add_argument(
         "--split",

@@ -28,7 +28,7 @@ import time
 import numpy as np
 
 from .. import codec, draco
-from ..constants import JP2K_DEFAULT_TILE_SIZE
+from ..constants import FILE_TILE_SIZE
 from ..errors import SGIError
 from ..geometry_image import grid_mesh, png_bytes_rgb8
 from ..metrics import compare, surface_distance
@@ -102,7 +102,13 @@ def register(sub) -> None:
         default=list(DEFAULT_BPP),
         help=f"budgets in bits per pixel (default {' '.join(map(str, DEFAULT_BPP))})",
     )
-    p.add_argument("--tile-size", type=int, default=JP2K_DEFAULT_TILE_SIZE, help="0: one tile")
+    p.add_argument(
+        "--tile-size",
+        type=int,
+        default=FILE_TILE_SIZE,
+        help=f"JPEG 2000 tile side, 0 for one tile per layer (default {FILE_TILE_SIZE}; "
+        "the streaming slices use 128)",
+    )
     p.add_argument(
         "--split-steps",
         type=int,
