@@ -255,7 +255,7 @@ class ServerSession:
         self.reported_burst = 0.0
         self.rounds = 0
         self.block_number = 0
-        self._control: deque[bytes] = deque()
+        self._control: deque[bytes | wire.ManifestChunk] = deque()
         self._queued_chunks: set[int] = set()
         self._data: deque[bytes] = deque()
         chunk = self.max_datagram - wire.OVERHEAD - wire._MANIFEST.size
@@ -309,7 +309,7 @@ class ServerSession:
             packet = wire.ManifestChunk(
                 self.connection_id, i, len(self._chunks), total, self._chunks[i]
             )
-            self._control.append(bytes(packet))
+            self._control.append(packet)  # numbered when it leaves
 
     # ------------------------------------------------------------ blocks
 
@@ -341,11 +341,11 @@ class ServerSession:
         if self._pass_done_at is None:
             self._pass_done_at = now
         heard_end = self._last_report_expected >= self.sequence
-        waited = now - self._pass_done_at
         self._wake_at = None
         # Wait for a report that saw the end of the pass (or four report periods).
-        if not heard_end and waited < 4 * DEFAULT_REPORT_INTERVAL:
-            self._wake_at = self._pass_done_at + 4 * DEFAULT_REPORT_INTERVAL
+        wait_until = self._pass_done_at + 4 * DEFAULT_REPORT_INTERVAL
+        if not heard_end and now < wait_until:  # same sum as the timer: no float spin
+            self._wake_at = wait_until
             return
         missing = self._last_missing if self._last_missing is not None else ()
         if missing and self.rounds < self.config.max_rounds:
@@ -399,12 +399,17 @@ class ServerSession:
         self.provide(now)
         while True:
             if self._control:
-                size = len(self._control[0])
-                if not self.bucket.take(size, now):
+                head = self._control[0]
+                if isinstance(head, wire.ManifestChunk):
+                    data = bytes(replace(head, sequence=self.sequence & 0xFFFFFFFF))
+                else:
+                    data = head
+                if not self.bucket.take(len(data), now):
                     break
-                data = self._control.popleft()
-                if data[3] == wire.PacketType.MANIFEST:
-                    self._queued_chunks.discard(_chunk(data))
+                self._control.popleft()
+                if isinstance(head, wire.ManifestChunk):
+                    self._queued_chunks.discard(head.index)
+                    self.sequence += 1
                 out.append(data)
             elif self._data:
                 packet = self._data[0]
@@ -425,14 +430,17 @@ class ServerSession:
 
     def get_timer(self) -> float | None:
         if self.closed:
-            return self.bucket.when(len(self._control[0])) if self._control else None
+            return self.bucket.when(self.max_datagram) if self._control else None
         times = [self.last_heard + self.config.idle_timeout]
         if self._control:
-            times.append(self.bucket.when(len(self._control[0])))
+            times.append(self.bucket.when(self.max_datagram))
         elif self._data:
             times.append(self.bucket.when(self.max_datagram))
         elif self._closing_since is not None:
             times.append(self._closing_since + 0.5)
+        elif (key := self.wanted_block()) is not None:
+            if self.cache.get(key) is not None:  # computed since: send it
+                times.append(self.bucket.when(self.max_datagram))
         elif self._wake_at is not None:
             times.append(self._wake_at)
         return min(times)
@@ -460,10 +468,6 @@ class ServerSession:
             self.packets_sent, now - self.started, self.reported_loss, self.reported_burst,
             self.close_reason, self.rounds,
         )  # fmt: skip
-
-
-def _chunk(data: bytes) -> int:
-    return wire._MANIFEST.unpack_from(data, wire.HEADER.size)[0]
 
 
 def _reason_name(reason: int) -> str:
@@ -798,9 +802,10 @@ class ClientSession:
             self.dropped += 1
 
     def _on_chunk(self, chunk: wire.ManifestChunk, now: float) -> None:
-        if self.manifest is not None:
+        if self.state not in ("validating", "manifest", "streaming"):
             return
-        if self.state not in ("validating", "manifest"):
+        self.meter.packet(chunk.sequence)
+        if self.manifest is not None:
             return
         if chunk.total > self.max_manifest_bytes:
             raise ProtocolError(f"manifest of {chunk.total} bytes exceeds the client's limit")
@@ -925,11 +930,15 @@ class ClientSession:
             "packets_recovered": self.packets_recovered,
         }
 
-    def _report(self) -> bytes:
+    def _report(self, now: float) -> bytes:
         room = (self.max_datagram - wire.OVERHEAD - wire._REPORT.size - 2) // 2
         chunks = []
         if self.manifest is None and self._chunk_count:
-            chunks = [i for i in range(self._chunk_count) if i not in self._chunks][:room]
+            # Chunks go out in order: a gap below the highest one seen is a loss; the
+            # ones above are in flight, unless nothing has come for two report periods.
+            stalled = now - self._progress_at > 2 * self.report_interval
+            top = self._chunk_count if stalled else max(self._chunks, default=-1)
+            chunks = [i for i in range(top) if i not in self._chunks][:room]
         units = self.missing_units()[: max(room - len(chunks), 0)]
         return bytes(
             wire.Report(self.connection_id, self.meter.received & 0xFFFFFFFF,
@@ -959,11 +968,11 @@ class ClientSession:
     def get_timer(self) -> float | None:
         if self.state == "closed":
             return None
-        times = [self._retransmit_at]
+        if self.state == "closing":
+            return self._retransmit_at
+        times = [self._retransmit_at, self.deadline_at]
         if self.state in ("manifest", "streaming"):
-            times += [self._next_report, self.deadline_at]
-        else:
-            times.append(self.deadline_at)
+            times.append(self._next_report)
         return min(times)
 
     def handle_timer(self, now: float) -> None:
@@ -992,7 +1001,7 @@ class ClientSession:
             return
         # manifest / streaming
         if now >= self._next_report:
-            self._out.append(self._report())
+            self._out.append(self._report(now))
             self._next_report = now + self.report_interval
             self._retransmit_at = math.inf
         if self.complete:

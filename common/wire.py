@@ -28,7 +28,8 @@ Payloads (``meta`` is a msgpack map, length-prefixed with a u16):
 * CHALLENGE: u8 cookie length, cookie.  The stateless address-validation
   token (:class:`CookieJar`), as QUIC's Retry.
 * ECHO: u8 cookie length, cookie, u16 meta length, meta as in REQUEST.
-* MANIFEST: u16 chunk index, u16 chunk count, u32 manifest length, chunk bytes.
+* MANIFEST: u16 chunk index, u16 chunk count, u32 manifest length, u32 sequence
+  (shared with DATA, so the client measures loss from the first datagram), chunk bytes.
 * DATA: u32 sequence, u16 stream, u16 block, u8 index, u8 packets in the
   block, u16 first unit, u8 first layer, u8 last layer, u8 run count, then
   that many runs (u16 units, u8 source rows ``w``), then the packet's row of
@@ -74,7 +75,7 @@ MAX_COOKIE = 64
 _U16 = struct.Struct(">H")
 _DATA = struct.Struct(">IHHBBHBBB")
 _RUN = struct.Struct(">HB")
-_MANIFEST = struct.Struct(">HHI")
+_MANIFEST = struct.Struct(">HHII")
 _REPORT = struct.Struct(">IIIffH")
 #: Manifests above this are refused (the side information of a 1M-vertex mesh fits).
 MAX_MANIFEST_BYTES = 1 << 26
@@ -275,11 +276,12 @@ class ManifestChunk:
     count: int
     total: int
     data: bytes
+    sequence: int = 0
 
     def __bytes__(self) -> bytes:
         _check_cid(self.connection_id)
         self._check()
-        head = _MANIFEST.pack(self.index, self.count, self.total)
+        head = _MANIFEST.pack(self.index, self.count, self.total, self.sequence)
         return _frame(self.TYPE, self.connection_id, head + self.data)
 
     def _check(self) -> None:
@@ -287,6 +289,8 @@ class ManifestChunk:
             raise ProtocolError(f"manifest chunk {self.index} of {self.count}")
         if not 0 < self.total <= MAX_MANIFEST_BYTES:
             raise ProtocolError(f"manifest length {self.total} not in 1..{MAX_MANIFEST_BYTES}")
+        if not 0 <= self.sequence < 1 << 32:
+            raise ProtocolError(f"manifest: sequence {self.sequence} does not fit 32 bits")
         if not 0 < len(self.data) <= self.total:
             raise ProtocolError(
                 f"manifest chunk of {len(self.data)} bytes for a {self.total}-byte manifest"
@@ -294,8 +298,8 @@ class ManifestChunk:
 
     @classmethod
     def _parse(cls, cid: int, flags: int, r: _Reader) -> ManifestChunk:
-        index, count, total = r.unpack(_MANIFEST, "manifest chunk header")
-        chunk = cls(cid, index, count, total, r.rest())
+        index, count, total, seq = r.unpack(_MANIFEST, "manifest chunk header")
+        chunk = cls(cid, index, count, total, r.rest(), seq)
         chunk._check()
         return chunk
 

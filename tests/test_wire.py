@@ -118,7 +118,7 @@ def test_invalid_variants_have_exact_messages():
     )
     cases.append(
         (
-            _with_payload(wire.PacketType.MANIFEST, struct.pack(">HHI", 5, 5, 10) + b"x"),
+            _with_payload(wire.PacketType.MANIFEST, struct.pack(">HHII", 5, 5, 10, 0) + b"x"),
             "manifest chunk 5 of 5",
         )
     )

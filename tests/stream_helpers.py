@@ -1,0 +1,121 @@
+"""Shared by the streaming tests: a small coded spot, and an explicit-clock network."""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import subprocess
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from conftest import SPOT
+
+from common.session import ClientSession, ServerEndpoint
+
+#: A 3-layer SGI of spot: 64/64/128 pixels, 32-pixel tiles, about 4 kB of layers.
+SPOT_ENCODE = [
+    "--res", "64", "64", "128", "--bpp", "2", "--split", "0.4", "0.3", "0.3",
+    "--tile-size", "32", "--quiet",
+]  # fmt: skip
+
+
+def encode_spot(out: Path) -> Path:
+    """The small spot SGI, by the command line (the eigenpairs from the shared cache)."""
+    path = out / "spot.sgi"
+    proc = subprocess.run(
+        [sys.executable, "-m", "common.cli", "encode", str(SPOT), "-o", str(path), *SPOT_ENCODE],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr
+    return path
+
+
+@dataclass
+class Network:
+    """Datagrams between one endpoint and clients, with a fixed delay and a loss rule.
+
+    ``lose_down(i)`` / ``lose_up(i)`` decide the fate of the ``i``-th datagram
+    server -> clients / clients -> server (all clients share the counters).
+    Time only moves to the next timer or delivery: no sleeping, no sockets.
+    """
+
+    endpoint: ServerEndpoint
+    clients: list[ClientSession]
+    lose_down: Callable[[int], bool] | None = None
+    lose_up: Callable[[int], bool] | None = None
+    latency: float = 0.01
+    now: float = 0.0
+    client_events: dict = field(default_factory=dict)
+    server_events: list = field(default_factory=list)
+    sent_down: int = 0
+    sent_up: int = 0
+    bytes_down: int = 0
+
+    def __post_init__(self):
+        self.addresses = {id(c): (f"10.0.0.{i + 1}", 5000 + i) for i, c in enumerate(self.clients)}
+        self.by_address = {self.addresses[id(c)]: c for c in self.clients}
+        self.client_events = {id(c): [] for c in self.clients}
+        self._queue: list = []
+        self._order = itertools.count()
+
+    def run(self, until: float = 60.0, max_steps: int = 200_000) -> float:
+        for _ in range(max_steps):
+            self._flush()
+            done = all(c.state == "closed" for c in self.clients)
+            if done and not self.endpoint.sessions and not self._queue:
+                return self.now
+            times = [self.endpoint.get_timer(), *(c.get_timer() for c in self.clients)]
+            times = [t for t in times if t is not None]
+            if self._queue:
+                times.append(self._queue[0][0])
+            if not times:
+                return self.now
+            self.now = max(self.now, min(times))
+            if self.now > until:
+                return self.now
+            while self._queue and self._queue[0][0] <= self.now:
+                _, _, dest, data, addr = heapq.heappop(self._queue)
+                if dest == "client":
+                    self.by_address[addr].receive_datagram(data, None, self.now)
+                else:
+                    self.endpoint.receive_datagram(data, addr, self.now)
+            timer = self.endpoint.get_timer()
+            if timer is not None and timer <= self.now:
+                self.endpoint.handle_timer(self.now)
+            for c in self.clients:
+                timer = c.get_timer()
+                if timer is not None and timer <= self.now:
+                    c.handle_timer(self.now)
+        raise AssertionError(f"no end after {max_steps} steps (t = {self.now})")
+
+    def _flush(self) -> None:
+        now = self.now
+        for data, addr in self.endpoint.datagrams_to_send(now):
+            i, self.sent_down = self.sent_down, self.sent_down + 1
+            self.bytes_down += len(data)
+            if self.lose_down is None or not self.lose_down(i):
+                heapq.heappush(self._queue, (now + self.latency, next(self._order), "client",
+                                             data, addr))  # fmt: skip
+        for c in self.clients:
+            for data in c.datagrams_to_send(now):
+                i, self.sent_up = self.sent_up, self.sent_up + 1
+                if self.lose_up is None or not self.lose_up(i):
+                    item = (now + self.latency, next(self._order), "server", data,
+                            self.addresses[id(c)])  # fmt: skip
+                    heapq.heappush(self._queue, item)
+        if self.endpoint.compute_wanted_blocks():
+            for data, addr in self.endpoint.datagrams_to_send(now):
+                i, self.sent_down = self.sent_down, self.sent_down + 1
+                self.bytes_down += len(data)
+                if self.lose_down is None or not self.lose_down(i):
+                    heapq.heappush(self._queue, (now + self.latency, next(self._order),
+                                                 "client", data, addr))  # fmt: skip
+        for c in self.clients:
+            while (event := c.next_event()) is not None:
+                self.client_events[id(c)].append((now, event))
+        while (event := self.endpoint.next_event()) is not None:
+            self.server_events.append((now, event))

@@ -1,0 +1,345 @@
+"""The sans-I/O sessions with an explicit clock and no sockets (deterministic loss patterns)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from stream_helpers import Network, encode_spot
+
+from common import codec, wire
+from common.channel import GilbertElliott
+from common.container import read_container
+from common.session import (
+    AMPLIFICATION_FACTOR,
+    MAX_EARLY_PACKETS,
+    MAX_PENDING_REPLIES,
+    MAX_UNVALIDATED_ADDRESSES,
+    ClientSession,
+    LossMeter,
+    ServerConfig,
+    ServerEndpoint,
+    SessionEnded,
+    StreamEnded,
+    TokenBucket,
+    UnitsRecovered,
+)
+from common.streaming import Manifest, StreamableModel, channel_key, decode_units
+
+pytestmark = pytest.mark.timeout(120)
+
+# Small datagrams and blocks, so the 4 kB model spans several blocks.
+CONFIG = dict(rate=100_000, n_packets=8, max_datagram=400)
+
+
+@pytest.fixture(scope="module")
+def spot_model(tmp_path_factory):
+    container = read_container(encode_spot(tmp_path_factory.mktemp("session")))
+    return container, StreamableModel.from_container("spot", container)
+
+
+def _run(model, lose_down=None, lose_up=None, clients=1, until=60.0, **config):
+    endpoint = ServerEndpoint({"spot": model}, ServerConfig(**{**CONFIG, **config}), b"s" * 32)
+    sessions = [
+        ClientSession("spot", 0.0, connection_id=1000 + i, max_datagram=400, deadline=30.0)
+        for i in range(clients)
+    ]
+    net = Network(endpoint, sessions, lose_down, lose_up)
+    net.run(until=until)
+    return net, sessions
+
+
+def _ended(net) -> list[SessionEnded]:
+    return [e for _, e in net.server_events if isinstance(e, SessionEnded)]
+
+
+def test_lossless_stream_decodes_exactly_and_closes_both_ways(spot_model):
+    container, model = spot_model
+    net, (client,) = _run(model)
+    assert client.complete and client.state == "closed"
+    ends = [e for _, e in net.client_events[id(client)] if isinstance(e, StreamEnded)]
+    assert ends == [StreamEnded("complete", True)]
+    (ended,) = _ended(net)
+    challenge = len(bytes(wire.Challenge(0, b"\0" * 20)))  # sent before the session existed
+    assert ended.reason == "complete" and ended.bytes_sent == net.bytes_down - challenge
+    partial = decode_units(client.manifest, client.units)
+    assert partial.exact and partial.slices_concealed == 0
+    np.testing.assert_array_equal(
+        partial.decoded.vertices, codec.decode_container(container).vertices
+    )
+    assert client.meter.lost == 0 and client.counters()["packets_recovered"] == 0
+    # Several blocks went out, and the layers became decodable one after another.
+    assert len({b for b in client._finished_blocks}) >= 2
+    layers = [e.layers_complete for _, e in net.client_events[id(client)]
+              if isinstance(e, UnitsRecovered)]  # fmt: skip
+    assert layers == sorted(layers) and layers[-1] == 3 and 1 in layers
+
+
+def test_pacing_never_exceeds_the_token_bucket(spot_model):
+    _, model = spot_model
+    rate = 50_000
+    endpoint = ServerEndpoint({"spot": model}, ServerConfig(**{**CONFIG, "rate": rate}))
+    client = ClientSession("spot", 0.0, connection_id=7, max_datagram=400)
+    stamps = []
+    net = Network(endpoint, [client])
+    original = endpoint.datagrams_to_send
+
+    def recording(now):
+        out = original(now)
+        stamps.extend((now, len(d)) for d, _ in out)
+        return out
+
+    endpoint.datagrams_to_send = recording
+    net.run()
+    assert client.complete
+    times = np.array([t for t, _ in stamps])
+    sizes = np.array([s for _, s in stamps])
+    burst = ServerConfig().burst_datagrams * 400
+    # Bytes sent in any window [t0, t1] are at most burst + rate * (t1 - t0).
+    cumulative = np.cumsum(sizes)
+    for i in range(0, len(times), 7):
+        sent = cumulative - (cumulative[i - 1] if i else 0)
+        allowed = burst + rate * (times - times[i]) + 1e-6
+        assert np.all(sent[i:] <= allowed[i:] + 1200)  # + the pre-validation replies
+
+
+def test_deterministic_loss_pattern_completes_with_consistent_counters(spot_model):
+    container, model = spot_model
+    # Every 5th datagram from the server lost (20 %), the first report lost too.
+    net, (client,) = _run(model, lose_down=lambda i: i % 5 == 4, lose_up=lambda i: i == 3)
+    assert client.complete and client.state == "closed"
+    meter = client.meter
+    assert meter.received + meter.lost == meter.expected
+    # Loss of data packets, by sequence: the pattern is over all datagrams, so
+    # the data share of it is close to but not exactly 1/5.
+    assert 0.1 < meter.loss_rate < 0.3
+    assert meter.mean_burst == pytest.approx(1.0)  # isolated losses
+    partial = decode_units(client.manifest, client.units)
+    np.testing.assert_array_equal(
+        partial.decoded.vertices, codec.decode_container(container).vertices
+    )
+    (ended,) = _ended(net)
+    # The report told the server what the client measured.
+    assert ended.reported_loss == pytest.approx(meter.loss_rate, abs=0.05)
+
+
+def test_manifest_chunks_lost_are_sent_again(spot_model):
+    _, model = spot_model
+    # Lose every manifest chunk of the first transmission but the first one.
+    chunk_datagrams = -(-len(model.manifest) // (400 - wire.OVERHEAD - 12))
+    net, (client,) = _run(model, lose_down=lambda i: 1 <= i <= chunk_datagrams - 1)
+    assert client.complete
+    assert client.manifest.n_units == len(model.units)
+
+
+def test_burst_loss_in_a_block_is_repaired_by_later_rounds(spot_model):
+    container, model = spot_model
+    # A long outage in the middle of the data: whole blocks are lost.
+    net, (client,) = _run(model, lose_down=lambda i: 140 <= i < 200)
+    assert client.complete
+    (ended,) = _ended(net)
+    assert ended.rounds >= 1
+
+
+@pytest.mark.parametrize("adaptive", [True, False])
+def test_reports_set_the_channel_of_later_blocks(spot_model, adaptive):
+    _, model = spot_model
+    ge = GilbertElliott.from_loss_and_burst(0.2, 2.0)
+    lost = ge.sample_losses(np.random.default_rng(3), 5000)[0]
+    endpoint = ServerEndpoint(
+        {"spot": model}, ServerConfig(**CONFIG, prior=(0.02, 1.0), adaptive=adaptive)
+    )
+    client = ClientSession("spot", 0.0, connection_id=5, max_datagram=400)
+    net = Network(endpoint, [client], lose_down=lambda i: bool(lost[i]))
+    keys = []
+    original = endpoint.compute_wanted_blocks
+
+    def recording():
+        keys.extend(key[1] for _, key in endpoint.wanted_blocks())
+        return original()
+
+    endpoint.compute_wanted_blocks = recording
+    net.run()
+    assert client.complete
+    assert keys[0] == channel_key(0.02, 1.0)
+    if adaptive:
+        measured = channel_key(client.meter.loss_rate, client.meter.mean_burst)
+        assert keys[-1] != keys[0]
+        assert abs(keys[-1][0] - measured[0]) <= 0.1
+    else:
+        assert set(keys) == {channel_key(0.02, 1.0)}
+
+
+def test_anti_amplification_for_an_address_that_never_echoes(spot_model):
+    _, model = spot_model
+    endpoint = ServerEndpoint({"spot": model}, ServerConfig(**CONFIG))
+    addr = ("192.0.2.1", 4000)
+    received = sent = 0
+    for i in range(50):
+        for data in (
+            bytes(wire.Request(i, "spot", 400)),  # unpadded: as small as a request gets
+            bytes(wire.Request(i, "nope", 400)),
+            bytes(wire.Echo(i, b"\0" * 20, "spot", 400)),  # a forged cookie
+        ):
+            endpoint.receive_datagram(data, addr, float(i))
+            received += len(data)
+            out = endpoint.datagrams_to_send(float(i))
+            assert all(a == addr for _, a in out)
+            sent += sum(len(d) for d, _ in out)
+            assert sent <= AMPLIFICATION_FACTOR * received
+        endpoint.handle_timer(float(i))
+    assert not endpoint.sessions
+    assert endpoint.unvalidated_bytes(addr) == (received, sent)
+    # Nothing but challenges and errors went out: no manifest, no data.
+    kinds = set()
+    endpoint.receive_datagram(bytes(wire.Request(99, "spot", 400)), addr, 60.0)
+    for data, _ in endpoint.datagrams_to_send(60.0):
+        kinds.add(type(wire.parse_datagram(data)))
+    assert kinds <= {wire.Challenge, wire.Error}
+
+
+def test_amplification_limit_withholds_answers_beyond_three_times():
+    endpoint = ServerEndpoint({}, ServerConfig(**CONFIG))
+    addr = ("192.0.2.9", 1)
+    # A request that is shorter than a third of the error it would cause.
+    request = bytes(wire.Request(1, "x", 400))
+    endpoint.receive_datagram(request, addr, 0.0)
+    (reply, _), *_ = endpoint.datagrams_to_send(0.0)
+    assert len(reply) <= 3 * len(request)
+    endpoint._count_received(("192.0.2.10", 1), 10)
+    endpoint._reply(wire.Error(1, 1, "x" * 40), ("192.0.2.10", 1))  # 62 bytes > 30
+    assert endpoint.refused == 1 and not endpoint.datagrams_to_send(0.0)
+
+
+def test_server_state_is_bounded_against_floods(spot_model):
+    _, model = spot_model
+    endpoint = ServerEndpoint({"spot": model}, ServerConfig(**CONFIG, max_sessions=3))
+    for i in range(MAX_UNVALIDATED_ADDRESSES + 500):
+        endpoint.receive_datagram(bytes(wire.Request(i, "spot", 400)), ("10.1.0.1", i), 0.0)
+    assert len(endpoint._unvalidated) == MAX_UNVALIDATED_ADDRESSES
+    assert len(endpoint._replies) <= MAX_PENDING_REPLIES
+    endpoint.datagrams_to_send(0.0)
+    # Sessions are capped: the fourth valid echo gets "busy".
+    for i in range(4):
+        addr = ("10.2.0.1", i)
+        endpoint.receive_datagram(bytes(wire.Request(i, "spot", 400)), addr, 1.0)
+        cookie = endpoint.cookies.issue(addr, i, 1.0)
+        endpoint.receive_datagram(bytes(wire.Echo(i, cookie, "spot", 400)), addr, 1.0)
+    assert len(endpoint.sessions) == 3
+    errors = [wire.parse_datagram(d) for d, _ in endpoint.datagrams_to_send(1.0)]
+    assert any(isinstance(p, wire.Error) and p.code == wire.ErrorCode.BUSY for p in errors)
+    # Garbage is counted and dropped.
+    before = endpoint.dropped
+    for n in range(100):
+        endpoint.receive_datagram(bytes([n]) * n, ("10.3.0.1", 1), 2.0)
+    assert endpoint.dropped == before + 100
+
+
+def test_client_state_is_bounded_against_a_hostile_server(spot_model):
+    client = ClientSession("spot", 0.0, connection_id=9, max_datagram=400)
+    client.receive_datagram(bytes(wire.Challenge(9, b"c" * 20)), None, 0.0)
+    # Data before any manifest is buffered up to a cap.
+    for seq in range(MAX_EARLY_PACKETS + 300):
+        data = wire.Data(9, seq, 0, seq % 60000, 0, 16, 0, 1, 1, ((1, 1),), b"x" * 300)
+        client.receive_datagram(bytes(data), None, 0.1)
+    assert len(client._early) == MAX_EARLY_PACKETS
+    # A manifest larger than the client accepts, and oversize datagrams, are dropped.
+    big = wire.ManifestChunk(9, 0, 2, 1 << 26, b"m" * 100)
+    small = ClientSession("spot", 0.0, connection_id=9, max_manifest_bytes=1 << 20)
+    small.receive_datagram(bytes(wire.Challenge(9, b"c" * 20)), None, 0.0)
+    small.receive_datagram(bytes(big), None, 0.1)
+    assert small._chunks == {} and small.dropped == 1
+    dropped = client.dropped
+    client.receive_datagram(bytes(wire.ManifestChunk(9, 0, 1, 600, b"m" * 600)), None, 0.2)
+    assert client.dropped == dropped + 1  # 628 bytes > the 400 asked for
+    # A complete manifest that is not one: refused, and the chunks start afresh.
+    junk = wire.ManifestChunk(9, 0, 1, 50, b"j" * 50)
+    client.receive_datagram(bytes(junk), None, 0.3)
+    assert client.manifest is None and client._chunks == {}
+
+
+def test_client_gives_up_on_a_silent_server():
+    client = ClientSession("spot", 0.0, connection_id=1, deadline=60.0)
+    sent, now = [], 0.0
+    for _ in range(100):
+        sent += client.datagrams_to_send(now)
+        timer = client.get_timer()
+        if timer is None:
+            break
+        now = timer
+        client.handle_timer(now)
+    assert client.state == "closed" and client.close_reason == "no answer from the server"
+    requests = [wire.parse_datagram(d) for d in sent]
+    assert all(isinstance(p, wire.Request) and len(bytes(p)) == 1200 for p in requests)
+    assert 3 <= len(requests) <= 8
+    assert now < 15.0  # backoff bounded by MAX_RTO
+
+
+def test_deadline_with_a_server_that_stops_sending(spot_model):
+    container, model = spot_model
+    # The challenge, the manifest and a block and a bit arrive; then nothing, either way.
+    endpoint = ServerEndpoint({"spot": model}, ServerConfig(**CONFIG))
+    client = ClientSession("spot", 0.0, connection_id=3, max_datagram=400, deadline=4.0)
+    cut = 1 + -(-len(model.manifest) // (400 - wire.OVERHEAD - 12)) + 10
+    net = Network(endpoint, [client], lose_down=lambda i: i >= cut, lose_up=lambda i: i >= 6)
+    net.run(until=30.0)
+    assert not client.complete and client.state == "closed"
+    ends = [e for _, e in net.client_events[id(client)] if isinstance(e, StreamEnded)]
+    assert len(ends) == 1 and not ends[0].acknowledged
+    assert ends[0].reason.startswith("deadline")
+    # What arrived decodes, the rest concealed.
+    partial = decode_units(client.manifest, client.units)
+    assert partial.decoded is not None and partial.layers_complete >= 1
+    assert partial.slices_concealed > 0 and not partial.exact
+    # The server's session ends by idle timeout, and says so.
+    (ended,) = _ended(net)
+    assert ended.reason == "idle timeout"
+
+
+def test_several_clients_get_independent_streams(spot_model):
+    container, model = spot_model
+    net, clients = _run(model, clients=3, lose_down=lambda i: i % 7 == 3)
+    reference = codec.decode_container(container).vertices
+    assert len(_ended(net)) == 3
+    for c in clients:
+        assert c.complete
+        np.testing.assert_array_equal(decode_units(c.manifest, c.units).decoded.vertices, reference)
+    assert len({c.meter.expected for c in clients}) >= 1
+
+
+def test_loss_meter_counts_gaps_as_bursts():
+    meter = LossMeter()
+    for seq in [0, 1, 4, 5, 6, 9, 10, 10]:
+        meter.packet(seq)
+    assert (meter.received, meter.expected, meter.lost, meter.bursts) == (7, 11, 4, 2)
+    assert meter.loss_rate == pytest.approx(4 / 11)
+    assert meter.mean_burst == 2.0
+
+
+def test_token_bucket_rate():
+    bucket = TokenBucket(1000.0, 100.0, 0.0)
+    assert bucket.take(100, 0.0) and not bucket.take(1, 0.0)
+    assert bucket.when(50) == pytest.approx(0.05)
+    assert bucket.take(50, 0.05) and not bucket.take(10, 0.05)
+
+
+def test_manifest_parse_refuses_inconsistent_tables(spot_model):
+    import msgpack
+
+    from common.errors import ProtocolError
+
+    _, model = spot_model
+    raw = msgpack.unpackb(model.manifest, raw=False)
+    Manifest.parse(model.manifest)
+    for mutate in (
+        lambda m: m.update(version=2),
+        lambda m: m["units"].__setitem__(0, [0, 0, 10]),  # no main header first
+        lambda m: m["units"].__setitem__(1, [2, 0, 10]),  # layers out of order
+        lambda m: m["units"].__setitem__(2, [0, 0, 0]),  # empty unit
+        lambda m: m["side"].pop("faces"),
+        lambda m: m.update(units=[]),
+    ):
+        broken = msgpack.unpackb(model.manifest, raw=False)
+        mutate(broken)
+        with pytest.raises(ProtocolError):
+            Manifest.parse(msgpack.packb(broken, use_bin_type=True))
+    assert raw["name"] == "spot"
