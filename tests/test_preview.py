@@ -1,0 +1,360 @@
+"""The live preview: HTTP by hand, the MJPEG stream, bounded memory, and a real browser."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import io
+import json
+import shutil
+import socket
+import threading
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from client.preview import BOUNDARY, PART_SEPARATOR, PreviewServer, encode_jpeg
+
+RED = (200, 40, 40)
+BLUE = (40, 60, 210)
+
+
+def picture(color, size=(160, 120), stripe=True) -> np.ndarray:
+    """``(h, w, 3) uint8`` of one colour, with a white stripe so it is not trivially flat."""
+    pixels = np.empty((size[1], size[0], 3), np.uint8)
+    pixels[:] = color
+    if stripe:
+        pixels[: size[1] // 8] = 255
+    return pixels
+
+
+def png(pixels: np.ndarray) -> bytes:
+    out = io.BytesIO()
+    Image.fromarray(pixels).save(out, format="PNG")
+    return out.getvalue()
+
+
+def mean_color(image: Image.Image, bottom_fraction=0.5) -> np.ndarray:
+    """Mean RGB of the lower part of an image (below the stripe)."""
+    pixels = np.asarray(image.convert("RGB"), float)
+    return pixels[int(pixels.shape[0] * (1 - bottom_fraction)) :].reshape(-1, 3).mean(axis=0)
+
+
+async def request(server, raw: bytes, read_all=True) -> tuple[int, dict, bytes]:
+    host, port = server.address
+    reader, writer = await asyncio.open_connection(host, port)
+    writer.write(raw)
+    await writer.drain()
+    data = await reader.read() if read_all else b""
+    writer.close()
+    head, _, body = data.partition(b"\r\n\r\n")
+    lines = head.decode("latin-1").split("\r\n")
+    headers = dict(line.split(": ", 1) for line in lines[1:] if ": " in line)
+    status = int(lines[0].split()[1]) if lines[0] else 0
+    return status, headers, body
+
+
+def get(path: str, method="GET", extra="") -> bytes:
+    return f"{method} {path} HTTP/1.1\r\nHost: x\r\n{extra}\r\n".encode()
+
+
+async def started(**kwargs) -> PreviewServer:
+    server = PreviewServer("127.0.0.1", 0, **kwargs)
+    await server.start()
+    return server
+
+
+async def read_part(reader) -> bytes:
+    """The next JPEG of the MJPEG stream: everything up to the next boundary."""
+    return (await reader.readuntil(PART_SEPARATOR))[: -len(PART_SEPARATOR)]
+
+
+async def open_stream(server):
+    """Connect to /stream.mjpg and read up to the first part's body."""
+    host, port = server.address
+    reader, writer = await asyncio.open_connection(host, port)
+    writer.write(get("/stream.mjpg"))
+    head = await reader.readuntil(b"\r\n\r\n")
+    assert await reader.readuntil(b"\r\n\r\n") == PART_SEPARATOR[2:]
+    return head, reader, writer
+
+
+def test_jpeg_from_png_array_and_alpha_keeps_the_picture():
+    pixels = picture(RED)
+    for source in (
+        pixels,
+        png(pixels),
+        np.dstack([pixels, np.full(pixels.shape[:2], 9, np.uint8)]),
+    ):
+        jpeg, size = encode_jpeg(source)
+        decoded = Image.open(io.BytesIO(jpeg))
+        assert decoded.format == "JPEG" and size == decoded.size == (160, 120)
+        assert np.allclose(mean_color(decoded), RED, atol=4)
+    with pytest.raises(TypeError):
+        encode_jpeg(pixels.astype(float))
+    with pytest.raises(TypeError):
+        encode_jpeg("frame.png")
+
+
+def test_page_status_still_frame_and_errors():
+    async def scenario():
+        server = await started(title="spot <preview>")
+        try:
+            results = {"page": await request(server, get("/"))}
+            results["empty_status"] = await request(server, get("/status"))
+            results["no_frame"] = await request(server, get("/frame.jpg"))
+            server.publish(png(picture(RED)), info={"layers": 1})
+            results["status"] = await request(server, get("/status?t=1"))
+            results["frame"] = await request(server, get("/frame.jpg"))
+            results["head"] = await request(server, get("/", "HEAD"))
+            results["missing"] = await request(server, get("/nope"))
+            results["post"] = await request(server, get("/", "POST"))
+            results["body"] = await request(server, get("/", extra="Content-Length: 5\r\n"))
+            results["garbage"] = await request(server, b"\x00\xffnonsense\r\n\r\n")
+            results["huge"] = await request(server, b"GET / HTTP/1.1\r\nX: " + b"a" * 20000)
+            return results
+        finally:
+            await server.close()
+
+    r = asyncio.run(scenario())
+    status, headers, body = r["page"]
+    assert status == 200 and headers["Content-Type"].startswith("text/html")
+    assert b'<img id="preview"' in body and b'.src = "/stream.mjpg"' in body
+    assert b"spot &lt;preview&gt;" in body and int(headers["Content-Length"]) == len(body)
+    assert json.loads(r["empty_status"][2])["frame"] is None
+    assert r["no_frame"][0] == 404
+    status = json.loads(r["status"][2])
+    assert status["frame"] == 1 and status["info"] == {"layers": 1}
+    assert (status["width"], status["height"]) == (160, 120)
+    assert r["frame"][0] == 200 and Image.open(io.BytesIO(r["frame"][2])).format == "JPEG"
+    assert r["head"][0] == 200 and r["head"][2] == b"" and int(r["head"][1]["Content-Length"]) > 0
+    assert r["missing"][0] == 404
+    assert r["post"][0] == 405 and r["post"][1]["Allow"] == "GET, HEAD"
+    assert r["body"][0] == 413
+    assert r["garbage"][0] == 400
+    assert r["huge"][0] == 431
+
+
+def test_a_client_that_never_finishes_its_request_is_dropped():
+    async def scenario():
+        server = await started(request_timeout=0.1)
+        try:
+            host, port = server.address
+            reader, writer = await asyncio.open_connection(host, port)
+            writer.write(b"GET / HTTP/1.1\r\n")  # ... and nothing more
+            data = await asyncio.wait_for(reader.read(), 10)
+            writer.close()
+            return data
+        finally:
+            await server.close()
+
+    assert asyncio.run(scenario()) == b""
+
+
+def test_stream_pushes_each_frame_without_waiting_for_the_next():
+    async def scenario():
+        server = await started()
+        try:
+            head, reader, writer = await open_stream(server)
+            server.publish(picture(RED))
+            # Read frame 1 completely before frame 2 exists: it was not held back.
+            first = await asyncio.wait_for(read_part(reader), 10)
+            viewers = server.status()["viewers"]
+            server.publish(png(picture(BLUE)))
+            second = await asyncio.wait_for(read_part(reader), 10)
+            writer.close()
+            return head, first, second, viewers
+        finally:
+            await server.close()
+
+    head, first, second, viewers = asyncio.run(scenario())
+    assert b"Content-Type: multipart/x-mixed-replace; boundary=" + BOUNDARY in head
+    assert viewers == 1
+    assert np.allclose(mean_color(Image.open(io.BytesIO(first))), RED, atol=4)
+    assert np.allclose(mean_color(Image.open(io.BytesIO(second))), BLUE, atol=4)
+
+
+def test_a_new_viewer_gets_the_latest_frame_at_once():
+    async def scenario():
+        server = await started()
+        try:
+            server.publish(picture(RED))
+            server.publish(picture(BLUE))
+            _, reader, writer = await open_stream(server)
+            jpeg = await asyncio.wait_for(read_part(reader), 10)
+            writer.close()
+            return jpeg
+        finally:
+            await server.close()
+
+    assert np.allclose(mean_color(Image.open(io.BytesIO(asyncio.run(scenario())))), BLUE, atol=4)
+
+
+def test_a_stalled_viewer_holds_one_frame_then_is_dropped():
+    noise = np.random.default_rng(0).integers(0, 256, (480, 640, 3), dtype=np.uint8)
+
+    async def scenario():
+        server = await started(send_timeout=0.5)
+        try:
+            host, port = server.address
+            reader, writer = await asyncio.open_connection(host, port)
+            # A small receive buffer, so the kernel soaks up little of what is not read.
+            writer.transport.get_extra_info("socket").setsockopt(
+                socket.SOL_SOCKET, socket.SO_RCVBUF, 4096
+            )
+            writer.write(get("/stream.mjpg"))  # and then never read
+            while server.status()["viewers"] == 0:
+                await asyncio.sleep(0.001)
+            sizes, worst = [], 0
+            for i in range(60):
+                frame = noise.copy()
+                frame[0, 0] = i
+                server.publish(frame)
+                sizes.append(len(server._latest.part))
+                await asyncio.sleep(0.002)
+                worst = max(worst, server.buffered_bytes())
+            while server.status()["viewers"]:
+                await asyncio.sleep(0.01)
+            writer.close()
+            return sizes, worst, server.viewers_dropped, server.buffered_bytes()
+        finally:
+            await server.close()
+
+    sizes, worst, dropped, after = asyncio.run(scenario())
+    print(f"published {sum(sizes)} bytes, at most {worst} buffered, frame {max(sizes)}")
+    # 60 frames of ~ 0.9 MB were published; the stalled connection held about one.
+    assert sum(sizes) > 40 * max(sizes) and worst <= 2 * max(sizes)
+    assert dropped == 1 and after == 0
+
+
+def test_viewers_and_connections_are_capped():
+    async def scenario():
+        server = await started(max_viewers=2)
+        try:
+            host, port = server.address
+            streams = []
+            for _ in range(2):
+                streams.append((await open_stream(server))[2])
+            third = await request(server, get("/stream.mjpg"))
+            page = await request(server, get("/"))
+            for writer in streams:
+                writer.close()
+            return third, page
+        finally:
+            await server.close()
+
+    third, page = asyncio.run(scenario())
+    assert third[0] == 503 and page[0] == 200
+
+
+def test_port_in_use_is_a_clear_error():
+    from common.errors import ConfigError
+
+    async def scenario():
+        first = await started()
+        try:
+            second = PreviewServer("127.0.0.1", first.address[1])
+            with pytest.raises(ConfigError, match="cannot serve the preview on 127.0.0.1:"):
+                await second.start()
+        finally:
+            await first.close()
+
+    asyncio.run(scenario())
+
+
+# ---------------------------------------------------------------- in a real browser
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+CHROMEDRIVER = shutil.which("chromedriver")
+
+
+class BackgroundPreview:
+    """A PreviewServer on its own event loop in a thread, for blocking browser calls."""
+
+    def __enter__(self):
+        self.loop = asyncio.new_event_loop()
+        self.thread = threading.Thread(target=self.loop.run_forever, daemon=True)
+        self.thread.start()
+        self.server = PreviewServer("127.0.0.1", 0)
+        self.call(self.server.start())
+        return self
+
+    def call(self, coroutine):
+        return asyncio.run_coroutine_threadsafe(coroutine, self.loop).result(30)
+
+    def publish(self, image, info=None):
+        async def publish():
+            return self.server.publish(image, info)
+
+        return self.call(publish())
+
+    def __exit__(self, *exc):
+        self.call(self.server.close())
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self.thread.join(10)
+        self.loop.close()
+
+
+@pytest.fixture
+def browser():
+    if CHROMIUM is None or CHROMEDRIVER is None:
+        pytest.skip("chromium and chromedriver are not installed")
+    webdriver = pytest.importorskip("selenium.webdriver")
+    from selenium.webdriver.chrome.service import Service
+
+    options = webdriver.ChromeOptions()
+    options.binary_location = CHROMIUM
+    options.page_load_strategy = "eager"  # do not wait on the endless stream either way
+    for argument in (
+        "--headless=new",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-dev-shm-usage",
+        "--window-size=800,600",
+    ):
+        options.add_argument(argument)
+    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=options)
+    try:
+        yield driver
+    finally:
+        driver.quit()
+
+
+def wait_for_color(driver, element, color, timeout=30.0):
+    """Screenshot ``element`` until its lower half has ``color``; returns that mean colour."""
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    seen = []
+
+    def shows_it(_):
+        with contextlib.suppress(Exception):
+            shot = Image.open(io.BytesIO(element.screenshot_as_png))
+            seen.append(mean_color(shot))
+            return np.allclose(seen[-1], color, atol=12)
+        return False
+
+    try:
+        WebDriverWait(driver, timeout, poll_frequency=0.05).until(shows_it)
+    except Exception as exc:
+        raise AssertionError(f"the page never showed {color}; last seen {seen[-1:]}") from exc
+    return seen[-1]
+
+
+@pytest.mark.timeout(120)
+def test_headless_chromium_sees_the_second_refinement_replace_the_first(browser):
+    with BackgroundPreview() as preview:
+        browser.get(preview.server.url)
+        image = browser.find_element("id", "preview")
+        preview.publish(png(picture(RED)), info={"refinement": 1})
+        first = wait_for_color(browser, image, RED)
+        preview.publish(picture(BLUE), info={"refinement": 2})
+        second = wait_for_color(browser, image, BLUE)
+        width = browser.execute_script("return arguments[0].naturalWidth", image)
+        from selenium.webdriver.support.ui import WebDriverWait
+
+        WebDriverWait(browser, 30).until(
+            lambda d: '"refinement": 2' in d.find_element("id", "status").text
+        )
+    assert np.abs(first - second).max() > 100  # the picture on the page changed
+    assert width == 160
