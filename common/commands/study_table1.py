@@ -57,9 +57,12 @@ from ..progress import Progress
 
 DEFAULT_BPP = (0.40, 0.45, 0.50, 0.55)
 DEFAULT_LOSS = (0.02, 0.05, 0.12, 0.20)
-#: Tolerances of the SGI's layers: reachable with 1000 eigenfunctions on spot,
-#: armadillo and nefertiti (m = 72-77 and 428-443 on spot and armadillo).
-DEFAULT_TOLERANCES = (0.04, 0.015)
+#: Tolerances of the SGI's layers, reachable with 1000 eigenfunctions on all three
+#: meshes (m = 268 / 671 on spot, 259 / 960 on armadillo, 255 / 760 on nefertiti).
+#: Measured on spot (SGI 128/128/256, 128-pixel tiles, no loss), 10 log10(1/d_H)
+#: at 2048 / 3277 source bytes: 22.71 / 23.50 dB, against 22.05 / 22.66 with
+#: (0.04, 0.015) and 22.19 / 22.82 with (0.03, 0.012); GI 256: 21.47 / 23.27.
+DEFAULT_TOLERANCES = (0.02, 0.012)
 DEFAULT_PACKET_SIZE = 64
 DEFAULT_SOURCE_BPP = tuple(round(0.15 + 0.025 * k, 3) for k in range(17))  # 0.15 .. 0.55
 SCHEMES = ("EEP", "UEP")
@@ -137,7 +140,7 @@ def register(studies) -> None:
         nargs=2,
         default=list(DEFAULT_TOLERANCES),
         metavar=("EPS1", "EPS2"),
-        help="the SGI's layer tolerances, unit-cube units (default 0.04 0.015)",
+        help="the SGI's layer tolerances, unit-cube units (default 0.02 0.012)",
     )
     p.add_argument("--gi-size", type=int, default=256, help="GI resolution N x N (default 256)")
     p.add_argument(
