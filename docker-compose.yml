@@ -1,7 +1,98 @@
-# Server, lossy-link proxy and client as containers. The services are filled in
-# by the streaming issue; for now this only declares the project's network.
+# Server, lossy-link proxy and client as three containers on one network:
+#
+#   client --UDP--> netem:9001 --UDP--> server:9000
+#
+#   docker-compose up --build --exit-code-from client
+#
+# leaves the client's renders, meshes, progress.jsonl and summary.json in
+# ./out/compose and serves its live preview on http://localhost:8080/ while it
+# streams.  The channel and the stream are set from the environment, e.g.
+# SGI_LOSS=0.2 SGI_BURST=3 SGI_SEED=7 docker-compose up ...  The proxy prints
+# its measured loss (JSON) every 5 s and when compose stops it.
 version: "3.8"
+
+x-sgi-image: &sgi-image
+  build:
+    context: .
+    dockerfile: Dockerfile
+  image: sgi-stream:latest
+  networks:
+    - sgi
+
+services:
+  server:
+    <<: *sgi-image
+    command:
+      - sgi-server
+      - --models
+      - /app/data
+      - --host
+      - 0.0.0.0
+      - --port
+      - "9000"
+      - --rate
+      - ${SGI_RATE:-2Mbit}
+    volumes:
+      - sgi-cache:/root/.cache/sgi
+    # Ready once its UDP port is bound, which it does after encoding every model.
+    healthcheck:
+      test:
+        - CMD
+        - python
+        - -c
+        - "import sys; sys.exit(not any(l.split()[1].endswith(':2328') for l in open('/proc/net/udp').readlines()[1:]))"
+      interval: 2s
+      timeout: 2s
+      retries: 300
+
+  netem:
+    <<: *sgi-image
+    command:
+      - sgi-netem
+      - --listen
+      - 0.0.0.0:9001
+      - --upstream
+      - server:9000
+      - --loss
+      - ${SGI_LOSS:-0.05}
+      - --burst
+      - ${SGI_BURST:-2}
+      - --seed
+      - ${SGI_SEED:-1}
+      - --stats-every
+      - 5s
+    depends_on:
+      - server
+
+  client:
+    <<: *sgi-image
+    command:
+      - sgi-client
+      - --server
+      - netem:9001
+      - --model
+      - ${SGI_MODEL:-spot}
+      - --out
+      - /out
+      - --deadline
+      - ${SGI_DEADLINE:-30s}
+      - --preview-host
+      - 0.0.0.0
+      - --preview-port
+      - "8080"
+    ports:
+      - "${SGI_PREVIEW_PORT:-8080}:8080"
+    volumes:
+      - ./out/compose:/out
+    depends_on:
+      server:
+        condition: service_healthy
+      netem:
+        condition: service_started
+
 networks:
   sgi:
     driver: bridge
-services: {}
+
+volumes:
+  sgi-cache:

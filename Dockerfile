@@ -1,0 +1,31 @@
+# One image for the three services of docker-compose.yml (sgi-server,
+# sgi-netem, sgi-client); what differs is the command.
+FROM python:3.11-slim
+
+# libopenjp2-7: JPEG 2000 for glymur; libosmesa6: offscreen OpenGL for pyrender.
+RUN apt-get update \
+ && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends \
+        libopenjp2-7 libosmesa6 \
+ && rm -rf /var/lib/apt/lists/*
+
+ENV PYTHONUNBUFFERED=1 \
+    PYTHONDONTWRITEBYTECODE=1 \
+    PYOPENGL_PLATFORM=osmesa \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1
+
+WORKDIR /app
+COPY pyproject.toml README.md ./
+COPY common/ common/
+COPY server/ server/
+COPY client/ client/
+COPY netem/ netem/
+COPY bench/ bench/
+# pyrender with --no-deps, as scripts/bootstrap.sh does: it pins PyOpenGL
+# 3.1.0, which cannot use OSMesa; its real needs are in pyproject.toml.
+RUN pip install . \
+ && pip install --no-deps "pyrender==0.1.45"
+# The bundled model the server serves by default.
+COPY data/ data/
+
+CMD ["sgi", "--help"]

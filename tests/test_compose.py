@@ -1,0 +1,155 @@
+"""docker-compose.yml and the Dockerfile: valid, three services, and commands that parse.
+
+No container engine runs here; ``docker-compose config`` validates the file
+and resolves it, and each service's command line is then parsed by the
+program's own argument parser, so the compose file cannot drift from the CLIs.
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib
+import json
+import os
+import re
+import shutil
+import subprocess
+import tomllib
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+COMPOSE = shutil.which("docker-compose")
+PROGRAMS = {"sgi-server": "server.cli", "sgi-netem": "netem.cli", "sgi-client": "client.cli"}
+
+pytestmark = pytest.mark.skipif(COMPOSE is None, reason="docker-compose is not installed")
+
+
+def compose(*args, env=None):
+    clean = {k: v for k, v in os.environ.items() if not k.startswith("SGI_")}
+    return subprocess.run(
+        [COMPOSE, "-f", "docker-compose.yml", *args],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={**clean, **(env or {})},
+    )
+
+
+def resolved(env=None) -> dict:
+    """The resolved configuration, read with the YAML parser docker-compose itself runs on."""
+    return json.loads(_resolved_json(tuple(sorted((env or {}).items()))))
+
+
+@functools.cache
+def _resolved_json(env: tuple) -> str:
+    proc = compose("config", env=dict(env))
+    assert proc.returncode == 0, proc.stderr
+    interpreter = Path(COMPOSE).read_text(errors="replace").splitlines()[0].removeprefix("#!")
+    to_json = "import json, sys, yaml; json.dump(yaml.safe_load(sys.stdin), sys.stdout)"
+    try:
+        parsed = subprocess.run(
+            interpreter.split() + ["-c", to_json],
+            input=proc.stdout,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+    except OSError:
+        parsed = None
+    if parsed is None or parsed.returncode != 0:
+        pytest.skip("no YAML parser next to docker-compose")
+    return parsed.stdout
+
+
+def option(command: list[str], name: str) -> str:
+    return command[command.index(name) + 1]
+
+
+def test_compose_config_is_valid():
+    proc = compose("config", "-q")
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout == ""
+    assert compose("config", "--services").stdout.split() == ["server", "netem", "client"]
+    assert compose("config", "--volumes").stdout.split() == ["sgi-cache"]
+
+
+def test_three_services_from_the_repository_image_on_one_network():
+    config = resolved()
+    services = config["services"]
+    assert set(services) == {"server", "netem", "client"}
+    for name, service in services.items():
+        assert Path(service["build"]["context"]) == REPO, name
+        assert (REPO / service["build"]["dockerfile"]).is_file()
+        assert list(service["networks"]) == ["sgi"], name
+        program = service["command"][0]
+        assert program == f"sgi-{name}"
+    assert config["networks"]["sgi"]["driver"] == "bridge"
+    client = services["client"]
+    # Renders and summary land in a directory mounted from the host.
+    (mount,) = client["volumes"]
+    source, target = mount.split(":")[:2]
+    assert target == option(client["command"], "--out")
+    assert Path(source).is_relative_to(REPO / "out")  # ignored by git
+    # The preview is published, and listens on every interface in its container.
+    (port,) = client["ports"]
+    assert port["target"] == int(option(client["command"], "--preview-port")) == 8080
+    assert option(client["command"], "--preview-host") == "0.0.0.0"
+    assert client["depends_on"]["server"]["condition"] == "service_healthy"
+
+
+def test_the_services_point_at_each_other():
+    services = resolved()["services"]
+    server, netem, client = (services[n]["command"] for n in ("server", "netem", "client"))
+    assert option(netem, "--upstream") == f"server:{option(server, '--port')}"
+    listen_port = option(netem, "--listen").rsplit(":", 1)[1]
+    assert option(client, "--server") == f"netem:{listen_port}"
+    assert option(server, "--host") == "0.0.0.0"
+    # The health check looks for the server's port, in /proc/net/udp's hex.
+    check = " ".join(services["server"]["healthcheck"]["test"])
+    assert f":{int(option(server, '--port')):04X}'" in check
+
+
+def test_every_command_line_parses_with_its_programs_own_parser():
+    scripts = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["scripts"]
+    for name, service in resolved()["services"].items():
+        program, *args = service["command"]
+        module = PROGRAMS[program]
+        assert scripts[program] == f"{module}:main"
+        parsed = importlib.import_module(module).build_parser().parse_args(args)
+        assert parsed is not None, name
+
+
+def test_channel_and_stream_come_from_the_environment():
+    services = resolved(
+        env={"SGI_LOSS": "0.2", "SGI_BURST": "3", "SGI_SEED": "7", "SGI_MODEL": "bunny"}
+    )["services"]
+    netem, client = services["netem"]["command"], services["client"]["command"]
+    assert (option(netem, "--loss"), option(netem, "--burst"), option(netem, "--seed")) == (
+        "0.2",
+        "3",
+        "7",
+    )
+    assert option(client, "--model") == "bunny"
+
+
+def test_dockerfile_installs_what_bootstrap_installs():
+    dockerfile = (REPO / "Dockerfile").read_text()
+    bootstrap = (REPO / "scripts" / "bootstrap.sh").read_text()
+    assert re.search(r"^FROM python:3\.11-slim\b", dockerfile, re.M)
+    apt = re.search(r"apt-get install[^\n]*\n([^\n]*)", dockerfile).group(0)
+    for package in ("libopenjp2-7", "libosmesa6"):
+        assert package in apt and package in bootstrap
+    pyrender = re.search(r'pip install --no-deps "?(pyrender==[0-9.]+)', dockerfile).group(1)
+    assert pyrender in bootstrap
+    assert re.search(r"^RUN pip install \.", dockerfile, re.M)
+    # Every package directory pyproject includes is copied before the install.
+    includes = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
+    for pattern in includes["packages"]["find"]["include"]:
+        package = pattern.rstrip("*")
+        if (REPO / package).is_dir():
+            assert f"COPY {package}/ {package}/" in dockerfile
+    ignored = (REPO / ".dockerignore").read_text().split()
+    assert ".venv" in ignored and ".git" in ignored
