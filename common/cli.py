@@ -31,6 +31,7 @@ COMMAND_MODULES = [
     "common.commands.eval",
     "common.commands.render",
     "common.commands.study",
+    "common.commands.sweep",
 ]
 
 

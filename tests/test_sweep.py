@@ -1,0 +1,66 @@
+"""``sgi sweep`` (issue 6): server, proxy and clients as real processes on loopback."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+
+import pytest
+
+from common import codec
+from common.container import read_container
+from common.mesh import DEFAULT_MESH, load_mesh
+
+
+def _sgi(*args, timeout=600):
+    return subprocess.run(
+        [sys.executable, "-m", "common.cli", *args], capture_output=True, text=True, timeout=timeout
+    )
+
+
+@pytest.mark.slow
+def test_sweep_at_no_loss_reaches_the_offline_decode_and_writes_its_tables(tmp_path):
+    out = tmp_path / "sweep"
+    proc = _sgi(
+        "sweep", "--loss", "0", "0.1", "--runs", "2", "--codecs", "sgi",
+        "--protection", "uep", "--no-render", "--out", str(out), "--json",
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(proc.stdout)
+    assert {p.name for p in out.iterdir()} >= {"sweep.csv", "sweep.md", "sweep.png", "logs"}
+    rows = list(csv.DictReader(open(out / "sweep.csv")))
+    assert len(rows) == 4 and all(not r["error"] for r in rows)
+
+    # No loss: every run ends at exactly the quality of the offline decode of
+    # the file the server streamed.
+    mesh = load_mesh(DEFAULT_MESH)
+    offline = codec.evaluate(
+        mesh, codec.decode_container(read_container(out / "models" / "spot-sgi.sgi"))
+    )
+    for row in rows:
+        assert int(row["packets_received"]) > 0
+        if float(row["loss"]) == 0:
+            assert int(row["packets_lost"]) == 0
+            # To the round trip through the client's PLY in input units.
+            assert float(row["quality_db"]) == pytest.approx(offline["curvature_db"], abs=1e-6)
+    # The proxy measured a loss near what it was told (2 x a few hundred packets).
+    proxies = json.loads((out / "proxies.json").read_text())
+    lossy = next(p for p in proxies if p["loss"] == 0.1)["final"]["to_client"]
+    assert lossy["packets"] > 50 and 0.02 < lossy["loss_rate"] < 0.25
+    settings = {(s["loss"], s["runs"]) for s in result["settings"]}
+    assert settings == {(0.0, 2), (0.1, 2)}
+
+
+def test_sweep_bad_arguments_exit_2_with_no_output(tmp_path):
+    for bad in (
+        ["--loss", "1.5"],
+        ["--runs", "0"],
+        ["--model", "no-such-mesh"],
+        ["--burst", "0.5"],
+    ):
+        proc = _sgi("sweep", "--out", str(tmp_path / "x"), *bad, timeout=120)
+        assert proc.returncode == 2, (bad, proc.stderr)
+        assert "sweep" in proc.stderr or "--" in proc.stderr
+        assert not (tmp_path / "x").exists()
