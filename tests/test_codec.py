@@ -335,7 +335,8 @@ def test_corrupt_and_truncated_files_exit_2_with_one_line_and_no_output(cli_mode
 def test_bad_encode_arguments_exit_2_before_any_work(tmp_path):
     target = tmp_path / "x.sgi"
     for args, message in (
-        (("--res", 64, 64), "needs 3 resolutions"),
+        (("--layers", 3, "--res", 64, 64), "needs 3 resolutions"),
+        (("--eps", 0.01, "--res", 64, 64, 128), "needs 2 resolutions"),
         (("--res", "64", "6x"), "not N or WxH"),
         (("--layers", 4), "give --eps"),
         (("--eps", 0.01, 0.04), "decrease"),

@@ -10,7 +10,7 @@ from pathlib import Path
 from .. import codec
 from ..constants import FILE_TILE_SIZE
 from ..container import Container
-from ..errors import SGIError
+from ..errors import SGIError, SpectrumError
 from ..geometry_image import write_atomic
 from ..laplacian import MASS_KINDS
 from ..metrics import compare
@@ -24,6 +24,14 @@ from .param import add_cut_arguments, parameterize_from_args
 DEFAULT_BANDED_M = 1000
 #: Tolerances by layer count when --eps is not given (the paper's Fig. 4 and Fig. 8).
 DEFAULT_EPS = {1: [], 2: [0.0075], 3: [0.04, 0.01]}
+#: Layers when neither --layers, --eps nor --res say.  Measured on spot (untiled,
+#: d_H at 0.2 / 0.4 / 0.8 bpp of a 256 x 256 top layer, split search of 8 steps):
+#: 2 layers eps 0.0075 at 128/256: 5.13 / 3.27 / 2.44e-3; 3 layers 0.04, 0.01 at
+#: 128/128/256: 6.43 / 4.82 / 2.95e-3; 2 layers at eps 0.005, 0.01, 0.04: 3.23,
+#: 3.42, 4.33e-3 at 0.4 bpp; 3 layers 0.02, 0.0075: 4.21e-3; GI 256: 4.99 / 2.95
+#: / 2.33e-3.  Every extra layer is one more codestream (141 header bytes) and
+#: one more share the split search must guess; the best SGI still trails GI.
+DEFAULT_LAYERS = 2
 
 
 def register(sub) -> None:
@@ -45,21 +53,25 @@ def register(sub) -> None:
     p.add_argument("-o", "--output", required=True, metavar="MODEL.sgi", help="file to write")
     p.add_argument("--gi", action="store_true", help="the conventional geometry image baseline")
     p.add_argument(
-        "--layers", type=int, default=3, help="number of SGI layers l (default 3; not with --gi)"
+        "--layers",
+        type=int,
+        help=f"number of SGI layers l (default: one more than --eps, else one per --res, else "
+        f"{DEFAULT_LAYERS}; not with --gi)",
     )
     p.add_argument(
         "--eps",
         type=float,
         nargs="+",
         metavar="EPS",
-        help="the l-1 tolerances eps_1 > ... in unit-cube units (default 0.04 0.01 for 3 "
-        "layers, 0.0075 for 2 as in the paper's Fig. 8)",
+        help="the l-1 tolerances eps_1 > ... in unit-cube units (default 0.0075 for 2 layers "
+        "as in the paper's Fig. 8, 0.04 0.01 for 3 as in its Fig. 4)",
     )
     p.add_argument(
         "--res",
         nargs="+",
         metavar="N|WxH",
-        help="SGI: one resolution per layer, N (square) or WxH (default 128 128 256); "
+        help="SGI: one resolution per layer, N (square) or WxH (default 128 256 for 2 layers, "
+        "128 128 256 for 3); "
         "--gi: W H, N or WxH (default 256 256)",
     )
     budget = p.add_mutually_exclusive_group()
@@ -146,6 +158,15 @@ def check_output_file(path: str, suffix: str | None = None) -> Path:
 
 
 def _check_args(args) -> None:
+    if args.layers is None:
+        if args.gi:
+            args.layers = 1
+        elif args.eps:
+            args.layers = len(args.eps) + 1
+        elif args.res:
+            args.layers = len(args.res)
+        else:
+            args.layers = DEFAULT_LAYERS
     if args.gi:
         args.layers = 1
         if args.eps:
@@ -202,7 +223,12 @@ def run(args):
         stages["eigen_solve"] = time.perf_counter() - t
         tolerances = args.eps
     t = time.perf_counter()
-    prepared = codec.prepare_model(mesh, param, resolutions, basis, tolerances, mass=args.mass)
+    try:
+        prepared = codec.prepare_model(mesh, param, resolutions, basis, tolerances, mass=args.mass)
+    except SpectrumError as exc:
+        if basis is None or basis.size >= mesh.n_vertices:
+            raise
+        raise SpectrumError(f"{exc} (--m-max; computed {basis.size})") from None
     stages["layers"] = time.perf_counter() - t
     target = codec.budget_bytes(
         prepared, bpp=None if args.bytes else (args.bpp or 0.4), nbytes=args.bytes
