@@ -128,6 +128,22 @@ class RefinementWriter:
         self.progress_path.write_text("")
         # One OSMesa context at a time: refinements may come from worker threads.
         self._lock = threading.Lock()
+        if render_size is not None:
+            # Importing pyrender and making the first OSMesa context costs about
+            # 2 s, ten renders' worth; pay it while the first layer is in flight,
+            # not after it arrived.  The first write waits for it on the lock.
+            self._warm = threading.Thread(target=self._warm_up, daemon=True)
+            self._warm.start()
+
+    def _warm_up(self) -> None:
+        from common.render import render_mesh
+
+        with self._lock:
+            try:
+                triangle = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+                render_mesh(triangle, np.array([[0, 1, 2]]), size=(8, 8))
+            except Exception:  # the real render reports the same fault, with its context
+                pass
 
     def write(
         self,
