@@ -96,3 +96,89 @@ def test_proxy_across_namespaces_forwards_both_ways_with_the_configured_loss(
         assert stats["lost"] == lost.sum() and stats["overflow"] == 0
         assert stats["mean_burst"] == pytest.approx(mean_burst(lost))
         assert abs(lost.mean() - 0.1) < 4 * loss_rate_standard_error(channel, len(lost))
+
+
+@pytest.fixture
+def spot_models(three_hosts, tmp_path):  # noqa: F811
+    """A models directory with the small coded spot (made only when namespaces work)."""
+    from stream_helpers import encode_spot
+
+    models = tmp_path / "models"
+    models.mkdir()
+    return encode_spot(models)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_spot_streams_from_server_through_netem_to_client_on_three_hosts(
+    three_hosts,  # noqa: F811
+    spot_models,
+    tmp_path,
+):
+    import trimesh
+
+    from common import codec
+    from common.container import read_container
+
+    hosts, out = three_hosts, tmp_path / "out"
+    server = hosts.popen(
+        SERVER,
+        [
+            PYTHON, "-m", "server.cli", "--models", str(spot_models.parent),
+            "--host", ADDRESSES[SERVER], "--port", "7000", "--rate", "4Mbit",
+            "--cache-dir", str(tmp_path / "cache"), "--quiet",
+        ],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
+    )  # fmt: skip
+    assert read_json_line(server.stdout) == {
+        "listening": f"{ADDRESSES[SERVER]}:7000",
+        "models": ["spot"],
+    }
+    netem = start_netem(hosts, "--loss", "0.2", "--burst", "2", "--seed", "1")
+    client = hosts.run(
+        CLIENT,
+        [
+            PYTHON, "-m", "client.cli", "--server", f"{ADDRESSES[NETEM]}:9000",
+            "--model", "spot", "--out", str(out), "--deadline", "30s", "--quiet",
+        ],
+        cwd=REPO, timeout=120,
+    )  # fmt: skip
+    assert client.returncode == 0, client.stderr
+    final = stop(netem)
+    server.send_signal(signal.SIGTERM)
+    _, server_log = server.communicate(timeout=30)
+    assert server.returncode == 0, server_log
+
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["complete"] and summary["layers_complete"] == summary["layers_total"] == 3
+    assert summary["packets_recovered"] > 0  # the FEC repaired what the link lost
+    # The geometry that crossed two links is the offline decode, to the float32 of the PLY.
+    decoded = codec.decode_container(read_container(spot_models))
+    expected = decoded.normalization.from_unit(decoded.vertices).astype(np.float32)
+    received = trimesh.load(out / summary["final_mesh"], process=False)
+    np.testing.assert_array_equal(np.asarray(received.vertices), expected)
+    renders = sorted(out.glob("refine-*.png"))
+    progress = (out / "progress.jsonl").read_text().splitlines()
+    assert len(renders) == len(progress) == summary["refinements"] >= 1
+
+    # The server's one session came from netem's address on the server's link.
+    sessions = [json.loads(line) for line in server_log.splitlines() if line.startswith("{")]
+    (session,) = [s for s in sessions if "session" in s]
+    assert session["client"].rsplit(":", 1)[0] == NETEM_UPSTREAM and session["end"] == "complete"
+    # What the client saw against what the proxy did.
+    down = final["to_client"]
+    assert down["lost"] > 0 and final["to_server"]["packets"] >= 4
+    assert summary["packets_received"] <= down["forwarded"]
+    assert summary["packets_received"] + summary["packets_lost"] <= down["packets"]
+    assert session["packets_sent"] <= down["packets"]
+    print(
+        json.dumps(
+            {
+                "proxy_to_client": {k: down[k] for k in ("packets", "lost", "loss_rate")},
+                "client": {k: summary[k] for k in ("packets_received", "packets_lost")},
+                "recovered": summary["packets_recovered"],
+                "server_reported_loss": session["reported_loss"],
+                "time_to_final_quality": summary["time_to_final_quality"],
+            }
+        )
+    )
