@@ -221,7 +221,7 @@ class StreamClient:
             "units_received": len(s.units),
             "units_total": 0 if s.manifest is None else s.manifest.n_units,
             "layers_complete": 0 if partial is None else partial.layers_complete,
-            "layers_total": 0 if s.manifest is None else s.manifest.n_layers,
+            "layers_total": 0 if s.manifest is None else len(s.manifest.sent_layers),
             "complete": s.complete,
             "end": None if self.ended is None else self.ended.reason,
             "close_acknowledged": None if self.ended is None else self.ended.acknowledged,
@@ -233,7 +233,7 @@ class StreamClient:
 
 
 async def run(args) -> int:
-    from client.refine import RefinementWriter
+    from client.refine import RefinementWriter, warm_up_renderer
 
     log = (lambda t: None) if args.quiet else (lambda t: print(t, file=sys.stderr, flush=True))
     loop = asyncio.get_running_loop()
@@ -245,6 +245,8 @@ async def run(args) -> int:
         preview = PreviewServer(args.preview_host, args.preview_port)
         await preview.start()
         log(f"preview on http://{args.preview_host}:{preview.address[1]}/")
+    if not args.no_render:
+        warm_up_renderer()  # in a thread, while the request and the first layer travel
     request_time = time.monotonic()
 
     def make_writer():

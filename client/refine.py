@@ -94,6 +94,36 @@ def png_bytes(rgb: np.ndarray) -> bytes:
     return buffer.getvalue()
 
 
+# One OSMesa context at a time: refinements may come from worker threads.
+_RENDER_LOCK = threading.Lock()
+_warm_up: threading.Thread | None = None
+
+
+def _render_triangle() -> None:
+    from common.render import render_mesh
+
+    with _RENDER_LOCK:
+        try:
+            triangle = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+            render_mesh(triangle, np.array([[0, 1, 2]]), size=(8, 8))
+        except Exception:  # the real render reports the same fault, with its context
+            pass
+
+
+def warm_up_renderer() -> None:
+    """Import pyrender and make a first OSMesa context, in a thread, once per process.
+
+    That costs about 2 s, ten renders' worth: a client pays it while the first
+    layer is in flight rather than after it arrived.  The first real render
+    waits for it.
+    """
+    global _warm_up
+    with _RENDER_LOCK:
+        if _warm_up is None:
+            _warm_up = threading.Thread(target=_render_triangle, daemon=True)
+            _warm_up.start()
+
+
 class RefinementWriter:
     """Writes the renders, meshes and progress lines of one client run.
 
@@ -126,24 +156,8 @@ class RefinementWriter:
         self.refinements: list[Refinement] = []
         self.progress_path = self.out_dir / "progress.jsonl"
         self.progress_path.write_text("")
-        # One OSMesa context at a time: refinements may come from worker threads.
-        self._lock = threading.Lock()
         if render_size is not None:
-            # Importing pyrender and making the first OSMesa context costs about
-            # 2 s, ten renders' worth; pay it while the first layer is in flight,
-            # not after it arrived.  The first write waits for it on the lock.
-            self._warm = threading.Thread(target=self._warm_up, daemon=True)
-            self._warm.start()
-
-    def _warm_up(self) -> None:
-        from common.render import render_mesh
-
-        with self._lock:
-            try:
-                triangle = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-                render_mesh(triangle, np.array([[0, 1, 2]]), size=(8, 8))
-            except Exception:  # the real render reports the same fault, with its context
-                pass
+            warm_up_renderer()
 
     def write(
         self,
@@ -169,7 +183,7 @@ class RefinementWriter:
         unknown = set(counters) - set(COUNTERS)
         if unknown:
             raise ValueError(f"unknown counters {sorted(unknown)}; known: {COUNTERS}")
-        with self._lock:
+        with _RENDER_LOCK:
             index = len(self.refinements) + 1
             stem = f"refine-{index:02d}"
             vertices = decoded.normalization.from_unit(decoded.vertices)
@@ -221,7 +235,7 @@ class RefinementWriter:
         time to the first preview (the first refinement on disk) and to the
         final quality (the last one), both in seconds from the request.
         """
-        with self._lock:
+        with _RENDER_LOCK:
             first = self.refinements[0] if self.refinements else None
             last = self.refinements[-1] if self.refinements else None
             summary = {
