@@ -172,6 +172,11 @@ class Manifest:
     def n_units(self) -> int:
         return int(self.unit_sizes.size)
 
+    @property
+    def sent_layers(self) -> list[int]:
+        """0-based layers with units (an encode may leave upper layers empty)."""
+        return sorted(set(self.unit_layers.tolist()))
+
     def layer_units(self, layer: int) -> np.ndarray:
         return np.flatnonzero(self.unit_layers == layer)
 
@@ -406,11 +411,10 @@ class PartialDecode:
 
 
 def layers_complete(manifest: Manifest, have: np.ndarray) -> int:
-    """Layers, from the base up, whose every unit is in ``have : (u,) bool``."""
+    """Sent layers, from the base up, whose every unit is in ``have : (u,) bool``."""
     done = 0
-    for k in range(manifest.n_layers):
-        ids = manifest.layer_units(k)
-        if ids.size == 0 or not have[ids].all():
+    for k in manifest.sent_layers:
+        if not have[manifest.layer_units(k)].all():
             break
         done += 1
     return done
@@ -446,7 +450,7 @@ def decode_units(manifest: Manifest, units: Mapping[int, bytes]) -> PartialDecod
     have = np.zeros(manifest.n_units, dtype=bool)
     have[[u for u in units if 0 <= u < manifest.n_units]] = True
     complete = layers_complete(manifest, have)
-    sent_layers = sorted(set(manifest.unit_layers.tolist()))
+    sent_layers = manifest.sent_layers
     if complete == len(sent_layers) or all(
         have[manifest.layer_units(k)].all() or not have[manifest.layer_units(k)].any()
         for k in sent_layers

@@ -97,6 +97,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="JPEG 2000 tile (GOM slice) side for meshes encoded at start (default 32)",
     )  # fmt: skip
     p.add_argument(
+        "--split", type=float, nargs=3, metavar="SHARE",
+        help="fix the layers' shares of the budget for meshes encoded at start "
+        "(default: the split of least d_H)",
+    )  # fmt: skip
+    p.add_argument(
         "--datagram", type=_argtype(_int_range(256, MAX_UDP_PAYLOAD), "datagram size"),
         default=DEFAULT_MAX_DATAGRAM,
         help=f"largest datagram sent, bytes (default {DEFAULT_MAX_DATAGRAM})",
@@ -147,7 +152,10 @@ def model_files(directory: Path) -> list[Path]:
 
 
 def _encode_options(args) -> list[str]:
-    return ["--res", *args.res, "--bpp", str(args.bpp), "--tile-size", str(args.tile_size)]
+    options = ["--res", *args.res, "--bpp", str(args.bpp), "--tile-size", str(args.tile_size)]
+    if args.split is not None:
+        options += ["--split", *map(str, args.split)]
+    return options
 
 
 async def encode_mesh(path: Path, args, log) -> Path:
