@@ -282,8 +282,14 @@ def encode_model(
     split: Sequence[float] | None = None,
     split_steps: int = DEFAULT_SPLIT_STEPS,
     progress=None,
+    layer_fractions: Sequence[float] = (1.0,),
 ) -> EncodedModel:
     """Code every layer to its share of ``target_bytes`` and pick the split of least d_H.
+
+    ``layer_fractions`` gives every layer's codestream JPEG 2000 quality layers
+    (cumulative byte shares, see :func:`common.jp2k.encode_lossy`), each coded
+    as one tile-part per tile when there are several, so that
+    :func:`common.gom.gom_units` can protect them as units of their own.
 
     ``split`` fixes the shares (fractions adding up to 1; 0 drops a layer);
     otherwise :func:`_splits` of ``split_steps`` are searched.  Every encode
@@ -323,7 +329,13 @@ def encode_model(
                 None if tile_size is None or tile_size >= max(layer.pixels.shape[:2]) else tile_size
             )
             try:
-                cache[key] = jp2k.encode_lossy(layer.pixels, target, tile)
+                cache[key] = jp2k.encode_lossy(
+                    layer.pixels,
+                    target,
+                    tile,
+                    layer_fractions=layer_fractions,
+                    layer_tile_parts=len(layer_fractions) > 1,
+                )
                 search.encodes += 1
             except CodecError as exc:
                 cache[key] = str(exc)
