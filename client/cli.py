@@ -115,9 +115,14 @@ class StreamClient:
         self._refined_layers = 0
         self._refining: asyncio.Task | None = None
         self._refine_again = False
+        self._warm: asyncio.Task | None = None
 
-    async def run(self, server: tuple[str, int]) -> dict:
+    async def run(self, server: tuple[str, int], warm_up_renderer: bool = False) -> dict:
         loop = asyncio.get_running_loop()
+        if warm_up_renderer:
+            # The first offscreen render pays for imports and a GL context (~0.6 s):
+            # pay it during the handshake instead of in the time to first preview.
+            self._warm = asyncio.create_task(asyncio.to_thread(_warm_up_renderer))
         sock = await asyncio_dgram.connect(server)
         receiver = asyncio.create_task(self._receive(sock, loop))
         try:
@@ -177,6 +182,8 @@ class StreamClient:
         self._refining = asyncio.create_task(self._refine())
 
     async def _refine(self, final: bool = False) -> None:
+        if self._warm is not None:
+            await self._warm
         while True:
             self._refine_again = False
             s = self.session
@@ -201,7 +208,12 @@ class StreamClient:
                     f" layers complete at {record.seconds:.2f} s"
                 )
                 if self.preview is not None and png is not None:
-                    self.preview.publish(png, info={"layers": record.layers_complete})
+                    from client.preview import encode_jpeg
+
+                    jpeg, size = await asyncio.to_thread(encode_jpeg, png)
+                    info = {"refinement": record.index, "layers": record.layers_complete,
+                            "seconds": round(record.seconds, 3), "final": record.final}  # fmt: skip
+                    self.preview.publish_jpeg(jpeg, size, info)
             if final or not self._refine_again:
                 return
 
@@ -232,6 +244,16 @@ class StreamClient:
         return totals if self.writer is None else self.writer.finish(totals)
 
 
+def _warm_up_renderer() -> None:
+    import numpy as np
+
+    import common.jp2k  # noqa: F401  (and glymur, OpenJPEG: the decoder's first-use cost)
+    from common.render import render_mesh
+
+    tetrahedron = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], dtype=float)
+    render_mesh(tetrahedron, np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]), size=(8, 8))
+
+
 async def run(args) -> int:
     from client.refine import RefinementWriter, warm_up_renderer
 
@@ -258,7 +280,7 @@ async def run(args) -> int:
                             deadline=args.deadline)  # fmt: skip
     client = StreamClient(session, make_writer, preview, log)
     try:
-        summary = await client.run(args.server)
+        summary = await client.run(args.server, warm_up_renderer=not args.no_render)
     finally:
         if preview is not None:
             await preview.close()
