@@ -1,0 +1,396 @@
+"""Streaming over loopback: the server against a bare send loop, 50 paced clients, first preview.
+
+    python -m bench.stream [--seconds 4] [--clients 50] [--rate 2Mbit] [--bpp 2]
+
+Three measurements in one run, each against a baseline taken in the same run:
+
+1. **Sustained datagram rate.**  ``sgi-server`` (a child process, pacing set
+   far above what loopback carries) serves ``--load-sessions`` clients that
+   request the model again as soon as a stream ends, for ``--seconds``; its
+   rate is the datagrams its session log lines say it sent over the window.
+   The baseline is a bare asyncio-dgram loop in a child process awaiting
+   ``send`` of 1200-byte datagrams for as long, into the same kind of
+   receiver.  Target: the server reaches 70 % of it.
+2. **Many paced clients.**  ``--clients`` sessions at once against a server
+   pacing each at ``--rate``; every client counts the data packets missing
+   from its sequence numbers.  Target: none lost (no send-side bursts that a
+   receive buffer drops), each session near its rate.
+3. **Time to first preview.**  A real ``sgi-client`` (render included); the
+   physical limit is the bytes a lossless link must carry before the first
+   layer decodes (manifest and the blocks up to it, measured by a bare
+   session in this process) at ``--rate``, plus one warm render of the
+   decoded model, timed here.  Target: within 1.5 x.
+
+The load clients are :class:`common.session.ClientSession` state machines
+driven by a minimal loop here (no decoding, no files), so the measurement is
+of the server, not of the clients.  Prints one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import asyncio_dgram
+import numpy as np
+
+from common.mesh import DEFAULT_MESH
+from common.session import ClientSession, UnitsRecovered
+from common.units import parse_rate
+
+DATAGRAM = 1200
+RECEIVE_BUFFER = 8 << 20
+
+
+# --------------------------------------------------------------------------- children
+
+
+def _start(argv: list[str], log: Path, timeout: float = 900.0) -> tuple[subprocess.Popen, dict]:
+    """Start a child whose first stdout line is a JSON object; return it and that line."""
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=open(log, "w"), text=True)
+    t0 = time.monotonic()
+    line = proc.stdout.readline()
+    if not line:
+        raise SystemExit(f"{argv[2]} exited before listening (after {time.monotonic() - t0:.0f} s)")
+    return proc, json.loads(line)
+
+
+def _stop(proc: subprocess.Popen) -> str:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return proc.stdout.read()
+
+
+def _server(models: Path, rate: str, log: Path, cache: Path, args) -> tuple:
+    argv = [sys.executable, "-m", "server.cli", "--models", str(models), "--port", "0"]
+    argv += ["--rate", rate, "--bpp", str(args.bpp), "--res", *args.res, "--quiet"]
+    argv += ["--cache-dir", str(cache)]
+    proc, first = _start(argv, log)
+    host, port = first["listening"].rsplit(":", 1)
+    return proc, (host, int(port))
+
+
+def _session_lines(log: Path) -> list[dict]:
+    out = []
+    for line in log.read_text().splitlines():
+        try:
+            item = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(item, dict) and "packets_sent" in item:
+            out.append(item)
+    return out
+
+
+# --------------------------------------------------------------------------- load clients
+
+
+async def _drive(session: ClientSession, server, on_data=None) -> ClientSession:
+    """Run one session to its end over a connected socket; ``on_data(size, now)`` per datagram."""
+    loop = asyncio.get_running_loop()
+    sock = await asyncio_dgram.connect(server)
+    sock.socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER)
+    wake = asyncio.Event()
+
+    async def receive():
+        while True:
+            try:
+                data, _ = await sock.recv()
+            except asyncio_dgram.TransportClosed:
+                return
+            except OSError:
+                continue
+            now = loop.time()
+            session.receive_datagram(data, None, now)
+            if on_data is not None:
+                on_data(len(data), now)
+            wake.set()
+
+    receiver = asyncio.create_task(receive())
+    try:
+        while session.state != "closed":
+            now = loop.time()
+            timer = session.get_timer()
+            if timer is not None and timer <= now:
+                session.handle_timer(now)
+            for data in session.datagrams_to_send(now):
+                try:
+                    await sock.send(data)
+                except (OSError, asyncio_dgram.TransportClosed):
+                    pass
+            while (event := session.next_event()) is not None:
+                if on_data is not None and isinstance(event, UnitsRecovered):
+                    on_data(0, now, event)
+            timer = session.get_timer()
+            wake.clear()
+            try:
+                await asyncio.wait_for(wake.wait(), 0.05 if timer is None else max(0, timer - now))
+            except TimeoutError:
+                pass
+    finally:
+        receiver.cancel()
+        sock.close()
+    return session
+
+
+async def _repeat_sessions(server, model: str, slots: int, seconds: float) -> dict:
+    """``slots`` clients requesting the model back to back until ``seconds`` have passed."""
+    loop = asyncio.get_running_loop()
+    start = loop.time()
+    counts = {"sessions": 0, "complete": 0, "datagrams": 0}
+
+    def count(size, now, event=None):
+        counts["datagrams"] += size > 0
+
+    async def slot():
+        while loop.time() - start < seconds:
+            s = await _drive(ClientSession(model, loop.time(), deadline=30.0), server, count)
+            counts["sessions"] += 1
+            counts["complete"] += bool(s.complete)
+
+    await asyncio.gather(*(slot() for _ in range(slots)))
+    counts["window"] = loop.time() - start
+    return counts
+
+
+async def _concurrent_sessions(server, model: str, clients: int) -> list[dict]:
+    loop = asyncio.get_running_loop()
+    sessions = [ClientSession(model, loop.time(), deadline=60.0) for _ in range(clients)]
+    done = await asyncio.gather(*(_drive(s, server) for s in sessions))
+    return [{**s.counters(), "complete": bool(s.complete)} for s in done]
+
+
+async def _first_layer_bytes(server, model: str) -> dict:
+    """Bytes a lossless link carries from the request until layer 1 decodes."""
+    loop = asyncio.get_running_loop()
+    seen = {"bytes": 0, "first_layer_bytes": None, "first_layer_seconds": None}
+    start = loop.time()
+
+    def count(size, now, event=None):
+        seen["bytes"] += size
+        if event is not None and event.layers_complete >= 1 and seen["first_layer_bytes"] is None:
+            seen["first_layer_bytes"] = seen["bytes"]
+            seen["first_layer_seconds"] = now - start
+
+    await _drive(ClientSession(model, loop.time(), deadline=60.0), server, count)
+    return seen
+
+
+# --------------------------------------------------------------------------- baselines
+
+
+def bare_sender(target: str, seconds: float) -> None:
+    """Child: await asyncio-dgram sends of 1200-byte datagrams for ``seconds``; print the count."""
+
+    async def main():
+        host, port = target.rsplit(":", 1)
+        sock = await asyncio_dgram.connect((host, int(port)))
+        payload = os.urandom(DATAGRAM)
+        loop = asyncio.get_running_loop()
+        end = loop.time() + seconds
+        sent = 0
+        t0 = loop.time()
+        while loop.time() < end:
+            try:
+                await sock.send(payload)
+                sent += 1
+            except OSError:
+                pass
+        print(json.dumps({"sent": sent, "seconds": loop.time() - t0}), flush=True)
+
+    asyncio.run(main())
+
+
+async def _sink(seconds: float, argv_for) -> dict:
+    """Receive whatever a bare sender child sends us, while it runs."""
+    sock = await asyncio_dgram.bind(("127.0.0.1", 0))
+    sock.socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER)
+    host, port = sock.sockname[:2]
+    received = 0
+
+    async def drain():
+        nonlocal received
+        while True:
+            try:
+                await sock.recv()
+            except asyncio_dgram.TransportClosed:
+                return
+            received += 1
+
+    task = asyncio.create_task(drain())
+    child = await asyncio.create_subprocess_exec(
+        *argv_for(f"{host}:{port}"), stdout=asyncio.subprocess.PIPE
+    )
+    out, _ = await child.communicate()
+    await asyncio.sleep(0.2)
+    task.cancel()
+    sock.close()
+    result = json.loads(out)
+    return {**result, "received": received}
+
+
+def _warm_render_seconds(model: Path, args, repeats: int = 5) -> float:
+    from common.mesh import load_mesh
+    from common.render import render_mesh
+
+    mesh = load_mesh(model)
+    render_mesh(mesh.unit_vertices, mesh.faces, size=(640, 480))  # cold start
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        render_mesh(mesh.unit_vertices, mesh.faces, size=(640, 480))
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+# --------------------------------------------------------------------------- main
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m bench.stream", description=__doc__.split("\n")[0])
+    p.add_argument("--seconds", type=float, default=4.0, help="window of the rate measurement")
+    p.add_argument("--load-sessions", type=int, default=8, help="back-to-back clients (8)")
+    p.add_argument("--clients", type=int, default=50, help="concurrent paced clients (50)")
+    p.add_argument("--rate", default="2Mbit", help="pacing of the paced clients (2Mbit)")
+    p.add_argument("--bpp", type=float, default=2.0, help="budget of the served model (2)")
+    p.add_argument("--res", nargs="+", default=["64", "64", "128"], help="its layer resolutions")
+    p.add_argument("--model", default=str(DEFAULT_MESH), help="mesh to serve (bundled Spot)")
+    p.add_argument("--repeats", type=int, default=3, help="repeats of the rate comparison (3)")
+    p.add_argument("--bare-sender", metavar="HOST:PORT", help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.bare_sender:
+        bare_sender(args.bare_sender, args.seconds)
+        return 0
+    rate = parse_rate(args.rate)
+    work = Path(tempfile.mkdtemp(prefix="bench-stream-"))
+    cache = Path(os.environ.get("SGI_CACHE_DIR", Path.home() / ".cache" / "sgi")) / "server"
+    try:
+        models = work / "models"
+        models.mkdir()
+        model_path = Path(args.model)
+        shutil.copy(model_path, models / model_path.name)
+        name = model_path.stem
+        result = {"model": name, "bpp": args.bpp, "res": args.res, "datagram": DATAGRAM}
+
+        # 1. sustained datagram rate, server against a bare send loop, alternating.
+        fast, fast_addr = _server(models, "100Gbit", work / "server-fast.log", cache, args)
+        try:
+            runs = []
+            for _ in range(args.repeats):
+                bare = asyncio.run(
+                    _sink(
+                        args.seconds,
+                        lambda target: [
+                            sys.executable,
+                            "-m",
+                            "bench.stream",
+                            "--seconds",
+                            str(args.seconds),
+                            "--bare-sender",
+                            target,
+                        ],
+                    )  # fmt: skip
+                )
+                before = len(_session_lines(work / "server-fast.log"))
+                load = asyncio.run(
+                    _repeat_sessions(fast_addr, name, args.load_sessions, args.seconds)
+                )
+                time.sleep(0.3)
+                lines = _session_lines(work / "server-fast.log")[before:]
+                sent = sum(x["packets_sent"] for x in lines)
+                runs.append(
+                    {
+                        "bare_datagrams_per_s": bare["sent"] / bare["seconds"],
+                        "bare_received_fraction": bare["received"] / max(bare["sent"], 1),
+                        "server_datagrams_per_s": sent / load["window"],
+                        "server_received_fraction": load["datagrams"] / max(sent, 1),
+                        "sessions": load["sessions"],
+                        "sessions_complete": load["complete"],
+                    }
+                )
+            first = asyncio.run(_first_layer_bytes(fast_addr, name))
+        finally:
+            _stop(fast)
+        bare_rate = float(np.median([r["bare_datagrams_per_s"] for r in runs]))
+        server_rate = float(np.median([r["server_datagrams_per_s"] for r in runs]))
+        ratios = [r["server_datagrams_per_s"] / r["bare_datagrams_per_s"] for r in runs]
+        result["datagram_rate"] = {
+            "runs": runs,
+            "bare_median": bare_rate,
+            "server_median": server_rate,
+            "ratio_median": float(np.median(ratios)),
+            "target": 0.7,
+            "met": bool(np.median(ratios) >= 0.7),
+        }
+
+        # 2. many clients at once, each paced at --rate.
+        paced, paced_addr = _server(models, args.rate, work / "server-paced.log", cache, args)
+        try:
+            t0 = time.monotonic()
+            clients = asyncio.run(_concurrent_sessions(paced_addr, name, args.clients))
+            wall = time.monotonic() - t0
+            time.sleep(0.3)
+            lines = _session_lines(work / "server-paced.log")
+
+            # 3. a real client's time to the first preview at --rate.
+            out = work / "client"
+            proc = subprocess.run(
+                [sys.executable, "-m", "client.cli", "--server", f"{paced_addr[0]}:{paced_addr[1]}",
+                 "--model", name, "--out", str(out), "--quiet"],
+                capture_output=True, text=True, timeout=120,
+            )  # fmt: skip
+        finally:
+            _stop(paced)
+        rates = [x["bytes_sent"] * 8 / x["duration_s"] for x in lines if x["duration_s"] > 0]
+        lost = sum(c["packets_lost"] for c in clients)
+        result["paced_clients"] = {
+            "clients": args.clients,
+            "complete": sum(c["complete"] for c in clients),
+            "packets_received": sum(c["packets_received"] for c in clients),
+            "packets_lost": lost,
+            "session_rate_bits_median": float(np.median(rates)) if rates else None,
+            "configured_rate_bits": rate,
+            "wall_seconds": wall,
+            "target": "no packet lost",
+            "met": lost == 0 and all(c["complete"] for c in clients),
+        }
+        summary = json.loads((out / "summary.json").read_text()) if proc.returncode == 0 else {}
+        render = _warm_render_seconds(model_path, args)
+        limit = None
+        if first["first_layer_bytes"] is not None:
+            limit = first["first_layer_bytes"] * 8 / rate + render
+        ttfp = summary.get("time_to_first_preview")
+        result["first_preview"] = {
+            "client_exit": proc.returncode,
+            "time_to_first_preview": ttfp,
+            "first_layer_bytes": first["first_layer_bytes"],
+            "transmission_seconds": None if limit is None else limit - render,
+            "warm_render_seconds": render,
+            "physical_limit_seconds": limit,
+            "ratio": None if not (ttfp and limit) else ttfp / limit,
+            "target": 1.5,
+            "met": bool(ttfp and limit and ttfp / limit <= 1.5),
+        }
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    print(json.dumps(result, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
