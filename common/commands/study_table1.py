@@ -6,10 +6,11 @@ Gilbert-Elliott loss of 2-20 % (mean burst ``--burst``), with equal (EEP) and
 unequal (UEP) Reed-Solomon protection.  Per cell:
 
 1. *Source rate.*  Every codec is encoded once at each source rate of a grid
-   (``--source-bpp``; the SGI by the split search of
-   :func:`common.codec.encode_model`, the GI with ``--gi-quality-layers``
-   JPEG 2000 quality layers, one tile-part each), and cut into units
-   (:func:`common.gom.gom_units`: SGI layers; GI quality layers).
+   (``--source-bpp``) by :func:`common.codec.encode_model` (the SGI's split
+   search; the GI with ``--gi-quality-layers`` JPEG 2000 quality layers, one
+   tile-part each) and cut into units (:func:`common.gom.gom_units`: the SGI
+   layers, or with ``--sgi-quality-layers`` above 1 their quality layers;
+   the GI's quality layers).
 2. *R_i.*  The distortion reductions are measured, not modelled: ``D_i`` is
    d_H of the decode of units 1..i, ``D_0`` that of nothing at all (every
    Laplacian vector zero, d_H = rms |K v|), ``R_i = D_{i-1} - D_i``.
@@ -47,7 +48,7 @@ import time
 
 import numpy as np
 
-from .. import codec, gom, jp2k, uep
+from .. import codec, gom, uep
 from ..channel import GilbertElliott
 from ..constants import JP2K_DEFAULT_TILE_SIZE
 from ..errors import SGIError
@@ -158,6 +159,13 @@ def register(studies) -> None:
         help="JPEG 2000 quality layers of the GI, its UEP units (default 3)",
     )
     p.add_argument(
+        "--sgi-quality-layers",
+        type=int,
+        default=1,
+        help="JPEG 2000 quality layers of every SGI layer; above 1 each is a UEP unit of its "
+        "own (default 1: the units are the SGI layers, as in the paper)",
+    )
+    p.add_argument(
         "--source-bpp",
         type=float,
         nargs="+",
@@ -194,8 +202,9 @@ def _check_args(args) -> None:
         bad.append(f"--burst must be >= 1, got {args.burst}")
     if not 1 <= args.runs <= 1_000_000:
         bad.append(f"--runs must be 1..1000000, got {args.runs}")
-    if not 1 <= args.gi_quality_layers <= 8:
-        bad.append(f"--gi-quality-layers must be 1..8, got {args.gi_quality_layers}")
+    for flag, value in (("gi", args.gi_quality_layers), ("sgi", args.sgi_quality_layers)):
+        if not 1 <= value <= 8:
+            bad.append(f"--{flag}-quality-layers must be 1..8, got {value}")
     if any(not (math.isfinite(b) and b > 0) for b in args.source_bpp):
         bad.append(f"--source-bpp must be positive, got {args.source_bpp}")
     if not 1 <= args.split_steps <= 16:
@@ -277,19 +286,9 @@ class Source:
         return self.memo[key]
 
 
-def _encode_gi(prepared, target_bytes: int, tile_size, quality_layers: int) -> codec.EncodedModel:
-    """The GI with ``quality_layers`` JPEG 2000 quality layers, one tile-part each."""
-    q = prepared.quantized[0]
-    fractions = [(k + 1) / quality_layers for k in range(quality_layers)]
-    enc = jp2k.encode_lossy(
-        q.pixels, target_bytes, tile_size, layer_fractions=fractions, layer_tile_parts=True
-    )
-    vertices, _ = codec.reconstruct_vertices(
-        prepared.layout, [q.image(enc.decoded)], [q.removed_values()]
-    )
-    return codec.EncodedModel(
-        prepared, int(target_bytes), tile_size, [1.0], [enc], vertices, codec.SplitSearch(0)
-    )
+def _fractions(quality_layers: int) -> list[float]:
+    """Cumulative byte shares of equal-sized JPEG 2000 quality layers."""
+    return [(k + 1) / quality_layers for k in range(quality_layers)]
 
 
 # --------------------------------------------------------------------------- #
@@ -334,17 +333,19 @@ def run(args):
         for ci, name in enumerate(("GI", "SGI")):
             for ri, rate in enumerate(rates):
                 target = _budget(rate, pixels)
+                quality = args.gi_quality_layers if name == "GI" else args.sgi_quality_layers
                 try:
-                    if name == "GI":
-                        enc = _encode_gi(prepared[name], target, tile, args.gi_quality_layers)
-                    else:
-                        enc = codec.encode_model(
-                            prepared[name], target, tile, split_steps=args.split_steps
-                        )
+                    enc = codec.encode_model(
+                        prepared[name],
+                        target,
+                        tile,
+                        split_steps=args.split_steps,
+                        layer_fractions=_fractions(quality),
+                    )
                     src = Source(
                         mesh,
                         codec.to_container(enc),
-                        name == "GI",
+                        quality > 1,
                         d_nothing,
                         conceal,
                         args.objective,
@@ -393,6 +394,8 @@ def run(args):
         "burst": args.burst,
         "packet_size": args.packet_size,
         "objective": args.objective,
+        "tolerances": list(args.tolerances),
+        "quality_layers": {"GI": args.gi_quality_layers, "SGI": args.sgi_quality_layers},
         "d_H_nothing": d_nothing,
         # Per codec and source rate: 10 log10(1/D_i) of the decodes of units 1..i, i = 0..l.
         "unit_levels_db": {
