@@ -23,7 +23,9 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
+import resource
 import signal
 import sys
 from typing import Any
@@ -181,6 +183,15 @@ def _emit(record: dict[str, Any]) -> None:
     sys.stdout.flush()
 
 
+def _allow_descriptors(wanted: int) -> None:
+    """Raise the soft open-file limit toward ``wanted``: one upstream socket per client."""
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft != resource.RLIM_INFINITY and soft < wanted:
+        target = wanted if hard == resource.RLIM_INFINITY else min(wanted, hard)
+        with contextlib.suppress(ValueError, OSError):
+            resource.setrlimit(resource.RLIMIT_NOFILE, (target, hard))
+
+
 async def run(
     config: ForwardingConfig,
     listen: tuple[str, int],
@@ -188,6 +199,7 @@ async def run(
     stats_every: float = 0.0,
 ) -> int:
     """Forward until SIGINT or SIGTERM; print the listening line, stats and the final line."""
+    _allow_descriptors(config.max_flows + 64)
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
     for signum in (signal.SIGINT, signal.SIGTERM):

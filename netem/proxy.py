@@ -159,6 +159,10 @@ class LossyProxy:
                     self.send_errors += 1
                     self._pending.pop(event.flow, None)
                     continue
+                if self.core.flow_address(event.flow) is None:  # expired meanwhile
+                    stream.close()
+                    self._pending.pop(event.flow, None)
+                    continue
                 _grow_buffers(stream.socket, UPSTREAM_BUFFER_BYTES)
                 self._flows[event.flow] = stream
                 self._flow_tasks[event.flow] = asyncio.create_task(
@@ -205,6 +209,8 @@ class LossyProxy:
                 pending = self._pending.get(out.flow)
                 if pending is not None:  # the upstream socket is being made
                     pending.append(out.payload)
+                else:  # it could not be made (say, out of file descriptors)
+                    self.send_errors += 1
                 return
             await self._send_to_server(stream, out.payload)
             return

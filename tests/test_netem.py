@@ -261,7 +261,14 @@ def test_cli_forwards_prints_stats_and_final_json_on_signal(signum):
             await client.send(i.to_bytes(4, "big"))
             if i % 50 == 49:  # gently: the kernel must not drop at the proxy's socket
                 await asyncio.sleep(0.002)
-        await asyncio.sleep(0.2)
+        # Stop once the periodic statistics show every datagram decided (a busy
+        # machine may keep the proxy behind the sender for a while).
+        while True:
+            line = json.loads(await asyncio.wait_for(proc.stdout.readline(), 30))
+            stats_lines.append(line)
+            if line[TO_SERVER]["packets"] == n:
+                break
+        await until(lambda: len(server.received) == stats_lines[-1][TO_SERVER]["forwarded"])
         proc.send_signal(signum)
         rest = (await proc.stdout.read()).decode().splitlines()
         code = await proc.wait()
