@@ -29,9 +29,10 @@ unequal (UEP) Reed-Solomon protection.  Per cell:
 
 The cell is the mean of 10 log10(1/d_H) over the runs, with its standard
 deviation and the fraction of runs that lost layer 1 (nothing shown: d_H of
-nothing).  Packets are small because the budgets are: 0.40 bpp is 3,277
-bytes in all, so the default ``M = 64`` bytes gives N = 51..70 packets
-(N must be 2..255), enough packets for the loss rate to mean something.
+nothing); the same runs' PSNR (20 log10(1/d_r)) is reported too.  Packets
+are small because the budgets are: 0.40 bpp is 3,277 bytes in all, so the
+default ``M = 64`` bytes gives N = 51..70 packets (N must be 2..255), enough
+packets for the loss rate to mean something.
 
 Writes ``table1.csv`` (one row per cell), ``table1.md`` (the paper's layout:
 EEP and UEP blocks, a row per budget and codec, a column per loss rate) and
@@ -52,7 +53,13 @@ from .. import codec, gom, uep
 from ..channel import GilbertElliott
 from ..constants import JP2K_DEFAULT_TILE_SIZE
 from ..errors import SGIError
-from ..metrics import cotangent_laplacian_vectors, curvature_db, mean_curvature_error, rms_error
+from ..metrics import (
+    cotangent_laplacian_vectors,
+    curvature_db,
+    mean_curvature_error,
+    psnr,
+    rms_error,
+)
 from ..outputs import check_output_dir, staged_output
 from ..progress import Progress
 
@@ -87,6 +94,8 @@ CSV_FIELDS = (
     "mean_db",
     "std_db",
     "min_db",
+    "mean_psnr_db",
+    "std_psnr_db",
     "layer1_lost",
     "concealed",
     "runs",
@@ -271,18 +280,24 @@ class Source:
     def lossless_d_h(self) -> float:
         return self.levels[-1]
 
-    def decode(self, key: frozenset) -> tuple[float, bool, bool]:
-        """``(d_H, layer 1 lost, anything concealed)`` of the decode of these pieces."""
+    def decode(self, key: frozenset) -> tuple[float, float, bool, bool]:
+        """``(d_H, d_r, layer 1 lost, anything concealed)`` of the decode of these pieces.
+
+        With layer 1 lost nothing is shown: every vertex at the centroid, so the
+        Laplacian vectors are zero (d_H = rms |K v|) and d_r is the RMS radius.
+        """
         if key not in self.memo:
             recovered = gom.recovered_from_units(self.units, key)
+            V = self.mesh.unit_vertices
             if recovered.first_layer_lost:
-                self.memo[key] = (self.d_nothing, True, False)
+                radius = rms_error(V, np.broadcast_to(V.mean(axis=0), V.shape))
+                self.memo[key] = (self.d_nothing, radius, True, False)
             else:
                 model = gom.decode_recovered(self.container, recovered, self.conceal)
-                d_h = mean_curvature_error(
-                    self.mesh.unit_vertices, model.decoded.vertices, self.mesh.faces
-                )
-                self.memo[key] = (d_h, False, any(model.missing_pixels))
+                vertices = model.decoded.vertices
+                d_h = mean_curvature_error(V, vertices, self.mesh.faces)
+                d_r = rms_error(V, vertices)
+                self.memo[key] = (d_h, d_r, False, any(model.missing_pixels))
         return self.memo[key]
 
 
@@ -435,14 +450,15 @@ def _cell(sources, scheme, n, size, pmf, patterns) -> dict:
     cost, rate, src, alloc = best
     packetized = gom.packetize(src.units, alloc.source_rows, n, size)
     manifest = gom.Manifest(packetized.slice_map, packetized.plan)
-    quality, lost, concealed = [], 0, 0
+    quality, psnr_db, lost, concealed = [], [], 0, 0
     for pattern in patterns:
         _, key = gom.surviving_pieces(manifest, ~pattern)
-        d_h, first_lost, hidden = src.decode(key)
+        d_h, d_r, first_lost, hidden = src.decode(key)
         quality.append(curvature_db(d_h))
+        psnr_db.append(psnr(d_r))
         lost += first_lost
         concealed += hidden
-    quality = np.asarray(quality)
+    quality, psnr_db = np.asarray(quality), np.asarray(psnr_db)
     runs = len(patterns)
     return {
         "scheme": scheme,
@@ -458,6 +474,8 @@ def _cell(sources, scheme, n, size, pmf, patterns) -> dict:
         "mean_db": float(quality.mean()),
         "std_db": float(quality.std(ddof=1)) if runs > 1 else 0.0,
         "min_db": float(quality.min()),
+        "mean_psnr_db": float(psnr_db.mean()),
+        "std_psnr_db": float(psnr_db.std(ddof=1)) if runs > 1 else 0.0,
         "layer1_lost": lost / runs,
         "concealed": concealed / runs,
         "runs": runs,
@@ -490,8 +508,14 @@ def _markdown(rows, budgets, losses, args) -> str:
         f"packets of {args.packet_size} bytes, seed {args.seed}.",
         "",
     ]
-    for scheme in SCHEMES:
-        out += [head.format(scheme), rule]
+    blocks = [(s, "mean_db", "std_db", True) for s in SCHEMES]
+    blocks += [(f"{s} PSNR", "mean_psnr_db", "std_psnr_db", False) for s in SCHEMES]
+    for title, mean, std, with_lost in blocks:
+        if not with_lost and title.startswith(SCHEMES[0]):
+            out += ["The same runs in PSNR = 20 log10(1/d_r) (nothing shown: every vertex at "
+                    "the centroid):", ""]  # fmt: skip
+        scheme = title.split()[0]
+        out += [head.format(title), rule]
         for bpp in budgets:
             for name in ("SGI", "GI"):
                 cells = []
@@ -499,10 +523,9 @@ def _markdown(rows, budgets, losses, args) -> str:
                     r = _lookup(rows, name, scheme, bpp, loss)
                     if r is None or not r.get("runs"):
                         cells.append("n/a")
-                    else:
-                        cells.append(
-                            f"{r['mean_db']:.3f} ± {r['std_db']:.3f} (lost {r['layer1_lost']:.1%})"
-                        )
+                        continue
+                    text = f"{r[mean]:.3f} ± {r[std]:.3f}"
+                    cells.append(text + (f" (lost {r['layer1_lost']:.1%})" if with_lost else ""))
                 out.append(f"| {bpp:.2f} ({name}) | " + " | ".join(cells) + " |")
         out.append("")
     return "\n".join(out)
