@@ -24,8 +24,6 @@ import asyncio_dgram
 
 from common.errors import SGIError
 from common.outputs import check_output_dir
-from common.session import ClientSession, ServerError, StreamEnded, UnitsRecovered
-from common.streaming import decode_units
 from common.units import parse_duration, parse_host_port
 from common.wire import DEFAULT_MAX_DATAGRAM, MAX_UDP_PAYLOAD
 
@@ -103,26 +101,25 @@ def build_parser() -> argparse.ArgumentParser:
 class StreamClient:
     """Run one :class:`ClientSession` over a socket and write its refinements."""
 
-    def __init__(self, session: ClientSession, make_writer, preview=None, log=None):
+    def __init__(self, session, make_writer, preview=None, log=None):
         self.session, self.preview = session, preview
         # Made when the manifest arrives, so a refused request leaves no output behind.
         self.make_writer = make_writer
         self.writer = None
         self.log = log or (lambda text: None)
         self.error: str | None = None
-        self.ended: StreamEnded | None = None
+        self.ended = None  # the session's StreamEnded
         self._wake = asyncio.Event()
         self._refined_layers = 0
         self._refining: asyncio.Task | None = None
         self._refine_again = False
         self._warm: asyncio.Task | None = None
 
-    async def run(self, server: tuple[str, int], warm_up_renderer: bool = False) -> dict:
+    async def run(self, server: tuple[str, int]) -> dict:
         loop = asyncio.get_running_loop()
-        if warm_up_renderer:
-            # The first offscreen render pays for imports and a GL context (~0.6 s):
-            # pay it during the handshake instead of in the time to first preview.
-            self._warm = asyncio.create_task(asyncio.to_thread(_warm_up_renderer))
+        # The decoder's imports while the request and the manifest travel (the
+        # renderer is warmed by client.refine.warm_up_renderer).
+        self._warm = asyncio.create_task(asyncio.to_thread(_import_decoder))
         sock = await asyncio_dgram.connect(server)
         receiver = asyncio.create_task(self._receive(sock, loop))
         try:
@@ -146,6 +143,8 @@ class StreamClient:
             self._wake.set()
 
     async def _loop(self, sock, loop) -> None:
+        from common.session import ServerError, StreamEnded, UnitsRecovered
+
         s = self.session
         while True:
             now = loop.time()
@@ -189,6 +188,8 @@ class StreamClient:
             s = self.session
             units = dict(s.units)
             t0 = time.perf_counter()
+            from common.streaming import decode_units
+
             partial = await asyncio.to_thread(decode_units, s.manifest, units)
             if self.writer is None:
                 self.writer = self.make_writer()
@@ -225,6 +226,8 @@ class StreamClient:
         if s.manifest is not None and (last is None or not last.final):
             # The final refinement: everything, exact or concealed, marked final.
             await self._refine(final=True)
+        from common.streaming import decode_units
+
         partial = decode_units(s.manifest, dict(s.units)) if s.manifest is not None else None
         totals = {
             "model": s.model,
@@ -244,18 +247,13 @@ class StreamClient:
         return totals if self.writer is None else self.writer.finish(totals)
 
 
-def _warm_up_renderer() -> None:
-    import numpy as np
-
-    import common.jp2k  # noqa: F401  (and glymur, OpenJPEG: the decoder's first-use cost)
-    from common.render import render_mesh
-
-    tetrahedron = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], dtype=float)
-    render_mesh(tetrahedron, np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]), size=(8, 8))
+def _import_decoder() -> None:
+    import common.streaming  # noqa: F401  (the codec, glymur and OpenJPEG: ~0.5 s cold)
 
 
 async def run(args) -> int:
     from client.refine import RefinementWriter, warm_up_renderer
+    from common.session import ClientSession
 
     log = (lambda t: None) if args.quiet else (lambda t: print(t, file=sys.stderr, flush=True))
     loop = asyncio.get_running_loop()
@@ -280,7 +278,7 @@ async def run(args) -> int:
                             deadline=args.deadline)  # fmt: skip
     client = StreamClient(session, make_writer, preview, log)
     try:
-        summary = await client.run(args.server, warm_up_renderer=not args.no_render)
+        summary = await client.run(args.server)
     finally:
         if preview is not None:
             await preview.close()

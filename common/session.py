@@ -943,8 +943,9 @@ class ClientSession:
         return bytes(
             wire.Report(self.connection_id, self.meter.received & 0xFFFFFFFF,
                         self.meter.lost & 0xFFFFFFFF, self.meter.expected & 0xFFFFFFFF,
-                        float(np.float32(self.meter.loss_rate)),
-                        float(np.float32(self.meter.mean_burst)), tuple(chunks), tuple(units))
+                        float(np.float32(min(max(self.meter.loss_rate, 0.0), 1.0))),
+                        float(np.float32(min(self.meter.mean_burst, 1e6))),
+                        tuple(chunks), tuple(units))
         )  # fmt: skip
 
     # ------------------------------------------------------------ timers and output

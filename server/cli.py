@@ -10,13 +10,15 @@ import signal
 import sys
 from pathlib import Path
 
-from common.container import read_container
 from common.errors import SGIError
-from common.mesh import SUPPORTED_SUFFIXES
-from common.session import ServedModel, ServerConfig, ServerEndpoint
-from common.streaming import StreamableModel
 from common.units import parse_rate
 from common.wire import DEFAULT_MAX_DATAGRAM, MAX_UDP_PAYLOAD
+
+# The codec and the sessions (numpy, scipy, OpenJPEG) are imported when serving
+# starts, so --help and argument errors answer at once.
+
+#: Mesh formats encoded at start (common.mesh.MESH_SUFFIXES; a test checks).
+MESH_SUFFIXES = (".obj", ".ply", ".off", ".stl", ".glb")
 
 #: Version of the on-disk encode cache; bump when the encode options change meaning.
 CACHE_VERSION = 1
@@ -63,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="sgi-server",
         description=(
             "Stream spectral geometry images over UDP. At start every mesh ("
-            + ", ".join(SUPPORTED_SUFFIXES)
+            + ", ".join(MESH_SUFFIXES)
             + ") in --models is encoded as an SGI (the layers, their JPEG 2000 codestreams; "
             "cached on disk by content and options), and every .sgi there is loaded as it is; "
             "the first FEC blocks are protected for the assumed channel. Then each client is "
@@ -147,7 +149,7 @@ def _check(args) -> None:
 
 
 def model_files(directory: Path) -> list[Path]:
-    suffixes = {*SUPPORTED_SUFFIXES, ".sgi"}
+    suffixes = {*MESH_SUFFIXES, ".sgi"}
     return sorted(p for p in directory.iterdir() if p.is_file() and p.suffix.lower() in suffixes)
 
 
@@ -179,8 +181,12 @@ async def encode_mesh(path: Path, args, log) -> Path:
     return out
 
 
-async def load_models(args, config: ServerConfig, log) -> dict[str, ServedModel]:
+async def load_models(args, config, log) -> dict:
     """Every model in ``--models``, cut into units; first-pass blocks precomputed."""
+    from common.container import read_container
+    from common.session import ServedModel
+    from common.streaming import StreamableModel
+
     files = model_files(Path(args.models))
     models: dict[str, ServedModel] = {}
     for i, path in enumerate(files, 1):
@@ -199,7 +205,7 @@ async def load_models(args, config: ServerConfig, log) -> dict[str, ServedModel]
     return models
 
 
-def precompute_first_pass(served: ServedModel, config: ServerConfig) -> int:
+def precompute_first_pass(served, config) -> int:
     """Blocks of the first pass at the assumed channel (what every session starts with)."""
     from common.streaming import channel_key
 
@@ -215,6 +221,8 @@ def precompute_first_pass(served: ServedModel, config: ServerConfig) -> int:
 
 
 async def run(args) -> int:
+    from common.session import ServerConfig, ServerEndpoint
+
     log = (lambda line: None) if args.quiet else (lambda t: print(t, file=sys.stderr, flush=True))
     config = ServerConfig(
         rate=args.rate / 8.0,

@@ -343,3 +343,43 @@ def test_manifest_parse_refuses_inconsistent_tables(spot_model):
         with pytest.raises(ProtocolError):
             Manifest.parse(msgpack.packb(broken, use_bin_type=True))
     assert raw["name"] == "spot"
+
+
+def test_fuzzed_peer_datagrams_never_raise(spot_model):
+    """Mutated and random datagrams into both sides mid-stream: dropped or absorbed."""
+    import struct
+    import zlib
+
+    _, model = spot_model
+    rng = np.random.default_rng(11)
+    endpoint = ServerEndpoint({"spot": model}, ServerConfig(**CONFIG))
+    client = ClientSession("spot", 0.0, connection_id=42, max_datagram=400)
+    net = Network(endpoint, [client])
+    captured: list[bytes] = []
+    original = endpoint.datagrams_to_send
+
+    def capture(now):
+        out = original(now)
+        captured.extend(d for d, _ in out)
+        return out
+
+    endpoint.datagrams_to_send = capture
+    net.run()
+    assert client.complete
+    # Replay mutations of real datagrams, CRC fixed so they reach the state machines.
+    fresh = ClientSession("spot", 0.0, connection_id=42, max_datagram=400)
+    server = ServerEndpoint({"spot": model}, ServerConfig(**CONFIG))
+    for i in range(2000):
+        data = bytearray(captured[int(rng.integers(len(captured)))])
+        for _ in range(int(rng.integers(1, 4))):
+            data[int(rng.integers(6, len(data) - 4))] = int(rng.integers(256))
+        body = bytes(data[:-4])
+        data = body + struct.pack(">I", zlib.crc32(body))
+        fresh.receive_datagram(data, None, 0.001 * i)
+        server.receive_datagram(data, ("10.9.0.1", i % 50), 0.001 * i)
+        fresh.handle_timer(0.001 * i)
+        fresh.datagrams_to_send(0.001 * i)
+        server.handle_timer(0.001 * i)
+        server.datagrams_to_send(0.001 * i)
+    assert len(fresh._blocks) <= 64 and len(fresh._early) <= MAX_EARLY_PACKETS
+    assert len(server.sessions) == 0  # no forged echo validates

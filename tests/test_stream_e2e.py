@@ -139,6 +139,13 @@ def test_cli_lossless_final_mesh_equals_the_offline_decode(tmp_path):
     assert json.loads(stdout.splitlines()[-1]) == {"stopped": True, "sessions": 1}
 
 
+def test_server_knows_the_mesh_formats():
+    from common.mesh import SUPPORTED_SUFFIXES
+    from server.cli import MESH_SUFFIXES
+
+    assert MESH_SUFFIXES == SUPPORTED_SUFFIXES
+
+
 def test_cli_bad_arguments_exit_2_without_output(tmp_path):
     def run(prog, *args):
         return subprocess.run([sys.executable, "-m", prog, *args], capture_output=True,
