@@ -32,6 +32,7 @@ COMMAND_MODULES = [
     "common.commands.render",
     "common.commands.study",
     "common.commands.sweep",
+    "common.commands.demo",
 ]
 
 

@@ -1,7 +1,10 @@
 #!/usr/bin/env bash
-# The main job on the bundled Spot model: install what is missing, then run it.
+# The main job: the streaming system on loopback with the bundled Spot model.
+# sgi-server, sgi-netem at 5% Gilbert-Elliott loss and sgi-client run as three
+# processes; the client's renders, meshes and summary.json land in out/demo
+# (or the directory given as the first argument). Installs what is missing first.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 "$root/scripts/bootstrap.sh"
-out="${1:-$root/out/spot}"
-exec "${SGI_VENV:-$root/.venv}/bin/sgi" spectrum --m 1200 --eps 0.04 0.01 --out "$out"
+out="${1:-$root/out/demo}"
+exec "${SGI_VENV:-$root/.venv}/bin/sgi" demo --out "$out"

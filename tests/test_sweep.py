@@ -64,3 +64,27 @@ def test_sweep_bad_arguments_exit_2_with_no_output(tmp_path):
         assert proc.returncode == 2, (bad, proc.stderr)
         assert "sweep" in proc.stderr or "--" in proc.stderr
         assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.slow
+def test_demo_through_a_lossy_proxy_leaves_consistent_results(tmp_path):
+    # The README's main command at 20 % loss, seeded: it completes, each layer
+    # is recovered or concealed, and the client's counts fit the proxy's.
+    out = tmp_path / "demo"
+    proc = _sgi("demo", "--out", str(out), "--loss", "0.2", "--seed", "3", "--json")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(proc.stdout)
+    summary = json.loads((out / "summary.json").read_text())
+    assert result["summary"] == summary
+    assert summary["refinements"] >= 1 and summary["error"] is None
+    assert summary["layers_complete"] == summary["layers_total"] or summary["slices_concealed"] > 0
+    assert (out / summary["final_mesh"]).is_file()
+    assert len(result["renders"]) == summary["refinements"]
+    down = json.loads((out / "netem.json").read_text())["to_client"]
+    assert down["packets"] == down["forwarded"] + down["lost"] + down["overflow"]
+    assert 0.1 < down["loss_rate"] < 0.3
+    # What the client saw of the data packets is within what the proxy let through.
+    assert summary["packets_received"] <= down["forwarded"]
+    assert summary["packets_lost"] <= down["lost"]
+    lines = (out / "progress.jsonl").read_text().splitlines()
+    assert len(lines) == summary["refinements"]

@@ -96,7 +96,12 @@ def register(sub) -> None:
     p.add_argument("--runs", type=int, default=20, help="clients per setting (default 20)")
     p.add_argument("--codecs", nargs="+", choices=CODECS, default=list(CODECS))
     p.add_argument("--protection", nargs="+", choices=PROTECTIONS, default=list(PROTECTIONS))
-    p.add_argument("--bpp", type=float, default=1.0, help="layer bits per top pixel (default 1)")
+    p.add_argument(
+        "--bpp",
+        type=float,
+        default=4.0,
+        help="layer bits per top-layer pixel (default 4: Spot's SGI keeps its three layers)",
+    )
     p.add_argument(
         "--res",
         nargs="+",
