@@ -191,7 +191,9 @@ class LossyProxy:
 
     def _arm_timer(self) -> None:
         when = self.core.get_timer()
-        if when == self._timer_at:
+        if when is not None and self._timer_at is not None and self._timer_at <= when:
+            # An earlier wake-up is armed; it will look again. (The idle expiry
+            # moves with every datagram: re-arming each time would be most of the work.)
             return
         if self._timer is not None:
             self._timer.cancel()
