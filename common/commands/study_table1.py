@@ -191,10 +191,10 @@ def register(studies) -> None:
     )
     p.add_argument(
         "--objective",
-        choices=("d_H", "db"),
+        choices=("d_H", "db", "d_r"),
         default="d_H",
         help="what the allocation minimizes in expectation: d_H (the paper's section 6.1, "
-        "default) or -10 log10(1/d_H), the figure the table averages",
+        "default), -10 log10(1/d_H) (the figure the table averages) or d_r",
     )
     p.add_argument("--m-max", type=int, help="eigenfunctions to compute (default as `sgi encode`)")
     add_cache_argument(p)
@@ -250,18 +250,27 @@ class Source:
         self.units = gom.gom_units(container, by_quality_layer=by_quality)
         self.d_nothing = d_nothing
         self.conceal = conceal
-        self.memo: dict[frozenset, tuple[float, bool, bool]] = {}
+        self.memo: dict[frozenset, tuple[float, float, bool, bool]] = {}
         n_units = len(self.units.sizes)
-        # D_i: decode of units 1..i, whole.
-        self.levels = [d_nothing]
-        for i in range(1, n_units + 1):
-            key = frozenset(
-                (u, j) for u in range(i) for j in range(len(self.units.slice_map.units[u]))
+        # D_i: decode of units 1..i, whole (i = 0: nothing).
+        prefixes = [
+            self.decode(
+                frozenset(
+                    (u, j) for u in range(i) for j in range(len(self.units.slice_map.units[u]))
+                )
             )
-            self.levels.append(self.decode(key)[0])
-        # What the allocation minimizes in expectation: d_H (the paper) or -10 log10(1/d_H).
+            for i in range(n_units + 1)
+        ]
+        self.levels = [d[0] for d in prefixes]
+        self.levels_r = [d[1] for d in prefixes]
+        # What the allocation minimizes in expectation: d_H (the paper), -10 log10(1/d_H)
+        # or d_r.
         levels = np.asarray(self.levels)
-        self.costs = levels if objective == "d_H" else np.log10(levels) * 10.0
+        self.costs = {
+            "d_H": levels,
+            "db": np.log10(levels) * 10.0,
+            "d_r": np.asarray(self.levels_r),
+        }[objective]
         # R_i = cost_{i-1} - cost_i.  A unit that alone makes things worse (a coarse
         # decode can have a larger d_H than nothing at all) gets R_i = 0 here; the
         # source rate is still chosen by the exact expected cost (expected_cost).
