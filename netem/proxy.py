@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import os
 import socket
 from typing import Any
 
@@ -216,10 +217,30 @@ class LossyProxy:
                 return
             await self._send_to_server(stream, out.payload)
             return
+        if not out.payload:
+            self._send_empty(self._listen, out.address)
+            return
         await self._send_on(self._listen.send, out.payload, out.address)
 
     async def _send_to_server(self, stream: Any, payload: bytes) -> None:
+        if not payload:
+            self._send_empty(stream, None)
+            return
         await self._send_on(stream.send, payload)
+
+    def _send_empty(self, stream: Any, address: tuple | None) -> None:
+        # asyncio's datagram transport silently skips empty datagrams (before
+        # Python 3.13); UDP carries them, so they go out on a duplicate of the
+        # socket's descriptor.
+        try:
+            with socket.socket(fileno=os.dup(stream.socket.fileno())) as raw:
+                raw.setblocking(False)
+                if address is None:
+                    raw.send(b"")
+                else:
+                    raw.sendto(b"", address)
+        except OSError:
+            self.send_errors += 1
 
     async def _send_on(self, send, *args) -> None:
         # asyncio-dgram raises an earlier ICMP error (say, port unreachable at a

@@ -331,3 +331,56 @@ def test_cli_refuses_an_address_it_cannot_listen_on():
     assert proc.stderr.strip() == "sgi-netem: error: cannot listen on 192.0.2.1:9999: " + (
         "Cannot assign requested address"
     )
+
+
+def test_a_full_flow_table_refuses_newcomers_and_odd_sizes_pass_intact():
+    config = ForwardingConfig(max_flows=3)
+
+    async def scenario():
+        loop = asyncio.get_running_loop()
+        server = EchoServer()
+        upstream = await server.start()
+        proxy = LossyProxy(config, LOOPBACK, upstream)
+        await proxy.start()
+        # A plain socket first: asyncio's transports will not send an empty datagram.
+        raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        raw.setblocking(False)
+        raw.connect(proxy.listen_address)
+        others = [await asyncio_dgram.connect(proxy.listen_address) for _ in range(5)]
+        raw.send(b"hello")
+        await until(lambda: proxy.core.flow_count == 1)
+        for client in others:
+            await client.send(b"hello")
+        await until(lambda: proxy.core.stats[TO_SERVER].packets == 6)
+        # The admitted ones keep working, with empty and maximal UDP payloads.
+        for size in (0, 1, 65507):
+            raw.send(bytes([7]) * size)
+        await until(lambda: len(server.received) == 6)
+        # (The echo server's empty reply is skipped by its asyncio transport.)
+        replies = [await asyncio.wait_for(loop.sock_recv(raw, 70000), 20) for _ in range(3)]
+        report = proxy.report()
+        raw.close()
+        for client in others:
+            client.close()
+        await proxy.close()
+        server.close()
+        return server.received, replies, report
+
+    at_server, replies, report = asyncio.run(scenario())
+    first_address = at_server[0][1]
+    assert [d for d, a in at_server if a == first_address] == [
+        b"hello",
+        b"",
+        b"\x07",
+        b"\x07" * 65507,
+    ]
+    assert replies == [b"hello", b"\x07", b"\x07" * 65507]
+    assert report["flows"]["open"] == 3 and report[TO_SERVER]["refused"] == 3
+    assert report[TO_SERVER]["loss_rate"] == 0.0  # refusals are not channel losses
+    assert report["send_errors"] == 0
+
+
+def test_cli_help_names_the_netem_convention():
+    proc = subprocess.run(netem_command("--help"), capture_output=True, text=True, timeout=30)
+    assert proc.returncode == 0 and proc.stdout.startswith("usage: sgi-netem")
+    assert "--gemodel" in proc.stdout and "--stats-every" in proc.stdout
