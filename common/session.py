@@ -364,6 +364,8 @@ class ServerSession:
 
     def _begin_close(self, reason: int, message: str, now: float) -> None:
         self._data.clear()
+        self._control.clear()  # the manifest is of no use to a stream that ends
+        self._queued_chunks.clear()
         self._closing_since = now
         self.close_reason = message
         self._close_tries += 1
@@ -448,10 +450,12 @@ class ServerSession:
     def handle_timer(self, now: float) -> None:
         if self.closed:
             return
-        if now - self.last_heard >= self.config.idle_timeout:
+        # Timers compare against the same sums get_timer returns, so a float
+        # rounding can never leave a due timer unhandled (and the caller spinning).
+        if now >= self.last_heard + self.config.idle_timeout:
             self._finish("idle timeout")
             return
-        if self._closing_since is not None and now - self._closing_since >= 0.5:
+        if self._closing_since is not None and now >= self._closing_since + 0.5:
             if self._close_tries >= 3:
                 self._finish(self.close_reason + " (close not acknowledged)")
             else:

@@ -383,3 +383,30 @@ def test_fuzzed_peer_datagrams_never_raise(spot_model):
         server.datagrams_to_send(0.001 * i)
     assert len(fresh._blocks) <= 64 and len(fresh._early) <= MAX_EARLY_PACKETS
     assert len(server.sessions) == 0  # no forged echo validates
+
+
+def test_due_timers_always_make_progress(spot_model):
+    """Regression: 1.8 + 0.5 - 1.8 < 0.5 in floats left a due close retry unhandled."""
+    _, model = spot_model
+    endpoint = ServerEndpoint({"spot": model}, ServerConfig(**CONFIG))
+    addr = ("10.0.0.1", 1)
+    cookie = endpoint.cookies.issue(addr, 5, 1.0)
+    endpoint.receive_datagram(bytes(wire.Echo(5, cookie, "spot", 400)), addr, 1.0)
+    session = endpoint.sessions[5]
+    session._begin_close(wire.CloseReason.COMPLETE, "test", 1.8)
+    session.datagrams_to_send(1.8)
+    for tries in (2, 3):
+        due = session.get_timer()
+        assert due == 1.8 + 0.5 * (tries - 1) or due > 1.8
+        session.handle_timer(due)
+        assert session._close_tries == tries
+        session.datagrams_to_send(due)
+    session.handle_timer(session.get_timer())
+    assert session.closed and session.close_reason == "test (close not acknowledged)"
+    # The idle timeout, likewise, at exactly its due time.
+    endpoint.receive_datagram(bytes(wire.Echo(6, endpoint.cookies.issue(addr, 6, 0.1), "spot",
+                                              400)), addr, 0.1)  # fmt: skip
+    other = endpoint.sessions[6]
+    other.last_heard = 0.1 + 0.2
+    other.handle_timer(other.last_heard + other.config.idle_timeout)
+    assert other.closed and other.close_reason == "idle timeout"
