@@ -23,6 +23,9 @@ from common.forwarding import (
     LinkModel,
 )
 
+#: Sockets and subprocesses: never let one hang the suite.
+pytestmark = pytest.mark.timeout(180)
+
 CLIENT = ("10.0.0.2", 40000)
 BURSTY = GilbertElliott.from_loss_and_burst(0.12, 2.5)
 #: Losses in both states: bursts are not 1/r and the loss indicators are not the state.

@@ -18,6 +18,9 @@ from common.channel import GilbertElliott
 from common.forwarding import TO_CLIENT, TO_SERVER, ForwardingConfig, LinkModel
 from netem.proxy import LossyProxy
 
+#: Sockets and subprocesses: never let one hang the suite.
+pytestmark = pytest.mark.timeout(180)
+
 LOOPBACK = ("127.0.0.1", 0)
 #: What ``--loss 0.05 --burst 2`` asks for.
 CHANNEL = GilbertElliott.from_loss_and_burst(0.05, 2.0)

@@ -15,6 +15,9 @@ from netns import ADDRESSES, CLIENT, NETEM, NETEM_UPSTREAM, SERVER, three_hosts 
 
 from common.channel import GilbertElliott
 
+#: Sockets and subprocesses: never let one hang the suite.
+pytestmark = pytest.mark.timeout(180)
+
 PEERS = str(Path(__file__).with_name("udp_peers.py"))
 REPO = Path(__file__).resolve().parents[1]
 PYTHON = sys.executable

@@ -16,6 +16,9 @@ from PIL import Image
 
 from client.preview import BOUNDARY, PART_SEPARATOR, PreviewServer, encode_jpeg
 
+#: Sockets and subprocesses: never let one hang the suite.
+pytestmark = pytest.mark.timeout(180)
+
 RED = (200, 40, 40)
 BLUE = (40, 60, 210)
 
