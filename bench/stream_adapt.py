@@ -15,7 +15,8 @@ Three senders, each over the same ``--runs`` loss patterns:
 * ``fixed``: protection from the prior for the whole stream (no adaptation);
 * ``adaptive``: the same prior, then the loss and burst length the client
   reports every 250 ms (the default server);
-* ``oracle``: the true channel from the start (what adaptation aims for).
+* ``oracle``: the true channel from the start (what adaptation aims for);
+* ``adaptive_eep``: adaptive, but equal protection of every unit of a block.
 
 Two measurements per sender:
 
@@ -100,12 +101,12 @@ def simulate(endpoint, client, lost, latency=0.01, until=120.0):
     return complete_at, ended
 
 
-def run_sender(model, mesh, patterns, prior, adaptive, max_rounds, args):
+def run_sender(model, mesh, patterns, prior, adaptive, max_rounds, args, equal=False):
     rows = []
     for lost in patterns:
         config = ServerConfig(
             rate=args.rate / 8, n_packets=args.block_packets, max_datagram=args.datagram,
-            prior=prior, adaptive=adaptive, max_rounds=max_rounds,
+            prior=prior, adaptive=adaptive, max_rounds=max_rounds, equal=equal,
         )  # fmt: skip
         endpoint = ServerEndpoint({"spot": model}, config, secret=b"bench" * 8)
         client = ClientSession("spot", 0.0, connection_id=1, max_datagram=args.datagram,
@@ -184,9 +185,10 @@ def main(argv=None) -> int:
     patterns = [channel.sample_losses(rng, 20000)[0] for _ in range(args.runs)]
     prior = (args.prior_loss, args.prior_burst)
     senders = {
-        "fixed": (prior, False),
-        "adaptive": (prior, True),
-        "oracle": ((args.loss, args.burst), False),
+        "fixed": (prior, False, False),
+        "adaptive": (prior, True, False),
+        "oracle": ((args.loss, args.burst), False, False),
+        "adaptive_eep": (prior, True, True),
     }
     result = {
         "model": {
@@ -205,10 +207,10 @@ def main(argv=None) -> int:
         "one_pass": {},
         "with_repairs": {},
     }
-    for name, (sender_prior, adaptive) in senders.items():
-        one = run_sender(model, mesh, patterns, sender_prior, adaptive, 0, args)
+    for name, (sender_prior, adaptive, equal) in senders.items():
+        one = run_sender(model, mesh, patterns, sender_prior, adaptive, 0, args, equal)
         result["one_pass"][name] = summarize(one)
-        full_run = run_sender(model, mesh, patterns, sender_prior, adaptive, 8, args)
+        full_run = run_sender(model, mesh, patterns, sender_prior, adaptive, 8, args, equal)
         result["with_repairs"][name] = summarize(full_run)
     result["seconds"] = time.perf_counter() - t0
     print(json.dumps(result, indent=2))

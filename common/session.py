@@ -295,7 +295,10 @@ class ServerSession:
     def _on_report(self, report: wire.Report) -> None:
         self.reported_loss, self.reported_burst = report.loss_rate, report.mean_burst
         if self.config.adaptive and report.expected > 0:
-            self.channel = channel_key(report.loss_rate, max(report.mean_burst, 1.0))
+            channel = channel_key(report.loss_rate, max(report.mean_burst, 1.0))
+            if channel != self.channel:
+                self.channel = channel
+                self._wanted = None  # the next block is protected for what was measured
         self._queue_manifest(c for c in report.missing_chunks if c < len(self._chunks))
         self._last_missing = tuple(u for u in report.missing_units if u < len(self.model.units))
         self._last_report_expected = max(self._last_report_expected, report.expected)
@@ -379,7 +382,13 @@ class ServerSession:
     # ------------------------------------------------------------ output
 
     def provide(self, now: float) -> None:
-        """Load the next block if the cache has it (the adapter computes misses)."""
+        """Load the next block if the cache has it (the adapter computes misses).
+
+        Not while manifest chunks wait: they go first anyway, and a block loaded
+        later is protected for the channel the client reported meanwhile.
+        """
+        if self._queued_chunks:
+            return
         key = self.wanted_block()
         if key is not None:
             block = self.cache.get(key)
@@ -825,6 +834,9 @@ class ClientSession:
                 raise ProtocolError("manifest chunks exceed the manifest length")
             self._chunks[chunk.index] = chunk.data
             self._progress_at = now
+            if len(self._chunks) == max(self._chunk_count // 2, 1) and self._chunk_count > 1:
+                # An early report, half-way: the loss it measured protects the first blocks.
+                self._out.append(self._report(now))
         if self.state == "validating":
             self.state = "manifest"
             self._next_report = now + self.report_interval
@@ -841,6 +853,7 @@ class ClientSession:
                 raise
             self._chunks.clear()
             self.state = "streaming"
+            self._out.append(self._report(now))  # and one when the manifest is complete
             self._events.append(ManifestReceived(self.manifest))
             while self._early:
                 self._absorb(self._early.popleft(), now, counted=True)

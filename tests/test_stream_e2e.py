@@ -252,14 +252,17 @@ def test_deadline_conceals_what_did_not_arrive(spot_sgi, tmp_path):
     # The challenge, the manifest and the first w packets of the first block, w the
     # source rows of its first run of units: those units and no others recover.
     chunks = -(-len(model.manifest) // (wire.DEFAULT_MAX_DATAGRAM - wire.OVERHEAD - 12))
-    config = ServerConfig(rate=2e6 / 8, n_packets=16)
+    # Not adaptive: the first block is the one protected for the prior, computed here.
+    config = ServerConfig(rate=2e6 / 8, n_packets=16, adaptive=False)
     cache = ServedModel(model, config).cache(wire.DEFAULT_MAX_DATAGRAM)
     first = cache.compute(cache.key(range(len(model.units)), channel_key(*config.prior), False))
     assert len(first.runs) > 1
     keep = 1 + chunks + first.runs[0][1]
 
     async def scenario():
-        server, task, address, lines = await _serve(model, rate=2e6 / 8, n_packets=16)
+        server, task, address, lines = await _serve(
+            model, rate=2e6 / 8, n_packets=16, adaptive=False
+        )
         relay = CuttingForwarder(address, keep=keep)
         relay_address = await relay.start()
         client, summary = await _client(relay_address, tmp_path / "out", deadline=2.0)
