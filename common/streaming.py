@@ -295,26 +295,23 @@ def build_block(
     gains = model.gains[ids]
     channel = channel_of(key)
     if equal:
-        try:
-            alloc = allocate_equal_protection(
-                sizes, gains, n_packets, packet_size=packet_size, channel=channel
-            )
-        except AllocationError:
-            # Everything does not fit in one block: send the largest prefix that
-            # does at the equal protection the prefix allows.
-            alloc = None
-            for end in range(len(ids) - 1, 0, -1):
-                try:
-                    alloc = allocate_equal_protection(
-                        sizes[:end], gains[:end], n_packets, packet_size=packet_size,
-                        channel=channel,
-                    )  # fmt: skip
-                    break
-                except AllocationError:
-                    continue
-            if alloc is None:
-                raise
-        w = list(alloc.source_rows)
+        # EEP: one w for the whole block.  Over every prefix of the candidates the
+        # smallest w that fits is the best for that prefix; keep the prefix whose
+        # expected gain F(N - w) * sum R is largest (the UEP objective, EEP's means).
+        alloc, best = None, -1.0
+        for end in range(len(ids), 0, -1):
+            try:
+                trial = allocate_equal_protection(
+                    sizes[:end], gains[:end], n_packets, packet_size=packet_size,
+                    channel=channel,
+                )  # fmt: skip
+            except AllocationError:
+                continue
+            if trial.expected_gain > best:
+                alloc, best = trial, trial.expected_gain
+        if alloc is None:
+            raise AllocationError(f"unit {ids[0]} of {sizes[0]} bytes does not fit a block")
+        w = list(alloc.source_rows) + [0] * (len(ids) - len(alloc.source_rows))
     else:
         alloc = allocate_unequal_protection(
             sizes, gains, n_packets, packet_size=packet_size, channel=channel
