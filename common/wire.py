@@ -312,8 +312,11 @@ class Data:
     block carries units ``first_unit ..`` in that order, the first ``units`` of
     them each recoverable from any ``w`` packets of the block, and so on.
     ``first_layer``/``last_layer`` (1-based) are the model layers those units
-    belong to.  ``sequence`` counts every data packet of the session, for the
-    client's loss measurement.
+    belong to.  ``sequence`` numbers every manifest and data datagram of the
+    session, for the client's loss measurement.  ``stream`` names the coded
+    version of the model the blocks carry (always 0 today: the server offers
+    one budget per model; a server with several would number them here).
+    ``block`` counts the session's blocks modulo 65536.
     """
 
     TYPE: ClassVar[PacketType] = PacketType.DATA
