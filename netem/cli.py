@@ -216,16 +216,26 @@ async def run(
             "seed": config.seed,
         }
     )
+    stopping = asyncio.ensure_future(stop.wait())
     try:
-        while not stop.is_set():
-            timeout = stats_every if stats_every > 0 else None
-            try:
-                await asyncio.wait_for(stop.wait(), timeout)
-            except TimeoutError:
+        while not stopping.done():
+            await asyncio.wait(
+                {stopping, proxy.failed},
+                timeout=stats_every if stats_every > 0 else None,
+                return_when=asyncio.FIRST_COMPLETED,
+            )
+            if proxy.failed.done():
+                break
+            if not stopping.done():
                 _emit({"event": "stats", "elapsed": loop.time() - started, **proxy.report()})
     finally:
+        stopping.cancel()
+        failure = proxy.failed.exception() if proxy.failed.done() else None
         await proxy.close()
     _emit({"event": "final", "elapsed": loop.time() - started, **proxy.report()})
+    if failure is not None:  # a bug, not bad input: say so and fail
+        print(f"{PROG}: forwarding stopped: {failure!r}", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -62,6 +62,12 @@ class LossyProxy:
     upstream : (str, int)
         The server.
 
+    Attributes
+    ----------
+    failed : asyncio.Future
+        Set after :meth:`start`; resolves with the exception if forwarding dies
+        of a bug (peers' datagrams and socket errors never do that).
+
     Examples
     --------
     >>> proxy = LossyProxy(config, ("127.0.0.1", 0), ("127.0.0.1", 9000))  # doctest: +SKIP
@@ -83,7 +89,8 @@ class LossyProxy:
         self._wake = asyncio.Event()
         self._timer: asyncio.TimerHandle | None = None
         self._timer_at: float | None = None
-        self.send_errors = 0
+        self.send_errors = 0  # datagrams the core forwarded that could not be sent
+        self.socket_errors = 0  # ICMP errors reported for earlier datagrams
 
     @property
     def listen_address(self) -> tuple:
@@ -100,13 +107,29 @@ class LossyProxy:
             host, port = self._listen_spec
             raise ConfigError(f"cannot listen on {host}:{port}: {exc.strerror}") from None
         _grow_buffers(self._listen.socket, LISTEN_BUFFER_BYTES)
+        self.failed = self._loop.create_future()
         self._tasks = [
-            asyncio.create_task(self._from_clients(), name="netem-from-clients"),
-            asyncio.create_task(self._sender(), name="netem-sender"),
+            self._watched(self._from_clients(), "netem-from-clients"),
+            self._watched(self._sender(), "netem-sender"),
         ]
+
+    def _watched(self, coroutine, name: str) -> asyncio.Task:
+        """A task whose unexpected death resolves :attr:`failed` instead of passing unnoticed."""
+        task = asyncio.create_task(coroutine, name=name)
+        task.add_done_callback(self._task_ended)
+        return task
+
+    def _task_ended(self, task: asyncio.Task) -> None:
+        if task.cancelled() or self.failed.done():
+            return
+        error = task.exception()
+        if error is not None:
+            self.failed.set_exception(error)
 
     async def close(self) -> None:
         """Stop forwarding and close every socket; what is still held is not sent."""
+        if getattr(self, "failed", None) is not None and not self.failed.done():
+            self.failed.cancel()
         if self._timer is not None:
             self._timer.cancel()
         for task in [*self._tasks, *self._flow_tasks.values()]:
@@ -123,6 +146,7 @@ class LossyProxy:
         """What the core measured, per direction (see :meth:`ForwardingCore.report`)."""
         report = self.core.report()
         report["send_errors"] = self.send_errors
+        report["socket_errors"] = self.socket_errors
         return report
 
     # ------------------------------------------------------------ receive paths
@@ -134,6 +158,7 @@ class LossyProxy:
             except asyncio_dgram.TransportClosed:
                 return
             except OSError:  # an ICMP error for an earlier send to some client: not fatal
+                self.socket_errors += 1
                 continue
             self.core.datagram_from_client(data, address, self._loop.time())
             await self._take_events()
@@ -146,6 +171,7 @@ class LossyProxy:
             except asyncio_dgram.TransportClosed:
                 return
             except OSError:  # e.g. port unreachable while the server is not up yet
+                self.socket_errors += 1
                 continue
             self.core.datagram_from_server(data, flow_id, self._loop.time())
             self._wake.set()
@@ -155,7 +181,7 @@ class LossyProxy:
             if isinstance(event, FlowOpened):
                 self._pending.setdefault(event.flow, [])
                 try:
-                    stream = await asyncio_dgram.connect(self._upstream)
+                    stream = await asyncio_dgram.connect(self._upstream[:2])
                 except OSError:
                     self.send_errors += 1
                     self._pending.pop(event.flow, None)
@@ -166,8 +192,8 @@ class LossyProxy:
                     continue
                 _grow_buffers(stream.socket, UPSTREAM_BUFFER_BYTES)
                 self._flows[event.flow] = stream
-                self._flow_tasks[event.flow] = asyncio.create_task(
-                    self._from_server(event.flow, stream), name=f"netem-flow-{event.flow}"
+                self._flow_tasks[event.flow] = self._watched(
+                    self._from_server(event.flow, stream), f"netem-flow-{event.flow}"
                 )
                 for payload in self._pending.pop(event.flow, []):
                     await self._send_to_server(stream, payload)
@@ -220,13 +246,13 @@ class LossyProxy:
         if not out.payload:
             self._send_empty(self._listen, out.address)
             return
-        await self._send_on(self._listen.send, out.payload, out.address)
+        await self._send_on(self._listen, self._listen.send, out.payload, out.address)
 
     async def _send_to_server(self, stream: Any, payload: bytes) -> None:
         if not payload:
             self._send_empty(stream, None)
             return
-        await self._send_on(stream.send, payload)
+        await self._send_on(stream, stream.send, payload)
 
     def _send_empty(self, stream: Any, address: tuple | None) -> None:
         # asyncio's datagram transport silently skips empty datagrams (before
@@ -242,16 +268,21 @@ class LossyProxy:
         except OSError:
             self.send_errors += 1
 
-    async def _send_on(self, send, *args) -> None:
-        # asyncio-dgram raises an earlier ICMP error (say, port unreachable at a
-        # client that has gone) from the next send, before sending: that
-        # datagram is then still unsent, so it gets one more try.
-        for _ in range(2):
+    async def _send_on(self, stream: Any, send, *args) -> None:
+        # asyncio-dgram keeps the ICMP errors (say, port unreachable while the
+        # server is not up, or at a client that has gone) in one queue for the
+        # socket and raises the oldest from the next send, before sending.
+        # They concern earlier datagrams: count them and send this one.
+        self._discard_socket_errors(stream)
+        try:
+            await send(*args)
+        except (OSError, asyncio_dgram.TransportClosed):
+            self.send_errors += 1
+
+    def _discard_socket_errors(self, stream: Any) -> None:
+        while True:
             try:
-                await send(*args)
+                stream.exception  # noqa: B018 -- raises the oldest queued error, if any
                 return
-            except asyncio_dgram.TransportClosed:
-                break
             except OSError:
-                continue
-        self.send_errors += 1
+                self.socket_errors += 1

@@ -123,6 +123,7 @@ def test_twenty_thousand_datagrams_both_ways_match_the_model_and_arrive_intact()
                         and len(echoed) == stats[TO_CLIENT].forwarded
                     )
                 )
+            assert not proxy.failed.done()  # no forwarding task died
         finally:
             receiver.cancel()
             client.close()
@@ -166,6 +167,7 @@ def test_many_clients_each_get_their_own_upstream_socket_and_their_own_replies()
         report = proxy.report()
         for client in clients:
             client.close()
+        assert not proxy.failed.done()  # no forwarding task died
         await proxy.close()
         server.close()
         return server.received, replies, report
@@ -195,6 +197,7 @@ def test_full_queue_drops_are_overflow_not_loss():
         await until(lambda: proxy.core.stats[TO_SERVER].packets == 20 and server.received)
         report = proxy.report()
         client.close()
+        assert not proxy.failed.done()  # no forwarding task died
         await proxy.close()
         server.close()
         return server.received, report
@@ -221,6 +224,7 @@ def test_idle_flows_expire_and_the_client_comes_back_as_a_new_flow():
         reply = (await client.recv())[0]
         report = proxy.report()
         client.close()
+        assert not proxy.failed.done()  # no forwarding task died
         await proxy.close()
         server.close()
         return reply, server.received, report
@@ -365,6 +369,7 @@ def test_a_full_flow_table_refuses_newcomers_and_odd_sizes_pass_intact():
         raw.close()
         for client in others:
             client.close()
+        assert not proxy.failed.done()  # no forwarding task died
         await proxy.close()
         server.close()
         return server.received, replies, report
@@ -387,3 +392,61 @@ def test_cli_help_names_the_netem_convention():
     proc = subprocess.run(netem_command("--help"), capture_output=True, text=True, timeout=30)
     assert proc.returncode == 0 and proc.stdout.startswith("usage: sgi-netem")
     assert "--gemodel" in proc.stdout and "--stats-every" in proc.stdout
+
+
+def test_a_server_that_is_not_up_yet_costs_nothing_but_those_datagrams():
+    async def scenario():
+        probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        probe.bind(LOOPBACK)
+        upstream = probe.getsockname()
+        probe.close()  # nothing listens there now: the kernel answers port unreachable
+        proxy = LossyProxy(ForwardingConfig(), LOOPBACK, upstream)
+        await proxy.start()
+        client = await asyncio_dgram.connect(proxy.listen_address)
+        for i in range(50):
+            await client.send(b"early %d" % i)
+        await until(lambda: proxy.core.stats[TO_SERVER].forwarded == 50)
+        await asyncio.sleep(0.05)  # let the ICMP errors come back
+        server = EchoServer()
+        server.stream = await asyncio_dgram.bind(upstream)
+        server.task = asyncio.create_task(server._serve())
+        await client.send(b"late")
+        reply = (await asyncio.wait_for(client.recv(), 20))[0]
+        report = proxy.report()
+        client.close()
+        assert not proxy.failed.done()  # no forwarding task died
+        await proxy.close()
+        server.close()
+        return reply, server.received, report
+
+    reply, at_server, report = asyncio.run(scenario())
+    assert reply == b"late" and [d for d, _ in at_server] == [b"late"]
+    assert report[TO_SERVER]["forwarded"] == 51 and report["flows"]["open"] == 1
+    assert report["send_errors"] == 0 and report["socket_errors"] > 0  # port unreachable
+
+
+def test_ipv6_clients_and_server():
+    if not socket.has_ipv6:
+        pytest.skip("no IPv6")
+    try:
+        socket.socket(socket.AF_INET6, socket.SOCK_DGRAM).bind(("::1", 0))
+    except OSError:
+        pytest.skip("no IPv6 loopback")
+
+    async def scenario():
+        server = EchoServer()
+        server.stream = await asyncio_dgram.bind(("::1", 0))
+        server.task = asyncio.create_task(server._serve())
+        host, port = server.stream.sockname[:2]
+        proxy = LossyProxy(ForwardingConfig(), ("::1", 0), (host, port))
+        await proxy.start()
+        client = await asyncio_dgram.connect(proxy.listen_address[:2])
+        await client.send(b"over six")
+        reply = (await asyncio.wait_for(client.recv(), 20))[0]
+        client.close()
+        assert not proxy.failed.done()  # no forwarding task died
+        await proxy.close()
+        server.close()
+        return reply
+
+    assert asyncio.run(scenario()) == b"over six"
