@@ -8,7 +8,8 @@ with the original (10 log10(1/d_H), d_r in the unit cube), and its
 ``summary.json`` gives the time to the first preview.  Writes the two
 encoded models (``models/``), ``sweep.csv``
 (one row per client run), ``sweep.md`` (mean and standard deviation per
-setting, with the loss the proxies measured), ``sweep.png`` and the logs of
+setting, with the loss the proxies measured; times are medians from the
+request), ``sweep.png`` and the logs of
 every process into --out.
 
 The proxy gives each client its own Gilbert-Elliott channel seeded from
@@ -368,6 +369,7 @@ def _summary(rows) -> list[dict]:
     for (codec, protection, loss), group in sorted(_groups(rows).items()):
         quality, quality_std = _stat(r["quality_db"] for r in group)
         ttfp = [r["time_to_first_preview"] for r in group if r["time_to_first_preview"]]
+        ttfq = [r["time_to_final_quality"] for r in group if r["time_to_final_quality"]]
         out.append(
             {
                 "codec": codec,
@@ -378,6 +380,7 @@ def _summary(rows) -> list[dict]:
                 "quality_db": quality,
                 "quality_db_std": quality_std,
                 "time_to_first_preview_median": float(np.median(ttfp)) if ttfp else None,
+                "time_to_final_quality_median": float(np.median(ttfq)) if ttfq else None,
                 "layers_used_mean": _stat(r["layers_used"] for r in group)[0],
             }
         )
@@ -391,18 +394,18 @@ def _table(rows, proxy_stats) -> str:
         measured[(p["protection"], p["loss"])] = down.get("loss_rate")
     lines = [
         "| codec | protection | loss | measured loss | runs | 10 log10(1/d_H) dB | "
-        "layers used | first preview s (median) | failed |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "layers used | first preview s | final quality s | failed |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for s in _summary(rows):
         m = measured.get((s["protection"], s["loss"]))
-        ttfp = s["time_to_first_preview_median"]
+        ttfp, ttfq = s["time_to_first_preview_median"], s["time_to_final_quality_median"]
         lines.append(
             f"| {s['codec'].upper()} | {s['protection'].upper()} | {s['loss']:g} | "
             f"{'' if m is None else f'{m:.3f}'} | {s['runs']} | "
             f"{s['quality_db']:.2f} ± {s['quality_db_std']:.2f} | "
             f"{s['layers_used_mean']:.2f} | {'' if ttfp is None else f'{ttfp:.2f}'} | "
-            f"{s['failed']} |"
+            f"{'' if ttfq is None else f'{ttfq:.2f}'} | {s['failed']} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -428,14 +431,15 @@ def _plot(path: Path, rows, mesh_name: str) -> None:
             capsize=3,
             label=label,
         )
-        ax2.plot(
-            loss,
-            [p["time_to_first_preview_median"] or np.nan for p in points],
-            marker="o",
-            label=label,
-        )
+        for key, style in (("first_preview", "-o"), ("final_quality", "--s")):
+            ax2.plot(
+                loss,
+                [p[f"time_to_{key}_median"] or np.nan for p in points],
+                style,
+                label=f"{label}, {key.replace('_', ' ')}",
+            )
     ax1.set(xlabel="loss rate (%)", ylabel="10 log10(1/d_H) (dB)", title=f"{mesh_name}: quality")
-    ax2.set(xlabel="loss rate (%)", ylabel="seconds", title="time to first preview (median)")
+    ax2.set(xlabel="loss rate (%)", ylabel="seconds from the request", title="medians")
     for ax in (ax1, ax2):
         ax.grid(alpha=0.3)
         ax.legend()
