@@ -228,7 +228,12 @@ class PreviewServer:
     # ------------------------------------------------------------ frames
 
     def publish(self, image: Any, info: Any = None) -> int:
-        """Show ``image`` (PNG bytes or RGB pixels, see :func:`encode_jpeg`); returns its number."""
+        """Show ``image`` (PNG bytes or RGB pixels, see :func:`encode_jpeg`); returns its number.
+
+        Call it on the event loop's thread (it wakes the viewers); the JPEG
+        encode takes a few milliseconds for a 512 x 512 render.  ``info`` is
+        any JSON-ready value, shown by ``/status`` with the frame.
+        """
         jpeg, size = encode_jpeg(image, self.quality)
         return self.publish_jpeg(jpeg, size, info)
 
