@@ -27,7 +27,21 @@ Two measurements per sender:
    request until every unit is in, the data bytes sent (the manifest
    excluded: it is the same for all) and the repair rounds used.
 
-Prints one JSON object.
+Prints one JSON object.  Means over the runs; ``time_to_complete_s`` over the
+runs that completed, ``curvature_db`` over those that decoded at all.
+
+Measured (``--runs 20``, seed 0, spot 128/128/256 at 4 bpp: 27 units, 32.9 kB
+of layers and a 50 kB manifest; 20 % loss, burst 2, prior 2 %, 2 Mbit/s,
+1200-byte datagrams), fixed / adaptive / oracle:
+
+* 16-packet blocks, one pass: units 0.39 / 0.91 / 0.97, layers complete
+  0.9 / 2.15 / 2.4, complete 1 / 12 / 15 of 20;
+  with repairs: complete 18 / 20 / 20, 1.89 / 1.18 / 1.15 s, 201 / 139 / 131 kB
+  sent, 2.85 / 0.55 / 0.35 repair rounds.
+* 32-packet blocks, one pass: units 0.23 / 0.88 / 1.0; with repairs complete
+  16 / 20 / 20, 2.12 / 1.16 / 1.07 s, 239 / 144 / 133 kB.
+* 8-packet blocks, one pass: units 0.62 / 0.82 / 0.80; with repairs complete
+  17 / 18 / 20, 1.63 / 1.23 / 1.17 s, 171 / 148 / 140 kB.
 """
 
 from __future__ import annotations
