@@ -170,24 +170,30 @@ class GilbertElliottProcess:
         self.channel = channel
         self._rng = rng
         self._bad: bool | None = None
-        self._uniforms = np.empty((0, 2))
+        # Plain floats: per-packet indexing of numpy arrays would cost more
+        # than the rest of the proxy's decision.
+        self._moves: list[float] = []
+        self._draws: list[float] = []
         self._next = 0
+        self._p, self._r = channel.p, channel.r
+        self._start_bad = float(channel.stationary[1])
         self._loss = (1.0 - channel.k, 1.0 - channel.h)
 
     def lost(self) -> bool:
         """Advance one packet; True if it is lost."""
-        if self._next == len(self._uniforms):
-            self._uniforms = self._rng.random((_UNIFORM_BLOCK, 2))
+        if self._next == len(self._moves):
+            uniforms = self._rng.random((2, _UNIFORM_BLOCK))
+            self._moves, self._draws = uniforms[0].tolist(), uniforms[1].tolist()
             self._next = 0
-        move, draw = self._uniforms[self._next]
+        move, draw = self._moves[self._next], self._draws[self._next]
         self._next += 1
         if self._bad is None:
-            self._bad = bool(move < self.channel.stationary[1])
+            self._bad = move < self._start_bad
         elif self._bad:
-            self._bad = bool(move >= self.channel.r)
+            self._bad = move >= self._r
         else:
-            self._bad = bool(move < self.channel.p)
-        return bool(draw < self._loss[self._bad])
+            self._bad = move < self._p
+        return draw < self._loss[self._bad]
 
 
 @dataclass
@@ -521,9 +527,16 @@ class ForwardingCore:
         if model.rate is None:
             self._schedule_delivery(flow, direction, payload, now)
             return
+        if not link.queue:
+            release = link.release_time(len(payload), now)
+            if release <= now:  # the bucket has room: no need to queue it at all
+                link.consume(len(payload), now)
+                self._schedule_delivery(flow, direction, payload, now)
+                return
+            link.queue.append(payload)  # a new head: it is its own release's only waiter
+            self._push(release, _RELEASE, flow, direction, b"")
+            return
         link.queue.append(payload)
-        if len(link.queue) == 1:  # a new head: it is its own release's only waiter
-            self._push(link.release_time(len(payload), now), _RELEASE, flow, direction, b"")
 
     def _release_head(self, flow: _Flow, direction: str, now: float) -> None:
         link = flow.links[direction]

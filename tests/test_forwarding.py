@@ -55,9 +55,9 @@ def loss_pattern(channel, n, seed=1):
     return ~kept, proxy
 
 
-def run_clock(proxy, until):
-    """Step the clock from timer to timer; returns ``[(time, Outgoing)]``."""
-    sent = []
+def run_clock(proxy, until, start=0.0):
+    """What is due at ``start``, then step the clock from timer to timer: ``[(time, Outgoing)]``."""
+    sent = [(start, out) for out in proxy.datagrams_to_send(start)]
     while (when := proxy.get_timer()) is not None and when <= until:
         sent += [(when, out) for out in proxy.datagrams_to_send(when)]
     return sent
@@ -178,7 +178,7 @@ def test_token_bucket_refills_while_idle_up_to_its_depth():
     # Ten seconds idle refill the bucket to 3000 bytes, not to 10000.
     for i in range(4):
         proxy.datagram_from_client(numbered(i, 1000), CLIENT, now=10.0)
-    later = run_clock(proxy, until=100.0)
+    later = run_clock(proxy, until=100.0, start=10.0)
     assert [t for t, _ in later] == pytest.approx([10.0, 10.0, 10.0, 11.0])
 
 
@@ -197,8 +197,9 @@ def test_queue_overflow_is_counted_apart_from_channel_loss():
         proxy.datagram_from_client(numbered(i, 1000), CLIENT, now=0.0)
     sent = run_clock(proxy, until=100.0)
     stats = proxy.stats[TO_SERVER]
-    assert (stats.packets, stats.overflow, stats.lost, stats.forwarded) == (50, 40, 0, 10)
-    assert [int.from_bytes(o.payload[:4], "big") for _, o in sent] == list(range(10))
+    # The first goes at once on the full bucket, 10 wait for it to refill, 39 overflow.
+    assert (stats.packets, stats.overflow, stats.lost, stats.forwarded) == (50, 39, 0, 11)
+    assert [int.from_bytes(o.payload[:4], "big") for _, o in sent] == list(range(11))
     assert stats.loss_rate == 0.0
 
 
