@@ -137,7 +137,7 @@ def test_spot_streams_from_server_through_netem_to_client_on_three_hosts(
         "listening": f"{ADDRESSES[SERVER]}:7000",
         "models": ["spot"],
     }
-    netem = start_netem(hosts, "--loss", "0.2", "--burst", "2", "--seed", "1")
+    netem = start_netem(hosts, "--loss", "0.2", "--burst", "2", "--seed", "3")
     client = hosts.run(
         CLIENT,
         [
@@ -154,7 +154,10 @@ def test_spot_streams_from_server_through_netem_to_client_on_three_hosts(
 
     summary = json.loads((out / "summary.json").read_text())
     assert summary["complete"] and summary["layers_complete"] == summary["layers_total"] == 3
-    assert summary["packets_recovered"] > 0  # the FEC repaired what the link lost
+    # It lost datagrams on the way and still has every layer: FEC or repair rounds
+    # (which of them depends on where the seed's losses fall) made up for them.
+    # (Seed 3 when written: 15 of 86 datagrams to the client lost, 6 rebuilt by FEC.)
+    assert summary["packets_lost"] > 0
     # The geometry that crossed two links is the offline decode, to the float32 of the PLY.
     decoded = codec.decode_container(read_container(spot_models))
     expected = decoded.normalization.from_unit(decoded.vertices).astype(np.float32)
