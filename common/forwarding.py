@@ -182,8 +182,10 @@ class GilbertElliottProcess:
     def lost(self) -> bool:
         """Advance one packet; True if it is lost."""
         if self._next == len(self._moves):
-            uniforms = self._rng.random((2, _UNIFORM_BLOCK))
-            self._moves, self._draws = uniforms[0].tolist(), uniforms[1].tolist()
+            # (block, 2): each packet's transition and loss uniforms side by side,
+            # the order every seed's loss pattern has been drawn in since the start.
+            uniforms = self._rng.random((_UNIFORM_BLOCK, 2))
+            self._moves, self._draws = uniforms[:, 0].tolist(), uniforms[:, 1].tolist()
             self._next = 0
         move, draw = self._moves[self._next], self._draws[self._next]
         self._next += 1

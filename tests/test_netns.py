@@ -156,7 +156,7 @@ def test_spot_streams_from_server_through_netem_to_client_on_three_hosts(
     assert summary["complete"] and summary["layers_complete"] == summary["layers_total"] == 3
     # It lost datagrams on the way and still has every layer: FEC or repair rounds
     # (which of them depends on where the seed's losses fall) made up for them.
-    # (Seed 3 when written: 15 of 86 datagrams to the client lost, 6 rebuilt by FEC.)
+    # (Seed 3 when written: 21 of 92 datagrams to the client lost, 6 rebuilt by FEC.)
     assert summary["packets_lost"] > 0
     # The geometry that crossed two links is the offline decode, to the float32 of the PLY.
     decoded = codec.decode_container(read_container(spot_models))
