@@ -37,6 +37,8 @@ from .errors import GOMError
 #: unconcealed, 23.17 with nothing lost); layer 3 with 1 / 2 / 4 lost: 23.13 /
 #: 23.05 / 22.91 against 23.12 / 23.04 / 22.89; GI layer 1 with 1 / 2 / 4 lost:
 #: 24.17 / 23.24 / 21.78 harmonic, 12.08 / 10.37 / 9.10 unconcealed (25.25 whole).
+#: Harmonic is also the best on every layer and count on armadillo and nefertiti
+#: (e.g. nefertiti SGI layer 2, 1 / 2 lost: 26.76 / 26.69 against 26.54 / 26.40).
 DEFAULT_METHODS = ("harmonic", "harmonic")
 
 
