@@ -374,6 +374,52 @@ class BlockCache:
                 self._blocks.popitem(last=False)
         return block
 
+    def save(self, path) -> int:
+        """Write every cached block to ``path`` (``.npz``); returns how many."""
+        import json
+        import os
+
+        with self._lock:
+            items = list(self._blocks.items())
+        arrays = {}
+        index = []
+        for i, (key, block) in enumerate(items):
+            arrays[f"packets{i}"] = block.packets
+            index.append([list(key[0]), list(key[1]), key[2], list(block.unit_ids),
+                          list(block.source_rows)])  # fmt: skip
+        arrays["index"] = np.frombuffer(json.dumps(index).encode(), dtype=np.uint8)
+        tmp = f"{path}.tmp{os.getpid()}.npz"
+        np.savez(tmp, **arrays)
+        os.replace(tmp, path)
+        return len(items)
+
+    def load(self, path) -> int:
+        """Add the blocks :meth:`save` wrote (for this model and block shape); returns how many.
+
+        A file that does not match (shapes, unit ids) is ignored, never trusted.
+        """
+        import json
+
+        try:
+            with np.load(path) as data:
+                index = json.loads(bytes(data["index"]).decode())
+                blocks = []
+                for i, (cands, channel, equal, ids, rows) in enumerate(index):
+                    packets = np.array(data[f"packets{i}"], dtype=np.uint8)
+                    if packets.shape != (self.n_packets, self.packet_size) or not ids:
+                        return 0
+                    if max(ids) >= len(self.model.units) or len(ids) != len(rows):
+                        return 0
+                    packets.flags.writeable = False
+                    key = (tuple(cands), tuple(channel), bool(equal))
+                    blocks.append((key, Block(tuple(ids), tuple(rows), packets)))
+        except (OSError, ValueError, KeyError, TypeError):
+            return 0
+        with self._lock:
+            for key, block in blocks:
+                self._blocks[key] = block
+        return len(blocks)
+
 
 def block_plan(manifest_sizes: np.ndarray, unit_ids: Sequence[int], runs, n: int, m: int):
     """The :class:`~common.fec.BlockPlan` a receiver rebuilds from a data packet's fields."""

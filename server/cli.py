@@ -197,7 +197,19 @@ async def load_models(args, config, log) -> dict:
         if path.stem in models:
             raise SGIError(f"two models are named {path.stem!r}")
         served = models[path.stem] = ServedModel(model, config)
+        digest = hashlib.sha256(sgi.read_bytes()).hexdigest()[:16]
+        cache = served.cache(config.max_datagram)
+        blocks_file = args.cache_dir / (
+            f"{path.stem}-{digest}-blocks-v{CACHE_VERSION}-{cache.n_packets}x{cache.packet_size}"
+            f"-{'eep' if config.equal else 'uep'}-{config.prior[0]:g}-{config.prior[1]:g}.npz"
+        )
+        loaded = await asyncio.to_thread(cache.load, blocks_file) if blocks_file.exists() else 0
         blocks = await asyncio.to_thread(precompute_first_pass, served, config)
+        if cache.computed:
+            args.cache_dir.mkdir(parents=True, exist_ok=True)
+            await asyncio.to_thread(cache.save, blocks_file)
+        log(f"{path.stem}: {loaded} protected blocks from {blocks_file.name}" if loaded
+            else f"{path.stem}: protected blocks cached in {blocks_file.name}")  # fmt: skip
         log(
             f"{path.stem}: {len(model.units)} units, {int(model.sizes.sum())} layer bytes, "
             f"manifest {len(model.manifest)} bytes, {blocks} blocks precomputed"

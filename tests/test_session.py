@@ -410,3 +410,24 @@ def test_due_timers_always_make_progress(spot_model):
     other.last_heard = 0.1 + 0.2
     other.handle_timer(other.last_heard + other.config.idle_timeout)
     assert other.closed and other.close_reason == "idle timeout"
+
+
+def test_block_cache_round_trips_through_disk(spot_model, tmp_path):
+    from common.streaming import BlockCache
+
+    _, model = spot_model
+    cache = BlockCache(model, 8, 341)
+    keys = [cache.key(range(len(model.units)), (0.05, 2.0), False),
+            cache.key(range(3, len(model.units)), (0.2, 2.0), True)]  # fmt: skip
+    built = [cache.compute(k) for k in keys]
+    assert cache.save(tmp_path / "blocks.npz") == 2
+    again = BlockCache(model, 8, 341)
+    assert again.load(tmp_path / "blocks.npz") == 2 and again.computed == 0
+    for key, block in zip(keys, built, strict=True):
+        loaded = again.get(key)
+        assert loaded.unit_ids == block.unit_ids and loaded.source_rows == block.source_rows
+        np.testing.assert_array_equal(loaded.packets, block.packets)
+    # Another block shape, or a damaged file, is ignored rather than trusted.
+    assert BlockCache(model, 16, 341).load(tmp_path / "blocks.npz") == 0
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    assert BlockCache(model, 8, 341).load(tmp_path / "bad.npz") == 0

@@ -137,6 +137,8 @@ def test_cli_lossless_final_mesh_equals_the_offline_decode(tmp_path):
     assert len(sessions) == 1 and sessions[0]["end"] == "complete"
     assert sessions[0]["bytes_sent"] > 50_000 and sessions[0]["reported_loss"] == 0
     assert json.loads(stdout.splitlines()[-1]) == {"stopped": True, "sessions": 1}
+    # The protected first-pass blocks were cached on disk next to the encode.
+    assert len(list(cache.glob("spot-*-blocks-*.npz"))) == 1
 
 
 def test_server_knows_the_mesh_formats():
