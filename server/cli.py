@@ -245,18 +245,38 @@ async def run(args) -> int:
         equal=args.eep,
         max_sessions=args.max_sessions,
     )
-    models = await load_models(args, config, log)
+    # Signals first: a stop during the (long) loading ends it cleanly too, and a
+    # shell's background job, which inherits SIGINT ignored, still gets one.
+    loop = asyncio.get_running_loop()
+    stop_requested = asyncio.Event()
+    server = None
+
+    def request_stop() -> None:
+        stop_requested.set()
+        if server is not None:
+            server.stop()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, request_stop)
+    loading = asyncio.create_task(load_models(args, config, log))
+    stopper = asyncio.create_task(stop_requested.wait())
+    await asyncio.wait({loading, stopper}, return_when=asyncio.FIRST_COMPLETED)
+    if not loading.done():
+        loading.cancel()
+        print(json.dumps({"stopped": True, "sessions": 0}), flush=True)
+        return 0
+    stopper.cancel()
+    models = loading.result()
     endpoint = ServerEndpoint(models, config)
     from server.service import StreamServer
 
     server = StreamServer(endpoint, log=lambda line: print(line, file=sys.stderr, flush=True))
-    loop = asyncio.get_running_loop()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, server.stop)
     started = loop.create_future()
     task = asyncio.create_task(server.serve(args.host, args.port, started))
     host, port = await started
     print(json.dumps({"listening": f"{host}:{port}", "models": sorted(models)}), flush=True)
+    if stop_requested.is_set():
+        server.stop()
     await task
     print(json.dumps({"stopped": True, "sessions": len(server.sessions_ended)}), flush=True)
     return 0
