@@ -454,3 +454,26 @@ def test_a_layer_smaller_than_the_tile_is_one_tile(prepared):
     whole = codec.encode_model(p, codec.budget_bytes(p, bpp=1.0), None, split=(0.25, 0.25, 0.5))
     for a, b in zip(enc.encodings, whole.encodings, strict=True):
         assert a.codestream == b.codestream  # every layer fits one 128 tile
+
+
+@pytest.mark.slow
+def test_grid_only_commands_encode_decode_and_eval(tmp_path):
+    # A GI needs no eigen-solve, so this stays fast.
+    model = tmp_path / "g.sgi"
+    proc, enc = _sgi(
+        "encode", "--gi", "-o", model, "--res", 64, 64, "--bpp", 1.0, "--grid-only", "--json",
+        "--quiet",
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert enc["grid_only"] and enc["file_bytes"] == model.stat().st_size
+    assert enc["file_bytes"] - enc["layer_bytes"] < 2000
+    assert 0 < enc["p2s_rms"] <= enc["hausdorff"]
+    proc, dec = _sgi("decode", model, "-o", tmp_path / "g.ply", "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert dec["grid"] and dec["grid_only"] and dec["vertices"] == 64 * 64 + 2
+    assert dec["faces"] == 2 * 64 * 63 + 2 * 64
+    proc, ev = _sgi("eval", shared_spot(), model, "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert ev["grid_only"] and ev["d_H"] is None and ev["d_r"] is None
+    assert ev["p2s_rms"] == pytest.approx(enc["p2s_rms"], rel=1e-12)
+    assert ev["bytes"] == enc["layer_bytes"]
