@@ -7,7 +7,7 @@
 # leaves the client's renders, meshes, progress.jsonl and summary.json in
 # ./out/compose and serves its live preview on http://localhost:8080/ while it
 # streams.  The channel and the stream are set from the environment, e.g.
-# SGI_LOSS=0.2 SGI_BURST=3 SGI_SEED=7 docker-compose up ...  The proxy prints
+# SGI_LOSS=0.2 SGI_BURST=3 SGI_SEED=7 SGI_BPP=2 docker-compose up ...  The proxy prints
 # its measured loss (JSON) every 5 s and when compose stops it.
 version: "3.8"
 
@@ -32,6 +32,11 @@ services:
       - "9000"
       - --rate
       - ${SGI_RATE:-2Mbit}
+      # 4 bits per top-layer pixel: Spot's SGI keeps its three layers, so the
+      # client refines in steps (at the server's default 1 bpp the split
+      # search codes only the base layer).
+      - --bpp
+      - ${SGI_BPP:-4}
     volumes:
       - sgi-cache:/root/.cache/sgi
     # Ready once its UDP port is bound, which it does after encoding every model.
