@@ -252,12 +252,11 @@ def _import_decoder() -> None:
 
 
 async def run(args) -> int:
-    from client.refine import RefinementWriter, warm_up_renderer
+    from client.refine import RefinementWriter, wait_for_renderer, warm_up_renderer
     from common.session import ClientSession
 
     log = (lambda t: None) if args.quiet else (lambda t: print(t, file=sys.stderr, flush=True))
     loop = asyncio.get_running_loop()
-    started = loop.time()
     preview = None
     if args.preview_port is not None:
         from client.preview import PreviewServer
@@ -265,13 +264,24 @@ async def run(args) -> int:
         preview = PreviewServer(args.preview_host, args.preview_port)
         await preview.start()
         log(f"preview on http://{args.preview_host}:{preview.address[1]}/")
+    startup = 0.0
     if not args.no_render:
-        warm_up_renderer()  # in a thread, while the request and the first layer travel
+        # The renderer's start (pyrender's import, the first OSMesa context: about
+        # 2 s, ten renders' worth) is paid before the request, as a viewer has its
+        # renderer up before it asks for a model; summary.json says how long.
+        t0 = time.monotonic()
+        warm_up_renderer()
+        await asyncio.to_thread(wait_for_renderer)
+        startup = time.monotonic() - t0
+    started = loop.time()
     request_time = time.monotonic()
 
     def make_writer():
         return RefinementWriter(
-            args.out, started=request_time, render_size=None if args.no_render else (640, 480)
+            args.out,
+            started=request_time,
+            render_size=None if args.no_render else (640, 480),
+            startup_seconds=startup,
         )
 
     session = ClientSession(args.model, started, max_datagram=args.datagram,

@@ -48,8 +48,9 @@ DEFAULT_RENDER_SIZE = (640, 480)
 class Refinement:
     """One line of ``progress.jsonl``.
 
-    ``seconds`` counts from the request to the moment the files were on disk
-    (so a render's cost is part of it, as it is for a person watching).
+    ``seconds`` counts from the request to the moment the files were on disk,
+    ``preview_seconds`` to the moment the render was (so a render's cost is
+    part of both, as it is for a person watching); without renders the two agree.
     """
 
     index: int
@@ -62,6 +63,7 @@ class Refinement:
     packets_recovered: int = 0
     slices_concealed: int = 0
     final: bool = False
+    preview_seconds: float | None = None
     png: str | None = None
     ply: str | None = None
     glb: str | None = None
@@ -124,6 +126,12 @@ def warm_up_renderer() -> None:
             _warm_up.start()
 
 
+def wait_for_renderer() -> None:
+    """Block until :func:`warm_up_renderer`'s thread is done (at once if none was started)."""
+    if _warm_up is not None:
+        _warm_up.join()
+
+
 class RefinementWriter:
     """Writes the renders, meshes and progress lines of one client run.
 
@@ -137,6 +145,8 @@ class RefinementWriter:
     render_size : (width, height), or None to skip the renders.
     meshes : write the PLY and GLB of every refinement (the final one always).
     view_direction : camera direction, as in :func:`common.render.render_mesh`.
+    startup_seconds : what the client spent before the request (the renderer's
+        start), reported in the summary.
     """
 
     def __init__(
@@ -146,6 +156,7 @@ class RefinementWriter:
         render_size: tuple[int, int] | None = DEFAULT_RENDER_SIZE,
         meshes: bool = True,
         view_direction: tuple[float, float, float] = (0.0, 0.0, 1.0),
+        startup_seconds: float = 0.0,
     ):
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
@@ -153,6 +164,7 @@ class RefinementWriter:
         self.render_size = render_size
         self.meshes = meshes
         self.view_direction = view_direction
+        self.startup_seconds = float(startup_seconds)
         self.refinements: list[Refinement] = []
         self.progress_path = self.out_dir / "progress.jsonl"
         self.progress_path.write_text("")
@@ -190,6 +202,7 @@ class RefinementWriter:
             names: dict[str, str | None] = {"png": None, "ply": None, "glb": None}
             png = None
             render_seconds = 0.0
+            preview_seconds = None
             if self.render_size is not None:
                 from common.render import render_mesh
 
@@ -205,13 +218,16 @@ class RefinementWriter:
                 names["png"] = f"{stem}.png"
                 _write_atomic(self.out_dir / names["png"], png)
                 _write_atomic(self.out_dir / "latest.png", png)
+                preview_seconds = time.monotonic() - self.started
             if self.meshes or final:
                 for suffix in ("ply", "glb"):
                     names[suffix] = f"{stem}.{suffix}"
                     save_mesh(self.out_dir / names[suffix], vertices, decoded.faces)
+            seconds = time.monotonic() - self.started
             record = Refinement(
                 index=index,
-                seconds=time.monotonic() - self.started,
+                seconds=seconds,
+                preview_seconds=seconds if preview_seconds is None else preview_seconds,
                 layers_complete=int(layers_complete),
                 layers_total=len(decoded.header["layers"]),
                 layers_used=int(decoded.layers_used),
@@ -232,8 +248,9 @@ class RefinementWriter:
 
         ``totals`` are the session's end figures (packets, bytes, layers,
         whether the deadline cut the run short, ...).  The summary adds the
-        time to the first preview (the first refinement on disk) and to the
-        final quality (the last one), both in seconds from the request.
+        time to the first preview (the first refinement's render on disk) and
+        to the final quality (the last refinement's files on disk), both in
+        seconds from the request, and ``startup_seconds``.
         """
         with _RENDER_LOCK:
             first = self.refinements[0] if self.refinements else None
@@ -241,7 +258,8 @@ class RefinementWriter:
             summary = {
                 **dict(totals),
                 "refinements": len(self.refinements),
-                "time_to_first_preview": None if first is None else first.seconds,
+                "startup_seconds": self.startup_seconds,
+                "time_to_first_preview": None if first is None else first.preview_seconds,
                 "time_to_final_quality": None if last is None else last.seconds,
                 "final_layers_used": None if last is None else last.layers_used,
                 "final_mesh": None if last is None else last.ply,

@@ -65,7 +65,8 @@ def test_each_refinement_leaves_render_meshes_and_a_progress_line(decodes, tmp_p
     on_disk = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert on_disk == summary
     assert summary["refinements"] == 2 and summary["final_layers_used"] == 2
-    assert summary["time_to_first_preview"] == lines[0]["seconds"]
+    assert summary["time_to_first_preview"] == lines[0]["preview_seconds"]
+    assert all(x["preview_seconds"] <= x["seconds"] for x in lines)
     assert summary["time_to_final_quality"] == lines[1]["seconds"]
     assert not list((tmp_path / "out").glob(".*tmp*"))
 
