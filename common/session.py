@@ -333,7 +333,7 @@ class ServerSession:
                 block.packets.shape[0], block.unit_ids[0], min(unit_layers) + 1,
                 max(unit_layers) + 1, runs, block.packets[index].tobytes(),
             )  # fmt: skip
-            self._data.append(packet)
+            self._data.append(packet.template())
         self.block_number += 1
         sent = set(block.unit_ids)
         self._pending_units = [u for u in self._pending_units if u not in sent]
@@ -423,8 +423,7 @@ class ServerSession:
                     self.sequence += 1
                 out.append(data)
             elif self._data:
-                packet = self._data[0]
-                data = bytes(replace(packet, sequence=self.sequence & 0xFFFFFFFF))
+                data = wire.stamp_sequence(self._data[0], self.sequence & 0xFFFFFFFF)
                 if not self.bucket.take(len(data), now):
                     break
                 self._data.popleft()

@@ -116,6 +116,19 @@ def _frame(ptype: int, connection_id: int, payload: bytes, flags: int = 0) -> by
     return body + CRC.pack(zlib.crc32(body))
 
 
+_SEQUENCE = struct.Struct(">I")
+_SEQUENCE_AT = HEADER.size  # the data payload starts with the sequence number
+
+
+def stamp_sequence(template: bytes, sequence: int) -> bytes:
+    """A :meth:`Data.template` with ``sequence`` written in and its CRC-32 appended.
+
+    ``bytes(stamp_sequence(d.template(), s)) == bytes(replace(d, sequence=s))``.
+    """
+    body = template[:_SEQUENCE_AT] + _SEQUENCE.pack(sequence) + template[_SEQUENCE_AT + 4 :]
+    return body + CRC.pack(zlib.crc32(body))
+
+
 def _check_cid(connection_id: int) -> None:
     if not 0 <= connection_id < 1 << 64:
         raise ProtocolError(f"connection id {connection_id} does not fit 64 bits")
@@ -341,6 +354,15 @@ class Data:
         )  # fmt: skip
         runs = b"".join(_RUN.pack(n, w) for n, w in self.runs)
         return _frame(self.TYPE, self.connection_id, head + runs + self.payload)
+
+    def template(self) -> bytes:
+        """The datagram without its CRC trailer, to be sent with :func:`stamp_sequence`.
+
+        A block's packets go to every client that gets the block, each time
+        with that session's next sequence number; serializing the packet once
+        and stamping the number in costs about a tenth of ``bytes(replace(...))``.
+        """
+        return bytes(self)[: -CRC.size]
 
     @property
     def unit_count(self) -> int:

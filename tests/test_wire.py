@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import struct
 import zlib
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -46,6 +47,16 @@ def test_golden_data_packet():
     golden = body + struct.pack(">I", zlib.crc32(body))
     assert bytes(packet) == golden
     assert wire.parse_datagram(golden) == packet
+
+
+def test_stamped_template_is_the_packet_with_that_sequence():
+    # The server's send path: serialize once, stamp each session's sequence in.
+    packet = wire.Data(CID, 0, 7, 0x0A0B, 2, 16, 0x0102, 1, 3, ((5, 4), (2, 9)), bytes(range(200)))
+    template = packet.template()
+    for sequence in (0, 1, 0x01020304, 0xFFFFFFFF):
+        stamped = wire.stamp_sequence(template, sequence)
+        assert stamped == bytes(replace(packet, sequence=sequence))
+        assert wire.parse_datagram(stamped).sequence == sequence
 
 
 @pytest.mark.parametrize("packet", SAMPLES, ids=lambda p: type(p).__name__)
