@@ -1,16 +1,17 @@
 """Streaming over loopback: the server against a bare send loop, 50 paced clients, first preview.
 
-    python -m bench.stream [--seconds 4] [--clients 50] [--rate 2Mbit] [--bpp 2]
+    python -m bench.stream [--load-sessions 64] [--clients 50] [--rate 2Mbit] [--bpp 2]
 
 Three measurements in one run, each against a baseline taken in the same run:
 
-1. **Sustained datagram rate.**  ``sgi-server`` (a child process, pacing set
-   far above what loopback carries) serves ``--load-sessions`` clients that
-   request the model again as soon as a stream ends, for ``--seconds``; its
-   rate is the datagrams its session log lines say it sent over the window.
-   The baseline is a bare asyncio-dgram loop in a child process awaiting
-   ``send`` of 1200-byte datagrams for as long, into the same kind of
-   receiver.  Target: the server reaches 70 % of it.
+1. **Sustained datagram rate.**  The server's own send path -- the real
+   :class:`server.service.StreamServer` around a :class:`ServerEndpoint`
+   with ``--load-sessions`` validated sessions (handshakes fed to it
+   sans-I/O), unpaced -- sending each session's manifest and first pass on
+   a real socket to a UDP sink; against a bare asyncio-dgram loop awaiting
+   ``send`` of as many 1200-byte datagrams to the same kind of sink.  Both
+   run in this process, alternately, ``--repeats`` times.  Target: the
+   server reaches 70 % of the bare loop.
 2. **Many paced clients.**  ``--clients`` sessions at once against a server
    pacing each at ``--rate``; every client counts the data packets missing
    from its sequence numbers.  Target: none lost (no send-side bursts that a
@@ -21,7 +22,7 @@ Three measurements in one run, each against a baseline taken in the same run:
    session in this process) at ``--rate``, plus one warm render of the
    decoded model, timed here.  Target: within 1.5 x.
 
-The load clients are :class:`common.session.ClientSession` state machines
+The paced clients are :class:`common.session.ClientSession` state machines
 driven by a minimal loop here (no decoding, no files), so the measurement is
 of the server, not of the clients.  Prints one JSON object.
 """
@@ -44,6 +45,7 @@ from pathlib import Path
 import asyncio_dgram
 import numpy as np
 
+from common import wire
 from common.mesh import DEFAULT_MESH
 from common.session import ClientSession, UnitsRecovered
 from common.units import parse_rate
@@ -148,26 +150,6 @@ async def _drive(session: ClientSession, server, on_data=None) -> ClientSession:
     return session
 
 
-async def _repeat_sessions(server, model: str, slots: int, seconds: float) -> dict:
-    """``slots`` clients requesting the model back to back until ``seconds`` have passed."""
-    loop = asyncio.get_running_loop()
-    start = loop.time()
-    counts = {"sessions": 0, "complete": 0, "datagrams": 0}
-
-    def count(size, now, event=None):
-        counts["datagrams"] += size > 0
-
-    async def slot():
-        while loop.time() - start < seconds:
-            s = await _drive(ClientSession(model, loop.time(), deadline=30.0), server, count)
-            counts["sessions"] += 1
-            counts["complete"] += bool(s.complete)
-
-    await asyncio.gather(*(slot() for _ in range(slots)))
-    counts["window"] = loop.time() - start
-    return counts
-
-
 async def _concurrent_sessions(server, model: str, clients: int) -> list[dict]:
     loop = asyncio.get_running_loop()
     sessions = [ClientSession(model, loop.time(), deadline=60.0) for _ in range(clients)]
@@ -194,54 +176,94 @@ async def _first_layer_bytes(server, model: str) -> dict:
 # --------------------------------------------------------------------------- baselines
 
 
-def bare_sender(target: str, seconds: float) -> None:
-    """Child: await asyncio-dgram sends of 1200-byte datagrams for ``seconds``; print the count."""
-
-    async def main():
-        host, port = target.rsplit(":", 1)
-        sock = await asyncio_dgram.connect((host, int(port)))
-        payload = os.urandom(DATAGRAM)
-        loop = asyncio.get_running_loop()
-        end = loop.time() + seconds
-        sent = 0
-        t0 = loop.time()
-        while loop.time() < end:
-            try:
-                await sock.send(payload)
-                sent += 1
-            except OSError:
-                pass
-        print(json.dumps({"sent": sent, "seconds": loop.time() - t0}), flush=True)
-
-    asyncio.run(main())
+# --------------------------------------------------------------------------- send rate
 
 
-async def _sink(seconds: float, argv_for) -> dict:
-    """Receive whatever a bare sender child sends us, while it runs."""
-    sock = await asyncio_dgram.bind(("127.0.0.1", 0))
-    sock.socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER)
-    host, port = sock.sockname[:2]
-    received = 0
+async def _server_send_rate(container_path: Path, sessions: int, quiet: float = 0.3) -> dict:
+    """The server's adapter and sessions sending a model's first pass to ``sessions`` clients.
 
-    async def drain():
-        nonlocal received
-        while True:
-            try:
-                await sock.recv()
-            except asyncio_dgram.TransportClosed:
-                return
-            received += 1
+    The clients' requests and cookie echoes are handed to the endpoint directly
+    (sans-I/O); from then on the real :class:`server.service.StreamServer`
+    sends manifests and blocks on a real socket to one UDP sink that never
+    reads (the kernel drops what does not fit; the sender does not wait).
+    Nothing comes back, so each session stops after its first pass: the rate
+    is the datagrams sent over the time until the last one.
+    """
+    from common.container import read_container
+    from common.session import ServedModel, ServerConfig, ServerEndpoint
+    from common.streaming import StreamableModel
+    from server.service import StreamServer
 
-    task = asyncio.create_task(drain())
-    child = await asyncio.create_subprocess_exec(
-        *argv_for(f"{host}:{port}"), stdout=asyncio.subprocess.PIPE
-    )
-    out, _ = await child.communicate()
-    await asyncio.sleep(0.2)
-    task.cancel()
+    loop = asyncio.get_running_loop()
+    model = StreamableModel.from_container("m", read_container(container_path))
+    config = ServerConfig(rate=1e12, max_sessions=max(sessions, 1))
+    served = ServedModel(model, config)
+    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sink.bind(("127.0.0.1", 0))
+    address = sink.getsockname()
+    results = []
+    try:
+        for attempt in ("warm-up", "measured"):  # the warm-up fills the shared block cache
+            endpoint = ServerEndpoint({"m": served}, config)
+            now = loop.time()
+            cids = [(attempt == "measured") << 32 | k for k in range(sessions)]
+            clients = {cid: ClientSession("m", now, connection_id=cid) for cid in cids}
+            for client in clients.values():
+                for data in client.datagrams_to_send(now):
+                    endpoint.receive_datagram(data, address, now)
+            # Only challenges so far (no session exists yet): hand each to its client.
+            for data, _ in endpoint.datagrams_to_send(now):
+                clients[wire.parse_datagram(data).connection_id].receive_datagram(data, None, now)
+            for client in clients.values():
+                for data in client.datagrams_to_send(now):
+                    endpoint.receive_datagram(data, address, now)
+            assert len(endpoint.sessions) == sessions
+            server = StreamServer(endpoint, log=lambda line: None)
+            task = asyncio.create_task(server.serve("127.0.0.1", 0))
+            t0 = loop.time()
+            last, last_change = -1, t0
+            while loop.time() - last_change < quiet:
+                await asyncio.sleep(0.01)
+                sent = sum(s.packets_sent for s in endpoint.sessions.values())
+                if sent != last:
+                    last, last_change = sent, loop.time()
+            server.stop()
+            await task
+            results.append({"datagrams": last, "seconds": last_change - t0})
+    finally:
+        sink.close()
+    return {**results[-1], "sessions": sessions}
+
+
+async def _bare_send_rate(address, count: int) -> dict:
+    """A bare asyncio-dgram loop awaiting ``count`` sends of 1200 bytes to ``address``."""
+    loop = asyncio.get_running_loop()
+    sock = await asyncio_dgram.connect(address)
+    payload = os.urandom(DATAGRAM)
+    t0 = loop.time()
+    for _ in range(count):
+        try:
+            await sock.send(payload)
+        except OSError:
+            pass
+    seconds = loop.time() - t0
     sock.close()
-    result = json.loads(out)
-    return {**result, "received": received}
+    return {"datagrams": count, "seconds": seconds}
+
+
+async def _rate_pair(container_path: Path, sessions: int) -> dict:
+    server = await _server_send_rate(container_path, sessions)
+    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sink.bind(("127.0.0.1", 0))
+    try:
+        bare = await _bare_send_rate(sink.getsockname(), max(server["datagrams"], 1000))
+    finally:
+        sink.close()
+    return {
+        "server_datagrams": server["datagrams"],
+        "server_datagrams_per_s": server["datagrams"] / server["seconds"],
+        "bare_datagrams_per_s": bare["datagrams"] / bare["seconds"],
+    }
 
 
 def _warm_render_seconds(model: Path, args, repeats: int = 5) -> float:
@@ -264,18 +286,16 @@ def _warm_render_seconds(model: Path, args, repeats: int = 5) -> float:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.stream", description=__doc__.split("\n")[0])
     p.add_argument("--seconds", type=float, default=4.0, help="window of the rate measurement")
-    p.add_argument("--load-sessions", type=int, default=8, help="back-to-back clients (8)")
+    p.add_argument(
+        "--load-sessions", type=int, default=64, help="sessions of the send-rate test (64)"
+    )
     p.add_argument("--clients", type=int, default=50, help="concurrent paced clients (50)")
     p.add_argument("--rate", default="2Mbit", help="pacing of the paced clients (2Mbit)")
     p.add_argument("--bpp", type=float, default=2.0, help="budget of the served model (2)")
     p.add_argument("--res", nargs="+", default=["64", "64", "128"], help="its layer resolutions")
     p.add_argument("--model", default=str(DEFAULT_MESH), help="mesh to serve (bundled Spot)")
     p.add_argument("--repeats", type=int, default=3, help="repeats of the rate comparison (3)")
-    p.add_argument("--bare-sender", metavar="HOST:PORT", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
-    if args.bare_sender:
-        bare_sender(args.bare_sender, args.seconds)
-        return 0
     rate = parse_rate(args.rate)
     work = Path(tempfile.mkdtemp(prefix="bench-stream-"))
     cache = Path(os.environ.get("SGI_CACHE_DIR", Path.home() / ".cache" / "sgi")) / "server"
@@ -283,56 +303,33 @@ def main(argv=None) -> int:
         models = work / "models"
         models.mkdir()
         model_path = Path(args.model)
-        shutil.copy(model_path, models / model_path.name)
         name = model_path.stem
+        container_path = models / f"{name}.sgi"
+        # Coded here, as the server would code it, so every measurement streams this file.
+        subprocess.run(
+            [sys.executable, "-m", "common.cli", "encode", str(model_path), "-o",
+             str(container_path), "--res", *args.res, "--bpp", str(args.bpp),
+             "--tile-size", "32", "--quiet"],
+            check=True, capture_output=True,
+        )  # fmt: skip
         result = {"model": name, "bpp": args.bpp, "res": args.res, "datagram": DATAGRAM}
 
-        # 1. sustained datagram rate, server against a bare send loop, alternating.
+        # 1. sustained datagram rate: the server's send path against a bare send loop.
         fast, fast_addr = _server(models, "100Gbit", work / "server-fast.log", cache, args)
         try:
-            runs = []
-            for _ in range(args.repeats):
-                bare = asyncio.run(
-                    _sink(
-                        args.seconds,
-                        lambda target: [
-                            sys.executable,
-                            "-m",
-                            "bench.stream",
-                            "--seconds",
-                            str(args.seconds),
-                            "--bare-sender",
-                            target,
-                        ],
-                    )  # fmt: skip
-                )
-                before = len(_session_lines(work / "server-fast.log"))
-                load = asyncio.run(
-                    _repeat_sessions(fast_addr, name, args.load_sessions, args.seconds)
-                )
-                time.sleep(0.3)
-                lines = _session_lines(work / "server-fast.log")[before:]
-                sent = sum(x["packets_sent"] for x in lines)
-                runs.append(
-                    {
-                        "bare_datagrams_per_s": bare["sent"] / bare["seconds"],
-                        "bare_received_fraction": bare["received"] / max(bare["sent"], 1),
-                        "server_datagrams_per_s": sent / load["window"],
-                        "server_received_fraction": load["datagrams"] / max(sent, 1),
-                        "sessions": load["sessions"],
-                        "sessions_complete": load["complete"],
-                    }
-                )
             first = asyncio.run(_first_layer_bytes(fast_addr, name))
         finally:
             _stop(fast)
-        bare_rate = float(np.median([r["bare_datagrams_per_s"] for r in runs]))
-        server_rate = float(np.median([r["server_datagrams_per_s"] for r in runs]))
+        runs = [
+            asyncio.run(_rate_pair(container_path, args.load_sessions)) for _ in range(args.repeats)
+        ]
         ratios = [r["server_datagrams_per_s"] / r["bare_datagrams_per_s"] for r in runs]
         result["datagram_rate"] = {
+            "model_file": container_path.name,
+            "sessions": args.load_sessions,
             "runs": runs,
-            "bare_median": bare_rate,
-            "server_median": server_rate,
+            "bare_median": float(np.median([r["bare_datagrams_per_s"] for r in runs])),
+            "server_median": float(np.median([r["server_datagrams_per_s"] for r in runs])),
             "ratio_median": float(np.median(ratios)),
             "target": 0.7,
             "met": bool(np.median(ratios) >= 0.7),

@@ -33,7 +33,7 @@ from __future__ import annotations
 import math
 import os
 from collections import OrderedDict, deque
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -255,7 +255,8 @@ class ServerSession:
         self.reported_burst = 0.0
         self.rounds = 0
         self.block_number = 0
-        self._control: deque[bytes | wire.ManifestChunk] = deque()
+        # Control datagrams, and manifest chunks as (index, template) numbered when sent.
+        self._control: deque[bytes | tuple[int, bytes]] = deque()
         self._queued_chunks: set[int] = set()
         self._data: deque[bytes] = deque()
         chunk = self.max_datagram - wire.OVERHEAD - wire._MANIFEST.size
@@ -312,7 +313,7 @@ class ServerSession:
             packet = wire.ManifestChunk(
                 self.connection_id, i, len(self._chunks), total, self._chunks[i]
             )
-            self._control.append(packet)  # numbered when it leaves
+            self._control.append((i, packet.template()))  # numbered when it leaves
 
     # ------------------------------------------------------------ blocks
 
@@ -411,15 +412,17 @@ class ServerSession:
         while True:
             if self._control:
                 head = self._control[0]
-                if isinstance(head, wire.ManifestChunk):
-                    data = bytes(replace(head, sequence=self.sequence & 0xFFFFFFFF))
+                chunk = isinstance(head, tuple)  # (index, template) of a manifest chunk
+                if chunk:
+                    sequence = self.sequence & 0xFFFFFFFF
+                    data = wire.stamp_sequence(head[1], sequence, wire.ManifestChunk.SEQUENCE_AT)
                 else:
                     data = head
                 if not self.bucket.take(len(data), now):
                     break
                 self._control.popleft()
-                if isinstance(head, wire.ManifestChunk):
-                    self._queued_chunks.discard(head.index)
+                if chunk:
+                    self._queued_chunks.discard(head[0])
                     self.sequence += 1
                 out.append(data)
             elif self._data:

@@ -120,12 +120,13 @@ _SEQUENCE = struct.Struct(">I")
 _SEQUENCE_AT = HEADER.size  # the data payload starts with the sequence number
 
 
-def stamp_sequence(template: bytes, sequence: int) -> bytes:
-    """A :meth:`Data.template` with ``sequence`` written in and its CRC-32 appended.
+def stamp_sequence(template: bytes, sequence: int, at: int = _SEQUENCE_AT) -> bytes:
+    """A ``template()`` with ``sequence`` written in at ``at`` and its CRC-32 appended.
 
-    ``bytes(stamp_sequence(d.template(), s)) == bytes(replace(d, sequence=s))``.
+    ``stamp_sequence(d.template(), s, type(d).SEQUENCE_AT) == bytes(replace(d, sequence=s))``
+    for :class:`Data` and :class:`ManifestChunk`.
     """
-    body = template[:_SEQUENCE_AT] + _SEQUENCE.pack(sequence) + template[_SEQUENCE_AT + 4 :]
+    body = template[:at] + _SEQUENCE.pack(sequence) + template[at + 4 :]
     return body + CRC.pack(zlib.crc32(body))
 
 
@@ -297,6 +298,13 @@ class ManifestChunk:
         head = _MANIFEST.pack(self.index, self.count, self.total, self.sequence)
         return _frame(self.TYPE, self.connection_id, head + self.data)
 
+    #: Offset of the sequence number in the datagram (the last field of its head).
+    SEQUENCE_AT: ClassVar[int] = HEADER.size + _MANIFEST.size - 4
+
+    def template(self) -> bytes:
+        """The datagram without its CRC trailer, for :func:`stamp_sequence`."""
+        return bytes(self)[: -CRC.size]
+
     def _check(self) -> None:
         if not (0 <= self.index < self.count <= 0xFFFF):
             raise ProtocolError(f"manifest chunk {self.index} of {self.count}")
@@ -354,6 +362,9 @@ class Data:
         )  # fmt: skip
         runs = b"".join(_RUN.pack(n, w) for n, w in self.runs)
         return _frame(self.TYPE, self.connection_id, head + runs + self.payload)
+
+    #: Offset of the sequence number in the datagram (the first field of its payload).
+    SEQUENCE_AT: ClassVar[int] = HEADER.size
 
     def template(self) -> bytes:
         """The datagram without its CRC trailer, to be sent with :func:`stamp_sequence`.
