@@ -258,7 +258,8 @@ class ServerSession:
         # Control datagrams, and manifest chunks as (index, template) numbered when sent.
         self._control: deque[bytes | tuple[int, bytes]] = deque()
         self._queued_chunks: set[int] = set()
-        self._data: deque[bytes] = deque()
+        # Data packets to send: (template, block number), stamped when sent.
+        self._data: deque[tuple[bytes, int]] = deque()
         chunk = self.max_datagram - wire.OVERHEAD - wire._MANIFEST.size
         blob = self.model.manifest
         self._chunks = [blob[i : i + chunk] for i in range(0, len(blob), chunk)]
@@ -326,15 +327,10 @@ class ServerSession:
         return self._wanted
 
     def _load_block(self, block: Block) -> None:
-        runs = block.runs
         unit_layers = [self.model.units[u].layer for u in block.unit_ids]
-        for index in range(block.packets.shape[0]):
-            packet = wire.Data(
-                self.connection_id, 0, 0, self.block_number & 0xFFFF, index,
-                block.packets.shape[0], block.unit_ids[0], min(unit_layers) + 1,
-                max(unit_layers) + 1, runs, block.packets[index].tobytes(),
-            )  # fmt: skip
-            self._data.append(packet.template())
+        templates = block.data_templates(min(unit_layers) + 1, max(unit_layers) + 1)
+        number = self.block_number & 0xFFFF
+        self._data.extend((template, number) for template in templates)
         self.block_number += 1
         sent = set(block.unit_ids)
         self._pending_units = [u for u in self._pending_units if u not in sent]
@@ -426,7 +422,10 @@ class ServerSession:
                     self.sequence += 1
                 out.append(data)
             elif self._data:
-                data = wire.stamp_sequence(self._data[0], self.sequence & 0xFFFFFFFF)
+                template, number = self._data[0]
+                data = wire.stamp_data(
+                    template, self.connection_id, self.sequence & 0xFFFFFFFF, number
+                )
                 if not self.bucket.take(len(data), now):
                     break
                 self._data.popleft()

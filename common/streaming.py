@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import msgpack
 import numpy as np
 
-from common import codec, jp2k
+from common import codec, jp2k, wire
 from common.channel import GilbertElliott
 from common.conceal import DEFAULT_METHODS, conceal_layer
 from common.container import Container
@@ -234,6 +234,24 @@ class Block:
     unit_ids: tuple[int, ...]
     source_rows: tuple[int, ...]
     packets: np.ndarray  # (N, M) uint8
+
+    def data_templates(self, first_layer: int, last_layer: int) -> tuple[bytes, ...]:
+        """Every packet as a :class:`~common.wire.Data` template for ``wire.stamp_data``.
+
+        Made once per block (connection id, sequence and block number 0) and
+        shared by every session it is sent to; ``first_layer``..``last_layer``
+        (1-based) is the layer span of its units.
+        """
+        cache = self.__dict__.setdefault("_templates", {})  # frozen: no attribute writes
+        key = (first_layer, last_layer)
+        if key not in cache:
+            n, runs = self.packets.shape[0], self.runs
+            cache[key] = tuple(
+                wire.Data(0, 0, 0, 0, i, n, self.unit_ids[0], first_layer, last_layer, runs,
+                          self.packets[i].tobytes()).template()
+                for i in range(n)
+            )  # fmt: skip
+        return cache[key]
 
     @property
     def runs(self) -> tuple[tuple[int, int], ...]:

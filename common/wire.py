@@ -130,6 +130,29 @@ def stamp_sequence(template: bytes, sequence: int, at: int = _SEQUENCE_AT) -> by
     return body + CRC.pack(zlib.crc32(body))
 
 
+_CONNECTION_ID = struct.Struct(">Q")
+_CONNECTION_ID_AT = 6  # after magic, version, type, flags and the reserved byte
+_BLOCK = struct.Struct(">H")
+_BLOCK_AT = HEADER.size + 6  # after the data payload's sequence and stream
+
+
+def stamp_data(template: bytes, connection_id: int, sequence: int, block: int) -> bytes:
+    """A :meth:`Data.template` made with connection id, sequence and block 0, for one session.
+
+    A block's packets are the same for every session that is sent it but for
+    these three fields, so the server serializes them once per block and
+    stamps them per datagram:
+    ``stamp_data(replace(d, connection_id=0, sequence=0, block=0).template(), c, s, b)
+    == bytes(replace(d, connection_id=c, sequence=s, block=b))``.
+    """
+    body = bytearray(template)
+    _CONNECTION_ID.pack_into(body, _CONNECTION_ID_AT, connection_id)
+    _SEQUENCE.pack_into(body, _SEQUENCE_AT, sequence)
+    _BLOCK.pack_into(body, _BLOCK_AT, block)
+    body += CRC.pack(zlib.crc32(body))
+    return bytes(body)
+
+
 def _check_cid(connection_id: int) -> None:
     if not 0 <= connection_id < 1 << 64:
         raise ProtocolError(f"connection id {connection_id} does not fit 64 bits")

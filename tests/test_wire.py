@@ -66,6 +66,16 @@ def test_stamped_template_is_the_packet_with_that_sequence(packet):
         assert wire.parse_datagram(stamped).sequence == sequence
 
 
+def test_block_template_stamped_per_session_is_that_session_s_packet():
+    packet = wire.Data(0, 0, 0, 0, 5, 16, 0x0102, 1, 3, ((5, 4),), bytes(range(256)) * 3)
+    template = packet.template()
+    for cid, sequence, block in ((CID, 1, 0), (1, 0xFFFFFFFF, 0xFFFF), ((1 << 64) - 1, 77, 3)):
+        expected = replace(packet, connection_id=cid, sequence=sequence, block=block)
+        stamped = wire.stamp_data(template, cid, sequence, block)
+        assert stamped == bytes(expected)
+        assert wire.parse_datagram(stamped) == expected
+
+
 @pytest.mark.parametrize("packet", SAMPLES, ids=lambda p: type(p).__name__)
 def test_round_trip(packet):
     data = bytes(packet)
