@@ -64,6 +64,8 @@ MAX_PENDING_REPLIES = 1024
 DEFAULT_MAX_SESSIONS = 256
 #: Repair rounds after the first pass over the model.
 DEFAULT_MAX_ROUNDS = 8
+#: The token bucket holds at least this many seconds of the rate (and burst_datagrams).
+BURST_SECONDS = 0.002
 #: A session whose peer sends nothing for this long ends (seconds).
 DEFAULT_IDLE_TIMEOUT = 10.0
 #: Blocks a client keeps rows of at once, and data packets it buffers before the manifest.
@@ -242,7 +244,10 @@ class ServerSession:
         self.model = served.model
         self.max_datagram = min(max_datagram, config.max_datagram)
         self.cache = served.cache(self.max_datagram)
-        self.bucket = TokenBucket(config.rate, config.burst_datagrams * self.max_datagram, now)
+        # Depth: a few datagrams, or what the rate carries in a couple of milliseconds
+        # when that is more (fast links: fewer trips through the loop, same rate).
+        depth = max(config.burst_datagrams * self.max_datagram, config.rate * BURST_SECONDS)
+        self.bucket = TokenBucket(config.rate, depth, now)
         self.started = now
         self.last_heard = now
         self.closed = False
