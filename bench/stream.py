@@ -1,6 +1,6 @@
 """Streaming over loopback: the server against a bare send loop, 50 paced clients, first preview.
 
-    python -m bench.stream [--load-sessions 64] [--clients 50] [--rate 2Mbit] [--bpp 2]
+    python -m bench.stream [--load-sessions 256] [--repeats 7] [--clients 50] [--rate 2Mbit]
 
 Three measurements in one run, each against a baseline taken in the same run:
 
@@ -285,16 +285,15 @@ def _warm_render_seconds(model: Path, args, repeats: int = 5) -> float:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.stream", description=__doc__.split("\n")[0])
-    p.add_argument("--seconds", type=float, default=4.0, help="window of the rate measurement")
     p.add_argument(
-        "--load-sessions", type=int, default=64, help="sessions of the send-rate test (64)"
+        "--load-sessions", type=int, default=256, help="sessions of the send-rate test (256)"
     )
     p.add_argument("--clients", type=int, default=50, help="concurrent paced clients (50)")
     p.add_argument("--rate", default="2Mbit", help="pacing of the paced clients (2Mbit)")
     p.add_argument("--bpp", type=float, default=2.0, help="budget of the served model (2)")
     p.add_argument("--res", nargs="+", default=["64", "64", "128"], help="its layer resolutions")
     p.add_argument("--model", default=str(DEFAULT_MESH), help="mesh to serve (bundled Spot)")
-    p.add_argument("--repeats", type=int, default=3, help="repeats of the rate comparison (3)")
+    p.add_argument("--repeats", type=int, default=7, help="repeats of the rate comparison (7)")
     args = p.parse_args(argv)
     rate = parse_rate(args.rate)
     work = Path(tempfile.mkdtemp(prefix="bench-stream-"))
