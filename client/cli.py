@@ -24,33 +24,8 @@ import asyncio_dgram
 
 from common.errors import SGIError
 from common.outputs import check_output_dir
-from common.units import parse_duration, parse_host_port
+from common.units import argument_type, number_in, parse_duration, parse_host_port
 from common.wire import DEFAULT_MAX_DATAGRAM, MAX_UDP_PAYLOAD
-
-
-def _argtype(parse, what: str):
-    def convert(text: str):
-        try:
-            return parse(text)
-        except (SGIError, ValueError) as exc:
-            raise argparse.ArgumentTypeError(str(exc)) from None
-
-    convert.__name__ = what
-    return convert
-
-
-def _port(text: str) -> int:
-    value = int(text)
-    if not 0 <= value <= 65535:
-        raise ValueError(f"{text} is not a port")
-    return value
-
-
-def _datagram(text: str) -> int:
-    value = int(text)
-    if not 256 <= value <= MAX_UDP_PAYLOAD:
-        raise ValueError(f"{text} is not in 256..{MAX_UDP_PAYLOAD}")
-    return value
 
 
 def _deadline(text: str) -> float:
@@ -73,22 +48,23 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     p.add_argument(
-        "--server", required=True, type=_argtype(parse_host_port, "HOST:PORT"),
+        "--server", required=True, type=argument_type(parse_host_port, "HOST:PORT"),
         help="the server, HOST:PORT",
     )  # fmt: skip
     p.add_argument("--model", required=True, help="model name (a file stem in its --models)")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument(
-        "--deadline", type=_argtype(_deadline, "duration"), default=10.0,
+        "--deadline", type=argument_type(_deadline, "duration"), default=10.0,
         help="stop waiting this long after the request, e.g. 10s, 2500ms (default 10s)",
     )  # fmt: skip
     p.add_argument(
-        "--preview-port", type=_argtype(_port, "port"),
+        "--preview-port", type=argument_type(number_in(int, 0, 65535), "port"),
         help="serve a live MJPEG preview of the refinements on this HTTP port",
     )  # fmt: skip
     p.add_argument("--preview-host", default="127.0.0.1", help="preview address (127.0.0.1)")
     p.add_argument(
-        "--datagram", type=_argtype(_datagram, "datagram size"), default=DEFAULT_MAX_DATAGRAM,
+        "--datagram", type=argument_type(number_in(int, 256, MAX_UDP_PAYLOAD), "datagram size"),
+        default=DEFAULT_MAX_DATAGRAM,
         help=f"largest datagram to accept (default {DEFAULT_MAX_DATAGRAM})",
     )  # fmt: skip
     p.add_argument(

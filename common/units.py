@@ -9,6 +9,7 @@ in tc, and ``kbps``, ``Mbps`` likewise), durations in ``s``, ``ms``, ``us``.
 
 from __future__ import annotations
 
+import argparse
 import math
 import re
 
@@ -75,3 +76,38 @@ def parse_host_port(text: str) -> tuple[str, int]:
     if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
         raise ConfigError(f"not HOST:PORT: {text!r} (examples: 127.0.0.1:9000, [::1]:9000)")
     return host, int(port)
+
+
+# --------------------------------------------------------------------------- argparse
+
+
+def argument_type(parse, what: str):
+    """An argparse ``type=`` that reports ``parse``'s own message (a ValueError's).
+
+    ``what`` names the kind of value in argparse's usage errors.
+    """
+
+    def convert(text: str):
+        try:
+            return parse(text)
+        except ValueError as exc:  # ConfigError is one too
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    convert.__name__ = what
+    return convert
+
+
+def number_in(kind: type, low: float, high: float, noun: str = ""):
+    """A parser of an ``int`` or ``float`` in ``[low, high]``, for :func:`argument_type`.
+
+    ``noun`` (e.g. "a probability") goes into the message.
+    """
+    what = f" {noun}" if noun else ""
+
+    def parse(text: str):
+        value = kind(text)
+        if not (low <= value <= high):
+            raise ValueError(f"{text!r} is not{what} in [{low}, {high}]")
+        return value
+
+    return parse

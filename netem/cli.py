@@ -33,30 +33,10 @@ from typing import Any
 from common.channel import GilbertElliott
 from common.errors import SGIError
 from common.forwarding import ForwardingConfig, LinkModel
-from common.units import parse_duration, parse_host_port, parse_rate
+from common.units import argument_type, number_in, parse_duration, parse_host_port, parse_rate
 from netem.proxy import LossyProxy
 
 PROG = "sgi-netem"
-
-
-def _argtype(parse, what: str):
-    """An argparse ``type=`` that reports the parser's own message."""
-
-    def convert(text: str):
-        try:
-            return parse(text)
-        except ValueError as exc:
-            raise argparse.ArgumentTypeError(str(exc)) from None
-
-    convert.__name__ = what
-    return convert
-
-
-def _probability(text: str) -> float:
-    value = float(text)
-    if not 0.0 <= value <= 1.0:
-        raise ValueError(f"{text!r} is not a probability in [0, 1]")
-    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -69,15 +49,15 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     parser.add_argument(
-        "--listen", required=True, type=_argtype(parse_host_port, "HOST:PORT"), metavar="H:P"
+        "--listen", required=True, type=argument_type(parse_host_port, "HOST:PORT"), metavar="H:P"
     )
     parser.add_argument(
-        "--upstream", required=True, type=_argtype(parse_host_port, "HOST:PORT"), metavar="H:P"
+        "--upstream", required=True, type=argument_type(parse_host_port, "HOST:PORT"), metavar="H:P"
     )
     loss = parser.add_mutually_exclusive_group()
     loss.add_argument(
         "--loss",
-        type=_argtype(_probability, "probability"),
+        type=argument_type(number_in(float, 0.0, 1.0, "a probability"), "probability"),
         default=0.0,
         help="stationary loss rate, e.g. 0.05 (default 0: no loss)",
     )
@@ -100,17 +80,17 @@ def build_parser() -> argparse.ArgumentParser:
         help="which directions lose packets (default both, each with its own channel)",
     )
     parser.add_argument(
-        "--delay", type=_argtype(parse_duration, "duration"), default=0.0, help="e.g. 20ms"
+        "--delay", type=argument_type(parse_duration, "duration"), default=0.0, help="e.g. 20ms"
     )
     parser.add_argument(
         "--jitter",
-        type=_argtype(parse_duration, "duration"),
+        type=argument_type(parse_duration, "duration"),
         default=0.0,
         help="uniform +-jitter on the delay; reorders datagrams (e.g. 5ms)",
     )
     parser.add_argument(
         "--rate",
-        type=_argtype(parse_rate, "rate"),
+        type=argument_type(parse_rate, "rate"),
         default=None,
         help="token-bucket rate per client and direction, e.g. 2Mbit",
     )
@@ -126,14 +106,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--max-flows", type=int, default=1024, help="clients at once (1024)")
     parser.add_argument(
         "--idle-timeout",
-        type=_argtype(parse_duration, "duration"),
+        type=argument_type(parse_duration, "duration"),
         default=60.0,
         help="forget a client after this long without traffic (default 60s)",
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of every channel (default 0)")
     parser.add_argument(
         "--stats-every",
-        type=_argtype(parse_duration, "duration"),
+        type=argument_type(parse_duration, "duration"),
         default=0.0,
         help="print statistics this often (default: only on exit)",
     )

@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 from common.errors import SGIError
-from common.units import parse_rate
+from common.units import argument_type, number_in, parse_rate
 from common.wire import DEFAULT_MAX_DATAGRAM, MAX_UDP_PAYLOAD
 
 # The codec and the sessions (numpy, scipy, OpenJPEG) are imported when serving
@@ -23,41 +23,6 @@ MESH_SUFFIXES = (".obj", ".ply", ".off", ".stl", ".glb")
 #: Version of the on-disk encode cache; bump when the encode options change meaning.
 CACHE_VERSION = 1
 DEFAULT_CACHE = Path.home() / ".cache" / "sgi" / "server"
-
-
-def _argtype(parse, what: str):
-    def convert(text: str):
-        try:
-            return parse(text)
-        except (SGIError, ValueError) as exc:
-            raise argparse.ArgumentTypeError(str(exc)) from None
-
-    convert.__name__ = what
-    return convert
-
-
-def _fraction(text: str) -> float:
-    value = float(text)
-    if not 0.0 <= value <= 0.5:
-        raise ValueError(f"{text} is not in [0, 0.5]")
-    return value
-
-
-def _burst(text: str) -> float:
-    value = float(text)
-    if not 1.0 <= value <= 16.0:
-        raise ValueError(f"{text} is not in [1, 16]")
-    return value
-
-
-def _int_range(low: int, high: int):
-    def convert(text: str) -> int:
-        value = int(text)
-        if not low <= value <= high:
-            raise ValueError(f"{text} is not in {low}..{high}")
-        return value
-
-    return convert
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -79,11 +44,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--models", required=True, metavar="DIR", help="directory of meshes / .sgi")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     p.add_argument(
-        "--port", type=_argtype(_int_range(0, 65535), "port"), default=9000,
+        "--port", type=argument_type(number_in(int, 0, 65535), "port"), default=9000,
         help="UDP port (default 9000; 0 picks a free one, printed on stdout)",
     )  # fmt: skip
     p.add_argument(
-        "--rate", type=_argtype(parse_rate, "rate"), default=2e6,
+        "--rate", type=argument_type(parse_rate, "rate"), default=2e6,
         help="send rate per client in bits per second, tc units (default 2Mbit)",
     )  # fmt: skip
     p.add_argument(
@@ -95,7 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="layer resolutions of meshes encoded at start (default 64 64 128)",
     )  # fmt: skip
     p.add_argument(
-        "--tile-size", type=_argtype(_int_range(16, 4096), "tile size"), default=32,
+        "--tile-size", type=argument_type(number_in(int, 16, 4096), "tile size"), default=32,
         help="JPEG 2000 tile (GOM slice) side for meshes encoded at start (default 32)",
     )  # fmt: skip
     p.add_argument(
@@ -104,20 +69,20 @@ def build_parser() -> argparse.ArgumentParser:
         "(default: the split of least d_H)",
     )  # fmt: skip
     p.add_argument(
-        "--datagram", type=_argtype(_int_range(256, MAX_UDP_PAYLOAD), "datagram size"),
+        "--datagram", type=argument_type(number_in(int, 256, MAX_UDP_PAYLOAD), "datagram size"),
         default=DEFAULT_MAX_DATAGRAM,
         help=f"largest datagram sent, bytes (default {DEFAULT_MAX_DATAGRAM})",
     )  # fmt: skip
     p.add_argument(
-        "--block-packets", type=_argtype(_int_range(2, 255), "block packets"), default=32,
+        "--block-packets", type=argument_type(number_in(int, 2, 255), "block packets"), default=32,
         help="packets per FEC block (default 32)",
     )  # fmt: skip
     p.add_argument(
-        "--assume-loss", type=_argtype(_fraction, "loss"), default=0.05,
+        "--assume-loss", type=argument_type(number_in(float, 0.0, 0.5), "loss"), default=0.05,
         help="loss rate assumed until a client reports (default 0.05)",
     )  # fmt: skip
     p.add_argument(
-        "--assume-burst", type=_argtype(_burst, "burst"), default=2.0,
+        "--assume-burst", type=argument_type(number_in(float, 1.0, 16.0), "burst"), default=2.0,
         help="mean burst length assumed until a client reports (default 2)",
     )  # fmt: skip
     p.add_argument(
@@ -126,7 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     p.add_argument("--eep", action="store_true", help="equal instead of unequal protection")
     p.add_argument(
-        "--max-sessions", type=_argtype(_int_range(1, 100000), "sessions"), default=256,
+        "--max-sessions", type=argument_type(number_in(int, 1, 100000), "sessions"), default=256,
         help="concurrent sessions at most (default 256; more get a busy error)",
     )  # fmt: skip
     p.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE, help="encode cache")
