@@ -45,6 +45,7 @@ from pathlib import Path
 import asyncio_dgram
 import numpy as np
 
+from client.cli import run_session
 from common import wire
 from common.mesh import DEFAULT_MESH
 from common.session import ClientSession, UnitsRecovered
@@ -123,27 +124,13 @@ async def _drive(session: ClientSession, server, on_data=None) -> ClientSession:
                 on_data(len(data), now)
             wake.set()
 
+    def event(e):
+        if on_data is not None and isinstance(e, UnitsRecovered):
+            on_data(0, loop.time(), e)
+
     receiver = asyncio.create_task(receive())
     try:
-        while session.state != "closed":
-            now = loop.time()
-            timer = session.get_timer()
-            if timer is not None and timer <= now:
-                session.handle_timer(now)
-            for data in session.datagrams_to_send(now):
-                try:
-                    await sock.send(data)
-                except (OSError, asyncio_dgram.TransportClosed):
-                    pass
-            while (event := session.next_event()) is not None:
-                if on_data is not None and isinstance(event, UnitsRecovered):
-                    on_data(0, now, event)
-            timer = session.get_timer()
-            wake.clear()
-            try:
-                await asyncio.wait_for(wake.wait(), 0.05 if timer is None else max(0, timer - now))
-            except TimeoutError:
-                pass
+        await run_session(session, sock, wake, event)
     finally:
         receiver.cancel()
         sock.close()

@@ -74,6 +74,38 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+async def run_session(session, sock, wake: asyncio.Event, on_event=None) -> None:
+    """Drive a :class:`~common.session.ClientSession` over a connected socket until it closes.
+
+    Handles its timers, sends what it has to send, hands every event to
+    ``on_event`` and sleeps until ``wake`` is set (by whoever feeds it the
+    datagrams that arrive) or its next timer is due.
+    """
+    loop = asyncio.get_running_loop()
+    while True:
+        now = loop.time()
+        timer = session.get_timer()
+        if timer is not None and timer <= now:
+            session.handle_timer(now)
+        for data in session.datagrams_to_send(now):
+            try:
+                await sock.send(data)
+            except (OSError, asyncio_dgram.TransportClosed):
+                pass  # retransmission timers cover it
+        while (event := session.next_event()) is not None:
+            if on_event is not None:
+                on_event(event)
+        if session.state == "closed":
+            return
+        timer = session.get_timer()
+        delay = 0.05 if timer is None else max(0.0, timer - loop.time())
+        wake.clear()
+        try:
+            await asyncio.wait_for(wake.wait(), delay)
+        except TimeoutError:
+            pass
+
+
 class StreamClient:
     """Run one :class:`ClientSession` over a socket and write its refinements."""
 
@@ -119,36 +151,18 @@ class StreamClient:
             self._wake.set()
 
     async def _loop(self, sock, loop) -> None:
+        await run_session(self.session, sock, self._wake, self._on_event)
+
+    def _on_event(self, event) -> None:
         from common.session import ServerError, StreamEnded, UnitsRecovered
 
-        s = self.session
-        while True:
-            now = loop.time()
-            timer = s.get_timer()
-            if timer is not None and timer <= now:
-                s.handle_timer(now)
-            for data in s.datagrams_to_send(now):
-                try:
-                    await sock.send(data)
-                except (OSError, asyncio_dgram.TransportClosed):
-                    pass  # retransmission timers cover it
-            while (event := s.next_event()) is not None:
-                if isinstance(event, UnitsRecovered):
-                    if event.layers_complete > self._refined_layers:
-                        self._schedule_refine()
-                elif isinstance(event, ServerError):
-                    self.error = event.message
-                elif isinstance(event, StreamEnded):
-                    self.ended = event
-            if s.state == "closed":
-                return
-            timer = s.get_timer()
-            delay = 0.05 if timer is None else max(0.0, timer - loop.time())
-            self._wake.clear()
-            try:
-                await asyncio.wait_for(self._wake.wait(), delay)
-            except TimeoutError:
-                pass
+        if isinstance(event, UnitsRecovered):
+            if event.layers_complete > self._refined_layers:
+                self._schedule_refine()
+        elif isinstance(event, ServerError):
+            self.error = event.message
+        elif isinstance(event, StreamEnded):
+            self.ended = event
 
     def _schedule_refine(self) -> None:
         if self._refining is not None and not self._refining.done():
