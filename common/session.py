@@ -427,23 +427,36 @@ class ServerSession:
                     self.sequence += 1
                 out.append(data)
             elif self._data:
-                template, number = self._data[0]
-                data = wire.stamp_data(
-                    template, self.connection_id, self.sequence & 0xFFFFFFFF, number
-                )
-                if not self.bucket.take(len(data), now):
+                if not self._send_data(out, now):
                     break
-                self._data.popleft()
-                self.sequence += 1
-                out.append(data)
-                if not self._data:
-                    self.provide(now)
             else:
                 break
-        for d in out:
-            self.bytes_sent += len(d)
-            self.packets_sent += 1
+        self.bytes_sent += sum(map(len, out))
+        self.packets_sent += len(out)
         return out
+
+    def _send_data(self, out: list[bytes], now: float) -> bool:
+        """Stamp as many queued data packets as the bucket allows into ``out``.
+
+        The hot path of a stream (a tight loop rather than one trip through
+        :meth:`datagrams_to_send` per packet).  False if the bucket allowed none.
+        """
+        bucket, queue, cid, stamp = self.bucket, self._data, self.connection_id, wire.stamp_data
+        bucket.refill(now)
+        sent = 0
+        while queue:
+            template, number = queue[0]
+            size = len(template) + wire.CRC.size
+            if bucket.tokens + 1e-6 < size:  # the slack of TokenBucket.take
+                break
+            bucket.tokens = max(bucket.tokens - size, 0.0)
+            queue.popleft()
+            out.append(stamp(template, cid, (self.sequence + sent) & 0xFFFFFFFF, number))
+            sent += 1
+        self.sequence += sent
+        if not queue:
+            self.provide(now)
+        return sent > 0
 
     def get_timer(self) -> float | None:
         if self.closed:
