@@ -263,8 +263,8 @@ class ServerSession:
         # Control datagrams, and manifest chunks as (index, template) numbered when sent.
         self._control: deque[bytes | tuple[int, bytes]] = deque()
         self._queued_chunks: set[int] = set()
-        # Data packets to send: (template, block number), stamped when sent.
-        self._data: deque[tuple[bytes, int]] = deque()
+        # Blocks to send: [packet templates, block number, next index], stamped when sent.
+        self._data: deque[list] = deque()
         chunk = self.max_datagram - wire.OVERHEAD - wire._MANIFEST.size
         blob = self.model.manifest
         self._chunks = [blob[i : i + chunk] for i in range(0, len(blob), chunk)]
@@ -335,7 +335,7 @@ class ServerSession:
         unit_layers = [self.model.units[u].layer for u in block.unit_ids]
         templates = block.data_templates(min(unit_layers) + 1, max(unit_layers) + 1)
         number = self.block_number & 0xFFFF
-        self._data.extend((template, number) for template in templates)
+        self._data.append([templates, number, 0])  # the next packet to send is [2]
         self.block_number += 1
         sent = set(block.unit_ids)
         self._pending_units = [u for u in self._pending_units if u not in sent]
@@ -445,14 +445,21 @@ class ServerSession:
         bucket.refill(now)
         sent = 0
         while queue:
-            template, number = queue[0]
-            size = len(template) + wire.CRC.size
-            if bucket.tokens + 1e-6 < size:  # the slack of TokenBucket.take
+            entry = queue[0]
+            templates, number, index = entry
+            while index < len(templates):
+                size = len(templates[index]) + wire.CRC.size
+                if bucket.tokens + 1e-6 < size:  # the slack of TokenBucket.take
+                    break
+                bucket.tokens = max(bucket.tokens - size, 0.0)
+                seq = (self.sequence + sent) & 0xFFFFFFFF
+                out.append(stamp(templates[index], cid, seq, number))
+                index += 1
+                sent += 1
+            entry[2] = index
+            if index < len(templates):
                 break
-            bucket.tokens = max(bucket.tokens - size, 0.0)
             queue.popleft()
-            out.append(stamp(template, cid, (self.sequence + sent) & 0xFFFFFFFF, number))
-            sent += 1
         self.sequence += sent
         if not queue:
             self.provide(now)
@@ -632,8 +639,12 @@ class ServerEndpoint:
         return out
 
     def get_timer(self) -> float | None:
-        times = [t for t in (s.get_timer() for s in self.sessions.values()) if t is not None]
-        return min(times) if times else None
+        best = None
+        for session in self.sessions.values():  # once or twice per loop turn: no temporaries
+            t = session.get_timer()
+            if t is not None and (best is None or t < best):
+                best = t
+        return best
 
     def handle_timer(self, now: float) -> None:
         for session in self.sessions.values():

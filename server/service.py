@@ -110,9 +110,12 @@ class StreamServer:
 
     async def _serve_loop(self, sock, raw, loop) -> None:
         stop_deadline = None
+        timer = self.endpoint.get_timer()
         while True:
             now = loop.time()
-            timer = self.endpoint.get_timer()
+            # ``timer`` is the one computed before the last wait: a datagram that
+            # arrived since can only have added timers, which the scan below finds
+            # (a due one makes the wait zero and is handled on the next turn).
             if timer is not None and timer <= now:
                 self.endpoint.handle_timer(now)
             for data, addr in self.endpoint.datagrams_to_send(now):
