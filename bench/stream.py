@@ -1,6 +1,6 @@
 """Streaming over loopback: the server against a bare send loop, 50 paced clients, first preview.
 
-    python -m bench.stream [--load-sessions 256] [--repeats 7] [--clients 50] [--rate 2Mbit]
+    python -m bench.stream [--load-sessions 1024] [--repeats 7] [--clients 50] [--rate 2Mbit]
 
 Three measurements in one run, each against a baseline taken in the same run:
 
@@ -273,7 +273,7 @@ def _warm_render_seconds(model: Path, args, repeats: int = 5) -> float:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.stream", description=__doc__.split("\n")[0])
     p.add_argument(
-        "--load-sessions", type=int, default=256, help="sessions of the send-rate test (256)"
+        "--load-sessions", type=int, default=1024, help="sessions of the send-rate test (1024)"
     )
     p.add_argument("--clients", type=int, default=50, help="concurrent paced clients (50)")
     p.add_argument("--rate", default="2Mbit", help="pacing of the paced clients (2Mbit)")

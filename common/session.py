@@ -34,6 +34,7 @@ import math
 import os
 from collections import OrderedDict, deque
 from dataclasses import dataclass, field
+from itertools import repeat
 
 import numpy as np
 
@@ -634,7 +635,7 @@ class ServerEndpoint:
         out = list(self._replies)
         self._replies.clear()
         for session in self.sessions.values():
-            out.extend((d, session.address) for d in session.datagrams_to_send(now))
+            out.extend(zip(session.datagrams_to_send(now), repeat(session.address)))
         self._reap(now)
         return out
 
