@@ -413,20 +413,8 @@ class ServerSession:
         self.provide(now)
         while True:
             if self._control:
-                head = self._control[0]
-                chunk = isinstance(head, tuple)  # (index, template) of a manifest chunk
-                if chunk:
-                    sequence = self.sequence & 0xFFFFFFFF
-                    data = wire.stamp_sequence(head[1], sequence, wire.ManifestChunk.SEQUENCE_AT)
-                else:
-                    data = head
-                if not self.bucket.take(len(data), now):
+                if not self._send_control(out, now):
                     break
-                self._control.popleft()
-                if chunk:
-                    self._queued_chunks.discard(head[0])
-                    self.sequence += 1
-                out.append(data)
             elif self._data:
                 if not self._send_data(out, now):
                     break
@@ -435,6 +423,33 @@ class ServerSession:
         self.bytes_sent += sum(map(len, out))
         self.packets_sent += len(out)
         return out
+
+    def _send_control(self, out: list[bytes], now: float) -> bool:
+        """Control datagrams and manifest chunks, as many as the bucket allows, into ``out``.
+
+        A chunk is queued as ``(index, template)`` and numbered as it leaves.
+        False if the bucket allowed none.
+        """
+        bucket, queue, queued = self.bucket, self._control, self._queued_chunks
+        stamp, at, trailer = wire.stamp_sequence, wire.ManifestChunk.SEQUENCE_AT, wire.CRC.size
+        bucket.refill(now)
+        sent = 0
+        while queue:
+            head = queue[0]
+            chunk = isinstance(head, tuple)
+            size = len(head[1]) + trailer if chunk else len(head)
+            if bucket.tokens + 1e-6 < size:  # the slack of TokenBucket.take
+                break
+            bucket.tokens = max(bucket.tokens - size, 0.0)
+            queue.popleft()
+            if chunk:
+                out.append(stamp(head[1], self.sequence & 0xFFFFFFFF, at))
+                queued.discard(head[0])
+                self.sequence += 1
+            else:
+                out.append(head)
+            sent += 1
+        return sent > 0
 
     def _send_data(self, out: list[bytes], now: float) -> bool:
         """Stamp as many queued data packets as the bucket allows into ``out``.
