@@ -79,9 +79,10 @@ def _stop(proc: subprocess.Popen) -> str:
     return proc.stdout.read()
 
 
-def _server(models: Path, rate: str, log: Path, cache: Path, args) -> tuple:
+def _server(models: Path, rate: str, log: Path, cache: Path) -> tuple:
+    """``sgi-server`` on the bench's coded model (a .sgi, served as it is)."""
     argv = [sys.executable, "-m", "server.cli", "--models", str(models), "--port", "0"]
-    argv += ["--rate", rate, "--bpp", str(args.bpp), "--res", *args.res, "--quiet"]
+    argv += ["--rate", rate, "--quiet"]
     argv += ["--cache-dir", str(cache)]
     proc, first = _start(argv, log)
     host, port = first["listening"].rsplit(":", 1)
@@ -253,7 +254,7 @@ async def _rate_pair(container_path: Path, sessions: int) -> dict:
     }
 
 
-def _warm_render_seconds(model: Path, args, repeats: int = 5) -> float:
+def _warm_render_seconds(model: Path, repeats: int = 5) -> float:
     from common.mesh import load_mesh
     from common.render import render_mesh
 
@@ -301,7 +302,7 @@ def main(argv=None) -> int:
         result = {"model": name, "bpp": args.bpp, "res": args.res, "datagram": DATAGRAM}
 
         # 1. sustained datagram rate: the server's send path against a bare send loop.
-        fast, fast_addr = _server(models, "100Gbit", work / "server-fast.log", cache, args)
+        fast, fast_addr = _server(models, "100Gbit", work / "server-fast.log", cache)
         try:
             first = asyncio.run(_first_layer_bytes(fast_addr, name))
         finally:
@@ -322,7 +323,7 @@ def main(argv=None) -> int:
         }
 
         # 2. many clients at once, each paced at --rate.
-        paced, paced_addr = _server(models, args.rate, work / "server-paced.log", cache, args)
+        paced, paced_addr = _server(models, args.rate, work / "server-paced.log", cache)
         try:
             t0 = time.monotonic()
             clients = asyncio.run(_concurrent_sessions(paced_addr, name, args.clients))
@@ -353,7 +354,7 @@ def main(argv=None) -> int:
             "met": lost == 0 and all(c["complete"] for c in clients),
         }
         summary = json.loads((out / "summary.json").read_text()) if proc.returncode == 0 else {}
-        render = _warm_render_seconds(model_path, args)
+        render = _warm_render_seconds(model_path)
         limit = None
         if first["first_layer_bytes"] is not None:
             limit = first["first_layer_bytes"] * 8 / rate + render
