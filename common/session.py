@@ -34,7 +34,6 @@ import math
 import os
 from collections import OrderedDict, deque
 from dataclasses import dataclass, field
-from itertools import repeat
 
 import numpy as np
 
@@ -218,6 +217,7 @@ class ServedModel:
     def __init__(self, model: StreamableModel, config: ServerConfig):
         self.model, self.config = model, config
         self._caches: dict[int, BlockCache] = {}
+        self._manifests: dict[int, tuple[bytes, ...]] = {}
 
     def cache(self, max_datagram: int) -> BlockCache:
         if max_datagram not in self._caches:
@@ -225,6 +225,21 @@ class ServedModel:
                 self.model, self.config.n_packets, packet_size_for(max_datagram)
             )
         return self._caches[max_datagram]
+
+    def manifest_templates(self, max_datagram: int) -> tuple[bytes, ...]:
+        """The manifest as chunk templates (connection id, sequence 0) for ``stamp_manifest``.
+
+        Made once per datagram size and shared by every session of the model.
+        """
+        if max_datagram not in self._manifests:
+            blob = self.model.manifest
+            step = max_datagram - wire.OVERHEAD - wire._MANIFEST.size
+            chunks = [blob[i : i + step] for i in range(0, len(blob), step)]
+            self._manifests[max_datagram] = tuple(
+                wire.ManifestChunk(0, i, len(chunks), len(blob), chunk).template()
+                for i, chunk in enumerate(chunks)
+            )
+        return self._manifests[max_datagram]
 
 
 class ServerSession:
@@ -261,14 +276,12 @@ class ServerSession:
         self.reported_burst = 0.0
         self.rounds = 0
         self.block_number = 0
-        # Control datagrams, and manifest chunks as (index, template) numbered when sent.
-        self._control: deque[bytes | tuple[int, bytes]] = deque()
+        # Control datagrams (bytes), and manifest chunks by index, stamped when sent.
+        self._control: deque[bytes | int] = deque()
         self._queued_chunks: set[int] = set()
         # Blocks to send: [packet templates, block number, next index], stamped when sent.
         self._data: deque[list] = deque()
-        chunk = self.max_datagram - wire.OVERHEAD - wire._MANIFEST.size
-        blob = self.model.manifest
-        self._chunks = [blob[i : i + chunk] for i in range(0, len(blob), chunk)]
+        self._chunks = served.manifest_templates(self.max_datagram)
         self._queue_manifest(range(len(self._chunks)))
         # First pass: units in priority order; then repair rounds from reports.
         self._pending_units: list[int] = list(range(len(self.model.units)))
@@ -312,15 +325,11 @@ class ServerSession:
         self._last_report_expected = max(self._last_report_expected, report.expected)
 
     def _queue_manifest(self, chunks) -> None:
-        total = len(self.model.manifest)
+        queued, control = self._queued_chunks, self._control
         for i in chunks:
-            if i in self._queued_chunks:
-                continue
-            self._queued_chunks.add(i)
-            packet = wire.ManifestChunk(
-                self.connection_id, i, len(self._chunks), total, self._chunks[i]
-            )
-            self._control.append((i, packet.template()))  # numbered when it leaves
+            if i not in queued:
+                queued.add(i)
+                control.append(i)  # stamped (connection id, sequence) when it leaves
 
     # ------------------------------------------------------------ blocks
 
@@ -427,24 +436,25 @@ class ServerSession:
     def _send_control(self, out: list[bytes], now: float) -> bool:
         """Control datagrams and manifest chunks, as many as the bucket allows, into ``out``.
 
-        A chunk is queued as ``(index, template)`` and numbered as it leaves.
-        False if the bucket allowed none.
+        A chunk is queued as its index and stamped as it leaves.  False if the
+        bucket allowed none.
         """
         bucket, queue, queued = self.bucket, self._control, self._queued_chunks
-        stamp, at, trailer = wire.stamp_sequence, wire.ManifestChunk.SEQUENCE_AT, wire.CRC.size
+        chunks, cid, stamp = self._chunks, self.connection_id, wire.stamp_manifest
+        trailer = wire.CRC.size
         bucket.refill(now)
         sent = 0
         while queue:
             head = queue[0]
-            chunk = isinstance(head, tuple)
-            size = len(head[1]) + trailer if chunk else len(head)
+            chunk = type(head) is int
+            size = len(chunks[head]) + trailer if chunk else len(head)
             if bucket.tokens + 1e-6 < size:  # the slack of TokenBucket.take
                 break
             bucket.tokens = max(bucket.tokens - size, 0.0)
             queue.popleft()
             if chunk:
-                out.append(stamp(head[1], self.sequence & 0xFFFFFFFF, at))
-                queued.discard(head[0])
+                out.append(stamp(chunks[head], cid, self.sequence & 0xFFFFFFFF))
+                queued.discard(head)
                 self.sequence += 1
             else:
                 out.append(head)
@@ -458,24 +468,27 @@ class ServerSession:
         :meth:`datagrams_to_send` per packet).  False if the bucket allowed none.
         """
         bucket, queue, cid, stamp = self.bucket, self._data, self.connection_id, wire.stamp_data
+        trailer, base = wire.CRC.size, self.sequence
         bucket.refill(now)
+        tokens = bucket.tokens
         sent = 0
         while queue:
             entry = queue[0]
             templates, number, index = entry
-            while index < len(templates):
-                size = len(templates[index]) + wire.CRC.size
-                if bucket.tokens + 1e-6 < size:  # the slack of TokenBucket.take
+            end = len(templates)
+            while index < end:
+                size = len(templates[index]) + trailer
+                if tokens + 1e-6 < size:  # the slack of TokenBucket.take
                     break
-                bucket.tokens = max(bucket.tokens - size, 0.0)
-                seq = (self.sequence + sent) & 0xFFFFFFFF
-                out.append(stamp(templates[index], cid, seq, number))
+                tokens = max(tokens - size, 0.0)
+                out.append(stamp(templates[index], cid, (base + sent) & 0xFFFFFFFF, number))
                 index += 1
                 sent += 1
             entry[2] = index
-            if index < len(templates):
+            if index < end:
                 break
             queue.popleft()
+        bucket.tokens = tokens
         self.sequence += sent
         if not queue:
             self.provide(now)
@@ -646,13 +659,29 @@ class ServerEndpoint:
 
     # ------------------------------------------------------------ output
 
-    def datagrams_to_send(self, now: float) -> list[tuple[bytes, Address]]:
-        out = list(self._replies)
+    def batches_to_send(self, now: float) -> list[tuple[list[bytes], Address]]:
+        """What may leave now (paced), grouped: ``(datagrams, address)`` per peer, in order.
+
+        Answers to unvalidated addresses come first, then each session's
+        datagrams together, so that an adapter can hand a group to the kernel
+        in one call (UDP segmentation offload); sending the groups' datagrams
+        one by one in this order is the same stream.
+        """
+        out = [([data], addr) for data, addr in self._replies]
         self._replies.clear()
-        for session in self.sessions.values():
-            out.extend(zip(session.datagrams_to_send(now), repeat(session.address)))
-        self._reap(now)
+        ended = []
+        for cid, session in self.sessions.items():
+            datagrams = session.datagrams_to_send(now)
+            if datagrams:
+                out.append((datagrams, session.address))
+            if session.closed and not session._control:
+                ended.append(cid)
+        self._reap(now, ended)
         return out
+
+    def datagrams_to_send(self, now: float) -> list[tuple[bytes, Address]]:
+        """:meth:`batches_to_send` one ``(datagram, address)`` pair at a time."""
+        return [(data, addr) for group, addr in self.batches_to_send(now) for data in group]
 
     def get_timer(self) -> float | None:
         best = None
@@ -663,14 +692,17 @@ class ServerEndpoint:
         return best
 
     def handle_timer(self, now: float) -> None:
-        for session in self.sessions.values():
+        ended = []
+        for cid, session in self.sessions.items():
             session.handle_timer(now)
-        self._reap(now)
+            if session.closed and not session._control:
+                ended.append(cid)
+        self._reap(now, ended)
 
-    def _reap(self, now: float) -> None:
-        for cid in [c for c, s in self.sessions.items() if s.closed and not s._control]:
-            session = self.sessions.pop(cid)
-            self._events.append(session.ended(now))
+    def _reap(self, now: float, ended: list[int]) -> None:
+        """Forget sessions that are closed with nothing left to send."""
+        for cid in ended:
+            self._events.append(self.sessions.pop(cid).ended(now))
 
     def shutdown(self, now: float) -> None:
         for session in self.sessions.values():

@@ -47,7 +47,6 @@ import hashlib
 import hmac
 import math
 import struct
-import zlib
 from dataclasses import dataclass, field
 from enum import IntEnum
 from typing import ClassVar
@@ -55,6 +54,11 @@ from typing import ClassVar
 import msgpack
 
 from common.errors import ProtocolError
+
+try:  # the same CRC-32 as zlib's, vectorized (about a seventh of the time per datagram)
+    from zlib_ng.zlib_ng import crc32
+except ImportError:  # pragma: no cover - zlib-ng is a declared dependency
+    from zlib import crc32
 
 MAGIC = b"SG"
 #: Bump when a peer of the previous version could not read the new datagrams.
@@ -76,6 +80,7 @@ _U16 = struct.Struct(">H")
 _DATA = struct.Struct(">IHHBBHBBB")
 _RUN = struct.Struct(">HB")
 _MANIFEST = struct.Struct(">HHII")
+_MANIFEST_SEQUENCE_AT = HEADER.size + _MANIFEST.size - 4  # the chunk head's last field
 _REPORT = struct.Struct(">IIIffH")
 #: Manifests above this are refused (the side information of a 1M-vertex mesh fits).
 MAX_MANIFEST_BYTES = 1 << 26
@@ -113,7 +118,7 @@ def _frame(ptype: int, connection_id: int, payload: bytes, flags: int = 0) -> by
         raise ProtocolError(f"payload of {len(payload)} bytes exceeds 65535")
     head = HEADER.pack(MAGIC, PROTOCOL_VERSION, ptype, flags, 0, connection_id, len(payload))
     body = head + payload
-    return body + CRC.pack(zlib.crc32(body))
+    return body + CRC.pack(crc32(body))
 
 
 _SEQUENCE = struct.Struct(">I")
@@ -127,7 +132,7 @@ def stamp_sequence(template: bytes, sequence: int, at: int = _SEQUENCE_AT) -> by
     for :class:`Data` and :class:`ManifestChunk`.
     """
     body = template[:at] + _SEQUENCE.pack(sequence) + template[at + 4 :]
-    return body + CRC.pack(zlib.crc32(body))
+    return body + CRC.pack(crc32(body))
 
 
 _CONNECTION_ID = struct.Struct(">Q")
@@ -136,21 +141,36 @@ _BLOCK = struct.Struct(">H")
 _BLOCK_AT = HEADER.size + 6  # after the data payload's sequence and stream
 
 
-def stamp_data(template: bytes, connection_id: int, sequence: int, block: int) -> bytes:
+def stamp_data(template: bytes, connection_id: int, sequence: int, block: int) -> bytearray:
     """A :meth:`Data.template` made with connection id, sequence and block 0, for one session.
 
     A block's packets are the same for every session that is sent it but for
     these three fields, so the server serializes them once per block and
     stamps them per datagram:
     ``stamp_data(replace(d, connection_id=0, sequence=0, block=0).template(), c, s, b)
-    == bytes(replace(d, connection_id=c, sequence=s, block=b))``.
+    == bytes(replace(d, connection_id=c, sequence=s, block=b))``.  The result
+    is a bytearray (one copy of the template, no second one to make it bytes).
     """
     body = bytearray(template)
     _CONNECTION_ID.pack_into(body, _CONNECTION_ID_AT, connection_id)
     _SEQUENCE.pack_into(body, _SEQUENCE_AT, sequence)
     _BLOCK.pack_into(body, _BLOCK_AT, block)
-    body += CRC.pack(zlib.crc32(body))
-    return bytes(body)
+    body += CRC.pack(crc32(body))
+    return body
+
+
+def stamp_manifest(template: bytes, connection_id: int, sequence: int) -> bytearray:
+    """A :meth:`ManifestChunk.template` made with connection id and sequence 0, for one session.
+
+    A model's manifest chunks are serialized once and shared by its sessions:
+    ``stamp_manifest(replace(m, connection_id=0, sequence=0).template(), c, s)
+    == bytes(replace(m, connection_id=c, sequence=s))``.
+    """
+    body = bytearray(template)
+    _CONNECTION_ID.pack_into(body, _CONNECTION_ID_AT, connection_id)
+    _SEQUENCE.pack_into(body, _MANIFEST_SEQUENCE_AT, sequence)
+    body += CRC.pack(crc32(body))
+    return body
 
 
 def _check_cid(connection_id: int) -> None:
@@ -322,7 +342,7 @@ class ManifestChunk:
         return _frame(self.TYPE, self.connection_id, head + self.data)
 
     #: Offset of the sequence number in the datagram (the last field of its head).
-    SEQUENCE_AT: ClassVar[int] = HEADER.size + _MANIFEST.size - 4
+    SEQUENCE_AT: ClassVar[int] = _MANIFEST_SEQUENCE_AT
 
     def template(self) -> bytes:
         """The datagram without its CRC trailer, for :func:`stamp_sequence`."""
@@ -588,7 +608,7 @@ def parse_datagram(data: bytes) -> Packet:
             f"datagram is {len(view)} bytes, its header says {HEADER.size + length + CRC.size}"
         )
     (crc,) = CRC.unpack_from(view, HEADER.size + length)
-    if zlib.crc32(view[: HEADER.size + length]) != crc:
+    if crc32(view[: HEADER.size + length]) != crc:
         raise ProtocolError("CRC mismatch: the datagram is corrupt")
     if ptype not in _TYPES:
         raise ProtocolError(f"unknown datagram type {ptype}")

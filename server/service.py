@@ -10,14 +10,127 @@ one line per finished session.
 from __future__ import annotations
 
 import asyncio
+import errno
 import json
 import socket
+import struct
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import asyncio_dgram
 
-from common.session import ServerEndpoint, SessionEnded
+from common.session import Address, ServerEndpoint, SessionEnded
+
+#: Linux's UDP generic segmentation offload (4.18 and later): one ``sendmsg`` of
+#: equal-sized segments leaves as that many datagrams.
+UDP_SEGMENT = getattr(socket, "UDP_SEGMENT", 103)
+#: The kernel's limits on one such send: UDP_MAX_SEGMENTS, and the 64 KiB of an IP packet.
+GSO_MAX_SEGMENTS = 64
+GSO_MAX_BYTES = 65000
+#: What a kernel or device without segmentation offload answers.
+_NO_GSO = {errno.EIO, errno.EINVAL, errno.EOPNOTSUPP, errno.ENOPROTOOPT, errno.EMSGSIZE}
+_SEGMENT_SIZE = struct.Struct("=H")
+#: How long a send waits for a full socket buffer to drain before it drops the rest.
+SEND_STALL_TIMEOUT = 1.0
+
+
+def gso_runs(
+    datagrams: Sequence[bytes],
+    max_segments: int = GSO_MAX_SEGMENTS,
+    max_bytes: int = GSO_MAX_BYTES,
+) -> list[list[bytes]]:
+    """Split datagrams, in order, into runs one segmentation-offload send can carry.
+
+    In a run every datagram but the last has the first one's length and the
+    last is no longer (the kernel cuts at that length); a run has at most
+    ``max_segments`` datagrams and ``max_bytes`` bytes.
+    """
+    runs: list[list[bytes]] = []
+    run: list[bytes] = []
+    size = total = 0
+    is_open = False  # the current run can take another datagram of its size
+    for data in datagrams:
+        n = len(data)
+        if is_open and n <= size and total + n <= max_bytes and len(run) < max_segments:
+            run.append(data)
+            total += n
+            is_open = n == size
+        else:
+            run = [data]
+            runs.append(run)
+            size = total = n
+            is_open = True
+    return runs
+
+
+class DatagramSender:
+    """Datagrams to a non-blocking UDP socket, each peer's group in as few system calls as can be.
+
+    With ``gso`` (the default on Linux), a run of equal-sized datagrams to one
+    address is one ``sendmsg`` with ``UDP_SEGMENT``; the first send a kernel or
+    device refuses turns it off for good and the datagrams go one ``sendto``
+    each, as they do without it.
+    """
+
+    def __init__(self, sock: socket.socket, gso: bool | None = None):
+        self.sock = sock
+        self.gso = sys.platform.startswith("linux") if gso is None else gso
+        self.system_calls = 0
+        self.stalled = 0  # datagrams dropped after the socket stayed full
+
+    def send(self, datagrams: Sequence[bytes], addr: Address) -> int:
+        """Send ``datagrams`` in order; how many left before the socket's buffer filled."""
+        sock, sent = self.sock, 0
+        if not self.gso:
+            for data in datagrams:
+                try:
+                    sock.sendto(data, addr)
+                except BlockingIOError:
+                    break
+                except OSError:
+                    pass  # an unreachable client is its session's timeout to notice
+                sent += 1
+            self.system_calls += sent
+            return sent
+        for run in gso_runs(datagrams):
+            try:
+                if len(run) == 1:
+                    sock.sendto(run[0], addr)
+                else:
+                    option = _SEGMENT_SIZE.pack(len(run[0]))
+                    sock.sendmsg(run, [(socket.SOL_UDP, UDP_SEGMENT, option)], 0, addr)
+            except BlockingIOError:
+                return sent
+            except OSError as exc:
+                if len(run) > 1 and exc.errno in _NO_GSO:
+                    self.gso = False
+                    return sent + self.send(datagrams[sent:], addr)
+            self.system_calls += 1
+            sent += len(run)
+        return sent
+
+    async def wait_writable(self, timeout: float) -> bool:
+        """Until the socket can take a datagram again (False after ``timeout`` seconds)."""
+        loop = asyncio.get_running_loop()
+        ready = loop.create_future()
+        fd = self.sock.fileno()
+        loop.add_writer(fd, lambda: ready.done() or ready.set_result(None))
+        try:
+            await asyncio.wait_for(ready, timeout)
+            return True
+        except TimeoutError:
+            return False
+        finally:
+            loop.remove_writer(fd)
+
+    async def send_all(self, datagrams: Sequence[bytes], addr: Address) -> None:
+        """:meth:`send`, waiting while the socket's buffer is full (order kept, never forever)."""
+        done = self.send(datagrams, addr)
+        while done < len(datagrams):
+            if not await self.wait_writable(SEND_STALL_TIMEOUT):
+                self.stalled += len(datagrams) - done
+                return
+            done += self.send(datagrams[done:], addr)
 
 
 def session_log_line(event: SessionEnded) -> str:
@@ -44,11 +157,18 @@ class StreamServer:
     ``log`` receives one line per finished session (stderr by default).
     """
 
-    def __init__(self, endpoint: ServerEndpoint, log: Callable[[str], None] | None = None):
+    def __init__(
+        self,
+        endpoint: ServerEndpoint,
+        log: Callable[[str], None] | None = None,
+        gso: bool | None = None,
+    ):
         self.endpoint = endpoint
         self.log = log or (lambda line: print(line, file=sys.stderr, flush=True))
         self.address: tuple[str, int] | None = None
         self.sessions_ended: list[SessionEnded] = []
+        self.sender: DatagramSender | None = None
+        self._gso = gso
         self._wake = asyncio.Event()
         self._stopping = False
         self._computing: set[tuple] = set()
@@ -99,16 +219,18 @@ class StreamServer:
 
     async def _run(self, sock, loop) -> None:
         # asyncio hands out only a wrapper without I/O methods: send on a duplicate
-        # descriptor of the same socket (closed with the loop below).
+        # descriptor of the same socket (closed with the loop below).  The
+        # asyncio-dgram socket only receives, so nothing it queues can overtake.
         wrapped = sock.socket
         raw = socket.fromfd(wrapped.fileno(), wrapped.family, wrapped.type)
         raw.setblocking(False)
+        self.sender = DatagramSender(raw, self._gso)
         try:
-            await self._serve_loop(sock, raw, loop)
+            await self._serve_loop(self.sender, loop)
         finally:
             raw.close()
 
-    async def _serve_loop(self, sock, raw, loop) -> None:
+    async def _serve_loop(self, sender: DatagramSender, loop) -> None:
         stop_deadline = None
         timer = self.endpoint.get_timer()
         while True:
@@ -118,20 +240,13 @@ class StreamServer:
             # (a due one makes the wait zero and is handled on the next turn).
             if timer is not None and timer <= now:
                 self.endpoint.handle_timer(now)
-            for data, addr in self.endpoint.datagrams_to_send(now):
-                # Straight to the non-blocking socket (a third of the per-datagram cost
-                # of awaiting asyncio-dgram's send); when the kernel's buffer is full,
-                # through asyncio-dgram, which queues it and waits until it drains, so
-                # the order is kept.
-                try:
-                    raw.sendto(data, addr)
-                except BlockingIOError:
-                    try:
-                        await sock.send(data, addr)
-                    except (OSError, asyncio_dgram.TransportClosed):
-                        pass
-                except OSError:
-                    pass  # an unreachable client is the session's timeout to notice
+            for datagrams, addr in self.endpoint.batches_to_send(now):
+                # Straight to the non-blocking socket, a session's datagrams in one
+                # call where the kernel segments them (a fifth of the cost of one
+                # sendto each, itself a third of awaiting asyncio-dgram's send).
+                done = sender.send(datagrams, addr)
+                if done < len(datagrams):  # the socket's buffer is full: wait, in order
+                    await sender.send_all(datagrams[done:], addr)
             for cache, key in self.endpoint.wanted_blocks():
                 self._compute(cache, key)
             while (event := self.endpoint.next_event()) is not None:

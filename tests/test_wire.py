@@ -76,6 +76,25 @@ def test_block_template_stamped_per_session_is_that_session_s_packet():
         assert wire.parse_datagram(stamped) == expected
 
 
+def test_manifest_template_stamped_per_session_is_that_session_s_chunk():
+    chunk = wire.ManifestChunk(0, 3, 9, 5000, bytes(range(256)) * 4)
+    template = chunk.template()
+    for cid, sequence in ((CID, 0), (1, 0xFFFFFFFF), ((1 << 64) - 1, 12345)):
+        expected = replace(chunk, connection_id=cid, sequence=sequence)
+        stamped = wire.stamp_manifest(template, cid, sequence)
+        assert stamped == bytes(expected)
+        assert wire.parse_datagram(stamped) == expected
+
+
+def test_datagram_crc_is_zlib_s_crc32():
+    # The protocol's CRC-32 is zlib's, whichever library computes it.
+    rng = np.random.default_rng(4)
+    for n in (0, 1, 15, 16, 17, 1180, 1200, 65507):
+        data = rng.integers(0, 256, n, dtype=np.uint8).tobytes()
+        assert wire.crc32(data) == zlib.crc32(data)
+        assert wire.crc32(data[7:], wire.crc32(data[:7])) == zlib.crc32(data)
+
+
 @pytest.mark.parametrize("packet", SAMPLES, ids=lambda p: type(p).__name__)
 def test_round_trip(packet):
     data = bytes(packet)
