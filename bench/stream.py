@@ -11,7 +11,9 @@ Three measurements in one run, each against a baseline taken in the same run:
    a real socket to a UDP sink; against a bare asyncio-dgram loop awaiting
    ``send`` of as many 1200-byte datagrams to the same kind of sink.  Both
    run in this process, alternately, ``--repeats`` times.  Target: the
-   server reaches 70 % of the bare loop.
+   server reaches 70 % of the bare loop.  The server runs as it ships (a
+   session's datagrams in segmentation-offload sends) and, reported beside
+   it, with one ``sendto`` per datagram.
 2. **Many paced clients.**  ``--clients`` sessions at once against a server
    pacing each at ``--rate``; every client counts the data packets missing
    from its sequence numbers.  Target: none lost (no send-side bursts that a
@@ -167,7 +169,9 @@ async def _first_layer_bytes(server, model: str) -> dict:
 # --------------------------------------------------------------------------- send rate
 
 
-async def _server_send_rate(container_path: Path, sessions: int, quiet: float = 0.3) -> dict:
+async def _server_send_rate(
+    container_path: Path, sessions: int, quiet: float = 0.3, gso: bool | None = None
+) -> dict:
     """The server's adapter and sessions sending a model's first pass to ``sessions`` clients.
 
     The clients' requests and cookie echoes are handed to the endpoint directly
@@ -175,7 +179,8 @@ async def _server_send_rate(container_path: Path, sessions: int, quiet: float = 
     sends manifests and blocks on a real socket to one UDP sink that never
     reads (the kernel drops what does not fit; the sender does not wait).
     Nothing comes back, so each session stops after its first pass: the rate
-    is the datagrams sent over the time until the last one.
+    is the datagrams sent over the time until the last one.  ``gso`` as
+    :class:`StreamServer` takes it (None: segmentation offload where it works).
     """
     from common.container import read_container
     from common.session import ServedModel, ServerConfig, ServerEndpoint
@@ -206,7 +211,7 @@ async def _server_send_rate(container_path: Path, sessions: int, quiet: float = 
                 for data in client.datagrams_to_send(now):
                     endpoint.receive_datagram(data, address, now)
             assert len(endpoint.sessions) == sessions
-            server = StreamServer(endpoint, log=lambda line: None)
+            server = StreamServer(endpoint, log=lambda line: None, gso=gso)
             task = asyncio.create_task(server.serve("127.0.0.1", 0))
             t0 = loop.time()
             last, last_change = -1, t0
@@ -217,7 +222,9 @@ async def _server_send_rate(container_path: Path, sessions: int, quiet: float = 
                     last, last_change = sent, loop.time()
             server.stop()
             await task
-            results.append({"datagrams": last, "seconds": last_change - t0})
+            results.append(
+                {"datagrams": last, "seconds": last_change - t0, "gso": server.sender.gso}
+            )
     finally:
         sink.close()
     return {**results[-1], "sessions": sessions}
@@ -240,7 +247,9 @@ async def _bare_send_rate(address, count: int) -> dict:
 
 
 async def _rate_pair(container_path: Path, sessions: int) -> dict:
+    """The server (with and without segmentation offload) and the bare loop, one after another."""
     server = await _server_send_rate(container_path, sessions)
+    plain = await _server_send_rate(container_path, sessions, gso=False)
     sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sink.bind(("127.0.0.1", 0))
     try:
@@ -249,7 +258,9 @@ async def _rate_pair(container_path: Path, sessions: int) -> dict:
         sink.close()
     return {
         "server_datagrams": server["datagrams"],
+        "server_gso": server["gso"],
         "server_datagrams_per_s": server["datagrams"] / server["seconds"],
+        "server_no_gso_datagrams_per_s": plain["datagrams"] / plain["seconds"],
         "bare_datagrams_per_s": bare["datagrams"] / bare["seconds"],
     }
 
@@ -318,6 +329,14 @@ def main(argv=None) -> int:
             "bare_median": float(np.median([r["bare_datagrams_per_s"] for r in runs])),
             "server_median": float(np.median([r["server_datagrams_per_s"] for r in runs])),
             "ratio_median": float(np.median(ratios)),
+            "server_no_gso_median": float(
+                np.median([r["server_no_gso_datagrams_per_s"] for r in runs])
+            ),
+            "ratio_no_gso_median": float(
+                np.median(
+                    [r["server_no_gso_datagrams_per_s"] / r["bare_datagrams_per_s"] for r in runs]
+                )
+            ),
             "target": 0.7,
             "met": bool(np.median(ratios) >= 0.7),
         }
