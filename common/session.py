@@ -33,6 +33,7 @@ from __future__ import annotations
 import math
 import os
 from collections import OrderedDict, deque
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -659,25 +660,28 @@ class ServerEndpoint:
 
     # ------------------------------------------------------------ output
 
-    def batches_to_send(self, now: float) -> list[tuple[list[bytes], Address]]:
+    def batches_to_send(self, now: float) -> Iterator[tuple[list[bytes], Address]]:
         """What may leave now (paced), grouped: ``(datagrams, address)`` per peer, in order.
 
         Answers to unvalidated addresses come first, then each session's
         datagrams together, so that an adapter can hand a group to the kernel
         in one call (UDP segmentation offload); sending the groups' datagrams
-        one by one in this order is the same stream.
+        one by one in this order is the same stream.  A generator: a session's
+        datagrams are stamped when the caller asks for them, so one session's
+        are in memory at a time, and the caller may wait between groups (the
+        sessions are those of the call; one added meanwhile waits for the next).
         """
-        out = [([data], addr) for data, addr in self._replies]
-        self._replies.clear()
+        while self._replies:
+            data, addr = self._replies.popleft()
+            yield [data], addr
         ended = []
-        for cid, session in self.sessions.items():
+        for cid, session in list(self.sessions.items()):
             datagrams = session.datagrams_to_send(now)
             if datagrams:
-                out.append((datagrams, session.address))
+                yield datagrams, session.address
             if session.closed and not session._control:
                 ended.append(cid)
         self._reap(now, ended)
-        return out
 
     def datagrams_to_send(self, now: float) -> list[tuple[bytes, Address]]:
         """:meth:`batches_to_send` one ``(datagram, address)`` pair at a time."""
@@ -702,7 +706,9 @@ class ServerEndpoint:
     def _reap(self, now: float, ended: list[int]) -> None:
         """Forget sessions that are closed with nothing left to send."""
         for cid in ended:
-            self._events.append(self.sessions.pop(cid).ended(now))
+            session = self.sessions.pop(cid, None)
+            if session is not None:  # not reaped already while a caller waited
+                self._events.append(session.ended(now))
 
     def shutdown(self, now: float) -> None:
         for session in self.sessions.values():

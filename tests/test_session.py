@@ -306,6 +306,52 @@ def test_several_clients_get_independent_streams(spot_model):
     assert len({c.meter.expected for c in clients}) >= 1
 
 
+def _challenged(endpoint, clients: dict):
+    """Requests in, challenges back: ``clients`` ({address: ClientSession}) ready to echo."""
+    for addr, client in clients.items():
+        for data in client.datagrams_to_send(0.0):
+            endpoint.receive_datagram(data, addr, 0.0)
+    by_address = {a: d for d, a in endpoint.datagrams_to_send(0.0)}  # challenges: no session yet
+    for addr, client in clients.items():
+        client.receive_datagram(by_address[addr], None, 0.0)
+
+
+def _echo(endpoint, addr, client):
+    for data in client.datagrams_to_send(0.0):
+        endpoint.receive_datagram(data, addr, 0.0)
+
+
+def test_batches_group_each_session_s_datagrams_and_tolerate_new_sessions(spot_model):
+    _, model = spot_model
+    config = ServerConfig(**{**CONFIG, "rate": 1e9})
+    twins = [ServerEndpoint({"spot": model}, config, b"s" * 32) for _ in range(2)]
+    late_addr = ("10.0.0.2", 9)
+    for n, endpoint in enumerate(twins):
+        clients = {
+            ("10.0.0.1", k + 1): ClientSession("spot", 0.0, connection_id=k) for k in range(3)
+        }
+        if n == 1:
+            late = clients[late_addr] = ClientSession("spot", 0.0, connection_id=99)
+        _challenged(endpoint, clients)
+        for addr, client in clients.items():
+            if addr != late_addr:
+                _echo(endpoint, addr, client)
+    flat = twins[0].datagrams_to_send(0.0)
+    grouped = []
+    for datagrams, addr in twins[1].batches_to_send(0.0):
+        grouped.append((datagrams, addr))
+        if len(grouped) == 1:  # a session starts while the caller is between groups
+            _echo(twins[1], late_addr, late)
+    # Each session's datagrams in one group, in order; the same stream as one at a time.
+    assert [addr for _, addr in grouped] == [("10.0.0.1", k + 1) for k in range(3)]
+    assert [(d, a) for ds, a in grouped for d in ds] == flat
+    for datagrams, _ in grouped:
+        cids = {wire.parse_datagram(d).connection_id for d in datagrams}
+        assert len(cids) == 1 and len(datagrams) > 1
+    assert len(twins[1].sessions) == 4  # the late one is served from the next call
+    assert [a for _, a in twins[1].batches_to_send(0.0)] == [late_addr]
+
+
 def test_loss_meter_counts_gaps_as_bursts():
     meter = LossMeter()
     for seq in [0, 1, 4, 5, 6, 9, 10, 10]:
