@@ -207,6 +207,18 @@ def data_header_size(runs: int) -> int:
     return wire.OVERHEAD + wire._DATA.size + runs * wire._RUN.size
 
 
+#: Datagram sizes below the server's largest are served rounded down to a multiple
+#: of this: clients asking for every size between share a few block caches.
+DATAGRAM_SIZE_STEP = 64
+
+
+def served_datagram_size(asked: int, largest: int) -> int:
+    """The datagram size a session uses for a client that can take ``asked`` bytes."""
+    if asked >= largest:
+        return largest
+    return max(256, asked - asked % DATAGRAM_SIZE_STEP)
+
+
 def packet_size_for(max_datagram: int) -> int:
     """The row length ``M`` of blocks sent in datagrams of ``max_datagram`` bytes."""
     return max_datagram - data_header_size(MAX_RUNS)
@@ -259,7 +271,7 @@ class ServerSession:
             connection_id, address, served, config,
         )  # fmt: skip
         self.model = served.model
-        self.max_datagram = min(max_datagram, config.max_datagram)
+        self.max_datagram = served_datagram_size(max_datagram, config.max_datagram)
         self.cache = served.cache(self.max_datagram)
         # Depth: a few datagrams, or what the rate carries in a couple of milliseconds
         # when that is more (fast links: fewer trips through the loop, same rate).

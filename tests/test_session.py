@@ -11,6 +11,7 @@ from common.channel import GilbertElliott
 from common.container import read_container
 from common.session import (
     AMPLIFICATION_FACTOR,
+    DATAGRAM_SIZE_STEP,
     MAX_EARLY_PACKETS,
     MAX_PENDING_REPLIES,
     MAX_UNVALIDATED_ADDRESSES,
@@ -350,6 +351,30 @@ def test_batches_group_each_session_s_datagrams_and_tolerate_new_sessions(spot_m
         assert len(cids) == 1 and len(datagrams) > 1
     assert len(twins[1].sessions) == 4  # the late one is served from the next call
     assert [a for _, a in twins[1].batches_to_send(0.0)] == [late_addr]
+
+
+def test_clients_asking_for_every_datagram_size_share_a_few_caches(spot_model):
+    _, model = spot_model
+    config = ServerConfig(**{**CONFIG, "max_datagram": 1200, "max_sessions": 2000})
+    endpoint = ServerEndpoint({"spot": model}, config, b"s" * 32)
+    asked = range(256, 1261)  # fewer than MAX_PENDING_REPLIES challenges at once
+    clients = {
+        ("10.1.0.1", size): ClientSession("spot", 0.0, connection_id=size, max_datagram=size)
+        for size in asked
+    }
+    _challenged(endpoint, clients)
+    for addr, client in clients.items():
+        _echo(endpoint, addr, client)
+    sizes = {cid: s.max_datagram for cid, s in endpoint.sessions.items()}
+    assert len(sizes) == len(asked)
+    for size in asked:
+        assert 256 <= sizes[size] <= min(size, 1200)
+        assert sizes[size] > min(size, 1200) - DATAGRAM_SIZE_STEP
+    assert len(set(sizes.values())) <= (1200 - 256) // DATAGRAM_SIZE_STEP + 2
+    served = endpoint.models["spot"]
+    assert len(served._caches) == len(served._manifests) == len(set(sizes.values()))
+    for datagrams, addr in endpoint.batches_to_send(0.0):  # nothing longer than asked
+        assert max(map(len, datagrams)) <= addr[1]
 
 
 def test_loss_meter_counts_gaps_as_bursts():
