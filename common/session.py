@@ -4,7 +4,8 @@ Like aioquic's ``QuicConnection``: nothing here touches a socket or a clock.
 The adapters (``server/``, ``client/``) call
 
 * ``receive_datagram(data, addr, now)`` for every datagram that arrives,
-* ``datagrams_to_send(now)`` for what may leave now (paced),
+* ``datagrams_to_send(now)`` for what may leave now (paced); the server's
+  ``batches_to_send(now)`` gives the same grouped by peer,
 * ``get_timer()`` for the next time anything is due, ``handle_timer(now)`` then,
 * ``next_event()`` for what happened (a layer decodable, a session ended, ...).
 
