@@ -1,11 +1,16 @@
 # One image for the three services of docker-compose.yml (sgi-server,
 # sgi-netem, sgi-client); what differs is the command.
-FROM python:3.11-slim
+# BASE_IMAGE: where Docker Hub is out of reach, scripts/docker_base.sh makes a
+# stand-in from Debian's packages (SGI_BASE_IMAGE=sgi-base:bookworm for compose).
+ARG BASE_IMAGE=python:3.11-slim
+FROM ${BASE_IMAGE}
 
-# libopenjp2-7: JPEG 2000 for glymur; libosmesa6: offscreen OpenGL for pyrender.
+# libopenjp2-7: JPEG 2000 for glymur; libosmesa6: offscreen OpenGL for pyrender;
+# libx11-6, libgl1, libglu1-mesa: pyglet loads them when pyrender imports (its
+# viewer), even though nothing opens a window.
 RUN apt-get update \
  && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends \
-        libopenjp2-7 libosmesa6 \
+        libopenjp2-7 libosmesa6 libx11-6 libgl1 libglu1-mesa \
  && rm -rf /var/lib/apt/lists/*
 
 ENV PYTHONUNBUFFERED=1 \

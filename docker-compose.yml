@@ -15,6 +15,8 @@ x-sgi-image: &sgi-image
   build:
     context: .
     dockerfile: Dockerfile
+    args:
+      BASE_IMAGE: ${SGI_BASE_IMAGE:-python:3.11-slim}
   image: sgi-stream:latest
   networks:
     - sgi

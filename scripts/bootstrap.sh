@@ -16,12 +16,13 @@ apt_install() {
   DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq "$@" >&2
 }
 
-# libopenjp2-7: JPEG 2000 for glymur; libosmesa6: offscreen OpenGL for pyrender.
+# libopenjp2-7: JPEG 2000 for glymur; libosmesa6: offscreen OpenGL for pyrender;
+# libx11-6, libgl1, libglu1-mesa: pyglet loads them when pyrender is imported.
 # The tests also use: chromium and its driver (the live preview is checked in a
 # headless browser), docker-compose (validates docker-compose.yml; no engine is
 # needed) and iproute2 (network namespaces for the three-host test).
 missing=()
-for pkg in libopenjp2-7 libosmesa6 chromium chromium-driver docker-compose iproute2; do
+for pkg in libopenjp2-7 libosmesa6 libx11-6 libgl1 libglu1-mesa chromium chromium-driver docker-compose iproute2; do
   dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || missing+=("$pkg")
 done
 [ ${#missing[@]} -eq 0 ] || apt_install "${missing[@]}"

@@ -1,8 +1,11 @@
 """docker-compose.yml and the Dockerfile: valid, three services, and commands that parse.
 
-No container engine runs here; ``docker-compose config`` validates the file
-and resolves it, and each service's command line is then parsed by the
-program's own argument parser, so the compose file cannot drift from the CLIs.
+``docker-compose config`` validates the file and resolves it, and each
+service's command line is then parsed by the program's own argument parser, so
+the compose file cannot drift from the CLIs.  Where a Docker engine runs,
+``SGI_COMPOSE_TEST=1`` also builds the image and runs the three containers
+(``SGI_BASE_IMAGE`` names the base where Docker Hub is out of reach; see
+scripts/docker_base.sh).
 """
 
 from __future__ import annotations
@@ -138,9 +141,11 @@ def test_channel_and_stream_come_from_the_environment():
 def test_dockerfile_installs_what_bootstrap_installs():
     dockerfile = (REPO / "Dockerfile").read_text()
     bootstrap = (REPO / "scripts" / "bootstrap.sh").read_text()
-    assert re.search(r"^FROM python:3\.11-slim\b", dockerfile, re.M)
+    # python:3.11-slim unless the build is given a stand-in (scripts/docker_base.sh).
+    assert re.search(r"^ARG BASE_IMAGE=python:3\.11-slim$", dockerfile, re.M)
+    assert re.search(r"^FROM \$\{BASE_IMAGE\}$", dockerfile, re.M)
     apt = re.search(r"apt-get install[^\n]*\n([^\n]*)", dockerfile).group(0)
-    for package in ("libopenjp2-7", "libosmesa6"):
+    for package in ("libopenjp2-7", "libosmesa6", "libx11-6", "libgl1", "libglu1-mesa"):
         assert package in apt and package in bootstrap
     pyrender = re.search(r'pip install --no-deps "?(pyrender==[0-9.]+)', dockerfile).group(1)
     assert pyrender in bootstrap
@@ -153,3 +158,54 @@ def test_dockerfile_installs_what_bootstrap_installs():
             assert f"COPY {package}/ {package}/" in dockerfile
     ignored = (REPO / ".dockerignore").read_text().split()
     assert ".venv" in ignored and ".git" in ignored
+
+
+def _engine_answers() -> bool:
+    docker = shutil.which("docker")
+    if docker is None:
+        return False
+    return subprocess.run([docker, "info"], capture_output=True, timeout=30).returncode == 0
+
+
+@pytest.mark.skipif(
+    os.environ.get("SGI_COMPOSE_TEST") != "1", reason="SGI_COMPOSE_TEST=1 builds and runs images"
+)
+def test_the_stack_runs_in_containers_at_twenty_percent_loss():
+    if not _engine_answers():
+        pytest.fail("SGI_COMPOSE_TEST=1 but no Docker engine answers `docker info`")
+    out = REPO / "out" / "compose"
+    shutil.rmtree(out, ignore_errors=True)
+    env = {"SGI_LOSS": "0.2", "SGI_BURST": "2", "SGI_SEED": "3", "SGI_PREVIEW_PORT": "18080"}
+    if "SGI_BASE_IMAGE" in os.environ:
+        env["SGI_BASE_IMAGE"] = os.environ["SGI_BASE_IMAGE"]
+    env["PATH"] = os.environ["PATH"]
+
+    def run(*args, timeout=300):
+        return subprocess.run(
+            [COMPOSE, "-f", "docker-compose.yml", *args],
+            cwd=REPO, capture_output=True, text=True, timeout=timeout, env=env,
+        )  # fmt: skip
+
+    try:
+        up = run("up", "--no-color", "--build", "--exit-code-from", "client", timeout=1800)
+        proxy_log = run("logs", "--no-color", "netem").stdout  # stopped, not yet removed
+    finally:
+        run("down")
+    assert up.returncode == 0, up.stdout[-3000:] + up.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    # Every layer either recovered or concealed, the end acknowledged or the deadline.
+    assert summary["layers_complete"] >= 1
+    assert summary["layers_complete"] == summary["layers_total"] or summary["slices_concealed"] > 0
+    assert summary["refinements"] >= 1 and (out / summary["final_mesh"]).is_file()
+    records = []
+    for line in proxy_log.splitlines():
+        try:
+            records.append(json.loads(line.split("|", 1)[-1]))
+        except ValueError:
+            pass
+    # The proxy, in its own container, dropped what crossed it and said so on exit.
+    finals = [r for r in records if isinstance(r, dict) and r.get("event") == "final"]
+    assert len(finals) == 1, proxy_log[-2000:]
+    final = finals[0]
+    assert final["to_client"]["lost"] > 0 and final["to_client"]["forwarded"] > 0
+    assert summary["packets_lost"] > 0
