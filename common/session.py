@@ -31,6 +31,8 @@ grow either side.
 
 from __future__ import annotations
 
+import heapq
+import itertools
 import math
 import os
 from collections import OrderedDict, deque
@@ -560,7 +562,14 @@ def _reason_name(reason: int) -> str:
 
 
 class ServerEndpoint:
-    """Every client of one server socket: address validation, then one session each."""
+    """Every client of one server socket: address validation, then one session each.
+
+    A loop turn costs what the sessions due in it cost, not what all of them
+    do: each session's timer sits in a heap, and a session is visited (its
+    datagrams stamped, its timer recomputed) only when that timer is due,
+    when a datagram of its peer arrived, or when the block it waits for has
+    been computed.
+    """
 
     def __init__(
         self,
@@ -580,10 +589,21 @@ class ServerEndpoint:
         self._events: deque[Event] = deque()
         self.dropped = 0  # datagrams that did not parse or had no session
         self.refused = 0  # answers withheld by the amplification limit
+        # Scheduling.  ``_due_at[cid]`` is a session's timer as last computed, with
+        # one valid ``(due, order, cid)`` entry in the heap ``_timers`` (others with
+        # that cid are stale and skipped); ``_touched`` the sessions to visit next
+        # (an ordered set); ``_waiting`` those whose next block is not cached yet.
+        self._timers: list[tuple[float, int, int]] = []
+        self._due_at: dict[int, float] = {}
+        self._order = itertools.count()
+        self._touched: dict[int, None] = {}
+        self._waiting: dict[int, None] = {}
+        self._clock = -math.inf  # the latest ``now`` the caller gave
 
     # ------------------------------------------------------------ input
 
     def receive_datagram(self, data: bytes, addr: Address, now: float) -> None:
+        self._clock = max(self._clock, now)
         try:
             packet = wire.parse_datagram(data)
         except ProtocolError:
@@ -596,6 +616,7 @@ class ServerEndpoint:
                 self.dropped += 1  # no migration: another address cannot speak for it
                 return
             session.receive(packet, now)
+            self._touched[cid] = None
             return
         if isinstance(packet, wire.Request):
             self._count_received(addr, len(data))
@@ -618,6 +639,7 @@ class ServerEndpoint:
                 self.sessions[cid] = ServerSession(
                     cid, addr, self.models[packet.model], packet.max_datagram, self.config, now
                 )
+                self._touched[cid] = None
                 self._events.append(SessionStarted(cid, addr, packet.model))
         elif isinstance(packet, wire.Close):
             # A close for a session already gone (our ack was lost): ack again; it
@@ -655,7 +677,8 @@ class ServerEndpoint:
     def wanted_blocks(self) -> list[tuple[BlockCache, tuple]]:
         """Blocks sessions wait for that are not cached yet: compute them off the loop."""
         out, seen = [], set()
-        for session in self.sessions.values():
+        for cid in self._waiting:
+            session = self.sessions[cid]
             key = session.wanted_block()
             if key is not None and session.cache.get(key) is None:
                 ident = (id(session.cache), key)
@@ -681,15 +704,24 @@ class ServerEndpoint:
         in one call (UDP segmentation offload); sending the groups' datagrams
         one by one in this order is the same stream.  A generator: a session's
         datagrams are stamped when the caller asks for them, so one session's
-        are in memory at a time, and the caller may wait between groups (the
-        sessions are those of the call; one added meanwhile waits for the next).
+        are in memory at a time, and the caller may wait between groups (a
+        session touched meanwhile is visited again by the next call).
         """
+        self._clock = max(self._clock, now)
         while self._replies:
             data, addr = self._replies.popleft()
             yield [data], addr
+        self._collect_due(now)
+        self._wake_waiting()
+        visit = list(self._touched)
+        self._touched.clear()
         ended = []
-        for cid, session in list(self.sessions.items()):
+        for cid in visit:
+            session = self.sessions.get(cid)
+            if session is None:
+                continue
             datagrams = session.datagrams_to_send(now)
+            self._schedule(cid, session)
             if datagrams:
                 yield datagrams, session.address
             if session.closed and not session._control:
@@ -701,31 +733,78 @@ class ServerEndpoint:
         return [(data, addr) for group, addr in self.batches_to_send(now) for data in group]
 
     def get_timer(self) -> float | None:
-        best = None
-        for session in self.sessions.values():  # once or twice per loop turn: no temporaries
-            t = session.get_timer()
-            if t is not None and (best is None or t < best):
-                best = t
-        return best
+        """The next time anything is due: the latest ``now`` given, if something is already."""
+        self._wake_waiting()
+        if self._replies or self._touched:
+            return self._clock
+        timers, due_at = self._timers, self._due_at
+        while timers and due_at.get(timers[0][2]) != timers[0][0]:
+            heapq.heappop(timers)  # stale: that session's timer moved since
+        return timers[0][0] if timers else None
 
     def handle_timer(self, now: float) -> None:
+        self._clock = max(self._clock, now)
+        self._collect_due(now)
         ended = []
-        for cid, session in self.sessions.items():
-            session.handle_timer(now)
-            if session.closed and not session._control:
-                ended.append(cid)
+        for cid in self._touched:
+            session = self.sessions.get(cid)
+            if session is not None:
+                session.handle_timer(now)
+                if session.closed and not session._control:
+                    ended.append(cid)
         self._reap(now, ended)
+
+    def _collect_due(self, now: float) -> None:
+        """Sessions whose timer is due join the ones to visit."""
+        timers, due_at, touched = self._timers, self._due_at, self._touched
+        while timers and timers[0][0] <= now:
+            due, _, cid = heapq.heappop(timers)
+            if due_at.get(cid) == due:
+                del due_at[cid]
+                touched[cid] = None
+
+    def _wake_waiting(self) -> None:
+        """Sessions whose awaited block has been computed since are visited next."""
+        for cid in [c for c in self._waiting if self._block_ready(self.sessions[c])]:
+            del self._waiting[cid]
+            self._touched[cid] = None
+
+    @staticmethod
+    def _block_ready(session: ServerSession) -> bool:
+        key = session.wanted_block()
+        return key is None or session.cache.get(key) is not None
+
+    def _schedule(self, cid: int, session: ServerSession) -> None:
+        """After a visit: the session's timer into the heap, and whether it waits for a block."""
+        due = session.get_timer()
+        if due is None:
+            self._due_at.pop(cid, None)
+        elif self._due_at.get(cid) != due:
+            self._due_at[cid] = due
+            heapq.heappush(self._timers, (due, next(self._order), cid))
+            if len(self._timers) > 4 * len(self.sessions) + 1024:  # mostly stale: rebuild
+                self._timers = [(t, next(self._order), c) for c, t in self._due_at.items()]
+                heapq.heapify(self._timers)
+        if self._block_ready(session):
+            self._waiting.pop(cid, None)
+        else:
+            self._waiting[cid] = None
 
     def _reap(self, now: float, ended: list[int]) -> None:
         """Forget sessions that are closed with nothing left to send."""
         for cid in ended:
             session = self.sessions.pop(cid, None)
             if session is not None:  # not reaped already while a caller waited
+                self._due_at.pop(cid, None)
+                self._waiting.pop(cid, None)
+                self._touched.pop(cid, None)
                 self._events.append(session.ended(now))
 
     def shutdown(self, now: float) -> None:
-        for session in self.sessions.values():
+        self._clock = max(self._clock, now)
+        for cid, session in self.sessions.items():
             session.shutdown(now)
+            self._touched[cid] = None
 
     def next_event(self) -> Event | None:
         return self._events.popleft() if self._events else None

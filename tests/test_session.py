@@ -377,6 +377,45 @@ def test_clients_asking_for_every_datagram_size_share_a_few_caches(spot_model):
         assert max(map(len, datagrams)) <= addr[1]
 
 
+def test_a_loop_turn_visits_the_sessions_due_not_all_of_them(spot_model, monkeypatch):
+    """Paced sessions that arrived apart: the work per turn follows what is due."""
+    from common import session as session_module
+
+    _, model = spot_model
+    visits = []
+    original = session_module.ServerSession.datagrams_to_send
+
+    def counted(self, now):
+        visits.append(self.connection_id)
+        return original(self, now)
+
+    monkeypatch.setattr(session_module.ServerSession, "datagrams_to_send", counted)
+    n = 40
+    config = ServerConfig(**{**CONFIG, "rate": 2e6 / 8, "max_datagram": 1200})
+    endpoint = ServerEndpoint({"spot": model}, config, b"s" * 32)
+    clients = {("10.2.0.1", k + 1): ClientSession("spot", 0.0, connection_id=k) for k in range(n)}
+    _challenged(endpoint, clients)
+    arrivals = sorted((0.0005 * k, addr) for k, addr in enumerate(clients))  # 0.5 ms apart
+    now, sent, turns = 0.0, 0, 0
+    while now < 0.3:
+        due = endpoint.get_timer()
+        if arrivals and (due is None or arrivals[0][0] < due):
+            now, addr = arrivals.pop(0)
+            _echo(endpoint, addr, clients[addr])
+        else:
+            now = max(now, due)
+        endpoint.handle_timer(now)
+        sent += sum(len(d) for d, _ in endpoint.batches_to_send(now))
+        endpoint.compute_wanted_blocks()
+        turns += 1
+    assert len(endpoint.sessions) == n and sent > 20 * n
+    assert turns > 10 * n  # apart, they are due at different times
+    # Visiting every session each turn would be turns * n visits; a visit per
+    # arrival, per due timer and per block computed is about one per turn.
+    assert len(visits) < 3 * turns
+    assert len(endpoint._timers) <= 4 * n + 1024
+
+
 def test_loss_meter_counts_gaps_as_bursts():
     meter = LossMeter()
     for seq in [0, 1, 4, 5, 6, 9, 10, 10]:
