@@ -24,6 +24,14 @@ Three measurements in one run, each against a baseline taken in the same run:
    session in this process) at ``--rate``, plus one warm render of the
    decoded model, timed here.  Target: within 1.5 x.
 
+4. **Scheduling.**  ``--schedule-sessions`` sessions paced at ``--rate``,
+   sans-I/O on an explicit clock (the endpoint alone, no sockets): the
+   server's CPU time per simulated second and per datagram when the sessions
+   arrive 0.1 ms apart (each due at its own time: a loop turn per datagram or
+   so) against the same sessions arriving at once (every turn serves them
+   all).  Reported, with no target of the issue's: whether one core keeps up
+   (under 1 CPU-second per second), and the ratio per datagram.
+
 The paced clients are :class:`common.session.ClientSession` state machines
 driven by a minimal loop here (no decoding, no files), so the measurement is
 of the server, not of the clients.  Prints one JSON object.
@@ -265,6 +273,60 @@ async def _rate_pair(container_path: Path, sessions: int) -> dict:
     }
 
 
+def _schedule_cost(container_path: Path, sessions: int, rate: float, apart: float) -> dict:
+    """The endpoint's CPU time serving ``sessions`` paced sessions arriving ``apart`` s apart."""
+    from common.container import read_container
+    from common.session import ServedModel, ServerConfig, ServerEndpoint
+    from common.streaming import StreamableModel
+
+    model = StreamableModel.from_container("m", read_container(container_path))
+    config = ServerConfig(rate=rate, max_sessions=sessions)
+    endpoint = ServerEndpoint({"m": ServedModel(model, config)}, config)
+    clients = {
+        ("10.0.0.1", k + 1): ClientSession("m", 0.0, connection_id=k) for k in range(sessions)
+    }
+    for addr, client in clients.items():
+        for data in client.datagrams_to_send(0.0):
+            endpoint.receive_datagram(data, addr, 0.0)
+    challenges = {addr: data for data, addr in endpoint.datagrams_to_send(0.0)}
+    for addr, client in clients.items():
+        client.receive_datagram(challenges[addr], None, 0.0)
+    arrivals = [(k * apart, addr) for k, addr in enumerate(clients)]
+    echoes = {addr: client.datagrams_to_send(0.0) for addr, client in clients.items()}
+    endpoint.compute_wanted_blocks()  # the first blocks, as the server precomputes them
+    start = arrivals[-1][0]  # measured once every session streams
+    end = start + 0.25
+    now, datagrams, turns, cpu = 0.0, 0, 0, 0.0
+    while now < end:
+        t0 = time.process_time()
+        due = endpoint.get_timer()
+        if arrivals and (due is None or arrivals[0][0] <= due):
+            now, addr = arrivals.pop(0)
+            for data in echoes[addr]:
+                endpoint.receive_datagram(data, addr, now)
+        elif due is None:
+            break
+        else:
+            now = max(now, due)
+        endpoint.handle_timer(now)
+        sent = sum(len(group) for group, _ in endpoint.batches_to_send(now))
+        computed = endpoint.compute_wanted_blocks()  # off the loop in the server: not timed
+        t1 = time.process_time()
+        if now >= start and not computed:
+            cpu += t1 - t0
+            datagrams += sent
+            turns += 1
+    return {
+        "sessions": sessions,
+        "arrival_spacing_s": apart,
+        "simulated_seconds": end - start,
+        "datagrams": datagrams,
+        "turns": turns,
+        "cpu_seconds_per_second": cpu / (end - start),
+        "cpu_us_per_datagram": cpu / max(datagrams, 1) * 1e6,
+    }
+
+
 def _warm_render_seconds(model: Path, repeats: int = 5) -> float:
     from common.mesh import load_mesh
     from common.render import render_mesh
@@ -293,6 +355,9 @@ def main(argv=None) -> int:
     p.add_argument("--res", nargs="+", default=["64", "64", "128"], help="its layer resolutions")
     p.add_argument("--model", default=str(DEFAULT_MESH), help="mesh to serve (bundled Spot)")
     p.add_argument("--repeats", type=int, default=7, help="repeats of the rate comparison (7)")
+    p.add_argument(
+        "--schedule-sessions", type=int, default=200, help="sessions of the scheduling test (200)"
+    )
     args = p.parse_args(argv)
     rate = parse_rate(args.rate)
     work = Path(tempfile.mkdtemp(prefix="bench-stream-"))
@@ -339,6 +404,17 @@ def main(argv=None) -> int:
             ),
             "target": 0.7,
             "met": bool(np.median(ratios) >= 0.7),
+        }
+
+        # 4. (first: no sockets) the scheduler, sessions arriving apart against at once.
+        together = _schedule_cost(container_path, args.schedule_sessions, rate / 8, 0.0)
+        apart = _schedule_cost(container_path, args.schedule_sessions, rate / 8, 1e-4)
+        result["scheduling"] = {
+            "together": together,
+            "apart": apart,
+            "apart_over_together_per_datagram": apart["cpu_us_per_datagram"]
+            / together["cpu_us_per_datagram"],
+            "keeps_up": apart["cpu_seconds_per_second"] < 1.0,
         }
 
         # 2. many clients at once, each paced at --rate.
