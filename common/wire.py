@@ -125,16 +125,6 @@ _SEQUENCE = struct.Struct(">I")
 _SEQUENCE_AT = HEADER.size  # the data payload starts with the sequence number
 
 
-def stamp_sequence(template: bytes, sequence: int, at: int = _SEQUENCE_AT) -> bytes:
-    """A ``template()`` with ``sequence`` written in at ``at`` and its CRC-32 appended.
-
-    ``stamp_sequence(d.template(), s, type(d).SEQUENCE_AT) == bytes(replace(d, sequence=s))``
-    for :class:`Data` and :class:`ManifestChunk`.
-    """
-    body = template[:at] + _SEQUENCE.pack(sequence) + template[at + 4 :]
-    return body + CRC.pack(crc32(body))
-
-
 _CONNECTION_ID = struct.Struct(">Q")
 _CONNECTION_ID_AT = 6  # after magic, version, type, flags and the reserved byte
 _BLOCK = struct.Struct(">H")
@@ -341,11 +331,8 @@ class ManifestChunk:
         head = _MANIFEST.pack(self.index, self.count, self.total, self.sequence)
         return _frame(self.TYPE, self.connection_id, head + self.data)
 
-    #: Offset of the sequence number in the datagram (the last field of its head).
-    SEQUENCE_AT: ClassVar[int] = _MANIFEST_SEQUENCE_AT
-
     def template(self) -> bytes:
-        """The datagram without its CRC trailer, for :func:`stamp_sequence`."""
+        """The datagram without its CRC trailer, for :func:`stamp_manifest`."""
         return bytes(self)[: -CRC.size]
 
     def _check(self) -> None:
@@ -406,15 +393,13 @@ class Data:
         runs = b"".join(_RUN.pack(n, w) for n, w in self.runs)
         return _frame(self.TYPE, self.connection_id, head + runs + self.payload)
 
-    #: Offset of the sequence number in the datagram (the first field of its payload).
-    SEQUENCE_AT: ClassVar[int] = HEADER.size
-
     def template(self) -> bytes:
-        """The datagram without its CRC trailer, to be sent with :func:`stamp_sequence`.
+        """The datagram without its CRC trailer, to be sent with :func:`stamp_data`.
 
         A block's packets go to every client that gets the block, each time
-        with that session's next sequence number; serializing the packet once
-        and stamping the number in costs about a tenth of ``bytes(replace(...))``.
+        with that session's connection id, next sequence number and block
+        number; serializing the packet once and stamping those in costs about a
+        tenth of ``bytes(replace(...))``.
         """
         return bytes(self)[: -CRC.size]
 

@@ -49,23 +49,6 @@ def test_golden_data_packet():
     assert wire.parse_datagram(golden) == packet
 
 
-@pytest.mark.parametrize(
-    "packet",
-    [
-        wire.Data(CID, 0, 7, 0x0A0B, 2, 16, 0x0102, 1, 3, ((5, 4), (2, 9)), bytes(range(200))),
-        wire.ManifestChunk(CID, 3, 9, 5000, bytes(range(100))),
-    ],
-    ids=lambda p: type(p).__name__,
-)
-def test_stamped_template_is_the_packet_with_that_sequence(packet):
-    # The server's send path: serialize once, stamp each session's sequence in.
-    template = packet.template()
-    for sequence in (0, 1, 0x01020304, 0xFFFFFFFF):
-        stamped = wire.stamp_sequence(template, sequence, type(packet).SEQUENCE_AT)
-        assert stamped == bytes(replace(packet, sequence=sequence))
-        assert wire.parse_datagram(stamped).sequence == sequence
-
-
 def test_block_template_stamped_per_session_is_that_session_s_packet():
     packet = wire.Data(0, 0, 0, 0, 5, 16, 0x0102, 1, 3, ((5, 4),), bytes(range(256)) * 3)
     template = packet.template()
