@@ -10,6 +10,10 @@
 # extra CA certificates (those of a TLS-inspecting egress proxy, say), so pip
 # inside the build trusts what pip outside does.
 set -euo pipefail
+case "${1:-}" in
+  -h|--help) sed -n '2,11p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+  -*) echo "docker_base: unknown option $1 (usage: scripts/docker_base.sh [TAG])" >&2; exit 2 ;;
+esac
 tag="${1:-sgi-base:bookworm}"
 mirror="${DEBIAN_MIRROR:-http://deb.debian.org/debian}"
 [ "$(id -u)" -eq 0 ] || { echo "docker_base: debootstrap and chroot need root" >&2; exit 1; }
