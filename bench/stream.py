@@ -310,9 +310,9 @@ def _schedule_cost(container_path: Path, sessions: int, rate: float, apart: floa
             now = max(now, due)
         endpoint.handle_timer(now)
         sent = sum(len(group) for group, _ in endpoint.batches_to_send(now))
-        computed = endpoint.compute_wanted_blocks()  # off the loop in the server: not timed
         t1 = time.process_time()
-        if now >= start and not computed:
+        endpoint.compute_wanted_blocks()  # off the loop in the server: not timed
+        if now >= start:
             cpu += t1 - t0
             datagrams += sent
             turns += 1
