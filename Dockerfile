@@ -25,12 +25,12 @@ COPY common/ common/
 COPY server/ server/
 COPY client/ client/
 COPY netem/ netem/
-COPY bench/ bench/
+COPY tools/ tools/
 # pyrender with --no-deps, as scripts/bootstrap.sh does: it pins PyOpenGL
 # 3.1.0, which cannot use OSMesa; its real needs are in pyproject.toml.
 RUN pip install . \
  && pip install --no-deps "pyrender==0.1.45"
-# The bundled model the server serves by default.
-COPY data/ data/
+# The bundled model the server serves by default (also installed as package data).
+COPY common/data/ data/
 
 CMD ["sgi", "--help"]

@@ -1,6 +1,6 @@
 """Concealment of lost GOM slices: d_H with and without it, at 1, 2 and 4 lost slices.
 
-    python -m bench.conceal [--mesh data/spot.ply] [--trials 8] [--seed 0]
+    python -m bench.conceal [--mesh common/data/spot.ply] [--trials 8] [--seed 0]
 
 Encodes the mesh as a GI and as a 3-layer SGI (JPEG 2000 tiles of
 ``--tile-size`` pixels, so every layer has several slices), then for every
@@ -23,16 +23,18 @@ import time
 
 import numpy as np
 
-from common import codec, gom, jp2k
-from common.mesh import load_mesh
-from common.metrics import curvature_db, mean_curvature_error
-from common.param import parameterize
-from common.spectrum import manifold_harmonics
+from sgi.codec import jp2k
+from sgi.codec import model as codec
+from sgi.codec.mesh import load_mesh
+from sgi.codec.metrics import curvature_db, mean_curvature_error
+from sgi.codec.param import parameterize
+from sgi.codec.spectrum import manifold_harmonics
+from sgi.transport import gom
 
 
 def _layer_image(container, recovered, k, method):
     """The concealed, dequantized layer-k image of a partial decode (for the pixel error)."""
-    from common.conceal import conceal_layer
+    from sgi.codec.conceal import conceal_layer
 
     entry = container.header["layers"][k]
     image = recovered.images[k]
@@ -93,7 +95,7 @@ def measure(name, mesh, container, trials, rng) -> dict:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--mesh", default="data/spot.ply")
+    parser.add_argument("--mesh", default="common/data/spot.ply")
     parser.add_argument("--trials", type=int, default=8)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--tile-size", type=int, default=64)

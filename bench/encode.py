@@ -1,6 +1,6 @@
 """Time of each stage of ``sgi encode``, against the eigen-solve measured in the same run.
 
-    python -m bench.encode [--meshes data/spot.ply ../shared/meshes/nefertiti-35k.ply]
+    python -m bench.encode [--meshes common/data/spot.ply ../shared/meshes/nefertiti-35k.ply]
 
 For each mesh, the stages of an encode with the command's defaults (see
 ``common/commands/encode.py``: tolerances, resolutions, budget, tile side,
@@ -34,13 +34,13 @@ import tempfile
 import time
 from pathlib import Path
 
-DEFAULT_MESHES = ("data/spot.ply", "../shared/meshes/nefertiti-35k.ply")
+DEFAULT_MESHES = ("common/data/spot.ply", "../shared/meshes/nefertiti-35k.ply")
 TARGET_RATIO = 0.5
 
 
 def _reachable(basis, vertices, tolerances):
     """The tolerances, each raised to what the basis reaches if it falls short."""
-    from common.spectrum import residual_norms
+    from sgi.codec.spectrum import residual_norms
 
     best = float(residual_norms(basis, vertices)[:, 0].min())
     out = [max(e, best * 1.0001) for e in tolerances]
@@ -50,18 +50,18 @@ def _reachable(basis, vertices, tolerances):
 
 
 def bench_mesh(path: str, m_banded: int, bpp: float) -> dict:
-    from common import codec
-    from common.commands.encode import DEFAULT_EPS, DEFAULT_LAYERS, parse_resolutions
-    from common.constants import DEFAULT_CUT_AREA, FILE_TILE_SIZE
-    from common.layers import (
+    from sgi.codec import model as codec
+    from sgi.codec.constants import DEFAULT_CUT_AREA, FILE_TILE_SIZE
+    from sgi.codec.layers import (
         eigenfunction_counts,
         layer_images,
         layer_vertex_signals,
         quantize_layers,
     )
-    from common.mesh import load_mesh
-    from common.param import parameterize
-    from common.spectrum import DENSE_LIMIT, manifold_harmonics
+    from sgi.codec.mesh import load_mesh
+    from sgi.codec.param import parameterize
+    from sgi.codec.spectrum import DENSE_LIMIT, manifold_harmonics
+    from sgi.tools.encode import DEFAULT_EPS, DEFAULT_LAYERS, parse_resolutions
 
     seconds: dict[str, float] = {}
 
@@ -150,8 +150,8 @@ def main(argv: list[str] | None = None) -> None:
     import scipy.sparse.linalg  # noqa: F401
     import trimesh  # noqa: F401
 
-    import common.codec  # noqa: F401
-    import common.param  # noqa: F401
+    import sgi.codec.model  # noqa: F401
+    import sgi.codec.param  # noqa: F401
 
     imports = time.perf_counter() - start
     runs = [bench_mesh(p, args.m, args.bpp) for p in args.meshes]

@@ -22,7 +22,7 @@ import time
 import numpy as np
 import reedsolo
 
-from common import fec
+from sgi.transport import fec
 
 
 def _median_seconds(fn, repeats: int, before=None) -> float:

@@ -1,6 +1,6 @@
 """Rate cost of small JPEG 2000 tiles (GOM slices), to choose the default tile size.
 
-    python -m bench.jp2k_tiles [--size 256] [--blur 2.0] [--mesh data/spot.ply]
+    python -m bench.jp2k_tiles [--size 256] [--blur 2.0] [--mesh common/data/spot.ply]
 
 Test image: a smooth, geometry-like ``(size, size, 3)`` signal made from the
 mesh itself.  Every pixel is a direction on the sphere (rows: polar angle at
@@ -44,8 +44,8 @@ import time
 
 import numpy as np
 
-from common import jp2k
-from common.errors import CodecError
+from sgi.codec import jp2k
+from sgi.errors import CodecError
 
 TILE_SIZES = (32, 64, 128, 256, None)
 BUDGETS_BPP = (0.1, 0.2, 0.4, 0.8, 1.6, 3.2)
@@ -100,7 +100,7 @@ def _bytes_for_psnr(points: list[tuple[int, float]], target: float) -> float | N
 
 
 def run(size: int, blur: float, mesh_path: str | None) -> dict:
-    from common.mesh import load_mesh
+    from sgi.codec.mesh import load_mesh
 
     mesh = load_mesh(mesh_path)
     image, header = jp2k.quantize(smooth_geometry_image(mesh.unit_vertices, size, blur))

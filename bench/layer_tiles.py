@@ -1,6 +1,6 @@
 """Rate cost of JPEG 2000 tiles on the real layer images (GI and SGI), to choose the tile size.
 
-    python -m bench.layer_tiles [--mesh data/spot.ply] [--tiles 64 128 256 0]
+    python -m bench.layer_tiles [--mesh common/data/spot.ply] [--tiles 64 128 256 0]
 
 ``bench.jp2k_tiles`` measures tiles on a synthetic spherical projection.
 This one uses what the codec actually codes: the parameterization and the
@@ -34,8 +34,9 @@ import math
 import sys
 import time
 
-from common import codec, jp2k
-from common.errors import CodecError
+from sgi.codec import jp2k
+from sgi.codec import model as codec
+from sgi.errors import CodecError
 
 CONFIGS = {
     "GI-256": ([], [(256, 256)]),
@@ -92,9 +93,9 @@ def layer_costs(pixels, tiles) -> dict:
 
 
 def run(mesh_path: str | None, tiles: list[int], m: int, split_steps: int) -> dict:
-    from common.mesh import load_mesh
-    from common.param import parameterize
-    from common.spectrum import manifold_harmonics
+    from sgi.codec.mesh import load_mesh
+    from sgi.codec.param import parameterize
+    from sgi.codec.spectrum import manifold_harmonics
 
     mesh = load_mesh(mesh_path)
     param = parameterize(mesh.unit_vertices, mesh.faces)
@@ -130,7 +131,7 @@ def run(mesh_path: str | None, tiles: list[int], m: int, split_steps: int) -> di
                 except CodecError as exc:
                     rows.append({"bpp": bpp, "error": str(exc)[:120]})
                     continue
-                from common.metrics import compare
+                from sgi.codec.metrics import compare
 
                 fig = compare(mesh.unit_vertices, enc.vertices, mesh.faces)
                 rows.append(

@@ -25,8 +25,8 @@ from pathlib import Path
 
 
 def _operator(mesh_path, subdivide=0):
-    from common.laplacian import stiffness_matrix, vertex_areas
-    from common.mesh import load_mesh
+    from sgi.codec.laplacian import stiffness_matrix, vertex_areas
+    from sgi.codec.mesh import load_mesh
 
     mesh = load_mesh(mesh_path)
     V, F = mesh.unit_vertices, mesh.faces
@@ -46,7 +46,7 @@ def _run(solver, mesh_path, subdivide, m, band, queue):
     K, mass = _operator(mesh_path, subdivide)
     base_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     start = time.perf_counter()
-    from common.eigen import DEFAULT_TOL, banded_eigenpairs
+    from sgi.codec.eigen import DEFAULT_TOL, banded_eigenpairs
 
     if solver == "banded":
         values, vectors, bands = banded_eigenpairs(K, mass, m, band=band)
@@ -107,7 +107,7 @@ def main(argv=None) -> int:
     if not Path(args.mesh).is_file():
         print(f"bench.mht: error: {args.mesh}: no such file", file=sys.stderr)
         return 2
-    from common.eigen import DEFAULT_BAND
+    from sgi.codec.eigen import DEFAULT_BAND
 
     band = args.band or DEFAULT_BAND
     K, _ = _operator(args.mesh, args.subdivide)

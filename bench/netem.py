@@ -42,7 +42,7 @@ INTERVAL = 0.25
 
 async def _bare_relay(listen: tuple[str, int], upstream: tuple[str, int]) -> None:
     """Client-to-server forwarding with nothing in between, printing its count."""
-    from netem.proxy import LISTEN_BUFFER_BYTES, UPSTREAM_BUFFER_BYTES, _grow_buffers
+    from sgi.netem.proxy import LISTEN_BUFFER_BYTES, UPSTREAM_BUFFER_BYTES, _grow_buffers
 
     inbound = await asyncio_dgram.bind(listen)
     outbound = await asyncio_dgram.connect(upstream)
@@ -135,7 +135,15 @@ def main(argv: list[str] | None = None) -> int:
     sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sink.bind(("127.0.0.1", 0))
     upstream = f"127.0.0.1:{sink.getsockname()[1]}"
-    netem = [sys.executable, "-m", "netem.cli", "--listen", "127.0.0.1:0", "--upstream", upstream]
+    netem = [
+        sys.executable,
+        "-m",
+        "sgi.netem.cli",
+        "--listen",
+        "127.0.0.1:0",
+        "--upstream",
+        upstream,
+    ]
     netem += ["--stats-every", str(INTERVAL)]
     relay = [sys.executable, "-m", "bench.netem", "--relay", "0", upstream.rsplit(":", 1)[1]]
     subjects = {

@@ -36,7 +36,7 @@ def _mesh(path, subdivide: int):
     import numpy as np
     import trimesh
 
-    from common.mesh import load_mesh
+    from sgi.codec.mesh import load_mesh
 
     mesh = load_mesh(path)
     V, F = mesh.unit_vertices, mesh.faces
@@ -52,8 +52,8 @@ def _peak_mb() -> float:
 def _param_job(path, subdivide, res, queue):
     import tracemalloc
 
-    from common.geometry_image import resample
-    from common.param import parameterize, quality
+    from sgi.codec.geometry_image import resample
+    from sgi.codec.param import parameterize, quality
 
     V, F = _mesh(path, subdivide)
     base = _peak_mb()
@@ -97,7 +97,7 @@ def _eigsh_job(path, k, seed, queue):
     import numpy as np
     import scipy.sparse.linalg as spla
 
-    from common.laplacian import mass_matrix, stiffness_matrix
+    from sgi.codec.laplacian import mass_matrix, stiffness_matrix
 
     V, F = _mesh(path, 0)
     K, M = stiffness_matrix(V, F), mass_matrix(V, F)
@@ -152,10 +152,10 @@ def timing(path: Path, k: int, res: int, seed: int) -> dict:
 def cut_study(areas: list[float], res: int) -> dict:
     import numpy as np
 
-    from common.geometry_image import geometry_image
-    from common.mesh import load_mesh
-    from common.metrics import compare
-    from common.param import parameterize, quality
+    from sgi.codec.geometry_image import geometry_image
+    from sgi.codec.mesh import load_mesh
+    from sgi.codec.metrics import compare
+    from sgi.codec.param import parameterize, quality
 
     rows = []
     for path in sorted(SHARED.glob("*.ply")):

@@ -55,11 +55,11 @@ from pathlib import Path
 import asyncio_dgram
 import numpy as np
 
-from client.cli import run_session
-from common import wire
-from common.mesh import DEFAULT_MESH
-from common.session import ClientSession, UnitsRecovered
-from common.units import parse_rate
+from sgi.client.cli import run_session
+from sgi.codec.mesh import DEFAULT_MESH
+from sgi.quantities import parse_rate
+from sgi.transport import wire
+from sgi.transport.session import ClientSession, UnitsRecovered
 
 DATAGRAM = 1200
 RECEIVE_BUFFER = 8 << 20
@@ -91,7 +91,7 @@ def _stop(proc: subprocess.Popen) -> str:
 
 def _server(models: Path, rate: str, log: Path, cache: Path) -> tuple:
     """``sgi-server`` on the bench's coded model (a .sgi, served as it is)."""
-    argv = [sys.executable, "-m", "server.cli", "--models", str(models), "--port", "0"]
+    argv = [sys.executable, "-m", "sgi.server.cli", "--models", str(models), "--port", "0"]
     argv += ["--rate", rate, "--quiet"]
     argv += ["--cache-dir", str(cache)]
     proc, first = _start(argv, log)
@@ -190,10 +190,10 @@ async def _server_send_rate(
     is the datagrams sent over the time until the last one.  ``gso`` as
     :class:`StreamServer` takes it (None: segmentation offload where it works).
     """
-    from common.container import read_container
-    from common.session import ServedModel, ServerConfig, ServerEndpoint
-    from common.streaming import StreamableModel
-    from server.service import StreamServer
+    from sgi.codec.container import read_container
+    from sgi.server.service import StreamServer
+    from sgi.transport.session import ServedModel, ServerConfig, ServerEndpoint
+    from sgi.transport.streaming import StreamableModel
 
     loop = asyncio.get_running_loop()
     model = StreamableModel.from_container("m", read_container(container_path))
@@ -275,9 +275,9 @@ async def _rate_pair(container_path: Path, sessions: int) -> dict:
 
 def _schedule_cost(container_path: Path, sessions: int, rate: float, apart: float) -> dict:
     """The endpoint's CPU time serving ``sessions`` paced sessions arriving ``apart`` s apart."""
-    from common.container import read_container
-    from common.session import ServedModel, ServerConfig, ServerEndpoint
-    from common.streaming import StreamableModel
+    from sgi.codec.container import read_container
+    from sgi.transport.session import ServedModel, ServerConfig, ServerEndpoint
+    from sgi.transport.streaming import StreamableModel
 
     model = StreamableModel.from_container("m", read_container(container_path))
     config = ServerConfig(rate=rate, max_sessions=sessions)
@@ -328,8 +328,8 @@ def _schedule_cost(container_path: Path, sessions: int, rate: float, apart: floa
 
 
 def _warm_render_seconds(model: Path, repeats: int = 5) -> float:
-    from common.mesh import load_mesh
-    from common.render import render_mesh
+    from sgi.codec.mesh import load_mesh
+    from sgi.render import render_mesh
 
     mesh = load_mesh(model)
     render_mesh(mesh.unit_vertices, mesh.faces, size=(640, 480))  # cold start
@@ -370,7 +370,7 @@ def main(argv=None) -> int:
         container_path = models / f"{name}.sgi"
         # Coded here, as the server would code it, so every measurement streams this file.
         subprocess.run(
-            [sys.executable, "-m", "common.cli", "encode", str(model_path), "-o",
+            [sys.executable, "-m", "sgi.tools.cli", "encode", str(model_path), "-o",
              str(container_path), "--res", *args.res, "--bpp", str(args.bpp),
              "--tile-size", "32", "--quiet"],
             check=True, capture_output=True,
@@ -428,11 +428,14 @@ def main(argv=None) -> int:
 
             # 3. a real client's time to the first preview at --rate.
             out = work / "client"
+            server = f"{paced_addr[0]}:{paced_addr[1]}"
+            argv = ["--server", server, "--model", name, "--out", str(out), "--quiet"]
             proc = subprocess.run(
-                [sys.executable, "-m", "client.cli", "--server", f"{paced_addr[0]}:{paced_addr[1]}",
-                 "--model", name, "--out", str(out), "--quiet"],
-                capture_output=True, text=True, timeout=120,
-            )  # fmt: skip
+                [sys.executable, "-m", "sgi.client.cli", *argv],
+                capture_output=True,
+                text=True,
+                timeout=120,
+            )
         finally:
             _stop(paced)
         rates = [x["bytes_sent"] * 8 / x["duration_s"] for x in lines if x["duration_s"] > 0]

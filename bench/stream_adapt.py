@@ -56,12 +56,12 @@ from pathlib import Path
 
 import numpy as np
 
-from common import codec
-from common.channel import GilbertElliott
-from common.container import read_container
-from common.mesh import load_mesh
-from common.session import ClientSession, ServerConfig, ServerEndpoint, SessionEnded
-from common.streaming import StreamableModel, decode_units
+from sgi.codec import model as codec
+from sgi.codec.container import read_container
+from sgi.codec.mesh import load_mesh
+from sgi.transport.channel import GilbertElliott
+from sgi.transport.session import ClientSession, ServerConfig, ServerEndpoint, SessionEnded
+from sgi.transport.streaming import StreamableModel, decode_units
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -166,7 +166,7 @@ def summarize(rows):
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--mesh", default=str(REPO / "data" / "spot.ply"))
+    p.add_argument("--mesh", default=str(REPO / "common" / "data" / "spot.ply"))
     p.add_argument("--res", nargs=3, default=["128", "128", "256"])
     p.add_argument("--bpp", type=float, default=4.0)
     p.add_argument("--loss", type=float, default=0.2)
@@ -185,7 +185,7 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         sgi = Path(tmp) / "model.sgi"
         subprocess.run(
-            [sys.executable, "-m", "common.cli", "encode", args.mesh, "-o", str(sgi),
+            [sys.executable, "-m", "sgi.tools.cli", "encode", args.mesh, "-o", str(sgi),
              "--res", *args.res, "--bpp", str(args.bpp), "--split", "0.4", "0.3", "0.3",
              "--tile-size", "64", "--quiet"],
             check=True,

@@ -22,10 +22,10 @@ import time
 
 import asyncio_dgram
 
-from common.errors import SGIError
-from common.outputs import check_output_dir
-from common.units import argument_type, number_in, parse_duration, parse_host_port
-from common.wire import DEFAULT_MAX_DATAGRAM, MAX_UDP_PAYLOAD
+from sgi.errors import SGIError
+from sgi.files import check_output_dir
+from sgi.quantities import argument_type, number_in, parse_duration, parse_host_port
+from sgi.transport.wire import DEFAULT_MAX_DATAGRAM, MAX_UDP_PAYLOAD
 
 
 def _deadline(text: str) -> float:
@@ -154,7 +154,7 @@ class StreamClient:
         await run_session(self.session, sock, self._wake, self._on_event)
 
     def _on_event(self, event) -> None:
-        from common.session import ServerError, StreamEnded, UnitsRecovered
+        from sgi.transport.session import ServerError, StreamEnded, UnitsRecovered
 
         if isinstance(event, UnitsRecovered):
             if event.layers_complete > self._refined_layers:
@@ -178,7 +178,7 @@ class StreamClient:
             s = self.session
             units = dict(s.units)
             t0 = time.perf_counter()
-            from common.streaming import decode_units
+            from sgi.transport.streaming import decode_units
 
             partial = await asyncio.to_thread(decode_units, s.manifest, units)
             if self.writer is None:
@@ -199,7 +199,7 @@ class StreamClient:
                     f" layers complete at {record.seconds:.2f} s"
                 )
                 if self.preview is not None and png is not None:
-                    from client.preview import encode_jpeg
+                    from sgi.client.preview import encode_jpeg
 
                     jpeg, size = await asyncio.to_thread(encode_jpeg, png)
                     info = {"refinement": record.index, "layers": record.layers_complete,
@@ -216,7 +216,7 @@ class StreamClient:
         if s.manifest is not None and (last is None or not last.final):
             # The final refinement: everything, exact or concealed, marked final.
             await self._refine(final=True)
-        from common.streaming import decode_units
+        from sgi.transport.streaming import decode_units
 
         partial = decode_units(s.manifest, dict(s.units)) if s.manifest is not None else None
         totals = {
@@ -238,18 +238,18 @@ class StreamClient:
 
 
 def _import_decoder() -> None:
-    import common.streaming  # noqa: F401  (the codec, glymur and OpenJPEG: ~0.5 s cold)
+    import sgi.transport.streaming  # noqa: F401  (the codec, glymur and OpenJPEG: ~0.5 s cold)
 
 
 async def run(args) -> int:
-    from client.refine import RefinementWriter, wait_for_renderer, warm_up_renderer
-    from common.session import ClientSession
+    from sgi.client.refine import RefinementWriter, wait_for_renderer, warm_up_renderer
+    from sgi.transport.session import ClientSession
 
     log = (lambda t: None) if args.quiet else (lambda t: print(t, file=sys.stderr, flush=True))
     loop = asyncio.get_running_loop()
     preview = None
     if args.preview_port is not None:
-        from client.preview import PreviewServer
+        from sgi.client.preview import PreviewServer
 
         preview = PreviewServer(args.preview_host, args.preview_port)
         await preview.start()

@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
-from common.errors import ConfigError
+from sgi.errors import ConfigError
 
 #: Longest request line plus headers accepted, in bytes.
 MAX_REQUEST_HEAD = 8192

@@ -31,8 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
-from common.codec import DecodedModel
-from common.mesh import save_mesh
+from sgi.codec.mesh import save_mesh
+from sgi.codec.model import DecodedModel
 
 #: Counters a refinement reports; the session supplies them (missing ones are 0).
 COUNTERS = (
@@ -102,7 +102,7 @@ _warm_up: threading.Thread | None = None
 
 
 def _render_triangle() -> None:
-    from common.render import render_mesh
+    from sgi.render import render_mesh
 
     with _RENDER_LOCK:
         try:
@@ -204,7 +204,7 @@ class RefinementWriter:
             render_seconds = 0.0
             preview_seconds = None
             if self.render_size is not None:
-                from common.render import render_mesh
+                from sgi.render import render_mesh
 
                 t0 = time.perf_counter()
                 rgb = render_mesh(

@@ -66,7 +66,7 @@ def render_mesh(
     if corner_uv is not None and texture is not None:
         # One vertex per corner so each face keeps its own (unwrapped) uv;
         # the smooth normals of the shared vertices keep the shading smooth.
-        from .geometry_image import vertex_normals
+        from sgi.codec.geometry_image import vertex_normals
 
         normals = vertex_normals(V, F)
         tm = trimesh.Trimesh(V[F].reshape(-1, 3), np.arange(F.size).reshape(-1, 3), process=False)

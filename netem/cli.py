@@ -30,11 +30,11 @@ import signal
 import sys
 from typing import Any
 
-from common.channel import GilbertElliott
-from common.errors import SGIError
-from common.forwarding import ForwardingConfig, LinkModel
-from common.units import argument_type, number_in, parse_duration, parse_host_port, parse_rate
-from netem.proxy import LossyProxy
+from sgi.errors import SGIError
+from sgi.netem.proxy import LossyProxy
+from sgi.quantities import argument_type, number_in, parse_duration, parse_host_port, parse_rate
+from sgi.transport.channel import GilbertElliott
+from sgi.transport.forwarding import ForwardingConfig, LinkModel
 
 PROG = "sgi-netem"
 

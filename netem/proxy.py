@@ -17,8 +17,8 @@ from typing import Any
 
 import asyncio_dgram
 
-from common.errors import ConfigError
-from common.forwarding import (
+from sgi.errors import ConfigError
+from sgi.transport.forwarding import (
     TO_SERVER,
     FlowClosed,
     FlowOpened,

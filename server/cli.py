@@ -10,15 +10,13 @@ import signal
 import sys
 from pathlib import Path
 
-from common.errors import SGIError
-from common.units import argument_type, number_in, parse_rate
-from common.wire import DEFAULT_MAX_DATAGRAM, MAX_UDP_PAYLOAD
+from sgi.errors import SGIError
+from sgi.files import MESH_SUFFIXES
+from sgi.quantities import argument_type, number_in, parse_rate
+from sgi.transport.wire import DEFAULT_MAX_DATAGRAM, MAX_UDP_PAYLOAD
 
 # The codec and the sessions (numpy, scipy, OpenJPEG) are imported when serving
 # starts, so --help and argument errors answer at once.
-
-#: Mesh formats encoded at start (common.mesh.MESH_SUFFIXES; a test checks).
-MESH_SUFFIXES = (".obj", ".ply", ".off", ".stl", ".glb")
 
 #: Version of the on-disk encode cache; bump when the encode options change meaning.
 CACHE_VERSION = 1
@@ -137,7 +135,7 @@ async def encode_mesh(path: Path, args, log) -> Path:
     args.cache_dir.mkdir(parents=True, exist_ok=True)
     log(f"{path.name}: encoding ({' '.join(options)})")
     proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "common.cli", "encode", str(path), "-o", str(out), *options,
+        sys.executable, "-m", "sgi.tools.cli", "encode", str(path), "-o", str(out), *options,
         stdout=asyncio.subprocess.DEVNULL,
         stderr=asyncio.subprocess.DEVNULL if args.quiet else None,
     )  # fmt: skip
@@ -148,9 +146,9 @@ async def encode_mesh(path: Path, args, log) -> Path:
 
 async def load_models(args, config, log) -> dict:
     """Every model in ``--models``, cut into units; first-pass blocks precomputed."""
-    from common.container import read_container
-    from common.session import ServedModel
-    from common.streaming import StreamableModel
+    from sgi.codec.container import read_container
+    from sgi.transport.session import ServedModel
+    from sgi.transport.streaming import StreamableModel
 
     files = model_files(Path(args.models))
     models: dict[str, ServedModel] = {}
@@ -184,7 +182,7 @@ async def load_models(args, config, log) -> dict:
 
 def precompute_first_pass(served, config) -> int:
     """Blocks of the first pass at the assumed channel (what every session starts with)."""
-    from common.streaming import channel_key
+    from sgi.transport.streaming import channel_key
 
     cache = served.cache(config.max_datagram)
     pending = list(range(len(served.model.units)))
@@ -198,7 +196,7 @@ def precompute_first_pass(served, config) -> int:
 
 
 async def run(args) -> int:
-    from common.session import ServerConfig, ServerEndpoint
+    from sgi.transport.session import ServerConfig, ServerEndpoint
 
     log = (lambda line: None) if args.quiet else (lambda t: print(t, file=sys.stderr, flush=True))
     config = ServerConfig(
@@ -233,7 +231,7 @@ async def run(args) -> int:
     stopper.cancel()
     models = loading.result()
     endpoint = ServerEndpoint(models, config)
-    from server.service import StreamServer
+    from sgi.server.service import StreamServer
 
     server = StreamServer(endpoint, log=lambda line: print(line, file=sys.stderr, flush=True))
     started = loop.create_future()

@@ -19,7 +19,7 @@ from collections.abc import Callable, Sequence
 
 import asyncio_dgram
 
-from common.session import Address, ServerEndpoint, SessionEnded
+from sgi.transport.session import Address, ServerEndpoint, SessionEnded
 
 #: Linux's UDP generic segmentation offload (4.18 and later): one ``sendmsg`` of
 #: equal-sized segments leaves as that many datagrams.

@@ -10,7 +10,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_MESHES = Path(os.environ.get("SGI_SHARED_MESHES", REPO.parent / "shared" / "meshes"))
-SPOT = REPO / "data" / "spot.ply"
+SPOT = REPO / "common" / "data" / "spot.ply"
 
 
 def shared_mesh_path(name: str) -> Path:
@@ -26,7 +26,7 @@ def shared_mesh_path(name: str) -> Path:
 @pytest.fixture(scope="session")
 def load_shared():
     """``load_shared(name) -> Mesh`` for spot, armadillo, nefertiti (cached per session)."""
-    from common.mesh import load_mesh
+    from sgi.codec.mesh import load_mesh
 
     cache = {}
 

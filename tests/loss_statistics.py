@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.channel import GilbertElliott
+from sgi.transport.channel import GilbertElliott
 
 
 def loss_rate_standard_error(channel: GilbertElliott, n: int) -> float:

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from conftest import SPOT
 
-from common.session import ClientSession, ServerEndpoint
+from sgi.transport.session import ClientSession, ServerEndpoint
 
 #: A 3-layer SGI of spot: 64/64/128 pixels, 32-pixel tiles, about 4 kB of layers.
 SPOT_ENCODE = [
@@ -25,7 +25,7 @@ def encode_spot(out: Path) -> Path:
     """The small spot SGI, by the command line (the eigenpairs from the shared cache)."""
     path = out / "spot.sgi"
     proc = subprocess.run(
-        [sys.executable, "-m", "common.cli", "encode", str(SPOT), "-o", str(path), *SPOT_ENCODE],
+        [sys.executable, "-m", "sgi.tools.cli", "encode", str(SPOT), "-o", str(path), *SPOT_ENCODE],
         capture_output=True,
         text=True,
         timeout=600,

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from common.channel import GilbertElliott
-from common.errors import ChannelError
+from sgi.errors import ChannelError
+from sgi.transport.channel import GilbertElliott
 
 #: A channel with losses in both states and bursts that are not 1/r.
 GENERAL = GilbertElliott(p=0.05, r=0.3, k=0.98, h=0.25)

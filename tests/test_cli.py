@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from common.cli import build_parser
+from sgi.tools.cli import build_parser
 
 
 def _choices(parser, dest):
@@ -28,7 +28,7 @@ def _subcommands():
 
 def sgi(*args):
     return subprocess.run(
-        [sys.executable, "-m", "common.cli", *args], capture_output=True, text=True, timeout=120
+        [sys.executable, "-m", "sgi.tools.cli", *args], capture_output=True, text=True, timeout=120
     )
 
 

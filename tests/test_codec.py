@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 from conftest import shared_mesh_path
 
-from common import codec
-from common.container import Container
-from common.errors import ContainerError, SGIError
-from common.layers import layer_vertex_signals
-from common.metrics import compare, rms_error
-from common.param import parameterize
-from common.spectrum import manifold_harmonics
+from sgi.codec import model as codec
+from sgi.codec.container import Container
+from sgi.codec.layers import layer_vertex_signals
+from sgi.codec.metrics import compare, rms_error
+from sgi.codec.param import parameterize
+from sgi.codec.spectrum import manifold_harmonics
+from sgi.errors import ContainerError, SGIError
 
 EPS = (0.04, 0.01)
 SGI_RES = [(64, 64), (64, 64), (128, 128)]
@@ -158,7 +158,7 @@ def test_uv_quantization_is_periodic_and_within_half_a_step():
 @pytest.mark.slow
 def test_our_layer_codestreams_decode_with_imagecodecs(encoded):
     imagecodecs = pytest.importorskip("imagecodecs")
-    from common import jp2k
+    from sgi.codec import jp2k
 
     for e in encoded.encodings:
         if e is not None:
@@ -243,7 +243,7 @@ def _sgi(*args, cache=None):
     if cache is not None:
         env["SGI_CACHE_DIR"] = str(cache)
     proc = subprocess.run(
-        [sys.executable, "-m", "common.cli", *map(str, args)],
+        [sys.executable, "-m", "sgi.tools.cli", *map(str, args)],
         capture_output=True,
         text=True,
         timeout=600,
@@ -290,7 +290,7 @@ def test_encode_eval_decode_commands_agree(cli_model, load_shared):
     # decode: the input's connectivity (and units), or the grid of the image.
     proc, dec = _sgi("decode", out / "m.sgi", "-o", out / "m.ply", "--json")
     assert proc.returncode == 0, proc.stderr
-    from common.mesh import load_mesh
+    from sgi.codec.mesh import load_mesh
 
     spot = load_shared("spot")
     back = load_mesh(out / "m.ply")
@@ -373,7 +373,7 @@ def test_image_coordinates_are_precise_enough_for_armadillos_limbs(load_shared):
     # parameterization squeezes into a few pixels: lossless GI d_H 3.7e7
     # instead of 3.2e-3.  The carried coordinates must give the d_H of the
     # exact ones (common.geometry_image.geometry_image samples at float64 uv).
-    from common.geometry_image import geometry_image
+    from sgi.codec.geometry_image import geometry_image
 
     mesh = load_shared("armadillo")
     param = parameterize(mesh.unit_vertices, mesh.faces)
@@ -391,8 +391,8 @@ def test_image_coordinates_are_precise_enough_for_armadillos_limbs(load_shared):
 
 @pytest.mark.slow
 def test_grid_only_file_holds_the_layers_and_decodes_to_the_grid_mesh(encoded):
-    from common.container import GRID_ONLY_VERSION
-    from common.geometry_image import grid_faces
+    from sgi.codec.container import GRID_ONLY_VERSION
+    from sgi.codec.geometry_image import grid_faces
 
     full = Container.parse(bytes(codec.to_container(encoded)))
     data = bytes(codec.to_container(encoded, grid_only=True))

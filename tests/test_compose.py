@@ -24,7 +24,11 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 COMPOSE = shutil.which("docker-compose")
-PROGRAMS = {"sgi-server": "server.cli", "sgi-netem": "netem.cli", "sgi-client": "client.cli"}
+PROGRAMS = {
+    "sgi-server": "sgi.server.cli",
+    "sgi-netem": "sgi.netem.cli",
+    "sgi-client": "sgi.client.cli",
+}
 
 pytestmark = pytest.mark.skipif(COMPOSE is None, reason="docker-compose is not installed")
 
@@ -151,11 +155,10 @@ def test_dockerfile_installs_what_bootstrap_installs():
     assert pyrender in bootstrap
     assert re.search(r"^RUN pip install \.", dockerfile, re.M)
     # Every package directory pyproject includes is copied before the install.
-    includes = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
-    for pattern in includes["packages"]["find"]["include"]:
-        package = pattern.rstrip("*")
-        if (REPO / package).is_dir():
-            assert f"COPY {package}/ {package}/" in dockerfile
+    setuptools = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
+    for folder in setuptools["package-dir"].values():
+        assert (REPO / folder).is_dir()
+        assert f"COPY {folder}/ {folder}/" in dockerfile
     ignored = (REPO / ".dockerignore").read_text().split()
     assert ".venv" in ignored and ".git" in ignored
 

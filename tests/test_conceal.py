@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.conceal import conceal_layer, grid_neighbours, harmonic_fill
-from common.errors import GOMError
+from sgi.codec.conceal import conceal_layer, grid_neighbours, harmonic_fill
+from sgi.errors import GOMError
 
 
 def _seam_hole(h: int, w: int) -> np.ndarray:
@@ -46,8 +46,8 @@ def test_moving_the_seam_changes_nothing():
 
 
 def test_concealment_strictly_reduces_the_error_on_a_smooth_layer(load_shared):
-    from common.geometry_image import resample
-    from common.param import parameterize
+    from sgi.codec.geometry_image import resample
+    from sgi.codec.param import parameterize
 
     mesh = load_shared("spot")
     param = parameterize(mesh.unit_vertices, mesh.faces)

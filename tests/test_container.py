@@ -9,7 +9,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from common.container import (
+from sgi.codec.container import (
     FORMAT_VERSION,
     MAGIC,
     Container,
@@ -18,7 +18,7 @@ from common.container import (
     read_container,
     unpack_array,
 )
-from common.errors import ContainerError, SGIError
+from sgi.errors import ContainerError, SGIError
 
 
 @pytest.fixture
@@ -179,7 +179,7 @@ def test_read_container_names_the_file(tmp_path, sample):
 
 
 def test_version_2_round_trips_and_version_1_stays_the_default(sample):
-    from common.container import GRID_ONLY_VERSION, SUPPORTED_VERSIONS
+    from sgi.codec.container import GRID_ONLY_VERSION, SUPPORTED_VERSIONS
 
     assert FORMAT_VERSION == 1 and SUPPORTED_VERSIONS == (1, 2) and GRID_ONLY_VERSION == 2
     v2 = Container(sample.header, sample.sections, version=2)

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.draco import draco_bytes, draco_decode, encode_to_budget
-from common.errors import CodecError
-from common.metrics import surface_distance
+from sgi.codec.metrics import surface_distance
+from sgi.errors import CodecError
+from sgi.tools.studies.draco import draco_bytes, draco_decode, encode_to_budget
 
 
 @pytest.fixture(scope="module")

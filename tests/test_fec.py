@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import reedsolo
 
-from common import fec
-from common.errors import FECError
+from sgi.errors import FECError
+from sgi.transport import fec
 
 
 def naive_gf_matmul(a, x):

@@ -10,9 +10,9 @@ from loss_statistics import (
     mean_burst,
 )
 
-from common.channel import GilbertElliott
-from common.errors import ConfigError
-from common.forwarding import (
+from sgi.errors import ConfigError
+from sgi.transport.channel import GilbertElliott
+from sgi.transport.forwarding import (
     TO_CLIENT,
     TO_SERVER,
     FlowClosed,

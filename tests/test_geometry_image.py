@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from common.geometry_image import (
+from sgi.codec.geometry_image import (
     GeometryImage,
     GeometryImageError,
     geometry_image,
@@ -20,9 +20,9 @@ from common.geometry_image import (
     resample,
     sample_bilinear,
 )
-from common.mesh import analyze, load_mesh
-from common.metrics import compare
-from common.param import parameterize
+from sgi.codec.mesh import analyze, load_mesh
+from sgi.codec.metrics import compare
+from sgi.codec.param import parameterize
 
 
 @pytest.fixture(scope="module")
@@ -164,7 +164,7 @@ def test_sgi_gi_writes_its_files(tmp_path):
         [
             sys.executable,
             "-m",
-            "common.cli",
+            "sgi.tools.cli",
             "gi",
             "--res",
             "128",
@@ -185,14 +185,14 @@ def test_sgi_gi_writes_its_files(tmp_path):
     assert len(grid.vertices) == 128 * 96 + 2
     assert (out / "normals.png").stat().st_size > 0
     # The side information and the image alone rebuild every input vertex.
-    from common.geometry_image import sample_bilinear
+    from sgi.codec.geometry_image import sample_bilinear
 
     side = np.load(out / "sideinfo.npz")
     n = len(side["kept"]) + len(side["removed"])
     rebuilt = np.empty((n, 3))
     rebuilt[side["kept"]] = sample_bilinear(gi.positions(), side["vertex_uv"])
     rebuilt[side["removed"]] = side["removed_positions_unit"]
-    original = load_mesh(sys.modules["common.mesh"].DEFAULT_MESH).unit_vertices
+    original = load_mesh(sys.modules["sgi.codec.mesh"].DEFAULT_MESH).unit_vertices
     assert np.sqrt(np.mean(np.sum((rebuilt - original) ** 2, axis=1))) == pytest.approx(
         result["d_r"], rel=1e-9
     )
@@ -201,7 +201,7 @@ def test_sgi_gi_writes_its_files(tmp_path):
 def test_sgi_gi_rejects_bad_resolution(tmp_path):
     out = tmp_path / "gi"
     r = subprocess.run(
-        [sys.executable, "-m", "common.cli", "gi", "--res", "1", "96", "--out", str(out)],
+        [sys.executable, "-m", "sgi.tools.cli", "gi", "--res", "1", "96", "--out", str(out)],
         capture_output=True,
         text=True,
     )

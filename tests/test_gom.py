@@ -6,11 +6,13 @@ import msgpack
 import numpy as np
 import pytest
 
-from common import codec, gom, jp2k, uep
-from common.channel import GilbertElliott
-from common.errors import GOMError, SGIError
-from common.param import parameterize
-from common.spectrum import manifold_harmonics
+from sgi.codec import jp2k
+from sgi.codec import model as codec
+from sgi.codec.param import parameterize
+from sgi.codec.spectrum import manifold_harmonics
+from sgi.errors import GOMError, SGIError
+from sgi.transport import gom, uep
+from sgi.transport.channel import GilbertElliott
 
 EPS = (0.04, 0.03)
 TILE = 32

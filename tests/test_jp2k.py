@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from bench.jp2k_tiles import smooth_geometry_image
-from common import jp2k
-from common.errors import CodecError, SGIError
+from sgi.codec import jp2k
+from sgi.errors import CodecError, SGIError
 
 
 @pytest.fixture(scope="module")

@@ -5,10 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common import jp2k
-from common.errors import SpectrumError
-from common.geometry_image import resample
-from common.layers import (
+from sgi.codec import jp2k
+from sgi.codec.geometry_image import resample
+from sgi.codec.layers import (
     closed_loop_layer_images,
     compose,
     eigenfunction_counts,
@@ -19,8 +18,9 @@ from common.layers import (
     quantize_layers,
     upsample,
 )
-from common.param import parameterize
-from common.spectrum import manifold_harmonics
+from sgi.codec.param import parameterize
+from sgi.codec.spectrum import manifold_harmonics
+from sgi.errors import SpectrumError
 
 EPS = (0.04, 0.01)
 

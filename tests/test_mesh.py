@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from common.errors import MeshError
-from common.mesh import Normalization, analyze, load_mesh, mesh_from_arrays, read_mesh_arrays
+from sgi.codec.mesh import Normalization, analyze, load_mesh, mesh_from_arrays, read_mesh_arrays
+from sgi.errors import MeshError
 
 OCTA_V = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], float)
 OCTA_F = np.array(
@@ -24,7 +24,7 @@ TETRA_F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
 
 def run_sgi(*args, cwd=None):
     return subprocess.run(
-        [sys.executable, "-m", "common.cli", *map(str, args)],
+        [sys.executable, "-m", "sgi.tools.cli", *map(str, args)],
         capture_output=True,
         text=True,
         cwd=cwd,

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from common.metrics import (
+from sgi.codec.metrics import (
     closest_points_on_triangles,
     point_surface_distances,
     sample_surface,

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 from loss_statistics import batch_means_standard_errors, loss_rate_standard_error, mean_burst
 
-from common.channel import GilbertElliott
-from common.forwarding import TO_CLIENT, TO_SERVER, ForwardingConfig, LinkModel
-from netem.proxy import LossyProxy
+from sgi.netem.proxy import LossyProxy
+from sgi.transport.channel import GilbertElliott
+from sgi.transport.forwarding import TO_CLIENT, TO_SERVER, ForwardingConfig, LinkModel
 
 #: Sockets and subprocesses: never let one hang the suite.
 pytestmark = pytest.mark.timeout(180)
@@ -239,7 +239,7 @@ def test_idle_flows_expire_and_the_client_comes_back_as_a_new_flow():
 
 
 def netem_command(*args):
-    return [sys.executable, "-m", "netem.cli", *args]
+    return [sys.executable, "-m", "sgi.netem.cli", *args]
 
 
 @pytest.mark.timeout(60)

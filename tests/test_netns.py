@@ -13,7 +13,7 @@ import pytest
 from loss_statistics import loss_rate_standard_error, mean_burst
 from netns import ADDRESSES, CLIENT, NETEM, NETEM_UPSTREAM, SERVER, three_hosts  # noqa: F401
 
-from common.channel import GilbertElliott
+from sgi.transport.channel import GilbertElliott
 
 #: Sockets and subprocesses: never let one hang the suite.
 pytestmark = pytest.mark.timeout(180)
@@ -33,7 +33,7 @@ def start_netem(hosts, *extra):
     proc = hosts.popen(
         NETEM,
         [
-            PYTHON, "-m", "netem.cli",
+            PYTHON, "-m", "sgi.netem.cli",
             "--listen", f"{ADDRESSES[NETEM]}:9000",
             "--upstream", f"{ADDRESSES[SERVER]}:7000",
             *extra,
@@ -120,14 +120,14 @@ def test_spot_streams_from_server_through_netem_to_client_on_three_hosts(
 ):
     import trimesh
 
-    from common import codec
-    from common.container import read_container
+    from sgi.codec import model as codec
+    from sgi.codec.container import read_container
 
     hosts, out = three_hosts, tmp_path / "out"
     server = hosts.popen(
         SERVER,
         [
-            PYTHON, "-m", "server.cli", "--models", str(spot_models.parent),
+            PYTHON, "-m", "sgi.server.cli", "--models", str(spot_models.parent),
             "--host", ADDRESSES[SERVER], "--port", "7000", "--rate", "4Mbit",
             "--cache-dir", str(tmp_path / "cache"), "--quiet",
         ],
@@ -141,7 +141,7 @@ def test_spot_streams_from_server_through_netem_to_client_on_three_hosts(
     client = hosts.run(
         CLIENT,
         [
-            PYTHON, "-m", "client.cli", "--server", f"{ADDRESSES[NETEM]}:9000",
+            PYTHON, "-m", "sgi.client.cli", "--server", f"{ADDRESSES[NETEM]}:9000",
             "--model", "spot", "--out", str(out), "--deadline", "30s", "--quiet",
         ],
         cwd=REPO, timeout=120,

@@ -10,9 +10,8 @@ import numpy as np
 import pytest
 from conftest import icosphere
 
-from common.errors import ParameterizationError
-from common.mesh import analyze
-from common.param import (
+from sgi.codec.mesh import analyze
+from sgi.codec.param import (
     IntrinsicTriangulation,
     canonical_annulus,
     cut_disks,
@@ -25,6 +24,7 @@ from common.param import (
     signed_areas_2d,
     triangle_angles,
 )
+from sgi.errors import ParameterizationError
 
 # --------------------------------------------------------------------------- #
 # Pieces
@@ -105,7 +105,7 @@ def test_cut_makes_a_cylinder_and_keeps_every_vertex():
 def test_cut_leaves_no_chords(load_shared, cut_area):
     # No edge of the cylinder joins two cut vertices unless it is a cut edge:
     # in the flat cylinder such a chord would lie along the cut and flip its faces.
-    from common.param import edge_table
+    from sgi.codec.param import edge_table
 
     mesh = load_shared("armadillo")
     cut = cut_disks(mesh.unit_vertices, mesh.faces, cut_area=cut_area)
@@ -237,7 +237,7 @@ def test_larger_cut_spends_fewer_pixels_near_the_cuts(load_shared):
 
 def _sgi(*args):
     return subprocess.run(
-        [sys.executable, "-m", "common.cli", *args], capture_output=True, text=True
+        [sys.executable, "-m", "sgi.tools.cli", *args], capture_output=True, text=True
     )
 
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from client.preview import BOUNDARY, PART_SEPARATOR, PreviewServer, encode_jpeg
+from sgi.client.preview import BOUNDARY, PART_SEPARATOR, PreviewServer, encode_jpeg
 
 #: Sockets and subprocesses: never let one hang the suite.
 pytestmark = pytest.mark.timeout(180)
@@ -252,7 +252,7 @@ def test_viewers_and_connections_are_capped():
 
 
 def test_port_in_use_is_a_clear_error():
-    from common.errors import ConfigError
+    from sgi.errors import ConfigError
 
     async def scenario():
         first = await started()

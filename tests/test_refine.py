@@ -10,10 +10,10 @@ import pytest
 import trimesh
 from PIL import Image
 
-from client.refine import RefinementWriter
-from common import codec
-from common.param import parameterize
-from common.spectrum import manifold_harmonics
+from sgi.client.refine import RefinementWriter
+from sgi.codec import model as codec
+from sgi.codec.param import parameterize
+from sgi.codec.spectrum import manifold_harmonics
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,7 @@ import socket
 
 import pytest
 
-from server.service import GSO_MAX_BYTES, GSO_MAX_SEGMENTS, DatagramSender, gso_runs
+from sgi.server.service import GSO_MAX_BYTES, GSO_MAX_SEGMENTS, DatagramSender, gso_runs
 
 SO_NO_CHECK = getattr(socket, "SO_NO_CHECK", 11)  # Linux: send UDP without a checksum
 

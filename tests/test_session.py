@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 from stream_helpers import Network, encode_spot
 
-from common import codec, wire
-from common.channel import GilbertElliott
-from common.container import read_container
-from common.session import (
+from sgi.codec import model as codec
+from sgi.codec.container import read_container
+from sgi.transport import wire
+from sgi.transport.channel import GilbertElliott
+from sgi.transport.session import (
     AMPLIFICATION_FACTOR,
     DATAGRAM_SIZE_STEP,
     MAX_EARLY_PACKETS,
@@ -24,7 +25,7 @@ from common.session import (
     TokenBucket,
     UnitsRecovered,
 )
-from common.streaming import Manifest, StreamableModel, channel_key, decode_units
+from sgi.transport.streaming import Manifest, StreamableModel, channel_key, decode_units
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -379,7 +380,7 @@ def test_clients_asking_for_every_datagram_size_share_a_few_caches(spot_model):
 
 def test_a_loop_turn_visits_the_sessions_due_not_all_of_them(spot_model, monkeypatch):
     """Paced sessions that arrived apart: the work per turn follows what is due."""
-    from common import session as session_module
+    from sgi.transport import session as session_module
 
     _, model = spot_model
     visits = []
@@ -435,7 +436,7 @@ def test_token_bucket_rate():
 def test_manifest_parse_refuses_inconsistent_tables(spot_model):
     import msgpack
 
-    from common.errors import ProtocolError
+    from sgi.errors import ProtocolError
 
     _, model = spot_model
     raw = msgpack.unpackb(model.manifest, raw=False)
@@ -523,7 +524,7 @@ def test_due_timers_always_make_progress(spot_model):
 
 
 def test_block_cache_round_trips_through_disk(spot_model, tmp_path):
-    from common.streaming import BlockCache
+    from sgi.transport.streaming import BlockCache
 
     _, model = spot_model
     cache = BlockCache(model, 8, 341)

@@ -11,11 +11,11 @@ import pytest
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from common.eigen import banded_eigenpairs, count_below
-from common.laplacian import cotangents, stiffness_matrix, vertex_areas
-from common.mesh import mesh_from_arrays
-from common.metrics import curvature_db, mean_curvature_error, psnr, rms_error
-from common.spectrum import (
+from sgi.codec.eigen import banded_eigenpairs, count_below
+from sgi.codec.laplacian import cotangents, stiffness_matrix, vertex_areas
+from sgi.codec.mesh import mesh_from_arrays
+from sgi.codec.metrics import curvature_db, mean_curvature_error, psnr, rms_error
+from sgi.codec.spectrum import (
     HarmonicBasis,
     eigenfunctions_for_tolerances,
     manifold_harmonics,
@@ -227,7 +227,7 @@ def test_sgi_spectrum_cli(tmp_path, cache_dir):
     cmd = [
         sys.executable,
         "-m",
-        "common.cli",
+        "sgi.tools.cli",
         "spectrum",
         "--m",
         "200",
@@ -252,7 +252,7 @@ def test_sgi_spectrum_cli(tmp_path, cache_dir):
     recon = {r["m"]: r for r in report["reconstructions"]}
     assert recon[10]["d_r"] > recon[200]["d_r"]
     # The PLYs are in the input's units: the m = 200 one is close to the input.
-    from common.mesh import load_mesh
+    from sgi.codec.mesh import load_mesh
 
     spot = load_mesh()
     approx = load_mesh(out / "reconstruction-m0200.ply")
@@ -275,7 +275,7 @@ def test_sgi_spectrum_cli(tmp_path, cache_dir):
 def test_sgi_spectrum_bad_arguments(tmp_path, args, message):
     out = tmp_path / "out"
     proc = subprocess.run(
-        [sys.executable, "-m", "common.cli", "spectrum", *args, "--out", str(out)],
+        [sys.executable, "-m", "sgi.tools.cli", "spectrum", *args, "--out", str(out)],
         capture_output=True,
         text=True,
         timeout=120,

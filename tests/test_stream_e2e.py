@@ -18,16 +18,17 @@ import trimesh
 from conftest import SPOT
 from stream_helpers import encode_spot
 
-from client.cli import StreamClient
-from client.refine import RefinementWriter
-from common import codec, wire
-from common.channel import GilbertElliott
-from common.container import read_container
-from common.forwarding import TO_CLIENT, TO_SERVER, ForwardingConfig, LinkModel
-from common.session import ClientSession, ServedModel, ServerConfig, ServerEndpoint
-from common.streaming import StreamableModel, channel_key, decode_units
-from netem.proxy import LossyProxy
-from server.service import StreamServer
+from sgi.client.cli import StreamClient
+from sgi.client.refine import RefinementWriter
+from sgi.codec import model as codec
+from sgi.codec.container import read_container
+from sgi.netem.proxy import LossyProxy
+from sgi.server.service import StreamServer
+from sgi.transport import wire
+from sgi.transport.channel import GilbertElliott
+from sgi.transport.forwarding import TO_CLIENT, TO_SERVER, ForwardingConfig, LinkModel
+from sgi.transport.session import ClientSession, ServedModel, ServerConfig, ServerEndpoint
+from sgi.transport.streaming import StreamableModel, channel_key, decode_units
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -89,7 +90,7 @@ def _assert_exact(client: StreamClient, container) -> None:
 
 def _start_server(models: Path, cache: Path, *extra) -> tuple[subprocess.Popen, int]:
     proc = subprocess.Popen(
-        [sys.executable, "-m", "server.cli", "--models", str(models), "--port", "0",
+        [sys.executable, "-m", "sgi.server.cli", "--models", str(models), "--port", "0",
          "--cache-dir", str(cache), "--res", "64", "64", "128", "--bpp", "2",
          "--tile-size", "32", "--split", "0.4", "0.3", "0.3", *extra],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -110,7 +111,7 @@ def test_cli_lossless_final_mesh_equals_the_offline_decode(tmp_path):
     try:
         out = tmp_path / "out"
         client = subprocess.run(
-            [sys.executable, "-m", "client.cli", "--server", f"{LOOPBACK}:{port}",
+            [sys.executable, "-m", "sgi.client.cli", "--server", f"{LOOPBACK}:{port}",
              "--model", "spot", "--out", str(out), "--deadline", "30s"],
             capture_output=True, text=True, timeout=120,
         )  # fmt: skip
@@ -141,11 +142,14 @@ def test_cli_lossless_final_mesh_equals_the_offline_decode(tmp_path):
     assert len(list(cache.glob("spot-*-blocks-*.npz"))) == 1
 
 
-def test_server_knows_the_mesh_formats():
-    from common.mesh import SUPPORTED_SUFFIXES
-    from server.cli import MESH_SUFFIXES
+def test_server_knows_the_mesh_formats(tmp_path):
+    from sgi.files import MESH_SUFFIXES
+    from sgi.server.cli import model_files
 
-    assert MESH_SUFFIXES == SUPPORTED_SUFFIXES
+    names = [f"m{i}{suffix.upper() if i % 2 else suffix}" for i, suffix in enumerate(MESH_SUFFIXES)]
+    for name in [*names, "model.sgi", "notes.txt", "image.png"]:
+        (tmp_path / name).write_bytes(b"")
+    assert [p.name for p in model_files(tmp_path)] == sorted([*names, "model.sgi"])
 
 
 def test_cli_bad_arguments_exit_2_without_output(tmp_path):
@@ -159,7 +163,7 @@ def test_cli_bad_arguments_exit_2_without_output(tmp_path):
         ["--models", str(tmp_path), "--port", "70000"],
         ["--models", str(tmp_path)],  # no models in it
     ):
-        proc = run("server.cli", *args)
+        proc = run("sgi.server.cli", *args)
         assert proc.returncode == 2, (args, proc.stderr)
         assert proc.stderr.strip().splitlines()[-1].startswith(("sgi-server: error", "usage"))
     out = tmp_path / "out"
@@ -167,11 +171,12 @@ def test_cli_bad_arguments_exit_2_without_output(tmp_path):
         ["--server", "nohost", "--model", "spot", "--out", str(out)],
         ["--server", "127.0.0.1:1", "--model", "spot", "--out", str(out), "--deadline", "x"],
     ):
-        proc = run("client.cli", *args)
+        proc = run("sgi.client.cli", *args)
         assert proc.returncode == 2 and not out.exists()
-    assert "progressively" in run("client.cli", "--help").stdout
+    assert "progressively" in run("sgi.client.cli", "--help").stdout
     assert (
-        "anti" in run("server.cli", "--help").stdout or "3x" in run("server.cli", "--help").stdout
+        "anti" in run("sgi.server.cli", "--help").stdout
+        or "3x" in run("sgi.server.cli", "--help").stdout
     )
 
 

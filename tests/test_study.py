@@ -10,8 +10,8 @@ import sys
 
 import pytest
 
-from common.commands.study import parse_config
-from common.errors import SGIError
+from sgi.errors import SGIError
+from sgi.tools.studies.rd import parse_config
 
 
 def _sgi(*args, cache=None):
@@ -19,7 +19,7 @@ def _sgi(*args, cache=None):
     if cache is not None:
         env["SGI_CACHE_DIR"] = str(cache)
     return subprocess.run(
-        [sys.executable, "-m", "common.cli", *map(str, args)],
+        [sys.executable, "-m", "sgi.tools.cli", *map(str, args)],
         capture_output=True,
         text=True,
         timeout=900,

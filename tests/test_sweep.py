@@ -9,14 +9,17 @@ import sys
 
 import pytest
 
-from common import codec
-from common.container import read_container
-from common.mesh import DEFAULT_MESH, load_mesh
+from sgi.codec import model as codec
+from sgi.codec.container import read_container
+from sgi.codec.mesh import DEFAULT_MESH, load_mesh
 
 
 def _sgi(*args, timeout=600):
     return subprocess.run(
-        [sys.executable, "-m", "common.cli", *args], capture_output=True, text=True, timeout=timeout
+        [sys.executable, "-m", "sgi.tools.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
     )
 
 

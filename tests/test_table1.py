@@ -8,8 +8,8 @@ import json
 import numpy as np
 import pytest
 
-from common.channel import GilbertElliott
-from common.cli import main
+from sgi.tools.cli import main
+from sgi.transport.channel import GilbertElliott
 
 SMALL = [
     "--gi-size", "128", "--sgi-sizes", "64", "64", "128", "--tile-size", "64",

@@ -5,10 +5,10 @@ from itertools import product
 import numpy as np
 import pytest
 
-from common import fec
-from common.channel import GilbertElliott
-from common.errors import AllocationError
-from common.uep import (
+from sgi.errors import AllocationError
+from sgi.transport import fec
+from sgi.transport.channel import GilbertElliott
+from sgi.transport.uep import (
     allocate_equal_protection,
     allocate_unequal_protection,
     decodable_probabilities,

@@ -9,8 +9,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from common import wire
-from common.errors import ProtocolError, SGIError
+from sgi.errors import ProtocolError, SGIError
+from sgi.transport import wire
 
 CID = 0x0123456789ABCDEF
 

@@ -1,0 +1,247 @@
+"""The versioned ``.sgi`` file: a msgpack header and named binary sections.
+
+Layout (big-endian)::
+
+    offset  size  field
+    0       8     magic  b"\\x89SGI\\r\\n\\x1a\\n" (a high byte and line endings,
+                  as PNG's, so a text-mode transfer is caught at once)
+    8       1     format version (1, or 2 for grid-only files)
+    9       3     reserved, zero
+    12      4     header length H
+    16      4     CRC-32 of the header
+    20      4     payload length P (the sections' lengths added up)
+    24      H     header: a msgpack map; its "sections" entry lists
+                  [name, length, CRC-32] for every section, in file order
+    24 + H  P     the sections, back to back
+
+The file must be exactly ``24 + H + P`` bytes.  Every length is checked
+against the buffer before anything is read, the header and every section
+carry a CRC-32, and every failure raises :class:`~common.errors.ContainerError`
+with what was wrong, so a damaged file is refused, never decoded into
+wrong geometry.  What the header and the sections *mean* (layers, ranges,
+the parameterization) is :mod:`common.codec`'s business; this module only
+frames and checks them.
+
+Arrays go in sections as zlib-compressed little-endian bytes
+(:func:`pack_array`); the reader says which dtype and shape it expects
+(:func:`unpack_array`), so a section that decompresses to the wrong size is
+an error, not a reshape failure.
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+import zlib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import msgpack
+import numpy as np
+
+from sgi.errors import ContainerError
+
+MAGIC = b"\x89SGI\r\n\x1a\n"
+#: Bump when a reader of the previous version could not read the new files.
+#: Full files are written as version 1, so a version-1 reader still reads them.
+FORMAT_VERSION = 1
+#: Version 2 allows files that a version-1 reader could not decode: grid-only
+#: models (header ``"grid_only": true``) without the connectivity sections.
+GRID_ONLY_VERSION = 2
+#: Versions this reader accepts.
+SUPPORTED_VERSIONS = (1, 2)
+_PREFIX = struct.Struct(">8sB3sIII")
+#: Refuse headers above this before unpacking them (a real one is a few kB).
+MAX_HEADER_BYTES = 1 << 24
+#: Decompressed array sections above this are refused (a 4096^2 x 3 uint16 layer fits).
+MAX_ARRAY_BYTES = 1 << 28
+
+
+@dataclass(frozen=True)
+class Container:
+    """A parsed ``.sgi`` file.
+
+    Attributes
+    ----------
+    header : dict, msgpack-able metadata (str keys; the ``"sections"`` key is
+        reserved for the section table this module writes).
+    sections : dict of str to bytes, in file order.
+    version : the format version it was read with.
+    """
+
+    header: dict
+    sections: dict[str, bytes] = field(default_factory=dict)
+    version: int = FORMAT_VERSION
+
+    def __bytes__(self) -> bytes:
+        if "sections" in self.header:
+            raise ContainerError('the header key "sections" is reserved for the section table')
+        table = []
+        for name, body in self.sections.items():
+            if not isinstance(name, str) or not isinstance(body, bytes | bytearray):
+                raise ContainerError(f"section {name!r} must be named by a str and hold bytes")
+            table.append([name, len(body), zlib.crc32(body)])
+        try:
+            header = msgpack.packb({**self.header, "sections": table}, use_bin_type=True)
+        except (TypeError, ValueError, OverflowError) as exc:
+            raise ContainerError(f"header cannot be written as msgpack: {exc}") from None
+        payload = b"".join(bytes(b) for b in self.sections.values())
+        prefix = _PREFIX.pack(
+            MAGIC, self.version, b"\0\0\0", len(header), zlib.crc32(header), len(payload)
+        )
+        return prefix + header + payload
+
+    @classmethod
+    def parse(cls, data: bytes) -> Container:
+        """Check and split an ``.sgi`` file; raises :class:`ContainerError` on any fault."""
+        data = memoryview(bytes(data))
+        if len(data) < _PREFIX.size:
+            raise ContainerError(
+                f"file is {len(data)} bytes, shorter than the {_PREFIX.size}-byte prefix"
+            )
+        magic, version, reserved, header_len, header_crc, payload_len = _PREFIX.unpack_from(data)
+        if magic != MAGIC:
+            raise ContainerError("not an .sgi file (bad magic)")
+        if version not in SUPPORTED_VERSIONS:
+            raise ContainerError(
+                f".sgi format version {version} is not supported "
+                f"(this reader: {', '.join(map(str, SUPPORTED_VERSIONS))})"
+            )
+        if reserved != b"\0\0\0":
+            raise ContainerError("reserved prefix bytes are not zero")
+        if header_len > MAX_HEADER_BYTES:
+            raise ContainerError(f"header length {header_len} exceeds {MAX_HEADER_BYTES}")
+        expected = _PREFIX.size + header_len + payload_len
+        if len(data) != expected:
+            kind = "truncated" if len(data) < expected else "has trailing bytes"
+            raise ContainerError(
+                f"file {kind}: {len(data)} bytes, the prefix says {expected} "
+                f"({header_len} header + {payload_len} payload)"
+            )
+        header_bytes = bytes(data[_PREFIX.size : _PREFIX.size + header_len])
+        if zlib.crc32(header_bytes) != header_crc:
+            raise ContainerError("header CRC mismatch: the header is corrupt")
+        header = _unpack_header(header_bytes)
+        table = _section_table(header.pop("sections", None))
+        if sum(length for _, length, _ in table) != payload_len:
+            raise ContainerError(
+                f"section lengths add up to {sum(t[1] for t in table)}, "
+                f"the prefix says {payload_len}"
+            )
+        sections: dict[str, bytes] = {}
+        offset = _PREFIX.size + header_len
+        for name, length, crc in table:
+            body = bytes(data[offset : offset + length])
+            if zlib.crc32(body) != crc:
+                raise ContainerError(f"section {name!r} CRC mismatch: the section is corrupt")
+            sections[name] = body
+            offset += length
+        return cls(header, sections, version)
+
+    def section(self, name: str) -> bytes:
+        """The bytes of a section; :class:`ContainerError` if the file lacks it."""
+        try:
+            return self.sections[name]
+        except KeyError:
+            raise ContainerError(f"the file has no {name!r} section") from None
+
+
+def _unpack_header(header_bytes: bytes) -> dict:
+    try:
+        header = msgpack.unpackb(header_bytes, raw=False, strict_map_key=True, use_list=True)
+    except Exception as exc:  # msgpack raises several unrelated types on bad input
+        raise ContainerError(f"header is not valid msgpack: {type(exc).__name__}") from None
+    if not isinstance(header, dict):
+        raise ContainerError(f"header must be a map, not {type(header).__name__}")
+    return header
+
+
+def _section_table(table) -> list[tuple[str, int, int]]:
+    if not isinstance(table, list):
+        raise ContainerError("header has no section table")
+    out, seen = [], set()
+    for entry in table:
+        if (
+            not isinstance(entry, list)
+            or len(entry) != 3
+            or not isinstance(entry[0], str)
+            or not all(isinstance(x, int) and not isinstance(x, bool) for x in entry[1:])
+            or entry[1] < 0
+            or not 0 <= entry[2] < 1 << 32
+        ):
+            raise ContainerError(f"bad section table entry {entry!r:.80}")
+        if entry[0] in seen:
+            raise ContainerError(f"section {entry[0]!r} appears twice")
+        seen.add(entry[0])
+        out.append((entry[0], entry[1], entry[2]))
+    return out
+
+
+def read_container(path: str | os.PathLike) -> Container:
+    """Read and check an ``.sgi`` file; unreadable files raise :class:`ContainerError` too."""
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise ContainerError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    try:
+        return Container.parse(data)
+    except ContainerError as exc:
+        raise ContainerError(f"{path}: {exc}") from None
+
+
+# --------------------------------------------------------------------------- #
+# Arrays in sections
+
+
+def pack_array(array: np.ndarray, dtype: str) -> bytes:
+    """``array`` as zlib-compressed little-endian ``dtype`` bytes (e.g. ``"<u2"``)."""
+    return zlib.compress(np.ascontiguousarray(array, dtype=np.dtype(dtype)).tobytes(), 9)
+
+
+def unpack_array(data: bytes, dtype: str, shape: tuple[int, ...], name: str) -> np.ndarray:
+    """Inverse of :func:`pack_array` for an expected ``dtype`` and ``shape``.
+
+    Raises :class:`ContainerError` when the section does not decompress or
+    holds a different number of bytes than the shape needs.
+    """
+    dt = np.dtype(dtype)
+    if any(int(s) < 0 for s in shape):
+        raise ContainerError(f"section {name!r}: negative shape {shape}")
+    need = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
+    if need > MAX_ARRAY_BYTES:
+        raise ContainerError(f"section {name!r}: {need} bytes exceeds {MAX_ARRAY_BYTES}")
+    try:
+        inflater = zlib.decompressobj()
+        raw = inflater.decompress(data, need + 1)
+        complete = inflater.eof and not inflater.unconsumed_tail and not inflater.unused_data
+    except zlib.error as exc:
+        raise ContainerError(f"section {name!r} does not decompress: {exc}") from None
+    if len(raw) != need or not complete:
+        held = f"more than {need}" if len(raw) > need else str(len(raw))
+        raise ContainerError(
+            f"section {name!r} holds {held} bytes, expected {need} for {dtype} {tuple(shape)}"
+        )
+    return np.frombuffer(raw, dtype=dt).reshape(shape).astype(dt.newbyteorder("="))
+
+
+def header_get(header: Mapping, key: str, kind, where: str = "header"):
+    """``header[key]`` checked to be of ``kind`` (a type or tuple); else :class:`ContainerError`.
+
+    bools are not accepted where ints are asked for.
+    """
+    if not isinstance(header, Mapping) or key not in header:
+        raise ContainerError(f"{where} lacks {key!r}")
+    value = header[key]
+    kinds = kind if isinstance(kind, tuple) else (kind,)
+    if isinstance(value, bool) and bool not in kinds:
+        raise ContainerError(f"{where}[{key!r}] must be {_names(kinds)}, not bool")
+    if not isinstance(value, kinds):
+        raise ContainerError(
+            f"{where}[{key!r}] must be {_names(kinds)}, not {type(value).__name__}"
+        )
+    return value
+
+
+def _names(kinds) -> str:
+    return " or ".join("None" if k is type(None) else k.__name__ for k in kinds)

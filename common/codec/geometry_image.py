@@ -1,0 +1,443 @@
+"""Geometry images: per-vertex signals resampled onto the periodic rectangle, and back.
+
+The image grid over the rectangle of :mod:`common.param`: column j samples
+u = j / w (u is periodic, so there is no duplicated last column) and row i
+samples v = i / (h - 1), so the first and last rows lie exactly on the two
+cuts.  Every pixel lies in some face of the parameterization because the
+faces tile [0, 1) x [0, 1]; a face that crosses the periodic seam is drawn
+once on each side.
+
+The conventional geometry image of Gu et al. (2002) is the baseline: the
+positions quantized to 16 bits per channel with the range in a header
+(:class:`GeometryImage`), stored as a 16-bit RGB PNG that this module writes
+and reads itself (Pillow cannot keep 16-bit RGB).
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+import tempfile
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sgi.codec.param import Parameterization
+from sgi.errors import SGIError
+
+#: Candidate (face, pixel) pairs examined at once; bounds the rasterizer's memory.
+RASTER_CHUNK = 1 << 22
+
+#: Barycentric slack for pixels on an edge or a cut (relative, in pixels).
+COVER_TOLERANCES = (1e-9, 1e-6, 1e-3)
+
+
+class GeometryImageError(SGIError):
+    """A geometry image or its file is malformed or does not fit the mesh."""
+
+
+# --------------------------------------------------------------------------- #
+# Rasterization
+
+
+@dataclass(frozen=True)
+class Raster:
+    """Which face covers each pixel, and where in it.
+
+    ``face : (h, w) int64`` indexes the parameterization's faces,
+    ``bary : (h, w, 3) float64`` are the barycentric coordinates of the pixel
+    centre in that face (summing to 1).
+    """
+
+    face: np.ndarray
+    bary: np.ndarray
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.face.shape
+
+    def sample(self, faces: np.ndarray, signal: np.ndarray) -> np.ndarray:
+        """Interpolate a per-vertex ``signal : (n,) or (n, c)`` to ``(h, w[, c])``."""
+        corners = faces[self.face]  # (h, w, 3)
+        values = signal[corners]  # (h, w, 3[, c])
+        if values.ndim == 3:
+            return np.einsum("hwk,hwk->hw", self.bary, values)
+        return np.einsum("hwk,hwkc->hwc", self.bary, values)
+
+
+def _pixel_coords(face_uv: np.ndarray, w: int, h: int) -> np.ndarray:
+    """``(m, 3, 2)`` corners in pixel units: x = u w, y = v (h - 1)."""
+    out = np.empty_like(face_uv)
+    out[..., 0] = face_uv[..., 0] * w
+    out[..., 1] = face_uv[..., 1] * (h - 1)
+    return out
+
+
+def rasterize(face_uv: np.ndarray, width: int, height: int) -> Raster:
+    """Find, for every pixel of a ``width x height`` grid, its face and barycentrics.
+
+    ``face_uv : (m, 3, 2)`` per-corner coordinates with u unwrapped per face
+    (:func:`common.param.unwrap_faces`).  Vectorized over (face, pixel)
+    candidate pairs from each face's bounding box, in chunks.  Raises
+    :class:`GeometryImageError` if a pixel stays uncovered (the faces do not
+    tile the rectangle).
+    """
+    if width < 2 or height < 2:
+        raise GeometryImageError(f"image must be at least 2 x 2, not {width} x {height}")
+    w, h = int(width), int(height)
+    pts = _pixel_coords(face_uv, w, h)
+    m = len(pts)
+    # Each face drawn at shifts -w, 0, +w so that the seam wraps.
+    shifts = np.array([-w, 0, w], float)
+    face_ids = np.repeat(np.arange(m), 3)
+    shift = np.tile(shifts, m)
+    lo = pts.min(axis=1)[face_ids]
+    hi = pts.max(axis=1)[face_ids]
+    j0 = np.maximum(np.ceil(lo[:, 0] + shift - 1e-6), 0).astype(np.int64)
+    j1 = np.minimum(np.floor(hi[:, 0] + shift + 1e-6), w - 1).astype(np.int64)
+    i0 = np.maximum(np.ceil(lo[:, 1] - 1e-6), 0).astype(np.int64)
+    i1 = np.minimum(np.floor(hi[:, 1] + 1e-6), h - 1).astype(np.int64)
+    nx, ny = j1 - j0 + 1, i1 - i0 + 1
+    keep = (nx > 0) & (ny > 0)
+    face_ids, shift, j0, i0, nx, ny = (a[keep] for a in (face_ids, shift, j0, i0, nx, ny))
+    counts = nx * ny
+
+    best_score = np.full(h * w, -np.inf)
+    best_face = np.full(h * w, -1, np.int64)
+    best_bary = np.zeros((h * w, 3))
+    # Chunk boundaries over candidate pairs.
+    ends = np.cumsum(counts)
+    starts = ends - counts
+    chunk_edges = np.searchsorted(ends, np.arange(0, ends[-1] if len(ends) else 0, RASTER_CHUNK))
+    chunk_edges = np.unique(np.concatenate([chunk_edges, [len(counts)]]))
+    for a, b in zip(chunk_edges[:-1], chunk_edges[1:], strict=True):
+        c = counts[a:b]
+        idx = np.repeat(np.arange(a, b), c)
+        k = np.arange(c.sum()) - np.repeat(starts[a:b] - starts[a], c)
+        jj = j0[idx] + k % nx[idx]
+        ii = i0[idx] + k // nx[idx]
+        f = face_ids[idx]
+        p = pts[f]  # (q, 3, 2)
+        x = jj - shift[idx]
+        y = ii.astype(float)
+        e1 = p[:, 1] - p[:, 0]
+        e2 = p[:, 2] - p[:, 0]
+        det = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+        dx, dy = x - p[:, 0, 0], y - p[:, 0, 1]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            b1 = (dx * e2[:, 1] - dy * e2[:, 0]) / det
+            b2 = (e1[:, 0] * dy - e1[:, 1] * dx) / det
+        b0 = 1.0 - b1 - b2
+        bary = np.stack([b0, b1, b2], axis=1)
+        score = np.where(det > 0, bary.min(axis=1), -np.inf)
+        pix = ii * w + jj
+        # Keep, per pixel, the candidate most inside its face.
+        order = np.lexsort((score, pix))
+        last = np.ones(len(order), bool)
+        last[:-1] = pix[order][1:] != pix[order][:-1]
+        sel = order[last]
+        better = score[sel] > best_score[pix[sel]]
+        sel = sel[better]
+        best_score[pix[sel]] = score[sel]
+        best_face[pix[sel]] = f[sel]
+        best_bary[pix[sel]] = bary[sel]
+    uncovered = best_score < -COVER_TOLERANCES[-1]
+    if uncovered.any():
+        raise GeometryImageError(
+            f"{int(uncovered.sum())} of {h * w} pixels lie in no face of the parameterization"
+        )
+    # Pixels on an edge or a cut may be a hair outside: clamp and renormalize.
+    best_bary = np.clip(best_bary, 0.0, None)
+    best_bary /= best_bary.sum(axis=1, keepdims=True)
+    return Raster(best_face.reshape(h, w), best_bary.reshape(h, w, 3))
+
+
+def resample(param: Parameterization, signal: np.ndarray, width: int, height: int) -> np.ndarray:
+    """A per-vertex signal on the cylinder as a ``(height, width[, c])`` image.
+
+    ``signal : (n_cut,) or (n_cut, c)``, indexed like ``param.cut.kept``.
+    """
+    raster = rasterize(param.face_uv, width, height)
+    return raster.sample(param.cut.faces, np.asarray(signal, float))
+
+
+# --------------------------------------------------------------------------- #
+# Image -> mesh
+
+
+def sample_bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Bilinear samples of ``image : (h, w, c)`` at ``uv : (k, 2)``, periodic in u.
+
+    Returns ``(k, c)``.  u in [0, 1) maps to columns (wrapping from w-1 to
+    0), v in [0, 1] to rows 0 .. h-1.
+    """
+    h, w = image.shape[:2]
+    x = np.mod(uv[:, 0], 1.0) * w
+    y = np.clip(uv[:, 1], 0.0, 1.0) * (h - 1)
+    j0 = np.floor(x).astype(np.int64)
+    i0 = np.minimum(np.floor(y).astype(np.int64), h - 2)
+    fx, fy = (x - j0)[:, None], (y - i0)[:, None]
+    j0 %= w
+    j1 = (j0 + 1) % w
+    i1 = i0 + 1
+    img = image.reshape(h, w, -1)
+    out = (
+        img[i0, j0] * (1 - fx) * (1 - fy)
+        + img[i0, j1] * fx * (1 - fy)
+        + img[i1, j0] * (1 - fx) * fy
+        + img[i1, j1] * fx * fy
+    )
+    return out.reshape((len(uv),) + image.shape[2:])
+
+
+def original_mesh_from_image(
+    image: np.ndarray, param: Parameterization, removed_positions: np.ndarray
+) -> np.ndarray:
+    """Every input vertex, back from a position image: ``(n, 3)``.
+
+    Cylinder vertices are sampled bilinearly at their own (u, v); the
+    vertices inside the two cut disks, which are not in the image, come from
+    ``removed_positions : (r, 3)``, ordered like ``param.cut.removed``.
+    """
+    n = len(param.cut.kept) + len(param.cut.removed)
+    out = np.empty((n, image.shape[2]))
+    out[param.cut.kept] = sample_bilinear(image, param.vertex_uv)
+    out[param.cut.removed] = removed_positions
+    return out
+
+
+def grid_faces(width: int, height: int) -> np.ndarray:
+    """Faces of the closed grid mesh of a ``height x width`` image, ``(2 w (h-1) + 2 w, 3)``.
+
+    Vertex ``i * w + j`` is pixel (i, j); the seam is welded (column w-1
+    joins column 0), and each cut end is capped by a fan around one extra
+    vertex: ``h * w`` for row 0, ``h * w + 1`` for row h-1.  Counter-clockwise
+    in (u, v), so outward when the parameterization preserves orientation.
+    """
+    w, h = int(width), int(height)
+    i, j = np.meshgrid(np.arange(h - 1), np.arange(w), indexing="ij")
+    p00 = i * w + j
+    p01 = i * w + (j + 1) % w
+    p10 = (i + 1) * w + j
+    p11 = (i + 1) * w + (j + 1) % w
+    quads = np.concatenate(
+        [np.stack([p00, p01, p11], -1).reshape(-1, 3), np.stack([p00, p11, p10], -1).reshape(-1, 3)]
+    )
+    jj = np.arange(w)
+    bottom = np.stack([np.full(w, h * w), (jj + 1) % w, jj], axis=1)
+    top_row = (h - 1) * w
+    top = np.stack([np.full(w, h * w + 1), top_row + jj, top_row + (jj + 1) % w], axis=1)
+    return np.concatenate([quads, bottom, top]).astype(np.int64)
+
+
+def grid_mesh(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The image's own closed mesh: ``V : (h w + 2, 3)``, ``F`` from :func:`grid_faces`.
+
+    The two cap centres are the means of the first and last rows.
+    """
+    h, w = image.shape[:2]
+    pts = image.reshape(h * w, -1)
+    caps = np.stack([image[0].mean(axis=0), image[-1].mean(axis=0)])
+    return np.concatenate([pts, caps]), grid_faces(w, h)
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals, ``(n, 3)`` (zero where undefined)."""
+    a, b, c = (vertices[faces[:, k]] for k in range(3))
+    fn = np.cross(b - a, c - a)
+    normals = np.zeros_like(vertices)
+    for k in range(3):
+        np.add.at(normals, faces[:, k], fn)
+    norm = np.linalg.norm(normals, axis=1, keepdims=True)
+    return np.divide(normals, norm, out=np.zeros_like(normals), where=norm > 0)
+
+
+def normal_map(image: np.ndarray) -> np.ndarray:
+    """``(h, w, 3) uint8``: the grid mesh's unit normals as RGB, ``(n + 1) / 2 * 255``."""
+    h, w = image.shape[:2]
+    V, F = grid_mesh(image)
+    n = vertex_normals(V, F)[: h * w].reshape(h, w, 3)
+    return np.round((n + 1.0) * 127.5).clip(0, 255).astype(np.uint8)
+
+
+# --------------------------------------------------------------------------- #
+# 16-bit geometry image
+
+
+_HEADER = struct.Struct("<4sBHH6d")
+_MAGIC = b"SGIG"
+_VERSION = 1
+_CHUNK_TYPE = b"sgHd"  # ancillary, private, safe to copy
+
+
+@dataclass(frozen=True)
+class GeometryImage:
+    """Positions quantized to 16 bits per channel, with the range in the header.
+
+    ``pixels : (h, w, 3) uint16``; a value q means
+    ``lo + q / 65535 * (hi - lo)`` per channel.
+    """
+
+    pixels: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+
+    @classmethod
+    def quantize(cls, image: np.ndarray, lo=None, hi=None) -> GeometryImage:
+        """``image : (h, w, 3) float64`` -> 16 bits; the range defaults to the image's."""
+        lo = image.reshape(-1, 3).min(axis=0) if lo is None else np.asarray(lo, float)
+        hi = image.reshape(-1, 3).max(axis=0) if hi is None else np.asarray(hi, float)
+        span = np.where(hi > lo, hi - lo, 1.0)
+        q = np.round((image - lo) / span * 65535.0).clip(0, 65535).astype(np.uint16)
+        return cls(q, lo.copy(), hi.copy())
+
+    def quantize_points(self, points: np.ndarray) -> np.ndarray:
+        """Points ``(k, 3)`` through the same quantizer (for side information)."""
+        span = np.where(self.hi > self.lo, self.hi - self.lo, 1.0)
+        q = np.round((points - self.lo) / span * 65535.0).clip(0, 65535)
+        return self.lo + q / 65535.0 * span
+
+    def positions(self) -> np.ndarray:
+        """``(h, w, 3) float64``: the dequantized positions."""
+        span = np.where(self.hi > self.lo, self.hi - self.lo, 1.0)
+        return self.lo + self.pixels.astype(float) / 65535.0 * span
+
+    def header(self) -> bytes:
+        h, w = self.pixels.shape[:2]
+        return _HEADER.pack(_MAGIC, _VERSION, w, h, *self.lo, *self.hi)
+
+    @staticmethod
+    def parse_header(data: bytes) -> tuple[int, int, np.ndarray, np.ndarray]:
+        """``(w, h, lo, hi)`` from :meth:`header` bytes; raises on anything else."""
+        if len(data) != _HEADER.size:
+            raise GeometryImageError(
+                f"geometry image header is {len(data)} bytes, expected {_HEADER.size}"
+            )
+        magic, version, w, h, *rng = _HEADER.unpack(data)
+        if magic != _MAGIC or version != _VERSION:
+            raise GeometryImageError(
+                f"not an SGI geometry image header (magic {magic!r}, version {version})"
+            )
+        return w, h, np.array(rng[:3]), np.array(rng[3:])
+
+    def to_png(self) -> bytes:
+        """A 16-bit RGB PNG, unfiltered, with the header in a private chunk."""
+        h, w = self.pixels.shape[:2]
+        rows = self.pixels.astype(">u2").reshape(h, w * 3).view(np.uint8).reshape(h, w * 6)
+        raw = np.concatenate([np.zeros((h, 1), np.uint8), rows], axis=1).tobytes()
+        ihdr = struct.pack(">IIBBBBB", w, h, 16, 2, 0, 0, 0)
+        return (
+            b"\x89PNG\r\n\x1a\n"
+            + _png_chunk(b"IHDR", ihdr)
+            + _png_chunk(_CHUNK_TYPE, self.header())
+            + _png_chunk(b"IDAT", zlib.compress(raw, 6))
+            + _png_chunk(b"IEND", b"")
+        )
+
+    @classmethod
+    def from_png(cls, data: bytes) -> GeometryImage:
+        """Inverse of :meth:`to_png`; raises :class:`GeometryImageError` on any mismatch."""
+        if data[:8] != b"\x89PNG\r\n\x1a\n":
+            raise GeometryImageError("not a PNG file")
+        pos, chunks = 8, {}
+        idat = []
+        while pos + 12 <= len(data):
+            (length,) = struct.unpack(">I", data[pos : pos + 4])
+            kind = data[pos + 4 : pos + 8]
+            body = data[pos + 8 : pos + 8 + length]
+            (crc,) = struct.unpack(">I", data[pos + 8 + length : pos + 12 + length] or b"\0" * 4)
+            if len(body) != length or zlib.crc32(kind + body) != crc:
+                raise GeometryImageError(f"PNG chunk {kind!r} is truncated or corrupt")
+            if kind == b"IDAT":
+                idat.append(body)
+            else:
+                chunks[kind] = body
+            pos += 12 + length
+            if kind == b"IEND":
+                break
+        if b"IHDR" not in chunks or _CHUNK_TYPE not in chunks or not idat:
+            raise GeometryImageError("PNG lacks IHDR, IDAT or the SGI header chunk")
+        w, h, depth, colour, _, _, interlace = struct.unpack(">IIBBBBB", chunks[b"IHDR"])
+        if (depth, colour, interlace) != (16, 2, 0):
+            raise GeometryImageError("geometry image must be 16-bit RGB, not interlaced")
+        hw, hh, lo, hi = cls.parse_header(chunks[_CHUNK_TYPE])
+        if (hw, hh) != (w, h):
+            raise GeometryImageError(f"header says {hw} x {hh}, PNG says {w} x {h}")
+        try:
+            raw = np.frombuffer(zlib.decompress(b"".join(idat)), np.uint8)
+        except zlib.error as exc:
+            raise GeometryImageError(f"PNG image data is corrupt: {exc}") from None
+        if raw.size != h * (1 + 6 * w):
+            raise GeometryImageError("PNG image data has the wrong size")
+        raw = raw.reshape(h, 1 + 6 * w)
+        if raw[:, 0].any():
+            raise GeometryImageError("only unfiltered PNG rows are supported")
+        pixels = raw[:, 1:].copy().view(">u2").reshape(h, w, 3).astype(np.uint16)
+        return cls(pixels, lo, hi)
+
+
+def _png_chunk(kind: bytes, body: bytes) -> bytes:
+    return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+
+def write_atomic(path: str | os.PathLike, data: bytes) -> None:
+    """Write bytes to ``path`` via a temporary file in the same folder and ``os.replace``."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it 0600
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def png_bytes_rgb8(image: np.ndarray) -> bytes:
+    """An 8-bit RGB (or grey) PNG of ``image : (h, w[, 3]) uint8``, via Pillow."""
+    import io
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(image)).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+# --------------------------------------------------------------------------- #
+# The baseline GI end to end
+
+
+@dataclass
+class GIResult:
+    """A lossless (16-bit) geometry image of a mesh and what it reconstructs."""
+
+    gi: GeometryImage
+    positions: np.ndarray  # (h, w, 3) dequantized
+    reconstruction: np.ndarray  # (n, 3) every input vertex
+    removed_positions: np.ndarray  # (r, 3) quantized side information
+
+
+def geometry_image(
+    param: Parameterization, unit_vertices: np.ndarray, width: int, height: int
+) -> GIResult:
+    """The conventional 16-bit geometry image of a parameterized mesh.
+
+    ``unit_vertices : (n, 3)`` all input vertices in unit-cube units.  The
+    quantizer's range covers the image and the cut-disk vertices, which are
+    carried through the same quantizer.
+    """
+    image = resample(param, unit_vertices[param.cut.kept], width, height)
+    removed = unit_vertices[param.cut.removed]
+    pts = np.concatenate([image.reshape(-1, 3), removed])
+    gi = GeometryImage.quantize(image, pts.min(axis=0), pts.max(axis=0))
+    positions = gi.positions()
+    removed_q = gi.quantize_points(removed)
+    recon = original_mesh_from_image(positions, param, removed_q)
+    return GIResult(gi, positions, recon, removed_q)

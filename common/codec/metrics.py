@@ -1,0 +1,254 @@
+"""Error measures of section 4 of the paper, used by every study.
+
+All of them compare two meshes with the same connectivity, vertex by vertex,
+in unit-cube units: pass the original's :class:`~common.mesh.Normalization`
+so that both meshes are scaled the same way.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sgi.codec.laplacian import stiffness_matrix
+
+
+def rms_error(reference: np.ndarray, other: np.ndarray) -> float:
+    """d_r: root-mean-square vertex distance, ``sqrt(mean_i |v_i - v'_i|^2)``.
+
+    ``reference, other : (n, 3) float64`` in the same units.
+    """
+    reference, other = np.asarray(reference, float), np.asarray(other, float)
+    if reference.shape != other.shape:
+        raise ValueError(f"shapes differ: {reference.shape} vs {other.shape}")
+    return float(np.sqrt(np.mean(np.sum((reference - other) ** 2, axis=1))))
+
+
+def cotangent_laplacian_vectors(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """``K v``: the cotangent-Laplacian vector of every vertex, ``(n, 3) float64``.
+
+    ``(K v)_i = 1/2 sum_j (cot a_ij + cot b_ij)(v_i - v_j) = A_i (2 H n)_i``, the
+    mean-curvature normal integrated over the vertex's area.
+    """
+    return stiffness_matrix(vertices, faces) @ vertices
+
+
+def mean_curvature_error(reference: np.ndarray, other: np.ndarray, faces: np.ndarray) -> float:
+    """d_H: RMS difference of the cotangent-Laplacian vectors of both meshes.
+
+    Each mesh's Laplacian is built from its own geometry on the shared
+    ``faces : (m, 3) int64``.  We compare ``K v`` (the area-integrated
+    mean-curvature normal) rather than the pointwise ``M^{-1} K v``: the
+    pointwise one grows like 1 / (edge length) and puts 10 log10(1/d_H) far
+    below zero on unit-cube models, while ``K v`` gives the 20-40 dB scale of
+    the paper's Table 1 (35.8 dB, i.e. d_H = 2.6e-4, for Bimba).  The
+    pointwise vector is :func:`common.laplacian.mean_curvature_normal`.
+    """
+    a = cotangent_laplacian_vectors(np.asarray(reference, float), faces)
+    b = cotangent_laplacian_vectors(np.asarray(other, float), faces)
+    return rms_error(a, b)
+
+
+def psnr(d_r: float) -> float:
+    """``20 log10(1 / d_r)`` in dB, for d_r in unit-cube units (inf when exact)."""
+    return float("inf") if d_r == 0 else float(20 * np.log10(1.0 / d_r))
+
+
+def curvature_db(d_h: float) -> float:
+    """``10 log10(1 / d_H)`` in dB, the figure of the paper's Table 1."""
+    return float("inf") if d_h == 0 else float(10 * np.log10(1.0 / d_h))
+
+
+def compare(reference_unit: np.ndarray, other_unit: np.ndarray, faces: np.ndarray) -> dict:
+    """All four figures for two unit-cube vertex arrays on the same faces."""
+    d_r = rms_error(reference_unit, other_unit)
+    d_h = mean_curvature_error(reference_unit, other_unit, faces)
+    return {"d_r": d_r, "d_H": d_h, "psnr_db": psnr(d_r), "curvature_db": curvature_db(d_h)}
+
+
+# --------------------------------------------------------------------------- #
+# Connectivity-free: distances between surfaces from points sampled on both
+#
+# The measures above need the two meshes to share their faces; a decimated
+# Draco mesh or a grid mesh does not.  These compare the surfaces themselves:
+# points are sampled uniformly by area on each, and each point's exact
+# distance to the other surface (the nearest point of the nearest triangle) is
+# taken, both ways.
+
+
+def sample_surface(
+    vertices: np.ndarray, faces: np.ndarray, count: int, rng: np.random.Generator
+) -> np.ndarray:
+    """``(count, 3) float64`` points uniform by area on the triangles.
+
+    A face is drawn with probability proportional to its area, then a point
+    uniform in it by the folded square-root-free map: ``(r1, r2)`` uniform in
+    the unit square, folded into the triangle ``r1 + r2 <= 1``.
+    """
+    V = np.asarray(vertices, dtype=np.float64)
+    F = np.asarray(faces, dtype=np.int64)
+    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    areas = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    total = areas.sum()
+    if not (np.isfinite(total) and total > 0):
+        raise ValueError("the surface has no area to sample")
+    picked = rng.choice(len(F), size=count, p=areas / total)
+    r = rng.random((count, 2))
+    fold = r.sum(axis=1) > 1.0
+    r[fold] = 1.0 - r[fold]
+    a, b, c = a[picked], b[picked], c[picked]
+    return a + r[:, :1] * (b - a) + r[:, 1:] * (c - a)
+
+
+def closest_points_on_triangles(
+    points: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray
+) -> np.ndarray:
+    """``(k, 3)``: the point of triangle ``(a_i, b_i, c_i)`` nearest to ``points_i``.
+
+    All inputs ``(k, 3) float64``, one triangle per point.  The Voronoi-region
+    case analysis of the triangle (vertex, edge or face region, decided by the
+    barycentric signs), vectorized; degenerate triangles fall to their edges.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    ab, ac, ap = b - a, c - a, p - a
+    d1, d2 = _dot(ab, ap), _dot(ac, ap)
+    bp = p - b
+    d3, d4 = _dot(ab, bp), _dot(ac, bp)
+    cp = p - c
+    d5, d6 = _dot(ab, cp), _dot(ac, cp)
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+    out = np.empty_like(p)
+    done = np.zeros(len(p), dtype=bool)
+
+    def take(mask, value):
+        mask = mask & ~done
+        out[mask] = value[mask] if value.ndim == 2 else value
+        done[mask] = True
+
+    with np.errstate(divide="ignore", invalid="ignore"):
+        take((d1 <= 0) & (d2 <= 0), a)
+        take((d3 >= 0) & (d4 <= d3), b)
+        take((d6 >= 0) & (d5 <= d6), c)
+        t = d1 / (d1 - d3)
+        take((vc <= 0) & (d1 >= 0) & (d3 <= 0), a + t[:, None] * ab)
+        t = d2 / (d2 - d6)
+        take((vb <= 0) & (d2 >= 0) & (d6 <= 0), a + t[:, None] * ac)
+        t = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        take((va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0), b + t[:, None] * (c - b))
+        denom = va + vb + vc
+        v, w = vb / denom, vc / denom
+        inside = a + v[:, None] * ab + w[:, None] * ac
+    rest = ~done
+    out[rest] = inside[rest]
+    # Only a zero-length edge or zero-area triangle gives 0/0 above; its
+    # nearest point is on its (remaining) edges.
+    bad = ~np.all(np.isfinite(out), axis=1)
+    if np.any(bad):
+        out[bad] = _nearest_on_edges(p[bad], a[bad], b[bad], c[bad])
+    return out
+
+
+def _dot(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    return np.einsum("ij,ij->i", x, y)
+
+
+def _nearest_on_segment(p, a, b):
+    ab = b - a
+    length2 = _dot(ab, ab)
+    t = np.divide(_dot(p - a, ab), length2, out=np.zeros(len(p)), where=length2 > 0)
+    return a + np.clip(t, 0.0, 1.0)[:, None] * ab
+
+
+def _nearest_on_edges(p, a, b, c):
+    candidates = np.stack(
+        [_nearest_on_segment(p, a, b), _nearest_on_segment(p, b, c), _nearest_on_segment(p, c, a)]
+    )
+    d = np.linalg.norm(candidates - p[None], axis=2)
+    return candidates[np.argmin(d, axis=0), np.arange(len(p))]
+
+
+def point_surface_distances(
+    points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, candidates: int = 8
+) -> np.ndarray:
+    """``(k,) float64``: the exact distance of each point to the surface ``(vertices, faces)``.
+
+    The triangles are grouped by their radius ``R`` (largest centroid-to-
+    corner distance, groups a factor 4 apart).  In each group a KD-tree of
+    the centroids gives each point its ``candidates`` nearest triangles and
+    their exact distances (:func:`closest_points_on_triangles`).  The best
+    distance so far is exact for the group once it is no farther than
+    ``c_k - R_group``, ``c_k`` the k-th centroid distance (no triangle beyond
+    can come closer); the points where it is not are redone with four times
+    as many candidates, until it is or the whole group was tried.  Grouping
+    keeps a few large triangles from making the bound useless for all.
+    """
+    from scipy.spatial import cKDTree
+
+    p = np.asarray(points, dtype=np.float64)
+    V = np.asarray(vertices, dtype=np.float64)
+    F = np.asarray(faces, dtype=np.int64)
+    tri = V[F]  # (m, 3, 3)
+    centroids = tri.mean(axis=1)
+    radii = np.max(np.linalg.norm(tri - centroids[:, None], axis=2), axis=1)
+    scale = max(float(radii.max()), 1e-300)
+    group = np.floor(np.log(np.maximum(radii, scale * 1e-6) / scale) / np.log(4.0)).astype(int)
+    best = np.full(len(p), np.inf)
+    for g in np.unique(group)[::-1]:  # small triangles (most of them) first
+        rows = np.flatnonzero(group == g)
+        g_tri, g_radius = tri[rows], float(radii[rows].max())
+        tree = cKDTree(centroids[rows])
+        todo = np.arange(len(p))
+        k, tried = min(candidates, len(rows)), 0
+        while todo.size:
+            centroid_d, nearest = tree.query(p[todo], k=k)
+            centroid_d = centroid_d.reshape(len(todo), k)
+            nearest = nearest.reshape(len(todo), k)
+            q_points = p[todo]
+            for j in range(tried, k):  # the nearer ones were measured in the last round
+                t = g_tri[nearest[:, j]]
+                q = closest_points_on_triangles(q_points, t[:, 0], t[:, 1], t[:, 2])
+                best[todo] = np.minimum(best[todo], np.linalg.norm(q - q_points, axis=1))
+            if k == len(rows):
+                break
+            todo = todo[best[todo] > centroid_d[:, -1] - g_radius]
+            k, tried = min(4 * k, len(rows)), k
+    return best
+
+
+def surface_distance(
+    vertices_a: np.ndarray,
+    faces_a: np.ndarray,
+    vertices_b: np.ndarray,
+    faces_b: np.ndarray,
+    rng: np.random.Generator,
+    samples: int = 20000,
+) -> dict:
+    """Symmetric point-to-surface RMS and Hausdorff distance between two surfaces.
+
+    ``samples`` points uniform by area on each surface
+    (:func:`sample_surface`, drawn from ``rng``), each one's exact distance
+    to the other surface (:func:`point_surface_distances`).  Both surfaces
+    must be in the same units (pass unit-cube coordinates for unit-cube
+    figures); they need not share vertices or faces.
+
+    Returns
+    -------
+    dict with ``p2s_rms`` = sqrt of the mean squared distance over both
+    sample sets, ``hausdorff`` = the largest distance either way (a sampled
+    lower bound of the true Hausdorff distance), and the one-sided
+    ``rms_ab``, ``rms_ba``, ``max_ab``, ``max_ba`` (``ab``: from points on
+    a to surface b).
+    """
+    pa = sample_surface(vertices_a, faces_a, samples, rng)
+    pb = sample_surface(vertices_b, faces_b, samples, rng)
+    d_ab = point_surface_distances(pa, vertices_b, faces_b)
+    d_ba = point_surface_distances(pb, vertices_a, faces_a)
+    return {
+        "p2s_rms": float(np.sqrt(0.5 * (np.mean(d_ab**2) + np.mean(d_ba**2)))),
+        "hausdorff": float(max(d_ab.max(), d_ba.max())),
+        "rms_ab": float(np.sqrt(np.mean(d_ab**2))),
+        "rms_ba": float(np.sqrt(np.mean(d_ba**2))),
+        "max_ab": float(d_ab.max()),
+        "max_ba": float(d_ba.max()),
+    }

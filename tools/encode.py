@@ -1,0 +1,349 @@
+"""``sgi encode MESH -o MODEL.sgi``: a spectral geometry image (or a GI) in one file."""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from pathlib import Path
+
+from sgi.codec import model as codec
+from sgi.codec.constants import FILE_TILE_SIZE
+from sgi.codec.container import Container
+from sgi.codec.geometry_image import write_atomic
+from sgi.codec.laplacian import MASS_KINDS
+from sgi.codec.metrics import compare
+from sgi.codec.spectrum import DENSE_LIMIT, manifold_harmonics
+from sgi.errors import SGIError, SpectrumError
+from sgi.progress import Progress
+from sgi.tools.arguments import add_cache_argument
+from sgi.tools.param import add_cut_arguments, parameterize_from_args
+
+#: Eigenfunctions computed by default above DENSE_LIMIT vertices (below it a
+#: dense solve gives all of them at the same cost).
+DEFAULT_BANDED_M = 1000
+#: Tolerances by layer count when --eps is not given (the paper's Fig. 4 and Fig. 8).
+DEFAULT_EPS = {1: [], 2: [0.0075], 3: [0.04, 0.01]}
+#: Layers when neither --layers, --eps nor --res say.  Measured on spot (untiled,
+#: d_H at 0.2 / 0.4 / 0.8 bpp of a 256 x 256 top layer, split search of 8 steps):
+#: 2 layers eps 0.0075 at 128/256: 5.13 / 3.27 / 2.44e-3; 3 layers 0.04, 0.01 at
+#: 128/128/256: 6.43 / 4.82 / 2.95e-3; 2 layers at eps 0.005, 0.01, 0.04: 3.23,
+#: 3.42, 4.33e-3 at 0.4 bpp; 3 layers 0.02, 0.0075: 4.21e-3; GI 256: 4.99 / 2.95
+#: / 2.33e-3.  Every extra layer is one more codestream (141 header bytes) and
+#: one more share the split search must guess; the best SGI still trails GI.
+DEFAULT_LAYERS = 2
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "encode",
+        help="encode a mesh as a spectral geometry image (or a geometry image) in a .sgi file",
+        description=(
+            "Parameterize MESH, split its geometry into spectral layers by the tolerance rule "
+            "(SGI_1 = M_1, SGI_i = M_i - M_{i-1}, SGI_l = M - M_{l-1}; the paper, section 3.3), "
+            "resample each layer at its own resolution, quantize it to 16 bits per channel and "
+            "code it as one rate-controlled JPEG 2000 codestream. The budget (--bpp: bits of all "
+            "layers per pixel of the highest-resolution layer, or --bytes) is shared between "
+            "the layers by searching the split of least d_H. With --gi, the conventional "
+            "geometry image instead (one layer, no eigen-solve). Every encode is checked to be "
+            "within 5% of its byte target and to decode at a plausible PSNR."
+        ),
+    )
+    add_cut_arguments(p)
+    p.add_argument("-o", "--output", required=True, metavar="MODEL.sgi", help="file to write")
+    p.add_argument("--gi", action="store_true", help="the conventional geometry image baseline")
+    p.add_argument(
+        "--layers",
+        type=int,
+        help=f"number of SGI layers l (default: one more than --eps, else one per --res, else "
+        f"{DEFAULT_LAYERS}; not with --gi)",
+    )
+    p.add_argument(
+        "--eps",
+        type=float,
+        nargs="+",
+        metavar="EPS",
+        help="the l-1 tolerances eps_1 > ... in unit-cube units (default 0.0075 for 2 layers "
+        "as in the paper's Fig. 8, 0.04 0.01 for 3 as in its Fig. 4)",
+    )
+    p.add_argument(
+        "--res",
+        nargs="+",
+        metavar="N|WxH",
+        help="SGI: one resolution per layer, N (square) or WxH (default 128 256 for 2 layers, "
+        "128 128 256 for 3); "
+        "--gi: W H, N or WxH (default 256 256)",
+    )
+    budget = p.add_mutually_exclusive_group()
+    budget.add_argument(
+        "--bpp",
+        type=float,
+        help="bits of all layers per pixel of the highest-resolution layer (default 0.4)",
+    )
+    budget.add_argument("--bytes", type=int, help="byte budget of all layer codestreams")
+    p.add_argument(
+        "--tile-size",
+        type=int,
+        default=FILE_TILE_SIZE,
+        help=f"JPEG 2000 tile side, 0 for one tile per layer (default {FILE_TILE_SIZE}: a file "
+        "loses nothing in transit; tiles cost rate, see common/constants.py)",
+    )
+    p.add_argument(
+        "--split",
+        type=float,
+        nargs="+",
+        metavar="SHARE",
+        help="fix each layer's share of the budget (adding up to 1; 0 drops a layer) "
+        "instead of searching",
+    )
+    p.add_argument(
+        "--split-steps",
+        type=int,
+        default=codec.DEFAULT_SPLIT_STEPS,
+        help="the split search tries shares in multiples of 1/STEPS "
+        f"(default {codec.DEFAULT_SPLIT_STEPS})",
+    )
+    p.add_argument(
+        "--m-max",
+        type=int,
+        help=f"eigenfunctions to compute (default: all up to {DENSE_LIMIT} vertices, "
+        f"else {DEFAULT_BANDED_M})",
+    )
+    p.add_argument(
+        "--grid-only",
+        action="store_true",
+        help="write only the layers and their ranges (no faces, image coordinates or cut-disk "
+        "values): a smaller file that decodes to the grid mesh of the top layer's image",
+    )
+    p.add_argument("--mass", choices=MASS_KINDS, default="barycentric", help="lumped mass matrix")
+    add_cache_argument(p)
+    p.add_argument("--quiet", action="store_true", help="no progress or report on stderr")
+    p.set_defaults(func=run)
+
+
+def parse_resolutions(tokens: list[str] | None, layers: int, gi: bool) -> list[tuple[int, int]]:
+    """``--res`` tokens to one ``(width, height)`` per layer; :class:`SGIError` if malformed."""
+    if tokens is None:
+        tokens = ["256", "256"] if gi else ["128", "128", "256"][-layers:] if layers <= 3 else None
+        if tokens is None:
+            raise SGIError(f"give --res for {layers} layers")
+    if gi and len(tokens) == 2 and all("x" not in t for t in tokens):
+        tokens = [f"{tokens[0]}x{tokens[1]}"]
+    out = []
+    for token in tokens:
+        parts = token.lower().split("x")
+        try:
+            w, h = (int(parts[0]), int(parts[0])) if len(parts) == 1 else map(int, parts)
+        except ValueError:
+            raise SGIError(f"--res: {token!r} is not N or WxH") from None
+        if not (8 <= w <= 8192 and 8 <= h <= 8192):
+            raise SGIError(f"--res: {token} must be between 8 and 8192 pixels a side")
+        out.append((w, h))
+    want = 1 if gi else layers
+    if len(out) != want:
+        raise SGIError(f"--res needs {want} resolution{'s' * (want > 1)}, got {len(out)}")
+    return out
+
+
+def check_output_file(path: str, suffix: str | None = None) -> Path:
+    """Refuse (before any work) an output that is a directory or has no parent directory."""
+    out = Path(path)
+    if out.is_dir():
+        raise SGIError(f"{path}: is a directory")
+    if not out.resolve().parent.is_dir():
+        raise SGIError(f"{path}: directory {out.resolve().parent} does not exist")
+    if suffix is not None and out.suffix.lower() != suffix:
+        raise SGIError(f"{path}: expected a {suffix} file name")
+    return out
+
+
+def _check_args(args) -> None:
+    if args.layers is None:
+        if args.gi:
+            args.layers = 1
+        elif args.eps:
+            args.layers = len(args.eps) + 1
+        elif args.res:
+            args.layers = len(args.res)
+        else:
+            args.layers = DEFAULT_LAYERS
+    if args.gi:
+        args.layers = 1
+        if args.eps:
+            raise SGIError("--eps: a GI has no spectral layers")
+        if args.split is not None and len(args.split) != 1:
+            raise SGIError("--split: a GI has one layer")
+    else:
+        if not 1 <= args.layers <= 8:
+            raise SGIError(f"--layers must be 1..8, not {args.layers}")
+        if args.eps is None:
+            args.eps = DEFAULT_EPS.get(args.layers)
+            if args.eps is None:
+                raise SGIError(f"give --eps: {args.layers - 1} tolerances for {args.layers} layers")
+        if len(args.eps) != args.layers - 1:
+            raise SGIError(
+                f"--layers {args.layers} needs {args.layers - 1} tolerances, got {len(args.eps)}"
+            )
+        if any(not (math.isfinite(e) and e > 0) for e in args.eps):
+            raise SGIError(f"--eps must be positive and finite, got {args.eps}")
+    if args.tile_size < 0:
+        raise SGIError(f"--tile-size must be >= 0, not {args.tile_size}")
+    if args.split_steps < 1 or args.split_steps > 32:
+        raise SGIError(f"--split-steps must be 1..32, not {args.split_steps}")
+    if args.bytes is not None and args.bytes < 1:
+        raise SGIError(f"--bytes must be positive, not {args.bytes}")
+    if args.bpp is not None and not (math.isfinite(args.bpp) and args.bpp > 0):
+        raise SGIError(f"--bpp must be positive and finite, not {args.bpp}")
+
+
+def run(args):
+    _check_args(args)
+    out = check_output_file(args.output)
+    resolutions = parse_resolutions(args.res, args.layers, args.gi)
+    quiet = args.quiet
+    stages = {}
+    start = time.perf_counter()
+    mesh, param = parameterize_from_args(args, quiet)
+    stages["parameterization"] = time.perf_counter() - start
+    basis, tolerances = None, []
+    if not args.gi and args.layers > 1:
+        m = args.m_max or (
+            mesh.n_vertices
+            if mesh.n_vertices <= DENSE_LIMIT
+            else min(DEFAULT_BANDED_M, mesh.n_vertices)
+        )
+        if not 1 <= m <= mesh.n_vertices:
+            raise SGIError(f"--m-max must be 1..{mesh.n_vertices}, not {m}")
+        t = time.perf_counter()
+        progress = Progress("eigen-solve", enabled=not quiet)
+        basis = manifold_harmonics(
+            mesh, m, mass=args.mass, cache_dir=args.cache_dir, progress=progress
+        )
+        progress.done(f"{basis.size} eigenpairs" + (" (cached)" if basis.cached else ""))
+        stages["eigen_solve"] = time.perf_counter() - t
+        tolerances = args.eps
+    t = time.perf_counter()
+    try:
+        prepared = codec.prepare_model(mesh, param, resolutions, basis, tolerances, mass=args.mass)
+    except SpectrumError as exc:
+        if basis is None or basis.size >= mesh.n_vertices:
+            raise
+        raise SpectrumError(f"{exc} (--m-max; computed {basis.size})") from None
+    stages["layers"] = time.perf_counter() - t
+    target = codec.budget_bytes(
+        prepared, bpp=None if args.bytes else (args.bpp or 0.4), nbytes=args.bytes
+    )
+    t = time.perf_counter()
+    progress = Progress("jpeg 2000", enabled=not quiet)
+    encoded = codec.encode_model(
+        prepared,
+        target,
+        tile_size=args.tile_size or None,
+        split=args.split,
+        split_steps=args.split_steps,
+        progress=progress,
+    )
+    progress.done(f"{encoded.search.encodes} layer encodes, split {encoded.split}")
+    stages["jpeg2000"] = time.perf_counter() - t
+    t = time.perf_counter()
+    container = codec.to_container(encoded, grid_only=args.grid_only)
+    data = bytes(container)
+    write_atomic(out, data)
+    stages["container"] = time.perf_counter() - t
+    # What the decoder will produce is what the encoder measured: check it.
+    decoded = codec.decode_container(Container.parse(data))
+    if args.grid_only:
+        # The grid mesh shares no connectivity with the input: d_r and d_H are
+        # those of the layers decoded at the input's vertices, the surface
+        # distance that of the grid mesh the file decodes to.
+        figures = compare(mesh.unit_vertices, encoded.vertices, mesh.faces)
+        figures.update(grid_surface_figures(mesh, decoded))
+    else:
+        figures = compare(mesh.unit_vertices, decoded.vertices, mesh.faces)
+    result = summary(args.mesh, str(out), encoded, len(data), figures)
+    result["grid_only"] = bool(args.grid_only)
+    result["seconds"] = stages
+    if not quiet:
+        print(describe(result), file=sys.stderr)
+    return result
+
+
+def grid_surface_figures(mesh, decoded: codec.DecodedModel, samples: int = 20000) -> dict:
+    """Surface distance (unit cube, seed 0) of a grid-only decode to the input mesh."""
+    import numpy as np
+
+    from sgi.codec.metrics import surface_distance
+
+    V = mesh.normalization.to_unit(decoded.normalization.from_unit(decoded.vertices))
+    d = surface_distance(
+        mesh.unit_vertices, mesh.faces, V, decoded.faces, np.random.default_rng(0), samples
+    )
+    return {"p2s_rms": d["p2s_rms"], "hausdorff": d["hausdorff"]}
+
+
+def summary(mesh_name: str, path: str, encoded: codec.EncodedModel, file_bytes: int, figures):
+    """The JSON report of an encode."""
+    p = encoded.prepared
+    layers = []
+    for k, (e, (w, h)) in enumerate(zip(encoded.encodings, p.resolutions, strict=True)):
+        layers.append(
+            {
+                "layer": k + 1,
+                "width": w,
+                "height": h,
+                "eps": p.tolerances[k] if k < len(p.tolerances) else None,
+                "m": p.counts[k] if k < len(p.counts) else None,
+                "share": encoded.split[k],
+                "bytes": 0 if e is None else len(e.codestream),
+                "target_bytes": 0 if e is None else e.target_bytes,
+                "psnr_db": None if e is None else e.psnr_db,
+                "allocation": None if e is None else e.allocation,
+            }
+        )
+    return {
+        "mesh": mesh_name,
+        "output": path,
+        "kind": p.kind,
+        "vertices": p.mesh.n_vertices,
+        "eigenfunctions": p.counts,
+        "tolerances": p.tolerances,
+        "tile_size": encoded.tile_size,
+        "target_bytes": encoded.target_bytes,
+        "layer_bytes": encoded.layer_bytes,
+        "size_error": encoded.layer_bytes / encoded.target_bytes - 1.0,
+        "pixels": p.top_pixels,
+        "bpp": encoded.bpp,
+        "file_bytes": file_bytes,
+        "side_info_bytes": file_bytes - encoded.layer_bytes,
+        "split": encoded.split,
+        "split_search": {
+            "steps": encoded.search.steps,
+            "encodes": encoded.search.encodes,
+            "tried": encoded.search.tried,
+            "failed": len(encoded.search.failed),
+        },
+        "layers": layers,
+        **figures,
+    }
+
+
+def describe(result: dict) -> str:
+    layers = ", ".join(
+        f"{x['width']}x{x['height']}"
+        + (f" m={x['m']}" if x["m"] is not None else "")
+        + f" {x['bytes']} B"
+        for x in result["layers"]
+    )
+    return (
+        f"{result['output']}: {result['kind'].upper()} [{layers}], {result['layer_bytes']} layer "
+        f"bytes of {result['target_bytes']} ({result['bpp']:.3f} bpp, split "
+        f"{[round(s, 3) for s in result['split']]}), file {result['file_bytes']} bytes; "
+        f"d_r {result['d_r']:.3e} ({result['psnr_db']:.2f} dB), d_H {result['d_H']:.3e} "
+        f"({result['curvature_db']:.2f} dB)"
+        + (
+            f"; grid-only: grid mesh p2s RMS {result['p2s_rms']:.3e}, Hausdorff "
+            f"{result['hausdorff']:.3e}"
+            if result.get("grid_only")
+            else ""
+        )
+    )

@@ -1,0 +1,461 @@
+"""``sgi study rd MESH --out DIR``: rate-distortion of GI against SGI (the paper's Fig. 7 and 8).
+
+One parameterization and one eigen-solve serve every configuration; each
+configuration is encoded at every budget with the split search of
+:func:`common.codec.encode_model`, and its decode measured against the mesh
+(d_r and PSNR, d_H and 10 log10(1/d_H)).
+
+Every codec is also measured with one figure that needs no shared
+connectivity (:func:`common.metrics.surface_distance`: symmetric
+point-to-surface RMS and Hausdorff distance from area-weighted samples on
+both surfaces, unit-cube units, seeded): GI and SGI decoded at the input's
+vertices, their grid mesh (what a grid-only file decodes to, ``grid_*``),
+and the baseline a user would pick instead, Draco on the decimated original
+(:func:`common.draco.encode_to_budget`), whose whole file gets the same
+byte budget as the layers.  Writes ``rd.csv``, ``rd_psnr.png``,
+``rd_dH.png``, ``rd_p2s.png`` and ``strip.png`` (renders at three budgets)
+into DIR.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import sys
+import time
+
+import numpy as np
+
+from sgi.codec import model as codec
+from sgi.codec.constants import FILE_TILE_SIZE
+from sgi.codec.geometry_image import grid_mesh, png_bytes_rgb8
+from sgi.codec.metrics import compare, surface_distance
+from sgi.codec.spectrum import DENSE_LIMIT, manifold_harmonics
+from sgi.errors import SGIError
+from sgi.files import staged_output
+from sgi.progress import Progress
+from sgi.tools.arguments import add_cache_argument
+from sgi.tools.param import add_cut_arguments, parameterize_from_args
+from sgi.tools.studies import draco
+from sgi.tools.studies import table1 as study_table1
+
+#: The paper's Fig. 8: GI 512 x 512 and two 2-layer SGIs with eps_1 = 0.0075.
+DEFAULT_CONFIGS = ("gi:512", "sgi:0.0075:256/512", "sgi:0.0075:512/512")
+DEFAULT_BPP = (0.1, 0.2, 0.4, 0.8, 1.4, 2.0)
+CSV_FIELDS = (
+    "mesh",
+    "config",
+    "kind",
+    "bpp_target",
+    "target_bytes",
+    "layer_bytes",
+    "bpp",
+    "split",
+    "d_r",
+    "psnr_db",
+    "d_H",
+    "curvature_db",
+    "p2s_rms",
+    "hausdorff",
+    "file_bytes",
+    "grid_p2s_rms",
+    "grid_hausdorff",
+    "grid_file_bytes",
+    "draco_bits",
+    "draco_faces",
+    "encodes",
+    "seconds",
+    "error",
+)
+
+
+def register(sub) -> None:
+    study = sub.add_parser(
+        "study",
+        help="studies: rd (rate-distortion, Fig. 7 and 8), table1 (loss and protection, Table 1)",
+        description="The paper's experiments, each writing CSV, tables and plots into --out.",
+    )
+    studies = study.add_subparsers(dest="study", required=True, metavar="STUDY")
+    p = studies.add_parser(
+        "rd",
+        help="rate-distortion of GI against SGI (the paper's Fig. 7 and 8)",
+        description=(
+            "Encode MESH as every configuration at every budget (bits of all layers per "
+            "pixel of the top layer), decode, and measure d_r, PSNR, d_H and 10 log10(1/d_H) "
+            "against MESH. Configurations are gi:N[xM] or sgi:EPS[,EPS...]:R1/R2/... (R as N "
+            "or WxH). Writes rd.csv, rd_psnr.png, rd_dH.png and strip.png (renders at the "
+            "lowest, a middle and the highest budget) into --out."
+        ),
+    )
+    add_cut_arguments(p)
+    p.add_argument("--out", required=True, metavar="DIR", help="directory for CSV and plots")
+    p.add_argument(
+        "--configs",
+        nargs="+",
+        default=list(DEFAULT_CONFIGS),
+        metavar="CONFIG",
+        help=f"configurations (default {' '.join(DEFAULT_CONFIGS)})",
+    )
+    p.add_argument(
+        "--bpp",
+        type=float,
+        nargs="+",
+        default=list(DEFAULT_BPP),
+        help=f"budgets in bits per pixel (default {' '.join(map(str, DEFAULT_BPP))})",
+    )
+    p.add_argument(
+        "--tile-size",
+        type=int,
+        default=FILE_TILE_SIZE,
+        help=f"JPEG 2000 tile side, 0 for one tile per layer (default {FILE_TILE_SIZE}; "
+        "the streaming slices use 128)",
+    )
+    p.add_argument(
+        "--split-steps",
+        type=int,
+        default=4,
+        help="split search in multiples of 1/STEPS of the budget (default 4)",
+    )
+    p.add_argument("--m-max", type=int, help="eigenfunctions to compute (default as `sgi encode`)")
+    add_cache_argument(p)
+    p.add_argument(
+        "--no-draco", action="store_true", help="skip the Draco baseline (decimated original)"
+    )
+    p.add_argument(
+        "--draco-bits",
+        type=int,
+        nargs="+",
+        default=list(draco.DEFAULT_QUANTIZATION_BITS),
+        metavar="BITS",
+        help="Draco quantization bits to search (default "
+        f"{' '.join(map(str, draco.DEFAULT_QUANTIZATION_BITS))})",
+    )
+    p.add_argument(
+        "--samples",
+        type=int,
+        default=20000,
+        help="surface samples a side for the point-to-surface figures (default 20000)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the surface samples (default 0)")
+    p.add_argument("--no-renders", action="store_true", help="skip strip.png")
+    p.set_defaults(func=run)
+    study_table1.register(studies)
+
+
+def parse_config(text: str) -> dict:
+    """``gi:512``, ``gi:366x600``, ``sgi:0.0075:256/512`` -> a configuration dict."""
+
+    def res(token: str) -> tuple[int, int]:
+        parts = token.lower().split("x")
+        try:
+            w, h = (int(parts[0]),) * 2 if len(parts) == 1 else tuple(map(int, parts))
+        except ValueError:
+            raise SGIError(f"--configs {text!r}: {token!r} is not N or WxH") from None
+        if not (8 <= w <= 8192 and 8 <= h <= 8192):
+            raise SGIError(f"--configs {text!r}: {token} out of 8..8192")
+        return w, h
+
+    fields = text.split(":")
+    if fields[0] == "gi" and len(fields) == 2:
+        return {"name": f"GI-{fields[1]}", "kind": "gi", "eps": [], "res": [res(fields[1])]}
+    if fields[0] == "sgi" and len(fields) == 3:
+        try:
+            eps = [float(e) for e in fields[1].split(",")]
+        except ValueError:
+            raise SGIError(f"--configs {text!r}: tolerances must be numbers") from None
+        resolutions = [res(r) for r in fields[2].split("/")]
+        if len(resolutions) != len(eps) + 1:
+            raise SGIError(f"--configs {text!r}: {len(eps) + 1} layers need as many resolutions")
+        if any(not (math.isfinite(e) and e > 0) for e in eps):
+            raise SGIError(f"--configs {text!r}: tolerances must be positive")
+        return {"name": f"SGI-{fields[2]}", "kind": "sgi", "eps": eps, "res": resolutions}
+    raise SGIError(f"--configs {text!r}: expected gi:N or sgi:EPS:R1/R2")
+
+
+def run(args):
+    configs = [parse_config(c) for c in args.configs]
+    if any(not (math.isfinite(b) and b > 0) for b in args.bpp):
+        raise SGIError(f"--bpp must be positive, got {args.bpp}")
+    if not 1 <= args.split_steps <= 32:
+        raise SGIError(f"--split-steps must be 1..32, not {args.split_steps}")
+    if args.tile_size < 0:
+        raise SGIError(f"--tile-size must be >= 0, not {args.tile_size}")
+    if not 100 <= args.samples <= 10**6:
+        raise SGIError(f"--samples must be 100..1000000, not {args.samples}")
+    if any(not 4 <= b <= 24 for b in args.draco_bits):
+        raise SGIError(f"--draco-bits must be 4..24, got {args.draco_bits}")
+    budgets = sorted(set(args.bpp))
+    with staged_output(args.out) as scratch:
+        mesh, param = parameterize_from_args(args)
+        basis = None
+        if any(c["kind"] == "sgi" for c in configs):
+            m = args.m_max or (mesh.n_vertices if mesh.n_vertices <= DENSE_LIMIT else 1000)
+            progress = Progress("eigen-solve")
+            basis = manifold_harmonics(
+                mesh, min(m, mesh.n_vertices), cache_dir=args.cache_dir, progress=progress
+            )
+            progress.done(f"{basis.size} eigenpairs" + (" (cached)" if basis.cached else ""))
+        rows, decodes = [], {}
+        progress = Progress("rd study")
+        total = len(configs) * len(budgets)
+        for ci, config in enumerate(configs):
+            prepared = codec.prepare_model(
+                mesh,
+                param,
+                config["res"],
+                basis if config["kind"] == "sgi" else None,
+                config["eps"],
+            )
+            for bi, bpp in enumerate(budgets):
+                row = {"mesh": args.mesh, "config": config["name"], "kind": config["kind"]}
+                row["bpp_target"] = bpp
+                row["target_bytes"] = codec.budget_bytes(prepared, bpp=bpp)
+                start = time.perf_counter()
+                try:
+                    enc = codec.encode_model(
+                        prepared,
+                        row["target_bytes"],
+                        tile_size=args.tile_size or None,
+                        split_steps=args.split_steps,
+                    )
+                except SGIError as exc:
+                    row["error"] = str(exc)
+                else:
+                    figures = compare(mesh.unit_vertices, enc.vertices, mesh.faces)
+                    row.update(
+                        layer_bytes=enc.layer_bytes,
+                        bpp=enc.bpp,
+                        split="/".join(f"{s:g}" for s in enc.split),
+                        encodes=enc.search.encodes,
+                        **figures,
+                        **_surface_figures(mesh, enc, args.samples, args.seed),
+                    )
+                    decodes[(config["name"], bpp)] = (enc.vertices, mesh.faces)
+                row["seconds"] = time.perf_counter() - start
+                rows.append(row)
+                progress(ci * len(budgets) + bi + 1, total, f"{config['name']} at {bpp:g} bpp")
+        progress.done(f"{len(rows)} encodes")
+        names = [c["name"] for c in configs]
+        if not args.no_draco:
+            # The same byte budget as the layers of the configuration with the
+            # most top-layer pixels (all of them in the default set).
+            reference = max(configs, key=lambda c: max(w * h for w, h in c["res"]))
+            pixels = max(w * h for w, h in reference["res"])
+            progress = Progress("draco baseline")
+            for bi, bpp in enumerate(budgets):
+                row = {"mesh": args.mesh, "config": "Draco", "kind": "draco", "bpp_target": bpp}
+                row["target_bytes"] = int(round(bpp * pixels / 8.0))
+                start = time.perf_counter()
+                try:
+                    result = draco.encode_to_budget(
+                        mesh.unit_vertices,
+                        mesh.faces,
+                        row["target_bytes"],
+                        rng_seed=args.seed,
+                        quantization_bits=args.draco_bits,
+                        samples=args.samples,
+                    )
+                except SGIError as exc:
+                    row["error"] = str(exc)
+                else:
+                    row.update(
+                        layer_bytes=len(result.data),
+                        file_bytes=len(result.data),
+                        bpp=8.0 * len(result.data) / pixels,
+                        p2s_rms=result.distance["p2s_rms"],
+                        hausdorff=result.distance["hausdorff"],
+                        draco_bits=result.quantization_bits,
+                        draco_faces=result.faces_kept,
+                        encodes=result.encodes,
+                    )
+                    decodes[("Draco", bpp)] = (result.vertices, result.faces)
+                row["seconds"] = time.perf_counter() - start
+                rows.append(row)
+                progress(bi + 1, len(budgets), f"at {bpp:g} bpp")
+            progress.done(f"{len(budgets)} budgets")
+            names.append("Draco")
+        _write_csv(scratch / "rd.csv", rows)
+        _plot(scratch, rows, names, args.mesh)
+        files = ["rd.csv", "rd_psnr.png", "rd_dH.png", "rd_p2s.png"]
+        if not args.no_renders and decodes:
+            strip = _strip(mesh, decodes, names, budgets)
+            (scratch / "strip.png").write_bytes(png_bytes_rgb8(strip))
+            files.append("strip.png")
+    summary = _summary(rows, budgets)
+    result = {
+        "mesh": args.mesh,
+        "out": str(args.out),
+        "files": files,
+        "rows": rows,
+        **summary,
+    }
+    print(_table(rows), file=sys.stderr)
+    return result
+
+
+def _write_csv(path, rows) -> None:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=CSV_FIELDS, extrasaction="ignore")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: row.get(k, "") for k in CSV_FIELDS})
+    path.write_text(buf.getvalue())
+
+
+def _plot(directory, rows, names, mesh_name) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    for key, ylabel, fname, log in (
+        ("psnr_db", "PSNR = 20 log10(1/d_r) (dB)", "rd_psnr.png", False),
+        ("d_H", "d_H (unit cube)", "rd_dH.png", True),
+    ):
+        fig, ax = plt.subplots(figsize=(5.5, 4), constrained_layout=True)
+        for name in names:
+            ok = [r for r in rows if r["config"] == name and r.get(key) is not None]
+            if ok:
+                ax.plot([r["bpp"] for r in ok], [r[key] for r in ok], "o-", label=name)
+        if log:
+            ax.set_yscale("log")
+        ax.set(xlabel="bits per pixel (top layer)", ylabel=ylabel, title=str(mesh_name))
+        ax.grid(alpha=0.3)
+        ax.legend()
+        fig.savefig(directory / fname, dpi=110)
+        plt.close(fig)
+    # Connectivity-free: every codec, and the grid meshes (dashed) of GI and SGI.
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)
+    for ax, key, ylabel in (
+        (axes[0], "p2s_rms", "point-to-surface RMS (unit cube)"),
+        (axes[1], "hausdorff", "Hausdorff distance (unit cube)"),
+    ):
+        for i, name in enumerate(names):
+            ok = [r for r in rows if r["config"] == name and r.get(key) is not None]
+            if not ok:
+                continue
+            color = f"C{i}"
+            ax.plot([r["bpp"] for r in ok], [r[key] for r in ok], "o-", color=color, label=name)
+            grid = [r for r in ok if r.get(f"grid_{key}") is not None]
+            if grid:
+                ax.plot(
+                    [r["bpp"] for r in grid],
+                    [r[f"grid_{key}"] for r in grid],
+                    "x--",
+                    color=color,
+                    label=f"{name} grid mesh",
+                )
+        ax.set_yscale("log")
+        ax.set(xlabel="bits per pixel (top layer)", ylabel=ylabel, title=str(mesh_name))
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.savefig(directory / "rd_p2s.png", dpi=110)
+    plt.close(fig)
+
+
+def _strip(mesh, decodes, names, budgets, size: int = 220) -> np.ndarray:
+    """``(rows * size, 3 * size, 3) uint8``: one row per configuration, three budgets."""
+    from PIL import Image, ImageDraw
+
+    from sgi.render import render_mesh
+
+    done = sorted({b for (_, b) in decodes})
+    picks = sorted({done[0], done[len(done) // 2], done[-1]})
+    tiles = []
+    for name in names:
+        row = []
+        for bpp in picks:
+            if (name, bpp) in decodes:
+                unit, faces = decodes[(name, bpp)]
+                V = mesh.normalization.from_unit(unit)
+                pixels = render_mesh(V, faces, size=(size, size), view_direction=(1, 0.5, 1))
+            else:
+                pixels = np.full((size, size, 3), 255, np.uint8)
+            image = Image.fromarray(pixels)
+            ImageDraw.Draw(image).text((4, 4), f"{name} {bpp:g} bpp", fill=(0, 0, 0))
+            row.append(np.asarray(image))
+        tiles.append(np.concatenate(row, axis=1))
+    return np.concatenate(tiles, axis=0)
+
+
+def _summary(rows, budgets) -> dict:
+    """Per budget, the configuration of least d_H and of least point-to-surface RMS and
+    Hausdorff distance; the budgets where an SGI beats every GI (d_H) and Draco (p2s)."""
+    best, best_p2s, best_hausdorff, sgi_wins, sgi_beats_draco = {}, {}, {}, [], []
+    for bpp in budgets:
+        ok = [r for r in rows if r["bpp_target"] == bpp and "error" not in r]
+        with_dh = [r for r in ok if r.get("d_H") is not None]
+        if with_dh:
+            best[f"{bpp:g}"] = min(with_dh, key=lambda r: r["d_H"])["config"]
+            gi = [r["d_H"] for r in with_dh if r["kind"] == "gi"]
+            sgi = [r["d_H"] for r in with_dh if r["kind"] == "sgi"]
+            if gi and sgi and min(sgi) < min(gi):
+                sgi_wins.append(bpp)
+        with_p2s = [r for r in ok if r.get("p2s_rms") is not None]
+        if with_p2s:
+            best_p2s[f"{bpp:g}"] = min(with_p2s, key=lambda r: r["p2s_rms"])["config"]
+            best_hausdorff[f"{bpp:g}"] = min(with_p2s, key=lambda r: r["hausdorff"])["config"]
+            sgi = [r["p2s_rms"] for r in with_p2s if r["kind"] == "sgi"]
+            dr = [r["p2s_rms"] for r in with_p2s if r["kind"] == "draco"]
+            if sgi and dr and min(sgi) < min(dr):
+                sgi_beats_draco.append(bpp)
+    return {
+        "least_d_H": best,
+        "least_p2s_rms": best_p2s,
+        "least_hausdorff": best_hausdorff,
+        "sgi_lower_d_H_at_bpp": sgi_wins,
+        "sgi_lower_p2s_than_draco_at_bpp": sgi_beats_draco,
+    }
+
+
+def _surface_figures(mesh, enc: codec.EncodedModel, samples: int, seed: int) -> dict:
+    """Point-to-surface figures of an encoding: at the input's vertices and as its grid mesh.
+
+    Also the file sizes: the full ``.sgi`` and the grid-only one.
+    """
+    V, F = mesh.unit_vertices, mesh.faces
+    at_vertices = surface_distance(V, F, enc.vertices, F, np.random.default_rng(seed), samples)
+    images = [
+        None if e is None else q.image(e.decoded)
+        for q, e in zip(enc.prepared.quantized, enc.encodings, strict=True)
+    ]
+    removed = [q.removed_values() for q in enc.prepared.quantized]
+    _, image = codec.reconstruct_vertices(enc.prepared.layout, images, removed)
+    gV, gF = grid_mesh(image)
+    as_grid = surface_distance(V, F, gV, gF, np.random.default_rng(seed), samples)
+    return {
+        "p2s_rms": at_vertices["p2s_rms"],
+        "hausdorff": at_vertices["hausdorff"],
+        "file_bytes": len(bytes(codec.to_container(enc))),
+        "grid_p2s_rms": as_grid["p2s_rms"],
+        "grid_hausdorff": as_grid["hausdorff"],
+        "grid_file_bytes": len(bytes(codec.to_container(enc, grid_only=True))),
+    }
+
+
+def _table(rows) -> str:
+    lines = [
+        f"{'config':>18} {'bpp':>6} {'bytes':>7} {'PSNR':>7} {'d_H':>10} {'p2s RMS':>10} "
+        f"{'Hausdorff':>10} {'grid p2s':>10} split / Draco bits, faces"
+    ]
+
+    def num(value, spec):
+        return f"{'-':>10}" if value is None else format(value, spec)
+
+    for r in rows:
+        if "error" in r:
+            lines.append(f"{r['config']:>18} {r['bpp_target']:6.2f} failed: {r['error'][:60]}")
+            continue
+        extra = (
+            f"{r['draco_bits']} bits, {r['draco_faces']} faces"
+            if r["kind"] == "draco"
+            else r["split"]
+        )
+        psnr_text = f"{'-':>7}" if r.get("psnr_db") is None else f"{r['psnr_db']:7.2f}"
+        lines.append(
+            f"{r['config']:>18} {r['bpp']:6.3f} {r['layer_bytes']:7d} {psnr_text} "
+            f"{num(r.get('d_H'), '10.4e')} {num(r.get('p2s_rms'), '10.4e')} "
+            f"{num(r.get('hausdorff'), '10.4e')} {num(r.get('grid_p2s_rms'), '10.4e')} {extra}"
+        )
+    return "\n".join(lines)

@@ -1,0 +1,612 @@
+"""``sgi study table1 MESH --out DIR``: loss and protection, the paper's Table 1.
+
+GI 256 x 256 against a 3-layer SGI 128/128/256, at total budgets Q (source and
+parity together) of 0.40-0.55 bits per pixel over 65,536 pixels, through
+Gilbert-Elliott loss of 2-20 % (mean burst ``--burst``), with equal (EEP) and
+unequal (UEP) Reed-Solomon protection.  Per cell:
+
+1. *Source rate.*  Every codec is encoded once at each source rate of a grid
+   (``--source-bpp``) by :func:`common.codec.encode_model` (the SGI's split
+   search; the GI with ``--gi-quality-layers`` JPEG 2000 quality layers, one
+   tile-part each) and cut into units (:func:`common.gom.gom_units`: the SGI
+   layers, or with ``--sgi-quality-layers`` above 1 their quality layers;
+   the GI's quality layers).
+2. *R_i.*  The distortion reductions are measured, not modelled: ``D_i`` is
+   d_H of the decode of units 1..i, ``D_0`` that of nothing at all (every
+   Laplacian vector zero, d_H = rms |K v|), ``R_i = D_{i-1} - D_i``.
+3. *Protection.*  The block is ``N = Q // M`` packets of ``M = --packet-size``
+   bytes.  For every source rate that fits, UEP is
+   :func:`common.uep.allocate_unequal_protection` and EEP
+   :func:`common.uep.allocate_equal_protection` at the cell's channel; the
+   source rate of the largest expected reduction (least expected d_H, the
+   paper's objective) is kept, separately for each scheme.
+4. *Simulation.*  ``--runs`` seeded loss patterns of the N packets (the same
+   patterns for both codecs and schemes of a cell: common random numbers);
+   each gives the surviving pieces (:func:`common.gom.surviving_pieces`:
+   whole units, and the slices of partly received ones), decoded with
+   concealment (:func:`common.gom.decode_recovered`) and measured.  A decode
+   depends only on the set of surviving pieces, so decodes are memoized by it.
+
+The cell is the mean of 10 log10(1/d_H) over the runs, with its standard
+deviation and the fraction of runs that lost layer 1 (nothing shown: d_H of
+nothing); the same runs' PSNR (20 log10(1/d_r)) is reported too.  Packets
+are small because the budgets are: 0.40 bpp is 3,277 bytes in all, so the
+default ``M = 64`` bytes gives N = 51..70 packets (N must be 2..255), enough
+packets for the loss rate to mean something.
+
+Writes ``table1.csv`` (one row per cell), ``table1.md`` (the paper's layout:
+EEP and UEP blocks, a row per budget and codec, a column per loss rate) and
+``table1.png`` (quality against loss rate, one panel per budget).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import sys
+import time
+
+import numpy as np
+
+from sgi.codec import model as codec
+from sgi.codec.constants import JP2K_DEFAULT_TILE_SIZE
+from sgi.codec.metrics import (
+    cotangent_laplacian_vectors,
+    curvature_db,
+    mean_curvature_error,
+    psnr,
+    rms_error,
+)
+from sgi.errors import SGIError
+from sgi.files import check_output_dir, staged_output
+from sgi.progress import Progress
+from sgi.transport import gom, uep
+from sgi.transport.channel import GilbertElliott
+
+DEFAULT_BPP = (0.40, 0.45, 0.50, 0.55)
+DEFAULT_LOSS = (0.02, 0.05, 0.12, 0.20)
+#: Tolerances of the SGI's layers, reachable with 1000 eigenfunctions on all three
+#: meshes (m = 268 / 671 on spot, 259 / 960 on armadillo, 255 / 760 on nefertiti).
+#: Measured on spot (SGI 128/128/256, 128-pixel tiles, no loss), 10 log10(1/d_H)
+#: at 2048 / 3277 source bytes: 22.71 / 23.50 dB, against 22.05 / 22.66 with
+#: (0.04, 0.015) and 22.19 / 22.82 with (0.03, 0.012); GI 256: 21.47 / 23.27.
+DEFAULT_TOLERANCES = (0.02, 0.012)
+DEFAULT_PACKET_SIZE = 64
+DEFAULT_SOURCE_BPP = tuple(round(0.15 + 0.025 * k, 3) for k in range(17))  # 0.15 .. 0.55
+SCHEMES = ("EEP", "UEP")
+CSV_FIELDS = (
+    "mesh",
+    "codec",
+    "scheme",
+    "bpp",
+    "loss",
+    "burst",
+    "budget_bytes",
+    "n_packets",
+    "packet_size",
+    "source_bpp",
+    "source_bytes",
+    "unit_bytes",
+    "source_rows",
+    "used_bytes",
+    "lossless_db",
+    "expected_cost",
+    "mean_db",
+    "std_db",
+    "min_db",
+    "mean_psnr_db",
+    "std_psnr_db",
+    "layer1_lost",
+    "concealed",
+    "runs",
+    "distinct_decodes",
+)
+
+
+def register(studies) -> None:
+    """Add ``table1`` to the ``sgi study`` subcommands."""
+    from sgi.tools.arguments import add_cache_argument
+    from sgi.tools.param import add_cut_arguments
+
+    p = studies.add_parser(
+        "table1",
+        help="loss and protection: GI against SGI under EEP and UEP (the paper's Table 1)",
+        description=(
+            "Encode MESH as GI 256x256 and as a 3-layer SGI 128/128/256, protect each with "
+            "equal and unequal Reed-Solomon protection at every total budget (source and FEC "
+            "bits per pixel of the top layer), send the block through seeded Gilbert-Elliott "
+            "loss and measure 10 log10(1/d_H) of the decodes, concealing lost slices. Writes "
+            "table1.csv, table1.md and table1.png into --out."
+        ),
+    )
+    add_cut_arguments(p)
+    p.add_argument("--out", required=True, metavar="DIR", help="directory for CSV, table, plot")
+    p.add_argument(
+        "--bpp",
+        type=float,
+        nargs="+",
+        default=list(DEFAULT_BPP),
+        help="total budgets, source and FEC, in bits per pixel (default 0.40 0.45 0.50 0.55)",
+    )
+    p.add_argument(
+        "--loss",
+        type=float,
+        nargs="+",
+        default=list(DEFAULT_LOSS),
+        help="packet loss rates, fractions (default 0.02 0.05 0.12 0.20)",
+    )
+    p.add_argument("--burst", type=float, default=2.0, help="mean loss burst length (default 2)")
+    p.add_argument("--runs", type=int, default=200, help="loss realizations per cell (default 200)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the loss patterns (default 0)")
+    p.add_argument(
+        "--packet-size",
+        type=int,
+        default=DEFAULT_PACKET_SIZE,
+        help=f"payload bytes per packet M; N = budget // M (default {DEFAULT_PACKET_SIZE})",
+    )
+    p.add_argument(
+        "--tolerances",
+        type=float,
+        nargs=2,
+        default=list(DEFAULT_TOLERANCES),
+        metavar=("EPS1", "EPS2"),
+        help="the SGI's layer tolerances, unit-cube units (default 0.02 0.012)",
+    )
+    p.add_argument("--gi-size", type=int, default=256, help="GI resolution N x N (default 256)")
+    p.add_argument(
+        "--sgi-sizes",
+        type=int,
+        nargs=3,
+        default=[128, 128, 256],
+        metavar=("R1", "R2", "R3"),
+        help="the SGI layers' resolutions (default 128 128 256)",
+    )
+    p.add_argument(
+        "--gi-quality-layers",
+        type=int,
+        default=3,
+        help="JPEG 2000 quality layers of the GI, its UEP units (default 3)",
+    )
+    p.add_argument(
+        "--sgi-quality-layers",
+        type=int,
+        default=1,
+        help="JPEG 2000 quality layers of every SGI layer; above 1 each is a UEP unit of its "
+        "own (default 1: the units are the SGI layers, as in the paper)",
+    )
+    p.add_argument(
+        "--source-bpp",
+        type=float,
+        nargs="+",
+        default=list(DEFAULT_SOURCE_BPP),
+        help="source rates tried, bits per pixel (default 0.15 to 0.55 in steps of 0.025)",
+    )
+    p.add_argument("--tile-size", type=int, default=JP2K_DEFAULT_TILE_SIZE, help="JPEG 2000 tiles")
+    p.add_argument("--split-steps", type=int, default=4, help="SGI split search steps (default 4)")
+    p.add_argument(
+        "--conceal",
+        choices=("default", *gom.CONCEAL_METHODS),
+        default="default",
+        help="concealment of lost slices (default: harmonic on every layer)",
+    )
+    p.add_argument(
+        "--objective",
+        choices=("d_H", "db", "d_r"),
+        default="d_H",
+        help="what the allocation minimizes in expectation: d_H (the paper's section 6.1, "
+        "default), -10 log10(1/d_H) (the figure the table averages) or d_r",
+    )
+    p.add_argument("--m-max", type=int, help="eigenfunctions to compute (default as `sgi encode`)")
+    add_cache_argument(p)
+    p.set_defaults(func=run)
+
+
+def _check_args(args) -> None:
+    bad = []
+    if any(not (math.isfinite(b) and 0 < b <= 8) for b in args.bpp):
+        bad.append(f"--bpp must be in (0, 8], got {args.bpp}")
+    if any(not 0 < x < 1 for x in args.loss):
+        bad.append(f"--loss must be fractions in (0, 1), got {args.loss}")
+    if not (math.isfinite(args.burst) and args.burst >= 1):
+        bad.append(f"--burst must be >= 1, got {args.burst}")
+    if not 1 <= args.runs <= 1_000_000:
+        bad.append(f"--runs must be 1..1000000, got {args.runs}")
+    for flag, value in (("gi", args.gi_quality_layers), ("sgi", args.sgi_quality_layers)):
+        if not 1 <= value <= 8:
+            bad.append(f"--{flag}-quality-layers must be 1..8, got {value}")
+    if any(not (math.isfinite(b) and b > 0) for b in args.source_bpp):
+        bad.append(f"--source-bpp must be positive, got {args.source_bpp}")
+    if not 1 <= args.split_steps <= 16:
+        bad.append(f"--split-steps must be 1..16, got {args.split_steps}")
+    sizes = [args.gi_size, *args.sgi_sizes]
+    if any(not 8 <= s <= 4096 for s in sizes):
+        bad.append(f"resolutions must be 8..4096, got {sizes}")
+    if args.tile_size < 0:
+        bad.append(f"--tile-size must be >= 0, got {args.tile_size}")
+    if bad:
+        raise SGIError("; ".join(bad))
+    pixels = max(args.gi_size**2, max(args.sgi_sizes) ** 2)
+    for bpp in args.bpp:
+        gom.choose_block(_budget(bpp, pixels), packet_size=args.packet_size)
+    for loss in args.loss:
+        GilbertElliott.from_loss_and_burst(loss, args.burst)
+
+
+def _budget(bpp: float, pixels: int) -> int:
+    return int(round(bpp * pixels / 8.0))
+
+
+# --------------------------------------------------------------------------- #
+# Encodings and their units
+
+
+class Source:
+    """One encoding of one codec at one source rate, cut into units, with memoized decodes."""
+
+    def __init__(self, mesh, container: codec.Container, by_quality: bool, d_nothing: float,
+                 conceal, objective: str = "d_H"):  # fmt: skip
+        self.mesh = mesh
+        self.container = gom.side_container(container)
+        self.units = gom.gom_units(container, by_quality_layer=by_quality)
+        self.d_nothing = d_nothing
+        self.conceal = conceal
+        self.memo: dict[frozenset, tuple[float, float, bool, bool]] = {}
+        n_units = len(self.units.sizes)
+        # D_i: decode of units 1..i, whole (i = 0: nothing).
+        prefixes = [
+            self.decode(
+                frozenset(
+                    (u, j) for u in range(i) for j in range(len(self.units.slice_map.units[u]))
+                )
+            )
+            for i in range(n_units + 1)
+        ]
+        self.levels = [d[0] for d in prefixes]
+        self.levels_r = [d[1] for d in prefixes]
+        # What the allocation minimizes in expectation: d_H (the paper), -10 log10(1/d_H)
+        # or d_r.
+        levels = np.asarray(self.levels)
+        self.costs = {
+            "d_H": levels,
+            "db": np.log10(levels) * 10.0,
+            "d_r": np.asarray(self.levels_r),
+        }[objective]
+        # R_i = cost_{i-1} - cost_i.  A unit that alone makes things worse (a coarse
+        # decode can have a larger d_H than nothing at all) gets R_i = 0 here; the
+        # source rate is still chosen by the exact expected cost (expected_cost).
+        self.gains = np.clip(-np.diff(self.costs), 0.0, None)
+
+    def expected_cost(self, decodable) -> float:
+        """``sum_i P(exactly units 1..i decodable) cost_i`` for P(units 1..i) = ``decodable``."""
+        p = np.concatenate([[1.0], np.asarray(decodable, dtype=np.float64), [0.0]])
+        return float(np.dot(p[:-1] - p[1:], self.costs))
+
+    @property
+    def sizes(self) -> tuple[int, ...]:
+        return self.units.sizes
+
+    @property
+    def lossless_d_h(self) -> float:
+        return self.levels[-1]
+
+    def decode(self, key: frozenset) -> tuple[float, float, bool, bool]:
+        """``(d_H, d_r, layer 1 lost, anything concealed)`` of the decode of these pieces.
+
+        With layer 1 lost nothing is shown: every vertex at the centroid, so the
+        Laplacian vectors are zero (d_H = rms |K v|) and d_r is the RMS radius.
+        """
+        if key not in self.memo:
+            recovered = gom.recovered_from_units(self.units, key)
+            V = self.mesh.unit_vertices
+            if recovered.first_layer_lost:
+                radius = rms_error(V, np.broadcast_to(V.mean(axis=0), V.shape))
+                self.memo[key] = (self.d_nothing, radius, True, False)
+            else:
+                model = gom.decode_recovered(self.container, recovered, self.conceal)
+                vertices = model.decoded.vertices
+                d_h = mean_curvature_error(V, vertices, self.mesh.faces)
+                d_r = rms_error(V, vertices)
+                self.memo[key] = (d_h, d_r, False, any(model.missing_pixels))
+        return self.memo[key]
+
+
+def _fractions(quality_layers: int) -> list[float]:
+    """Cumulative byte shares of equal-sized JPEG 2000 quality layers."""
+    return [(k + 1) / quality_layers for k in range(quality_layers)]
+
+
+# --------------------------------------------------------------------------- #
+# The study
+
+
+def run(args):
+    from sgi.codec.spectrum import DENSE_LIMIT, manifold_harmonics
+    from sgi.tools.param import parameterize_from_args
+
+    _check_args(args)
+    check_output_dir(args.out)
+    tile = args.tile_size or None
+    gi_res = [(args.gi_size, args.gi_size)]
+    sgi_res = [(s, s) for s in args.sgi_sizes]
+    pixels = max(args.gi_size**2, max(args.sgi_sizes) ** 2)
+    budgets = sorted(set(args.bpp))
+    losses = sorted(set(args.loss))
+    started = time.perf_counter()
+    with staged_output(args.out) as scratch:
+        mesh, param = parameterize_from_args(args)
+        m = args.m_max or (mesh.n_vertices if mesh.n_vertices <= DENSE_LIMIT else 1000)
+        progress = Progress("eigen-solve")
+        basis = manifold_harmonics(
+            mesh, min(m, mesh.n_vertices), cache_dir=args.cache_dir, progress=progress
+        )
+        progress.done(f"{basis.size} eigenpairs" + (" (cached)" if basis.cached else ""))
+        prepared = {
+            "GI": codec.prepare_model(mesh, param, gi_res),
+            "SGI": codec.prepare_model(mesh, param, sgi_res, basis, args.tolerances),
+        }
+        V, F = mesh.unit_vertices, mesh.faces
+        d_nothing = rms_error(cotangent_laplacian_vectors(V, F), np.zeros_like(V))
+        conceal = None if args.conceal == "default" else args.conceal
+
+        # 1-2. Every codec at every source rate that can fit the largest budget.
+        top = max(_budget(b, pixels) for b in budgets)
+        rates = sorted({r for r in args.source_bpp if _budget(r, pixels) <= top})
+        sources: dict[str, list[tuple[float, Source]]] = {"GI": [], "SGI": []}
+        failures = []
+        progress = Progress("encode")
+        for ci, name in enumerate(("GI", "SGI")):
+            for ri, rate in enumerate(rates):
+                target = _budget(rate, pixels)
+                quality = args.gi_quality_layers if name == "GI" else args.sgi_quality_layers
+                try:
+                    enc = codec.encode_model(
+                        prepared[name],
+                        target,
+                        tile,
+                        split_steps=args.split_steps,
+                        layer_fractions=_fractions(quality),
+                    )
+                    src = Source(
+                        mesh,
+                        codec.to_container(enc),
+                        quality > 1,
+                        d_nothing,
+                        conceal,
+                        args.objective,
+                    )
+                except SGIError as exc:
+                    failures.append({"codec": name, "source_bpp": rate, "error": str(exc)})
+                else:
+                    sources[name].append((rate, src))
+                progress(ci * len(rates) + ri + 1, 2 * len(rates), f"{name} at {rate:g} bpp source")
+        progress.done(f"{sum(len(s) for s in sources.values())} encodings")
+        if not sources["GI"] or not sources["SGI"]:
+            raise SGIError(f"no source rate could be encoded: {failures[:2]}")
+
+        # 3-4. Allocation and simulation, cell by cell.
+        rows = []
+        progress = Progress("simulate")
+        cells = len(budgets) * len(losses)
+        for bi, bpp in enumerate(budgets):
+            budget = _budget(bpp, pixels)
+            n, size = gom.choose_block(budget, packet_size=args.packet_size)
+            for li, loss in enumerate(losses):
+                channel = GilbertElliott.from_loss_and_burst(loss, args.burst)
+                pmf = channel.loss_pmf(n)
+                rng = np.random.default_rng([args.seed, bi, li])
+                patterns = channel.sample_losses(rng, n, blocks=args.runs)
+                for name in ("SGI", "GI"):
+                    for scheme in SCHEMES:
+                        row = _cell(sources[name], scheme, n, size, pmf, patterns)
+                        row.update(mesh=args.mesh, codec=name, bpp=bpp, loss=loss,
+                                   burst=args.burst, budget_bytes=budget)  # fmt: skip
+                        rows.append(row)
+                progress(bi * len(losses) + li + 1, cells, f"{bpp:g} bpp, {loss:.0%} loss")
+        progress.done(f"{len(rows)} cells")
+        _write_csv(scratch / "table1.csv", rows)
+        table = _markdown(rows, budgets, losses, args)
+        (scratch / "table1.md").write_text(table)
+        _plot(scratch / "table1.png", rows, budgets, losses, str(args.mesh))
+    findings = _findings(rows, budgets, losses)
+    print(table, file=sys.stderr)
+    return {
+        "mesh": args.mesh,
+        "out": str(args.out),
+        "files": ["table1.csv", "table1.md", "table1.png"],
+        "runs": args.runs,
+        "seed": args.seed,
+        "burst": args.burst,
+        "packet_size": args.packet_size,
+        "objective": args.objective,
+        "tolerances": list(args.tolerances),
+        "quality_layers": {"GI": args.gi_quality_layers, "SGI": args.sgi_quality_layers},
+        "d_H_nothing": d_nothing,
+        # Per codec and source rate: 10 log10(1/D_i) of the decodes of units 1..i, i = 0..l.
+        "unit_levels_db": {
+            name: {
+                f"{r:g}": {"bytes": list(s.sizes), "db": [curvature_db(d) for d in s.levels]}
+                for r, s in sources[name]
+            }
+            for name in sources
+        },
+        "encode_failures": failures,
+        "seconds": time.perf_counter() - started,
+        "findings": findings,
+        "cells": rows,
+    }
+
+
+def _cell(sources, scheme, n, size, pmf, patterns) -> dict:
+    """Choose the source rate and protection of a cell, then simulate its runs."""
+    best = None
+    for rate, src in sources:
+        try:
+            allocate = (
+                uep.allocate_unequal_protection
+                if scheme == "UEP"
+                else uep.allocate_equal_protection
+            )
+            alloc = allocate(src.sizes, src.gains, n, packet_size=size, loss_pmf=pmf)
+        except SGIError:
+            continue  # this source rate does not fit the block
+        if not any(alloc.source_rows):
+            continue
+        cost = src.expected_cost(alloc.decodable)
+        if best is None or cost < best[0]:
+            best = (cost, rate, src, alloc)
+    if best is None:
+        return {"scheme": scheme, "n_packets": n, "packet_size": size, "runs": 0}
+    cost, rate, src, alloc = best
+    packetized = gom.packetize(src.units, alloc.source_rows, n, size)
+    manifest = gom.Manifest(packetized.slice_map, packetized.plan)
+    quality, psnr_db, lost, concealed = [], [], 0, 0
+    for pattern in patterns:
+        _, key = gom.surviving_pieces(manifest, ~pattern)
+        d_h, d_r, first_lost, hidden = src.decode(key)
+        quality.append(curvature_db(d_h))
+        psnr_db.append(psnr(d_r))
+        lost += first_lost
+        concealed += hidden
+    quality, psnr_db = np.asarray(quality), np.asarray(psnr_db)
+    runs = len(patterns)
+    return {
+        "scheme": scheme,
+        "n_packets": n,
+        "packet_size": size,
+        "source_bpp": rate,
+        "source_bytes": int(sum(src.sizes)),
+        "unit_bytes": "/".join(str(s) for s in src.sizes),
+        "source_rows": "/".join(str(w) for w in alloc.source_rows),
+        "used_bytes": alloc.used_bytes,
+        "lossless_db": curvature_db(src.lossless_d_h),
+        "expected_cost": cost,
+        "mean_db": float(quality.mean()),
+        "std_db": float(quality.std(ddof=1)) if runs > 1 else 0.0,
+        "min_db": float(quality.min()),
+        "mean_psnr_db": float(psnr_db.mean()),
+        "std_psnr_db": float(psnr_db.std(ddof=1)) if runs > 1 else 0.0,
+        "layer1_lost": lost / runs,
+        "concealed": concealed / runs,
+        "runs": runs,
+        "distinct_decodes": len(src.memo),
+    }
+
+
+def _write_csv(path, rows) -> None:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=CSV_FIELDS, extrasaction="ignore")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: row.get(k, "") for k in CSV_FIELDS})
+    path.write_text(buf.getvalue())
+
+
+def _lookup(rows, name, scheme, bpp, loss):
+    for r in rows:
+        if (r["codec"], r["scheme"], r["bpp"], r["loss"]) == (name, scheme, bpp, loss):
+            return r
+    return None
+
+
+def _markdown(rows, budgets, losses, args) -> str:
+    head = "| {} bpp | " + " | ".join(f"{x:.0%}" for x in losses) + " |"
+    rule = "|---|" + "---|" * len(losses)
+    out = [
+        f"Table 1 on {args.mesh}: mean 10 log10(1/d_H) over {args.runs} runs "
+        f"(± std; lost: runs that lost layer 1), Gilbert-Elliott mean burst {args.burst:g}, "
+        f"packets of {args.packet_size} bytes, seed {args.seed}.",
+        "",
+    ]
+    blocks = [(s, "mean_db", "std_db", True) for s in SCHEMES]
+    blocks += [(f"{s} PSNR", "mean_psnr_db", "std_psnr_db", False) for s in SCHEMES]
+    for title, mean, std, with_lost in blocks:
+        if not with_lost and title.startswith(SCHEMES[0]):
+            out += ["The same runs in PSNR = 20 log10(1/d_r) (nothing shown: every vertex at "
+                    "the centroid):", ""]  # fmt: skip
+        scheme = title.split()[0]
+        out += [head.format(title), rule]
+        for bpp in budgets:
+            for name in ("SGI", "GI"):
+                cells = []
+                for loss in losses:
+                    r = _lookup(rows, name, scheme, bpp, loss)
+                    if r is None or not r.get("runs"):
+                        cells.append("n/a")
+                        continue
+                    text = f"{r[mean]:.3f} ± {r[std]:.3f}"
+                    cells.append(text + (f" (lost {r['layer1_lost']:.1%})" if with_lost else ""))
+                out.append(f"| {bpp:.2f} ({name}) | " + " | ".join(cells) + " |")
+        out.append("")
+    return "\n".join(out)
+
+
+def _plot(path, rows, budgets, losses, mesh_name) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(
+        1, len(budgets), figsize=(3.2 * len(budgets), 3.4), sharey=True, constrained_layout=True
+    )
+    axes = np.atleast_1d(axes)
+    styles = {
+        ("SGI", "UEP"): "o-",
+        ("SGI", "EEP"): "o--",
+        ("GI", "UEP"): "s-",
+        ("GI", "EEP"): "s--",
+    }
+    for ax, bpp in zip(axes, budgets, strict=True):
+        for (name, scheme), style in styles.items():
+            pts = [_lookup(rows, name, scheme, bpp, x) for x in losses]
+            xs = [100 * x for x, r in zip(losses, pts, strict=True) if r and r.get("runs")]
+            ys = [r["mean_db"] for r in pts if r and r.get("runs")]
+            ax.plot(xs, ys, style, label=f"{name} {scheme}")
+        ax.set(title=f"{bpp:.2f} bpp", xlabel="packet loss (%)")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("mean 10 log10(1/d_H) (dB)")
+    axes[-1].legend(fontsize=8)
+    fig.suptitle(mesh_name, fontsize=9)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _findings(rows, budgets, losses) -> dict:
+    """The paper's three claims, cell by cell."""
+    sgi_above, uep_ge, total_codec, total_scheme = [], [], 0, 0
+    for scheme in SCHEMES:
+        for bpp in budgets:
+            for loss in losses:
+                s, g = (_lookup(rows, c, scheme, bpp, loss) for c in ("SGI", "GI"))
+                if s and g and s.get("runs") and g.get("runs"):
+                    total_codec += 1
+                    if s["mean_db"] > g["mean_db"]:
+                        sgi_above.append([scheme, bpp, loss])
+    violations = []
+    for name in ("SGI", "GI"):
+        for bpp in budgets:
+            for loss in losses:
+                e, u = (_lookup(rows, name, sch, bpp, loss) for sch in SCHEMES)
+                if e and u and e.get("runs") and u.get("runs"):
+                    total_scheme += 1
+                    if u["mean_db"] >= e["mean_db"]:
+                        uep_ge.append([name, bpp, loss])
+                    else:
+                        violations.append(
+                            {"codec": name, "bpp": bpp, "loss": loss,
+                             "uep_minus_eep_db": u["mean_db"] - e["mean_db"]}
+                        )  # fmt: skip
+    drops = []
+    for name in ("SGI", "GI"):
+        for bpp in budgets:
+            lo, hi = (_lookup(rows, name, "UEP", bpp, x) for x in (losses[0], losses[-1]))
+            if lo and hi and lo.get("runs") and hi.get("runs"):
+                drop = lo["mean_db"] - hi["mean_db"]
+                drops.append({"codec": name, "bpp": bpp, "drop_db": drop, "below_0.2": drop < 0.2})
+    return {
+        "sgi_above_gi_cells": f"{len(sgi_above)}/{total_codec}",
+        "uep_at_least_eep_cells": f"{len(uep_ge)}/{total_scheme}",
+        "uep_below_eep": violations,
+        "uep_drop_first_to_last_loss": drops,
+    }
