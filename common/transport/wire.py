@@ -82,6 +82,9 @@ _RUN = struct.Struct(">HB")
 _MANIFEST = struct.Struct(">HHII")
 _MANIFEST_SEQUENCE_AT = HEADER.size + _MANIFEST.size - 4  # the chunk head's last field
 _REPORT = struct.Struct(">IIIffH")
+#: Most runs of equal source rows a DATA packet's plan may have: the plan rides
+#: in every packet of a block, and the row length is computed for this many.
+MAX_RUNS = 8
 #: Manifests above this are refused (the side information of a 1M-vertex mesh fits).
 MAX_MANIFEST_BYTES = 1 << 26
 
