@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import struct
 import zlib
 from dataclasses import replace
@@ -153,10 +154,15 @@ def test_invalid_variants_have_exact_messages():
         )
     )
     cases.append(
-        (_with_payload(wire.PacketType.REQUEST, b"\x00\x03abc"), "request: metadata is not msgpack")
+        (
+            _with_payload(wire.PacketType.REQUEST, b"\x00\x03abc"),
+            "request: metadata is not valid msgpack",
+        )
     )
     meta = b"\x00\x01\x90"  # msgpack empty array
-    cases.append((_with_payload(wire.PacketType.REQUEST, meta), "request: metadata is not a map"))
+    cases.append(
+        (_with_payload(wire.PacketType.REQUEST, meta), "request: metadata must be a map, not list")
+    )
     cases.append(
         (
             _with_payload(wire.PacketType.CHALLENGE, b"\x05ab"),
@@ -186,9 +192,10 @@ def test_request_metadata_is_checked():
         ({"model": "spot"}, "request: metadata keys must be model and datagram"),
         ({"model": "", "datagram": 1200}, "request: model name must be 1..200 characters"),
         ({"model": "s", "datagram": 10}, "request: datagram size 10 not in 256..65507"),
-        ({"model": "s", "datagram": True}, "request: datagram size must be an int"),
+        ({"model": "s", "datagram": True}, "request metadata['datagram'] must be int, not bool"),
+        ({"model": 7, "datagram": 1200}, "request metadata['model'] must be str, not int"),
     ]:
-        with pytest.raises(ProtocolError, match="^" + message.replace(".", r"\.")):
+        with pytest.raises(ProtocolError, match="^" + re.escape(message)):
             wire.parse_datagram(request(meta))
     with pytest.raises(ProtocolError, match="padding is not zero"):
         wire.parse_datagram(
@@ -253,3 +260,37 @@ def test_fuzz_parses_or_raises_protocol_error():
         parsed += 1
         assert bytes(packet) == data  # whatever parses is canonical
     assert parsed > 100
+
+
+def test_layout_sizes_are_the_lengths_of_real_datagrams():
+    """wire's size functions against the byte counts of datagrams it writes."""
+    for runs in range(1, wire.MAX_RUNS + 1):
+        plan = tuple((1, 2) for _ in range(runs))
+        packet = wire.Data(CID, 0, 0, 0, 0, 16, 0, 1, 1, plan, b"r" * 37)
+        assert len(bytes(packet)) == wire.data_header_size(runs) + 37
+    for max_datagram in (256, 400, 1200, wire.MAX_UDP_PAYLOAD):
+        # The longest row with the most runs fills the datagram exactly.
+        row = wire.data_row_size(max_datagram)
+        plan = tuple((1, 2) for _ in range(wire.MAX_RUNS))
+        packet = wire.Data(CID, 0, 0, 0, 0, 16, 0, 1, 1, plan, b"r" * row)
+        assert len(bytes(packet)) == max_datagram
+        step = wire.manifest_chunk_size(max_datagram)
+        chunk = wire.ManifestChunk(CID, 0, 1, wire.MAX_MANIFEST_BYTES, b"m" * step)
+        assert len(bytes(chunk)) == max_datagram
+        # A report with as many missing numbers as it carries fits; one more does not.
+        room = wire.report_capacity(max_datagram)
+        chunks, units = tuple(range(room // 3)), tuple(range(room - room // 3))
+        full = wire.Report(CID, 0, 0, 0, 0.0, 0.0, chunks, units)
+        assert max_datagram - 1 <= len(bytes(full)) <= max_datagram
+        over = wire.Report(CID, 0, 0, 0, 0.0, 0.0, chunks, units + (0,))
+        assert len(bytes(over)) > max_datagram
+
+
+def test_a_plan_of_more_than_max_runs_is_refused_both_ways():
+    plan = tuple((1, 2) for _ in range(wire.MAX_RUNS + 1))
+    with pytest.raises(ProtocolError, match=f"need 1..{wire.MAX_RUNS}"):
+        bytes(wire.Data(CID, 0, 0, 0, 0, 16, 0, 1, 1, plan, b"x"))
+    head = struct.pack(">IHHBBHBBB", 1, 0, 0, 0, 16, 0, 1, 1, len(plan))
+    runs = b"".join(struct.pack(">HB", 1, 2) for _ in plan)
+    with pytest.raises(ProtocolError, match=f"data: {len(plan)} runs, need 1..{wire.MAX_RUNS}"):
+        wire.parse_datagram(_with_payload(wire.PacketType.DATA, head + runs + b"x"))

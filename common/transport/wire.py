@@ -15,7 +15,7 @@ Every datagram is (big-endian)::
 
 so a datagram is exactly ``20 + L`` bytes.  :func:`parse_datagram` checks the
 length before it reads a field, then the magic, version, type, reserved byte
-and CRC, then the type's payload, and raises :class:`~common.errors.ProtocolError`
+and CRC, then the type's payload, and raises :class:`~sgi.errors.ProtocolError`
 with an exact message for the first fault: a corrupt datagram is an erasure
 for the session, never wrong geometry.  ``bytes(parse_datagram(b)) == b`` for
 every datagram this module writes.
@@ -33,7 +33,7 @@ Payloads (``meta`` is a msgpack map, length-prefixed with a u16):
 * DATA: u32 sequence, u16 stream, u16 block, u8 index, u8 packets in the
   block, u16 first unit, u8 first layer, u8 last layer, u8 run count, then
   that many runs (u16 units, u8 source rows ``w``), then the packet's row of
-  the block (see :mod:`common.session`).
+  the block (see :mod:`sgi.transport.streaming`).
 * REPORT: u32 received, u32 lost, u32 expected, f32 loss rate, f32 mean burst,
   u16 n, n u16 missing manifest chunks, u16 m, m u16 missing units.
 * CLOSE: u8 reason, UTF-8 message (the rest).
@@ -47,13 +47,13 @@ import hashlib
 import hmac
 import math
 import struct
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from dataclasses import field as dataclass_field
 from enum import IntEnum
 from typing import ClassVar
 
-import msgpack
-
 from sgi.errors import ProtocolError
+from sgi.records import field, pack_map, unpack_map
 
 try:  # the same CRC-32 as zlib's, vectorized (about a seventh of the time per datagram)
     from zlib_ng.zlib_ng import crc32
@@ -87,6 +87,35 @@ _REPORT = struct.Struct(">IIIffH")
 MAX_RUNS = 8
 #: Manifests above this are refused (the side information of a 1M-vertex mesh fits).
 MAX_MANIFEST_BYTES = 1 << 26
+
+
+# --------------------------------------------------------------------------- sizes
+# What a session needs to know of the layout, so that no other module reads the
+# structs above: how much of a datagram of a given size is left for its content.
+
+
+def data_header_size(runs: int) -> int:
+    """Bytes of a DATA datagram besides its row: framing, header and ``runs`` runs."""
+    return OVERHEAD + _DATA.size + runs * _RUN.size
+
+
+def data_row_size(max_datagram: int) -> int:
+    """Row length ``M`` (bytes) of blocks sent in DATA datagrams of ``max_datagram`` bytes.
+
+    Computed for a plan of :data:`MAX_RUNS` runs, so that every block's
+    packets fit whatever its plan.
+    """
+    return max_datagram - data_header_size(MAX_RUNS)
+
+
+def manifest_chunk_size(max_datagram: int) -> int:
+    """Manifest bytes one MANIFEST datagram of ``max_datagram`` bytes carries."""
+    return max_datagram - OVERHEAD - _MANIFEST.size
+
+
+def report_capacity(max_datagram: int) -> int:
+    """Missing chunk and unit numbers, together, a REPORT of ``max_datagram`` bytes carries."""
+    return (max_datagram - OVERHEAD - _REPORT.size - _U16.size) // _U16.size
 
 
 class PacketType(IntEnum):
@@ -201,31 +230,23 @@ class _Reader:
 
 
 def _pack_meta(meta: dict) -> bytes:
-    body = msgpack.packb(meta, use_bin_type=True)
+    body = pack_map(meta)
     return _U16.pack(len(body)) + body
 
 
 def _read_meta(reader: _Reader) -> dict:
     (n,) = reader.unpack(_U16, "metadata length")
     raw = reader.take(n, "metadata")
-    try:
-        meta = msgpack.unpackb(raw, raw=False, strict_map_key=True, max_bin_len=n, max_str_len=n)
-    except Exception as exc:  # msgpack raises several types for malformed input
-        kind = type(exc).__name__
-        raise ProtocolError(f"{reader.what}: metadata is not msgpack ({kind})") from None
-    if not isinstance(meta, dict):
-        raise ProtocolError(f"{reader.what}: metadata is not a map")
-    return meta
+    return unpack_map(raw, ProtocolError, f"{reader.what}: metadata", max_bin_len=n, max_str_len=n)
 
 
 def _model_meta(meta: dict, what: str) -> tuple[str, int]:
     if set(meta) != {"model", "datagram"}:
         raise ProtocolError(f"{what}: metadata keys must be model and datagram")
-    model, datagram = meta["model"], meta["datagram"]
-    if not isinstance(model, str) or not 1 <= len(model) <= MAX_MODEL_NAME:
+    model = field(meta, "model", str, f"{what} metadata", ProtocolError)
+    datagram = field(meta, "datagram", int, f"{what} metadata", ProtocolError)
+    if not 1 <= len(model) <= MAX_MODEL_NAME:
         raise ProtocolError(f"{what}: model name must be 1..{MAX_MODEL_NAME} characters")
-    if not isinstance(datagram, int) or isinstance(datagram, bool):
-        raise ProtocolError(f"{what}: datagram size must be an int")
     if not 256 <= datagram <= MAX_UDP_PAYLOAD:
         raise ProtocolError(f"{what}: datagram size {datagram} not in 256..{MAX_UDP_PAYLOAD}")
     return model, datagram
@@ -390,9 +411,16 @@ class Data:
         _check_cid(self.connection_id)
         self._check()
         head = _DATA.pack(
-            self.sequence, self.stream, self.block, self.index, self.n_packets,
-            self.first_unit, self.first_layer, self.last_layer, len(self.runs),
-        )  # fmt: skip
+            self.sequence,
+            self.stream,
+            self.block,
+            self.index,
+            self.n_packets,
+            self.first_unit,
+            self.first_layer,
+            self.last_layer,
+            len(self.runs),
+        )
         runs = b"".join(_RUN.pack(n, w) for n, w in self.runs)
         return _frame(self.TYPE, self.connection_id, head + runs + self.payload)
 
@@ -419,8 +447,8 @@ class Data:
             raise ProtocolError(f"data: packet {self.index} of a {self.n_packets}-packet block")
         if not 1 <= self.first_layer <= self.last_layer <= 255:
             raise ProtocolError(f"data: layer span {self.first_layer}..{self.last_layer}")
-        if not 1 <= len(self.runs) <= 255:
-            raise ProtocolError(f"data: {len(self.runs)} runs, need 1..255")
+        if not 1 <= len(self.runs) <= MAX_RUNS:
+            raise ProtocolError(f"data: {len(self.runs)} runs, need 1..{MAX_RUNS}")
         previous = 0
         for n, w in self.runs:
             if not (1 <= n <= 0xFFFF and previous <= w <= self.n_packets and w >= 1):
@@ -466,8 +494,8 @@ class Report:
     def __bytes__(self) -> bytes:
         _check_cid(self.connection_id)
         self._check()
-        out = [_REPORT.pack(self.received, self.lost, self.expected, self.loss_rate,
-                            self.mean_burst, len(self.missing_chunks))]  # fmt: skip
+        head = (self.received, self.lost, self.expected, self.loss_rate, self.mean_burst)
+        out = [_REPORT.pack(*head, len(self.missing_chunks))]
         out.append(struct.pack(f">{len(self.missing_chunks)}H", *self.missing_chunks))
         out.append(_U16.pack(len(self.missing_units)))
         out.append(struct.pack(f">{len(self.missing_units)}H", *self.missing_units))
@@ -572,13 +600,6 @@ _TYPES = {
 }
 
 
-def peek_connection_id(data: bytes) -> int | None:
-    """The connection id of a datagram whose header is long enough, unchecked otherwise."""
-    if len(data) < HEADER.size:
-        return None
-    return HEADER.unpack_from(data)[5]
-
-
 def parse_datagram(data: bytes) -> Packet:
     """Check and decode one datagram; raises :class:`ProtocolError` with what is wrong."""
     view = memoryview(data)
@@ -625,7 +646,7 @@ class CookieJar:
     secret: bytes
     lifetime: float = 10.0
     _TIME: ClassVar[struct.Struct] = struct.Struct(">I")
-    size: int = field(default=20, init=False)
+    size: int = dataclass_field(default=20, init=False)
 
     def _mac(self, address: tuple[str, int], connection_id: int, stamp: bytes) -> bytes:
         text = f"{address[0]}|{address[1]}|{connection_id}".encode() + stamp
