@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
 import sys
 from pathlib import Path
 
@@ -20,12 +19,11 @@ from sgi.codec.mesh import DEFAULT_MESH
 from sgi.errors import SGIError
 from sgi.files import check_output_dir
 from sgi.quantities import parse_duration
-from sgi.tools.studies.sweep import (
-    SERVER_START_TIMEOUT,
-    SERVICE_START_TIMEOUT,
-    Service,
-    resolve_model,
-)
+from sgi.tools import launch
+from sgi.tools.studies.sweep import resolve_model
+
+#: Seconds the client may run past its --deadline before it is stopped.
+CLIENT_TIMEOUT_MARGIN = 120.0
 
 
 def register(sub) -> None:
@@ -81,47 +79,31 @@ def run(args):
     shutil.rmtree(models, ignore_errors=True)
     models.mkdir()
     shutil.copy(mesh, models / mesh.name)
-    python = [sys.executable, "-m"]
-    services = []
+    services: list[launch.Service] = []
     try:
         print(f"demo: starting sgi-server on {mesh.name} (encodes it first)", file=sys.stderr)
-        server = Service(
-            "server",
-            [
-                *python,
-                "sgi.server.cli",
-                "--models",
-                str(models),
-                "--port",
-                "0",
-                "--rate",
-                args.rate,
-                "--bpp",
-                str(args.bpp),
-            ],  # fmt: skip
-            logs,
-            SERVER_START_TIMEOUT,
-        )
+        server_argv = launch.python_module("sgi.server.cli") + ["--models", str(models)]
+        server_argv += ["--port", "0", "--rate", args.rate, "--bpp", str(args.bpp)]
+        server = launch.Service("server", server_argv, logs, launch.SERVER_START_TIMEOUT)
         services.append(server)
-        netem_argv = [*python, "sgi.netem.cli", "--listen", "127.0.0.1:0"]
+        netem_argv = launch.python_module("sgi.netem.cli") + ["--listen", "127.0.0.1:0"]
         netem_argv += ["--upstream", server.first["listening"], "--seed", str(args.seed)]
         if args.loss > 0:
             netem_argv += ["--loss", str(args.loss), "--burst", str(args.burst)]
-        netem = Service("netem", netem_argv, logs, SERVICE_START_TIMEOUT)
+        netem = launch.Service("netem", netem_argv, logs, launch.SERVICE_START_TIMEOUT)
         services.append(netem)
         print(
             f"demo: sgi-netem {netem.first['listen']} -> {server.first['listening']} at "
             f"{args.loss:.0%} loss, burst {args.burst:g}; running sgi-client",
             file=sys.stderr,
         )
-        client_argv = [*python, "sgi.client.cli", "--server", netem.first["listen"]]
+        client_argv = launch.python_module("sgi.client.cli") + ["--server", netem.first["listen"]]
         client_argv += ["--model", mesh.stem, "--out", str(out), "--deadline", args.deadline]
         if args.preview_port is not None:
             client_argv += ["--preview-port", str(args.preview_port)]
-        with open(logs / "client.log", "w") as log:
-            proc = subprocess.run(
-                client_argv, stdout=subprocess.DEVNULL, stderr=log, timeout=deadline + 120
-            )
+        client_log = logs / "client.log"
+        client_timeout = deadline + CLIENT_TIMEOUT_MARGIN
+        client = launch.run(launch.Command(client_argv, client_log, client_timeout))
         netem.stop()
         final = next((x for x in reversed(netem.lines) if isinstance(x, dict)), {})
         (out / "netem.json").write_text(json.dumps(final, indent=1) + "\n")
@@ -129,8 +111,10 @@ def run(args):
         for service in services:
             service.stop()
     shutil.rmtree(models, ignore_errors=True)
-    if proc.returncode != 0 or not (out / "summary.json").is_file():
-        raise SGIError(f"the client failed (exit {proc.returncode}); see {logs / 'client.log'}")
+    if client.timed_out:
+        raise SGIError(f"the client did not end within {client_timeout:g} s; see {client_log}")
+    if client.returncode != 0 or not (out / "summary.json").is_file():
+        raise SGIError(f"the client failed (exit {client.returncode}); see {client_log}")
     summary = json.loads((out / "summary.json").read_text())
     renders = sorted(p.name for p in Path(out).glob("refine-*.png"))
     if not args.json:

@@ -24,12 +24,7 @@ import io
 import json
 import math
 import os
-import queue
-import signal
-import subprocess
 import sys
-import threading
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -39,6 +34,7 @@ from sgi.codec.metrics import compare
 from sgi.errors import SGIError
 from sgi.files import staged_output
 from sgi.quantities import parse_duration, parse_rate
+from sgi.tools import launch
 
 CODECS = ("sgi", "gi")
 PROTECTIONS = ("uep", "eep")
@@ -62,9 +58,8 @@ CSV_FIELDS = (
     "end",
     "error",
 )
-#: Seconds a server may take to encode and start (the eigen-solve of a large mesh is cached).
-SERVER_START_TIMEOUT = 900.0
-SERVICE_START_TIMEOUT = 30.0
+#: Seconds a client may run past its --deadline before it is stopped.
+CLIENT_TIMEOUT_MARGIN = 60.0
 
 
 def register(sub) -> None:
@@ -154,70 +149,17 @@ def _check(args) -> None:
 # --------------------------------------------------------------------------- processes
 
 
-class Service:
-    """A child process whose first stdout line is a JSON "I am listening" object.
-
-    Its stdout lines are kept (JSON where they parse), its stderr goes to a
-    log file; :meth:`stop` sends SIGINT and waits, then kills.
-    """
-
-    def __init__(self, name: str, argv: list[str], log_dir: Path, timeout: float):
-        self.name = name
-        self.lines: list[dict | str] = []
-        self._queue: queue.Queue = queue.Queue()
-        self._stderr = open(log_dir / f"{name}.log", "w")  # noqa: SIM115 (closed in stop)
-        self.proc = subprocess.Popen(
-            argv, stdout=subprocess.PIPE, stderr=self._stderr, text=True, bufsize=1
-        )
-        threading.Thread(target=self._read, daemon=True).start()
-        try:
-            first = self._queue.get(timeout=timeout)
-        except queue.Empty:
-            self.stop()
-            raise SGIError(f"{name} did not start within {timeout:g} s; see its log") from None
-        if not isinstance(first, dict):
-            self.stop()
-            raise SGIError(f"{name} exited before listening; see {log_dir / name}.log")
-        self.first = first
-
-    def _read(self) -> None:
-        for line in self.proc.stdout:
-            try:
-                item = json.loads(line)
-            except ValueError:
-                item = line.rstrip("\n")
-            self.lines.append(item)
-            self._queue.put(item)
-        self._queue.put(None)
-
-    def stop(self, timeout: float = 10.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self._stderr.close()
-        return self.proc.returncode
-
-
-def _python(module: str) -> list[str]:
-    return [sys.executable, "-m", module]
-
-
 def _encode(mesh_path: Path, out: Path, args, gi: bool, log_dir: Path) -> None:
-    argv = [*_python("sgi.tools.cli"), "encode", str(mesh_path), "-o", str(out), "--quiet"]
-    argv += ["--bpp", str(args.bpp), "--tile-size", str(args.tile_size)]
+    argv = launch.python_module("sgi.tools.cli") + ["encode", str(mesh_path), "-o", str(out)]
+    argv += ["--quiet", "--bpp", str(args.bpp), "--tile-size", str(args.tile_size)]
     if gi:
         argv += ["--gi", "--res", args.res[-1]]
     else:
         argv += ["--layers", str(len(args.res)), "--res", *args.res]
         if args.eps:
             argv += ["--eps", *map(str, args.eps)]
-    with open(log_dir / f"encode-{out.stem}.log", "w") as log:
-        proc = subprocess.run(argv, stdout=log, stderr=subprocess.STDOUT)
-    if proc.returncode != 0:
+    log = log_dir / f"encode-{out.stem}.log"
+    if launch.run(launch.Command(argv, log)).returncode != 0:
         raise SGIError(f"encoding {out.name} failed; see {log_dir}/encode-{out.stem}.log")
 
 
@@ -233,15 +175,6 @@ def _final_quality(original, client_dir: Path, summary: dict) -> dict:
     unit = original.normalization.to_unit(np.asarray(mesh.vertices, float))
     c = compare(original.unit_vertices, unit, original.faces)
     return {"quality_db": c["curvature_db"], "d_H": c["d_H"], "d_r": c["d_r"]}
-
-
-def _client(argv: list[str], timeout: float, log: Path) -> int:
-    with open(log, "w") as f:
-        try:
-            proc = subprocess.run(argv, stdout=f, stderr=subprocess.STDOUT, timeout=timeout)
-        except subprocess.TimeoutExpired:
-            return -1
-        return proc.returncode
 
 
 # --------------------------------------------------------------------------- the sweep
@@ -264,52 +197,50 @@ def run(args):
         for codec in args.codecs:
             print(f"sweep: encoding {names[codec]}", file=sys.stderr)
             _encode(mesh_path, models / f"{names[codec]}.sgi", args, codec == "gi", logs)
-        services: list[Service] = []
+        services: list[launch.Service] = []
         try:
             servers = {}
             for protection in args.protection:
-                argv = _python("sgi.server.cli") + ["--models", str(models), "--port", "0"]
-                argv += ["--rate", args.rate, "--quiet"]
+                argv = launch.python_module("sgi.server.cli") + ["--models", str(models)]
+                argv += ["--port", "0", "--rate", args.rate, "--quiet"]
                 if protection == "eep":
                     argv.append("--eep")
-                server = Service(f"server-{protection}", argv, logs, SERVER_START_TIMEOUT)
+                name = f"server-{protection}"
+                server = launch.Service(name, argv, logs, launch.SERVER_START_TIMEOUT)
                 services.append(server)
                 servers[protection] = server.first["listening"]
             for loss in args.loss:
                 for protection, upstream in servers.items():
-                    argv = _python("sgi.netem.cli") + ["--listen", "127.0.0.1:0"]
+                    argv = launch.python_module("sgi.netem.cli") + ["--listen", "127.0.0.1:0"]
                     argv += ["--upstream", upstream, "--seed", str(args.seed)]
                     if loss > 0:
                         argv += ["--loss", str(loss), "--burst", str(args.burst)]
-                    proxy = Service(
-                        f"netem-{protection}-{loss:g}", argv, logs, SERVICE_START_TIMEOUT
+                    proxy = launch.Service(
+                        f"netem-{protection}-{loss:g}", argv, logs, launch.SERVICE_START_TIMEOUT
                     )
                     services.append(proxy)
                     jobs = []
                     for codec in args.codecs:
                         for k in range(args.runs):
                             out = scratch / "runs" / f"{codec}-{protection}-{loss:g}-{k:03d}"
-                            argv = _python("sgi.client.cli") + ["--server", proxy.first["listen"]]
-                            argv += ["--model", names[codec], "--out", str(out), "--quiet"]
+                            argv = launch.python_module("sgi.client.cli")
+                            argv += ["--server", proxy.first["listen"], "--model", names[codec]]
+                            argv += ["--out", str(out), "--quiet"]
                             argv += ["--deadline", args.deadline]
                             if args.no_render:
                                 argv.append("--no-render")
                             key = {"codec": codec, "protection": protection, "loss": loss}
-                            jobs.append((key | {"burst": args.burst, "run": k}, argv, out))
+                            log = logs / f"client-{out.name}.log"
+                            command = launch.Command(argv, log, deadline + CLIENT_TIMEOUT_MARGIN)
+                            jobs.append((key | {"burst": args.burst, "run": k}, command, out))
                     print(
                         f"sweep: loss {loss:g}, {protection}: {len(jobs)} clients",
                         file=sys.stderr,
                     )
-                    with ThreadPoolExecutor(args.parallel) as pool:
-                        codes = list(
-                            pool.map(
-                                lambda job: _client(
-                                    job[1], deadline + 60, logs / f"client-{job[2].name}.log"
-                                ),
-                                jobs,
-                            )
-                        )
-                    for (key, _, out), code in zip(jobs, codes, strict=True):
+                    outcomes = launch.run_all([command for _, command, _ in jobs], args.parallel)
+                    for (key, _, out), outcome in zip(jobs, outcomes, strict=True):
+                        # A client stopped at its timeout is reported as exit status -1.
+                        code = -1 if outcome.timed_out else outcome.returncode
                         rows.append(_row(original, key, out, code))
                     proxy.stop()
                     final = next((x for x in reversed(proxy.lines) if isinstance(x, dict)), {})
