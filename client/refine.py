@@ -20,7 +20,6 @@ work is blocking (rendering is about 0.1 s a frame): call it through
 
 from __future__ import annotations
 
-import io
 import json
 import os
 import threading
@@ -33,6 +32,8 @@ import numpy as np
 
 from sgi.codec.mesh import save_mesh
 from sgi.codec.model import DecodedModel
+from sgi.codec.png import encode_png
+from sgi.files import write_atomic
 
 #: Counters a refinement reports; the session supplies them (missing ones are 0).
 COUNTERS = (
@@ -75,25 +76,6 @@ class Refinement:
         record = asdict(self)
         record.update(record.pop("extra"))
         return record
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
-def png_bytes(rgb: np.ndarray) -> bytes:
-    """``(h, w, 3) uint8`` -> PNG file bytes."""
-    from PIL import Image
-
-    buffer = io.BytesIO()
-    Image.fromarray(np.asarray(rgb, np.uint8)).save(buffer, format="PNG")
-    return buffer.getvalue()
 
 
 # One OSMesa context at a time: refinements may come from worker threads.
@@ -213,11 +195,11 @@ class RefinementWriter:
                     size=self.render_size,
                     view_direction=self.view_direction,
                 )
-                png = png_bytes(rgb)
+                png = encode_png(np.asarray(rgb, np.uint8))
                 render_seconds = time.perf_counter() - t0
                 names["png"] = f"{stem}.png"
-                _write_atomic(self.out_dir / names["png"], png)
-                _write_atomic(self.out_dir / "latest.png", png)
+                write_atomic(self.out_dir / names["png"], png)
+                write_atomic(self.out_dir / "latest.png", png)
                 preview_seconds = time.monotonic() - self.started
             if self.meshes or final:
                 for suffix in ("ply", "glb"):
@@ -264,7 +246,7 @@ class RefinementWriter:
                 "final_layers_used": None if last is None else last.layers_used,
                 "final_mesh": None if last is None else last.ply,
             }
-            _write_atomic(
+            write_atomic(
                 self.out_dir / "summary.json", (json.dumps(summary, indent=2) + "\n").encode()
             )
             return summary

@@ -207,3 +207,18 @@ def test_sgi_gi_rejects_bad_resolution(tmp_path):
     )
     assert r.returncode == 2 and "--res" in r.stderr
     assert not out.exists()
+
+
+def test_a_filtered_geometry_image_png_written_by_another_library_reads_back():
+    imagecodecs = pytest.importorskip("imagecodecs")
+    rng = np.random.default_rng(11)
+    gi = GeometryImage.quantize(rng.normal(size=(24, 31, 3)).cumsum(axis=1))
+    theirs = imagecodecs.png_encode(gi.pixels)  # libpng-style adaptive filtering
+    ours = gi.to_png()
+    # Their pixels with our header chunk, placed right after their IHDR (8 + 25 bytes).
+    header_chunk = ours[33 : 33 + 12 + len(gi.header())]
+    back = GeometryImage.from_png(theirs[:33] + header_chunk + theirs[33:])
+    np.testing.assert_array_equal(back.pixels, gi.pixels)
+    np.testing.assert_array_equal(back.lo, gi.lo)
+    with pytest.raises(GeometryImageError, match="header chunk"):
+        GeometryImage.from_png(theirs)

@@ -1,4 +1,4 @@
-"""JPEG 2000 layer codec: quantization, rate control, an independent reader, slicing, bad input.
+"""JPEG 2000 layer codec: rate control, an independent reader, slicing, bad input.
 
 Every test writes and reads real codestreams through OpenJPEG (glymur), on a
 smooth geometry-like image made from Spot (bench.jp2k_tiles) and on noise.
@@ -13,13 +13,14 @@ import pytest
 
 from bench.jp2k_tiles import smooth_geometry_image
 from sgi.codec import jp2k
-from sgi.errors import CodecError, SGIError
+from sgi.codec.quantize import dequantize, quantize
+from sgi.errors import CodecError
 
 
 @pytest.fixture(scope="module")
 def smooth(load_shared) -> np.ndarray:
     """``(128, 128, 3) uint16``: Spot's vertices projected on the sphere and blurred."""
-    image, _ = jp2k.quantize(smooth_geometry_image(load_shared("spot").unit_vertices, 128, 2.0))
+    image, _ = quantize(smooth_geometry_image(load_shared("spot").unit_vertices, 128, 2.0))
     return image
 
 
@@ -27,44 +28,6 @@ def smooth(load_shared) -> np.ndarray:
 def tiled(smooth) -> bytes:
     """A lossy 2-layer codestream of ``smooth`` with 32 x 32 tiles (16 tiles)."""
     return jp2k.encode_lossy(smooth, 6000, tile_size=32, layer_fractions=(0.5, 1.0)).codestream
-
-
-# --------------------------------------------------------------------------- #
-# Quantization
-
-
-def test_quantize_round_trip_within_half_a_step_per_channel():
-    rng = np.random.default_rng(4)
-    image = rng.normal(size=(40, 50, 3)) * np.array([1e-4, 2.0, 300.0]) + np.array([0.5, -1, 7])
-    quantized, header = jp2k.quantize(image)
-    assert quantized.dtype == np.uint16 and quantized.shape == image.shape
-    assert quantized.min(axis=(0, 1)).tolist() == [0, 0, 0]
-    assert quantized.max(axis=(0, 1)).tolist() == [65535] * 3
-    span = np.array(header["max"]) - np.array(header["min"])
-    error = np.abs(jp2k.dequantize(quantized, header) - image).max(axis=(0, 1))
-    assert np.all(error <= span / 65535 / 2 * (1 + 1e-9))
-    # And the bound is tight: rounding really uses about half a step somewhere.
-    assert np.all(error >= 0.45 * span / 65535)
-
-
-def test_quantize_constant_channel_and_bad_input():
-    image = np.zeros((4, 5, 3))
-    image[..., 1] = 2.5
-    image[..., 2] = np.arange(20).reshape(4, 5)
-    quantized, header = jp2k.quantize(image)
-    assert np.all(quantized[..., :2] == 0)
-    restored = jp2k.dequantize(quantized, header)
-    np.testing.assert_array_equal(restored[..., :2], image[..., :2])  # constants are exact
-    assert np.abs(restored[..., 2] - image[..., 2]).max() <= 19 / 65535 / 2
-    bad = image.copy()
-    bad[0, 0, 0] = np.nan
-    with pytest.raises(CodecError, match="NaN"):
-        jp2k.quantize(bad)
-    with pytest.raises(CodecError, match="ranges"):
-        jp2k.dequantize(quantized, {"min": [0, 0], "max": [1, 1]})
-    with pytest.raises(CodecError, match="header"):
-        jp2k.dequantize(quantized, {"low": [0, 0, 0]})
-    assert issubclass(CodecError, SGIError)
 
 
 # --------------------------------------------------------------------------- #
@@ -87,8 +50,8 @@ def test_lossless_round_trip_is_exact_even_on_full_range_noise(tile_size):
 def test_lossless_through_quantization_meets_the_quantization_bound():
     rng = np.random.default_rng(6)
     image = rng.normal(size=(33, 47, 3)).cumsum(axis=0).cumsum(axis=1)
-    quantized, header = jp2k.quantize(image)
-    restored = jp2k.dequantize(jp2k.decode(jp2k.encode_lossless(quantized, 16)), header)
+    quantized, header = quantize(image)
+    restored = dequantize(jp2k.decode(jp2k.encode_lossless(quantized, 16)), header)
     span = np.array(header["max"]) - np.array(header["min"])
     assert np.all(np.abs(restored - image).max(axis=(0, 1)) <= span / 65535 / 2 * (1 + 1e-9))
 

@@ -195,7 +195,7 @@ def test_cache_serves_second_solve_and_smaller_m(load_shared, cache_dir):
     np.testing.assert_array_equal(second.values, first.values[:25])
     np.testing.assert_array_equal(second.vectors, first.vectors[:, :25])
     # A damaged entry is a miss, not a crash.
-    (entry,) = cache_dir.glob("*.npz")
+    (entry,) = (cache_dir / "harmonics").glob("*.npz")
     entry.write_bytes(b"not an npz")
     third = manifold_harmonics(mesh, 25)
     assert not third.cached

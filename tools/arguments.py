@@ -28,5 +28,5 @@ def add_cache_argument(parser) -> None:
     parser.add_argument(
         "--cache-dir",
         metavar="DIR",
-        help=f"eigenpair cache (default $SGI_CACHE_DIR or {default_cache_dir()})",
+        help=f"eigenpair cache (default $SGI_CACHE_DIR/harmonics or {default_cache_dir()})",
     )

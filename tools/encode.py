@@ -10,11 +10,11 @@ from pathlib import Path
 from sgi.codec import model as codec
 from sgi.codec.constants import FILE_TILE_SIZE
 from sgi.codec.container import Container
-from sgi.codec.geometry_image import write_atomic
 from sgi.codec.laplacian import MASS_KINDS
 from sgi.codec.metrics import compare
 from sgi.codec.spectrum import DENSE_LIMIT, manifold_harmonics
 from sgi.errors import SGIError, SpectrumError
+from sgi.files import write_atomic
 from sgi.progress import Progress
 from sgi.tools.arguments import add_cache_argument
 from sgi.tools.param import add_cut_arguments, parameterize_from_args

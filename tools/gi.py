@@ -7,16 +7,12 @@ import sys
 
 import numpy as np
 
-from sgi.codec.geometry_image import (
-    geometry_image,
-    grid_mesh,
-    normal_map,
-    png_bytes_rgb8,
-    write_atomic,
-)
+from sgi.codec.geometry_image import geometry_image, grid_mesh, normal_map
 from sgi.codec.mesh import save_mesh
 from sgi.codec.metrics import compare
+from sgi.codec.png import encode_png
 from sgi.errors import SGIError
+from sgi.files import write_atomic
 from sgi.tools.param import add_cut_arguments, parameterize_from_args, prepare_out_dir
 
 
@@ -70,7 +66,7 @@ def run(args):
     }
     if out is not None:
         png = gi.gi.to_png()
-        normals = png_bytes_rgb8(normal_map(gi.positions))
+        normals = encode_png(normal_map(gi.positions))
         GV, GF = grid_mesh(gi.positions)
         side = io.BytesIO()
         np.savez_compressed(

@@ -171,7 +171,8 @@ def run(args):
     V = mesh.unit_vertices
     result = {"mesh": args.mesh, **quality(param, V)}
     if out is not None:
-        from sgi.codec.geometry_image import png_bytes_rgb8, write_atomic
+        from sgi.codec.png import encode_png
+        from sgi.files import write_atomic
 
         rect = rectangle_image(param, V, args.width)
         render = checkerboard_render(param, V, mesh.faces, args.width)
@@ -179,7 +180,7 @@ def run(args):
         out.mkdir(parents=True, exist_ok=True)
         names = ("rectangle.png", "annulus.png", "checkerboard.png")
         for name, image in zip(names, (rect, annulus, render), strict=True):
-            write_atomic(out / name, png_bytes_rgb8(image))
+            write_atomic(out / name, encode_png(image))
         result["files"] = [str(out / name) for name in names]
     if not args.json:
         q = result

@@ -8,9 +8,10 @@ from pathlib import Path
 import numpy as np
 
 from sgi.codec.container import MAGIC
-from sgi.codec.geometry_image import png_bytes_rgb8, write_atomic
 from sgi.codec.mesh import load_mesh
+from sgi.codec.png import encode_png
 from sgi.errors import SGIError
+from sgi.files import write_atomic
 from sgi.tools.arguments import add_mesh_arguments
 from sgi.tools.decode import decode_file, output_mesh
 from sgi.tools.encode import check_output_file
@@ -72,7 +73,7 @@ def run(args):
         pixels = render_mesh(V, F, size=(w, h), view_direction=tuple(args.view))
     except ImportError as exc:
         raise SGIError(f"offscreen rendering is not available: {exc}") from None
-    write_atomic(out, png_bytes_rgb8(pixels))
+    write_atomic(out, encode_png(pixels))
     result = {"input": args.mesh, "kind": kind, "output": str(out), "size": [w, h]}
     if not args.json:
         print(f"{out}: {w} x {h} render of {args.mesh}", file=sys.stderr)

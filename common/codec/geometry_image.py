@@ -1,6 +1,6 @@
 """Geometry images: per-vertex signals resampled onto the periodic rectangle, and back.
 
-The image grid over the rectangle of :mod:`common.param`: column j samples
+The image grid over the rectangle of :mod:`sgi.codec.param`: column j samples
 u = j / w (u is periodic, so there is no duplicated last column) and row i
 samples v = i / (h - 1), so the first and last rows lie exactly on the two
 cuts.  Every pixel lies in some face of the parameterization because the
@@ -9,22 +9,20 @@ once on each side.
 
 The conventional geometry image of Gu et al. (2002) is the baseline: the
 positions quantized to 16 bits per channel with the range in a header
-(:class:`GeometryImage`), stored as a 16-bit RGB PNG that this module writes
-and reads itself (Pillow cannot keep 16-bit RGB).
+(:class:`GeometryImage`, through :mod:`sgi.codec.quantize`), stored as a
+16-bit RGB PNG (:mod:`sgi.codec.png`; Pillow cannot keep 16-bit RGB).
 """
 
 from __future__ import annotations
 
-import os
 import struct
-import tempfile
-import zlib
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
 from sgi.codec.param import Parameterization
+from sgi.codec.png import PNGError, decode_png, encode_png
+from sgi.codec.quantize import channel_range, dequantize_values, quantize_values
 from sgi.errors import SGIError
 
 #: Candidate (face, pixel) pairs examined at once; bounds the rasterizer's memory.
@@ -79,7 +77,7 @@ def rasterize(face_uv: np.ndarray, width: int, height: int) -> Raster:
     """Find, for every pixel of a ``width x height`` grid, its face and barycentrics.
 
     ``face_uv : (m, 3, 2)`` per-corner coordinates with u unwrapped per face
-    (:func:`common.param.unwrap_faces`).  Vectorized over (face, pixel)
+    (:func:`sgi.codec.param.unwrap_faces`).  Vectorized over (face, pixel)
     candidate pairs from each face's bounding box, in chunks.  Raises
     :class:`GeometryImageError` if a pixel stays uncovered (the faces do not
     tile the rectangle).
@@ -287,22 +285,18 @@ class GeometryImage:
     @classmethod
     def quantize(cls, image: np.ndarray, lo=None, hi=None) -> GeometryImage:
         """``image : (h, w, 3) float64`` -> 16 bits; the range defaults to the image's."""
-        lo = image.reshape(-1, 3).min(axis=0) if lo is None else np.asarray(lo, float)
-        hi = image.reshape(-1, 3).max(axis=0) if hi is None else np.asarray(hi, float)
-        span = np.where(hi > lo, hi - lo, 1.0)
-        q = np.round((image - lo) / span * 65535.0).clip(0, 65535).astype(np.uint16)
-        return cls(q, lo.copy(), hi.copy())
+        low, high = channel_range(image)
+        lo = low if lo is None else np.asarray(lo, float)
+        hi = high if hi is None else np.asarray(hi, float)
+        return cls(quantize_values(image, lo, hi), lo.copy(), hi.copy())
 
     def quantize_points(self, points: np.ndarray) -> np.ndarray:
         """Points ``(k, 3)`` through the same quantizer (for side information)."""
-        span = np.where(self.hi > self.lo, self.hi - self.lo, 1.0)
-        q = np.round((points - self.lo) / span * 65535.0).clip(0, 65535)
-        return self.lo + q / 65535.0 * span
+        return dequantize_values(quantize_values(points, self.lo, self.hi), self.lo, self.hi)
 
     def positions(self) -> np.ndarray:
         """``(h, w, 3) float64``: the dequantized positions."""
-        span = np.where(self.hi > self.lo, self.hi - self.lo, 1.0)
-        return self.lo + self.pixels.astype(float) / 65535.0 * span
+        return dequantize_values(self.pixels, self.lo, self.hi)
 
     def header(self) -> bytes:
         h, w = self.pixels.shape[:2]
@@ -323,91 +317,30 @@ class GeometryImage:
         return w, h, np.array(rng[:3]), np.array(rng[3:])
 
     def to_png(self) -> bytes:
-        """A 16-bit RGB PNG, unfiltered, with the header in a private chunk."""
-        h, w = self.pixels.shape[:2]
-        rows = self.pixels.astype(">u2").reshape(h, w * 3).view(np.uint8).reshape(h, w * 6)
-        raw = np.concatenate([np.zeros((h, 1), np.uint8), rows], axis=1).tobytes()
-        ihdr = struct.pack(">IIBBBBB", w, h, 16, 2, 0, 0, 0)
-        return (
-            b"\x89PNG\r\n\x1a\n"
-            + _png_chunk(b"IHDR", ihdr)
-            + _png_chunk(_CHUNK_TYPE, self.header())
-            + _png_chunk(b"IDAT", zlib.compress(raw, 6))
-            + _png_chunk(b"IEND", b"")
-        )
+        """A 16-bit RGB PNG with the header in a private chunk (:mod:`sgi.codec.png`)."""
+        return encode_png(self.pixels, {_CHUNK_TYPE: self.header()})
 
     @classmethod
     def from_png(cls, data: bytes) -> GeometryImage:
-        """Inverse of :meth:`to_png`; raises :class:`GeometryImageError` on any mismatch."""
-        if data[:8] != b"\x89PNG\r\n\x1a\n":
-            raise GeometryImageError("not a PNG file")
-        pos, chunks = 8, {}
-        idat = []
-        while pos + 12 <= len(data):
-            (length,) = struct.unpack(">I", data[pos : pos + 4])
-            kind = data[pos + 4 : pos + 8]
-            body = data[pos + 8 : pos + 8 + length]
-            (crc,) = struct.unpack(">I", data[pos + 8 + length : pos + 12 + length] or b"\0" * 4)
-            if len(body) != length or zlib.crc32(kind + body) != crc:
-                raise GeometryImageError(f"PNG chunk {kind!r} is truncated or corrupt")
-            if kind == b"IDAT":
-                idat.append(body)
-            else:
-                chunks[kind] = body
-            pos += 12 + length
-            if kind == b"IEND":
-                break
-        if b"IHDR" not in chunks or _CHUNK_TYPE not in chunks or not idat:
-            raise GeometryImageError("PNG lacks IHDR, IDAT or the SGI header chunk")
-        w, h, depth, colour, _, _, interlace = struct.unpack(">IIBBBBB", chunks[b"IHDR"])
-        if (depth, colour, interlace) != (16, 2, 0):
-            raise GeometryImageError("geometry image must be 16-bit RGB, not interlaced")
-        hw, hh, lo, hi = cls.parse_header(chunks[_CHUNK_TYPE])
-        if (hw, hh) != (w, h):
-            raise GeometryImageError(f"header says {hw} x {hh}, PNG says {w} x {h}")
+        """Inverse of :meth:`to_png`, whatever filters wrote the rows.
+
+        Raises :class:`GeometryImageError` on a PNG that is corrupt, not
+        16-bit RGB, or lacks the header chunk or disagrees with it.
+        """
         try:
-            raw = np.frombuffer(zlib.decompress(b"".join(idat)), np.uint8)
-        except zlib.error as exc:
-            raise GeometryImageError(f"PNG image data is corrupt: {exc}") from None
-        if raw.size != h * (1 + 6 * w):
-            raise GeometryImageError("PNG image data has the wrong size")
-        raw = raw.reshape(h, 1 + 6 * w)
-        if raw[:, 0].any():
-            raise GeometryImageError("only unfiltered PNG rows are supported")
-        pixels = raw[:, 1:].copy().view(">u2").reshape(h, w, 3).astype(np.uint16)
+            pixels, chunks = decode_png(data)
+        except PNGError as exc:
+            raise GeometryImageError(str(exc)) from None
+        if pixels.ndim != 3 or pixels.dtype != np.uint16:
+            raise GeometryImageError("geometry image must be 16-bit RGB")
+        if _CHUNK_TYPE not in chunks:
+            raise GeometryImageError(f"PNG lacks the SGI header chunk {_CHUNK_TYPE!r}")
+        w, h, lo, hi = cls.parse_header(chunks[_CHUNK_TYPE])
+        if (w, h) != (pixels.shape[1], pixels.shape[0]):
+            raise GeometryImageError(
+                f"header says {w} x {h}, PNG says {pixels.shape[1]} x {pixels.shape[0]}"
+            )
         return cls(pixels, lo, hi)
-
-
-def _png_chunk(kind: bytes, body: bytes) -> bytes:
-    return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
-
-
-def write_atomic(path: str | os.PathLike, data: bytes) -> None:
-    """Write bytes to ``path`` via a temporary file in the same folder and ``os.replace``."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it 0600
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def png_bytes_rgb8(image: np.ndarray) -> bytes:
-    """An 8-bit RGB (or grey) PNG of ``image : (h, w[, 3]) uint8``, via Pillow."""
-    import io
-
-    from PIL import Image
-
-    buf = io.BytesIO()
-    Image.fromarray(np.ascontiguousarray(image)).save(buf, format="PNG")
-    return buf.getvalue()
 
 
 # --------------------------------------------------------------------------- #

@@ -11,7 +11,7 @@ reconstructions::
 so they add up to the mesh M exactly, vertex by vertex.  Each layer is then
 resampled by the shared parameterization onto a grid of its own resolution
 (:func:`common.geometry_image.resample`, linear in the signal) and quantized
-to 16 bits per channel with its own per-channel range, so a small
+to 16 bits per channel (:mod:`sgi.codec.quantize`) with its own per-channel range, so a small
 high-frequency layer keeps its precision.  The conventional geometry image
 is the one-layer case, SGI_1 = M, with no eigen-solve.
 
@@ -33,8 +33,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from sgi.codec.geometry_image import resample, sample_bilinear
-from sgi.codec.jp2k import QUANT_MAX, dequantize
 from sgi.codec.param import Parameterization
+from sgi.codec.quantize import QUANT_MAX, channel_range, dequantize, quantize_values, range_header
 from sgi.codec.spectrum import HarmonicBasis, eigenfunctions_for_tolerances, residual_norms
 from sgi.errors import SpectrumError
 
@@ -158,7 +158,7 @@ class QuantizedLayer:
     pixels : (h, w, 3) uint16, ``round((x - min_c) / (max_c - min_c) * 65535)``.
     removed : (r, 3) uint16, the cut-disk vertices' values, same quantizer.
     low, high : (3,) float64, the per-channel range (image and cut-disk
-        values together), as :func:`common.jp2k.dequantize` reads it.
+        values together), as :func:`sgi.codec.quantize.dequantize` reads it.
     """
 
     pixels: np.ndarray
@@ -168,7 +168,7 @@ class QuantizedLayer:
 
     @property
     def range_header(self) -> dict:
-        return {"min": self.low.tolist(), "max": self.high.tolist()}
+        return range_header(self.low, self.high)
 
     @property
     def step(self) -> np.ndarray:
@@ -184,13 +184,6 @@ class QuantizedLayer:
         return dequantize(self.removed[None], self.range_header)[0]
 
 
-def quantize_values(values: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
-    """``(..., 3)`` floats to uint16 in ``[low, high]`` per channel, as ``jp2k.quantize`` does."""
-    span = high - low
-    scale = np.divide(QUANT_MAX, span, out=np.zeros_like(span), where=span > 0)
-    return np.rint((values - low) * scale).clip(0, QUANT_MAX).astype(np.uint16)
-
-
 def quantize_layer(image: np.ndarray, removed_values: np.ndarray) -> QuantizedLayer:
     """Quantize ``image : (h, w, 3)`` and ``removed_values : (r, 3)`` with one range.
 
@@ -199,8 +192,7 @@ def quantize_layer(image: np.ndarray, removed_values: np.ndarray) -> QuantizedLa
     """
     image = np.asarray(image, dtype=np.float64)
     removed_values = np.asarray(removed_values, dtype=np.float64).reshape(-1, 3)
-    points = np.concatenate([image.reshape(-1, 3), removed_values])
-    low, high = points.min(axis=0), points.max(axis=0)
+    low, high = channel_range(np.concatenate([image.reshape(-1, 3), removed_values]))
     return QuantizedLayer(
         quantize_values(image, low, high), quantize_values(removed_values, low, high), low, high
     )

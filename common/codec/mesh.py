@@ -18,7 +18,7 @@ from scipy.sparse.csgraph import connected_components
 
 from sgi.codec import constants
 from sgi.errors import MeshError
-from sgi.files import MESH_SUFFIXES
+from sgi.files import MESH_SUFFIXES, write_atomic
 
 #: File extensions trimesh reads for us, without reordering vertices.
 
@@ -453,9 +453,6 @@ def save_mesh(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray) 
     import trimesh
 
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}{path.suffix}")
-    try:
-        trimesh.Trimesh(vertices, faces, process=False).export(tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    kind = path.suffix.lower().lstrip(".")
+    data = trimesh.Trimesh(vertices, faces, process=False).export(file_type=kind)
+    write_atomic(path, data.encode() if isinstance(data, str) else data)

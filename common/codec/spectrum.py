@@ -16,6 +16,7 @@ given for a model normalized to the unit cube.
 from __future__ import annotations
 
 import hashlib
+import io
 import os
 import time
 from dataclasses import dataclass
@@ -23,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sgi import files
 from sgi.codec import eigen
 from sgi.codec.laplacian import MASS_KINDS, stiffness_matrix, vertex_areas
 from sgi.codec.mesh import Mesh
@@ -124,11 +126,8 @@ def eigenfunctions_for_tolerances(max_residual: np.ndarray, tolerances) -> list[
 
 
 def default_cache_dir() -> Path:
-    env = os.environ.get("SGI_CACHE_DIR")
-    if env:
-        return Path(env)
-    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
-    return Path(base) / "sgi" / "harmonics"
+    """Where eigenpairs are cached unless told otherwise: ``sgi.files.cache_dir("harmonics")``."""
+    return files.cache_dir("harmonics")
 
 
 def _cache_key(mesh: Mesh, mass: str) -> str:
@@ -151,12 +150,9 @@ def _load_cached(path: Path, m: int, n: int):
 
 def _store(path: Path, values, vectors, mass) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.npz")
-    try:
-        np.savez(tmp, values=values, vectors=vectors, mass=mass)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    buffer = io.BytesIO()
+    np.savez(buffer, values=values, vectors=vectors, mass=mass)
+    files.write_atomic(path, buffer.getvalue())
 
 
 def solve_harmonics(

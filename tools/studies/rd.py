@@ -29,8 +29,9 @@ import numpy as np
 
 from sgi.codec import model as codec
 from sgi.codec.constants import FILE_TILE_SIZE
-from sgi.codec.geometry_image import grid_mesh, png_bytes_rgb8
+from sgi.codec.geometry_image import grid_mesh
 from sgi.codec.metrics import compare, surface_distance
+from sgi.codec.png import encode_png
 from sgi.codec.spectrum import DENSE_LIMIT, manifold_harmonics
 from sgi.errors import SGIError
 from sgi.files import staged_output
@@ -280,7 +281,7 @@ def run(args):
         files = ["rd.csv", "rd_psnr.png", "rd_dH.png", "rd_p2s.png"]
         if not args.no_renders and decodes:
             strip = _strip(mesh, decodes, names, budgets)
-            (scratch / "strip.png").write_bytes(png_bytes_rgb8(strip))
+            (scratch / "strip.png").write_bytes(encode_png(strip))
             files.append("strip.png")
     summary = _summary(rows, budgets)
     result = {
