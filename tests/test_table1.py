@@ -11,18 +11,17 @@ import pytest
 from sgi.tools.cli import main
 from sgi.transport.channel import GilbertElliott
 
-SMALL = [
-    "--gi-size", "128", "--sgi-sizes", "64", "64", "128", "--tile-size", "64",
-    "--packet-size", "16", "--bpp", "0.4", "0.55", "--loss", "0.02", "0.2",
-    "--source-bpp", "0.2", "0.3", "0.4", "--tolerances", "0.04", "0.03", "--m-max", "120",
-]  # fmt: skip
+SMALL = (
+    "--gi-size 128 --sgi-sizes 64 64 128 --tile-size 64 --packet-size 16 --bpp 0.4 0.55 "
+    "--loss 0.02 0.2 --source-bpp 0.2 0.3 0.4 --tolerances 0.04 0.03 --m-max 120"
+).split()
 RUNS = 60
 
 
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
     base = tmp_path_factory.mktemp("table1")
-    # Shared with test_codec and test_gom: one eigen-solve of spot per session.
+    # Shared with test_codec and test_streaming: one eigen-solve of spot per session.
     cache = tmp_path_factory.getbasetemp() / "issue4-harmonics"
     out = base / "out"
     capture = base / "stdout.json"
@@ -31,10 +30,8 @@ def study(tmp_path_factory):
 
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        code = main(
-            ["study", "table1", "--out", str(out), "--runs", str(RUNS), "--seed", "3",
-             "--cache-dir", str(cache), "--json", *SMALL]
-        )  # fmt: skip
+        argv = ["study", "table1", "--out", str(out), "--runs", str(RUNS), "--seed", "3"]
+        code = main([*argv, "--cache-dir", str(cache), "--json", *SMALL])
     capture.write_text(buf.getvalue())
     assert code == 0
     return out, json.loads(buf.getvalue())
@@ -60,19 +57,19 @@ def test_allocations_respect_the_order_and_the_budget(study):
         assert row["runs"] == RUNS
         w = [int(x) for x in row["source_rows"].split("/")]
         sent = [x for x in w if x]
-        assert w[: len(sent)] == sent, "only a suffix of units may be left out"
+        assert w[: len(sent)] == sent, "only a suffix of groups may be left out"
         assert sent == sorted(sent), "r_1 >= r_2 >= ...: w must not decrease"
         if row["scheme"] == "EEP":
             assert len(set(w)) == 1
         n, m = row["n_packets"], row["packet_size"]
-        sizes = [int(x) for x in row["unit_bytes"].split("/")]
+        sizes = [int(x) for x in row["group_bytes"].split("/")]
         columns = sum(-(-s // x) for s, x in zip(sizes, w, strict=True) if x)
         assert row["used_bytes"] == n * columns <= n * m <= row["budget_bytes"]
 
 
 def test_numbers_are_in_range_and_agree_with_the_channel(study):
     _, result = study
-    levels = result["unit_levels_db"]
+    levels = result["group_levels_db"]
     for row in result["cells"]:
         level = levels[row["codec"]][f"{row['source_bpp']:g}"]["db"]
         assert row["min_db"] - 1e-9 <= row["mean_db"] <= max(level) + 1e-9

@@ -1,12 +1,12 @@
-"""Concealment of the pixels of lost GOM slices in a layer image (section 6).
+"""Concealment of the pixels of lost tiles in a layer image (section 6).
 
-A lost slice is a whole JPEG 2000 tile, which decodes as zeros.  Two ways to
+A tile whose first tile-part was lost (the paper's lost GOM slice) decodes as zeros.  Two ways to
 fill it:
 
 * ``"harmonic"``: Laplace (membrane) inpainting.  The missing pixels solve the
   discrete Laplace equation, 5-point stencil, with the decoded pixels around
   them as Dirichlet data.  The image lives on the parameterization's cylinder
-  (:mod:`common.geometry_image`): columns are u, which is periodic (column
+  (:mod:`sgi.codec.geometry_image`): columns are u, which is periodic (column
   ``w - 1`` neighbours column 0), rows are v from one cut (row 0) to the
   other (row ``h - 1``), where the stencil simply has no neighbour beyond
   (the graph Laplacian of the grid: a natural, zero-flux boundary).  Every
@@ -30,6 +30,8 @@ import scipy.sparse.linalg as spla
 
 from sgi.errors import GOMError
 
+#: The concealments :func:`conceal_layer` knows.
+METHODS = ("harmonic", "zero", "none")
 #: Per layer (the last entry repeats for higher layers): harmonic inpainting.
 #: ``python -m bench.conceal`` on spot (64-pixel tiles, 1 bpp, 8 seeded trials):
 #: 10 log10(1/d_H) with 1 / 2 lost slices of SGI layer 2 is 22.85 / 22.57 dB
@@ -132,4 +134,4 @@ def conceal_layer(image: np.ndarray, missing: np.ndarray, method: str) -> np.nda
         return out
     if method == "none":
         return out
-    raise GOMError(f"unknown concealment {method!r}: harmonic, zero or none")
+    raise GOMError(f"unknown concealment {method!r}: one of {', '.join(METHODS)}")

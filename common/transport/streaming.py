@@ -1,48 +1,70 @@
-"""A coded model cut into stream units, protected block by block, and put back together.
+"""The packetizer: a coded model cut into units, protected in PET blocks, and put back together.
 
-This is the data the protocol of :mod:`common.session` moves:
+The one packetization of this project.  The live stream (:mod:`sgi.transport.session`)
+moves it over the wire and the Table 1 study (:mod:`sgi.tools.studies.table1`)
+simulates it, so both measure the same thing:
 
 * **Units.**  Every sent layer's JPEG 2000 codestream is cut at its tile-parts
-  (:mod:`common.jp2k`): one unit for its main header, one for each tile-part
-  (a GOM slice), in codestream order, layers base first.  A unit is the
-  smallest thing that is either there or concealed.  Concatenating a layer's
-  units and an EOC marker gives back its codestream byte for byte.
-* **Manifest.**  What the client needs besides the units: the container
-  header, the side sections (connectivity, image coordinates, cut-disk
-  values), the unit table (layer, tile, bytes) and the gain of every unit.
-  msgpack, sent reliably in chunks before the data.
-* **Blocks.**  The sender protects a prefix of the units it still has to send
-  in one PET block of ``N`` packets of ``M`` bytes (:mod:`common.fec`), with
-  source rows per unit from the exact UEP optimum (:mod:`common.uep`) for
-  the channel it currently believes in.  Units that the allocation leaves
-  out start the next block, so the model goes as a sequence of blocks whose
-  protection follows the receiver's reports.  Blocks are cached by their
-  units and the (quantized) channel: clients on similar channels share them.
-* **Decoding.**  With every unit of every layer, the decode is
-  :func:`common.codec.decode_container` on the rebuilt container, so it
-  equals the offline decode exactly.  Otherwise each layer is spliced from
-  the tile-parts that arrived, and the pixels of missing tiles are concealed:
-  by :func:`common.conceal.conceal_layer` (harmonic inpainting by default).
+  (:mod:`sgi.codec.jp2k`): one unit for its main header, one for each tile-part,
+  in codestream order, layers base first.  A unit is the smallest thing that is
+  either there or concealed.  The main header loses what no decoder needs:
+  OpenJPEG's COM marker ("Created by OpenJPEG version 2.5.0", 39 bytes, 2-8 % of
+  a layer at Table 1's budgets) and the TLM/PLM indexes of tile-parts that may go
+  missing.  A layer's units and an EOC marker make a codestream that decodes to
+  exactly the pixels of the original.
+* **Manifest.**  What a client needs besides the units: the container header,
+  the side sections (connectivity, image coordinates, cut-disk values), the unit
+  table (layer, tile, bytes).  A msgpack map (:data:`MANIFEST_VERSION`), sent
+  reliably in chunks before the data.
+* **Blocks.**  A block protects a sequence of units in ``N`` packets of ``M``
+  bytes (:mod:`sgi.transport.fec`), with ``w`` source rows per unit.  Consecutive
+  units with equal ``w`` form a *run*; a run's units, concatenated, are laid out
+  together in the block's columns ``ceil(bytes / w)``: row-major over the first
+  ``w`` rows, Reed-Solomon parity below.  Any ``w`` packets recover the whole run;
+  with fewer, a unit whose bytes lie wholly in received (systematic) rows is
+  still there, raw: the partial recovery of the paper's section 6.  A block's
+  runs ride in every data packet (at most :data:`MAX_RUNS`), so the receiver
+  rebuilds the layout (:func:`block_plan`) from any one of them.  The stream
+  chooses ``w`` per unit from the exact UEP optimum (:mod:`sgi.transport.uep`)
+  for the channel it believes in (:func:`build_block`), the study per SGI layer
+  or JPEG 2000 quality layer.
+* **Decoding.**  :func:`decode_units` is the one concealing decoder.  With whole
+  layers from the base up it is :func:`sgi.codec.model.decode_container` on the
+  rebuilt container, so it equals the offline decode exactly.  Otherwise each
+  layer is spliced from the tile-parts that arrived (:func:`sgi.codec.jp2k.splice_slices`)
+  and the pixels of missing tiles are concealed (:func:`sgi.codec.conceal.conceal_layer`,
+  harmonic inpainting by default).
 """
 
 from __future__ import annotations
 
-import threading
+import contextlib
+import io
+import json
+import struct
 from collections import OrderedDict
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
-import msgpack
 import numpy as np
 
 from sgi.codec import jp2k
 from sgi.codec import model as codec
-from sgi.codec.conceal import DEFAULT_METHODS, conceal_layer
-from sgi.codec.container import Container
-from sgi.errors import AllocationError, CodecError, ContainerError, ProtocolError, SGIError
-from sgi.transport import wire
+from sgi.codec.conceal import DEFAULT_METHODS, METHODS, conceal_layer
+from sgi.codec.container import Container, unpack_array
+from sgi.errors import (
+    AllocationError,
+    CodecError,
+    ConfigError,
+    ContainerError,
+    FECError,
+    ProtocolError,
+    SGIError,
+)
+from sgi.files import write_atomic
+from sgi.records import field, pack_map, unpack_map
+from sgi.transport import fec, wire
 from sgi.transport.channel import GilbertElliott
-from sgi.transport.fec import BlockPlan, pack_block, plan_block, unpack_block
 from sgi.transport.uep import allocate_equal_protection, allocate_unequal_protection
 
 #: Side sections of the container the client needs before any layer.
@@ -53,29 +75,66 @@ MANIFEST_VERSION = 1
 MAX_UNITS = 0xFFFF
 #: Most units one block carries (bounds the UEP search and the plan in every packet).
 MAX_UNITS_PER_BLOCK = 96
+#: Runs of equal source rows a block may have (its plan rides in every packet).
+MAX_RUNS = 8
 #: Relative weight of each layer's distortion reduction against the one below
 #: when no measured gains are given (layers halve the error, roughly).
 DEFAULT_GAIN_RATIO = 0.5
+#: A packet payload is at most this many bytes (a UDP datagram's payload limit).
+MAX_PACKET_SIZE = 65507
+#: Packets per block :func:`choose_block` aims at when no packet size is given.
+DEFAULT_TARGET_PACKETS = 48
+#: Format of the files :meth:`BlockCache.save` writes; bumped when the packet
+#: layout changes (2: units of a run laid out together).
+BLOCK_FILE_VERSION = 2
+#: Unit ``tile`` of a main header.
+HEADER_TILE = -1
+#: JPEG 2000 COM (comment) marker.
+COM_MARKER = 0xFF64
 _EOC = b"\xff\xd9"
-#: Runs of equal source rows a block may have (its plan rides in every packet).
-MAX_RUNS = 8
+
+
+# --------------------------------------------------------------------------- units
 
 
 @dataclass(frozen=True)
 class Unit:
-    """One unit: ``layer`` (0-based), ``tile`` (-1 for the main header), its bytes."""
+    """One unit: ``layer`` (0-based SGI layer), ``tile`` (-1 for the main header),
+    ``part`` (the tile-part's index within its tile, 0 for a main header), its bytes."""
 
     layer: int
     tile: int
     data: bytes
+    part: int = 0
 
 
-def _layer_units(layer: int, codestream: bytes) -> list[Unit]:
-    parsed = jp2k.Codestream.parse(codestream)
-    units = [Unit(layer, -1, parsed.main_header)]
-    units += [Unit(layer, part.tile, part.data) for part in parsed.tile_parts]
-    if b"".join(u.data for u in units) + _EOC != codestream:
+def strip_comments(main_header: bytes) -> bytes:
+    """A validated main header (from :func:`sgi.codec.jp2k.split_slices`) without COM markers."""
+    kept, offset = [main_header[:2]], 2
+    while offset + 4 <= len(main_header):
+        marker, length = struct.unpack_from(">HH", main_header, offset)
+        if marker != COM_MARKER:
+            kept.append(main_header[offset : offset + 2 + length])
+        offset += 2 + length
+    return b"".join(kept)
+
+
+def cut_units(layer: int, codestream: bytes) -> list[Unit]:
+    """Cut one layer's codestream into units: its main header, then its tile-parts.
+
+    The header is :func:`strip_comments` of :func:`sgi.codec.jp2k.split_slices`'s
+    (no COM, TLM or PLM marker); the tile-parts are byte for byte the
+    codestream's.  Raises :class:`CodecError` for a codestream that does not parse.
+    """
+    try:
+        parsed = jp2k.Codestream.parse(codestream)
+        header = strip_comments(jp2k.split_slices(codestream)[0])
+    except CodecError as exc:
+        raise CodecError(f"layer {layer + 1}: {exc}") from None
+    if bytes(parsed) != codestream:
         raise CodecError(f"layer {layer + 1}: codestream does not split into its tile-parts")
+    units = [Unit(layer, HEADER_TILE, header)]
+    units += [Unit(layer, p.tile, p.data, p.part) for p in parsed.tile_parts]
     return units
 
 
@@ -97,6 +156,7 @@ class StreamableModel:
 
     @property
     def sizes(self) -> np.ndarray:
+        """``(units,) int64``: bytes per unit."""
         return np.array([len(u.data) for u in self.units], dtype=np.int64)
 
     @classmethod
@@ -108,7 +168,7 @@ class StreamableModel:
         Parameters
         ----------
         name : the model's name on the wire.
-        container : an SGI or GI container (:func:`common.codec.to_container`).
+        container : an SGI or GI container (:func:`sgi.codec.model.to_container`).
         layer_gains : (l,) float, optional
             Distortion reduction each layer brings; default ``0.5 ** k``.
         """
@@ -128,7 +188,7 @@ class StreamableModel:
             codestream = container.section(f"layer{k + 1}")
             if not codestream:
                 continue
-            layer = _layer_units(k, codestream)
+            layer = cut_units(k, codestream)
             total = sum(len(u.data) for u in layer)
             for u in layer:
                 # The header's share is its bytes' share, at least 1 %: positive, so
@@ -146,13 +206,7 @@ class StreamableModel:
             "side": {s: container.section(s) for s in SIDE_SECTIONS},
             "units": [[u.layer, u.tile, len(u.data)] for u in units],
         }
-        return cls(
-            name,
-            tuple(units),
-            np.asarray(gains),
-            msgpack.packb(manifest, use_bin_type=True),
-            n_layers,
-        )
+        return cls(name, tuple(units), np.asarray(gains), pack_map(manifest), n_layers)
 
 
 # --------------------------------------------------------------------------- manifest
@@ -160,14 +214,19 @@ class StreamableModel:
 
 @dataclass(frozen=True)
 class Manifest:
-    """The client's view of a model: header, side sections and the unit table."""
+    """The client's view of a model: header, side sections and the unit table.
+
+    ``unit_layers``, ``unit_tiles``, ``unit_sizes``, ``unit_parts`` are
+    ``(u,) int64``: 0-based layer, tile (-1 for a main header), bytes, and the
+    tile-part's index within its tile (units of a tile come in codestream order).
+    """
 
     name: str
     header: dict
     side: dict[str, bytes]
-    unit_layers: np.ndarray  # (u,) int64, 0-based
-    unit_tiles: np.ndarray  # (u,) int64, -1 for a main header
-    unit_sizes: np.ndarray  # (u,) int64
+    unit_layers: np.ndarray
+    unit_tiles: np.ndarray
+    unit_sizes: np.ndarray
     n_layers: int
 
     @property
@@ -179,29 +238,43 @@ class Manifest:
         """0-based layers with units (an encode may leave upper layers empty)."""
         return sorted(set(self.unit_layers.tolist()))
 
+    @property
+    def unit_parts(self) -> np.ndarray:
+        parts = self.__dict__.get("_parts")
+        if parts is None:
+            seen: dict[tuple[int, int], int] = {}
+            parts = np.zeros(self.n_units, dtype=np.int64)
+            pairs = zip(self.unit_layers.tolist(), self.unit_tiles.tolist(), strict=True)
+            for i, key in enumerate(pairs):
+                if key[1] != HEADER_TILE:
+                    parts[i] = seen.get(key, 0)
+                    seen[key] = parts[i] + 1
+            self.__dict__["_parts"] = parts  # frozen: cache without an attribute write
+        return parts
+
     def layer_units(self, layer: int) -> np.ndarray:
+        """Unit ids of a 0-based layer, its main header first."""
         return np.flatnonzero(self.unit_layers == layer)
 
     @classmethod
     def parse(cls, data: bytes, max_unit_bytes: int = 1 << 28) -> Manifest:
         """Check a manifest from the wire; :class:`ProtocolError` on anything off."""
-        try:
-            raw = msgpack.unpackb(data, raw=False, strict_map_key=False)
-        except Exception as exc:  # msgpack raises several types for malformed input
-            raise ProtocolError(f"manifest is not msgpack ({type(exc).__name__})") from None
-        if not isinstance(raw, dict) or raw.get("version") != MANIFEST_VERSION:
-            raise ProtocolError("manifest: not a map of the supported version")
-        name, header, side, units = (raw.get(k) for k in ("name", "header", "side", "units"))
-        if not isinstance(name, str) or not isinstance(header, dict):
-            raise ProtocolError("manifest: name or header missing")
-        if not isinstance(side, dict) or set(side) != set(SIDE_SECTIONS):
+        raw = unpack_map(data, ProtocolError, "manifest")
+        version = field(raw, "version", int, "manifest", ProtocolError)
+        if version != MANIFEST_VERSION:
+            raise ProtocolError(f"manifest version {version}, this reader knows {MANIFEST_VERSION}")
+        name = field(raw, "name", str, "manifest", ProtocolError)
+        header = field(raw, "header", dict, "manifest", ProtocolError)
+        side = field(raw, "side", dict, "manifest", ProtocolError)
+        units = field(raw, "units", list, "manifest", ProtocolError)
+        if set(side) != set(SIDE_SECTIONS):
             raise ProtocolError(f"manifest: side sections must be {SIDE_SECTIONS}")
-        if not all(isinstance(v, bytes) for v in side.values()):
-            raise ProtocolError("manifest: side sections must be bytes")
-        layers = header.get("layers")
-        if not isinstance(layers, list) or not 1 <= len(layers) <= 16:
+        for s in SIDE_SECTIONS:
+            field(side, s, bytes, "manifest side", ProtocolError)
+        layers = field(header, "layers", list, "manifest header", ProtocolError)
+        if not 1 <= len(layers) <= 16:
             raise ProtocolError("manifest: the header needs 1..16 layers")
-        if not isinstance(units, list) or not 1 <= len(units) <= MAX_UNITS:
+        if not 1 <= len(units) <= MAX_UNITS:
             raise ProtocolError(f"manifest: unit table must have 1..{MAX_UNITS} entries")
         ok = all(
             isinstance(u, list)
@@ -217,16 +290,211 @@ class Manifest:
             raise ProtocolError("manifest: unit layers must ascend within the layer table")
         if np.any(sizes < 1) or int(sizes.sum()) > max_unit_bytes:
             raise ProtocolError("manifest: unit sizes must be positive and bounded")
-        if np.any(tiles < -1) or np.any(tiles > 0xFFFF) or lay[0] != 0:
+        if np.any(tiles < HEADER_TILE) or np.any(tiles > 0xFFFF) or lay[0] != 0:
             raise ProtocolError("manifest: bad tile index, or the base layer has no units")
         for k in np.unique(lay):
             first = np.flatnonzero(lay == k)[0]
-            if tiles[first] != -1 or np.sum(tiles[lay == k] == -1) != 1:
+            if tiles[first] != HEADER_TILE or np.sum(tiles[lay == k] == HEADER_TILE) != 1:
                 raise ProtocolError(f"manifest: layer {k + 1} must start with one main header")
         return cls(name, header, dict(side), lay.copy(), tiles.copy(), sizes.copy(), len(layers))
 
 
-# --------------------------------------------------------------------------- blocks
+# --------------------------------------------------------------------------- block layout
+
+
+def runs_of(source_rows: Sequence[int]) -> tuple[tuple[int, int], ...]:
+    """Run-length code of per-unit source rows: ``((count, w), ...)``."""
+    out: list[list[int]] = []
+    for w in source_rows:
+        if out and out[-1][1] == w:
+            out[-1][0] += 1
+        else:
+            out.append([1, int(w)])
+    return tuple((n, w) for n, w in out)
+
+
+@dataclass(frozen=True)
+class BlockLayout:
+    """Where every unit of a block lives.
+
+    ``plan`` is the :class:`~sgi.transport.fec.BlockPlan` of the block's runs
+    (one FEC entry per run: the run's bytes, its ``w``); for unit ``i`` of the
+    block, ``unit_sizes[i]`` bytes start at byte ``unit_offsets[i]`` of run
+    ``unit_runs[i]``.
+    """
+
+    plan: fec.BlockPlan
+    unit_sizes: tuple[int, ...]
+    unit_runs: tuple[int, ...]
+    unit_offsets: tuple[int, ...]
+
+    @property
+    def n_packets(self) -> int:
+        return self.plan.n_packets
+
+    @property
+    def packet_size(self) -> int:
+        return self.plan.packet_size
+
+    @property
+    def source_rows(self) -> tuple[int, ...]:
+        """``w`` of every unit."""
+        return tuple(self.plan.source_rows[r] for r in self.unit_runs)
+
+
+def block_layout(
+    unit_sizes: Sequence[int], source_rows: Sequence[int], n_packets: int, packet_size: int
+) -> BlockLayout:
+    """Lay units out in one block so that any ``source_rows[i]`` packets recover unit ``i``.
+
+    Parameters
+    ----------
+    unit_sizes : (u,) int
+        Bytes of the block's units, in block order.
+    source_rows : (u,) int
+        ``w`` per unit in ``1..n_packets`` (0: not sent, never recovered).
+    n_packets, packet_size : int
+        ``N <= 255`` and ``M``.
+
+    Raises
+    ------
+    FECError
+        If a ``w`` is out of range or the runs need more than ``M`` columns.
+    """
+    sizes = [int(s) for s in unit_sizes]
+    if len(sizes) != len(source_rows):
+        raise FECError(f"{len(sizes)} units but {len(source_rows)} source-row counts")
+    unit_runs, unit_offsets, run_sizes = [], [], []
+    run = -1
+    for i, size in enumerate(sizes):
+        if i == 0 or source_rows[i] != source_rows[i - 1]:
+            run += 1
+            run_sizes.append(0)
+        unit_runs.append(run)
+        unit_offsets.append(run_sizes[run])
+        run_sizes[run] += size
+    run_rows = [int(w) for _, w in runs_of(source_rows)]
+    plan = fec.plan_block(run_sizes, run_rows, n_packets, packet_size)
+    return BlockLayout(plan, tuple(sizes), tuple(unit_runs), tuple(unit_offsets))
+
+
+def pack_units(layout: BlockLayout, payloads: Sequence[bytes]) -> np.ndarray:
+    """``(N, M) uint8``: the block's packets carrying these units (row ``j`` is packet ``j``)."""
+    if len(payloads) != len(layout.unit_sizes):
+        raise FECError(f"layout has {len(layout.unit_sizes)} units, got {len(payloads)}")
+    runs: list[list[bytes]] = [[] for _ in layout.plan.layer_sizes]
+    for run, payload in zip(layout.unit_runs, payloads, strict=True):
+        runs[run].append(bytes(payload))
+    return fec.pack_block(layout.plan, [b"".join(r) for r in runs])
+
+
+def _rows_of(layout: BlockLayout, i: int) -> tuple[int, int]:
+    """First and last row holding unit ``i``'s bytes (its run's systematic rows)."""
+    cols = layout.plan.columns[layout.unit_runs[i]]
+    start = layout.unit_offsets[i]
+    return start // cols, (start + layout.unit_sizes[i] - 1) // cols
+
+
+def surviving_units(layout: BlockLayout, received: np.ndarray) -> np.ndarray:
+    """``(u,) bool``: the block's units the received packets give back, by the flags alone.
+
+    Unit ``i`` survives if its run has at least ``w`` received packets (the FEC
+    decodes it), or if every row holding its bytes was received.  The same as
+    ``[x is not None for x in recover_units(...)]``, without any Reed-Solomon work.
+    """
+    received = np.asarray(received, dtype=bool)
+    if received.shape != (layout.n_packets,):
+        raise FECError(f"expected {layout.n_packets} received flags, got {received.shape}")
+    count = int(received.sum())
+    # Rows lost so far, cumulatively: "rows a..b all received" is one subtraction.
+    lost_before = np.concatenate([[0], np.cumsum(~received)])
+    out = np.zeros(len(layout.unit_sizes), dtype=bool)
+    for i, run in enumerate(layout.unit_runs):
+        w = layout.plan.source_rows[run]
+        if w == 0:
+            continue
+        if count >= w:
+            out[i] = True
+            continue
+        first, last = _rows_of(layout, i)
+        out[i] = lost_before[last + 1] == lost_before[first]
+    return out
+
+
+def recover_units(
+    layout: BlockLayout, packets: np.ndarray, received: np.ndarray
+) -> list[bytes | None]:
+    """Every unit of the block the received rows allow, exactly, or None.
+
+    Parameters
+    ----------
+    layout : BlockLayout
+    packets : (N, M) uint8
+        Rows of lost packets are ignored.
+    received : (N,) bool
+        Packets that arrived intact.
+    """
+    runs, _ = fec.unpack_block(layout.plan, packets, received)
+    alive = surviving_units(layout, received)
+    out: list[bytes | None] = []
+    for i, (run, offset, size) in enumerate(
+        zip(layout.unit_runs, layout.unit_offsets, layout.unit_sizes, strict=True)
+    ):
+        if not alive[i]:
+            out.append(None)
+        elif runs[run] is not None:
+            out.append(runs[run][offset : offset + size])
+        else:
+            # Systematic rows hold the run's bytes row-major: row r is [r c, (r + 1) c).
+            cols = layout.plan.columns[run]
+            start = layout.plan.column_offsets[run]
+            w = layout.plan.source_rows[run]
+            rows = np.asarray(packets, dtype=np.uint8)[:w, start : start + cols].reshape(-1)
+            out.append(rows[offset : offset + size].tobytes())
+    return out
+
+
+def block_plan(
+    manifest_sizes: np.ndarray, unit_ids: Sequence[int], runs, n: int, m: int
+) -> BlockLayout:
+    """The :class:`BlockLayout` a receiver rebuilds from a data packet's fields."""
+    w = [wv for count, wv in runs for _ in range(count)]
+    if len(w) != len(unit_ids):
+        raise ProtocolError(f"data: runs cover {len(w)} units, the block has {len(unit_ids)}")
+    return block_layout([int(manifest_sizes[u]) for u in unit_ids], w, n, m)
+
+
+def choose_block(
+    budget_bytes: int,
+    packet_size: int | None = None,
+    target_packets: int = DEFAULT_TARGET_PACKETS,
+) -> tuple[int, int]:
+    """``(N, M)``: packets per block and payload bytes per packet for a byte budget.
+
+    With ``packet_size`` given, ``N = budget // M`` (the budget counts source
+    and parity together, so ``N M <= budget``); otherwise ``N`` is
+    ``target_packets`` (fewer if the budget is tiny) and ``M = budget // N``.
+    Raises :class:`FECError` if that gives fewer than 2 or more than 255
+    packets, or an empty packet.
+    """
+    budget = int(budget_bytes)
+    if packet_size is not None:
+        m = int(packet_size)
+        if not 1 <= m <= MAX_PACKET_SIZE:
+            raise FECError(f"packet size must be 1..{MAX_PACKET_SIZE} bytes, not {packet_size}")
+        n = budget // m
+    else:
+        n = max(2, min(int(target_packets), fec.MAX_PACKETS, budget // 16))
+        m = budget // n
+    if not 2 <= n <= fec.MAX_PACKETS or m < 1:
+        raise FECError(
+            f"a budget of {budget} bytes in packets of {m} bytes makes {n} packets; "
+            f"a block needs 2..{fec.MAX_PACKETS}: choose another packet size"
+        )
+    return n, m
+
+
+# --------------------------------------------------------------------------- stream blocks
 
 
 @dataclass(frozen=True)
@@ -238,7 +506,7 @@ class Block:
     packets: np.ndarray  # (N, M) uint8
 
     def data_templates(self, first_layer: int, last_layer: int) -> tuple[bytes, ...]:
-        """Every packet as a :class:`~common.wire.Data` template for ``wire.stamp_data``.
+        """Every packet as a :class:`~sgi.transport.wire.Data` template for ``wire.stamp_data``.
 
         Made once per block (connection id, sequence and block number 0) and
         shared by every session it is sent to; ``first_layer``..``last_layer``
@@ -247,24 +515,29 @@ class Block:
         cache = self.__dict__.setdefault("_templates", {})  # frozen: no attribute writes
         key = (first_layer, last_layer)
         if key not in cache:
-            n, runs = self.packets.shape[0], self.runs
+            n, runs, first = self.packets.shape[0], self.runs, self.unit_ids[0]
             cache[key] = tuple(
-                wire.Data(0, 0, 0, 0, i, n, self.unit_ids[0], first_layer, last_layer, runs,
-                          self.packets[i].tobytes()).template()
+                wire.Data(
+                    0,
+                    0,
+                    0,
+                    0,
+                    i,
+                    n,
+                    first,
+                    first_layer,
+                    last_layer,
+                    runs,
+                    self.packets[i].tobytes(),
+                ).template()
                 for i in range(n)
-            )  # fmt: skip
+            )
         return cache[key]
 
     @property
     def runs(self) -> tuple[tuple[int, int], ...]:
         """Run-length code of ``source_rows``: ``((count, w), ...)``."""
-        out: list[list[int]] = []
-        for w in self.source_rows:
-            if out and out[-1][1] == w:
-                out[-1][0] += 1
-            else:
-                out.append([1, w])
-        return tuple((n, w) for n, w in out)
+        return runs_of(self.source_rows)
 
 
 def channel_key(loss_rate: float, mean_burst: float) -> tuple[float, float]:
@@ -322,9 +595,8 @@ def build_block(
         for end in range(len(ids), 0, -1):
             try:
                 trial = allocate_equal_protection(
-                    sizes[:end], gains[:end], n_packets, packet_size=packet_size,
-                    channel=channel,
-                )  # fmt: skip
+                    sizes[:end], gains[:end], n_packets, packet_size=packet_size, channel=channel
+                )
             except AllocationError:
                 continue
             if trial.expected_gain > best:
@@ -350,21 +622,28 @@ def build_block(
     if changes.size >= MAX_RUNS:
         n_sent = int(changes[MAX_RUNS - 1])
     ids, w = ids[:n_sent], w[:n_sent]
-    plan = plan_block([int(s) for s in sizes[:n_sent]], w, n_packets, packet_size)
-    packets = pack_block(plan, [model.units[u].data for u in ids])
+    # The allocation counted ceil(S / w) columns per unit; a run's units laid out
+    # together need at most that many, so the layout always fits.
+    layout = block_layout([int(s) for s in sizes[:n_sent]], w, n_packets, packet_size)
+    packets = pack_units(layout, [model.units[u].data for u in ids])
     packets.flags.writeable = False
     return Block(tuple(ids), tuple(int(x) for x in w), packets)
 
 
 class BlockCache:
-    """Blocks by (units, channel key, EEP?), least recently used first out; thread-safe."""
+    """Blocks by (units, channel key, EEP?), least recently used first out.
+
+    Safe for one adapter thread computing blocks while the event loop reads:
+    every access is one C-level :class:`~collections.OrderedDict` operation (atomic
+    under the GIL), and a lookup that races an eviction is a miss.
+    """
 
     def __init__(self, model: StreamableModel, n_packets: int, packet_size: int, limit: int = 512):
-        self.model, self.n_packets, self.packet_size, self.limit = (
-            model, n_packets, packet_size, limit,
-        )  # fmt: skip
+        self.model = model
+        self.n_packets = n_packets
+        self.packet_size = packet_size
+        self.limit = limit
         self._blocks: OrderedDict[tuple, Block] = OrderedDict()
-        self._lock = threading.Lock()
         self.computed = 0
 
     @staticmethod
@@ -372,11 +651,11 @@ class BlockCache:
         return (tuple(int(c) for c in candidates[:MAX_UNITS_PER_BLOCK]), channel, bool(equal))
 
     def get(self, key: tuple) -> Block | None:
-        with self._lock:
-            block = self._blocks.get(key)
-            if block is not None:
+        block = self._blocks.get(key)
+        if block is not None:
+            with contextlib.suppress(KeyError):  # evicted meanwhile
                 self._blocks.move_to_end(key)
-            return block
+        return block
 
     def compute(self, key: tuple) -> Block:
         """Build (off the event loop: this is the UEP search and the RS encode) and keep."""
@@ -387,44 +666,43 @@ class BlockCache:
         block = build_block(
             self.model, candidates, self.n_packets, self.packet_size, channel, equal
         )
-        with self._lock:
-            self.computed += 1
-            self._blocks[key] = block
-            while len(self._blocks) > self.limit:
+        self.computed += 1
+        self._blocks[key] = block
+        while len(self._blocks) > self.limit:
+            with contextlib.suppress(KeyError):
                 self._blocks.popitem(last=False)
         return block
 
     def save(self, path) -> int:
-        """Write every cached block to ``path`` (``.npz``); returns how many."""
-        import json
-        import os
-
-        with self._lock:
-            items = list(self._blocks.items())
+        """Write every cached block to ``path`` (``.npz``, atomically); returns how many."""
+        items = list(self._blocks.items())
         arrays = {}
         index = []
         for i, (key, block) in enumerate(items):
             arrays[f"packets{i}"] = block.packets
-            index.append([list(key[0]), list(key[1]), key[2], list(block.unit_ids),
-                          list(block.source_rows)])  # fmt: skip
-        arrays["index"] = np.frombuffer(json.dumps(index).encode(), dtype=np.uint8)
-        tmp = f"{path}.tmp{os.getpid()}.npz"
-        np.savez(tmp, **arrays)
-        os.replace(tmp, path)
+            index.append(
+                [list(key[0]), list(key[1]), key[2], list(block.unit_ids), list(block.source_rows)]
+            )
+        document = {"version": BLOCK_FILE_VERSION, "blocks": index}
+        arrays["index"] = np.frombuffer(json.dumps(document).encode(), dtype=np.uint8)
+        buffer = io.BytesIO()
+        np.savez(buffer, **arrays)
+        write_atomic(path, buffer.getvalue())
         return len(items)
 
     def load(self, path) -> int:
         """Add the blocks :meth:`save` wrote (for this model and block shape); returns how many.
 
-        A file that does not match (shapes, unit ids) is ignored, never trusted.
+        A file that does not match (format version, shapes, unit ids) is ignored,
+        never trusted.
         """
-        import json
-
         try:
             with np.load(path) as data:
-                index = json.loads(bytes(data["index"]).decode())
+                document = json.loads(bytes(data["index"]).decode())
+                if not isinstance(document, dict) or document.get("version") != BLOCK_FILE_VERSION:
+                    return 0
                 blocks = []
-                for i, (cands, channel, equal, ids, rows) in enumerate(index):
+                for i, (cands, channel, equal, ids, rows) in enumerate(document["blocks"]):
                     packets = np.array(data[f"packets{i}"], dtype=np.uint8)
                     if packets.shape != (self.n_packets, self.packet_size) or not ids:
                         return 0
@@ -435,22 +713,9 @@ class BlockCache:
                     blocks.append((key, Block(tuple(ids), tuple(rows), packets)))
         except (OSError, ValueError, KeyError, TypeError):
             return 0
-        with self._lock:
-            for key, block in blocks:
-                self._blocks[key] = block
+        for key, block in blocks:
+            self._blocks[key] = block
         return len(blocks)
-
-
-def block_plan(manifest_sizes: np.ndarray, unit_ids: Sequence[int], runs, n: int, m: int):
-    """The :class:`~common.fec.BlockPlan` a receiver rebuilds from a data packet's fields."""
-    w = [wv for count, wv in runs for _ in range(count)]
-    return plan_block([int(manifest_sizes[u]) for u in unit_ids], w, n, m)
-
-
-def recover_units(plan: BlockPlan, packets: np.ndarray, received: np.ndarray) -> list[bytes | None]:
-    """The units of a block that the received rows allow (see :func:`common.fec.unpack_block`)."""
-    units, _ = unpack_block(plan, packets, received)
-    return units
 
 
 # --------------------------------------------------------------------------- decoding
@@ -463,7 +728,9 @@ class PartialDecode:
     ``decoded`` is None when the base layer cannot be decoded at all.
     ``layers_complete`` counts layers (from the base) with every unit;
     ``layers_used`` layers that contributed; ``slices_concealed`` tiles of
-    sent layers whose pixels were concealed.
+    sent layers that did not decode (concealed, or absent with their layer);
+    ``pixels_concealed`` pixels inpainted in the layers that contributed;
+    ``exact`` everything arrived (the decode is the offline one).
     """
 
     decoded: codec.DecodedModel | None
@@ -471,6 +738,7 @@ class PartialDecode:
     layers_used: int
     slices_concealed: int
     exact: bool
+    pixels_concealed: int = 0
 
 
 def layers_complete(manifest: Manifest, have: np.ndarray) -> int:
@@ -481,6 +749,11 @@ def layers_complete(manifest: Manifest, have: np.ndarray) -> int:
             break
         done += 1
     return done
+
+
+def _tile_count(manifest: Manifest, layer: int) -> int:
+    tiles = manifest.unit_tiles[manifest.layer_units(layer)]
+    return len(set(tiles[tiles != HEADER_TILE].tolist()))
 
 
 def _container(manifest: Manifest, codestreams: Mapping[int, bytes]) -> Container:
@@ -496,13 +769,34 @@ def _container(manifest: Manifest, codestreams: Mapping[int, bytes]) -> Containe
     return Container(header, sections)
 
 
-def decode_units(manifest: Manifest, units: Mapping[int, bytes]) -> PartialDecode:
-    """Decode a model from the units received so far, concealing missing slices.
+def conceal_methods(n_layers: int, conceal: str | Sequence[str] | None = None) -> tuple[str, ...]:
+    """One concealment method per layer: ``conceal`` for all, one each, or the defaults.
+
+    The defaults are :data:`sgi.codec.conceal.DEFAULT_METHODS` (harmonic
+    inpainting on every layer, the best measured by ``bench.conceal``).
+    """
+    if conceal is None:
+        methods = tuple(DEFAULT_METHODS[min(k, len(DEFAULT_METHODS) - 1)] for k in range(n_layers))
+    elif isinstance(conceal, str):
+        methods = (conceal,) * n_layers
+    else:
+        methods = tuple(conceal)
+    if len(methods) != n_layers or any(m not in METHODS for m in methods):
+        raise ConfigError(f"conceal must be one of {METHODS} per layer, got {methods}")
+    return methods
+
+
+def decode_units(
+    manifest: Manifest, units: Mapping[int, bytes], conceal: str | Sequence[str] | None = None
+) -> PartialDecode:
+    """Decode a model from the units received so far, concealing missing tiles.
 
     Parameters
     ----------
     manifest : Manifest
     units : unit id -> bytes (exactly the sender's unit)
+    conceal : str or one per layer, optional
+        :data:`sgi.codec.conceal.METHODS`; default :func:`conceal_methods`'s.
 
     Raises
     ------
@@ -510,47 +804,48 @@ def decode_units(manifest: Manifest, units: Mapping[int, bytes]) -> PartialDecod
         If what arrived does not decode (a corrupt manifest, say); lost units
         never raise, they are concealed.
     """
+    methods = conceal_methods(manifest.n_layers, conceal)
     have = np.zeros(manifest.n_units, dtype=bool)
     have[[u for u in units if 0 <= u < manifest.n_units]] = True
     complete = layers_complete(manifest, have)
     sent_layers = manifest.sent_layers
-    if complete == len(sent_layers) or all(
-        have[manifest.layer_units(k)].all() or not have[manifest.layer_units(k)].any()
-        for k in sent_layers
-    ):
-        # Whole layers only: the offline decoder's path, exactly.
-        if complete == 0:
-            return PartialDecode(None, 0, 0, 0, False)
-        codestreams = {}
-        for k in sent_layers[:complete]:
-            ids = manifest.layer_units(k)
-            codestreams[k] = b"".join(units[int(u)] for u in ids) + _EOC
-        container = _container(manifest, codestreams)
-        upto = max(codestreams) + 1
-        decoded = codec.decode_container(container, upto_layer=upto)
+    prefix = sent_layers[:complete]
+    if not any(have[manifest.layer_units(k)].any() for k in sent_layers[complete:]):
+        # Whole layers from the base up: the offline decoder's path, exactly.
+        missing = sum(_tile_count(manifest, k) for k in sent_layers[complete:])
+        if not prefix:
+            return PartialDecode(None, 0, 0, missing, False)
+        codestreams = {
+            k: b"".join(units[int(u)] for u in manifest.layer_units(k)) + _EOC for k in prefix
+        }
+        decoded = codec.decode_container(
+            _container(manifest, codestreams), upto_layer=prefix[-1] + 1
+        )
         exact = complete == len(sent_layers)
-        concealed = 0 if exact else int(np.sum(manifest.unit_tiles[~have] >= 0))
-        return PartialDecode(decoded, complete, complete, concealed, exact)
-    return _decode_concealed(manifest, units, have, complete)
+        return PartialDecode(decoded, complete, complete, 0 if exact else missing, exact)
+    return _decode_concealed(manifest, units, have, complete, methods)
 
 
 def _decode_concealed(
-    manifest: Manifest, units: Mapping[int, bytes], have: np.ndarray, complete: int
+    manifest: Manifest,
+    units: Mapping[int, bytes],
+    have: np.ndarray,
+    complete: int,
+    methods: tuple[str, ...],
 ) -> PartialDecode:
     container = _container(manifest, {})
     layout, norm = codec.read_layout(container)
     entries = container.header["layers"]
     r = len(layout.removed)
     n_layers = len(entries)
-    from sgi.codec.container import unpack_array
-
     removed_q = unpack_array(
         container.section("removed_values"), "<u2", (n_layers, r, 3), "removed_values"
     )
+    parts = manifest.unit_parts
     images: list[np.ndarray | None] = []
     removed_values = []
-    concealed = 0
-    used = 0
+    slices_missing = 0
+    pixels = 0
     for k, entry in enumerate(entries):
         ranges = {"min": entry["min"], "max": entry["max"]}
         removed_values.append(jp2k.dequantize(removed_q[k][None], ranges)[0])
@@ -559,31 +854,29 @@ def _decode_concealed(
             images.append(None)
             continue
         header_id, part_ids = int(ids[0]), ids[1:]
-        tiles = manifest.unit_tiles[part_ids]
+        n_tiles = _tile_count(manifest, k)
         present = [int(u) for u in part_ids if have[u]]
-        got = {int(manifest.unit_tiles[u]) for u in present}
-        concealed += len(set(tiles.tolist()) - got)
-        if not have[header_id] or not present:
+        # OpenJPEG needs the main header and at least one tile's first tile-part.
+        if not have[header_id] or not any(parts[u] == 0 for u in present):
             images.append(None)
+            slices_missing += n_tiles
             continue
-        header = jp2k._strip_tile_indexing(units[header_id])
-        spliced = jp2k.splice_slices(header, [units[u] for u in present])
-        pixels = jp2k.decode(spliced.codestream)
-        if pixels.shape != (entry["height"], entry["width"], 3):
-            raise ContainerError(f"layer {k + 1}: decoded {pixels.shape}")
-        image = jp2k.dequantize(pixels, ranges)
+        spliced = jp2k.splice_slices(units[header_id], [units[u] for u in present])
+        decoded_pixels = jp2k.decode(spliced.codestream)
+        if decoded_pixels.shape != (entry["height"], entry["width"], 3):
+            raise ContainerError(f"layer {k + 1}: decoded {decoded_pixels.shape}")
+        image = jp2k.dequantize(decoded_pixels, ranges)
         missing = spliced.missing
+        slices_missing += n_tiles - int(np.count_nonzero(spliced.tile_parts))
         if missing.any():
-            # Harmonic inpainting from the pixels around (periodic in u), the
-            # measured best of common.conceal for every layer.
-            method = DEFAULT_METHODS[min(k, len(DEFAULT_METHODS) - 1)]
-            image = conceal_layer(image, missing, method)
+            image = conceal_layer(image, missing, methods[k])
+            pixels += int(missing.sum())
         images.append(image)
-        used += 1
+    used = sum(im is not None for im in images)
     if images[0] is None:
-        return PartialDecode(None, complete, 0, concealed, False)
+        return PartialDecode(None, complete, 0, slices_missing, False)
     vertices, image = codec.reconstruct_vertices(layout, images, removed_values)
     decoded = codec.DecodedModel(
         container.header["kind"], vertices, layout.faces, image, norm, used, container.header
     )
-    return PartialDecode(decoded, complete, used, concealed, False)
+    return PartialDecode(decoded, complete, used, slices_missing, False, pixels)

@@ -6,26 +6,32 @@ Gilbert-Elliott loss of 2-20 % (mean burst ``--burst``), with equal (EEP) and
 unequal (UEP) Reed-Solomon protection.  Per cell:
 
 1. *Source rate.*  Every codec is encoded once at each source rate of a grid
-   (``--source-bpp``) by :func:`common.codec.encode_model` (the SGI's split
+   (``--source-bpp``) by :func:`sgi.codec.model.encode_model` (the SGI's split
    search; the GI with ``--gi-quality-layers`` JPEG 2000 quality layers, one
-   tile-part each) and cut into units (:func:`common.gom.gom_units`: the SGI
-   layers, or with ``--sgi-quality-layers`` above 1 their quality layers;
-   the GI's quality layers).
+   tile-part each) and cut into units by the stream's packetizer
+   (:class:`sgi.transport.streaming.StreamableModel`: main headers and
+   tile-parts, COM markers stripped), whose manifest the study decodes from.
+   The units are gathered into *groups*, the classes protected unequally
+   (:func:`protection_groups`): the SGI layers, or with ``--sgi-quality-layers``
+   above 1 their quality layers; the GI's quality layers.
 2. *R_i.*  The distortion reductions are measured, not modelled: ``D_i`` is
-   d_H of the decode of units 1..i, ``D_0`` that of nothing at all (every
+   d_H of the decode of groups 1..i, ``D_0`` that of nothing at all (every
    Laplacian vector zero, d_H = rms |K v|), ``R_i = D_{i-1} - D_i``.
 3. *Protection.*  The block is ``N = Q // M`` packets of ``M = --packet-size``
    bytes.  For every source rate that fits, UEP is
-   :func:`common.uep.allocate_unequal_protection` and EEP
-   :func:`common.uep.allocate_equal_protection` at the cell's channel; the
-   source rate of the largest expected reduction (least expected d_H, the
-   paper's objective) is kept, separately for each scheme.
+   :func:`sgi.transport.uep.allocate_unequal_protection` and EEP
+   :func:`sgi.transport.uep.allocate_equal_protection` at the cell's channel;
+   the source rate of the largest expected reduction (least expected d_H, the
+   paper's objective) is kept, separately for each scheme.  Every unit gets its
+   group's ``w`` and the block is laid out as the stream lays out its blocks
+   (:func:`sgi.transport.streaming.block_layout`).
 4. *Simulation.*  ``--runs`` seeded loss patterns of the N packets (the same
    patterns for both codecs and schemes of a cell: common random numbers);
-   each gives the surviving pieces (:func:`common.gom.surviving_pieces`:
-   whole units, and the slices of partly received ones), decoded with
-   concealment (:func:`common.gom.decode_recovered`) and measured.  A decode
-   depends only on the set of surviving pieces, so decodes are memoized by it.
+   each gives the surviving units (:func:`sgi.transport.streaming.surviving_units`:
+   those of runs with ``w`` packets, and those whose rows all arrived), decoded
+   with concealment by the client's decoder
+   (:func:`sgi.transport.streaming.decode_units`) and measured.  A decode
+   depends only on the set of surviving units, so decodes are memoized by it.
 
 The cell is the mean of 10 log10(1/d_H) over the runs, with its standard
 deviation and the fraction of runs that lost layer 1 (nothing shown: d_H of
@@ -49,7 +55,9 @@ import time
 
 import numpy as np
 
+from sgi.codec import jp2k
 from sgi.codec import model as codec
+from sgi.codec.conceal import METHODS as CONCEAL_METHODS
 from sgi.codec.constants import JP2K_DEFAULT_TILE_SIZE
 from sgi.codec.metrics import (
     cotangent_laplacian_vectors,
@@ -58,10 +66,10 @@ from sgi.codec.metrics import (
     psnr,
     rms_error,
 )
-from sgi.errors import SGIError
+from sgi.errors import CodecError, SGIError
 from sgi.files import check_output_dir, staged_output
 from sgi.progress import Progress
-from sgi.transport import gom, uep
+from sgi.transport import streaming, uep
 from sgi.transport.channel import GilbertElliott
 
 DEFAULT_BPP = (0.40, 0.45, 0.50, 0.55)
@@ -87,7 +95,7 @@ CSV_FIELDS = (
     "packet_size",
     "source_bpp",
     "source_bytes",
-    "unit_bytes",
+    "group_bytes",
     "source_rows",
     "used_bytes",
     "lossless_db",
@@ -166,14 +174,14 @@ def register(studies) -> None:
         "--gi-quality-layers",
         type=int,
         default=3,
-        help="JPEG 2000 quality layers of the GI, its UEP units (default 3)",
+        help="JPEG 2000 quality layers of the GI, its UEP groups (default 3)",
     )
     p.add_argument(
         "--sgi-quality-layers",
         type=int,
         default=1,
-        help="JPEG 2000 quality layers of every SGI layer; above 1 each is a UEP unit of its "
-        "own (default 1: the units are the SGI layers, as in the paper)",
+        help="JPEG 2000 quality layers of every SGI layer; above 1 each is a UEP group of its "
+        "own (default 1: the groups are the SGI layers, as in the paper)",
     )
     p.add_argument(
         "--source-bpp",
@@ -186,7 +194,7 @@ def register(studies) -> None:
     p.add_argument("--split-steps", type=int, default=4, help="SGI split search steps (default 4)")
     p.add_argument(
         "--conceal",
-        choices=("default", *gom.CONCEAL_METHODS),
+        choices=("default", *CONCEAL_METHODS),
         default="default",
         help="concealment of lost slices (default: harmonic on every layer)",
     )
@@ -228,7 +236,7 @@ def _check_args(args) -> None:
         raise SGIError("; ".join(bad))
     pixels = max(args.gi_size**2, max(args.sgi_sizes) ** 2)
     for bpp in args.bpp:
-        gom.choose_block(_budget(bpp, pixels), packet_size=args.packet_size)
+        streaming.choose_block(_budget(bpp, pixels), packet_size=args.packet_size)
     for loss in args.loss:
         GilbertElliott.from_loss_and_burst(loss, args.burst)
 
@@ -238,29 +246,67 @@ def _budget(bpp: float, pixels: int) -> int:
 
 
 # --------------------------------------------------------------------------- #
-# Encodings and their units
+# Encodings, their units and groups
+
+
+def protection_groups(
+    container: codec.Container, manifest: streaming.Manifest, by_quality_layer: bool
+) -> tuple[np.ndarray, ...]:
+    """The classes the study protects unequally, as unit ids of ``manifest``.
+
+    ``by_quality_layer=False``: one group per sent layer (its main header and
+    tile-parts).  True: one group per (layer, JPEG 2000 quality layer), group
+    ``q`` holding tile-part ``q`` of every tile, the first also the main header;
+    this needs codestreams coded with one tile-part per quality layer
+    (``layer_tile_parts``), else :class:`CodecError`.  Order: layer by layer,
+    quality layer by quality layer, tiles ascending within a group.
+    """
+    groups = []
+    parts = manifest.unit_parts
+    for k in manifest.sent_layers:
+        ids = manifest.layer_units(k)
+        if not by_quality_layer:
+            groups.append(ids)
+            continue
+        tiles = manifest.unit_tiles[ids]
+        layers = jp2k.Codestream.parse(container.section(f"layer{k + 1}")).quality_layers
+        per_tile = np.bincount(tiles[tiles >= 0])
+        if layers > 1 and np.any(per_tile[per_tile > 0] != layers):
+            raise CodecError(
+                f"layer {k + 1} has {layers} quality layers but not one tile-part per "
+                "layer in every tile; encode it with layer_tile_parts"
+            )
+        for q in range(int(parts[ids].max()) + 1):
+            members = ids[(tiles >= 0) & (parts[ids] == q)]
+            members = members[np.argsort(manifest.unit_tiles[members], kind="stable")]
+            groups.append(np.concatenate([ids[:1], members]) if q == 0 else members)
+    return tuple(groups)
 
 
 class Source:
     """One encoding of one codec at one source rate, cut into units, with memoized decodes."""
 
-    def __init__(self, mesh, container: codec.Container, by_quality: bool, d_nothing: float,
-                 conceal, objective: str = "d_H"):  # fmt: skip
+    def __init__(
+        self,
+        mesh,
+        container: codec.Container,
+        by_quality: bool,
+        d_nothing: float,
+        conceal,
+        objective: str = "d_H",
+    ):
         self.mesh = mesh
-        self.container = gom.side_container(container)
-        self.units = gom.gom_units(container, by_quality_layer=by_quality)
+        model = streaming.StreamableModel.from_container("table1", container)
+        self.payloads = tuple(u.data for u in model.units)
+        self.manifest = streaming.Manifest.parse(model.manifest)
+        self.groups = protection_groups(container, self.manifest, by_quality)
         self.d_nothing = d_nothing
         self.conceal = conceal
         self.memo: dict[frozenset, tuple[float, float, bool, bool]] = {}
-        n_units = len(self.units.sizes)
-        # D_i: decode of units 1..i, whole (i = 0: nothing).
+        # D_i: decode of groups 1..i, whole (i = 0: nothing).
         prefixes = [
-            self.decode(
-                frozenset(
-                    (u, j) for u in range(i) for j in range(len(self.units.slice_map.units[u]))
-                )
-            )
-            for i in range(n_units + 1)
+            self.decode(frozenset(int(u) for g in self.groups[:i] for u in g))
+            for i in range(len(self.groups) + 1)
         ]
         self.levels = [d[0] for d in prefixes]
         self.levels_r = [d[1] for d in prefixes]
@@ -272,42 +318,50 @@ class Source:
             "db": np.log10(levels) * 10.0,
             "d_r": np.asarray(self.levels_r),
         }[objective]
-        # R_i = cost_{i-1} - cost_i.  A unit that alone makes things worse (a coarse
+        # R_i = cost_{i-1} - cost_i.  A group that alone makes things worse (a coarse
         # decode can have a larger d_H than nothing at all) gets R_i = 0 here; the
         # source rate is still chosen by the exact expected cost (expected_cost).
         self.gains = np.clip(-np.diff(self.costs), 0.0, None)
 
     def expected_cost(self, decodable) -> float:
-        """``sum_i P(exactly units 1..i decodable) cost_i`` for P(units 1..i) = ``decodable``."""
+        """``sum_i P(exactly groups 1..i decodable) cost_i`` for P(groups 1..i) = ``decodable``."""
         p = np.concatenate([[1.0], np.asarray(decodable, dtype=np.float64), [0.0]])
         return float(np.dot(p[:-1] - p[1:], self.costs))
 
     @property
     def sizes(self) -> tuple[int, ...]:
-        return self.units.sizes
+        """Bytes per group."""
+        return tuple(int(self.manifest.unit_sizes[g].sum()) for g in self.groups)
 
     @property
     def lossless_d_h(self) -> float:
         return self.levels[-1]
 
+    def block(self, source_rows, n: int, size: int) -> tuple[np.ndarray, streaming.BlockLayout]:
+        """The sent units in block order and their layout, every unit at its group's ``w``."""
+        order = [g for g, w in zip(self.groups, source_rows, strict=True) if w]
+        rows = [w for g, w in zip(self.groups, source_rows, strict=True) if w for _ in g]
+        ids = np.concatenate(order)
+        return ids, streaming.block_layout(self.manifest.unit_sizes[ids], rows, n, size)
+
     def decode(self, key: frozenset) -> tuple[float, float, bool, bool]:
-        """``(d_H, d_r, layer 1 lost, anything concealed)`` of the decode of these pieces.
+        """``(d_H, d_r, layer 1 lost, anything concealed)`` of the decode of these units.
 
         With layer 1 lost nothing is shown: every vertex at the centroid, so the
         Laplacian vectors are zero (d_H = rms |K v|) and d_r is the RMS radius.
         """
         if key not in self.memo:
-            recovered = gom.recovered_from_units(self.units, key)
+            units = {u: self.payloads[u] for u in key}
+            partial = streaming.decode_units(self.manifest, units, self.conceal)
             V = self.mesh.unit_vertices
-            if recovered.first_layer_lost:
+            if partial.decoded is None:
                 radius = rms_error(V, np.broadcast_to(V.mean(axis=0), V.shape))
                 self.memo[key] = (self.d_nothing, radius, True, False)
             else:
-                model = gom.decode_recovered(self.container, recovered, self.conceal)
-                vertices = model.decoded.vertices
+                vertices = partial.decoded.vertices
                 d_h = mean_curvature_error(V, vertices, self.mesh.faces)
                 d_r = rms_error(V, vertices)
-                self.memo[key] = (d_h, d_r, False, any(model.missing_pixels))
+                self.memo[key] = (d_h, d_r, False, partial.pixels_concealed > 0)
         return self.memo[key]
 
 
@@ -390,7 +444,7 @@ def run(args):
         cells = len(budgets) * len(losses)
         for bi, bpp in enumerate(budgets):
             budget = _budget(bpp, pixels)
-            n, size = gom.choose_block(budget, packet_size=args.packet_size)
+            n, size = streaming.choose_block(budget, packet_size=args.packet_size)
             for li, loss in enumerate(losses):
                 channel = GilbertElliott.from_loss_and_burst(loss, args.burst)
                 pmf = channel.loss_pmf(n)
@@ -399,8 +453,14 @@ def run(args):
                 for name in ("SGI", "GI"):
                     for scheme in SCHEMES:
                         row = _cell(sources[name], scheme, n, size, pmf, patterns)
-                        row.update(mesh=args.mesh, codec=name, bpp=bpp, loss=loss,
-                                   burst=args.burst, budget_bytes=budget)  # fmt: skip
+                        row.update(
+                            mesh=args.mesh,
+                            codec=name,
+                            bpp=bpp,
+                            loss=loss,
+                            burst=args.burst,
+                            budget_bytes=budget,
+                        )
                         rows.append(row)
                 progress(bi * len(losses) + li + 1, cells, f"{bpp:g} bpp, {loss:.0%} loss")
         progress.done(f"{len(rows)} cells")
@@ -422,8 +482,8 @@ def run(args):
         "tolerances": list(args.tolerances),
         "quality_layers": {"GI": args.gi_quality_layers, "SGI": args.sgi_quality_layers},
         "d_H_nothing": d_nothing,
-        # Per codec and source rate: 10 log10(1/D_i) of the decodes of units 1..i, i = 0..l.
-        "unit_levels_db": {
+        # Per codec and source rate: 10 log10(1/D_i) of the decodes of groups 1..i, i = 0..l.
+        "group_levels_db": {
             name: {
                 f"{r:g}": {"bytes": list(s.sizes), "db": [curvature_db(d) for d in s.levels]}
                 for r, s in sources[name]
@@ -458,11 +518,10 @@ def _cell(sources, scheme, n, size, pmf, patterns) -> dict:
     if best is None:
         return {"scheme": scheme, "n_packets": n, "packet_size": size, "runs": 0}
     cost, rate, src, alloc = best
-    packetized = gom.packetize(src.units, alloc.source_rows, n, size)
-    manifest = gom.Manifest(packetized.slice_map, packetized.plan)
+    ids, layout = src.block(alloc.source_rows, n, size)
     quality, psnr_db, lost, concealed = [], [], 0, 0
     for pattern in patterns:
-        _, key = gom.surviving_pieces(manifest, ~pattern)
+        key = frozenset(ids[streaming.surviving_units(layout, ~pattern)].tolist())
         d_h, d_r, first_lost, hidden = src.decode(key)
         quality.append(curvature_db(d_h))
         psnr_db.append(psnr(d_r))
@@ -476,7 +535,7 @@ def _cell(sources, scheme, n, size, pmf, patterns) -> dict:
         "packet_size": size,
         "source_bpp": rate,
         "source_bytes": int(sum(src.sizes)),
-        "unit_bytes": "/".join(str(s) for s in src.sizes),
+        "group_bytes": "/".join(str(s) for s in src.sizes),
         "source_rows": "/".join(str(w) for w in alloc.source_rows),
         "used_bytes": alloc.used_bytes,
         "lossless_db": curvature_db(src.lossless_d_h),
@@ -522,8 +581,11 @@ def _markdown(rows, budgets, losses, args) -> str:
     blocks += [(f"{s} PSNR", "mean_psnr_db", "std_psnr_db", False) for s in SCHEMES]
     for title, mean, std, with_lost in blocks:
         if not with_lost and title.startswith(SCHEMES[0]):
-            out += ["The same runs in PSNR = 20 log10(1/d_r) (nothing shown: every vertex at "
-                    "the centroid):", ""]  # fmt: skip
+            out += [
+                "The same runs in PSNR = 20 log10(1/d_r) (nothing shown: every vertex at "
+                "the centroid):",
+                "",
+            ]
         scheme = title.split()[0]
         out += [head.format(title), rule]
         for bpp in budgets:
@@ -594,9 +656,13 @@ def _findings(rows, budgets, losses) -> dict:
                         uep_ge.append([name, bpp, loss])
                     else:
                         violations.append(
-                            {"codec": name, "bpp": bpp, "loss": loss,
-                             "uep_minus_eep_db": u["mean_db"] - e["mean_db"]}
-                        )  # fmt: skip
+                            {
+                                "codec": name,
+                                "bpp": bpp,
+                                "loss": loss,
+                                "uep_minus_eep_db": u["mean_db"] - e["mean_db"],
+                            }
+                        )
     drops = []
     for name in ("SGI", "GI"):
         for bpp in budgets:
