@@ -26,10 +26,8 @@ def _sgi(*args, timeout=600):
 @pytest.mark.slow
 def test_sweep_at_no_loss_reaches_the_offline_decode_and_writes_its_tables(tmp_path):
     out = tmp_path / "sweep"
-    proc = _sgi(
-        "sweep", "--loss", "0", "0.1", "--runs", "2", "--codecs", "sgi",
-        "--protection", "uep", "--no-render", "--out", str(out), "--json",
-    )  # fmt: skip
+    settings = ["--loss", "0", "0.1", "--runs", "2", "--codecs", "sgi", "--protection", "uep"]
+    proc = _sgi("sweep", *settings, "--no-render", "--out", str(out), "--json")
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(proc.stdout)
     assert {p.name for p in out.iterdir()} >= {"sweep.csv", "sweep.md", "sweep.png", "logs"}
@@ -91,3 +89,19 @@ def test_demo_through_a_lossy_proxy_leaves_consistent_results(tmp_path):
     assert summary["packets_lost"] <= down["lost"]
     lines = (out / "progress.jsonl").read_text().splitlines()
     assert len(lines) == summary["refinements"]
+
+
+def test_demo_whose_server_cannot_start_fails_in_one_line_naming_the_servers_log(tmp_path):
+    # A file that is no mesh: sgi-server exits before listening, and the demo
+    # says so (through sgi.tools.launch) instead of waiting out its timeout.
+    bogus = tmp_path / "bogus.ply"
+    bogus.write_text("not a mesh\n")
+    out = tmp_path / "demo"
+    proc = _sgi("demo", str(bogus), "--out", str(out), timeout=300)
+    assert proc.returncode == 2, proc.stderr
+    error = proc.stderr.strip().splitlines()[-1]
+    log = out / "logs" / "server.log"
+    assert error.startswith("sgi demo: error: server exited (status ")
+    assert error.endswith(f"before it was listening; see {log}")
+    assert log.read_text().strip()  # the server said why
+    assert (out / "logs" / "server.stdout").read_text() == ""
