@@ -1,14 +1,16 @@
-"""Concealment of lost GOM slices: d_H with and without it, at 1, 2 and 4 lost slices.
+"""Concealment of lost tiles: d_H with and without it, at 1, 2 and 4 lost tiles.
 
     python -m bench.conceal [--mesh common/data/spot.ply] [--trials 8] [--seed 0]
 
 Encodes the mesh as a GI and as a 3-layer SGI (JPEG 2000 tiles of
 ``--tile-size`` pixels, so every layer has several slices), then for every
-layer image drops 1, 2 and 4 of its tile slices at random (seeded trials)
-and decodes the rest through :func:`common.gom.decode_recovered` with each
+layer image drops 1, 2 and 4 of its tile-parts (one per tile) at random
+(seeded trials) and decodes the rest of the packetizer's units
+(:class:`sgi.transport.streaming.StreamableModel`) through the client's
+decoder, :func:`sgi.transport.streaming.decode_units`, with each
 concealment: ``none`` (the decoder's zeros), ``zero`` (no displacement, layers
 above the first) and ``harmonic`` (Laplace inpainting, periodic in u).
-Prints JSON: per configuration, layer, lost-slice count and method, the mean
+Prints JSON: per configuration, layer, lost-tile count and method, the mean
 d_H and 10 log10(1/d_H) and the RMS pixel error of the concealed layer image
 against the complete decode; the baseline in the same run is the decode with
 nothing lost.
@@ -28,37 +30,34 @@ from sgi.codec import model as codec
 from sgi.codec.mesh import load_mesh
 from sgi.codec.metrics import curvature_db, mean_curvature_error
 from sgi.codec.param import parameterize
+from sgi.codec.quantize import dequantize
 from sgi.codec.spectrum import manifold_harmonics
-from sgi.transport import gom
+from sgi.transport import streaming
 
 
-def _layer_image(container, recovered, k, method):
+def _layer_image(container, manifest, units, k, method):
     """The concealed, dequantized layer-k image of a partial decode (for the pixel error)."""
     from sgi.codec.conceal import conceal_layer
 
     entry = container.header["layers"][k]
-    image = recovered.images[k]
-    spliced = jp2k.splice_slices(image.header, image.slices)
+    ids = manifest.layer_units(k)
+    spliced = jp2k.splice_slices(units[int(ids[0])], [units[int(u)] for u in ids[1:] if u in units])
     values = jp2k.dequantize(jp2k.decode(spliced.codestream), entry)
     return conceal_layer(values, spliced.missing, method) if spliced.missing.any() else values
 
 
 def measure(name, mesh, container, trials, rng) -> dict:
-    units = gom.gom_units(container)
-    side = gom.side_container(container)
+    model = streaming.StreamableModel.from_container(name, container)
+    manifest = streaming.Manifest.parse(model.manifest)
     V, F = mesh.unit_vertices, mesh.faces
-    everything = frozenset(
-        (u, j) for u, unit in enumerate(units.slice_map.units) for j in range(len(unit))
-    )
-    full = gom.recovered_from_units(units, everything)
-    base = gom.decode_recovered(side, full)
+    everything = {u: unit.data for u, unit in enumerate(model.units)}
+    base = streaming.decode_units(manifest, everything)
     base_dh = mean_curvature_error(V, base.decoded.vertices, F)
     out = {"config": name, "no_loss": {"d_H": base_dh, "db": curvature_db(base_dh)}, "layers": []}
     n_layers = len(container.header["layers"])
-    for u, unit in enumerate(units.slice_map.units):
-        k = unit[0].image
-        tiles = [j for j, p in enumerate(unit) if not p.is_header]
-        reference = _layer_image(container, full, k, "none")
+    for k in manifest.sent_layers:
+        tiles = manifest.layer_units(k)[1:].tolist()
+        reference = _layer_image(container, manifest, everything, k, "none")
         methods = ["none", "harmonic"] + (["zero"] if k > 0 else [])
         layer = {"layer": k + 1, "slices": len(tiles), "lost": {}}
         for lost in (1, 2, 4):
@@ -67,14 +66,13 @@ def measure(name, mesh, container, trials, rng) -> dict:
             figures = {m: {"d_H": [], "pixel_rms": []} for m in methods}
             for _ in range(trials):
                 drop = set(rng.choice(tiles, size=lost, replace=False).tolist())
-                key = frozenset(x for x in everything if not (x[0] == u and x[1] in drop))
-                recovered = gom.recovered_from_units(units, key)
+                units = {u: data for u, data in everything.items() if u not in drop}
                 for method in methods:
                     conceal = ["harmonic"] * n_layers
                     conceal[k] = method
-                    model = gom.decode_recovered(side, recovered, conceal)
-                    d_h = mean_curvature_error(V, model.decoded.vertices, F)
-                    image = _layer_image(container, recovered, k, method)
+                    partial = streaming.decode_units(manifest, units, conceal)
+                    d_h = mean_curvature_error(V, partial.decoded.vertices, F)
+                    image = _layer_image(container, manifest, units, k, method)
                     figures[method]["d_H"].append(d_h)
                     figures[method]["pixel_rms"].append(
                         float(np.sqrt(np.mean((image - reference) ** 2)))

@@ -12,11 +12,11 @@ surface is, without depending on the parameterization code.
 
 For tile sides 32, 64, 128, 256 and the whole image (one tile), for one
 and three quality layers (cumulative byte shares 1/4, 1/2, 1), and for both
-rate allocations of :func:`common.jp2k.encode_lossy` (``uniform``: OpenJPEG's
+rate allocations of :func:`sgi.codec.jp2k.encode_lossy` (``uniform``: OpenJPEG's
 equal share per tile; ``tiles``: a rate per tile from a ladder of encodes),
 it reports:
 
-- ``rd``: PSNR (16-bit peak) of :func:`common.jp2k.encode_lossy` at budgets
+- ``rd``: PSNR (16-bit peak) of :func:`sgi.codec.jp2k.encode_lossy` at budgets
   of 0.1 .. 3.2 bits per pixel (bytes = bpp * pixels / 8), with its size
   error and number of encodes; ``null`` where rate control cannot meet the
   budget within 5 % (the tiles' headers alone exceed it);
@@ -26,8 +26,8 @@ it reports:
 - ``psnr_db_table``: the PSNRs of ``rd`` at a glance (columns = budgets);
 - ``openjpeg_raw``: what one plain OpenJPEG encode at the nominal ratio
   (raw / target) gives, with and without SOP/EPH markers: the overshoot and
-  the collapse that :func:`~common.jp2k.encode_lossy` guards against, and
-  whether :func:`~common.jp2k.check_plausible` flags it;
+  the collapse that :func:`~sgi.codec.jp2k.encode_lossy` guards against, and
+  whether :func:`~sgi.codec.jp2k.check_plausible` flags it;
 - ``layer_tile_parts``: bytes and PSNR with one tile-part per tile against one
   per (tile, quality layer), 3 layers, same target.
 
@@ -45,6 +45,7 @@ import time
 import numpy as np
 
 from sgi.codec import jp2k
+from sgi.codec.quantize import quantize
 from sgi.errors import CodecError
 
 TILE_SIZES = (32, 64, 128, 256, None)
@@ -103,7 +104,7 @@ def run(size: int, blur: float, mesh_path: str | None) -> dict:
     from sgi.codec.mesh import load_mesh
 
     mesh = load_mesh(mesh_path)
-    image, header = jp2k.quantize(smooth_geometry_image(mesh.unit_vertices, size, blur))
+    image, header = quantize(smooth_geometry_image(mesh.unit_vertices, size, blur))
     pixels = size * size
     result: dict = {
         "config": {
@@ -243,7 +244,7 @@ def run(size: int, blur: float, mesh_path: str | None) -> dict:
 
 
 def _raw_encode(image: np.ndarray, cratios: list[float], tile: int, markers: bool) -> bytes:
-    """A single glymur encode, optionally with SOP/EPH (which common.jp2k never writes)."""
+    """A single glymur encode, optionally with SOP/EPH (which sgi.codec.jp2k never writes)."""
     import tempfile
     from pathlib import Path
 

@@ -15,7 +15,7 @@ and for every tile side (0: the whole image as one tile) reports
 - ``layers``: for each layer image on its own, the bytes each tiling needs
   for the PSNR the untiled image reaches at 0.2, 0.4 and 0.8 bits per
   pixel of that layer (log-bytes interpolation over a sweep of
-  :func:`common.jp2k.encode_lossy` budgets), as a ratio to the untiled
+  :func:`sgi.codec.jp2k.encode_lossy` budgets), as a ratio to the untiled
   bytes: the rate cost of tiling that image;
 - ``models``: end to end, d_H and d_r of each model coded at 0.1 .. 0.8 bpp
   (bits of all layers per pixel of the top layer) with the split search of

@@ -461,9 +461,19 @@ def test_grid_only_commands_encode_decode_and_eval(tmp_path):
     # A GI needs no eigen-solve, so this stays fast.
     model = tmp_path / "g.sgi"
     proc, enc = _sgi(
-        "encode", "--gi", "-o", model, "--res", 64, 64, "--bpp", 1.0, "--grid-only", "--json",
+        "encode",
+        "--gi",
+        "-o",
+        model,
+        "--res",
+        64,
+        64,
+        "--bpp",
+        1.0,
+        "--grid-only",
+        "--json",
         "--quiet",
-    )  # fmt: skip
+    )
     assert proc.returncode == 0, proc.stderr
     assert enc["grid_only"] and enc["file_bytes"] == model.stat().st_size
     assert enc["file_bytes"] - enc["layer_bytes"] < 2000

@@ -13,6 +13,7 @@ import pytest
 
 from bench.jp2k_tiles import smooth_geometry_image
 from sgi.codec import jp2k
+from sgi.codec.jp2k import rate as jp2k_rate
 from sgi.codec.quantize import dequantize, quantize
 from sgi.errors import CodecError
 
@@ -129,7 +130,7 @@ def test_openjpegs_silent_collapse_is_caught(smooth):
 
 def test_collapsed_decode_is_rejected(smooth, monkeypatch):
     # Stand in for OpenJPEG's collapse (right size, ~13 dB) with a decode of zeros.
-    monkeypatch.setattr(jp2k, "decode", lambda codestream, layers=None: np.zeros_like(smooth))
+    monkeypatch.setattr(jp2k_rate, "decode", lambda codestream, layers=None: np.zeros_like(smooth))
     with pytest.raises(CodecError, match="collapsed"):
         jp2k.encode_lossy(smooth, 2000, None)
 
@@ -167,7 +168,9 @@ def test_parse_round_trips_and_split_splice_of_all_slices_is_identity(tiled, smo
     assert parsed.grid.tile_count == 16 and parsed.quality_layers == 2
     assert [p.tile for p in parsed.tile_parts] == list(range(16))
     header, slices = jp2k.split_slices(tiled)
-    assert len(slices) == 16 and [jp2k.slice_tile(s) for s in slices] == list(range(16))
+    # Each slice names its own tile: spliced alone, it brings back that tile only.
+    alone = [np.flatnonzero(jp2k.splice_slices(header, [s]).tile_parts).tolist() for s in slices]
+    assert len(slices) == 16 and alone == [[t] for t in range(16)]
     assert len(header) + sum(map(len, slices)) + 2 == len(tiled)
     rng = np.random.default_rng(7)
     shuffled = [slices[i] for i in rng.permutation(16)]

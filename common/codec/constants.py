@@ -54,7 +54,7 @@ JP2K_MAX_RESOLUTIONS = 6
 JP2K_COLLAPSE_MARGIN_DB = 0.5
 
 #: Rungs (log2 of the ratio, relative to the uniform one) of the encodes from
-#: which :func:`common.jp2k.encode_lossy` picks each tile's rate.
+#: which :func:`sgi.codec.jp2k.encode_lossy` picks each tile's rate.
 JP2K_TILE_LADDER = (-3.0, -2.0, -1.5, -1.0, -0.5, 0.0, 0.5, 1.0, 2.0)
 
 #: Default side of the square JPEG 2000 tiles (GOM slices).  Chosen by

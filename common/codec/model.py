@@ -2,7 +2,7 @@
 
 The flow (one way): mesh -> harmonics and parameterization -> layer images
 (:mod:`common.layers`) -> one rate-controlled JPEG 2000 codestream per layer
-(:func:`common.jp2k.encode_lossy`) -> the container (:mod:`common.container`).
+(:func:`sgi.codec.jp2k.encode_lossy`) -> the container (:mod:`common.container`).
 The conventional geometry image is the one-layer case (``kind="gi"``).
 
 Budget.  Bits per pixel are the bits of all layer codestreams divided by the
@@ -65,6 +65,7 @@ from sgi.codec.layers import (
 from sgi.codec.mesh import Mesh, Normalization
 from sgi.codec.metrics import compare, mean_curvature_error, rms_error
 from sgi.codec.param import Parameterization
+from sgi.codec.quantize import dequantize
 from sgi.codec.spectrum import HarmonicBasis
 from sgi.errors import CodecError, ContainerError
 
@@ -287,13 +288,13 @@ def encode_model(
     """Code every layer to its share of ``target_bytes`` and pick the split of least d_H.
 
     ``layer_fractions`` gives every layer's codestream JPEG 2000 quality layers
-    (cumulative byte shares, see :func:`common.jp2k.encode_lossy`), each coded
+    (cumulative byte shares, see :func:`sgi.codec.jp2k.encode_lossy`), each coded
     as one tile-part per tile when there are several, so that
     :func:`common.gom.gom_units` can protect them as units of their own.
 
     ``split`` fixes the shares (fractions adding up to 1; 0 drops a layer);
     otherwise :func:`_splits` of ``split_steps`` are searched.  Every encode
-    is rate-checked and PSNR-checked by :func:`common.jp2k.encode_lossy`;
+    is rate-checked and PSNR-checked by :func:`sgi.codec.jp2k.encode_lossy`;
     the total is checked again here.  Raises :class:`CodecError` when no
     split can be coded.
     """
@@ -610,14 +611,14 @@ def decode_container(container: Container, upto_layer: int | None = None) -> Dec
         if len(codestream) != nbytes:
             raise ContainerError(f"{where}: {len(codestream)} codestream bytes, header {nbytes}")
         if layout is not None:
-            removed_values.append(jp2k.dequantize(removed_q[k][None], ranges)[0])
+            removed_values.append(dequantize(removed_q[k][None], ranges)[0])
         if k >= upto_layer or nbytes == 0:
             images.append(None)
             continue
         pixels = jp2k.decode(codestream)
         if pixels.shape != (hh, w, 3):
             raise ContainerError(f"{where}: codestream is {pixels.shape}, header {hh} x {w}")
-        images.append(jp2k.dequantize(pixels, ranges))
+        images.append(dequantize(pixels, ranges))
     if images[0] is None:
         raise ContainerError("the first layer is empty")
     if layout is None:

@@ -50,6 +50,7 @@ import numpy as np
 from sgi.codec import jp2k
 from sgi.codec.container import Container, header_get, unpack_array
 from sgi.codec.model import DecodedModel, read_layout, reconstruct_vertices
+from sgi.codec.quantize import dequantize
 from sgi.errors import CodecError, ContainerError, FECError, GOMError
 from sgi.transport import fec
 
@@ -681,7 +682,7 @@ def decode_recovered(
         hh = header_get(entry, "height", int, where)
         ranges = {"min": header_get(entry, "min", list, where),
                   "max": header_get(entry, "max", list, where)}  # fmt: skip
-        removed_values.append(jp2k.dequantize(removed_q[k][None], ranges)[0])
+        removed_values.append(dequantize(removed_q[k][None], ranges)[0])
         if not image.decodable:
             images.append(None)
             present.append(False)
@@ -694,7 +695,7 @@ def decode_recovered(
             raise GOMError(f"layer {k + 1}: {exc}") from None
         if pixels.shape != (hh, w, 3):
             raise GOMError(f"{where}: codestream is {pixels.shape}, header {hh} x {w}")
-        values = jp2k.dequantize(pixels, ranges)
+        values = dequantize(pixels, ranges)
         missing = spliced.missing
         if missing.any():
             values = conceal_layer(values, missing, methods[k])

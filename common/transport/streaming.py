@@ -52,6 +52,7 @@ from sgi.codec import jp2k
 from sgi.codec import model as codec
 from sgi.codec.conceal import DEFAULT_METHODS, METHODS, conceal_layer
 from sgi.codec.container import Container, unpack_array
+from sgi.codec.quantize import dequantize
 from sgi.errors import (
     AllocationError,
     CodecError,
@@ -848,7 +849,7 @@ def _decode_concealed(
     pixels = 0
     for k, entry in enumerate(entries):
         ranges = {"min": entry["min"], "max": entry["max"]}
-        removed_values.append(jp2k.dequantize(removed_q[k][None], ranges)[0])
+        removed_values.append(dequantize(removed_q[k][None], ranges)[0])
         ids = manifest.layer_units(k)
         if ids.size == 0:
             images.append(None)
@@ -865,7 +866,7 @@ def _decode_concealed(
         decoded_pixels = jp2k.decode(spliced.codestream)
         if decoded_pixels.shape != (entry["height"], entry["width"], 3):
             raise ContainerError(f"layer {k + 1}: decoded {decoded_pixels.shape}")
-        image = jp2k.dequantize(decoded_pixels, ranges)
+        image = dequantize(decoded_pixels, ranges)
         missing = spliced.missing
         slices_missing += n_tiles - int(np.count_nonzero(spliced.tile_parts))
         if missing.any():
