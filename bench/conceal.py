@@ -42,7 +42,7 @@ def _layer_image(container, manifest, units, k, method):
     entry = container.header["layers"][k]
     ids = manifest.layer_units(k)
     spliced = jp2k.splice_slices(units[int(ids[0])], [units[int(u)] for u in ids[1:] if u in units])
-    values = jp2k.dequantize(jp2k.decode(spliced.codestream), entry)
+    values = dequantize(jp2k.decode(spliced.codestream), entry)
     return conceal_layer(values, spliced.missing, method) if spliced.missing.any() else values
 
 
