@@ -25,7 +25,9 @@ becomes of a child when something goes wrong?":
 Children never read the terminal (their stdin is ``/dev/null``: a process
 group in the background that reads the terminal would be stopped by it), and
 Ctrl-C reaches them only through :func:`stop`, called by the tool as it
-unwinds, so they always end in the same order.
+unwinds, so they always end in the same order.  A child inherits an ignored
+SIGINT (``sgi sweep &`` from a script ignores it); the SIGTERM after the
+grace period then ends it.
 
 Where output goes: nowhere but files the caller names.  A service ``NAME``
 started with ``log_dir`` writes its stderr to ``log_dir/NAME.log`` and its
