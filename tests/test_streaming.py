@@ -1,0 +1,347 @@
+"""The packetizer (issues 5 and 11): units, PET blocks of runs, recovery, the concealing decoder.
+
+The stream and the Table 1 study share all of it; the last tests check that
+they cut and lay out identically.
+"""
+
+from __future__ import annotations
+
+import msgpack
+import numpy as np
+import pytest
+
+from sgi.codec import jp2k
+from sgi.codec import model as codec
+from sgi.codec.param import parameterize
+from sgi.codec.spectrum import manifold_harmonics
+from sgi.errors import CodecError, FECError, ProtocolError, SGIError
+from sgi.tools.studies import table1
+from sgi.transport import fec, streaming, uep
+from sgi.transport.channel import GilbertElliott
+
+EPS = (0.04, 0.03)
+TILE = 32
+
+
+@pytest.fixture(scope="module")
+def spot(load_shared, tmp_path_factory):
+    mesh = load_shared("spot")
+    # Shared with test_codec and test_table1: one eigen-solve of spot per session.
+    cache = tmp_path_factory.getbasetemp() / "issue4-harmonics"
+    basis = manifold_harmonics(mesh, 120, cache_dir=cache)
+    param = parameterize(mesh.unit_vertices, mesh.faces)
+    return mesh, param, basis
+
+
+@pytest.fixture(scope="module")
+def sgi_container(spot):
+    mesh, param, basis = spot
+    prepared = codec.prepare_model(mesh, param, [(64, 64), (64, 64), (128, 128)], basis, EPS)
+    enc = codec.encode_model(prepared, 2400, TILE, split=[0.4, 0.25, 0.35])
+    return codec.to_container(enc)
+
+
+@pytest.fixture(scope="module")
+def gi_container(spot):
+    """A GI with three quality layers, one tile-part each, as the Table 1 study codes it."""
+    mesh, param, _ = spot
+    prepared = codec.prepare_model(mesh, param, [(128, 128)])
+    q = prepared.quantized[0]
+    enc = jp2k.encode_lossy(
+        q.pixels, 2000, TILE, layer_fractions=(0.3, 0.6, 1.0), layer_tile_parts=True
+    )
+    vertices, _ = codec.reconstruct_vertices(
+        prepared.layout, [q.image(enc.decoded)], [q.removed_values()]
+    )
+    encoded = codec.EncodedModel(prepared, 2000, TILE, [1.0], [enc], vertices, codec.SplitSearch(0))
+    return codec.to_container(encoded)
+
+
+def _cut(container):
+    model = streaming.StreamableModel.from_container("spot", container)
+    return model, streaming.Manifest.parse(model.manifest)
+
+
+def _block(model, manifest, groups, n=40, loss=0.1):
+    """UEP-protected block of these groups (made-up decreasing gains), as Table 1 builds it."""
+    sizes = [int(manifest.unit_sizes[g].sum()) for g in groups]
+    gains = [1.0 / (i + 1) for i in range(len(groups))]
+    m = -(-sum(sizes) // (n // 2)) + len(groups)  # room for about 50 % parity
+    channel = GilbertElliott.from_loss_and_burst(loss, 2)
+    alloc = uep.allocate_unequal_protection(sizes, gains, n, packet_size=m, channel=channel)
+    assert all(alloc.source_rows), alloc
+    ids = np.concatenate(groups)
+    rows = [w for g, w in zip(groups, alloc.source_rows, strict=True) for _ in g]
+    layout = streaming.block_layout(manifest.unit_sizes[ids], rows, n, m)
+    packets = streaming.pack_units(layout, [model.units[u].data for u in ids])
+    return ids, layout, packets
+
+
+def _by_layer(manifest):
+    return [manifest.layer_units(k) for k in manifest.sent_layers]
+
+
+def _brute_rows(layout, i):
+    """Rows holding unit ``i``, from the definition: its run's bytes row-major over ``w`` rows."""
+    run = layout.unit_runs[i]
+    run_bytes = sum(s for s, r in zip(layout.unit_sizes, layout.unit_runs, strict=True) if r == run)
+    w = layout.plan.source_rows[run]
+    cols = -(-run_bytes // w)
+    start = layout.unit_offsets[i]
+    return set(range(start // cols, (start + layout.unit_sizes[i] - 1) // cols + 1))
+
+
+def test_units_cover_the_codestreams(sgi_container, gi_container):
+    model, manifest = _cut(sgi_container)
+    assert manifest.sent_layers == [0, 1, 2]
+    for k in range(3):
+        codestream = sgi_container.section(f"layer{k + 1}")
+        header, slices = jp2k.split_slices(codestream)
+        ids = manifest.layer_units(k)
+        units = [model.units[u] for u in ids]
+        assert units[0].tile == streaming.HEADER_TILE
+        assert units[0].data == streaming.strip_comments(header)
+        assert [u.data for u in units[1:]] == slices  # one tile-part per tile here
+        # header + tile-parts + EOC is the codestream (OpenJPEG writes no TLM here),
+        # less OpenJPEG's 39-byte comment, and it decodes to the same pixels.
+        assert b"OpenJPEG" in header and len(header) - len(units[0].data) == 39
+        assert b"OpenJPEG" not in units[0].data
+        rebuilt = b"".join(u.data for u in units) + b"\xff\xd9"
+        assert len(rebuilt) == len(codestream) - 39
+        assert np.array_equal(jp2k.decode(rebuilt), jp2k.decode(codestream))
+    assert [len(manifest.layer_units(k)) - 1 for k in range(3)] == [4, 4, 16]
+    gi_model, gi_manifest = _cut(gi_container)
+    groups = table1.protection_groups(gi_container, gi_manifest, by_quality_layer=True)
+    sizes = [int(gi_manifest.unit_sizes[g].sum()) for g in groups]
+    assert len(groups) == 3 and sum(sizes) == len(gi_container.section("layer1")) - 2 - 39
+    assert gi_manifest.unit_parts[groups[2]].tolist() == [2] * 16
+    assert gi_manifest.unit_tiles[groups[2]].tolist() == list(range(16))
+    assert groups[0][0] == 0 and gi_manifest.unit_tiles[groups[0][1:]].tolist() == list(range(16))
+    with pytest.raises(CodecError, match="layer_tile_parts"):
+        pixels = jp2k.decode(gi_container.section("layer1"))
+        codestream = jp2k.encode_with_cratios(pixels, [200, 100], TILE)
+        bad = codec.Container(gi_container.header, {**gi_container.sections, "layer1": codestream})
+        table1.protection_groups(bad, _cut(bad)[1], by_quality_layer=True)
+
+
+@pytest.mark.parametrize("which", ["sgi", "gi"])
+def test_no_loss_decodes_exactly_as_the_unprotected_codec(which, sgi_container, gi_container):
+    container = sgi_container if which == "sgi" else gi_container
+    model, manifest = _cut(container)
+    groups = table1.protection_groups(container, manifest, by_quality_layer=which == "gi")
+    ids, layout, packets = _block(model, manifest, groups)
+    received = np.ones(layout.n_packets, dtype=bool)
+    units = streaming.recover_units(layout, packets, received)
+    assert all(u is not None for u in units)
+    partial = streaming.decode_units(manifest, dict(zip(ids.tolist(), units, strict=True)))
+    reference = codec.decode_container(container)
+    assert partial.exact and partial.pixels_concealed == 0 and partial.slices_concealed == 0
+    assert np.array_equal(partial.decoded.vertices, reference.vertices)
+
+
+def test_any_w_packets_recover_a_run_and_w_minus_1_do_not(sgi_container):
+    model, manifest = _cut(sgi_container)
+    ids, layout, packets = _block(model, manifest, _by_layer(manifest))
+    plan = layout.plan
+    n = layout.n_packets
+    assert len(plan.source_rows) >= 2  # UEP protects the base layer more: two runs or more
+    rng = np.random.default_rng(5)
+    for run, w in enumerate(plan.source_rows):
+        members = [i for i, r in enumerate(layout.unit_runs) if r == run]
+        for _ in range(4):
+            received = np.zeros(n, dtype=bool)
+            # Prefer losing systematic rows, the hard case for the decoder.
+            order = np.concatenate([rng.permutation(np.arange(w, n)), rng.permutation(w)])
+            received[order[:w]] = True
+            units = streaming.recover_units(layout, packets, received)
+            assert [units[i] for i in members] == [model.units[ids[i]].data for i in members]
+            received[order[w - 1]] = False
+            assert not fec.unpack_block(plan, packets, received)[1][run]
+            units = streaming.recover_units(layout, packets, received)
+            # Without the FEC only units whose rows all arrived come back.
+            for i in members:
+                whole = _brute_rows(layout, i) <= set(np.flatnonzero(received).tolist())
+                assert (units[i] is not None) == whole
+
+
+def test_partial_runs_give_exactly_the_units_in_received_rows(sgi_container):
+    model, manifest = _cut(sgi_container)
+    ids, layout, packets = _block(model, manifest, _by_layer(manifest))
+    rng = np.random.default_rng(11)
+    partial_seen = 0
+    for _ in range(40):
+        received = rng.random(layout.n_packets) < 0.6
+        units = streaming.recover_units(layout, packets, received)
+        alive = streaming.surviving_units(layout, received)
+        count = int(received.sum())
+        got = set(np.flatnonzero(received).tolist())
+        for i, data in enumerate(units):
+            # Definition: a unit survives iff its run decodes or its rows all arrived.
+            w = layout.source_rows[i]
+            expect = count >= w or _brute_rows(layout, i) <= got
+            assert alive[i] == expect == (data is not None)
+            if data is not None:
+                assert data == model.units[ids[i]].data
+            partial_seen += bool(data is not None and count < w)
+    assert partial_seen > 0  # the case of interest happened
+
+
+def test_lost_tiles_are_concealed_and_a_lost_base_layer_is_reported(sgi_container):
+    model, manifest = _cut(sgi_container)
+    everything = {u: unit.data for u, unit in enumerate(model.units)}
+    full = streaming.decode_units(manifest, everything)
+    layer3 = manifest.layer_units(2)
+    drop = {int(layer3[3]), int(layer3[7])}  # tile-parts (so tiles) 2 and 6 of layer 3
+    partial = streaming.decode_units(
+        manifest, {u: d for u, d in everything.items() if u not in drop}
+    )
+    assert partial.pixels_concealed == 2 * TILE * TILE and partial.slices_concealed == 2
+    assert partial.layers_used == 3 and partial.layers_complete == 2 and not partial.exact
+    assert not np.array_equal(partial.decoded.vertices, full.decoded.vertices)
+    # Concealing beats leaving the decoder's zeros.
+    bare = streaming.decode_units(
+        manifest, {u: d for u, d in everything.items() if u not in drop}, "none"
+    )
+    error = {
+        name: float(np.abs(p.decoded.vertices - full.decoded.vertices).max())
+        for name, p in (("harmonic", partial), ("none", bare))
+    }
+    assert error["harmonic"] < error["none"]
+    # Without layer 2's header it is absent; without layer 1's, there is nothing.
+    header2 = int(manifest.layer_units(1)[0])
+    no_header = streaming.decode_units(
+        manifest, {u: d for u, d in everything.items() if u != header2}
+    )
+    assert no_header.layers_used == 2 and no_header.slices_concealed == 4
+    assert no_header.layers_complete == 1 and no_header.pixels_concealed == 0
+    lost = streaming.decode_units(manifest, {u: d for u, d in everything.items() if u != 0})
+    assert lost.decoded is None and lost.layers_used == 0
+    with pytest.raises(SGIError, match="conceal"):
+        streaming.decode_units(manifest, everything, "median")
+
+
+def test_corrupt_packets_count_as_lost(sgi_container):
+    model, manifest = _cut(sgi_container)
+    _, layout, packets = _block(model, manifest, _by_layer(manifest))
+    n = layout.n_packets
+    checksums = fec.packet_checksums(packets)
+    received = np.ones(n, dtype=bool)
+    damaged = packets.copy()
+    bad = [0, 3, 5]
+    damaged[bad, 1] ^= 0x40
+    marked = fec.mark_corrupt_as_lost(damaged, received, checksums)
+    lost = received.copy()
+    lost[bad] = False
+    assert np.array_equal(marked, lost)
+    assert streaming.recover_units(layout, damaged, marked) == streaming.recover_units(
+        layout, packets, lost
+    )
+    # so w - 1 good packets plus corrupt ones never decode the first run
+    w = layout.plan.source_rows[0]
+    some = np.zeros(n, dtype=bool)
+    some[: w + 2] = True
+    damaged = packets.copy()
+    damaged[:3, 0] ^= 1
+    marked = fec.mark_corrupt_as_lost(damaged, some, checksums)
+    assert not fec.unpack_block(layout.plan, damaged, marked)[1][0]
+
+
+def test_manifest_round_trip_and_validation(sgi_container):
+    model, manifest = _cut(sgi_container)
+    raw = msgpack.unpackb(model.manifest, raw=False)
+    assert raw["version"] == streaming.MANIFEST_VERSION and raw["name"] == "spot"
+    assert np.array_equal(manifest.unit_sizes, model.sizes)
+    assert manifest.unit_layers.tolist() == [u.layer for u in model.units]
+    assert manifest.unit_parts.tolist() == [u.part for u in model.units]
+
+    def mutated(change):
+        d = msgpack.unpackb(model.manifest, raw=False)
+        change(d)
+        return msgpack.packb(d, use_bin_type=True)
+
+    cases = [
+        lambda d: d.update(version=2),
+        lambda d: d.update(version=True),
+        lambda d: d.update(name=7),
+        lambda d: d.pop("header"),
+        lambda d: d["header"].update(layers=[]),
+        lambda d: d["side"].pop("faces"),
+        lambda d: d["side"].update(faces="text"),
+        lambda d: d["units"].__setitem__(0, [0, 0, 10]),  # no main header first
+        lambda d: d["units"].__setitem__(1, [2, 0, 10]),  # layers out of order
+        lambda d: d["units"].__setitem__(2, [0, 0, 0]),  # empty unit
+        lambda d: d["units"].__setitem__(2, [0, -2, 10]),  # no such tile
+        lambda d: d["units"].__setitem__(2, [0, True, 10]),
+        lambda d: d["units"].__setitem__(2, [0, 1]),
+        lambda d: d.update(units="many"),
+        lambda d: d.update(units=[]),
+    ]
+    for change in cases:
+        with pytest.raises(ProtocolError):
+            streaming.Manifest.parse(mutated(change))
+    for junk in (b"", b"\xc1", msgpack.packb([1, 2])):
+        with pytest.raises(ProtocolError):
+            streaming.Manifest.parse(junk)
+    # Seeded fuzz: random single-value mutations parse or raise ProtocolError, nothing else.
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        d = msgpack.unpackb(model.manifest, raw=False)
+        entry = d["units"][rng.integers(len(d["units"]))]
+        entry[rng.integers(3)] = int(rng.integers(-3, 70000))
+        try:
+            streaming.Manifest.parse(msgpack.packb(d, use_bin_type=True))
+        except ProtocolError:
+            pass
+
+
+def test_block_layout_refuses_what_does_not_fit():
+    with pytest.raises(FECError):
+        streaming.block_layout([100, 100], [1, 2], 4, 10)  # 100 + 50 columns > 10
+    with pytest.raises(FECError):
+        streaming.block_layout([10], [5], 4, 10)  # w above N
+    with pytest.raises(ProtocolError):
+        streaming.block_plan(np.array([5, 5, 5]), [0, 1, 2], ((2, 1),), 4, 10)
+    # Two units of one run share columns: ceil(26 / 4) = 7, where one each would take
+    # 2 ceil(13 / 4) = 8, which with the last unit's 4 would not fit 11.
+    layout = streaming.block_layout([13, 13, 7], [4, 4, 2], 6, 11)
+    assert layout.plan.columns == (7, 4) and layout.unit_offsets == (0, 13, 0)
+    assert layout.unit_runs == (0, 0, 1) and layout.source_rows == (4, 4, 2)
+
+
+def test_block_shape_for_a_budget():
+    assert streaming.choose_block(3277, packet_size=64) == (51, 64)
+    n, m = streaming.choose_block(3277)
+    assert n == streaming.DEFAULT_TARGET_PACKETS and n * m <= 3277
+    for bad in ({"packet_size": 1}, {"packet_size": 4000}, {"packet_size": 0}):
+        with pytest.raises(SGIError):
+            streaming.choose_block(3277, **bad)
+
+
+def test_the_study_and_the_stream_cut_and_lay_out_identically(spot, sgi_container):
+    """Table 1 measures the stream's packetization: the same units, manifest and layout."""
+    mesh = spot[0]
+    model, manifest = _cut(sgi_container)
+    source = table1.Source(mesh, sgi_container, False, 1.0, None)
+    assert source.payloads == tuple(u.data for u in model.units)
+    for name in ("unit_layers", "unit_tiles", "unit_sizes", "unit_parts"):
+        assert np.array_equal(getattr(source.manifest, name), getattr(manifest, name))
+    assert source.manifest.side == manifest.side and source.manifest.header == manifest.header
+    assert source.sizes == tuple(int(manifest.unit_sizes[g].sum()) for g in _by_layer(manifest))
+    # The stream's block for these units and w, rebuilt by a receiver from its runs,
+    # is the study's layout, and its packets are the study's packets.
+    n, m = 24, 64
+    block = streaming.build_block(model, range(len(model.units)), n, m, (0.1, 2.0))
+    receiver = streaming.block_plan(manifest.unit_sizes, block.unit_ids, block.runs, n, m)
+    study = streaming.block_layout(
+        manifest.unit_sizes[list(block.unit_ids)], block.source_rows, n, m
+    )
+    assert receiver == study
+    payloads = [model.units[u].data for u in block.unit_ids]
+    np.testing.assert_array_equal(streaming.pack_units(study, payloads), block.packets)
+    # and the study's per-group block is this layout with each group's w.
+    w, n, m = (10, 20, 30), 40, 300
+    ids, layout = source.block(w, n, m)
+    assert ids.tolist() == list(range(len(model.units)))
+    rows = [w[u.layer] for u in model.units]
+    assert layout == streaming.block_layout(model.sizes, rows, n, m)
+    assert layout.plan.source_rows == w  # one run per layer
