@@ -290,7 +290,7 @@ def encode_model(
     ``layer_fractions`` gives every layer's codestream JPEG 2000 quality layers
     (cumulative byte shares, see :func:`sgi.codec.jp2k.encode_lossy`), each coded
     as one tile-part per tile when there are several, so that
-    :func:`common.gom.gom_units` can protect them as units of their own.
+    the Table 1 study (:func:`sgi.tools.studies.table1.protection_groups`) can protect them apart.
 
     ``split`` fixes the shares (fractions adding up to 1; 0 drops a layer);
     otherwise :func:`_splits` of ``split_steps`` are searched.  Every encode
