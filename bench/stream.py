@@ -32,7 +32,7 @@ Three measurements in one run, each against a baseline taken in the same run:
    all).  Reported, with no target of the issue's: whether one core keeps up
    (under 1 CPU-second per second), and the ratio per datagram.
 
-The paced clients are :class:`common.session.ClientSession` state machines
+The paced clients are :class:`sgi.transport.session.client.ClientSession` state machines
 driven by a minimal loop here (no decoding, no files), so the measurement is
 of the server, not of the clients.  Prints one JSON object.
 """
@@ -59,7 +59,8 @@ from sgi.client.cli import run_session
 from sgi.codec.mesh import DEFAULT_MESH
 from sgi.quantities import parse_rate
 from sgi.transport import wire
-from sgi.transport.session import ClientSession, UnitsRecovered
+from sgi.transport.session.client import ClientSession
+from sgi.transport.session.events import UnitsRecovered
 
 DATAGRAM = 1200
 RECEIVE_BUFFER = 8 << 20
@@ -192,7 +193,7 @@ async def _server_send_rate(
     """
     from sgi.codec.container import read_container
     from sgi.server.service import StreamServer
-    from sgi.transport.session import ServedModel, ServerConfig, ServerEndpoint
+    from sgi.transport.session.server import ServedModel, ServerConfig, ServerEndpoint
     from sgi.transport.streaming import StreamableModel
 
     loop = asyncio.get_running_loop()
@@ -276,7 +277,7 @@ async def _rate_pair(container_path: Path, sessions: int) -> dict:
 def _schedule_cost(container_path: Path, sessions: int, rate: float, apart: float) -> dict:
     """The endpoint's CPU time serving ``sessions`` paced sessions arriving ``apart`` s apart."""
     from sgi.codec.container import read_container
-    from sgi.transport.session import ServedModel, ServerConfig, ServerEndpoint
+    from sgi.transport.session.server import ServedModel, ServerConfig, ServerEndpoint
     from sgi.transport.streaming import StreamableModel
 
     model = StreamableModel.from_container("m", read_container(container_path))
@@ -370,11 +371,25 @@ def main(argv=None) -> int:
         container_path = models / f"{name}.sgi"
         # Coded here, as the server would code it, so every measurement streams this file.
         subprocess.run(
-            [sys.executable, "-m", "sgi.tools.cli", "encode", str(model_path), "-o",
-             str(container_path), "--res", *args.res, "--bpp", str(args.bpp),
-             "--tile-size", "32", "--quiet"],
-            check=True, capture_output=True,
-        )  # fmt: skip
+            [
+                sys.executable,
+                "-m",
+                "sgi.tools.cli",
+                "encode",
+                str(model_path),
+                "-o",
+                str(container_path),
+                "--res",
+                *args.res,
+                "--bpp",
+                str(args.bpp),
+                "--tile-size",
+                "32",
+                "--quiet",
+            ],
+            check=True,
+            capture_output=True,
+        )
         result = {"model": name, "bpp": args.bpp, "res": args.res, "datagram": DATAGRAM}
 
         # 1. sustained datagram rate: the server's send path against a bare send loop.

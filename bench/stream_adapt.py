@@ -3,8 +3,8 @@
     python -m bench.stream_adapt [--loss 0.2] [--burst 2] [--runs 20] [--seed 0]
 
 The model (spot, 3-layer SGI of ``--res`` at ``--bpp``, 64-pixel tiles) is
-streamed by :class:`common.session.ServerEndpoint` to one
-:class:`common.session.ClientSession` through a simulated link with an
+streamed by :class:`~sgi.transport.session.server.ServerEndpoint` to one
+:class:`~sgi.transport.session.client.ClientSession` through a simulated link with an
 explicit clock (no sockets, no wall time: every figure is deterministic for a
 seed).  Server -> client datagrams are lost by a seeded Gilbert-Elliott
 channel of ``--loss`` and ``--burst``; the other direction is lossless.  The
@@ -60,7 +60,10 @@ from sgi.codec import model as codec
 from sgi.codec.container import read_container
 from sgi.codec.mesh import load_mesh
 from sgi.transport.channel import GilbertElliott
-from sgi.transport.session import ClientSession, ServerConfig, ServerEndpoint, SessionEnded
+from sgi.transport.session.client import ClientSession
+from sgi.transport.session.events import SessionClosed
+from sgi.transport.session.server import ServerConfig, ServerEndpoint
+from sgi.transport.session.state import ClientState
 from sgi.transport.streaming import StreamableModel, decode_units
 
 REPO = Path(__file__).resolve().parents[1]
@@ -70,7 +73,7 @@ def simulate(endpoint, client, lost, latency=0.01, until=120.0):
     """Drive one endpoint and one client on an explicit clock; ``lost[i]`` drops datagram i.
 
     Returns the simulated time the client had every unit (None if never) and
-    the server's :class:`SessionEnded`.
+    the server's :class:`SessionClosed`.
     """
     import heapq
     import itertools
@@ -88,13 +91,13 @@ def simulate(endpoint, client, lost, latency=0.01, until=120.0):
         for data in client.datagrams_to_send(now):
             heapq.heappush(queue, (now + latency, next(order), "s", data))
         while (event := endpoint.next_event()) is not None:
-            if isinstance(event, SessionEnded):
+            if isinstance(event, SessionClosed):
                 ended = event
         while client.next_event() is not None:
             pass
         if complete_at is None and client.complete:
             complete_at = now
-        if client.state == "closed" and not endpoint.sessions and not queue:
+        if client.state is ClientState.CLOSED and not endpoint.sessions and not queue:
             break
         times = [t for t in (endpoint.get_timer(), client.get_timer()) if t is not None]
         if queue:
@@ -119,12 +122,18 @@ def run_sender(model, mesh, patterns, prior, adaptive, max_rounds, args, equal=F
     rows = []
     for lost in patterns:
         config = ServerConfig(
-            rate=args.rate / 8, n_packets=args.block_packets, max_datagram=args.datagram,
-            prior=prior, adaptive=adaptive, max_rounds=max_rounds, equal=equal,
-        )  # fmt: skip
+            rate=args.rate / 8,
+            n_packets=args.block_packets,
+            max_datagram=args.datagram,
+            prior=prior,
+            adaptive=adaptive,
+            max_rounds=max_rounds,
+            equal=equal,
+        )
         endpoint = ServerEndpoint({"spot": model}, config, secret=b"bench" * 8)
-        client = ClientSession("spot", 0.0, connection_id=1, max_datagram=args.datagram,
-                               deadline=args.deadline)  # fmt: skip
+        client = ClientSession(
+            "spot", 0.0, connection_id=1, max_datagram=args.datagram, deadline=args.deadline
+        )
         complete_at, ended = simulate(endpoint, client, lost)
         row = {
             "complete": client.complete,
@@ -185,11 +194,28 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         sgi = Path(tmp) / "model.sgi"
         subprocess.run(
-            [sys.executable, "-m", "sgi.tools.cli", "encode", args.mesh, "-o", str(sgi),
-             "--res", *args.res, "--bpp", str(args.bpp), "--split", "0.4", "0.3", "0.3",
-             "--tile-size", "64", "--quiet"],
+            [
+                sys.executable,
+                "-m",
+                "sgi.tools.cli",
+                "encode",
+                args.mesh,
+                "-o",
+                str(sgi),
+                "--res",
+                *args.res,
+                "--bpp",
+                str(args.bpp),
+                "--split",
+                "0.4",
+                "0.3",
+                "0.3",
+                "--tile-size",
+                "64",
+                "--quiet",
+            ],
             check=True,
-        )  # fmt: skip
+        )
         container = read_container(sgi)
     model = StreamableModel.from_container("spot", container)
     mesh = load_mesh(args.mesh)
@@ -217,7 +243,7 @@ def main(argv=None) -> int:
             "rate_bps": args.rate,
             "datagram": args.datagram,
             "block_packets": args.block_packets,
-        },  # fmt: skip
+        },
         "one_pass": {},
         "with_repairs": {},
     }

@@ -1,12 +1,12 @@
 """``sgi-client``: request a model, refine it as its layers arrive, write renders and a summary.
 
-The protocol is :class:`common.session.ClientSession`; this module is its
+The protocol is :class:`sgi.transport.session.client.ClientSession`; this module is its
 asyncio adapter (an asyncio-dgram socket, the session's timer) plus the work
 around it: every time another layer is complete the received units are
 decoded (:func:`common.streaming.decode_units`) and handed to
 :class:`client.refine.RefinementWriter` (render PNG, PLY and GLB, a
 ``progress.jsonl`` line), in a worker thread so the socket keeps being read.
-At the deadline, or when the server ends the stream, whatever has arrived is
+At the deadline, or when the server closes the stream, whatever has arrived is
 decoded with the missing slices concealed, and ``summary.json`` is written.
 With ``--preview-port`` every render is also published to the live MJPEG
 preview of :mod:`client.preview`.
@@ -48,25 +48,31 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     p.add_argument(
-        "--server", required=True, type=argument_type(parse_host_port, "HOST:PORT"),
+        "--server",
+        required=True,
+        type=argument_type(parse_host_port, "HOST:PORT"),
         help="the server, HOST:PORT",
-    )  # fmt: skip
+    )
     p.add_argument("--model", required=True, help="model name (a file stem in its --models)")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument(
-        "--deadline", type=argument_type(_deadline, "duration"), default=10.0,
+        "--deadline",
+        type=argument_type(_deadline, "duration"),
+        default=10.0,
         help="stop waiting this long after the request, e.g. 10s, 2500ms (default 10s)",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--preview-port", type=argument_type(number_in(int, 0, 65535), "port"),
+        "--preview-port",
+        type=argument_type(number_in(int, 0, 65535), "port"),
         help="serve a live MJPEG preview of the refinements on this HTTP port",
-    )  # fmt: skip
+    )
     p.add_argument("--preview-host", default="127.0.0.1", help="preview address (127.0.0.1)")
     p.add_argument(
-        "--datagram", type=argument_type(number_in(int, 256, MAX_UDP_PAYLOAD), "datagram size"),
+        "--datagram",
+        type=argument_type(number_in(int, 256, MAX_UDP_PAYLOAD), "datagram size"),
         default=DEFAULT_MAX_DATAGRAM,
         help=f"largest datagram to accept (default {DEFAULT_MAX_DATAGRAM})",
-    )  # fmt: skip
+    )
     p.add_argument(
         "--no-render", action="store_true", help="write meshes and progress but no renders"
     )
@@ -75,12 +81,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 async def run_session(session, sock, wake: asyncio.Event, on_event=None) -> None:
-    """Drive a :class:`~common.session.ClientSession` over a connected socket until it closes.
+    """Drive a :class:`~sgi.transport.session.client.ClientSession` until it closes.
 
     Handles its timers, sends what it has to send, hands every event to
     ``on_event`` and sleeps until ``wake`` is set (by whoever feeds it the
     datagrams that arrive) or its next timer is due.
     """
+    from sgi.transport.session.state import ClientState
+
     loop = asyncio.get_running_loop()
     while True:
         now = loop.time()
@@ -95,7 +103,7 @@ async def run_session(session, sock, wake: asyncio.Event, on_event=None) -> None
         while (event := session.next_event()) is not None:
             if on_event is not None:
                 on_event(event)
-        if session.state == "closed":
+        if session.state is ClientState.CLOSED:
             return
         timer = session.get_timer()
         delay = 0.05 if timer is None else max(0.0, timer - loop.time())
@@ -116,7 +124,7 @@ class StreamClient:
         self.writer = None
         self.log = log or (lambda text: None)
         self.error: str | None = None
-        self.ended = None  # the session's StreamEnded
+        self.stream_closed = None  # the session's StreamClosed
         self._wake = asyncio.Event()
         self._refined_layers = 0
         self._refining: asyncio.Task | None = None
@@ -137,7 +145,7 @@ class StreamClient:
             sock.close()
         if self._refining is not None:
             await self._refining
-        return await self._finish()
+        return await self._summarize()
 
     async def _receive(self, sock, loop) -> None:
         while True:
@@ -154,15 +162,15 @@ class StreamClient:
         await run_session(self.session, sock, self._wake, self._on_event)
 
     def _on_event(self, event) -> None:
-        from sgi.transport.session import ServerError, StreamEnded, UnitsRecovered
+        from sgi.transport.session.events import ServerError, StreamClosed, UnitsRecovered
 
         if isinstance(event, UnitsRecovered):
             if event.layers_complete > self._refined_layers:
                 self._schedule_refine()
         elif isinstance(event, ServerError):
             self.error = event.message
-        elif isinstance(event, StreamEnded):
-            self.ended = event
+        elif isinstance(event, StreamClosed):
+            self.stream_closed = event
 
     def _schedule_refine(self) -> None:
         if self._refining is not None and not self._refining.done():
@@ -188,12 +196,20 @@ class StreamClient:
             if partial.decoded is not None and (final or better):
                 self._refined_layers = max(self._refined_layers, partial.layers_complete)
                 counters = {**s.counters(), "slices_concealed": partial.slices_concealed}
-                extra = {"units_received": len(units), "units_total": s.manifest.n_units,
-                         "exact": partial.exact}  # fmt: skip
+                extra = {
+                    "units_received": len(units),
+                    "units_total": s.manifest.n_units,
+                    "exact": partial.exact,
+                }
                 record, png = await asyncio.to_thread(
-                    self.writer.write, partial.decoded, partial.layers_complete, counters,
-                    final, time.perf_counter() - t0, extra,
-                )  # fmt: skip
+                    self.writer.write,
+                    partial.decoded,
+                    partial.layers_complete,
+                    counters,
+                    final,
+                    time.perf_counter() - t0,
+                    extra,
+                )
                 self.log(
                     f"refinement {record.index}: {record.layers_complete}/{record.layers_total}"
                     f" layers complete at {record.seconds:.2f} s"
@@ -202,13 +218,17 @@ class StreamClient:
                     from sgi.client.preview import encode_jpeg
 
                     jpeg, size = await asyncio.to_thread(encode_jpeg, png)
-                    info = {"refinement": record.index, "layers": record.layers_complete,
-                            "seconds": round(record.seconds, 3), "final": record.final}  # fmt: skip
+                    info = {
+                        "refinement": record.index,
+                        "layers": record.layers_complete,
+                        "seconds": round(record.seconds, 3),
+                        "final": record.final,
+                    }
                     self.preview.publish_jpeg(jpeg, size, info)
             if final or not self._refine_again:
                 return
 
-    async def _finish(self) -> dict:
+    async def _summarize(self) -> dict:
         s = self.session
         if s.manifest is not None and self.writer is None:
             self.writer = self.make_writer()
@@ -219,6 +239,7 @@ class StreamClient:
         from sgi.transport.streaming import decode_units
 
         partial = decode_units(s.manifest, dict(s.units)) if s.manifest is not None else None
+        closed = self.stream_closed
         totals = {
             "model": s.model,
             **s.counters(),
@@ -228,8 +249,8 @@ class StreamClient:
             "layers_complete": 0 if partial is None else partial.layers_complete,
             "layers_total": 0 if s.manifest is None else len(s.manifest.sent_layers),
             "complete": s.complete,
-            "end": None if self.ended is None else self.ended.reason,
-            "close_acknowledged": None if self.ended is None else self.ended.acknowledged,
+            "end": None if closed is None else closed.reason,
+            "close_acknowledged": None if closed is None else closed.acknowledged,
             "deadline_reached": bool(s.close_reason.startswith("deadline")),
             "datagrams_dropped": s.dropped,
             "error": self.error,
@@ -243,7 +264,7 @@ def _import_decoder() -> None:
 
 async def run(args) -> int:
     from sgi.client.refine import RefinementWriter, wait_for_renderer, warm_up_renderer
-    from sgi.transport.session import ClientSession
+    from sgi.transport.session.client import ClientSession
 
     log = (lambda t: None) if args.quiet else (lambda t: print(t, file=sys.stderr, flush=True))
     loop = asyncio.get_running_loop()
@@ -274,8 +295,7 @@ async def run(args) -> int:
             startup_seconds=startup,
         )
 
-    session = ClientSession(args.model, started, max_datagram=args.datagram,
-                            deadline=args.deadline)  # fmt: skip
+    session = ClientSession(args.model, started, max_datagram=args.datagram, deadline=args.deadline)
     client = StreamClient(session, make_writer, preview, log)
     try:
         summary = await client.run(args.server)

@@ -14,7 +14,7 @@ bound (with the actual address, so ``--listen H:0`` can be used), then
 and the configured model for comparison.
 
 Each client and each direction has its own channel, all seeded from
-``--seed`` (see :mod:`common.forwarding`); ``--delay``, ``--jitter`` and
+``--seed`` (see :mod:`sgi.transport.forwarding`); ``--delay``, ``--jitter`` and
 ``--rate`` are one-way and apply to both directions, ``--loss-direction``
 says which directions lose.
 """

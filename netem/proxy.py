@@ -3,7 +3,7 @@
 Clients send to the listening socket; each client address gets its own
 upstream socket connected to the server, so the server sees one address per
 client and its replies find their way back.  Every decision (drop, hold,
-forward, when, expire) is :class:`common.forwarding.ForwardingCore`'s; this
+forward, when, expire) is :class:`sgi.transport.forwarding.ForwardingCore`'s; this
 module only moves bytes and keeps the timer.
 """
 

@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 from sgi.errors import SGIError
-from sgi.files import MESH_SUFFIXES
+from sgi.files import MESH_SUFFIXES, cache_dir
 from sgi.quantities import argument_type, number_in, parse_rate
 from sgi.transport.wire import DEFAULT_MAX_DATAGRAM, MAX_UDP_PAYLOAD
 
@@ -20,7 +20,6 @@ from sgi.transport.wire import DEFAULT_MAX_DATAGRAM, MAX_UDP_PAYLOAD
 
 #: Version of the on-disk encode cache; bump when the encode options change meaning.
 CACHE_VERSION = 1
-DEFAULT_CACHE = Path.home() / ".cache" / "sgi" / "server"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -35,64 +34,93 @@ def build_parser() -> argparse.ArgumentParser:
             "validated by a stateless cookie (answers to unvalidated addresses stay within 3x "
             "what they sent), gets the manifest and then its blocks, paced at --rate by its own "
             "token bucket; its receiver reports set the protection of the blocks still to send "
-            "and which units to repair. One JSON line per finished session on stderr. SIGINT or "
+            "and which units to repair. One JSON line per closed session on stderr. SIGINT or "
             "SIGTERM closes every session and exits."
         ),
     )
     p.add_argument("--models", required=True, metavar="DIR", help="directory of meshes / .sgi")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     p.add_argument(
-        "--port", type=argument_type(number_in(int, 0, 65535), "port"), default=9000,
+        "--port",
+        type=argument_type(number_in(int, 0, 65535), "port"),
+        default=9000,
         help="UDP port (default 9000; 0 picks a free one, printed on stdout)",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--rate", type=argument_type(parse_rate, "rate"), default=2e6,
+        "--rate",
+        type=argument_type(parse_rate, "rate"),
+        default=2e6,
         help="send rate per client in bits per second, tc units (default 2Mbit)",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--bpp", type=float, default=1.0,
+        "--bpp",
+        type=float,
+        default=1.0,
         help="budget of meshes encoded at start, bits per top-layer pixel (default 1.0)",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--res", nargs=3, default=["64", "64", "128"], metavar="N",
+        "--res",
+        nargs=3,
+        default=["64", "64", "128"],
+        metavar="N",
         help="layer resolutions of meshes encoded at start (default 64 64 128)",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--tile-size", type=argument_type(number_in(int, 16, 4096), "tile size"), default=32,
+        "--tile-size",
+        type=argument_type(number_in(int, 16, 4096), "tile size"),
+        default=32,
         help="JPEG 2000 tile (GOM slice) side for meshes encoded at start (default 32)",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--split", type=float, nargs=3, metavar="SHARE",
+        "--split",
+        type=float,
+        nargs=3,
+        metavar="SHARE",
         help="fix the layers' shares of the budget for meshes encoded at start "
         "(default: the split of least d_H)",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--datagram", type=argument_type(number_in(int, 256, MAX_UDP_PAYLOAD), "datagram size"),
+        "--datagram",
+        type=argument_type(number_in(int, 256, MAX_UDP_PAYLOAD), "datagram size"),
         default=DEFAULT_MAX_DATAGRAM,
         help=f"largest datagram sent, bytes (default {DEFAULT_MAX_DATAGRAM})",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--block-packets", type=argument_type(number_in(int, 2, 255), "block packets"), default=32,
+        "--block-packets",
+        type=argument_type(number_in(int, 2, 255), "block packets"),
+        default=32,
         help="packets per FEC block (default 32)",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--assume-loss", type=argument_type(number_in(float, 0.0, 0.5), "loss"), default=0.05,
+        "--assume-loss",
+        type=argument_type(number_in(float, 0.0, 0.5), "loss"),
+        default=0.05,
         help="loss rate assumed until a client reports (default 0.05)",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--assume-burst", type=argument_type(number_in(float, 1.0, 16.0), "burst"), default=2.0,
+        "--assume-burst",
+        type=argument_type(number_in(float, 1.0, 16.0), "burst"),
+        default=2.0,
         help="mean burst length assumed until a client reports (default 2)",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--no-adapt", action="store_true",
+        "--no-adapt",
+        action="store_true",
         help="keep the assumed channel for the whole stream (the non-adaptive baseline)",
-    )  # fmt: skip
+    )
     p.add_argument("--eep", action="store_true", help="equal instead of unequal protection")
     p.add_argument(
-        "--max-sessions", type=argument_type(number_in(int, 1, 100000), "sessions"), default=256,
+        "--max-sessions",
+        type=argument_type(number_in(int, 1, 100000), "sessions"),
+        default=256,
         help="concurrent sessions at most (default 256; more get a busy error)",
-    )  # fmt: skip
-    p.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE, help="encode cache")
+    )
+    p.add_argument(
+        "--cache-dir",
+        type=Path,
+        default=cache_dir("encodes"),
+        help="encode cache (default: $SGI_CACHE_DIR/encodes, else $XDG_CACHE_HOME/sgi/encodes)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     return p
 
@@ -135,10 +163,17 @@ async def encode_mesh(path: Path, args, log) -> Path:
     args.cache_dir.mkdir(parents=True, exist_ok=True)
     log(f"{path.name}: encoding ({' '.join(options)})")
     proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "sgi.tools.cli", "encode", str(path), "-o", str(out), *options,
+        sys.executable,
+        "-m",
+        "sgi.tools.cli",
+        "encode",
+        str(path),
+        "-o",
+        str(out),
+        *options,
         stdout=asyncio.subprocess.DEVNULL,
         stderr=asyncio.subprocess.DEVNULL if args.quiet else None,
-    )  # fmt: skip
+    )
     if await proc.wait() != 0:
         raise SGIError(f"{path.name}: sgi encode failed (status {proc.returncode})")
     return out
@@ -147,7 +182,7 @@ async def encode_mesh(path: Path, args, log) -> Path:
 async def load_models(args, config, log) -> dict:
     """Every model in ``--models``, cut into units; first-pass blocks precomputed."""
     from sgi.codec.container import read_container
-    from sgi.transport.session import ServedModel
+    from sgi.transport.session.server import ServedModel
     from sgi.transport.streaming import StreamableModel
 
     files = model_files(Path(args.models))
@@ -171,8 +206,11 @@ async def load_models(args, config, log) -> dict:
         if cache.computed:
             args.cache_dir.mkdir(parents=True, exist_ok=True)
             await asyncio.to_thread(cache.save, blocks_file)
-        log(f"{path.stem}: {loaded} protected blocks from {blocks_file.name}" if loaded
-            else f"{path.stem}: protected blocks cached in {blocks_file.name}")  # fmt: skip
+        log(
+            f"{path.stem}: {loaded} protected blocks from {blocks_file.name}"
+            if loaded
+            else f"{path.stem}: protected blocks cached in {blocks_file.name}"
+        )
         log(
             f"{path.stem}: {len(model.units)} units, {int(model.sizes.sum())} layer bytes, "
             f"manifest {len(model.manifest)} bytes, {blocks} blocks precomputed"
@@ -196,7 +234,7 @@ def precompute_first_pass(served, config) -> int:
 
 
 async def run(args) -> int:
-    from sgi.transport.session import ServerConfig, ServerEndpoint
+    from sgi.transport.session.server import ServerConfig, ServerEndpoint
 
     log = (lambda line: None) if args.quiet else (lambda t: print(t, file=sys.stderr, flush=True))
     config = ServerConfig(
@@ -241,7 +279,7 @@ async def run(args) -> int:
     if stop_requested.is_set():
         server.stop()
     await task
-    print(json.dumps({"stopped": True, "sessions": len(server.sessions_ended)}), flush=True)
+    print(json.dumps({"stopped": True, "sessions": len(server.sessions_closed)}), flush=True)
     return 0
 
 

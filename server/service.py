@@ -1,10 +1,11 @@
-"""The server's asyncio adapter: one UDP socket around :class:`common.session.ServerEndpoint`.
+"""The server's asyncio adapter: one UDP socket around a ``ServerEndpoint``.
 
-Everything the protocol decides lives in the endpoint; this module only moves
-datagrams between it and an asyncio-dgram socket, sleeps until its timer,
-computes the blocks sessions wait for in worker threads (the UEP search and
-the Reed-Solomon encode must not stall the other sessions' pacing), and logs
-one line per finished session.
+The endpoint (:class:`sgi.transport.session.server.ServerEndpoint`) decides
+everything the protocol does; this module only moves datagrams between it
+and an asyncio-dgram socket, sleeps until its timer, computes the blocks
+sessions wait for in worker threads (the UEP search and the Reed-Solomon
+encode must not stall the other sessions' pacing), and logs one line per
+closed session.
 """
 
 from __future__ import annotations
@@ -19,7 +20,8 @@ from collections.abc import Callable, Sequence
 
 import asyncio_dgram
 
-from sgi.transport.session import Address, ServerEndpoint, SessionEnded
+from sgi.transport.session.events import Address, SessionClosed
+from sgi.transport.session.server import ServerEndpoint
 
 #: Linux's UDP generic segmentation offload (4.18 and later): one ``sendmsg`` of
 #: equal-sized segments leaves as that many datagrams.
@@ -133,7 +135,7 @@ class DatagramSender:
             done += self.send(datagrams[done:], addr)
 
 
-def session_log_line(event: SessionEnded) -> str:
+def session_log_line(event: SessionClosed) -> str:
     """The one line per session: bytes sent, duration, the client's reported loss."""
     return json.dumps(
         {
@@ -154,7 +156,7 @@ def session_log_line(event: SessionEnded) -> str:
 class StreamServer:
     """Serve an endpoint on a bound socket until :meth:`stop`.
 
-    ``log`` receives one line per finished session (stderr by default).
+    ``log`` receives one line per closed session (stderr by default).
     """
 
     def __init__(
@@ -166,7 +168,7 @@ class StreamServer:
         self.endpoint = endpoint
         self.log = log or (lambda line: print(line, file=sys.stderr, flush=True))
         self.address: tuple[str, int] | None = None
-        self.sessions_ended: list[SessionEnded] = []
+        self.sessions_closed: list[SessionClosed] = []
         self.sender: DatagramSender | None = None
         self._gso = gso
         self._wake = asyncio.Event()
@@ -190,7 +192,7 @@ class StreamServer:
         """Graceful: every session is closed (CLOSE sent), then the loop ends."""
         if not self._stopping:
             self._stopping = True
-            self.endpoint.shutdown(asyncio.get_running_loop().time())
+            self.endpoint.close(asyncio.get_running_loop().time())
             self._wake.set()
 
     async def _receive(self, sock, loop) -> None:
@@ -250,8 +252,8 @@ class StreamServer:
             for cache, key in self.endpoint.wanted_blocks():
                 self._compute(cache, key)
             while (event := self.endpoint.next_event()) is not None:
-                if isinstance(event, SessionEnded):
-                    self.sessions_ended.append(event)
+                if isinstance(event, SessionClosed):
+                    self.sessions_closed.append(event)
                     self.log(session_log_line(event))
             if self._stopping:
                 stop_deadline = stop_deadline or now + 2.0

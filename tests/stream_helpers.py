@@ -12,7 +12,8 @@ from pathlib import Path
 
 from conftest import SPOT
 
-from sgi.transport.session import ClientSession, ServerEndpoint
+from sgi.transport.session.client import ClientSession, ClientState
+from sgi.transport.session.server import ServerEndpoint
 
 #: A 3-layer SGI of spot: 64/64/128 pixels, 32-pixel tiles, about 4 kB of layers.
 SPOT_ENCODE = [
@@ -65,7 +66,7 @@ class Network:
     def run(self, until: float = 60.0, max_steps: int = 200_000) -> float:
         for _ in range(max_steps):
             self._flush()
-            done = all(c.state == "closed" for c in self.clients)
+            done = all(c.state is ClientState.CLOSED for c in self.clients)
             if done and not self.endpoint.sessions and not self._queue:
                 return self.now
             times = [self.endpoint.get_timer(), *(c.get_timer() for c in self.clients)]

@@ -252,12 +252,24 @@ def test_cli_forwards_prints_stats_and_final_json_on_signal(signum):
         host, port = await server.start()
         proc = await asyncio.create_subprocess_exec(
             *netem_command(
-                "--listen", "127.0.0.1:0", "--upstream", f"{host}:{port}",
-                "--gemodel", "2", "40", "100", "0", "--loss-direction", "to-server",
-                "--seed", "3", "--stats-every", "0.05",
+                "--listen",
+                "127.0.0.1:0",
+                "--upstream",
+                f"{host}:{port}",
+                "--gemodel",
+                "2",
+                "40",
+                "100",
+                "0",
+                "--loss-direction",
+                "to-server",
+                "--seed",
+                "3",
+                "--stats-every",
+                "0.05",
             ),
             stdout=subprocess.PIPE,
-        )  # fmt: skip
+        )
         listening = json.loads(await proc.stdout.readline())
         proxy_host, proxy_port = listening["listen"].rsplit(":", 1)
         client = await asyncio_dgram.connect((proxy_host, int(proxy_port)))

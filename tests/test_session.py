@@ -10,21 +10,17 @@ from sgi.codec import model as codec
 from sgi.codec.container import read_container
 from sgi.transport import wire
 from sgi.transport.channel import GilbertElliott
-from sgi.transport.session import (
+from sgi.transport.session.client import MAX_EARLY_PACKETS, ClientSession, LossMeter
+from sgi.transport.session.events import SessionClosed, StreamClosed, UnitsRecovered
+from sgi.transport.session.server import (
     AMPLIFICATION_FACTOR,
     DATAGRAM_SIZE_STEP,
-    MAX_EARLY_PACKETS,
     MAX_PENDING_REPLIES,
     MAX_UNVALIDATED_ADDRESSES,
-    ClientSession,
-    LossMeter,
     ServerConfig,
     ServerEndpoint,
-    SessionEnded,
-    StreamEnded,
-    TokenBucket,
-    UnitsRecovered,
 )
+from sgi.transport.session.state import ClientState, ServerState
 from sgi.transport.streaming import Manifest, StreamableModel, channel_key, decode_units
 
 pytestmark = pytest.mark.timeout(120)
@@ -50,17 +46,17 @@ def _run(model, lose_down=None, lose_up=None, clients=1, until=60.0, **config):
     return net, sessions
 
 
-def _ended(net) -> list[SessionEnded]:
-    return [e for _, e in net.server_events if isinstance(e, SessionEnded)]
+def _closed_events(net) -> list[SessionClosed]:
+    return [e for _, e in net.server_events if isinstance(e, SessionClosed)]
 
 
 def test_lossless_stream_decodes_exactly_and_closes_both_ways(spot_model):
     container, model = spot_model
     net, (client,) = _run(model)
-    assert client.complete and client.state == "closed"
-    ends = [e for _, e in net.client_events[id(client)] if isinstance(e, StreamEnded)]
-    assert ends == [StreamEnded("complete", True)]
-    (ended,) = _ended(net)
+    assert client.complete and client.state is ClientState.CLOSED
+    ends = [e for _, e in net.client_events[id(client)] if isinstance(e, StreamClosed)]
+    assert ends == [StreamClosed("complete", True)]
+    (ended,) = _closed_events(net)
     challenge = len(bytes(wire.Challenge(0, b"\0" * 20)))  # sent before the session existed
     assert ended.reason == "complete" and ended.bytes_sent == net.bytes_down - challenge
     partial = decode_units(client.manifest, client.units)
@@ -71,8 +67,9 @@ def test_lossless_stream_decodes_exactly_and_closes_both_ways(spot_model):
     assert client.meter.lost == 0 and client.counters()["packets_recovered"] == 0
     # Several blocks went out, and the layers became decodable one after another.
     assert len({b for b in client._finished_blocks}) >= 2
-    layers = [e.layers_complete for _, e in net.client_events[id(client)]
-              if isinstance(e, UnitsRecovered)]  # fmt: skip
+    layers = [
+        e.layers_complete for _, e in net.client_events[id(client)] if isinstance(e, UnitsRecovered)
+    ]
     assert layers == sorted(layers) and layers[-1] == 3 and 1 in layers
 
 
@@ -108,7 +105,7 @@ def test_deterministic_loss_pattern_completes_with_consistent_counters(spot_mode
     container, model = spot_model
     # Every 5th datagram from the server lost (20 %), the first report lost too.
     net, (client,) = _run(model, lose_down=lambda i: i % 5 == 4, lose_up=lambda i: i == 3)
-    assert client.complete and client.state == "closed"
+    assert client.complete and client.state is ClientState.CLOSED
     meter = client.meter
     assert meter.received + meter.lost == meter.expected
     # Loss of data packets, by sequence: the pattern is over all datagrams, so
@@ -119,7 +116,7 @@ def test_deterministic_loss_pattern_completes_with_consistent_counters(spot_mode
     np.testing.assert_array_equal(
         partial.decoded.vertices, codec.decode_container(container).vertices
     )
-    (ended,) = _ended(net)
+    (ended,) = _closed_events(net)
     # The report told the server what the client measured.
     assert ended.reported_loss == pytest.approx(meter.loss_rate, abs=0.05)
 
@@ -138,7 +135,7 @@ def test_burst_loss_in_a_block_is_repaired_by_later_rounds(spot_model):
     # A long outage in the middle of the data: whole blocks are lost.
     net, (client,) = _run(model, lose_down=lambda i: 140 <= i < 200)
     assert client.complete
-    (ended,) = _ended(net)
+    (ended,) = _closed_events(net)
     assert ended.rounds >= 1
 
 
@@ -269,7 +266,7 @@ def test_client_gives_up_on_a_silent_server():
             break
         now = timer
         client.handle_timer(now)
-    assert client.state == "closed" and client.close_reason == "no answer from the server"
+    assert client.state is ClientState.CLOSED and client.close_reason == "no answer from the server"
     requests = [wire.parse_datagram(d) for d in sent]
     assert all(isinstance(p, wire.Request) and len(bytes(p)) == 1200 for p in requests)
     assert 3 <= len(requests) <= 8
@@ -284,8 +281,8 @@ def test_deadline_with_a_server_that_stops_sending(spot_model):
     cut = 1 + -(-len(model.manifest) // (400 - wire.OVERHEAD - 12)) + 10
     net = Network(endpoint, [client], lose_down=lambda i: i >= cut, lose_up=lambda i: i >= 6)
     net.run(until=30.0)
-    assert not client.complete and client.state == "closed"
-    ends = [e for _, e in net.client_events[id(client)] if isinstance(e, StreamEnded)]
+    assert not client.complete and client.state is ClientState.CLOSED
+    ends = [e for _, e in net.client_events[id(client)] if isinstance(e, StreamClosed)]
     assert len(ends) == 1 and not ends[0].acknowledged
     assert ends[0].reason.startswith("deadline")
     # What arrived decodes, the rest concealed.
@@ -293,7 +290,7 @@ def test_deadline_with_a_server_that_stops_sending(spot_model):
     assert partial.decoded is not None and partial.layers_complete >= 1
     assert partial.slices_concealed > 0 and not partial.exact
     # The server's session ends by idle timeout, and says so.
-    (ended,) = _ended(net)
+    (ended,) = _closed_events(net)
     assert ended.reason == "idle timeout"
 
 
@@ -301,7 +298,7 @@ def test_several_clients_get_independent_streams(spot_model):
     container, model = spot_model
     net, clients = _run(model, clients=3, lose_down=lambda i: i % 7 == 3)
     reference = codec.decode_container(container).vertices
-    assert len(_ended(net)) == 3
+    assert len(_closed_events(net)) == 3
     for c in clients:
         assert c.complete
         np.testing.assert_array_equal(decode_units(c.manifest, c.units).decoded.vertices, reference)
@@ -380,7 +377,7 @@ def test_clients_asking_for_every_datagram_size_share_a_few_caches(spot_model):
 
 def test_a_loop_turn_visits_the_sessions_due_not_all_of_them(spot_model, monkeypatch):
     """Paced sessions that arrived apart: the work per turn follows what is due."""
-    from sgi.transport import session as session_module
+    from sgi.transport.session import server as session_module
 
     _, model = spot_model
     visits = []
@@ -424,13 +421,6 @@ def test_loss_meter_counts_gaps_as_bursts():
     assert (meter.received, meter.expected, meter.lost, meter.bursts) == (7, 11, 4, 2)
     assert meter.loss_rate == pytest.approx(4 / 11)
     assert meter.mean_burst == 2.0
-
-
-def test_token_bucket_rate():
-    bucket = TokenBucket(1000.0, 100.0, 0.0)
-    assert bucket.take(100, 0.0) and not bucket.take(1, 0.0)
-    assert bucket.when(50) == pytest.approx(0.05)
-    assert bucket.take(50, 0.05) and not bucket.take(10, 0.05)
 
 
 def test_manifest_parse_refuses_inconsistent_tables(spot_model):
@@ -504,7 +494,7 @@ def test_due_timers_always_make_progress(spot_model):
     cookie = endpoint.cookies.issue(addr, 5, 1.0)
     endpoint.receive_datagram(bytes(wire.Echo(5, cookie, "spot", 400)), addr, 1.0)
     session = endpoint.sessions[5]
-    session._begin_close(wire.CloseReason.COMPLETE, "test", 1.8)
+    session.close(wire.CloseReason.COMPLETE, "test", 1.8)
     session.datagrams_to_send(1.8)
     for tries in (2, 3):
         due = session.get_timer()
@@ -513,14 +503,16 @@ def test_due_timers_always_make_progress(spot_model):
         assert session._close_tries == tries
         session.datagrams_to_send(due)
     session.handle_timer(session.get_timer())
-    assert session.closed and session.close_reason == "test (close not acknowledged)"
+    assert session.state is ServerState.CLOSED
+    assert session.close_reason == "test (close not acknowledged)"
     # The idle timeout, likewise, at exactly its due time.
-    endpoint.receive_datagram(bytes(wire.Echo(6, endpoint.cookies.issue(addr, 6, 0.1), "spot",
-                                              400)), addr, 0.1)  # fmt: skip
+    endpoint.receive_datagram(
+        bytes(wire.Echo(6, endpoint.cookies.issue(addr, 6, 0.1), "spot", 400)), addr, 0.1
+    )
     other = endpoint.sessions[6]
     other.last_heard = 0.1 + 0.2
     other.handle_timer(other.last_heard + other.config.idle_timeout)
-    assert other.closed and other.close_reason == "idle timeout"
+    assert other.state is ServerState.CLOSED and other.close_reason == "idle timeout"
 
 
 def test_block_cache_round_trips_through_disk(spot_model, tmp_path):
@@ -528,8 +520,10 @@ def test_block_cache_round_trips_through_disk(spot_model, tmp_path):
 
     _, model = spot_model
     cache = BlockCache(model, 8, 341)
-    keys = [cache.key(range(len(model.units)), (0.05, 2.0), False),
-            cache.key(range(3, len(model.units)), (0.2, 2.0), True)]  # fmt: skip
+    keys = [
+        cache.key(range(len(model.units)), (0.05, 2.0), False),
+        cache.key(range(3, len(model.units)), (0.2, 2.0), True),
+    ]
     built = [cache.compute(k) for k in keys]
     assert cache.save(tmp_path / "blocks.npz") == 2
     again = BlockCache(model, 8, 341)
@@ -542,3 +536,55 @@ def test_block_cache_round_trips_through_disk(spot_model, tmp_path):
     assert BlockCache(model, 16, 341).load(tmp_path / "blocks.npz") == 0
     (tmp_path / "bad.npz").write_bytes(b"not a zip")
     assert BlockCache(model, 8, 341).load(tmp_path / "bad.npz") == 0
+
+
+def test_the_moves_streams_make_are_the_table_s_and_cover_it(spot_model, monkeypatch):
+    """Recorded through the modules' ``transition``: every move a real stream makes."""
+    from sgi.transport.session import client as client_module
+    from sgi.transport.session import server as server_module
+    from sgi.transport.session import state
+
+    moves = []
+
+    def recording(table, current, new):
+        moves.append((current, new))
+        return state.transition(table, current, new)
+
+    monkeypatch.setattr(server_module, "transition", recording)
+    monkeypatch.setattr(client_module, "transition", recording)
+    _, model = spot_model
+    _run(model)  # lossless
+    _run(model, lose_down=lambda i: 140 <= i < 200)  # an outage: repair rounds
+    _run(model, lose_down=lambda i: i % 5 == 4, lose_up=lambda i: i == 3)
+    # A server that goes quiet (client: deadline; server: idle timeout) ...
+    endpoint = ServerEndpoint({"spot": model}, ServerConfig(**CONFIG))
+    quiet = ClientSession("spot", 0.0, connection_id=3, max_datagram=400, deadline=4.0)
+    Network(endpoint, [quiet], lose_down=lambda i: i >= 12, lose_up=lambda i: i >= 6).run(30.0)
+    # ... and one that stops mid-stream (its sessions close with SHUTDOWN).
+    endpoint = ServerEndpoint({"spot": model}, ServerConfig(**CONFIG))
+    stopped = ClientSession("spot", 0.0, connection_id=4, max_datagram=400, deadline=30.0)
+    net = Network(endpoint, [stopped])
+    net.run(until=0.3)
+    stopped_in = stopped.state
+    endpoint.close(net.now)
+    net.run(until=30.0)
+    assert stopped.state is ClientState.CLOSED and stopped.close_reason.startswith("server closed")
+    tables = {ServerState: state.SERVER_TRANSITIONS, ClientState: state.CLIENT_TRANSITIONS}
+    for current, new in moves:
+        assert new in tables[type(current)][current]
+    made = set(moves)
+    S, C = ServerState, ClientState
+    assert {
+        (S.SENDING, S.AWAITING_REPORT),
+        (S.AWAITING_REPORT, S.SENDING),  # a repair round
+        (S.AWAITING_REPORT, S.DELIVERED),
+        (S.DELIVERED, S.CLOSED),  # the client's close
+        (S.SENDING, S.CLOSING),  # the server stopping
+        (S.CLOSING, S.CLOSED),
+        (C.REQUESTING, C.VALIDATING),
+        (C.VALIDATING, C.MANIFEST),
+        (C.MANIFEST, C.STREAMING),
+        (C.STREAMING, C.CLOSING),
+        (C.CLOSING, C.CLOSED),
+        (stopped_in, C.CLOSED),  # the server's close
+    } <= made

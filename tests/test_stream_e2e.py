@@ -27,7 +27,8 @@ from sgi.server.service import StreamServer
 from sgi.transport import wire
 from sgi.transport.channel import GilbertElliott
 from sgi.transport.forwarding import TO_CLIENT, TO_SERVER, ForwardingConfig, LinkModel
-from sgi.transport.session import ClientSession, ServedModel, ServerConfig, ServerEndpoint
+from sgi.transport.session.client import ClientSession
+from sgi.transport.session.server import ServedModel, ServerConfig, ServerEndpoint
 from sgi.transport.streaming import StreamableModel, channel_key, decode_units
 
 pytestmark = pytest.mark.timeout(180)

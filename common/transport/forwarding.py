@@ -12,14 +12,15 @@ asyncio adapter around it.
 Each datagram crosses a *link*: one per client (a *flow*) and per direction.
 In order, as in Linux netem:
 
-1. the link's Gilbert-Elliott channel (:class:`common.channel.GilbertElliott`)
+1. the link's Gilbert-Elliott channel (:class:`sgi.transport.channel.GilbertElliott`)
    decides whether it is lost -- for every datagram the hidden state first
    makes its transition and then the loss is drawn in the new state; a flow's
    first datagram draws its state from the stationary law;
-2. a token bucket at ``rate`` bits per second releases it (a FIFO queue holds
-   what waits; a datagram is released when the bucket holds ``min(size,
-   bucket)`` bytes, so a datagram larger than the bucket still passes, and
-   the bucket then goes into debt);
+2. a token bucket at ``rate`` bits per second (the project's one bucket,
+   :class:`~sgi.transport.session.pacing.TokenBucket`, at ``rate / 8`` bytes
+   per second) releases it (a FIFO queue holds what waits; a datagram is
+   released when the bucket holds ``min(size, bucket)`` bytes, so a datagram
+   larger than the bucket still passes, and the bucket then goes into debt);
 3. it is delivered ``delay`` seconds after its release, plus a jitter drawn
    uniformly from ``[-jitter, +jitter]`` (clipped at zero delay).  Without
    jitter the order of a link is kept; with jitter datagrams may be reordered.
@@ -57,6 +58,7 @@ import numpy as np
 
 from sgi.errors import ConfigError
 from sgi.transport.channel import GilbertElliott
+from sgi.transport.session.pacing import TokenBucket
 
 #: Direction names, as keys of the statistics and of :class:`Outgoing`.
 TO_SERVER = "to_server"
@@ -281,13 +283,14 @@ class _Link:
         "process",
         "jitter_rng",
         "previous_lost",
-        "tokens",
-        "refilled_at",
+        "bucket",
         "queue",
         "held",
     )
 
-    def __init__(self, model: LinkModel, stats: DirectionStats, seed: tuple[int, ...]) -> None:
+    def __init__(
+        self, model: LinkModel, stats: DirectionStats, seed: tuple[int, ...], now: float
+    ) -> None:
         self.model = model
         self.stats = stats
         self.process = (
@@ -298,8 +301,10 @@ class _Link:
         # Its own stream, so the loss pattern of a seed does not depend on the jitter.
         self.jitter_rng = np.random.default_rng([*seed, 1])
         self.previous_lost = False
-        self.tokens = float(model.bucket)
-        self.refilled_at: float | None = None
+        # LinkModel.rate is in bits per second, as netem's; the bucket counts bytes.
+        self.bucket = (
+            None if model.rate is None else TokenBucket(model.rate / 8.0, model.bucket, now)
+        )
         self.queue: deque[bytes] = deque()
         self.held = 0
 
@@ -312,21 +317,15 @@ class _Link:
         self.previous_lost = lost
         return lost
 
-    def _refill(self, now: float) -> None:
-        if self.refilled_at is not None:
-            gained = (now - self.refilled_at) * self.model.rate / 8.0
-            self.tokens = min(float(self.model.bucket), self.tokens + max(gained, 0.0))
-        self.refilled_at = now
-
     def release_time(self, size: int, now: float) -> float:
-        """When the bucket will hold enough for a datagram of ``size`` bytes."""
-        self._refill(now)
-        need = min(size, self.model.bucket) - self.tokens
-        return now if need <= 0.0 else now + need * 8.0 / self.model.rate
+        """When (seconds, ``now`` at the earliest) a datagram of ``size`` bytes may go."""
+        self.bucket.refill(now)
+        return max(now, self.bucket.when(size))
 
     def consume(self, size: int, now: float) -> None:
-        self._refill(now)
-        self.tokens -= size
+        """A datagram of ``size`` bytes goes at ``now``: spend it (into debt if need be)."""
+        self.bucket.refill(now)
+        self.bucket.spend(size)
 
     def delivery_delay(self) -> float:
         model = self.model
@@ -482,7 +481,7 @@ class ForwardingCore:
         self._next_flow += 1
         seed = (self.config.seed, flow_id)
         links = {
-            direction: _Link(self.config.model(direction), self.stats[direction], (*seed, d))
+            direction: _Link(self.config.model(direction), self.stats[direction], (*seed, d), now)
             for d, direction in enumerate(DIRECTIONS)
         }
         flow = _Flow(flow_id, address, now, links)

@@ -138,6 +138,14 @@ class CloseReason(IntEnum):
     ERROR = 4
 
 
+def close_reason_name(reason: int) -> str:
+    """A CLOSE's reason byte as a word for logs (``"complete"``, ..., ``"reason 9"``)."""
+    try:
+        return CloseReason(reason).name.lower()
+    except ValueError:
+        return f"reason {reason}"
+
+
 class ErrorCode(IntEnum):
     UNKNOWN_MODEL = 1
     BUSY = 2

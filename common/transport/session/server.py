@@ -1,0 +1,755 @@
+"""The server side of a stream: configuration, served models, one session per client, the endpoint.
+
+:class:`ServerEndpoint` owns one server socket's worth of clients: it answers
+requests statelessly (a cookie challenge, at most
+:data:`AMPLIFICATION_FACTOR` times the bytes received from an address not yet
+validated), creates a :class:`ServerSession` for each validated echo, and
+schedules the sessions on a timer heap.  A :class:`ServerSession` sends the
+manifest, then the model's units in FEC blocks paced by a
+:class:`~sgi.transport.session.pacing.TokenBucket`, protected for the loss its
+client reports, then repair rounds for what the client still lacks, then
+closes.  Its state is a :class:`~sgi.transport.session.state.ServerState`,
+moved only through the table in :mod:`sgi.transport.session.state`.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import math
+import os
+from collections import OrderedDict, deque
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+
+from sgi.errors import ProtocolError, SGIError
+from sgi.transport import wire
+from sgi.transport.session.client import DEFAULT_REPORT_INTERVAL
+from sgi.transport.session.events import Address, Event, SessionClosed, SessionStarted
+from sgi.transport.session.pacing import SLACK, TokenBucket
+from sgi.transport.session.state import SERVER_TRANSITIONS, ServerState, transition
+from sgi.transport.streaming import Block, BlockCache, StreamableModel, channel_key
+
+#: RFC 9000 section 8: before validation, at most this many bytes per byte received.
+AMPLIFICATION_FACTOR = 3
+#: Addresses whose unvalidated byte counts the server remembers (least recent dropped).
+MAX_UNVALIDATED_ADDRESSES = 4096
+#: Pre-validation answers queued at most (more are dropped, as a full socket would).
+MAX_PENDING_REPLIES = 1024
+DEFAULT_MAX_SESSIONS = 256
+#: Repair rounds after the first pass over the model.
+DEFAULT_MAX_ROUNDS = 8
+#: The token bucket holds at least this many seconds of the rate (and burst_datagrams).
+BURST_SECONDS = 0.002
+#: A session whose peer sends nothing for this long closes (seconds).
+DEFAULT_IDLE_TIMEOUT = 10.0
+#: Seconds between the tries of a CLOSE that is not acknowledged, and tries in all.
+CLOSE_RETRY = 0.5
+CLOSE_TRIES = 3
+#: Datagram sizes below the server's largest are served rounded down to a multiple
+#: of this: clients asking for every size between share a few block caches.
+DATAGRAM_SIZE_STEP = 64
+
+
+@dataclass
+class ServerConfig:
+    """What every server session shares.
+
+    ``rate`` in bytes per second per session; ``n_packets`` per FEC block;
+    ``max_datagram`` the largest datagram sent (a client may ask for less);
+    ``prior`` the (loss, burst) assumed before the first report;
+    ``adaptive`` False keeps the prior for the whole stream (the baseline);
+    ``equal`` protects with EEP instead of UEP; ``idle_timeout`` and
+    ``cookie_lifetime`` in seconds.
+    """
+
+    rate: float = 2e6 / 8
+    n_packets: int = 32
+    max_datagram: int = wire.DEFAULT_MAX_DATAGRAM
+    prior: tuple[float, float] = (0.05, 2.0)
+    adaptive: bool = True
+    equal: bool = False
+    max_sessions: int = DEFAULT_MAX_SESSIONS
+    max_rounds: int = DEFAULT_MAX_ROUNDS
+    idle_timeout: float = DEFAULT_IDLE_TIMEOUT
+    burst_datagrams: int = 4
+    cookie_lifetime: float = 10.0
+
+    def __post_init__(self) -> None:
+        if not 2 <= self.n_packets <= 255:
+            raise SGIError(f"a block has 2..255 packets, not {self.n_packets}")
+        if not 256 <= self.max_datagram <= wire.MAX_UDP_PAYLOAD:
+            raise SGIError(f"datagram size must be 256..{wire.MAX_UDP_PAYLOAD}")
+        if not (math.isfinite(self.rate) and self.rate > 0):
+            raise SGIError(f"rate must be positive, got {self.rate}")
+
+
+def served_datagram_size(asked: int, largest: int) -> int:
+    """The datagram size (bytes) a session uses for a client that can take ``asked`` bytes."""
+    if asked >= largest:
+        return largest
+    return max(256, asked - asked % DATAGRAM_SIZE_STEP)
+
+
+class ServedModel:
+    """A model and the caches of its blocks, one per datagram size."""
+
+    def __init__(self, model: StreamableModel, config: ServerConfig):
+        self.model, self.config = model, config
+        self._caches: dict[int, BlockCache] = {}
+        self._manifests: dict[int, tuple[bytes, ...]] = {}
+
+    def cache(self, max_datagram: int) -> BlockCache:
+        """The cache of blocks for datagrams of ``max_datagram`` bytes (``wire.data_row_size``)."""
+        if max_datagram not in self._caches:
+            self._caches[max_datagram] = BlockCache(
+                self.model, self.config.n_packets, wire.data_row_size(max_datagram)
+            )
+        return self._caches[max_datagram]
+
+    def manifest_templates(self, max_datagram: int) -> tuple[bytes, ...]:
+        """The manifest as chunk templates (connection id, sequence 0) for ``stamp_manifest``.
+
+        Made once per datagram size and shared by every session of the model.
+        """
+        if max_datagram not in self._manifests:
+            blob = self.model.manifest
+            step = wire.manifest_chunk_size(max_datagram)
+            chunks = [blob[i : i + step] for i in range(0, len(blob), step)]
+            self._manifests[max_datagram] = tuple(
+                wire.ManifestChunk(0, i, len(chunks), len(blob), chunk).template()
+                for i, chunk in enumerate(chunks)
+            )
+        return self._manifests[max_datagram]
+
+
+class ServerSession:
+    """One validated client: manifest, then paced blocks, repair rounds, close.
+
+    The endpoint drives it: :meth:`receive` with each of its peer's packets,
+    :meth:`datagrams_to_send`, :meth:`get_timer` and :meth:`handle_timer`.
+    ``state`` is a :class:`ServerState`; ``close_reason`` says why it closed.
+    """
+
+    def __init__(
+        self,
+        connection_id: int,
+        address: Address,
+        served: ServedModel,
+        max_datagram: int,
+        config: ServerConfig,
+        now: float,
+    ):
+        self.connection_id, self.address = connection_id, address
+        self.served, self.config = served, config
+        self.model = served.model
+        self.max_datagram = served_datagram_size(max_datagram, config.max_datagram)
+        self.cache = served.cache(self.max_datagram)
+        # Depth: a few datagrams, or what the rate carries in a couple of milliseconds
+        # when that is more (fast links: fewer trips through the loop, same rate).
+        depth = max(config.burst_datagrams * self.max_datagram, config.rate * BURST_SECONDS)
+        self.bucket = TokenBucket(config.rate, depth, now)
+        self.state = ServerState.SENDING
+        self.started = now
+        self.last_heard = now
+        self.close_reason = ""
+        self.bytes_sent = 0
+        self.packets_sent = 0
+        self.sequence = 0
+        self.channel = channel_key(*config.prior)
+        self.reported_loss = 0.0
+        self.reported_burst = 0.0
+        self.rounds = 0
+        self.block_number = 0
+        # Control datagrams (bytes), and manifest chunks by index, stamped when sent.
+        self._control: deque[bytes | int] = deque()
+        self._queued_chunks: set[int] = set()
+        # Blocks to send: [packet templates, block number, next index], stamped when sent.
+        self._data: deque[list] = deque()
+        self._chunks = served.manifest_templates(self.max_datagram)
+        self._queue_manifest(range(len(self._chunks)))
+        # A pass: units in priority order first, then the ones reports say are missing.
+        self._pending_units: list[int] = list(range(len(self.model.units)))
+        self._wanted: tuple | None = None
+        self._pass_done_at = 0.0  # when the state last went SENDING -> AWAITING_REPORT
+        self._last_missing: tuple[int, ...] | None = None
+        self._last_report_expected = 0
+        self._close_sent_at = 0.0
+        self._close_code = wire.CloseReason.COMPLETE
+        self._close_tries = 0
+        self._wake_at: float | None = None
+
+    def _enter(self, state: ServerState) -> None:
+        if state is not self.state:
+            self.state = transition(SERVER_TRANSITIONS, self.state, state)
+
+    # ------------------------------------------------------------ input
+
+    def receive(self, packet: wire.Packet, now: float) -> None:
+        """One parsed packet of this session's peer, arrived at ``now`` (seconds)."""
+        self.last_heard = now
+        if self.state is ServerState.CLOSED:
+            return
+        if isinstance(packet, wire.Echo):
+            # The client did not hear the manifest start: send what it lacks again.
+            self._queue_manifest(range(len(self._chunks)))
+        elif isinstance(packet, wire.Report):
+            self._on_report(packet)
+        elif isinstance(packet, wire.Close):
+            self._control.clear()
+            self._data.clear()
+            self._control.append(bytes(wire.CloseAck(self.connection_id)))
+            self._set_closed(wire.close_reason_name(packet.reason))
+        elif isinstance(packet, wire.CloseAck):
+            if self.state is ServerState.CLOSING:
+                self._set_closed(self.close_reason or "closed")
+
+    def _on_report(self, report: wire.Report) -> None:
+        self.reported_loss, self.reported_burst = report.loss_rate, report.mean_burst
+        if self.config.adaptive and report.expected > 0:
+            channel = channel_key(report.loss_rate, max(report.mean_burst, 1.0))
+            if channel != self.channel:
+                self.channel = channel
+                self._wanted = None  # the next block is protected for what was measured
+        self._queue_manifest(c for c in report.missing_chunks if c < len(self._chunks))
+        self._last_missing = tuple(u for u in report.missing_units if u < len(self.model.units))
+        self._last_report_expected = max(self._last_report_expected, report.expected)
+
+    def _queue_manifest(self, chunks: Iterable[int]) -> None:
+        queued, control = self._queued_chunks, self._control
+        for i in chunks:
+            if i not in queued:
+                queued.add(i)
+                control.append(i)  # stamped (connection id, sequence) when it leaves
+
+    # ------------------------------------------------------------ blocks
+
+    def wanted_block(self) -> tuple | None:
+        """The cache key of the next block, if the session is waiting for it to exist."""
+        if self.state is not ServerState.SENDING or self._data:
+            return None
+        if self._wanted is None and self._pending_units:
+            self._wanted = self.cache.key(self._pending_units, self.channel, self.config.equal)
+        return self._wanted
+
+    def _load_block(self, block: Block) -> None:
+        unit_layers = [self.model.units[u].layer for u in block.unit_ids]
+        templates = block.data_templates(min(unit_layers) + 1, max(unit_layers) + 1)
+        number = self.block_number & 0xFFFF
+        self._data.append([templates, number, 0])  # the next packet to send is [2]
+        self.block_number += 1
+        sent = set(block.unit_ids)
+        self._pending_units = [u for u in self._pending_units if u not in sent]
+        self._wanted = None
+
+    def _next_round(self, now: float) -> None:
+        """After a pass: repair what the client still lacks, wait for it to close, or close."""
+        if self.state is ServerState.SENDING:
+            self._enter(ServerState.AWAITING_REPORT)
+            self._pass_done_at = now
+        heard_end = self._last_report_expected >= self.sequence
+        self._wake_at = None
+        # Wait for a report that saw the end of the pass (or four report periods).
+        wait_until = self._pass_done_at + 4 * DEFAULT_REPORT_INTERVAL
+        if not heard_end and now < wait_until:  # same sum as the timer: no float spin
+            self._wake_at = wait_until
+            self._enter(ServerState.AWAITING_REPORT)
+            return
+        missing = self._last_missing if self._last_missing is not None else ()
+        if missing and self.rounds < self.config.max_rounds:
+            self.rounds += 1
+            self._pending_units = sorted(missing)
+            self._last_missing = None
+            self._enter(ServerState.SENDING)
+        elif not missing and self._last_missing is not None:
+            # The client has everything; it will close.  Wait for it (idle timeout).
+            self._enter(ServerState.DELIVERED)
+        elif self.rounds >= self.config.max_rounds:
+            self._send_close(wire.CloseReason.COMPLETE, "rounds exhausted", now)
+        else:
+            # No report since the pass ended: the idle timeout decides.
+            self._wake_at = now + self.config.idle_timeout
+            self._enter(ServerState.AWAITING_REPORT)
+
+    def _send_close(self, reason: int, message: str, now: float) -> None:
+        """Queue a CLOSE (the first, or a retry) in place of anything still to send."""
+        self._data.clear()
+        self._control.clear()  # the manifest is of no use to a stream that closes
+        self._queued_chunks.clear()
+        self._close_sent_at = now
+        self._close_code = reason
+        self.close_reason = message
+        self._close_tries += 1
+        self._control.append(bytes(wire.Close(self.connection_id, reason, message)))
+        self._enter(ServerState.CLOSING)
+
+    def _set_closed(self, reason: str) -> None:
+        if self.state is not ServerState.CLOSED:
+            self._enter(ServerState.CLOSED)
+            self.close_reason = reason
+
+    def close(self, reason: int, message: str, now: float) -> None:
+        """Start the close handshake: a CLOSE with ``reason`` (a ``wire.CloseReason``).
+
+        Anything still queued is dropped; the CLOSE is sent again every
+        :data:`CLOSE_RETRY` seconds until acknowledged, :data:`CLOSE_TRIES`
+        times in all.  Nothing happens if the session is closing or closed.
+        """
+        if self.state not in (ServerState.CLOSING, ServerState.CLOSED):
+            self._send_close(reason, message, now)
+
+    # ------------------------------------------------------------ output
+
+    def provide(self, now: float) -> None:
+        """Load the next block if the cache has it (the adapter computes misses).
+
+        Not while manifest chunks wait: they go first anyway, and a block loaded
+        later is protected for the channel the client reported meanwhile.
+        """
+        if self._queued_chunks:
+            return
+        key = self.wanted_block()
+        if key is not None:
+            block = self.cache.get(key)
+            if block is not None:
+                self._load_block(block)
+        between_passes = self.state in (
+            ServerState.SENDING,
+            ServerState.AWAITING_REPORT,
+            ServerState.DELIVERED,
+        )
+        if between_passes and not self._data and not self._pending_units:
+            self._next_round(now)
+            key = self.wanted_block()
+            if key is not None and self.cache.get(key) is not None:
+                self._load_block(self.cache.get(key))
+
+    def datagrams_to_send(self, now: float) -> list[bytes]:
+        """The datagrams the token bucket lets leave at ``now`` (seconds), in order.
+
+        Control datagrams and manifest chunks first, then data packets, each
+        stamped with the session's connection id and next sequence number;
+        none longer than ``max_datagram`` bytes.  Call it after anything that
+        may have queued some (a packet received, a timer handled, a block
+        computed); an empty list means wait for :meth:`get_timer`.
+        """
+        out: list[bytes] = []
+        self.provide(now)
+        while True:
+            if self._control:
+                if not self._send_control(out, now):
+                    break
+            elif self._data:
+                if not self._send_data(out, now):
+                    break
+            else:
+                break
+        self.bytes_sent += sum(map(len, out))
+        self.packets_sent += len(out)
+        return out
+
+    def _send_control(self, out: list[bytes], now: float) -> bool:
+        """Control datagrams and manifest chunks, as many as the bucket allows, into ``out``.
+
+        A chunk is queued as its index and stamped as it leaves.  False if the
+        bucket allowed none.
+        """
+        bucket, queue, queued = self.bucket, self._control, self._queued_chunks
+        chunks, cid, stamp = self._chunks, self.connection_id, wire.stamp_manifest
+        trailer = wire.CRC.size
+        bucket.refill(now)
+        sent = 0
+        while queue:
+            head = queue[0]
+            chunk = type(head) is int
+            size = len(chunks[head]) + trailer if chunk else len(head)
+            if not bucket.ready(size):
+                break
+            bucket.spend(size)
+            queue.popleft()
+            if chunk:
+                out.append(stamp(chunks[head], cid, self.sequence & 0xFFFFFFFF))
+                queued.discard(head)
+                self.sequence += 1
+            else:
+                out.append(head)
+            sent += 1
+        return sent > 0
+
+    def _send_data(self, out: list[bytes], now: float) -> bool:
+        """Stamp as many queued data packets as the bucket allows into ``out``.
+
+        The hot path of a stream (a tight loop rather than one trip through
+        :meth:`datagrams_to_send` per packet, on the bucket's tokens in a
+        local, with the bucket's rules inlined).  False if the bucket allowed none.
+        """
+        bucket, queue, cid, stamp = self.bucket, self._data, self.connection_id, wire.stamp_data
+        trailer, base = wire.CRC.size, self.sequence
+        bucket.refill(now)
+        tokens = bucket.tokens
+        sent = 0
+        while queue:
+            entry = queue[0]
+            templates, number, index = entry
+            end = len(templates)
+            while index < end:
+                size = len(templates[index]) + trailer  # never above the bucket's depth
+                if tokens + SLACK < size:  # TokenBucket.ready
+                    break
+                tokens = max(tokens - size, 0.0)  # TokenBucket.spend
+                out.append(stamp(templates[index], cid, (base + sent) & 0xFFFFFFFF, number))
+                index += 1
+                sent += 1
+            entry[2] = index
+            if index < end:
+                break
+            queue.popleft()
+        bucket.tokens = tokens
+        self.sequence += sent
+        if not queue:
+            self.provide(now)
+        return sent > 0
+
+    @property
+    def forgettable(self) -> bool:
+        """Closed with nothing left to send: the endpoint may forget the session."""
+        return self.state is ServerState.CLOSED and not self._control
+
+    def get_timer(self) -> float | None:
+        """When (seconds) :meth:`handle_timer` or :meth:`datagrams_to_send` is due; None: never.
+
+        The earliest of the idle timeout, the bucket holding a full datagram
+        (if anything waits to be sent), the next CLOSE retry, and the end of
+        the wait for a report after a pass.
+        """
+        if self.state is ServerState.CLOSED:
+            return self.bucket.when(self.max_datagram) if self._control else None
+        times = [self.last_heard + self.config.idle_timeout]
+        if self._control:
+            times.append(self.bucket.when(self.max_datagram))
+        elif self._data:
+            times.append(self.bucket.when(self.max_datagram))
+        elif self.state is ServerState.CLOSING:
+            times.append(self._close_sent_at + CLOSE_RETRY)
+        elif (key := self.wanted_block()) is not None:
+            if self.cache.get(key) is not None:  # computed since: send it
+                times.append(self.bucket.when(self.max_datagram))
+        elif self._wake_at is not None:
+            times.append(self._wake_at)
+        return min(times)
+
+    def handle_timer(self, now: float) -> None:
+        """Act on what is due at ``now`` (seconds): idle timeout, CLOSE retry, next round.
+
+        Call it when :meth:`get_timer`'s time has come (calling it early does
+        no harm), then :meth:`datagrams_to_send`.
+        """
+        if self.state is ServerState.CLOSED:
+            return
+        # Timers compare against the same sums get_timer returns, so a float
+        # rounding can never leave a due timer unhandled (and the caller spinning).
+        if now >= self.last_heard + self.config.idle_timeout:
+            self._set_closed("idle timeout")
+            return
+        if self.state is ServerState.CLOSING and now >= self._close_sent_at + CLOSE_RETRY:
+            if self._close_tries >= CLOSE_TRIES:
+                self._set_closed(self.close_reason + " (close not acknowledged)")
+            else:
+                self._send_close(self._close_code, self.close_reason, now)
+        self.provide(now)
+
+    def closed_event(self, now: float) -> SessionClosed:
+        """The :class:`SessionClosed` event of this session, forgotten at ``now``."""
+        return SessionClosed(
+            self.connection_id,
+            self.address,
+            self.model.name,
+            self.bytes_sent,
+            self.packets_sent,
+            now - self.started,
+            self.reported_loss,
+            self.reported_burst,
+            self.close_reason,
+            self.rounds,
+        )
+
+
+class ServerEndpoint:
+    """Every client of one server socket: address validation, then one session each.
+
+    The adapter calls :meth:`receive_datagram` for every datagram,
+    :meth:`batches_to_send` (or :meth:`datagrams_to_send`) for what may
+    leave, :meth:`get_timer` and :meth:`handle_timer` for time, and
+    :meth:`next_event` for sessions started and closed; blocks the sessions
+    wait for are computed off the loop from :meth:`wanted_blocks`.
+
+    A loop turn costs what the sessions due in it cost, not what all of them
+    do: each session's timer sits in a heap, and a session is visited (its
+    datagrams stamped, its timer recomputed) only when that timer is due,
+    when a datagram of its peer arrived, or when the block it waits for has
+    been computed.
+    """
+
+    def __init__(
+        self,
+        models: dict[str, StreamableModel | ServedModel],
+        config: ServerConfig | None = None,
+        secret: bytes | None = None,
+    ):
+        self.config = config or ServerConfig()
+        self.models = {
+            name: m if isinstance(m, ServedModel) else ServedModel(m, self.config)
+            for name, m in models.items()
+        }
+        self.cookies = wire.CookieJar(secret or os.urandom(32), self.config.cookie_lifetime)
+        self.sessions: dict[int, ServerSession] = {}
+        self._unvalidated: OrderedDict[Address, list[int]] = OrderedDict()
+        self._replies: deque[tuple[bytes, Address]] = deque()
+        self._events: deque[Event] = deque()
+        self.dropped = 0  # datagrams that did not parse or had no session
+        self.refused = 0  # answers withheld by the amplification limit
+        # Scheduling.  ``_due_at[cid]`` is a session's timer as last computed, with
+        # one valid ``(due, order, cid)`` entry in the heap ``_timers`` (others with
+        # that cid are stale and skipped); ``_touched`` the sessions to visit next
+        # (an ordered set); ``_waiting`` those whose next block is not cached yet.
+        self._timers: list[tuple[float, int, int]] = []
+        self._due_at: dict[int, float] = {}
+        self._order = itertools.count()
+        self._touched: dict[int, None] = {}
+        self._waiting: dict[int, None] = {}
+        self._clock = -math.inf  # the latest ``now`` the caller gave
+
+    # ------------------------------------------------------------ input
+
+    def receive_datagram(self, data: bytes, addr: Address, now: float) -> None:
+        """One datagram ``data`` from ``addr``, arrived at ``now`` (seconds).
+
+        A datagram that does not parse, or belongs to no session and opens
+        none, is counted in ``dropped``; nothing a peer sends raises.  Call
+        :meth:`batches_to_send` afterwards: the answer may be ready.
+        """
+        self._clock = max(self._clock, now)
+        try:
+            packet = wire.parse_datagram(data)
+        except ProtocolError:
+            self.dropped += 1
+            return
+        cid = packet.connection_id
+        session = self.sessions.get(cid)
+        if session is not None:
+            if session.address != addr:
+                self.dropped += 1  # no migration: another address cannot speak for it
+                return
+            session.receive(packet, now)
+            self._touched[cid] = None
+            return
+        if isinstance(packet, wire.Request):
+            self._count_received(addr, len(data))
+            if packet.model not in self.models:
+                unknown = f"no model {packet.model!r}"
+                self._reply(wire.Error(cid, wire.ErrorCode.UNKNOWN_MODEL, unknown), addr)
+            else:
+                self._reply(wire.Challenge(cid, self.cookies.issue(addr, cid, now)), addr)
+        elif isinstance(packet, wire.Echo):
+            self._count_received(addr, len(data))
+            if not self.cookies.valid(packet.cookie, addr, cid, now):
+                self._reply(wire.Error(cid, wire.ErrorCode.BAD_COOKIE, "invalid cookie"), addr)
+            elif packet.model not in self.models:
+                unknown = f"no model {packet.model!r}"
+                self._reply(wire.Error(cid, wire.ErrorCode.UNKNOWN_MODEL, unknown), addr)
+            elif len(self.sessions) >= self.config.max_sessions:
+                self._reply(wire.Error(cid, wire.ErrorCode.BUSY, "server busy"), addr)
+            else:
+                self._unvalidated.pop(addr, None)
+                self.sessions[cid] = ServerSession(
+                    cid, addr, self.models[packet.model], packet.max_datagram, self.config, now
+                )
+                self._touched[cid] = None
+                self._events.append(SessionStarted(cid, addr, packet.model))
+        elif isinstance(packet, wire.Close):
+            # A close for a session already gone (our ack was lost): ack again; it
+            # is smaller than the close, so it amplifies nothing.
+            self._replies.append((bytes(wire.CloseAck(cid)), addr))
+        else:
+            self.dropped += 1
+
+    def _count_received(self, addr: Address, size: int) -> None:
+        counts = self._unvalidated.pop(addr, None) or [0, 0]
+        counts[0] += size
+        self._unvalidated[addr] = counts
+        while len(self._unvalidated) > MAX_UNVALIDATED_ADDRESSES:
+            self._unvalidated.popitem(last=False)
+
+    def _reply(self, packet: wire.Packet, addr: Address) -> None:
+        data = bytes(packet)
+        counts = self._unvalidated.get(addr)
+        if counts is None or counts[1] + len(data) > AMPLIFICATION_FACTOR * counts[0]:
+            self.refused += 1
+            return
+        if len(self._replies) >= MAX_PENDING_REPLIES:
+            self.refused += 1
+            return
+        counts[1] += len(data)
+        self._replies.append((data, addr))
+
+    def unvalidated_bytes(self, addr: Address) -> tuple[int, int]:
+        """``(received, sent)`` to an address not yet validated (0, 0 if unknown)."""
+        counts = self._unvalidated.get(addr, [0, 0])
+        return counts[0], counts[1]
+
+    # ------------------------------------------------------------ blocks
+
+    def wanted_blocks(self) -> list[tuple[BlockCache, tuple]]:
+        """Blocks sessions wait for that are not cached yet: compute them off the loop."""
+        out, seen = [], set()
+        for cid in self._waiting:
+            session = self.sessions[cid]
+            key = session.wanted_block()
+            if key is not None and session.cache.get(key) is None:
+                ident = (id(session.cache), key)
+                if ident not in seen:
+                    seen.add(ident)
+                    out.append((session.cache, key))
+        return out
+
+    def compute_wanted_blocks(self) -> int:
+        """Compute every wanted block here (tests and studies, with no event loop)."""
+        wanted = self.wanted_blocks()
+        for cache, key in wanted:
+            cache.compute(key)
+        return len(wanted)
+
+    # ------------------------------------------------------------ output
+
+    def batches_to_send(self, now: float) -> Iterator[tuple[list[bytes], Address]]:
+        """What may leave at ``now`` (seconds, paced), as ``(datagrams, address)`` per peer.
+
+        Answers to unvalidated addresses come first, then each session's
+        datagrams together, so that an adapter can hand a group to the kernel
+        in one call (UDP segmentation offload); sending the groups' datagrams
+        one by one in this order is the same stream.  A generator: a session's
+        datagrams are stamped when the caller asks for them, so one session's
+        are in memory at a time, and the caller may wait between groups (a
+        session touched meanwhile is visited again by the next call).  Call
+        it after :meth:`receive_datagram` and :meth:`handle_timer`, and when
+        a wanted block has been computed.
+        """
+        self._clock = max(self._clock, now)
+        while self._replies:
+            data, addr = self._replies.popleft()
+            yield [data], addr
+        self._collect_due(now)
+        self._wake_waiting()
+        visit = list(self._touched)
+        self._touched.clear()
+        closed = []
+        for cid in visit:
+            session = self.sessions.get(cid)
+            if session is None:
+                continue
+            datagrams = session.datagrams_to_send(now)
+            self._schedule(cid, session)
+            if datagrams:
+                yield datagrams, session.address
+            if session.forgettable:
+                closed.append(cid)
+        self._forget(now, closed)
+
+    def datagrams_to_send(self, now: float) -> list[tuple[bytes, Address]]:
+        """:meth:`batches_to_send` as a list of ``(datagram, address)`` pairs."""
+        return [(data, addr) for group, addr in self.batches_to_send(now) for data in group]
+
+    def get_timer(self) -> float | None:
+        """The next time (seconds) anything is due; None if nothing ever is.
+
+        The latest ``now`` given if something is due already (an answer
+        queued, a session touched, a block computed).  Call
+        :meth:`handle_timer` then, or earlier when a datagram arrives.
+        """
+        self._wake_waiting()
+        if self._replies or self._touched:
+            return self._clock
+        timers, due_at = self._timers, self._due_at
+        while timers and due_at.get(timers[0][2]) != timers[0][0]:
+            heapq.heappop(timers)  # stale: that session's timer moved since
+        return timers[0][0] if timers else None
+
+    def handle_timer(self, now: float) -> None:
+        """Let the sessions due by ``now`` (seconds) act: timeouts, CLOSE retries, next rounds.
+
+        Then call :meth:`batches_to_send` for what they queued.
+        """
+        self._clock = max(self._clock, now)
+        self._collect_due(now)
+        closed = []
+        for cid in self._touched:
+            session = self.sessions.get(cid)
+            if session is not None:
+                session.handle_timer(now)
+                if session.forgettable:
+                    closed.append(cid)
+        self._forget(now, closed)
+
+    def _collect_due(self, now: float) -> None:
+        """Sessions whose timer is due join the ones to visit."""
+        timers, due_at, touched = self._timers, self._due_at, self._touched
+        while timers and timers[0][0] <= now:
+            due, _, cid = heapq.heappop(timers)
+            if due_at.get(cid) == due:
+                del due_at[cid]
+                touched[cid] = None
+
+    def _wake_waiting(self) -> None:
+        """Sessions whose awaited block has been computed since are visited next."""
+        for cid in [c for c in self._waiting if self._block_ready(self.sessions[c])]:
+            del self._waiting[cid]
+            self._touched[cid] = None
+
+    @staticmethod
+    def _block_ready(session: ServerSession) -> bool:
+        key = session.wanted_block()
+        return key is None or session.cache.get(key) is not None
+
+    def _schedule(self, cid: int, session: ServerSession) -> None:
+        """After a visit: the session's timer into the heap, and whether it waits for a block."""
+        due = session.get_timer()
+        if due is None:
+            self._due_at.pop(cid, None)
+        elif self._due_at.get(cid) != due:
+            self._due_at[cid] = due
+            heapq.heappush(self._timers, (due, next(self._order), cid))
+            if len(self._timers) > 4 * len(self.sessions) + 1024:  # mostly stale: rebuild
+                self._timers = [(t, next(self._order), c) for c, t in self._due_at.items()]
+                heapq.heapify(self._timers)
+        if self._block_ready(session):
+            self._waiting.pop(cid, None)
+        else:
+            self._waiting[cid] = None
+
+    def _forget(self, now: float, closed: list[int]) -> None:
+        """Forget sessions that are closed with nothing left to send."""
+        for cid in closed:
+            session = self.sessions.pop(cid, None)
+            if session is not None:  # not forgotten already while a caller waited
+                self._due_at.pop(cid, None)
+                self._waiting.pop(cid, None)
+                self._touched.pop(cid, None)
+                self._events.append(session.closed_event(now))
+
+    def close(self, now: float) -> None:
+        """Close every session (the server is stopping), at ``now`` (seconds).
+
+        Each sends a CLOSE with reason SHUTDOWN; keep driving the endpoint
+        until ``sessions`` is empty (acknowledged, or given up after the retries).
+        """
+        self._clock = max(self._clock, now)
+        for cid, session in self.sessions.items():
+            session.close(wire.CloseReason.SHUTDOWN, "server shutting down", now)
+            self._touched[cid] = None
+
+    def next_event(self) -> Event | None:
+        """The oldest event not yet taken, or None: :class:`SessionStarted`, :class:`SessionClosed`.
+
+        Call it until None after every other call.
+        """
+        return self._events.popleft() if self._events else None
