@@ -41,10 +41,14 @@ def test_header_layout_is_the_documented_one():
 def test_golden_data_packet():
     packet = wire.Data(CID, 0x01020304, 7, 0x0A0B, 2, 16, 0x0102, 1, 3, ((5, 4),), b"\xaa\xbb")
     body = (
-        b"SG\x01\x05\x00\x00" + CID.to_bytes(8, "big") + struct.pack(">H", 15 + 3 + 2)
-        + bytes.fromhex("01020304" "0007" "0a0b" "02" "10" "0102" "01" "03" "01")
-        + bytes.fromhex("0005" "04") + b"\xaa\xbb"
-    )  # fmt: skip
+        b"SG\x01\x05\x00\x00"
+        + CID.to_bytes(8, "big")
+        + struct.pack(">H", 15 + 3 + 2)
+        # sequence, stream, block, index, packets, first unit, layers 1..3, one run
+        + bytes.fromhex("01020304 0007 0a0b 02 10 0102 01 03 01")
+        + bytes.fromhex("0005 04")  # the run: 5 units at w = 4
+        + b"\xaa\xbb"
+    )
     golden = body + struct.pack(">I", zlib.crc32(body))
     assert bytes(packet) == golden
     assert wire.parse_datagram(golden) == packet
