@@ -1,4 +1,4 @@
-"""Conformal parameterization: cuts, Ricci flow, layout, Moebius, quality (issue 3)."""
+"""Conformal parameterization: cuts, Ricci flow, layout, the annulus, quality (issue 3)."""
 
 from __future__ import annotations
 
@@ -16,7 +16,6 @@ from sgi.codec.param import (
     canonical_annulus,
     cut_disks,
     cut_ends,
-    moebius_to_canonical_annulus,
     parameterize,
     quality,
     quasi_conformal_ratios,
@@ -59,15 +58,6 @@ def test_quasi_conformal_ratio_of_similarity_and_stretch():
     mirrored = (V[:, :2] * [-1.0, 1.0])[F]
     assert np.isinf(quasi_conformal_ratios(V, F, mirrored)[0])
     assert signed_areas_2d(mirrored)[0] < 0
-
-
-def test_moebius_maps_nested_circles_to_concentric_ones():
-    outer, inner = (0.3 + 0.1j, 2.0), (0.9 - 0.2j, 0.5)
-    t = np.linspace(0, 2 * np.pi, 50, endpoint=False)
-    w_out = moebius_to_canonical_annulus(outer[0] + outer[1] * np.exp(1j * t), outer, inner)
-    w_in = moebius_to_canonical_annulus(inner[0] + inner[1] * np.exp(1j * t), outer, inner)
-    np.testing.assert_allclose(np.abs(w_out), 1.0, rtol=1e-12)
-    assert np.ptp(np.abs(w_in)) < 1e-12 and np.abs(w_in).max() < 1
 
 
 def test_canonical_annulus_radii():

@@ -1,0 +1,142 @@
+"""The periodic rectangle: the flat cylinder as a strip [0, 1) x [0, 1], and its annulus.
+
+:func:`parameterize` runs the whole pipeline (cuts, flow, layout) and
+normalizes the layout to the strip: period 1 along u, the cut at
+``ends[0]`` on v = 0 and the other on v = 1.  :func:`canonical_annulus` is
+``exp`` of the strip, the paper's annulus of Fig. 3c (the figure, not the
+pipeline, needs it: the flow targets the cylinder directly).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from sgi.codec import constants
+from sgi.codec.param.cut import CutMesh, cut_disks
+from sgi.codec.param.flow import FlowResult, IntrinsicTriangulation, ricci_flow
+from sgi.codec.param.layout import layout_faces
+from sgi.errors import ParameterizationError
+from sgi.progress import Progress
+
+
+def canonical_annulus(uv: np.ndarray, modulus: float) -> np.ndarray:
+    """``exp`` of the strip: the canonical annulus of Fig. 3c, outer radius 1.
+
+    ``uv : (..., 2)`` with u in [0, 1) periodic and v in [0, 1].  Returns
+    complex points; the cut at end 0 is the inner circle of radius
+    ``exp(-2 pi modulus)``.
+    """
+    s, t = uv[..., 0], uv[..., 1]
+    return np.exp(2 * np.pi * (modulus * (t - 1.0) + 1j * s))
+
+
+@dataclass
+class Parameterization:
+    """A closed mesh mapped conformally onto the periodic rectangle [0,1) x [0,1].
+
+    Attributes
+    ----------
+    cut : the cylinder and what was removed.
+    vertex_uv : (n_cut, 2) float64, u in [0, 1) (periodic, around the model)
+        and v in [0, 1] (v = 0 on the cut at ``cut.ends[0]``).
+    face_uv : (m_cut, 3, 2) float64, per-corner coordinates without wrapping:
+        each face is one piece, u may leave [0, 1) by less than one period.
+    modulus : height / period of the flat cylinder, the surface's conformal
+        modulus; an image of w x h pixels has square pixels when h / w ==
+        modulus.
+    flow : the Ricci flow's record.
+    seconds : wall time of cutting, flow and layout.
+    """
+
+    cut: CutMesh
+    vertex_uv: np.ndarray
+    face_uv: np.ndarray
+    modulus: float
+    flow: FlowResult
+    seconds: float
+    boundary_straightness: float = 0.0
+
+    @property
+    def conformal_uv(self) -> np.ndarray:
+        """``(m_cut, 3, 2)``: corners in the conformal strip (period 1, height modulus)."""
+        out = self.face_uv.copy()
+        out[..., 1] *= self.modulus
+        return out
+
+
+def parameterize(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    ends: tuple[int, int] | None = None,
+    cut_area: float = constants.DEFAULT_CUT_AREA,
+    axis: str = "pca",
+    tol: float = constants.RICCI_CURVATURE_TOL,
+    progress: Progress | None = None,
+) -> Parameterization:
+    """Cut, flatten and map a closed genus-0 mesh to the periodic rectangle.
+
+    ``vertices : (n, 3) float64`` (unit-cube units recommended),
+    ``faces : (m, 3) int64``.  Raises :class:`ParameterizationError` if the
+    cuts or the flow fail, with the reason.
+    """
+    start = time.perf_counter()
+    cut = cut_disks(vertices, faces, ends, cut_area, axis)
+    V = vertices[cut.kept]
+    F = cut.faces
+    n = len(V)
+    intrinsic = IntrinsicTriangulation(F, vertices=V)
+    target = np.full(n, 2 * np.pi)
+    target[np.concatenate(cut.loops)] = np.pi
+    flow = ricci_flow(intrinsic, target, tol=tol, progress=progress)
+    if not flow.converged:
+        raise ParameterizationError(
+            f"Ricci flow did not converge: curvature error {flow.curvature_error:.3g} > {tol:g} "
+            f"after {flow.iterations} Newton steps"
+        )
+    corners, period = layout_faces(intrinsic, flow.edge_lengths)
+    P = abs(period)
+    corners = corners * (np.conj(period) / P) / P  # period 1 along +x
+    Fi = intrinsic.faces
+    loop0, loop1 = cut.loops
+    vy = np.bincount(Fi.ravel(), weights=corners.imag.ravel(), minlength=n)
+    vy /= np.bincount(Fi.ravel(), minlength=n)
+    if vy[loop0].mean() > vy[loop1].mean():
+        corners = -corners
+        vy = -vy
+    y0, y1 = vy[loop0].mean(), vy[loop1].mean()
+    modulus = float(y1 - y0)
+    straightness = float(max(np.ptp(vy[loop0]), np.ptp(vy[loop1])) / modulus)
+    # One corner per vertex gives its u (all agree modulo the period); u = 0
+    # at the first boundary vertex of cut 0.
+    vx = np.empty(n)
+    vx[Fi.ravel()] = corners.real.ravel()
+    vertex_uv = np.stack([(vx - vx[loop0[0]]) % 1.0, (vy - y0) / modulus], axis=1)
+    # Exact boundaries: the flow leaves them straight to ~tol; snap the
+    # rounding so rows 0 and h-1 of an image lie on the cuts.
+    vertex_uv[loop0, 1] = 0.0
+    vertex_uv[loop1, 1] = 1.0
+    face_uv = unwrap_faces(vertex_uv, F)
+    return Parameterization(
+        cut=cut,
+        vertex_uv=vertex_uv,
+        face_uv=face_uv,
+        modulus=modulus,
+        flow=flow,
+        seconds=time.perf_counter() - start,
+        boundary_straightness=straightness,
+    )
+
+
+def unwrap_faces(vertex_uv: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """``(m, 3, 2)``: each face's corners with u unwrapped across the periodic seam.
+
+    Corner 0 keeps its u in [0, 1); the others move by a whole period to be
+    within half a period of it.
+    """
+    uv = vertex_uv[faces].copy()
+    du = uv[:, 1:, 0] - uv[:, :1, 0]
+    uv[:, 1:, 0] -= np.round(du)
+    return uv
