@@ -37,9 +37,9 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import msgpack
 import numpy as np
 
+from sgi import records
 from sgi.errors import ContainerError
 
 MAGIC = b"\x89SGI\r\n\x1a\n"
@@ -83,7 +83,7 @@ class Container:
                 raise ContainerError(f"section {name!r} must be named by a str and hold bytes")
             table.append([name, len(body), zlib.crc32(body)])
         try:
-            header = msgpack.packb({**self.header, "sections": table}, use_bin_type=True)
+            header = records.pack_map({**self.header, "sections": table})
         except (TypeError, ValueError, OverflowError) as exc:
             raise ContainerError(f"header cannot be written as msgpack: {exc}") from None
         payload = b"".join(bytes(b) for b in self.sections.values())
@@ -122,7 +122,7 @@ class Container:
         header_bytes = bytes(data[_PREFIX.size : _PREFIX.size + header_len])
         if zlib.crc32(header_bytes) != header_crc:
             raise ContainerError("header CRC mismatch: the header is corrupt")
-        header = _unpack_header(header_bytes)
+        header = records.unpack_map(header_bytes, ContainerError, "header")
         table = _section_table(header.pop("sections", None))
         if sum(length for _, length, _ in table) != payload_len:
             raise ContainerError(
@@ -145,16 +145,6 @@ class Container:
             return self.sections[name]
         except KeyError:
             raise ContainerError(f"the file has no {name!r} section") from None
-
-
-def _unpack_header(header_bytes: bytes) -> dict:
-    try:
-        header = msgpack.unpackb(header_bytes, raw=False, strict_map_key=True, use_list=True)
-    except Exception as exc:  # msgpack raises several unrelated types on bad input
-        raise ContainerError(f"header is not valid msgpack: {type(exc).__name__}") from None
-    if not isinstance(header, dict):
-        raise ContainerError(f"header must be a map, not {type(header).__name__}")
-    return header
 
 
 def _section_table(table) -> list[tuple[str, int, int]]:
@@ -228,20 +218,7 @@ def unpack_array(data: bytes, dtype: str, shape: tuple[int, ...], name: str) -> 
 def header_get(header: Mapping, key: str, kind, where: str = "header"):
     """``header[key]`` checked to be of ``kind`` (a type or tuple); else :class:`ContainerError`.
 
-    bools are not accepted where ints are asked for.
+    :func:`sgi.records.field` with the container's error: bools are not
+    accepted where ints are asked for.
     """
-    if not isinstance(header, Mapping) or key not in header:
-        raise ContainerError(f"{where} lacks {key!r}")
-    value = header[key]
-    kinds = kind if isinstance(kind, tuple) else (kind,)
-    if isinstance(value, bool) and bool not in kinds:
-        raise ContainerError(f"{where}[{key!r}] must be {_names(kinds)}, not bool")
-    if not isinstance(value, kinds):
-        raise ContainerError(
-            f"{where}[{key!r}] must be {_names(kinds)}, not {type(value).__name__}"
-        )
-    return value
-
-
-def _names(kinds) -> str:
-    return " or ".join("None" if k is type(None) else k.__name__ for k in kinds)
+    return records.field(header, key, kind, where, ContainerError)

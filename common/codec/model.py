@@ -506,16 +506,6 @@ class DecodedModel:
         return self.header.get("grid_only") is True
 
 
-def _int_list(value, length: int, where: str) -> list[int]:
-    if (
-        not isinstance(value, list)
-        or len(value) != length
-        or not all(isinstance(v, int) and not isinstance(v, bool) for v in value)
-    ):
-        raise ContainerError(f"{where} must be a list of {length} ints")
-    return value
-
-
 def _float_list(value, length: int, where: str) -> np.ndarray:
     if (
         not isinstance(value, list)
