@@ -130,7 +130,9 @@ def test_openjpegs_silent_collapse_is_caught(smooth):
 
 def test_collapsed_decode_is_rejected(smooth, monkeypatch):
     # Stand in for OpenJPEG's collapse (right size, ~13 dB) with a decode of zeros.
-    monkeypatch.setattr(jp2k_rate, "decode", lambda codestream, layers=None: np.zeros_like(smooth))
+    monkeypatch.setattr(
+        jp2k_rate, "decode", lambda codestream, quality_layers=None: np.zeros_like(smooth)
+    )
     with pytest.raises(CodecError, match="collapsed"):
         jp2k.encode_lossy(smooth, 2000, None)
 

@@ -57,7 +57,7 @@ def _tile_part_per_quality_layer_writer():
 
     glymur does not expose ``tp_on``/``tp_flag`` of ``opj_cparameters_t``, so
     this sets them after glymur fills the structure (a private hook, checked
-    by the tests: every tile must come out with one tile-part per layer).
+    by the tests: every tile must come out with one tile-part per quality layer).
     """
     import glymur
 
@@ -123,7 +123,7 @@ def encode_with_cratios(
     ``cratios`` are decreasing, one per quality layer, relative to the raw
     16-bit samples (``h * w * 3 * 2`` bytes): 120 is 0.4 bits per pixel.
     ``layer_tile_parts`` writes each tile as one tile-part per quality layer
-    (tile-part k holds layer k), so a slice can be a (tile, layer) unit.  No
+    (tile-part k holds quality layer k), so a slice can be a (tile, quality layer) unit.  No
     rate check: :func:`encode_lossy` is the one to use.
     """
     image = check_uint16_image(image)
@@ -135,14 +135,16 @@ def encode_with_cratios(
     if layer_tile_parts:
         parts = Codestream.parse(codestream).tile_parts
         if any(p.parts != len(cratios) for p in parts):
-            raise CodecError("OpenJPEG did not divide the tiles into one tile-part per layer")
+            raise CodecError(
+                "OpenJPEG did not divide the tiles into one tile-part per quality layer"
+            )
     return codestream
 
 
-def decode(codestream: bytes, layers: int | None = None) -> np.ndarray:
+def decode(codestream: bytes, quality_layers: int | None = None) -> np.ndarray:
     """Decode a codestream to ``(h, w, 3) uint16``.
 
-    ``layers`` decodes only the first that many quality layers (None: all).
+    ``quality_layers`` decodes only the first that many quality layers (None: all).
     The codestream is parsed (and so validated) by this module first; tiles
     with no tile-part decode as zeros.
     """
@@ -151,8 +153,8 @@ def decode(codestream: bytes, layers: int | None = None) -> np.ndarray:
     parsed = Codestream.parse(codestream)
     if parsed.grid.components != 3 or any(d != 16 or s for d, s in parsed.grid.depths):
         raise CodecError(f"expected 3 unsigned 16-bit components, got {parsed.grid.depths}")
-    if layers is not None and layers < 1:
-        raise CodecError(f"quality layers to decode must be >= 1, got {layers}")
+    if quality_layers is not None and quality_layers < 1:
+        raise CodecError(f"quality layers to decode must be >= 1, got {quality_layers}")
     with tempfile.TemporaryDirectory(prefix="sgi-jp2k-") as scratch:
         path = Path(scratch) / "layer.j2k"
         path.write_bytes(bytes(codestream))
@@ -162,8 +164,8 @@ def decode(codestream: bytes, layers: int | None = None) -> np.ndarray:
                 warnings.simplefilter("ignore", UserWarning)
                 jp2 = glymur.Jp2k(str(path))
                 total = parsed.quality_layers
-                if layers is not None and layers < total:
-                    jp2.layer = layers  # OpenJPEG's cp_layer: decode this many layers
+                if quality_layers is not None and quality_layers < total:
+                    jp2.layer = quality_layers  # OpenJPEG's cp_layer: this many quality layers
                 image = jp2[:]
         except Exception as exc:  # OpenJPEG errors surface as several exception types
             raise CodecError(f"OpenJPEG could not decode the codestream: {exc}") from None

@@ -298,7 +298,7 @@ def encode_lossy(
         whichever decodes better.
     layer_tile_parts : bool
         One tile-part per quality layer (see :func:`encode_with_cratios`), so
-        :func:`split_slices` with ``per_tile_part=True`` gives (tile, layer)
+        :func:`split_slices` with ``per_tile_part=True`` gives (tile, quality layer)
         slices and a tile whose later layers are lost decodes at fewer layers.
 
     Raises

@@ -57,7 +57,7 @@ def split_slices(codestream: bytes, per_tile_part: bool = False) -> tuple[bytes,
     per_tile_part : bool
         False: one slice per tile present (all its tile-parts, in order).
         True: one slice per tile-part, in codestream order; with
-        ``layer_tile_parts`` encodes that is one slice per (tile, layer).
+        ``layer_tile_parts`` encodes that is one slice per (tile, quality layer).
 
     Returns
     -------
