@@ -29,7 +29,13 @@ from sgi.transport.channel import GilbertElliott
 from sgi.transport.forwarding import TO_CLIENT, TO_SERVER, ForwardingConfig, LinkModel
 from sgi.transport.session.client import ClientSession
 from sgi.transport.session.server import ServedModel, ServerConfig, ServerEndpoint
-from sgi.transport.streaming import StreamableModel, channel_key, decode_units
+from sgi.transport.streaming import (
+    StreamableModel,
+    block_plan,
+    channel_key,
+    decode_units,
+    surviving_units,
+)
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -258,7 +264,8 @@ class CuttingForwarder:
 def test_deadline_conceals_what_did_not_arrive(spot_sgi, tmp_path):
     _, container, model = spot_sgi
     # The challenge, the manifest and the first w packets of the first block, w the
-    # source rows of its first run of units: those units and no others recover.
+    # source rows of its first run of units: those units recover, and of the later
+    # runs exactly the units whose bytes lie wholly in those w rows.
     chunks = -(-len(model.manifest) // (wire.DEFAULT_MAX_DATAGRAM - wire.OVERHEAD - 12))
     # Not adaptive: the first block is the one protected for the prior, computed here.
     config = ServerConfig(rate=2e6 / 8, n_packets=16, adaptive=False)
@@ -283,7 +290,10 @@ def test_deadline_conceals_what_did_not_arrive(spot_sgi, tmp_path):
     assert summary["deadline_reached"] and not summary["complete"], json.dumps(summary)
     assert not summary["close_acknowledged"]  # the link is dead: a clear timeout
     assert summary["refinements"] >= 1 and summary["final_mesh"] is not None
-    assert summary["units_received"] == first.runs[0][0] < summary["units_total"]
+    rows = np.arange(first.packets.shape[0]) < first.runs[0][1]
+    layout = block_plan(model.sizes, first.unit_ids, first.runs, *first.packets.shape)
+    recovered = int(surviving_units(layout, rows).sum())
+    assert first.runs[0][0] <= summary["units_received"] == recovered < summary["units_total"]
     assert summary["slices_concealed"] > 0
     lines = [json.loads(x) for x in (tmp_path / "out" / "progress.jsonl").read_text().splitlines()]
     assert lines[-1]["final"] and not lines[-1]["exact"]
