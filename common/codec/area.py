@@ -42,15 +42,19 @@ of about the grid size, is resolved by the next pass.  Passes repeat
 ratio is within :data:`PASS_TOLERANCE` between its 1st and 99th
 percentiles, or stops improving.
 
-Bijectivity.  Advection by a Lipschitz velocity field is a diffeomorphism;
-on the mesh, after every pass, every triangle's signed area is checked, and
-a pass that flips one is redone with steps half as long (up to
-:data:`STEP_REFINEMENTS` times).  Faces whose conformal image is already
-degenerate (the layout rounds the tip of a long limb to a single point,
-twice on the scorpion) cannot be unfolded by any flow; once the flow has
-spread their neighbourhood out, their vertices are placed by a local Tutte
-embedding (each the mean of its neighbours, the ring around them fixed),
-grown ring by ring until no face is flipped.  What still flips raises
+Bijectivity. Advection by a Lipschitz velocity field is a diffeomorphism,
+but the mesh is piecewise linear: a face many cells wide next to a region
+that expands (seen on koala's cap ring) folds when only its corners follow
+the flow, at any time step. So after every pass every triangle's signed area
+is checked, and a pass that flips one is redone at half the strength (it
+removes half the remaining log area ratio; up to :data:`PASS_REFINEMENTS`
+halvings); if even that folds, the passes stop at the last bijective map,
+which is then what is left unequalized. Faces whose conformal image is
+already degenerate (the layout rounds the tip of a long limb to a single
+point, twice on the scorpion) cannot be unfolded by any flow; once the flow
+has spread their neighbourhood out, their vertices are placed by a local
+Tutte embedding (each the mean of its neighbours, the ring around them
+fixed), grown ring by ring until no face is flipped. What still flips raises
 :class:`ParameterizationError` with the count and where.
 """
 
@@ -92,8 +96,6 @@ MAX_FACE_SAMPLES_SIDE = 32
 
 #: Rings grown around a degenerate face before the local untangling gives up.
 UNTANGLE_RINGS = 6
-
-_DEBUG = False
 
 
 # --------------------------------------------------------------------------- #
@@ -462,8 +464,6 @@ def equalize_area(
             moved, _ = _advect(flow, points, on_cut, STEP_FRACTION)
             trial = points + moved
             flips = (signed_areas_2d(trial[faces] + shift2) <= 0) & ~flipped_before
-            if _DEBUG:
-                print("DBG pass", g.nx, strength, spread(trial), int(flips.sum()))
             if not flips.any():
                 break
             strength /= 2
