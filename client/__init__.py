@@ -1,1 +1,1 @@
-"""client package; see README.md for what is in it so far."""
+"""``sgi-client``: the asyncio adapter that receives, refines, renders and previews a model."""

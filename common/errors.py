@@ -52,5 +52,5 @@ class ProtocolError(SGIError):
     """
 
 
-class GOMError(SGIError):
-    """A GOM slice map / FEC plan is malformed, or received packets do not fit it."""
+class ConcealmentError(SGIError):
+    """Lost pixels of a layer image cannot be concealed as asked (bad mask, method, or all lost)."""

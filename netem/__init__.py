@@ -1,1 +1,1 @@
-"""netem package; see README.md for what is in it so far."""
+"""``sgi-netem``: the asyncio adapter of the lossy-link proxy."""

@@ -1,1 +1,1 @@
-"""server package; see README.md for what is in it so far."""
+"""``sgi-server``: the asyncio adapter that serves coded models over UDP."""

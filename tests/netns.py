@@ -51,9 +51,16 @@ def netns_unavailable() -> str | None:
         return f"ip netns add failed: {made.stderr.strip()}"
     try:
         veth = _ip(
-            "link", "add", f"p{probe[-8:]}", "type", "veth", "peer", "name", "q" + probe[-8:],
+            "link",
+            "add",
+            f"p{probe[-8:]}",
+            "type",
+            "veth",
+            "peer",
+            "name",
+            "q" + probe[-8:],
             check=False,
-        )  # fmt: skip
+        )
         if veth.returncode != 0:
             return f"cannot make a veth pair: {veth.stderr.strip()}"
         _ip("link", "del", f"p{probe[-8:]}", check=False)

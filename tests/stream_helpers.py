@@ -1,4 +1,9 @@
-"""Shared by the streaming tests: a small coded spot, and an explicit-clock network."""
+"""Shared by the streaming tests: small coded models, and an explicit-clock network.
+
+The protocol tests stream :func:`synthetic_container`, a bumpy ellipsoid coded
+in memory in about a second; only the end-to-end tests encode Spot through the
+command line (:func:`encode_spot`).
+"""
 
 from __future__ import annotations
 
@@ -16,10 +21,8 @@ from sgi.transport.session.client import ClientSession, ClientState
 from sgi.transport.session.server import ServerEndpoint
 
 #: A 3-layer SGI of spot: 64/64/128 pixels, 32-pixel tiles, about 4 kB of layers.
-SPOT_ENCODE = [
-    "--res", "64", "64", "128", "--bpp", "2", "--split", "0.4", "0.3", "0.3",
-    "--tile-size", "32", "--quiet",
-]  # fmt: skip
+SPOT_ENCODE = ["--res", "64", "64", "128", "--bpp", "2", "--split", "0.4", "0.3", "0.3"]
+SPOT_ENCODE += ["--tile-size", "32", "--quiet"]
 
 
 def encode_spot(out: Path) -> Path:
@@ -33,6 +36,36 @@ def encode_spot(out: Path) -> Path:
     )
     assert proc.returncode == 0, proc.stderr
     return path
+
+
+def synthetic_container(cache_dir: Path):
+    """A 3-layer SGI coded in memory, as :data:`SPOT_ENCODE` codes Spot.
+
+    The shape is an ellipsoid with bumps of a few spherical-harmonic degrees
+    (a 2,562-vertex icosphere), so each layer has content: 64/64/128 pixels,
+    tolerances 0.04 and 0.01, 32-pixel tiles, 2 bits per top-layer pixel,
+    split 0.4/0.3/0.3.  Returns the :class:`~sgi.codec.container.Container`.
+    """
+    import numpy as np
+    import trimesh
+
+    from sgi.codec import model as codec
+    from sgi.codec.mesh import mesh_from_arrays
+    from sgi.codec.param import parameterize
+    from sgi.codec.spectrum import manifold_harmonics
+
+    sphere = trimesh.creation.icosphere(subdivisions=4)
+    x, y, z = sphere.vertices.T
+    bumps = 1 + 0.08 * np.sin(3 * np.arctan2(y, x)) * (1 - z**2) + 0.03 * np.cos(7 * z)
+    vertices = sphere.vertices * bumps[:, None] * [1.0, 0.8, 0.6]
+    mesh = mesh_from_arrays(vertices, sphere.faces)
+    basis = manifold_harmonics(mesh, 300, cache_dir=cache_dir)
+    param = parameterize(mesh.unit_vertices, mesh.faces)
+    resolutions = [(64, 64), (64, 64), (128, 128)]
+    prepared = codec.prepare_model(mesh, param, resolutions, basis, [0.04, 0.01])
+    budget = codec.budget_bytes(prepared, bpp=2.0)
+    encoded = codec.encode_model(prepared, budget, 32, split=[0.4, 0.3, 0.3])
+    return codec.to_container(encoded)
 
 
 @dataclass
@@ -99,22 +132,29 @@ class Network:
             i, self.sent_down = self.sent_down, self.sent_down + 1
             self.bytes_down += len(data)
             if self.lose_down is None or not self.lose_down(i):
-                heapq.heappush(self._queue, (now + self.latency, next(self._order), "client",
-                                             data, addr))  # fmt: skip
+                heapq.heappush(
+                    self._queue, (now + self.latency, next(self._order), "client", data, addr)
+                )
         for c in self.clients:
             for data in c.datagrams_to_send(now):
                 i, self.sent_up = self.sent_up, self.sent_up + 1
                 if self.lose_up is None or not self.lose_up(i):
-                    item = (now + self.latency, next(self._order), "server", data,
-                            self.addresses[id(c)])  # fmt: skip
+                    item = (
+                        now + self.latency,
+                        next(self._order),
+                        "server",
+                        data,
+                        self.addresses[id(c)],
+                    )
                     heapq.heappush(self._queue, item)
         if self.endpoint.compute_wanted_blocks():
             for data, addr in self.endpoint.datagrams_to_send(now):
                 i, self.sent_down = self.sent_down, self.sent_down + 1
                 self.bytes_down += len(data)
                 if self.lose_down is None or not self.lose_down(i):
-                    heapq.heappush(self._queue, (now + self.latency, next(self._order),
-                                                 "client", data, addr))  # fmt: skip
+                    heapq.heappush(
+                        self._queue, (now + self.latency, next(self._order), "client", data, addr)
+                    )
         for c in self.clients:
             while (event := c.next_event()) is not None:
                 self.client_events[id(c)].append((now, event))

@@ -186,8 +186,12 @@ def test_the_stack_runs_in_containers_at_twenty_percent_loss():
     def run(*args, timeout=300):
         return subprocess.run(
             [COMPOSE, "-f", "docker-compose.yml", *args],
-            cwd=REPO, capture_output=True, text=True, timeout=timeout, env=env,
-        )  # fmt: skip
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=timeout,
+            env=env,
+        )
 
     try:
         up = run("up", "--no-color", "--build", "--exit-code-from", "client", timeout=1800)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from sgi.codec.conceal import conceal_layer, grid_neighbours, harmonic_fill
-from sgi.errors import GOMError
+from sgi.errors import ConcealmentError
 
 
 def _seam_hole(h: int, w: int) -> np.ndarray:
@@ -73,9 +73,9 @@ def test_edges_and_degenerate_masks():
     assert len(a) == 3 * 4 + 2 * 4  # periodic rows of 4, 2 vertical rows of edges
     image = np.arange(12.0).reshape(3, 4)
     assert np.array_equal(harmonic_fill(image, np.zeros((3, 4), bool)), image)
-    with pytest.raises(GOMError):
+    with pytest.raises(ConcealmentError):
         harmonic_fill(image, np.ones((3, 4), bool))
-    with pytest.raises(GOMError):
+    with pytest.raises(ConcealmentError):
         conceal_layer(image, np.zeros((3, 4), bool), "median")
     one = np.zeros((3, 4), bool)
     one[1, 2] = True

@@ -33,13 +33,19 @@ def start_netem(hosts, *extra):
     proc = hosts.popen(
         NETEM,
         [
-            PYTHON, "-m", "sgi.netem.cli",
-            "--listen", f"{ADDRESSES[NETEM]}:9000",
-            "--upstream", f"{ADDRESSES[SERVER]}:7000",
+            PYTHON,
+            "-m",
+            "sgi.netem.cli",
+            "--listen",
+            f"{ADDRESSES[NETEM]}:9000",
+            "--upstream",
+            f"{ADDRESSES[SERVER]}:7000",
             *extra,
         ],
-        stdout=subprocess.PIPE, text=True, cwd=REPO,
-    )  # fmt: skip
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=REPO,
+    )
     assert read_json_line(proc.stdout)["event"] == "listening"
     return proc
 
@@ -127,12 +133,26 @@ def test_spot_streams_from_server_through_netem_to_client_on_three_hosts(
     server = hosts.popen(
         SERVER,
         [
-            PYTHON, "-m", "sgi.server.cli", "--models", str(spot_models.parent),
-            "--host", ADDRESSES[SERVER], "--port", "7000", "--rate", "4Mbit",
-            "--cache-dir", str(tmp_path / "cache"), "--quiet",
+            PYTHON,
+            "-m",
+            "sgi.server.cli",
+            "--models",
+            str(spot_models.parent),
+            "--host",
+            ADDRESSES[SERVER],
+            "--port",
+            "7000",
+            "--rate",
+            "4Mbit",
+            "--cache-dir",
+            str(tmp_path / "cache"),
+            "--quiet",
         ],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
-    )  # fmt: skip
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=REPO,
+    )
     assert read_json_line(server.stdout) == {
         "listening": f"{ADDRESSES[SERVER]}:7000",
         "models": ["spot"],
@@ -141,11 +161,22 @@ def test_spot_streams_from_server_through_netem_to_client_on_three_hosts(
     client = hosts.run(
         CLIENT,
         [
-            PYTHON, "-m", "sgi.client.cli", "--server", f"{ADDRESSES[NETEM]}:9000",
-            "--model", "spot", "--out", str(out), "--deadline", "30s", "--quiet",
+            PYTHON,
+            "-m",
+            "sgi.client.cli",
+            "--server",
+            f"{ADDRESSES[NETEM]}:9000",
+            "--model",
+            "spot",
+            "--out",
+            str(out),
+            "--deadline",
+            "30s",
+            "--quiet",
         ],
-        cwd=REPO, timeout=120,
-    )  # fmt: skip
+        cwd=REPO,
+        timeout=120,
+    )
     assert client.returncode == 0, client.stderr
     final = stop(netem)
     server.send_signal(signal.SIGTERM)

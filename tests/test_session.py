@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from stream_helpers import Network, encode_spot
+from stream_helpers import Network, synthetic_container
 
 from sgi.codec import model as codec
-from sgi.codec.container import read_container
 from sgi.transport import wire
 from sgi.transport.channel import GilbertElliott
 from sgi.transport.session.client import MAX_EARLY_PACKETS, ClientSession, LossMeter
@@ -21,7 +20,13 @@ from sgi.transport.session.server import (
     ServerEndpoint,
 )
 from sgi.transport.session.state import ClientState, ServerState
-from sgi.transport.streaming import Manifest, StreamableModel, channel_key, decode_units
+from sgi.transport.streaming import (
+    MANIFEST_VERSION,
+    Manifest,
+    StreamableModel,
+    channel_key,
+    decode_units,
+)
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -30,8 +35,8 @@ CONFIG = dict(rate=100_000, n_packets=8, max_datagram=400)
 
 
 @pytest.fixture(scope="module")
-def spot_model(tmp_path_factory):
-    container = read_container(encode_spot(tmp_path_factory.mktemp("session")))
+def coded_model(tmp_path_factory):
+    container = synthetic_container(tmp_path_factory.mktemp("session-harmonics"))
     return container, StreamableModel.from_container("spot", container)
 
 
@@ -50,8 +55,8 @@ def _closed_events(net) -> list[SessionClosed]:
     return [e for _, e in net.server_events if isinstance(e, SessionClosed)]
 
 
-def test_lossless_stream_decodes_exactly_and_closes_both_ways(spot_model):
-    container, model = spot_model
+def test_lossless_stream_decodes_exactly_and_closes_both_ways(coded_model):
+    container, model = coded_model
     net, (client,) = _run(model)
     assert client.complete and client.state is ClientState.CLOSED
     ends = [e for _, e in net.client_events[id(client)] if isinstance(e, StreamClosed)]
@@ -73,8 +78,8 @@ def test_lossless_stream_decodes_exactly_and_closes_both_ways(spot_model):
     assert layers == sorted(layers) and layers[-1] == 3 and 1 in layers
 
 
-def test_pacing_never_exceeds_the_token_bucket(spot_model):
-    _, model = spot_model
+def test_pacing_never_exceeds_the_token_bucket(coded_model):
+    _, model = coded_model
     rate = 50_000
     endpoint = ServerEndpoint({"spot": model}, ServerConfig(**{**CONFIG, "rate": rate}))
     client = ClientSession("spot", 0.0, connection_id=7, max_datagram=400)
@@ -101,8 +106,8 @@ def test_pacing_never_exceeds_the_token_bucket(spot_model):
         assert np.all(sent[i:] <= allowed[i:] + 1200)  # + the pre-validation replies
 
 
-def test_deterministic_loss_pattern_completes_with_consistent_counters(spot_model):
-    container, model = spot_model
+def test_deterministic_loss_pattern_completes_with_consistent_counters(coded_model):
+    container, model = coded_model
     # Every 5th datagram from the server lost (20 %), the first report lost too.
     net, (client,) = _run(model, lose_down=lambda i: i % 5 == 4, lose_up=lambda i: i == 3)
     assert client.complete and client.state is ClientState.CLOSED
@@ -121,8 +126,8 @@ def test_deterministic_loss_pattern_completes_with_consistent_counters(spot_mode
     assert ended.reported_loss == pytest.approx(meter.loss_rate, abs=0.05)
 
 
-def test_manifest_chunks_lost_are_sent_again(spot_model):
-    _, model = spot_model
+def test_manifest_chunks_lost_are_sent_again(coded_model):
+    _, model = coded_model
     # Lose every manifest chunk of the first transmission but the first one.
     chunk_datagrams = -(-len(model.manifest) // (400 - wire.OVERHEAD - 12))
     net, (client,) = _run(model, lose_down=lambda i: 1 <= i <= chunk_datagrams - 1)
@@ -130,18 +135,29 @@ def test_manifest_chunks_lost_are_sent_again(spot_model):
     assert client.manifest.n_units == len(model.units)
 
 
-def test_burst_loss_in_a_block_is_repaired_by_later_rounds(spot_model):
-    container, model = spot_model
+def _outage(model):
+    """Server datagrams lost: 50 in a row from the last eighth of a lossless stream.
+
+    The manifest comes first, so this hits the data: its last blocks (8
+    packets each) are lost whole, and what is sent next as well.
+    """
+    net, _ = _run(model)
+    start = net.sent_down - net.sent_down // 8
+    return lambda i: start <= i < start + 50
+
+
+def test_burst_loss_in_a_block_is_repaired_by_later_rounds(coded_model):
+    container, model = coded_model
     # A long outage in the middle of the data: whole blocks are lost.
-    net, (client,) = _run(model, lose_down=lambda i: 140 <= i < 200)
+    net, (client,) = _run(model, lose_down=_outage(model))
     assert client.complete
     (ended,) = _closed_events(net)
     assert ended.rounds >= 1
 
 
 @pytest.mark.parametrize("adaptive", [True, False])
-def test_reports_set_the_channel_of_later_blocks(spot_model, adaptive):
-    _, model = spot_model
+def test_reports_set_the_channel_of_later_blocks(coded_model, adaptive):
+    _, model = coded_model
     ge = GilbertElliott.from_loss_and_burst(0.2, 2.0)
     lost = ge.sample_losses(np.random.default_rng(3), 5000)[0]
     endpoint = ServerEndpoint(
@@ -168,8 +184,8 @@ def test_reports_set_the_channel_of_later_blocks(spot_model, adaptive):
         assert set(keys) == {channel_key(0.02, 1.0)}
 
 
-def test_anti_amplification_for_an_address_that_never_echoes(spot_model):
-    _, model = spot_model
+def test_anti_amplification_for_an_address_that_never_echoes(coded_model):
+    _, model = coded_model
     endpoint = ServerEndpoint({"spot": model}, ServerConfig(**CONFIG))
     addr = ("192.0.2.1", 4000)
     received = sent = 0
@@ -209,8 +225,8 @@ def test_amplification_limit_withholds_answers_beyond_three_times():
     assert endpoint.refused == 1 and not endpoint.datagrams_to_send(0.0)
 
 
-def test_server_state_is_bounded_against_floods(spot_model):
-    _, model = spot_model
+def test_server_state_is_bounded_against_floods(coded_model):
+    _, model = coded_model
     endpoint = ServerEndpoint({"spot": model}, ServerConfig(**CONFIG, max_sessions=3))
     for i in range(MAX_UNVALIDATED_ADDRESSES + 500):
         endpoint.receive_datagram(bytes(wire.Request(i, "spot", 400)), ("10.1.0.1", i), 0.0)
@@ -233,7 +249,7 @@ def test_server_state_is_bounded_against_floods(spot_model):
     assert endpoint.dropped == before + 100
 
 
-def test_client_state_is_bounded_against_a_hostile_server(spot_model):
+def test_client_state_is_bounded_against_a_hostile_server(coded_model):
     client = ClientSession("spot", 0.0, connection_id=9, max_datagram=400)
     client.receive_datagram(bytes(wire.Challenge(9, b"c" * 20)), None, 0.0)
     # Data before any manifest is buffered up to a cap.
@@ -273,8 +289,8 @@ def test_client_gives_up_on_a_silent_server():
     assert now < 15.0  # backoff bounded by MAX_RTO
 
 
-def test_deadline_with_a_server_that_stops_sending(spot_model):
-    container, model = spot_model
+def test_deadline_with_a_server_that_stops_sending(coded_model):
+    container, model = coded_model
     # The challenge, the manifest and a block and a bit arrive; then nothing, either way.
     endpoint = ServerEndpoint({"spot": model}, ServerConfig(**CONFIG))
     client = ClientSession("spot", 0.0, connection_id=3, max_datagram=400, deadline=4.0)
@@ -294,8 +310,8 @@ def test_deadline_with_a_server_that_stops_sending(spot_model):
     assert ended.reason == "idle timeout"
 
 
-def test_several_clients_get_independent_streams(spot_model):
-    container, model = spot_model
+def test_several_clients_get_independent_streams(coded_model):
+    container, model = coded_model
     net, clients = _run(model, clients=3, lose_down=lambda i: i % 7 == 3)
     reference = codec.decode_container(container).vertices
     assert len(_closed_events(net)) == 3
@@ -320,8 +336,8 @@ def _echo(endpoint, addr, client):
         endpoint.receive_datagram(data, addr, 0.0)
 
 
-def test_batches_group_each_session_s_datagrams_and_tolerate_new_sessions(spot_model):
-    _, model = spot_model
+def test_batches_group_each_session_s_datagrams_and_tolerate_new_sessions(coded_model):
+    _, model = coded_model
     config = ServerConfig(**{**CONFIG, "rate": 1e9})
     twins = [ServerEndpoint({"spot": model}, config, b"s" * 32) for _ in range(2)]
     late_addr = ("10.0.0.2", 9)
@@ -351,8 +367,8 @@ def test_batches_group_each_session_s_datagrams_and_tolerate_new_sessions(spot_m
     assert [a for _, a in twins[1].batches_to_send(0.0)] == [late_addr]
 
 
-def test_clients_asking_for_every_datagram_size_share_a_few_caches(spot_model):
-    _, model = spot_model
+def test_clients_asking_for_every_datagram_size_share_a_few_caches(coded_model):
+    _, model = coded_model
     config = ServerConfig(**{**CONFIG, "max_datagram": 1200, "max_sessions": 2000})
     endpoint = ServerEndpoint({"spot": model}, config, b"s" * 32)
     asked = range(256, 1261)  # fewer than MAX_PENDING_REPLIES challenges at once
@@ -375,11 +391,11 @@ def test_clients_asking_for_every_datagram_size_share_a_few_caches(spot_model):
         assert max(map(len, datagrams)) <= addr[1]
 
 
-def test_a_loop_turn_visits_the_sessions_due_not_all_of_them(spot_model, monkeypatch):
+def test_a_loop_turn_visits_the_sessions_due_not_all_of_them(coded_model, monkeypatch):
     """Paced sessions that arrived apart: the work per turn follows what is due."""
     from sgi.transport.session import server as session_module
 
-    _, model = spot_model
+    _, model = coded_model
     visits = []
     original = session_module.ServerSession.datagrams_to_send
 
@@ -423,16 +439,17 @@ def test_loss_meter_counts_gaps_as_bursts():
     assert meter.mean_burst == 2.0
 
 
-def test_manifest_parse_refuses_inconsistent_tables(spot_model):
+def test_manifest_parse_refuses_inconsistent_tables(coded_model):
     import msgpack
 
     from sgi.errors import ProtocolError
 
-    _, model = spot_model
+    _, model = coded_model
     raw = msgpack.unpackb(model.manifest, raw=False)
     Manifest.parse(model.manifest)
     for mutate in (
-        lambda m: m.update(version=2),
+        lambda m: m.update(version=MANIFEST_VERSION + 1),
+        lambda m: m.update(version=1),  # units laid out one column range each
         lambda m: m["units"].__setitem__(0, [0, 0, 10]),  # no main header first
         lambda m: m["units"].__setitem__(1, [2, 0, 10]),  # layers out of order
         lambda m: m["units"].__setitem__(2, [0, 0, 0]),  # empty unit
@@ -446,12 +463,12 @@ def test_manifest_parse_refuses_inconsistent_tables(spot_model):
     assert raw["name"] == "spot"
 
 
-def test_fuzzed_peer_datagrams_never_raise(spot_model):
+def test_fuzzed_peer_datagrams_never_raise(coded_model):
     """Mutated and random datagrams into both sides mid-stream: dropped or absorbed."""
     import struct
     import zlib
 
-    _, model = spot_model
+    _, model = coded_model
     rng = np.random.default_rng(11)
     endpoint = ServerEndpoint({"spot": model}, ServerConfig(**CONFIG))
     client = ClientSession("spot", 0.0, connection_id=42, max_datagram=400)
@@ -486,9 +503,9 @@ def test_fuzzed_peer_datagrams_never_raise(spot_model):
     assert len(server.sessions) == 0  # no forged echo validates
 
 
-def test_due_timers_always_make_progress(spot_model):
+def test_due_timers_always_make_progress(coded_model):
     """Regression: 1.8 + 0.5 - 1.8 < 0.5 in floats left a due close retry unhandled."""
-    _, model = spot_model
+    _, model = coded_model
     endpoint = ServerEndpoint({"spot": model}, ServerConfig(**CONFIG))
     addr = ("10.0.0.1", 1)
     cookie = endpoint.cookies.issue(addr, 5, 1.0)
@@ -515,10 +532,10 @@ def test_due_timers_always_make_progress(spot_model):
     assert other.state is ServerState.CLOSED and other.close_reason == "idle timeout"
 
 
-def test_block_cache_round_trips_through_disk(spot_model, tmp_path):
+def test_block_cache_round_trips_through_disk(coded_model, tmp_path):
     from sgi.transport.streaming import BlockCache
 
-    _, model = spot_model
+    _, model = coded_model
     cache = BlockCache(model, 8, 341)
     keys = [
         cache.key(range(len(model.units)), (0.05, 2.0), False),
@@ -538,7 +555,7 @@ def test_block_cache_round_trips_through_disk(spot_model, tmp_path):
     assert BlockCache(model, 8, 341).load(tmp_path / "bad.npz") == 0
 
 
-def test_the_moves_streams_make_are_the_table_s_and_cover_it(spot_model, monkeypatch):
+def test_the_moves_streams_make_are_the_table_s_and_cover_it(coded_model, monkeypatch):
     """Recorded through the modules' ``transition``: every move a real stream makes."""
     from sgi.transport.session import client as client_module
     from sgi.transport.session import server as server_module
@@ -552,9 +569,9 @@ def test_the_moves_streams_make_are_the_table_s_and_cover_it(spot_model, monkeyp
 
     monkeypatch.setattr(server_module, "transition", recording)
     monkeypatch.setattr(client_module, "transition", recording)
-    _, model = spot_model
+    _, model = coded_model
     _run(model)  # lossless
-    _run(model, lose_down=lambda i: 140 <= i < 200)  # an outage: repair rounds
+    _run(model, lose_down=_outage(model))  # an outage: repair rounds
     _run(model, lose_down=lambda i: i % 5 == 4, lose_up=lambda i: i == 3)
     # A server that goes quiet (client: deadline; server: idle timeout) ...
     endpoint = ServerEndpoint({"spot": model}, ServerConfig(**CONFIG))

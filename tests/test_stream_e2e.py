@@ -97,11 +97,34 @@ def _assert_exact(client: StreamClient, container) -> None:
 
 def _start_server(models: Path, cache: Path, *extra) -> tuple[subprocess.Popen, int]:
     proc = subprocess.Popen(
-        [sys.executable, "-m", "sgi.server.cli", "--models", str(models), "--port", "0",
-         "--cache-dir", str(cache), "--res", "64", "64", "128", "--bpp", "2",
-         "--tile-size", "32", "--split", "0.4", "0.3", "0.3", *extra],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "sgi.server.cli",
+            "--models",
+            str(models),
+            "--port",
+            "0",
+            "--cache-dir",
+            str(cache),
+            "--res",
+            "64",
+            "64",
+            "128",
+            "--bpp",
+            "2",
+            "--tile-size",
+            "32",
+            "--split",
+            "0.4",
+            "0.3",
+            "0.3",
+            *extra,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     line = proc.stdout.readline()
     assert line, proc.stderr.read()
     listening = json.loads(line)
@@ -118,10 +141,23 @@ def test_cli_lossless_final_mesh_equals_the_offline_decode(tmp_path):
     try:
         out = tmp_path / "out"
         client = subprocess.run(
-            [sys.executable, "-m", "sgi.client.cli", "--server", f"{LOOPBACK}:{port}",
-             "--model", "spot", "--out", str(out), "--deadline", "30s"],
-            capture_output=True, text=True, timeout=120,
-        )  # fmt: skip
+            [
+                sys.executable,
+                "-m",
+                "sgi.client.cli",
+                "--server",
+                f"{LOOPBACK}:{port}",
+                "--model",
+                "spot",
+                "--out",
+                str(out),
+                "--deadline",
+                "30s",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert client.returncode == 0, client.stderr
     finally:
         server.send_signal(signal.SIGINT)
@@ -161,8 +197,9 @@ def test_server_knows_the_mesh_formats(tmp_path):
 
 def test_cli_bad_arguments_exit_2_without_output(tmp_path):
     def run(prog, *args):
-        return subprocess.run([sys.executable, "-m", prog, *args], capture_output=True,
-                              text=True, timeout=60)  # fmt: skip
+        return subprocess.run(
+            [sys.executable, "-m", prog, *args], capture_output=True, text=True, timeout=60
+        )
 
     for args in (
         ["--models", str(tmp_path / "none")],

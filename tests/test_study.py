@@ -46,14 +46,33 @@ def test_rd_study_on_spot_writes_csv_plots_and_strip(tmp_path, tmp_path_factory)
     out = tmp_path / "rd"
     cache = tmp_path_factory.getbasetemp() / "issue4-harmonics"
     proc = _sgi(
-        "study", "rd", "--out", out, "--configs", "gi:96", "sgi:0.04:48/96",
-        "--bpp", 0.5, 1.5, 3.0, "--tile-size", 48, "--split-steps", 3, "--json", cache=cache,
-    )  # fmt: skip
+        "study",
+        "rd",
+        "--out",
+        out,
+        "--configs",
+        "gi:96",
+        "sgi:0.04:48/96",
+        "--bpp",
+        0.5,
+        1.5,
+        3.0,
+        "--tile-size",
+        48,
+        "--split-steps",
+        3,
+        "--json",
+        cache=cache,
+    )
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
     assert sorted(result["files"]) == [
-        "rd.csv", "rd_dH.png", "rd_p2s.png", "rd_psnr.png", "strip.png"
-    ]  # fmt: skip
+        "rd.csv",
+        "rd_dH.png",
+        "rd_p2s.png",
+        "rd_psnr.png",
+        "strip.png",
+    ]
     for name in result["files"]:
         assert (out / name).stat().st_size > 0
     with open(out / "rd.csv") as fh:

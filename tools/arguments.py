@@ -1,4 +1,4 @@
-"""Subcommands of ``sgi``; each module has ``register(subparsers)``."""
+"""Arguments shared by the ``sgi`` subcommands (each has ``register(subparsers)``)."""
 
 from __future__ import annotations
 

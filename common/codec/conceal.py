@@ -28,7 +28,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from sgi.errors import GOMError
+from sgi.errors import ConcealmentError
 
 #: The concealments :func:`conceal_layer` knows.
 METHODS = ("harmonic", "zero", "none")
@@ -81,19 +81,19 @@ def harmonic_fill(image: np.ndarray, missing: np.ndarray) -> np.ndarray:
 
     Raises
     ------
-    GOMError
+    ConcealmentError
         If every pixel is missing (nothing to interpolate from).
     """
     values = np.asarray(image, dtype=np.float64)
     missing = np.asarray(missing, dtype=bool)
     h, w = missing.shape
     if values.shape[:2] != (h, w):
-        raise GOMError(f"image {values.shape} and mask {missing.shape} differ")
+        raise ConcealmentError(f"image {values.shape} and mask {missing.shape} differ")
     out = values.copy()
     if not missing.any():
         return out
     if missing.all():
-        raise GOMError("every pixel is missing: nothing to conceal from")
+        raise ConcealmentError("every pixel is missing: nothing to conceal from")
     flat = out.reshape(h * w, -1)
     miss = missing.ravel()
     a, b = grid_neighbours(h, w)
@@ -134,4 +134,4 @@ def conceal_layer(image: np.ndarray, missing: np.ndarray, method: str) -> np.nda
         return out
     if method == "none":
         return out
-    raise GOMError(f"unknown concealment {method!r}: one of {', '.join(METHODS)}")
+    raise ConcealmentError(f"unknown concealment {method!r}: one of {', '.join(METHODS)}")

@@ -71,7 +71,7 @@ from sgi.transport.uep import allocate_equal_protection, allocate_unequal_protec
 #: Side sections of the container the client needs before any layer.
 SIDE_SECTIONS = ("faces", "removed", "vertex_uv", "removed_values")
 #: Manifest format, bumped when a client of the previous one could not read it.
-MANIFEST_VERSION = 1
+MANIFEST_VERSION = 2  # 2: the units of a run laid out together (partial recovery)
 #: Most units a model may have (unit ids are u16 on the wire).
 MAX_UNITS = 0xFFFF
 #: Most units one block carries (bounds the UEP search and the plan in every packet).
