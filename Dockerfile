@@ -26,10 +26,10 @@ COPY server/ server/
 COPY client/ client/
 COPY netem/ netem/
 COPY tools/ tools/
-# pyrender with --no-deps, as scripts/bootstrap.sh does: it pins PyOpenGL
-# 3.1.0, which cannot use OSMesa; its real needs are in pyproject.toml.
+# Every dependency is declared, the renderer included (arcade-pyrender, a
+# pyrender fork that accepts a PyOpenGL which can use OSMesa): pip check is clean.
 RUN pip install . \
- && pip install --no-deps "pyrender==0.1.45"
+ && pip check
 # The bundled model the server serves by default (also installed as package data).
 COPY common/data/ data/
 

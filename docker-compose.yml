@@ -5,7 +5,8 @@
 #   docker-compose up --build --exit-code-from client
 #
 # leaves the client's renders, meshes, progress.jsonl and summary.json in
-# ./out/compose and serves its live preview on http://localhost:8080/ while it
+# ./out/compose and serves its live preview on http://localhost:8080/ (on the
+# host's loopback only, unless SGI_PREVIEW_BIND says otherwise) while it
 # streams.  The channel and the stream are set from the environment, e.g.
 # SGI_LOSS=0.2 SGI_BURST=3 SGI_SEED=7 SGI_BPP=2 docker-compose up ...  The proxy prints
 # its measured loss (JSON) every 5 s and when compose stops it.
@@ -87,8 +88,10 @@ services:
       - 0.0.0.0
       - --preview-port
       - "8080"
+    # Published on the host's loopback only: SGI_PREVIEW_BIND=0.0.0.0 offers it
+    # to the network (the preview has no authentication).
     ports:
-      - "${SGI_PREVIEW_PORT:-8080}:8080"
+      - "${SGI_PREVIEW_BIND:-127.0.0.1}:${SGI_PREVIEW_PORT:-8080}:8080"
     volumes:
       - ./out/compose:/out
     depends_on:

@@ -46,9 +46,13 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
   echo "bootstrap: installing Python packages into $venv" >&2
   log="$venv/bootstrap.log"
   pip=("$venv/bin/python" -m pip install -q --disable-pip-version-check)
+  # A venv from before pyrender's fork was declared holds pyrender 0.1.45
+  # (installed with --no-deps): its files are arcade-pyrender's, so it goes first.
   if ! { "${pip[@]}" --upgrade pip &&
+         { ! "$venv/bin/python" -m pip show -q pyrender 2>/dev/null ||
+           "$venv/bin/python" -m pip uninstall -q -y pyrender; } &&
          "${pip[@]}" -e "$root[dev]" &&
-         "${pip[@]}" --no-deps "pyrender==0.1.45"; } >"$log" 2>&1; then
+         "$venv/bin/python" -m pip check; } >"$log" 2>&1; then
     cat "$log" >&2
     echo "bootstrap: pip failed; the log above is also in $log" >&2
     exit 1

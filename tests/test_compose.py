@@ -75,6 +75,15 @@ def option(command: list[str], name: str) -> str:
     return command[command.index(name) + 1]
 
 
+def published(port) -> dict:
+    """A resolved port as a dict: docker-compose 1.x resolves ``IP:PUBLISHED:TARGET`` to
+    that string (with ``/tcp``), ``PUBLISHED:TARGET`` to the long form."""
+    if isinstance(port, dict):
+        return {"host_ip": port.get("host_ip"), **port}
+    host_ip, published, target = port.split("/")[0].rsplit(":", 2)
+    return {"host_ip": host_ip, "published": int(published), "target": int(target)}
+
+
 def test_compose_config_is_valid():
     proc = compose("config", "-q")
     assert proc.returncode == 0, proc.stderr
@@ -101,10 +110,19 @@ def test_three_services_from_the_repository_image_on_one_network():
     assert target == option(client["command"], "--out")
     assert Path(source).is_relative_to(REPO / "out")  # ignored by git
     # The preview is published, and listens on every interface in its container.
-    (port,) = client["ports"]
+    (port,) = map(published, client["ports"])
     assert port["target"] == int(option(client["command"], "--preview-port")) == 8080
     assert option(client["command"], "--preview-host") == "0.0.0.0"
     assert client["depends_on"]["server"]["condition"] == "service_healthy"
+
+
+def test_the_preview_is_published_on_the_hosts_loopback_unless_asked():
+    (port,) = map(published, resolved()["services"]["client"]["ports"])
+    assert port["host_ip"] == "127.0.0.1" and int(port["published"]) == 8080
+    (port,) = map(
+        published, resolved({"SGI_PREVIEW_BIND": "0.0.0.0"})["services"]["client"]["ports"]
+    )
+    assert port["host_ip"] == "0.0.0.0"
 
 
 def test_the_services_point_at_each_other():
@@ -151,9 +169,13 @@ def test_dockerfile_installs_what_bootstrap_installs():
     apt = re.search(r"apt-get install[^\n]*\n([^\n]*)", dockerfile).group(0)
     for package in ("libopenjp2-7", "libosmesa6", "libx11-6", "libgl1", "libglu1-mesa"):
         assert package in apt and package in bootstrap
-    pyrender = re.search(r'pip install --no-deps "?(pyrender==[0-9.]+)', dockerfile).group(1)
-    assert pyrender in bootstrap
-    assert re.search(r"^RUN pip install \.", dockerfile, re.M)
+    # The renderer is a declared dependency (no --no-deps install beside pip's
+    # resolver), and both routes end with a clean pip check.
+    assert "--no-deps" not in dockerfile and "pyrender==" not in bootstrap
+    assert re.search(r"^RUN pip install \. \\\n && pip check$", dockerfile, re.M)
+    assert "pip check" in bootstrap
+    dependencies = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["dependencies"]
+    assert any(d.startswith("arcade-pyrender") for d in dependencies)
     # Every package directory pyproject includes is copied before the install.
     setuptools = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
     for folder in setuptools["package-dir"].values():
