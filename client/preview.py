@@ -5,21 +5,38 @@ loaded) and the status line;
 ``GET /stream.mjpg`` is ``multipart/x-mixed-replace`` JPEG that sends each
 frame the moment it is published; ``GET /frame.jpg`` is the latest frame;
 ``GET /status`` is JSON (frames published, the latest frame's number and the
-caller's ``info`` about it, viewers).  Standard library and Pillow only.
+caller's ``info`` about it, viewers, and whether the stream is complete).
+When the caller says the stream is :meth:`~PreviewServer.complete`, the page
+says so, swaps the stream for the final still (``/frame.jpg?n=N``), which it
+keeps showing after the server has gone, and stops polling;
+:meth:`~PreviewServer.linger` keeps the server up until a page has fetched
+that still, or for a time.  Requests are parsed by h11; Pillow encodes.
 
-Nothing a browser does can grow the process: request heads are bounded
-(:data:`MAX_REQUEST_HEAD`, 431 beyond), a client that sends no complete
-request within ``request_timeout`` is dropped, connections and stream viewers
-are capped (503 beyond), and a viewer holds at most the frame being written
-plus the *latest* one waiting -- a slow or stalled browser skips frames
-instead of queueing them, and one that takes more than ``send_timeout`` to
-accept a frame is disconnected.
+Nothing a browser does can grow the process, and no one can lock the others
+out: request heads are bounded (:data:`MAX_REQUEST_HEAD`, 431 beyond); a
+connection that sends no complete request head within ``request_timeout`` (in
+all, however slowly it trickles) is dropped; an address holds at most
+``max_per_address`` connections and all together at most ``max_connections``,
+and when either is full the connection that has waited longest for its request
+head is closed to make room (only when none is waiting is a newcomer refused,
+503), so idle connections, however many and however often reopened, cannot
+keep a request out; stream viewers are capped (503 beyond), and a viewer holds
+at most the frame being written plus the *latest* one waiting -- a slow or
+stalled browser skips frames instead of queueing them, and one that takes
+more than ``send_timeout`` to accept a frame is disconnected.
+
+Against DNS rebinding (a page of another site whose name is made to resolve
+to this address), a request whose ``Host`` is not an IP literal, ``localhost``
+(or a name under ``.localhost``), the bound host or one of ``allowed_hosts``
+is refused with 421.
 
 Usage::
 
     preview = PreviewServer("127.0.0.1", 8080)
     await preview.start()
     preview.publish(png_bytes_or_rgb_array, info={"layers": 2})
+    preview.complete()
+    await preview.linger(5.0)
     await preview.close()
 
 :func:`encode_jpeg` does the image work and touches no event-loop state, so
@@ -33,11 +50,15 @@ import asyncio
 import contextlib
 import html
 import io
+import ipaddress
 import json
+from collections import Counter
+from collections.abc import Iterable
 from dataclasses import dataclass
 from http import HTTPStatus
 from typing import Any
 
+import h11
 import numpy as np
 from PIL import Image
 
@@ -92,6 +113,14 @@ class _Frame:
     info: Any
 
 
+class _Connection:
+    """One HTTP connection: where from, and whether its request head is still awaited."""
+
+    def __init__(self, writer: asyncio.StreamWriter, address: str) -> None:
+        self.writer, self.address = writer, address
+        self.waiting = True
+
+
 class _Viewer:
     """One MJPEG connection: the latest frame it has not been sent yet, and a wake-up."""
 
@@ -114,21 +143,41 @@ _PAGE = """<!doctype html>
 <style>
 body {{ font: 14px sans-serif; margin: 1em; background: #222; color: #ddd; }}
 img {{ display: block; max-width: 100%; background: #000; }}
+#state {{ font-size: 18px; margin: 0.5em 0; }}
 </style></head>
 <body><h1>{title}</h1>
 <img id="preview" alt="live preview">
-<pre id="status">waiting for the first refinement</pre>
+<p id="state">waiting for the first refinement</p>
+<pre id="status"></pre>
 <script>
 // The stream never ends: started after the load event, it does not keep the page loading.
 window.addEventListener("load", () => {{
   document.getElementById("preview").src = "/stream.mjpg";
 }});
+function describe(status) {{
+  const info = status.info || {{}};
+  const step = status.frame === null ? "" : "refinement " + status.frame +
+    (info.layers === undefined ? "" : ", " + info.layers + " layers") +
+    (info.seconds === undefined ? "" : " at " + info.seconds + " s");
+  if (status.complete) {{
+    return status.frame === null ? "stream ended: nothing decoded"
+                                 : "stream complete: " + step + " (final)";
+  }}
+  return status.frame === null ? "waiting for the first refinement" : "streaming: " + step;
+}}
 async function poll() {{
+  let complete = false;
   try {{
     const status = await (await fetch("/status", {{cache: "no-store"}})).json();
+    document.getElementById("state").textContent = describe(status);
     document.getElementById("status").textContent = JSON.stringify(status, null, 1);
+    complete = status.complete;
+    if (complete && status.frame !== null) {{
+      // A still of the final frame stays on the page when the server has gone.
+      document.getElementById("preview").src = "/frame.jpg?n=" + status.frame;
+    }}
   }} catch (error) {{}}
-  setTimeout(poll, 500);
+  if (!complete) setTimeout(poll, 250);
 }}
 poll();
 </script></body></html>
@@ -147,13 +196,17 @@ class PreviewServer:
     quality : int
         JPEG quality of :meth:`publish`.
     max_connections : int
-        HTTP connections at once; more are answered 503 and closed.
+        HTTP connections at once (see the module's docstring for who makes room).
+    max_per_address : int
+        HTTP connections one client address may hold at once.
     max_viewers : int
         MJPEG streams at once (counted within ``max_connections``).
     request_timeout : float
-        Seconds a connection may take to send its request head.
+        Seconds a connection may take to send its whole request head.
     send_timeout : float
         Seconds a viewer may take to accept one frame before it is dropped.
+    allowed_hosts : names, besides IP literals, ``localhost`` and ``host``,
+        that the ``Host`` header may give (e.g. the name a proxy serves it under).
     """
 
     def __init__(
@@ -164,24 +217,32 @@ class PreviewServer:
         title: str = "sgi-client live preview",
         quality: int = 85,
         max_connections: int = 64,
+        max_per_address: int = 16,
         max_viewers: int = 16,
-        request_timeout: float = 10.0,
+        request_timeout: float = 5.0,
         send_timeout: float = 30.0,
+        allowed_hosts: Iterable[str] = (),
     ) -> None:
         self.host, self.port = host, port
         self.title = title
         self.quality = quality
         self.max_connections = max_connections
+        self.max_per_address = max_per_address
         self.max_viewers = max_viewers
+        self.allowed_hosts = {h.lower() for h in allowed_hosts} | {host.lower()}
         self.request_timeout = request_timeout
         self.send_timeout = send_timeout
         self._server: asyncio.base_events.Server | None = None
         self._latest: _Frame | None = None
         self._frames = 0
         self._viewers: set[_Viewer] = set()
-        self._writers: set[asyncio.StreamWriter] = set()
+        # Insertion-ordered, so the first waiting one has waited longest.
+        self._connections: dict[_Connection, None] = {}
         self._handlers: set[asyncio.Task] = set()
+        self._complete = False
+        self._final_fetched = asyncio.Event()
         self.viewers_dropped = 0
+        self.connections_evicted = 0
 
     # ------------------------------------------------------------ lifecycle
 
@@ -212,8 +273,8 @@ class PreviewServer:
             self._server.close()
         for viewer in list(self._viewers):
             viewer.close()
-        for writer in list(self._writers):
-            writer.transport.abort()
+        for connection in list(self._connections):
+            connection.writer.transport.abort()
         # Aborted connections end their handlers; cancelling them instead would
         # have asyncio's stream callback log each CancelledError as an error.
         if self._handlers:
@@ -237,6 +298,22 @@ class PreviewServer:
         jpeg, size = encode_jpeg(image, self.quality)
         return self.publish_jpeg(jpeg, size, info)
 
+    def complete(self) -> None:
+        """Say the stream has ended: the latest frame is the final one (pages say so)."""
+        self._complete = True
+
+    async def linger(self, seconds: float) -> bool:
+        """Wait until a page has fetched the final still, or ``seconds``; whether one did.
+
+        Call it after :meth:`complete`, before :meth:`close`, so that a page
+        open during the stream ends up showing the final state.
+        """
+        try:
+            await asyncio.wait_for(self._final_fetched.wait(), seconds)
+        except TimeoutError:
+            return False
+        return True
+
     def publish_jpeg(self, jpeg: bytes, size: tuple[int, int], info: Any = None) -> int:
         """Show an already encoded JPEG of ``size = (width, height)``; returns its number."""
         self._frames += 1
@@ -255,33 +332,77 @@ class PreviewServer:
             "height": None if latest is None else latest.size[1],
             "info": None if latest is None else latest.info,
             "viewers": len(self._viewers),
+            "complete": self._complete,
         }
 
     def buffered_bytes(self) -> int:
         """Bytes the kernel has not yet taken from the connections' write buffers."""
-        return sum(w.transport.get_write_buffer_size() for w in self._writers)
+        return sum(c.writer.transport.get_write_buffer_size() for c in self._connections)
+
+    def connections_by_address(self) -> dict[str, int]:
+        """Open connections per client address."""
+        return dict(Counter(c.address for c in self._connections))
+
+    def host_allowed(self, host: str | None) -> bool:
+        """Whether a ``Host`` header names this server (None: an HTTP/1.0 request without one)."""
+        if host is None:
+            return True
+        name = host.strip().lower()
+        if name.startswith("["):  # [IPv6]:port
+            name = name[1 : name.find("]")] if "]" in name else ""
+        elif name.count(":") == 1:
+            name = name.partition(":")[0]
+        try:
+            ipaddress.ip_address(name)
+            return True  # a literal address: no name to rebind
+        except ValueError:
+            pass
+        return name == "localhost" or name.endswith(".localhost") or name in self.allowed_hosts
 
     # ------------------------------------------------------------ HTTP
 
     async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         task = asyncio.current_task()
         self._handlers.add(task)
-        self._writers.add(writer)
+        peer = writer.get_extra_info("peername")
+        connection = _Connection(writer, str(peer[0]) if peer else "")
         try:
-            if len(self._writers) > self.max_connections:
+            if not self._admit(connection):
                 await self._respond(writer, HTTPStatus.SERVICE_UNAVAILABLE, b"busy\n")
                 return
             request = await self._read_request(reader, writer)
+            connection.waiting = False
             if request is not None:
                 await self._route(*request, reader, writer)
         except (ConnectionError, TimeoutError, asyncio.IncompleteReadError):
             pass  # the browser went away or stalled: nothing to do but close
         finally:
-            self._writers.discard(writer)
+            self._connections.pop(connection, None)
             writer.close()
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(writer.wait_closed(), 1.0)
             self._handlers.discard(task)
+
+    def _admit(self, connection: _Connection) -> bool:
+        """Make room for ``connection`` if its address or the server is full; whether it fits."""
+        same = [c for c in self._connections if c.address == connection.address]
+        if len(same) >= self.max_per_address and not self._evict_oldest_waiting(same):
+            return False
+        if len(self._connections) >= self.max_connections and not self._evict_oldest_waiting(
+            list(self._connections)
+        ):
+            return False
+        self._connections[connection] = None
+        return True
+
+    def _evict_oldest_waiting(self, candidates: list[_Connection]) -> bool:
+        for candidate in candidates:
+            if candidate.waiting:
+                del self._connections[candidate]
+                candidate.writer.transport.abort()  # its handler sees EOF and ends
+                self.connections_evicted += 1
+                return True
+        return False
 
     async def _route(self, method: str, path: str, reader, writer) -> None:
         head_only = method == "HEAD"
@@ -293,7 +414,10 @@ class PreviewServer:
             body = json.dumps(self.status(), default=str).encode()
             await self._respond(writer, ok, body, "application/json", head_only)
         elif path == "/frame.jpg" and self._latest is not None:
-            await self._respond(writer, ok, self._latest.jpeg, "image/jpeg", head_only)
+            latest, complete = self._latest, self._complete
+            await self._respond(writer, ok, latest.jpeg, "image/jpeg", head_only)
+            if complete and not head_only and latest is self._latest:
+                self._final_fetched.set()
         elif path == "/stream.mjpg" and len(self._viewers) >= self.max_viewers:
             await self._respond(writer, HTTPStatus.SERVICE_UNAVAILABLE, b"too many viewers\n")
         elif path == "/stream.mjpg":
@@ -305,30 +429,49 @@ class PreviewServer:
             await self._respond(writer, HTTPStatus.NOT_FOUND, b"not found\n")
 
     async def _read_request(self, reader, writer) -> tuple[str, str] | None:
-        """``(method, path)`` of a well-formed GET or HEAD, or None once answered with an error."""
-        try:
-            head = await asyncio.wait_for(reader.readuntil(b"\r\n\r\n"), self.request_timeout)
-        except asyncio.LimitOverrunError:
-            await self._respond(writer, HTTPStatus.REQUEST_HEADER_FIELDS_TOO_LARGE, b"too large\n")
+        """``(method, path)`` of a well-formed GET or HEAD, or None once answered or dropped."""
+        parser = h11.Connection(h11.SERVER, max_incomplete_event_size=MAX_REQUEST_HEAD)
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + self.request_timeout
+        while True:
+            try:
+                event = parser.next_event()
+            except h11.RemoteProtocolError as exc:
+                status = HTTPStatus(exc.error_status_hint)
+                message = b"too large\n" if status == 431 else b"bad request\n"
+                await self._respond(writer, status, message)
+                return None
+            if event is not h11.NEED_DATA:
+                break
+            remaining = deadline - loop.time()
+            if remaining <= 0:
+                return None
+            try:
+                data = await asyncio.wait_for(reader.read(4096), remaining)
+            except TimeoutError:
+                return None
+            if not data:
+                return None
+            parser.receive_data(data)
+        if not isinstance(event, h11.Request):
             return None
-        except (asyncio.IncompleteReadError, TimeoutError):
-            return None
-        lines = head.decode("latin-1").split("\r\n")
-        parts = lines[0].split(" ")
-        if len(parts) != 3 or not parts[2].startswith("HTTP/1.") or not parts[1].startswith("/"):
+        headers = {name.decode("latin-1"): value for name, value in event.headers}
+        if not event.target.startswith(b"/"):
             await self._respond(writer, HTTPStatus.BAD_REQUEST, b"bad request\n")
             return None
-        method, target, _ = parts
-        for line in lines[1:]:
-            name, _, value = line.partition(":")
-            name, value = name.strip().lower(), value.strip()
-            if (name == "content-length" and value not in ("", "0")) or name == "transfer-encoding":
-                await self._respond(writer, HTTPStatus.REQUEST_ENTITY_TOO_LARGE, b"no bodies\n")
-                return None
+        if not self.host_allowed(
+            None if "host" not in headers else headers["host"].decode("latin-1")
+        ):
+            await self._respond(writer, HTTPStatus.MISDIRECTED_REQUEST, b"unknown host\n")
+            return None
+        if headers.get("content-length", b"0") not in (b"", b"0") or "transfer-encoding" in headers:
+            await self._respond(writer, HTTPStatus.REQUEST_ENTITY_TOO_LARGE, b"no bodies\n")
+            return None
+        method = event.method.decode("ascii", "replace")
         if method not in ("GET", "HEAD"):
             await self._respond(writer, HTTPStatus.METHOD_NOT_ALLOWED, b"GET or HEAD\n")
             return None
-        return method, target.split("?", 1)[0]
+        return method, event.target.split(b"?", 1)[0].decode("latin-1")
 
     @staticmethod
     def _stream_type() -> str:

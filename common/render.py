@@ -1,9 +1,17 @@
 """Offscreen rendering of meshes to pixels (pyrender over OSMesa), for figures and checks.
 
 One entry point, :func:`render_mesh`, used for the checkerboard figures of
-``sgi param`` (the paper's Fig. 3e-f) and by later issues for decoded models.
-No window, no display: ``PYOPENGL_PLATFORM`` is set to ``osmesa`` before
-pyrender is imported.
+``sgi param`` (the paper's Fig. 3e-f), ``sgi render`` and the client's
+refinements.  No window, no display: ``PYOPENGL_PLATFORM`` is set to
+``osmesa`` before pyrender is imported.
+
+The camera looks at the model from a direction (:func:`view_direction` turns
+an azimuth and an elevation into one; :data:`DEFAULT_VIEW` is a three-quarter
+view of the bundled Spot's face) and is moved in or out until the model's
+projection fills :data:`FILL` of the frame's narrower side: every vertex is
+inside the view frustum, and the farthest out touches that margin.  A key
+light above and to the side of the camera, a weaker fill light from the
+camera and some ambient light shade it softly.
 """
 
 from __future__ import annotations
@@ -11,6 +19,82 @@ from __future__ import annotations
 import os
 
 import numpy as np
+
+#: (azimuth, elevation) in degrees of the default view: a three-quarter view
+#: from the front and a little above of a model that faces -z, as Spot does.
+DEFAULT_VIEW = (30.0, 20.0)
+#: Share of the frame's narrower side the model's projection spans.
+FILL = 0.9
+#: Vertical field of view of the camera, radians.
+YFOV = np.pi / 6
+
+
+def view_direction(azimuth: float, elevation: float) -> np.ndarray:
+    """``(3,) float64`` unit direction from the model's centre to the camera.
+
+    Parameters
+    ----------
+    azimuth : degrees about the y axis (up), 0 looking at the model's -z side
+        (the bundled Spot's face), 90 at its +x side.
+    elevation : degrees above the xz plane, -90..90.
+    """
+    a, e = np.radians(azimuth), np.radians(elevation)
+    return np.array([np.sin(a) * np.cos(e), np.sin(e), -np.cos(a) * np.cos(e)])
+
+
+def parse_view(text: str) -> tuple[float, float]:
+    """``"AZIMUTH,ELEVATION"`` in degrees (e.g. ``30,20``) as two floats; ValueError if not."""
+    parts = text.split(",")
+    if len(parts) != 2:
+        raise ValueError(f"a view is AZIMUTH,ELEVATION in degrees, e.g. 30,20, not {text!r}")
+    try:
+        azimuth, elevation = (float(p) for p in parts)
+    except ValueError:
+        raise ValueError(f"a view is two numbers of degrees, e.g. 30,20, not {text!r}") from None
+    if not (np.isfinite(azimuth) and -90.0 <= elevation <= 90.0):
+        raise ValueError(f"the elevation of a view is within -90..90 degrees, not {text!r}")
+    return azimuth, elevation
+
+
+def fit_camera(
+    vertices: np.ndarray,
+    direction: np.ndarray,
+    up: np.ndarray,
+    aspect: float,
+    yfov: float = YFOV,
+    fill: float = FILL,
+) -> np.ndarray:
+    """``(4, 4)`` camera-to-world pose that frames ``vertices`` seen from ``direction``.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64.
+    direction : (3,), from the model towards the camera (any length but 0).
+    up : (3,), the world's up.
+    aspect : width / height of the frame.
+    yfov : vertical field of view, radians.
+    fill : the share of the narrower half-extent of the frame the farthest
+        projected vertex reaches.
+
+    The camera is aimed at the centre of the model's extent across the view,
+    then set back along ``direction`` to the least distance at which every
+    vertex projects within ``fill`` of the frame: for a vertex at lateral
+    offsets (a, b) and depth c towards the camera, that is
+    ``c + max(|a| / tan_x, |b| / tan_y)`` with ``tan_y = fill tan(yfov / 2)``
+    and ``tan_x = aspect tan_y``.
+    """
+    V = np.asarray(vertices, float)
+    pose = _look_at(np.asarray(direction, float), np.zeros(3), np.asarray(up, float))
+    x, y, z = pose[:3, 0], pose[:3, 1], pose[:3, 2]
+    a, b, c = V @ x, V @ y, V @ z
+    centre = x * (a.min() + a.max()) / 2 + y * (b.min() + b.max()) / 2
+    a -= (a.min() + a.max()) / 2
+    b -= (b.min() + b.max()) / 2
+    tan_y = fill * np.tan(yfov / 2)
+    tan_x = tan_y * aspect
+    distance = float(np.max(c + np.maximum(np.abs(a) / tan_x, np.abs(b) / tan_y)))
+    pose[:3, 3] = centre + z * distance
+    return pose
 
 
 def _pyrender():
@@ -55,14 +139,17 @@ def render_mesh(
     texture : (th, tw, 3) uint8.
     vertex_colors : (n, 3) uint8 or floats in [0, 1].
     extra : more meshes to draw in a flat colour: ``(V, F, rgb)`` tuples.
-    view_direction : direction from the model's centre to the camera.
+    view_direction : direction from the model's centre to the camera
+        (:func:`view_direction` makes one from an azimuth and an elevation);
+        the camera frames the model as :func:`fit_camera` says.
+    up : the world's up, kept upright in the picture.
     """
     pyrender = _pyrender()
     import trimesh
 
     V = np.asarray(vertices, float)
     F = np.asarray(faces, np.int64)
-    scene = pyrender.Scene(bg_color=[1.0, 1.0, 1.0, 1.0], ambient_light=[0.35, 0.35, 0.35])
+    scene = pyrender.Scene(bg_color=[1.0, 1.0, 1.0, 1.0], ambient_light=[0.3, 0.3, 0.3])
     if corner_uv is not None and texture is not None:
         # One vertex per corner so each face keeps its own (unwrapped) uv;
         # the smooth normals of the shared vertices keep the shading smooth.
@@ -94,17 +181,14 @@ def render_mesh(
             )
         )
 
-    lo, hi = V.min(axis=0), V.max(axis=0)
-    centre = (lo + hi) / 2
-    radius = float(np.linalg.norm(hi - lo)) / 2
-    yfov = np.pi / 5
-    back = np.asarray(view_direction, float)
-    back /= np.linalg.norm(back)
-    eye = centre + back * radius / np.sin(yfov / 2) * 0.9
-    pose = _look_at(eye, centre, np.asarray(up, float))
     width, height = size
-    scene.add(pyrender.PerspectiveCamera(yfov=yfov, aspectRatio=width / height), pose=pose)
-    scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=3.0), pose=pose)
+    pose = fit_camera(V, np.asarray(view_direction, float), np.asarray(up, float), width / height)
+    scene.add(pyrender.PerspectiveCamera(yfov=YFOV, aspectRatio=width / height), pose=pose)
+    # Key light from above and to the side of the camera, fill from the camera.
+    x, y, z = pose[:3, 0], pose[:3, 1], pose[:3, 2]
+    key = _look_at(z + 0.8 * y - 0.6 * x, np.zeros(3), y)
+    scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=2.6), pose=key)
+    scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=1.0), pose=pose)
     renderer = pyrender.OffscreenRenderer(width, height)
     try:
         color, _ = renderer.render(scene)

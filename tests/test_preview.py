@@ -58,8 +58,8 @@ async def request(server, raw: bytes, read_all=True) -> tuple[int, dict, bytes]:
     return status, headers, body
 
 
-def get(path: str, method="GET", extra="") -> bytes:
-    return f"{method} {path} HTTP/1.1\r\nHost: x\r\n{extra}\r\n".encode()
+def get(path: str, method="GET", extra="", host="127.0.0.1") -> bytes:
+    return f"{method} {path} HTTP/1.1\r\nHost: {host}\r\n{extra}\r\n".encode()
 
 
 async def started(**kwargs) -> PreviewServer:
@@ -264,6 +264,127 @@ def test_port_in_use_is_a_clear_error():
             await first.close()
 
     asyncio.run(scenario())
+
+
+def test_idle_connections_from_one_address_cannot_lock_out_a_request():
+    # Issue #15, item 7: 70 connections that never send a request, reopened as the
+    # server drops them, made every other request get 503.  Now the one that has
+    # waited longest for its request head makes room for a newcomer.
+    async def scenario():
+        server = await started(request_timeout=0.9)
+        host, port = server.address
+        idle: list[asyncio.StreamWriter] = []
+        answers, held = [], []
+        try:
+            for _ in range(3):
+                # The flood opens 70 more, from the probes' own address.
+                for _ in range(70):
+                    idle.append((await asyncio.open_connection(host, port))[1])
+                held.append(sum(server.connections_by_address().values()))
+                for _ in range(20):
+                    answers.append((await request(server, get("/status")))[0])
+                await asyncio.sleep(0.3)
+            return answers, held
+        finally:
+            for writer in idle:
+                writer.close()
+            await server.close()
+
+    answers, held = asyncio.run(scenario())
+    assert answers == [200] * 60
+    assert max(held) <= 16  # the default share of one address
+
+
+def test_one_address_holds_at_most_its_share_of_connections():
+    async def scenario():
+        server = await started(max_per_address=4)
+        host, port = server.address
+        flood = []
+        try:
+            for _ in range(10):
+                # Another loopback address: the limit is per address.
+                reader, writer = await asyncio.open_connection(
+                    host, port, local_addr=("127.0.0.2", 0)
+                )
+                flood.append((reader, writer))
+            await asyncio.sleep(0.1)
+            per_address = server.connections_by_address()
+            answer = await request(server, get("/status"))
+            return per_address, answer[0]
+        finally:
+            for _, writer in flood:
+                writer.close()
+            await server.close()
+
+    per_address, status = asyncio.run(scenario())
+    assert per_address.get("127.0.0.2") == 4
+    assert status == 200
+
+
+def test_a_foreign_host_header_is_refused_against_dns_rebinding():
+    async def scenario():
+        server = await started()
+        port = server.address[1]
+        try:
+            hosts = [
+                "evil.example",
+                f"evil.example:{port}",
+                f"127.0.0.1:{port}",
+                f"localhost:{port}",
+                "LOCALHOST",
+                "preview.localhost",
+                f"[::1]:{port}",
+                "10.1.2.3",
+            ]
+            return {h: (await request(server, get("/status", host=h)))[0] for h in hosts}
+        finally:
+            await server.close()
+
+    status = asyncio.run(scenario())
+    assert status.pop("evil.example") == 421 and status.pop(next(iter(status))) == 421
+    assert set(status.values()) == {200}
+
+
+def test_a_request_with_bare_line_feeds_is_answered():
+    async def scenario():
+        server = await started(request_timeout=2.0)
+        try:
+            return await asyncio.wait_for(
+                request(server, b"GET /status HTTP/1.1\nHost: 127.0.0.1\n\n"), 10
+            )
+        finally:
+            await server.close()
+
+    status, _, body = asyncio.run(scenario())
+    assert status == 200 and json.loads(body)["frames"] == 0
+
+
+def test_complete_is_shown_and_linger_ends_when_the_final_frame_is_fetched():
+    async def scenario():
+        server = await started()
+        try:
+            server.publish(picture(RED), info={"refinement": 1})
+            before = json.loads((await request(server, get("/status")))[2])
+            server.complete()
+            after = json.loads((await request(server, get("/status")))[2])
+            loop = asyncio.get_running_loop()
+            t0 = loop.time()
+            # No page fetches the final frame: linger waits its whole time.
+            assert await server.linger(0.3) is False
+            waited = loop.time() - t0
+            lingering = asyncio.create_task(server.linger(60.0))
+            await asyncio.sleep(0.05)
+            assert not lingering.done()
+            frame = await request(server, get(f"/frame.jpg?n={after['frame']}"))
+            fetched = await asyncio.wait_for(lingering, 10)
+            return before, after, waited, frame[0], fetched
+        finally:
+            await server.close()
+
+    before, after, waited, frame_status, fetched = asyncio.run(scenario())
+    assert before["complete"] is False and after["complete"] is True
+    assert after["frame"] == 1 and waited >= 0.3
+    assert frame_status == 200 and fetched is True
 
 
 # ---------------------------------------------------------------- in a real browser
