@@ -25,6 +25,7 @@ import asyncio_dgram
 from sgi.errors import SGIError
 from sgi.files import check_output_dir
 from sgi.quantities import argument_type, number_in, parse_duration, parse_host_port
+from sgi.render import DEFAULT_VIEW, parse_view, view_direction
 from sgi.transport.wire import DEFAULT_MAX_DATAGRAM, MAX_UDP_PAYLOAD
 
 
@@ -67,6 +68,20 @@ def build_parser() -> argparse.ArgumentParser:
         help="serve a live MJPEG preview of the refinements on this HTTP port",
     )
     p.add_argument("--preview-host", default="127.0.0.1", help="preview address (127.0.0.1)")
+    p.add_argument(
+        "--preview-linger",
+        type=argument_type(parse_duration, "duration"),
+        default=5.0,
+        help="keep the preview up this long after the stream, or until a page has fetched "
+        "the final frame (default 5s)",
+    )
+    p.add_argument(
+        "--view",
+        type=argument_type(parse_view, "view"),
+        default=DEFAULT_VIEW,
+        metavar="AZ,EL",
+        help="camera azimuth,elevation of the renders in degrees, as sgi render's (default 30,20)",
+    )
     p.add_argument(
         "--datagram",
         type=argument_type(number_in(int, 256, MAX_UDP_PAYLOAD), "datagram size"),
@@ -293,12 +308,16 @@ async def run(args) -> int:
             started=request_time,
             render_size=None if args.no_render else (640, 480),
             startup_seconds=startup,
+            view_direction=tuple(view_direction(*args.view)),
         )
 
     session = ClientSession(args.model, started, max_datagram=args.datagram, deadline=args.deadline)
     client = StreamClient(session, make_writer, preview, log)
     try:
         summary = await client.run(args.server)
+        if preview is not None:
+            preview.complete()
+            await preview.linger(args.preview_linger)
     finally:
         if preview is not None:
             await preview.close()
