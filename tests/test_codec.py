@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import zlib
+
 import numpy as np
 import pytest
 from conftest import shared_mesh_path
@@ -12,7 +14,7 @@ from sgi.codec.layers import layer_vertex_signals
 from sgi.codec.metrics import compare, rms_error
 from sgi.codec.param import parameterize
 from sgi.codec.spectrum import manifold_harmonics
-from sgi.errors import ContainerError, SGIError
+from sgi.errors import CodecError, ContainerError, SGIError
 
 EPS = (0.04, 0.01)
 SGI_RES = [(64, 64), (64, 64), (128, 128)]
@@ -487,3 +489,100 @@ def test_grid_only_commands_encode_decode_and_eval(tmp_path):
     assert ev["grid_only"] and ev["d_H"] is None and ev["d_r"] is None
     assert ev["p2s_rms"] == pytest.approx(enc["p2s_rms"], rel=1e-12)
     assert ev["bytes"] == enc["layer_bytes"]
+
+
+# --------------------------------------------------------------------------- #
+# Hostile files (issue 15): sizes checked before anything is allocated
+
+
+def _flip_siz_width(codestream: bytes, bit: int) -> bytes:
+    """One bit of the SIZ Xsiz field flipped (bytes 8..11 of the codestream, T.800 A.5.1)."""
+    data = bytearray(codestream)
+    data[8 + 3 - bit // 8] ^= 1 << (bit % 8)
+    return bytes(data)
+
+
+def _write_bomb(path, container: Container, **changes) -> None:
+    """The container rewritten with ``changes`` to its sections (every CRC recomputed)."""
+    path.write_bytes(bytes(Container(container.header, {**container.sections, **changes})))
+
+
+@pytest.mark.slow
+def test_a_siz_width_flipped_behind_valid_crcs_is_refused_before_openjpeg_decodes(
+    encoded, tmp_path
+):
+    from peak_rss import run_measured, sgi_command
+
+    container = Container.parse(bytes(codec.to_container(encoded)))
+    # Bit 18 of the top layer's width: 128 becomes 262,272 pixels, 33.6 M pixels
+    # for OpenJPEG to allocate (874 MB peak before the check came first).
+    bomb = _flip_siz_width(container.sections["layer3"], 18)
+    from sgi.codec import jp2k
+
+    assert jp2k.Codestream.parse(bomb).grid.width == 128 + (1 << 18)
+    _write_bomb(tmp_path / "siz.sgi", container, layer3=bomb)
+    with pytest.raises(
+        ContainerError, match=r"layers\[2\]: codestream is 262272 x 128, header 128 x 128"
+    ):
+        codec.decode_container(Container.parse((tmp_path / "siz.sgi").read_bytes()))
+    rc, _, err, peak_mb = run_measured(
+        sgi_command("decode", tmp_path / "siz.sgi", "-o", tmp_path / "out.ply")
+    )
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and "262272 x 128" in err, err
+    assert peak_mb < 256, peak_mb
+    # The decoder on its own refuses a shape other than the one it is told to expect.
+    with pytest.raises(CodecError, match="says 262272 x 128, expected 128 x 128"):
+        jp2k.decode(bomb, shape=(128, 128))
+
+
+@pytest.mark.slow
+def test_a_zlib_bomb_of_faces_is_refused_by_the_vertex_count(encoded, tmp_path):
+    from peak_rss import run_measured, sgi_command
+
+    container = Container.parse(bytes(codec.to_container(encoded)))
+    n = container.header["mesh"]["vertices"]
+    # A closed genus-0 mesh has exactly 2 n - 4 faces (Euler: n - 3f/2 + f = 2).
+    assert container.header["mesh"]["faces"] == 2 * n - 4 == len(encoded.prepared.mesh.faces)
+    # The issue's bomb: 22.4 M zero faces (every one degenerate), the most the
+    # per-section cap let through, in a section of a few hundred kB.
+    faces = (1 << 28) // 12
+    header = {**container.header, "mesh": {**container.header["mesh"], "faces": faces}}
+    sections = {**container.sections, "faces": zlib.compress(bytes(faces * 12), 9)}
+    path = tmp_path / "faces.sgi"
+    path.write_bytes(bytes(Container(header, sections)))
+    assert path.stat().st_size < 400_000
+    rc, _, err, peak_mb = run_measured(sgi_command("decode", path, "-o", tmp_path / "out.ply"))
+    assert rc == 2 and f"{faces} faces" in err and not (tmp_path / "out.ply").exists(), err
+    assert peak_mb < 256, peak_mb
+    # Vertex counts themselves are capped, so 2 n - 4 cannot be made large instead.
+    big = {
+        **container.header,
+        "mesh": {**container.header["mesh"], "vertices": 1 << 26, "faces": (1 << 27) - 4},
+        "param": {**container.header["param"], "cylinder_vertices": (1 << 26) - 10},
+    }
+    big["param"]["removed_vertices"] = 10
+    with pytest.raises(ContainerError, match="more than the"):
+        codec.decode_container(Container(big, container.sections))
+
+
+def test_a_section_that_inflates_past_its_declared_size_stops_at_that_size():
+    from sgi.codec.container import unpack_array
+
+    # 64 MB of zeros where 12 bytes are declared: the inflater stops after 13.
+    bomb = zlib.compress(bytes(1 << 26), 9)
+    with pytest.raises(ContainerError, match="holds more than 12 bytes"):
+        unpack_array(bomb, "<i4", (1, 3), "faces")
+
+
+@pytest.mark.slow
+def test_trailing_junk_is_refused_from_the_prefix_without_reading_the_file(encoded, tmp_path):
+    from peak_rss import run_measured, sgi_command
+
+    path = tmp_path / "junk.sgi"
+    data = bytes(codec.to_container(encoded))
+    path.write_bytes(data)
+    with open(path, "r+b") as f:
+        f.truncate(len(data) + (200 << 20))  # 200 MB of (sparse) zeros after the file
+    rc, _, err, peak_mb = run_measured(sgi_command("decode", path, "-o", tmp_path / "out.ply"))
+    assert rc == 2 and "has trailing bytes" in err, err
+    assert peak_mb < 150, peak_mb  # the file was 276 MB of RSS before the check came first

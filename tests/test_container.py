@@ -188,3 +188,28 @@ def test_version_2_round_trips_and_version_1_stays_the_default(sample):
     assert data[9:] == bytes(sample)[9:]  # the version byte is the only difference
     parsed = Container.parse(data)
     assert parsed.version == 2 and parsed.sections == sample.sections
+
+
+def test_read_container_says_what_a_non_file_is_and_never_blocks_on_a_fifo(tmp_path):
+    import os
+
+    os.mkfifo(tmp_path / "pipe.sgi")  # opening it to read would block without a writer
+    (tmp_path / "dir.sgi").mkdir()
+    with pytest.raises(ContainerError, match="dir.sgi: a directory, not an .sgi file"):
+        read_container(tmp_path / "dir.sgi")
+    with pytest.raises(ContainerError, match="pipe.sgi: a FIFO, not an .sgi file"):
+        read_container(tmp_path / "pipe.sgi")
+
+
+def test_the_prefix_alone_tells_a_padded_or_truncated_file(sample):
+    from sgi.codec.container import check_prefix
+
+    data = bytes(sample)
+    version, header_len, _, payload_len = check_prefix(data[:24], len(data))
+    assert (version, 24 + header_len + payload_len) == (FORMAT_VERSION, len(data))
+    with pytest.raises(ContainerError, match=f"has trailing bytes: {len(data) + 5} bytes"):
+        check_prefix(data[:24], len(data) + 5)
+    with pytest.raises(ContainerError, match="truncated"):
+        check_prefix(data[:24], len(data) - 1)
+    with pytest.raises(ContainerError, match="shorter than the 24-byte prefix"):
+        check_prefix(data[:10], 10)

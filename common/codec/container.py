@@ -31,11 +31,11 @@ an error, not a reshape failure.
 from __future__ import annotations
 
 import os
+import stat
 import struct
 import zlib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
@@ -96,29 +96,7 @@ class Container:
     def parse(cls, data: bytes) -> Container:
         """Check and split an ``.sgi`` file; raises :class:`ContainerError` on any fault."""
         data = memoryview(bytes(data))
-        if len(data) < _PREFIX.size:
-            raise ContainerError(
-                f"file is {len(data)} bytes, shorter than the {_PREFIX.size}-byte prefix"
-            )
-        magic, version, reserved, header_len, header_crc, payload_len = _PREFIX.unpack_from(data)
-        if magic != MAGIC:
-            raise ContainerError("not an .sgi file (bad magic)")
-        if version not in SUPPORTED_VERSIONS:
-            raise ContainerError(
-                f".sgi format version {version} is not supported "
-                f"(this reader: {', '.join(map(str, SUPPORTED_VERSIONS))})"
-            )
-        if reserved != b"\0\0\0":
-            raise ContainerError("reserved prefix bytes are not zero")
-        if header_len > MAX_HEADER_BYTES:
-            raise ContainerError(f"header length {header_len} exceeds {MAX_HEADER_BYTES}")
-        expected = _PREFIX.size + header_len + payload_len
-        if len(data) != expected:
-            kind = "truncated" if len(data) < expected else "has trailing bytes"
-            raise ContainerError(
-                f"file {kind}: {len(data)} bytes, the prefix says {expected} "
-                f"({header_len} header + {payload_len} payload)"
-            )
+        version, header_len, header_crc, payload_len = check_prefix(data[: _PREFIX.size], len(data))
         header_bytes = bytes(data[_PREFIX.size : _PREFIX.size + header_len])
         if zlib.crc32(header_bytes) != header_crc:
             raise ContainerError("header CRC mismatch: the header is corrupt")
@@ -147,6 +125,40 @@ class Container:
             raise ContainerError(f"the file has no {name!r} section") from None
 
 
+def check_prefix(prefix: bytes, file_size: int) -> tuple[int, int, int, int]:
+    """``(version, header length, header CRC, payload length)`` of a file's first bytes.
+
+    ``prefix`` holds at least the first 24 bytes of a file of ``file_size``
+    bytes (fewer only when the file is shorter); every field is checked, and
+    the lengths against ``file_size``, so a reader learns that a file is
+    truncated or padded before it reads the rest.
+    """
+    if file_size < _PREFIX.size or len(prefix) < _PREFIX.size:
+        raise ContainerError(
+            f"file is {file_size} bytes, shorter than the {_PREFIX.size}-byte prefix"
+        )
+    magic, version, reserved, header_len, header_crc, payload_len = _PREFIX.unpack_from(prefix)
+    if magic != MAGIC:
+        raise ContainerError("not an .sgi file (bad magic)")
+    if version not in SUPPORTED_VERSIONS:
+        raise ContainerError(
+            f".sgi format version {version} is not supported "
+            f"(this reader: {', '.join(map(str, SUPPORTED_VERSIONS))})"
+        )
+    if reserved != b"\0\0\0":
+        raise ContainerError("reserved prefix bytes are not zero")
+    if header_len > MAX_HEADER_BYTES:
+        raise ContainerError(f"header length {header_len} exceeds {MAX_HEADER_BYTES}")
+    expected = _PREFIX.size + header_len + payload_len
+    if file_size != expected:
+        kind = "truncated" if file_size < expected else "has trailing bytes"
+        raise ContainerError(
+            f"file {kind}: {file_size} bytes, the prefix says {expected} "
+            f"({header_len} header + {payload_len} payload)"
+        )
+    return version, header_len, header_crc, payload_len
+
+
 def _section_table(table) -> list[tuple[str, int, int]]:
     if not isinstance(table, list):
         raise ContainerError("header has no section table")
@@ -169,15 +181,45 @@ def _section_table(table) -> list[tuple[str, int, int]]:
 
 
 def read_container(path: str | os.PathLike) -> Container:
-    """Read and check an ``.sgi`` file; unreadable files raise :class:`ContainerError` too."""
+    """Read and check an ``.sgi`` file; unreadable files raise :class:`ContainerError` too.
+
+    The prefix is read and its lengths checked against the file's size
+    first: a file with 200 MB of trailing junk is refused after 24 bytes
+    (it was read whole before, at 276 MB of RSS).  Only regular files are
+    read (a FIFO would block, a directory is not a model).
+    """
     try:
-        data = Path(path).read_bytes()
+        # The kind from stat before any open: opening a FIFO blocks until a writer comes.
+        mode = os.stat(path).st_mode
+        if not stat.S_ISREG(mode):
+            raise ContainerError(f"{path}: {_file_kind(mode)}, not an .sgi file")
+        with open(path, "rb") as f:
+            info = os.fstat(f.fileno())
+            try:
+                check_prefix(f.read(_PREFIX.size), info.st_size)
+            except ContainerError as exc:
+                raise ContainerError(f"{path}: {exc}") from None
+            f.seek(0)
+            data = f.read(info.st_size + 1)
     except OSError as exc:
         raise ContainerError(f"{path}: cannot read: {exc.strerror or exc}") from None
     try:
         return Container.parse(data)
     except ContainerError as exc:
         raise ContainerError(f"{path}: {exc}") from None
+
+
+def _file_kind(mode: int) -> str:
+    for test, name in (
+        (stat.S_ISDIR, "a directory"),
+        (stat.S_ISFIFO, "a FIFO"),
+        (stat.S_ISSOCK, "a socket"),
+        (stat.S_ISCHR, "a character device"),
+        (stat.S_ISBLK, "a block device"),
+    ):
+        if test(mode):
+            return name
+    return "not a regular file"
 
 
 # --------------------------------------------------------------------------- #

@@ -76,6 +76,11 @@ DEFAULT_SPLIT_STEPS = 8
 #: thin limbs (squeezed into a few pixels) far enough to fold triangles (lossless GI
 #: 512: d_H 3.7e7 with 16-bit uv, 3.19e-3 with 32-bit or exact uv, 3.25e-3 float32).
 _U_SCALE, _V_SCALE = 1 << 32, (1 << 32) - 1
+#: Decoding refuses a header that declares more vertices than this (the shared
+#: meshes have at most 35k; the decode holds about 150 bytes a vertex).
+MAX_MESH_VERTICES = 1 << 21
+#: A layer's width and height at most: what ``sgi encode --res`` accepts.
+MAX_LAYER_SIDE = 8192
 
 
 def quantize_uv(vertex_uv: np.ndarray) -> np.ndarray:
@@ -532,6 +537,14 @@ def read_layout(container: Container) -> tuple[Layout, Normalization]:
     r = header_get(param, "removed_vertices", int, "param")
     if not (4 <= n and 4 <= f and n_cut >= 3 and r >= 0 and n_cut + r == n):
         raise ContainerError(f"inconsistent counts: {n} vertices = {n_cut} + {r}, {f} faces")
+    # Every count is checked before any section is inflated: a few hundred kB
+    # of zeros once declared 22.4 M faces and decoded at 1.5 GB.
+    if n > MAX_MESH_VERTICES:
+        raise ContainerError(f"{n} vertices, more than the {MAX_MESH_VERTICES} a model may have")
+    if f != 2 * n - 4:
+        raise ContainerError(
+            f"{f} faces for {n} vertices: a closed genus-0 mesh has 2 n - 4 = {2 * n - 4}"
+        )
     if not (math.isfinite(scale) and scale > 0):
         raise ContainerError(f"normalization scale must be positive, got {scale}")
     faces = unpack_array(container.section("faces"), "<i4", (f, 3), "faces").astype(np.int64)
@@ -546,6 +559,38 @@ def read_layout(container: Container) -> tuple[Layout, Normalization]:
         raise ContainerError("vertex v coordinates exceed 1")
     norm = Normalization(tuple(float(c) for c in center), float(scale))
     return Layout(n, faces, removed, kept, dequantize_uv(uv)), norm
+
+
+def _layer_entry(container: Container, k: int, entry) -> tuple[int, int, dict, bytes]:
+    """``(width, height, ranges, codestream)`` of layer ``k``, every size checked.
+
+    The codestream's own image size (its SIZ marker) must be the header's:
+    :func:`sgi.codec.jp2k.decode` would otherwise allocate what a damaged SIZ says.
+    """
+    where = f"layers[{k}]"
+    if not isinstance(entry, dict):
+        raise ContainerError(f"{where} must be a map")
+    w = header_get(entry, "width", int, where)
+    hh = header_get(entry, "height", int, where)
+    nbytes = header_get(entry, "bytes", int, where)
+    if not (2 <= w <= MAX_LAYER_SIDE and 2 <= hh <= MAX_LAYER_SIDE):
+        raise ContainerError(f"{where}: resolution {w} x {hh} out of range")
+    ranges = {
+        "min": _float_list(header_get(entry, "min", list, where), 3, f"{where}.min"),
+        "max": _float_list(header_get(entry, "max", list, where), 3, f"{where}.max"),
+    }
+    if np.any(ranges["max"] < ranges["min"]):
+        raise ContainerError(f"{where}: range max below min")
+    codestream = container.section(f"layer{k + 1}")
+    if len(codestream) != nbytes:
+        raise ContainerError(f"{where}: {len(codestream)} codestream bytes, header {nbytes}")
+    if codestream:
+        grid = jp2k.Codestream.parse(codestream).grid
+        if (grid.width, grid.height) != (w, hh):
+            raise ContainerError(
+                f"{where}: codestream is {grid.width} x {grid.height}, header {w} x {hh}"
+            )
+    return w, hh, ranges, codestream
 
 
 def decode_container(container: Container, upto_layer: int | None = None) -> DecodedModel:
@@ -575,6 +620,7 @@ def decode_container(container: Container, upto_layer: int | None = None) -> Dec
         upto_layer = n_layers
     if not 1 <= upto_layer <= n_layers:
         raise ContainerError(f"--upto-layer must be in 1..{n_layers}, got {upto_layer}")
+    layers = [_layer_entry(container, k, entry) for k, entry in enumerate(entries)]
     if layout is not None:
         r = len(layout.removed)
         removed_q = unpack_array(
@@ -582,33 +628,13 @@ def decode_container(container: Container, upto_layer: int | None = None) -> Dec
         )
     images: list[np.ndarray | None] = []
     removed_values = []
-    for k, entry in enumerate(entries):
-        where = f"layers[{k}]"
-        if not isinstance(entry, dict):
-            raise ContainerError(f"{where} must be a map")
-        w = header_get(entry, "width", int, where)
-        hh = header_get(entry, "height", int, where)
-        nbytes = header_get(entry, "bytes", int, where)
-        if not (2 <= w <= 16384 and 2 <= hh <= 16384):
-            raise ContainerError(f"{where}: resolution {w} x {hh} out of range")
-        ranges = {
-            "min": _float_list(header_get(entry, "min", list, where), 3, f"{where}.min"),
-            "max": _float_list(header_get(entry, "max", list, where), 3, f"{where}.max"),
-        }
-        if np.any(ranges["max"] < ranges["min"]):
-            raise ContainerError(f"{where}: range max below min")
-        codestream = container.section(f"layer{k + 1}")
-        if len(codestream) != nbytes:
-            raise ContainerError(f"{where}: {len(codestream)} codestream bytes, header {nbytes}")
+    for k, (w, hh, ranges, codestream) in enumerate(layers):
         if layout is not None:
             removed_values.append(dequantize(removed_q[k][None], ranges)[0])
-        if k >= upto_layer or nbytes == 0:
+        if k >= upto_layer or not codestream:
             images.append(None)
             continue
-        pixels = jp2k.decode(codestream)
-        if pixels.shape != (hh, w, 3):
-            raise ContainerError(f"{where}: codestream is {pixels.shape}, header {hh} x {w}")
-        images.append(dequantize(pixels, ranges))
+        images.append(dequantize(jp2k.decode(codestream, shape=(hh, w)), ranges))
     if images[0] is None:
         raise ContainerError("the first layer is empty")
     if layout is None:

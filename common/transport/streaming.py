@@ -863,7 +863,7 @@ def _decode_concealed(
             slices_missing += n_tiles
             continue
         spliced = jp2k.splice_slices(units[header_id], [units[u] for u in present])
-        decoded_pixels = jp2k.decode(spliced.codestream)
+        decoded_pixels = jp2k.decode(spliced.codestream, shape=(entry["height"], entry["width"]))
         if decoded_pixels.shape != (entry["height"], entry["width"], 3):
             raise ContainerError(f"layer {k + 1}: decoded {decoded_pixels.shape}")
         image = dequantize(decoded_pixels, ranges)

@@ -30,6 +30,10 @@ from sgi.codec.constants import JP2K_MAX_RESOLUTIONS
 from sgi.codec.jp2k.codestream import Codestream
 from sgi.errors import CodecError
 
+#: The largest image :func:`decode` hands to OpenJPEG: ``sgi encode``'s largest
+#: layer, 8192 x 8192 (OpenJPEG holds 4 bytes a sample while it decodes).
+MAX_DECODE_PIXELS = 8192 * 8192
+
 
 def check_uint16_image(image: np.ndarray) -> np.ndarray:
     image = np.asarray(image)
@@ -141,18 +145,34 @@ def encode_with_cratios(
     return codestream
 
 
-def decode(codestream: bytes, quality_layers: int | None = None) -> np.ndarray:
+def decode(
+    codestream: bytes, quality_layers: int | None = None, shape: tuple[int, int] | None = None
+) -> np.ndarray:
     """Decode a codestream to ``(h, w, 3) uint16``.
 
     ``quality_layers`` decodes only the first that many quality layers (None: all).
-    The codestream is parsed (and so validated) by this module first; tiles
+    ``shape`` is the ``(h, w)`` the caller expects (from its own header).
+    The codestream is parsed (and so validated) by this module first, and
+    the image size its SIZ marker declares is checked against ``shape`` and
+    :data:`MAX_DECODE_PIXELS` before OpenJPEG allocates anything: one bit
+    flipped in a width behind valid CRCs made it allocate 3.35 GB.  Tiles
     with no tile-part decode as zeros.
     """
     import glymur
 
     parsed = Codestream.parse(codestream)
-    if parsed.grid.components != 3 or any(d != 16 or s for d, s in parsed.grid.depths):
-        raise CodecError(f"expected 3 unsigned 16-bit components, got {parsed.grid.depths}")
+    grid = parsed.grid
+    if shape is not None and (grid.height, grid.width) != tuple(shape):
+        raise CodecError(
+            f"the codestream says {grid.width} x {grid.height}, expected {shape[1]} x {shape[0]}"
+        )
+    if grid.width * grid.height > MAX_DECODE_PIXELS:
+        raise CodecError(
+            f"the codestream says {grid.width} x {grid.height}, more than the "
+            f"{MAX_DECODE_PIXELS} pixels of the largest layer `sgi encode` writes"
+        )
+    if grid.components != 3 or any(d != 16 or s for d, s in grid.depths):
+        raise CodecError(f"expected 3 unsigned 16-bit components, got {grid.depths}")
     if quality_layers is not None and quality_layers < 1:
         raise CodecError(f"quality layers to decode must be >= 1, got {quality_layers}")
     with tempfile.TemporaryDirectory(prefix="sgi-jp2k-") as scratch:
