@@ -120,6 +120,35 @@ def _gap_point(vals, low, high):
     return float(points[j] + gaps[j] / 2), float(gaps[j])
 
 
+def _resume(K, M, initial, m, values, vectors) -> tuple[int, float]:
+    """Copy the proved part of earlier eigenpairs; ``(count, start)`` to go on from.
+
+    The first ``min(c, m)`` pairs are taken outright when they are all that is
+    wanted.  Otherwise the pairs below a gap point g in their top quarter
+    are kept when ``count_below(g)`` equals their number (Sylvester), so no
+    eigenvalue below g is missing; else none are kept.
+    """
+    old_values, old_vectors = initial
+    c = len(old_values)
+    if c >= m:
+        values[:] = old_values[:m]
+        vectors[:] = old_vectors[:, :m]
+        return m, float("inf")
+    if c < 8:
+        return 0, -np.inf
+    top = old_values[c - max(c // 4, 4) :]
+    end, _ = _gap_point(top, float(top[0]), float(top[-1]))
+    keep = int(np.count_nonzero(old_values < end))
+    try:
+        if count_below(K, M, end) != keep:
+            return 0, -np.inf
+    except SpectrumError:
+        return 0, -np.inf
+    values[:keep] = old_values[:keep]
+    vectors[:, :keep] = old_vectors[:, :keep]
+    return keep, end
+
+
 def banded_eigenpairs(
     K: sp.spmatrix,
     mass: np.ndarray,
@@ -129,6 +158,7 @@ def banded_eigenpairs(
     tol: float = DEFAULT_TOL,
     progress=None,
     seed: int = 0,
+    initial: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, list[BandStats]]:
     """The m smallest eigenpairs of ``K x = lambda diag(mass) x``.
 
@@ -140,6 +170,10 @@ def banded_eigenpairs(
     band : eigenpairs requested per shift.
     tol : ARPACK's relative tolerance for a band's first try.
     progress : optional callable ``progress(done, total, detail)``.
+    initial : ``(values (c,), vectors (n, c))``, the first c eigenpairs from
+        an earlier solve (a cache).  They are kept up to a gap point among
+        their top quarter whose inertia count agrees, and the bands go on
+        from there; a count that disagrees discards them.
 
     Returns
     -------
@@ -172,6 +206,14 @@ def banded_eigenpairs(
     # whose first non-zero eigenvalue is of order 10.
     sigma = -1e-3
     k = band_size(m + 8)
+    if initial is not None:
+        count, start = _resume(K, M, initial, m, values, vectors)
+        if count >= m:
+            return values, vectors, stats
+        if count:
+            k = band_size(int(1.3 * (m - count)) + 8)
+            density = max(count - 1, 1) / max(values[count - 1] - values[0], 1e-300)
+            sigma = start + 0.4 * k / density
     tries = 0
     band_start = time.perf_counter()
     while count < m:

@@ -33,33 +33,46 @@ from dataclasses import dataclass
 import numpy as np
 
 from sgi.codec.geometry_image import resample, sample_bilinear
+from sgi.codec.lowpass import LowPassReconstruction, check_tolerances
 from sgi.codec.param import Parameterization
 from sgi.codec.quantize import QUANT_MAX, channel_range, dequantize, quantize_values, range_header
 from sgi.codec.spectrum import HarmonicBasis, eigenfunctions_for_tolerances, residual_norms
 from sgi.errors import SpectrumError
 
+#: Where the layers take their low-pass reconstructions M_i from: the exact
+#: manifold-harmonic basis (the paper's definition, truncated at m_i), or a
+#: polynomial filter's reconstructions at the tolerances
+#: (:mod:`sgi.codec.lowpass`, no eigenvectors).
+LowPassSource = HarmonicBasis | LowPassReconstruction
+
 
 def eigenfunction_counts(
-    basis: HarmonicBasis, signal: np.ndarray, tolerances: Sequence[float]
+    basis: LowPassSource, signal: np.ndarray, tolerances: Sequence[float]
 ) -> list[int]:
     """m_1..m_{l-1} for decreasing tolerances, by the tolerance rule of section 3.3.
 
     Parameters
     ----------
-    basis : the harmonics of the mesh (unit-cube units).
+    basis : the harmonics of the mesh (unit-cube units), or the filtered
+        reconstructions of ``signal`` at these tolerances (their counts are
+        the eigenvalues below each cutoff).
     signal : (n, 3) float64, the unit-cube vertices.
     tolerances : l - 1 strictly decreasing positive floats.
 
     Raises
     ------
     SpectrumError
-        When the tolerances do not decrease, or the basis is too small to reach one.
+        When the tolerances do not decrease, the basis is too small to reach
+        one, or the filtered reconstructions are of other tolerances.
     """
-    eps = [float(e) for e in tolerances]
-    if any(not (np.isfinite(e) and e > 0) for e in eps):
-        raise SpectrumError(f"tolerances must be positive and finite, got {eps}")
-    if any(b >= a for a, b in zip(eps, eps[1:], strict=False)):
-        raise SpectrumError(f"tolerances must decrease from layer to layer, got {eps}")
+    eps = check_tolerances(tolerances)
+    if isinstance(basis, LowPassReconstruction):
+        if basis.tolerances != eps or basis.reconstructions.shape[1:] != np.shape(signal):
+            raise SpectrumError(
+                f"the filtered reconstructions are for eps {basis.tolerances} of "
+                f"{basis.reconstructions.shape[1]} vertices, not {eps} of {len(signal)}"
+            )
+        return list(basis.counts)
     norms = residual_norms(basis, signal)
     counts = eigenfunctions_for_tolerances(norms[:, 0], eps)
     for e, m in zip(eps, counts, strict=True):
@@ -72,14 +85,17 @@ def eigenfunction_counts(
 
 
 def layer_vertex_signals(
-    signal: np.ndarray, basis: HarmonicBasis | None, counts: Sequence[int]
+    signal: np.ndarray, basis: LowPassSource | None, counts: Sequence[int]
 ) -> np.ndarray:
     """The per-vertex layer signals SGI_1..SGI_l, ``(l, n, 3) float64``.
 
     ``signal : (n, 3)`` is M; ``counts`` are m_1..m_{l-1} (non-decreasing),
     l = len(counts) + 1.  With no counts the one layer is M itself (the
-    conventional geometry image) and ``basis`` may be None.  The layers sum
-    to ``signal`` exactly up to rounding: the last one is ``M - M_{l-1}``.
+    conventional geometry image) and ``basis`` may be None.  With an exact
+    basis M_i is the reconstruction from its first m_i functions; with
+    filtered reconstructions, M_i is theirs (``counts`` must be their
+    counts).  The layers sum to ``signal`` exactly up to rounding: the last
+    one is ``M - M_{l-1}``.
     """
     signal = np.asarray(signal, dtype=np.float64)
     counts = [int(m) for m in counts]
@@ -87,11 +103,16 @@ def layer_vertex_signals(
         raise SpectrumError(f"eigenfunction counts must not decrease, got {counts}")
     if not counts:
         return signal[None].copy()
-    if basis is None or counts[-1] > basis.size or counts[0] < 1:
-        size = None if basis is None else basis.size
-        raise SpectrumError(f"counts {counts} need 1..{size} eigenfunctions")
-    coefficients = basis.transform(signal)
-    cumulative = [basis.reconstruct(coefficients, m) for m in counts] + [signal]
+    if isinstance(basis, LowPassReconstruction):
+        if counts != list(basis.counts):
+            raise SpectrumError(f"counts {counts} are not the filter's {basis.counts}")
+        cumulative = [*basis.reconstructions, signal]
+    else:
+        if basis is None or counts[-1] > basis.size or counts[0] < 1:
+            size = None if basis is None else basis.size
+            raise SpectrumError(f"counts {counts} need 1..{size} eigenfunctions")
+        coefficients = basis.transform(signal)
+        cumulative = [basis.reconstruct(coefficients, m) for m in counts] + [signal]
     layers = [cumulative[0]] + [b - a for a, b in zip(cumulative, cumulative[1:], strict=False)]
     return np.stack(layers)
 

@@ -17,8 +17,10 @@ from __future__ import annotations
 
 import hashlib
 import io
+import math
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,6 +37,11 @@ CACHE_FORMAT = 1
 #: Up to this many vertices a dense solve of all n pairs is cheaper than
 #: shift-invert bands (spot, 2930 vertices, m = 1200: 16 s dense, 79 s banded).
 DENSE_LIMIT = 4000
+#: ``m_max="auto"``: the solve asks for the predicted count times this, plus
+#: :data:`AUTO_MARGIN`, and grows by :data:`AUTO_GROWTH` while a tolerance is
+#: not met.  (Spot at eps 0.04 / 0.01 / 0.0075: the filter's cutoffs count
+#: 73 / 1200 / 1952 eigenvalues below them against the exact 72 / 1109 / 1920.)
+AUTO_FACTOR, AUTO_MARGIN, AUTO_GROWTH = 1.1, 16, 1.3
 
 
 @dataclass(frozen=True)
@@ -137,13 +144,18 @@ def _cache_key(mesh: Mesh, mass: str) -> str:
     return h.hexdigest()[:32]
 
 
-def _load_cached(path: Path, m: int, n: int):
+def _load_cached(path: Path, m: int, n: int, *, partial: bool = False):
+    """``(values, vectors, mass)`` of the first m cached pairs, or None.
+
+    With ``partial``, an entry with fewer than m pairs is returned whole (the
+    banded solver goes on from it); without, it is a miss.
+    """
     try:
         with np.load(path) as data:
             values, vectors, mass = data["values"], data["vectors"], data["mass"]
     except (OSError, ValueError, KeyError):
         return None  # a missing or damaged entry is just a miss
-    if vectors.shape[0] != n or len(values) < m:
+    if vectors.shape[0] != n or (len(values) < m and not partial):
         return None
     return values[:m].copy(), np.ascontiguousarray(vectors[:, :m]), mass
 
@@ -163,12 +175,14 @@ def solve_harmonics(
     mass: str = "barycentric",
     band: int = eigen.DEFAULT_BAND,
     progress=None,
+    initial: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Solve for the first m harmonics of ``(vertices, faces)``, no cache.
 
     Returns ``values (m,)``, ``vectors (n, m)`` and ``mass (n,)``.  Meshes
     below :data:`DENSE_LIMIT` vertices are solved densely, the rest band by
-    band (:func:`common.eigen.banded_eigenpairs`).
+    band (:func:`common.eigen.banded_eigenpairs`), going on from ``initial``
+    pairs of an earlier solve when given.
     """
     if mass not in MASS_KINDS:
         raise SpectrumError(f"mass must be one of {', '.join(MASS_KINDS)}, not {mass!r}")
@@ -192,7 +206,9 @@ def solve_harmonics(
         if progress is not None:
             progress(m, m, f"{m}/{m} eigenpairs (dense)")
     else:
-        values, vectors, _ = eigen.banded_eigenpairs(K, areas, m, band=band, progress=progress)
+        values, vectors, _ = eigen.banded_eigenpairs(
+            K, areas, m, band=band, progress=progress, initial=initial
+        )
     return values, vectors, areas
 
 
@@ -208,18 +224,25 @@ def manifold_harmonics(
     """The first m harmonics of ``mesh`` in unit-cube units, cached on disk.
 
     The cache is keyed by the mesh's vertices and faces and the mass kind; an
-    entry with at least m functions serves any smaller m.
+    entry with at least m functions serves any smaller m, and a smaller one
+    is where the banded solve starts from (its pairs are kept, not solved
+    again; the entry is then replaced by the larger basis).
     """
     path = Path(cache_dir or default_cache_dir()) / f"{_cache_key(mesh, mass)}.npz"
+    initial = None
     if use_cache:
-        hit = _load_cached(path, m, mesh.n_vertices)
-        if hit is not None:
+        hit = _load_cached(path, m, mesh.n_vertices, partial=True)
+        if hit is not None and len(hit[0]) >= m:
             if progress is not None:
                 progress(m, m, f"{m} eigenpairs from cache")
             return HarmonicBasis(*hit, cached=True)
+        if hit is not None and mesh.n_vertices > DENSE_LIMIT:
+            initial = hit[:2]
+            if progress is not None:
+                progress(len(hit[0]), m, f"{len(hit[0])} eigenpairs from cache, solving on")
     start = time.perf_counter()
     values, vectors, areas = solve_harmonics(
-        mesh.unit_vertices, mesh.faces, m, mass=mass, progress=progress
+        mesh.unit_vertices, mesh.faces, m, mass=mass, progress=progress, initial=initial
     )
     seconds = time.perf_counter() - start
     if use_cache:
@@ -228,6 +251,109 @@ def manifold_harmonics(
         except OSError:
             pass  # a read-only cache costs a re-solve next time, nothing more
     return HarmonicBasis(values, vectors, areas, solve_seconds=seconds)
+
+
+# --------------------------------------------------------------------------- #
+# How many: m_max "auto"
+
+
+def weyl_count(cutoff: float, area: float) -> float:
+    """Weyl's law on a closed surface: about ``area * lambda / (4 pi)`` eigenvalues below lambda."""
+    return area * cutoff / (4.0 * math.pi)
+
+
+def memory_limit() -> int:
+    """Bytes an eigenbasis may take: half the machine's physical memory."""
+    try:
+        return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE") // 2
+    except (ValueError, OSError, AttributeError):
+        return 8 << 30
+
+
+def basis_bytes(n: int, m: int, band: int = eigen.DEFAULT_BAND) -> int:
+    """Peak bytes of solving and caching m pairs of an n-vertex mesh (estimate).
+
+    The n x m result, its copy in the cache file's buffer (half again: the
+    measured 2.76 GB peak at n = 140k, m = 2000 is 1.23 n m doubles), and
+    one band's Krylov basis of n x 2 band; dense meshes hold n x n thrice.
+    """
+    if n <= DENSE_LIMIT:
+        return 3 * 8 * n * n
+    return int(8 * n * (1.5 * m + 2 * band))
+
+
+def _check_memory(n: int, m: int, limit: int, why: str) -> None:
+    need = basis_bytes(n, m)
+    if need > limit:
+        raise SpectrumError(
+            f"{why} needs about {m} eigenfunctions of {n} vertices, {need / 2**30:.1f} GiB, "
+            f"over the {limit / 2**30:.1f} GiB limit; the filtered layers need no basis"
+        )
+
+
+def harmonics_for_tolerances(
+    mesh: Mesh,
+    tolerances: Sequence[float],
+    *,
+    m_max: int | None = None,
+    mass: str = "barycentric",
+    cache_dir: str | os.PathLike | None = None,
+    use_cache: bool = True,
+    max_bytes: int | None = None,
+    progress=None,
+) -> HarmonicBasis:
+    """An exact basis large enough for every tolerance (``m_max`` None: "auto").
+
+    Up to :data:`DENSE_LIMIT` vertices all n harmonics (one dense solve).
+    Above it, before any eigen-solve, the polynomial filter
+    (:mod:`sgi.codec.lowpass`, seconds) finds the cutoff of the smallest eps;
+    the eigenvalues below it (Sylvester) and Weyl's law there predict m, and
+    a prediction over ``max_bytes`` (default :func:`memory_limit`) is refused
+    at once.  The basis then grows by :data:`AUTO_GROWTH` from the pairs
+    already solved or cached until the tolerance rule meets every eps.  An
+    integer ``m_max`` solves exactly that many (the rule may then fail).
+    """
+    from sgi.codec.lowpass import check_tolerances, low_pass_to_tolerances
+
+    eps = check_tolerances(tolerances)
+    n = mesh.n_vertices
+    limit = memory_limit() if max_bytes is None else int(max_bytes)
+    kwargs = dict(mass=mass, cache_dir=cache_dir, use_cache=use_cache, progress=progress)
+    if m_max is not None:
+        if not 1 <= m_max <= n:
+            raise SpectrumError(f"m_max must be 1..{n}, not {m_max}")
+        _check_memory(n, m_max, limit, f"m_max {m_max}")
+        return manifold_harmonics(mesh, int(m_max), **kwargs)
+    if n <= DENSE_LIMIT:
+        _check_memory(n, n, limit, "a dense solve")
+        return manifold_harmonics(mesh, n, **kwargs)
+    if not eps:
+        return manifold_harmonics(mesh, 1, **kwargs)
+    V = mesh.unit_vertices
+    K = stiffness_matrix(V, mesh.faces)
+    areas = vertex_areas(V, mesh.faces, mass)
+    found = low_pass_to_tolerances(K, areas, V, eps[-1:])
+    cutoff = float(found.cutoffs[0])
+    weyl = weyl_count(cutoff, float(areas.sum()))
+    predicted = max(found.counts[0], math.ceil(weyl))
+    m = min(math.ceil(AUTO_FACTOR * predicted) + AUTO_MARGIN, n - 1)
+    if progress is not None:
+        progress(
+            0,
+            m,
+            f"eps {eps[-1]:g}: cutoff {cutoff:.4g}, {found.counts[0]} eigenvalues below it "
+            f"(Weyl's law: {weyl:.0f}); solving for {m}",
+        )
+    _check_memory(n, m, limit, f"eps {eps[-1]:g}")
+    while True:
+        basis = manifold_harmonics(mesh, m, **kwargs)
+        norms = residual_norms(basis, V)
+        if all(c is not None for c in eigenfunctions_for_tolerances(norms[:, 0], eps)):
+            return basis
+        if m >= n - 1:
+            raise SpectrumError(f"eps {eps[-1]:g} is not reached even with {m} eigenfunctions")
+        m = min(math.ceil(AUTO_GROWTH * m), n - 1)
+        _check_memory(n, m, limit, f"eps {eps[-1]:g} (not met with {basis.size})")
 
 
 def spectrum_report(mesh: Mesh, basis: HarmonicBasis, tolerances) -> dict:
