@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
+import os
+import signal
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import pytest
 
@@ -105,3 +110,102 @@ def test_demo_whose_server_cannot_start_fails_in_one_line_naming_the_servers_log
     assert error.endswith(f"before it was listening; see {log}")
     assert log.read_text().strip()  # the server said why
     assert (out / "logs" / "server.stdout").read_text() == ""
+
+
+def test_demo_checks_rate_and_preview_port_before_anything_starts(tmp_path):
+    import socket
+
+    out = tmp_path / "demo"
+    proc = _sgi("demo", "--out", str(out), "--rate", "fast", timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.strip().splitlines() == [
+        "sgi demo: error: not a bit rate: 'fast' (examples: 2Mbit, 500kbit, 1Mbps)"
+    ]
+    assert not out.exists()
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        proc = _sgi("demo", "--out", str(out), "--preview-port", str(port), timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    (line,) = proc.stderr.strip().splitlines()
+    assert line.startswith(f"sgi demo: error: --preview-port {port}: cannot listen on 127.0.0.1:")
+    assert not out.exists()
+
+
+def _descendants(pid: int) -> set[int]:
+    """Every process below ``pid``, from /proc's children lists."""
+    found, todo = set(), [pid]
+    while todo:
+        parent = todo.pop()
+        for task in Path(f"/proc/{parent}/task").glob("*"):
+            with contextlib.suppress(OSError):
+                for child in map(int, (task / "children").read_text().split()):
+                    if child not in found:
+                        found.add(child)
+                        todo.append(child)
+    return found
+
+
+def _alive(pid: int) -> bool:
+    with contextlib.suppress(OSError):
+        return Path(f"/proc/{pid}/stat").read_text().split(") ")[1][0] != "Z"
+    return False
+
+
+@pytest.mark.slow
+def test_sigterm_ends_the_demo_and_every_child_at_once(tmp_path):
+    # Issue #16: the server and its encode child ran on for about 45 s, and the
+    # demo ended in a BrokenPipeError traceback.  An empty cache makes the server
+    # encode, so the signal arrives while the encode child works.
+    env = {**os.environ, "SGI_CACHE_DIR": str(tmp_path / "cache")}
+    argv = [sys.executable, "-m", "sgi.tools.cli", "demo", "--out", str(tmp_path / "demo")]
+    proc = subprocess.Popen(argv, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        deadline = time.monotonic() + 60
+        children: set[int] = set()
+        while len(children) < 2 and time.monotonic() < deadline:  # the server and its encode
+            time.sleep(0.1)
+            children = _descendants(proc.pid)
+        assert len(children) >= 2, "the server did not start its encode"
+        proc.send_signal(signal.SIGTERM)
+        t0 = time.monotonic()
+        status = proc.wait(30)
+        stderr = proc.stderr.read()
+        ended_in = time.monotonic() - t0
+    finally:
+        proc.kill()
+    gone = time.monotonic() + 10
+    while any(map(_alive, children)) and time.monotonic() < gone:
+        time.sleep(0.05)
+    assert not [pid for pid in children if _alive(pid)]
+    assert status == 143 and "Traceback" not in stderr, stderr
+    assert stderr.strip().splitlines()[-1] == "sgi demo: stopped (SIGTERM); every child ended"
+    print(f"demo and {len(children)} children ended {ended_in:.1f} s after SIGTERM")
+
+
+@pytest.mark.slow
+def test_the_default_demo_loses_packets_refines_in_steps_and_starts_clean(tmp_path):
+    out = tmp_path / "demo"
+    (out / "logs").mkdir(parents=True)
+    stale = ["refine-07.png", "refine-07.ply", "contact.png", "logs/old.log", "summary.json"]
+    for name in stale:
+        (out / name).write_text("from an earlier run")
+    (out / "notes.txt").write_text("the user's own")
+    proc = _sgi("demo", "--out", str(out), "--preview-linger", "0s")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    lines = proc.stdout.splitlines()
+    assert lines[0].startswith("preview: http://127.0.0.1:")
+    summary = json.loads((out / "summary.json").read_text())
+    down = json.loads((out / "netem.json").read_text())["to_client"]
+    # Loss really happens at the default 5 %, near the nominal rate, and is repaired.
+    assert summary["packets_lost"] > 0 and 0.025 <= down["loss_rate"] <= 0.1
+    assert summary["layers_complete"] == summary["layers_total"] == 3
+    records = [json.loads(line) for line in (out / "progress.jsonl").read_text().splitlines()]
+    assert [r["layers_complete"] for r in records] == [1, 2, 3]
+    assert sum(line.startswith("  refinement ") for line in lines) == 3
+    renders = sorted(p.name for p in out.glob("refine-*.png"))
+    assert renders == ["refine-01.png", "refine-02.png", "refine-03.png"]
+    assert not (out / "refine-07.ply").exists() and not (out / "logs" / "old.log").exists()
+    assert (out / "notes.txt").read_text() == "the user's own"
+    assert (out / "contact.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

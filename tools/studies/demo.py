@@ -1,29 +1,66 @@
 """``sgi demo``: the streaming system on loopback, server, lossy proxy and client.
 
 Starts ``sgi-server`` on the bundled model (or MESH), ``sgi-netem`` in front of
-it at 5 % Gilbert-Elliott loss (mean burst 2, seeded), and one ``sgi-client``
-through the proxy, as three processes on 127.0.0.1; when the client is done,
+it at 5 % Gilbert-Elliott loss (mean burst 2, seeded) and one ``sgi-client``
+through the proxy, as three processes on 127.0.0.1, with the client's live
+preview on a free port (its URL printed first); when the client is done,
 stops the other two and leaves in --out the client's renders, meshes,
-``progress.jsonl`` and ``summary.json``, the proxy's statistics and every
-process's log.
+``progress.jsonl`` and ``summary.json``, the proxy's statistics, a contact
+sheet of the refinements (``contact.png``) and every process's log, and prints
+a summary on stdout.
+
+What it is set up to show (measured on Spot):
+
+- Refinement in steps: the model is encoded at 12 bits per top-layer pixel
+  (:data:`DEMO_BPP`; at the server's 1 bpp the split search codes only the
+  base layer) in FEC blocks of 8 packets (:data:`DEMO_BLOCK_PACKETS`), so
+  its three layers travel in separate blocks and each is decoded on its own.
+- Loss that happens: about 80 packets at 200 kbit/s over about 4 s; with the
+  proxy's seed 2 at 5 % its measured downstream loss is near the nominal one
+  (with seed 1 it lost none of 51 packets of the 4-bpp stream the demo used to send).
+
+Its children are its own: SIGINT or SIGTERM stops every process it started
+(the server's encode child with it), and a run first removes what an earlier
+run left in --out.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
-import shutil
+import signal
+import socket
 import sys
 from pathlib import Path
 
 from sgi.codec.mesh import DEFAULT_MESH
 from sgi.errors import SGIError
-from sgi.files import check_output_dir
-from sgi.quantities import parse_duration
+from sgi.files import check_output_dir, write_atomic
+from sgi.quantities import parse_duration, parse_rate
 from sgi.tools import launch
 from sgi.tools.studies.sweep import resolve_model
 
-#: Seconds the client may run past its --deadline before it is stopped.
+#: Seconds the client may run past its --deadline (and the preview's linger) before it is stopped.
 CLIENT_TIMEOUT_MARGIN = 120.0
+#: Budget of the served model: bits per top-layer pixel (three layers on Spot).
+DEMO_BPP = 12.0
+#: Packets per FEC block: small, so each layer is recovered on its own.
+DEMO_BLOCK_PACKETS = 8
+#: Seconds a child gets for each of SIGINT and SIGTERM when the demo is stopped.
+STOP_GRACE_ON_SIGNAL = 2.0
+#: What a run of the demo writes in --out, removed before the next run writes.
+RUN_FILES = (
+    "refine-*.png",
+    "refine-*.ply",
+    "refine-*.glb",
+    "latest.png",
+    "progress.jsonl",
+    "summary.json",
+    "netem.json",
+    "contact.png",
+    "logs/*.log",
+    "logs/*.stdout",
+)
 
 
 def register(sub) -> None:
@@ -33,31 +70,81 @@ def register(sub) -> None:
         description=(
             "Run sgi-server on MESH (default: the bundled Spot), sgi-netem in front of it at "
             "--loss (Gilbert-Elliott, mean burst --burst, seeded) and sgi-client through the "
-            "proxy, as processes on 127.0.0.1. Leaves the client's refine-NN.png/.ply/.glb, "
-            "progress.jsonl and summary.json, the proxy's statistics (netem.json) and the logs "
-            "in --out, and prints where they are."
+            "proxy, as processes on 127.0.0.1, with the client's live preview (its URL is "
+            "printed first). Leaves the client's refine-NN.png/.ply/.glb, progress.jsonl and "
+            "summary.json, the proxy's statistics (netem.json), a contact sheet (contact.png) "
+            "and the logs in --out, and prints a summary."
         ),
     )
     p.add_argument("mesh", nargs="?", default=str(DEFAULT_MESH), help="mesh (default: Spot)")
     p.add_argument("--out", default="out/demo", metavar="DIR", help="output (default out/demo)")
     p.add_argument("--loss", type=float, default=0.05, help="proxy loss rate (default 0.05)")
     p.add_argument("--burst", type=float, default=2.0, help="mean loss burst (default 2)")
-    p.add_argument("--seed", type=int, default=1, help="proxy seed (default 1)")
-    p.add_argument("--rate", default="2Mbit", help="server rate per client (default 2Mbit)")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=2,
+        help="proxy seed (default 2: on Spot the measured loss is near the nominal 5 %%)",
+    )
+    p.add_argument(
+        "--rate",
+        default="200kbit",
+        help="server rate per client, e.g. 200kbit, 2Mbit (default 200kbit: about 4 s of "
+        "stream, so each refinement can be watched)",
+    )
     p.add_argument(
         "--bpp",
         type=float,
-        default=4.0,
-        help="budget of the served model, layer bits per top-layer pixel (default 4: on Spot "
-        "at the server's 64/64/128 layers the split search then keeps all three layers; at 1 "
-        "bpp it codes only the base)",
+        default=DEMO_BPP,
+        help=f"budget of the served model, layer bits per top-layer pixel (default {DEMO_BPP:g}:"
+        " on Spot at the server's 64/64/128 layers the split search then keeps all three "
+        "layers; at 1 bpp it codes only the base)",
     )
-    p.add_argument("--deadline", default="10s", help="client deadline (default 10s)")
+    p.add_argument("--deadline", default="30s", help="client deadline (default 30s)")
     p.add_argument(
-        "--preview-port", type=int, help="also serve the client's live preview on this port"
+        "--preview-port",
+        type=int,
+        default=0,
+        help="port of the client's live preview (default 0: a free one)",
     )
-    p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+    p.add_argument("--no-preview", action="store_true", help="no live preview")
+    p.add_argument(
+        "--preview-linger",
+        default="5s",
+        help="keep the preview up this long after the stream, or until a page has shown the "
+        "final frame (default 5s)",
+    )
+    p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
     p.set_defaults(func=run)
+
+
+def _free_preview_port(port: int) -> int:
+    """``port``, or a free one for 0, checked bindable on 127.0.0.1 before anything starts."""
+    if not 0 <= port <= 65535:
+        raise SGIError(f"--preview-port must be 0..65535, got {port}")
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        try:
+            probe.bind(("127.0.0.1", port))
+        except OSError as exc:
+            raise SGIError(
+                f"--preview-port {port}: cannot listen on 127.0.0.1:{port}: {exc.strerror}"
+            ) from None
+        return probe.getsockname()[1]
+
+
+def clear_run_files(out: Path) -> None:
+    """Remove what an earlier run wrote in ``out`` (and only that)."""
+    for pattern in RUN_FILES:
+        for path in out.glob(pattern):
+            path.unlink(missing_ok=True)
+
+
+class _Stopped(Exception):
+    """SIGTERM arrived: unwind, stopping every child on the way."""
+
+
+def _on_sigterm(signum, frame):
+    raise _Stopped
 
 
 def run(args):
@@ -68,22 +155,49 @@ def run(args):
     if args.burst < 1.0:
         raise SGIError(f"--burst must be >= 1, got {args.burst}")
     deadline = parse_duration(args.deadline)
+    linger = parse_duration(args.preview_linger)
+    parse_rate(args.rate)  # the server would refuse it only after its encode
     mesh = resolve_model(args.mesh)
     out = check_output_dir(args.out)
+    port = None if args.no_preview else _free_preview_port(args.preview_port)
     out.mkdir(parents=True, exist_ok=True)
-    for stale in ("progress.jsonl", "summary.json"):
-        (out / stale).unlink(missing_ok=True)
+    clear_run_files(out)
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
     models = out / "models"
+    previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        return _run(args, mesh, out, logs, models, port, deadline, linger)
+    except _Stopped:
+        print("sgi demo: stopped (SIGTERM); every child ended", file=sys.stderr)
+        raise SystemExit(143) from None
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _say(text: str, args) -> None:
+    """A line of the summary: stdout, or stderr when stdout carries --json."""
+    print(text, file=sys.stderr if args.json else sys.stdout, flush=True)
+
+
+def _run(args, mesh, out, logs, models, port, deadline, linger):
+    import shutil
+
     shutil.rmtree(models, ignore_errors=True)
     models.mkdir()
     shutil.copy(mesh, models / mesh.name)
     services: list[launch.Service] = []
+    grace = None
     try:
-        print(f"demo: starting sgi-server on {mesh.name} (encodes it first)", file=sys.stderr)
+        print(
+            f"demo: starting sgi-server on {mesh.name} (encodes it first, at {args.bpp:g} bpp "
+            f"in FEC blocks of {DEMO_BLOCK_PACKETS} packets, so its layers arrive and refine "
+            "the model one by one)",
+            file=sys.stderr,
+        )
         server_argv = launch.python_module("sgi.server.cli") + ["--models", str(models)]
         server_argv += ["--port", "0", "--rate", args.rate, "--bpp", str(args.bpp)]
+        server_argv += ["--block-packets", str(DEMO_BLOCK_PACKETS)]
         server = launch.Service("server", server_argv, logs, launch.SERVER_START_TIMEOUT)
         services.append(server)
         netem_argv = launch.python_module("sgi.netem.cli") + ["--listen", "127.0.0.1:0"]
@@ -94,41 +208,107 @@ def run(args):
         services.append(netem)
         print(
             f"demo: sgi-netem {netem.first['listen']} -> {server.first['listening']} at "
-            f"{args.loss:.0%} loss, burst {args.burst:g}; running sgi-client",
+            f"{args.loss:.0%} loss, burst {args.burst:g}, seed {args.seed}; running sgi-client",
             file=sys.stderr,
         )
         client_argv = launch.python_module("sgi.client.cli") + ["--server", netem.first["listen"]]
         client_argv += ["--model", mesh.stem, "--out", str(out), "--deadline", args.deadline]
-        if args.preview_port is not None:
-            client_argv += ["--preview-port", str(args.preview_port)]
+        if port is not None:
+            client_argv += ["--preview-port", str(port), "--preview-linger", args.preview_linger]
+            _say(f"preview: http://127.0.0.1:{port}/ (open it now: the stream starts)", args)
         client_log = logs / "client.log"
-        client_timeout = deadline + CLIENT_TIMEOUT_MARGIN
+        client_timeout = deadline + linger + CLIENT_TIMEOUT_MARGIN
         client = launch.run(launch.Command(client_argv, client_log, client_timeout))
         netem.stop()
         final = next((x for x in reversed(netem.lines) if isinstance(x, dict)), {})
         (out / "netem.json").write_text(json.dumps(final, indent=1) + "\n")
+    except (_Stopped, KeyboardInterrupt):
+        grace = STOP_GRACE_ON_SIGNAL
+        raise
     finally:
         for service in services:
-            service.stop()
-    shutil.rmtree(models, ignore_errors=True)
+            service.stop(grace)
+        shutil.rmtree(models, ignore_errors=True)
     if client.timed_out:
         raise SGIError(f"the client did not end within {client_timeout:g} s; see {client_log}")
     if client.returncode != 0 or not (out / "summary.json").is_file():
-        raise SGIError(f"the client failed (exit {client.returncode}); see {client_log}")
+        raise SGIError(f"the client failed (exit {client.returncode}): {_last_error(client_log)}")
     summary = json.loads((out / "summary.json").read_text())
-    renders = sorted(p.name for p in Path(out).glob("refine-*.png"))
+    records = [json.loads(line) for line in (out / "progress.jsonl").read_text().splitlines()]
+    renders = [r["png"] for r in records if r.get("png")]
+    contact = write_contact_sheet(out, records)
     if not args.json:
-        print(
-            f"demo: {summary['refinements']} refinements, {summary['layers_complete']}/"
-            f"{summary['layers_total']} layers complete, {summary['packets_lost']} of "
-            f"{summary['packets_received'] + summary['packets_lost']} packets lost, first "
-            f"preview after {summary['time_to_first_preview']:.2f} s, final after "
-            f"{summary['time_to_final_quality']:.2f} s",
-            file=sys.stderr,
+        _print_summary(summary, records, final, out, contact, args)
+    return {
+        "out": str(out.resolve()),
+        "renders": renders,
+        "contact_sheet": contact,
+        "preview": None if port is None else f"http://127.0.0.1:{port}/",
+        "summary": summary,
+        "netem": final,
+    }
+
+
+def _last_error(log: Path) -> str:
+    """The child's own one-line error (its last line), and where the rest is."""
+    with contextlib.suppress(OSError):
+        lines = [line for line in log.read_text(errors="replace").splitlines() if line.strip()]
+        if lines:
+            return f"{lines[-1].strip()} (see {log})"
+    return f"see {log}"
+
+
+def _print_summary(summary, records, netem, out, contact, args) -> None:
+    down = netem.get("to_client", {})
+    sent = summary["packets_received"] + summary["packets_lost"]
+    _say(
+        f"demo: {summary['model']} through {args.loss:.0%} Gilbert-Elliott loss (burst "
+        f"{args.burst:g}, seed {args.seed}) at {args.rate}",
+        args,
+    )
+    _say(
+        f"  packets   {sent} sent, {summary['packets_lost']} lost, "
+        f"{summary['packets_recovered']} recovered by FEC; the proxy dropped "
+        f"{down.get('lost', 0)} of {down.get('packets', 0)} "
+        f"({down.get('loss_rate', 0.0):.1%})",
+        args,
+    )
+    for r in records:
+        concealed = f", {r['slices_concealed']} slices concealed" if r["slices_concealed"] else ""
+        _say(
+            f"  refinement {r['index']}: {r['layers_complete']}/{r['layers_total']} layers at "
+            f"{r['seconds']:.2f} s{concealed}{' (final)' if r['final'] else ''}  {r['png']}",
+            args,
         )
-        print(
-            f"demo: renders {', '.join(renders)}; meshes and summary.json",
-            file=sys.stderr,
+    _say(
+        f"  files     {out.resolve()}: {contact or 'no contact sheet'}, refine-NN.png/.ply/.glb, "
+        "progress.jsonl, summary.json, netem.json, logs/",
+        args,
+    )
+
+
+def write_contact_sheet(out: Path, records: list[dict]) -> str | None:
+    """All refinements side by side, each captioned, as ``out/contact.png``; its name."""
+    from PIL import Image, ImageDraw
+
+    from sgi.codec.png import encode_png
+
+    shots = [(r, out / r["png"]) for r in records if r.get("png") and (out / r["png"]).is_file()]
+    if not shots:
+        return None
+    images = [Image.open(path).convert("RGB") for _, path in shots]
+    width, height = max(i.width for i in images), max(i.height for i in images)
+    caption = 36
+    sheet = Image.new("RGB", (width * len(images), height + caption), "white")
+    draw = ImageDraw.Draw(sheet)
+    for k, ((record, _), image) in enumerate(zip(shots, images, strict=True)):
+        sheet.paste(image, (k * width, caption))
+        text = (
+            f"refinement {record['index']}: {record['layers_complete']}/{record['layers_total']} "
+            f"layers, {record['seconds']:.2f} s, {record['packets_received']} packets"
         )
-        print(f"demo: all in {out.resolve()}", file=sys.stderr)
-    return {"out": str(out.resolve()), "renders": renders, "summary": summary, "netem": final}
+        draw.text((k * width + 8, 10), text, fill=(0, 0, 0))
+    import numpy as np
+
+    write_atomic(out / "contact.png", encode_png(np.asarray(sheet)))
+    return "contact.png"
