@@ -482,3 +482,29 @@ def test_headless_chromium_sees_the_second_refinement_replace_the_first(browser)
         )
     assert np.abs(first - second).max() > 100  # the picture on the page changed
     assert width == 160
+
+
+@pytest.mark.timeout(120)
+def test_headless_chromium_is_told_the_stream_is_complete_and_keeps_the_final_frame(browser):
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    with BackgroundPreview() as preview:
+        browser.get(preview.server.url)
+        image = browser.find_element("id", "preview")
+        preview.publish(png(picture(RED)), info={"refinement": 1, "layers": 3})
+        wait_for_color(browser, image, RED)
+
+        async def finish():
+            preview.server.complete()
+            return await preview.server.linger(30.0)
+
+        # The client's linger ends as soon as the page has fetched the final still.
+        assert preview.call(finish()) is True
+        WebDriverWait(browser, 30).until(
+            lambda d: "stream complete" in d.find_element("id", "state").text
+        )
+    # The server is gone; the page still shows the final frame and says it is final.
+    state = browser.find_element("id", "state").text
+    assert state.startswith("stream complete: refinement 1, 3 layers") and "(final)" in state
+    assert "/frame.jpg?n=1" in image.get_attribute("src")
+    wait_for_color(browser, image, RED, timeout=5)
