@@ -9,7 +9,7 @@ import numpy as np
 
 from sgi.codec import constants
 from sgi.codec.mesh import load_mesh
-from sgi.codec.param import CUT_AXES, Parameterization, parameterize, quality
+from sgi.codec.param import CUT_AXES, MAPS, Parameterization, parameterize, quality
 from sgi.errors import SGIError
 from sgi.files import check_output_dir
 from sgi.progress import Progress
@@ -40,6 +40,14 @@ def add_cut_arguments(p) -> None:
         help="fraction of the surface area each cut removes "
         f"(default {constants.DEFAULT_CUT_AREA})",
     )
+    p.add_argument(
+        "--param",
+        choices=MAPS,
+        default=constants.DEFAULT_MAP,
+        help="the map of the strip: conformal (the paper's, section 3.2; limbs get almost no "
+        "pixels) or stretch (the conformal map re-spread to minimize L2 stretch, so every part "
+        f"of the surface is sampled; default {constants.DEFAULT_MAP})",
+    )
     p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
 
 
@@ -56,9 +64,11 @@ def parameterize_from_args(args, quiet: bool = False):
         cut_area=args.cut_area,
         axis=args.cut_axis,
         progress=progress,
+        map=args.param,
     )
     progress.done(
-        f"{param.flow.iterations} Newton steps, curvature error {param.flow.curvature_error:.2e}"
+        f"{param.flow.iterations} Newton steps, curvature error {param.flow.curvature_error:.2e}, "
+        f"{param.map} map, L2 stretch {param.stretch:.3g}"
     )
     return mesh, param
 

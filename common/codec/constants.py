@@ -29,6 +29,9 @@ RICCI_CURVATURE_TOL = 1e-8
 #: 0.01 is at or near the best on all three while the disks carry only
 #: 2-4.5 % of the vertices outside the image (0.02 doubles that for little).
 DEFAULT_CUT_AREA = 0.01
+#: The map of the strip by default (``--param``): the conformal map spreads limbs
+#: over almost no pixels; see :mod:`sgi.codec.param.stretch` and bench.param.
+DEFAULT_MAP = "conformal"
 
 #: An edge is flipped during the Ricci flow when ``cos a + cos b`` of its two
 #: opposite angles is below minus this (0 would flip back and forth on

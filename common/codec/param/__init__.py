@@ -1,4 +1,4 @@
-"""Conformal parameterization of a closed genus-0 mesh to a periodic rectangle.
+"""Parameterization of a closed genus-0 mesh to a periodic rectangle: conformal, then stretch.
 
 The paper, section 3.2 and Figure 3: two cuts make the surface a topological
 cylinder M'; discrete Ricci flow gives it a flat metric conformal to the
@@ -55,6 +55,7 @@ by one translation T, the period; rotating T onto the x axis gives the strip.
 The package, one step per module: :mod:`~sgi.codec.param.cut` (the cuts),
 :mod:`~sgi.codec.param.flow` (intrinsic triangulation and Ricci flow),
 :mod:`~sgi.codec.param.layout` (faces in the plane),
+:mod:`~sgi.codec.param.stretch` (the stretch-minimizing map of the strip),
 :mod:`~sgi.codec.param.rectangle` (the strip, the annulus and
 :func:`parameterize`, the whole pipeline) and
 :mod:`~sgi.codec.param.quality` (the measures).  The names below are its
@@ -71,9 +72,10 @@ from sgi.codec.param.cut import (
     face_areas,
 )
 from sgi.codec.param.flow import FlowResult, IntrinsicTriangulation, ricci_flow, triangle_angles
-from sgi.codec.param.layout import layout_faces
-from sgi.codec.param.quality import quality, quasi_conformal_ratios, signed_areas_2d
+from sgi.codec.param.layout import layout_faces, signed_areas_2d
+from sgi.codec.param.quality import quality, quasi_conformal_ratios
 from sgi.codec.param.rectangle import (
+    MAPS,
     Parameterization,
     canonical_annulus,
     parameterize,
@@ -82,6 +84,7 @@ from sgi.codec.param.rectangle import (
 
 __all__ = [
     "CUT_AXES",
+    "MAPS",
     "CutMesh",
     "FlowResult",
     "IntrinsicTriangulation",

@@ -17,6 +17,13 @@ from sgi.codec.param.flow import IntrinsicTriangulation, triangle_angles
 from sgi.errors import ParameterizationError
 
 
+def signed_areas_2d(corners: np.ndarray) -> np.ndarray:
+    """``(m,)`` signed areas of 2D triangles ``corners : (m, 3, 2)``."""
+    e1 = corners[:, 1] - corners[:, 0]
+    e2 = corners[:, 2] - corners[:, 0]
+    return 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+
+
 def _local_frames(corner_lengths: np.ndarray, angles: np.ndarray) -> np.ndarray:
     """``(m, 3) complex``: each face in its own frame, corner 0 at 0, corner 1 on +x."""
     z = np.zeros(corner_lengths.shape, complex)

@@ -10,14 +10,8 @@ from __future__ import annotations
 import numpy as np
 
 from sgi.codec.param.cut import face_areas
+from sgi.codec.param.layout import signed_areas_2d
 from sgi.codec.param.rectangle import Parameterization
-
-
-def signed_areas_2d(corners: np.ndarray) -> np.ndarray:
-    """``(m,)`` signed areas of 2D triangles ``corners : (m, 3, 2)``."""
-    e1 = corners[:, 1] - corners[:, 0]
-    e2 = corners[:, 2] - corners[:, 0]
-    return 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
 
 
 def quasi_conformal_ratios(vertices: np.ndarray, faces: np.ndarray, corners: np.ndarray):
@@ -61,6 +55,8 @@ def quality(param: Parameterization, vertices: np.ndarray) -> dict:
         log_ratio = np.log((area2 / area2.sum()) / (area3 / area3.sum()))
     finite = np.isfinite(log_ratio)
     return {
+        "map": param.map,
+        "l2_stretch": param.stretch,
         "vertices": int(len(vertices)),
         "cylinder_vertices": int(len(V)),
         "removed_vertices": int(len(param.cut.removed)),

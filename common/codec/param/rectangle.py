@@ -18,8 +18,12 @@ from sgi.codec import constants
 from sgi.codec.param.cut import CutMesh, cut_disks
 from sgi.codec.param.flow import FlowResult, IntrinsicTriangulation, ricci_flow
 from sgi.codec.param.layout import layout_faces
+from sgi.codec.param.stretch import minimize_stretch, total_stretch
 from sgi.errors import ParameterizationError
 from sgi.progress import Progress
+
+#: The maps of the strip :func:`parameterize` makes.
+MAPS = ("conformal", "stretch")
 
 
 def canonical_annulus(uv: np.ndarray, modulus: float) -> np.ndarray:
@@ -48,7 +52,12 @@ class Parameterization:
         modulus; an image of w x h pixels has square pixels when h / w ==
         modulus.
     flow : the Ricci flow's record.
-    seconds : wall time of cutting, flow and layout.
+    seconds : wall time of cutting, flow, layout and (``map="stretch"``) the
+        stretch minimization.
+    map : ``"conformal"`` (the paper's map, section 3.2) or ``"stretch"``
+        (the conformal map re-spread by :mod:`~sgi.codec.param.stretch`).
+    stretch : the map's total L2 stretch (1 at best; inf if a face is
+        flipped), see :func:`~sgi.codec.param.stretch.total_stretch`.
     """
 
     cut: CutMesh
@@ -58,6 +67,8 @@ class Parameterization:
     flow: FlowResult
     seconds: float
     boundary_straightness: float = 0.0
+    map: str = "conformal"
+    stretch: float = float("nan")
 
     @property
     def conformal_uv(self) -> np.ndarray:
@@ -75,13 +86,18 @@ def parameterize(
     axis: str = "pca",
     tol: float = constants.RICCI_CURVATURE_TOL,
     progress: Progress | None = None,
+    map: str = constants.DEFAULT_MAP,
 ) -> Parameterization:
     """Cut, flatten and map a closed genus-0 mesh to the periodic rectangle.
 
     ``vertices : (n, 3) float64`` (unit-cube units recommended),
-    ``faces : (m, 3) int64``.  Raises :class:`ParameterizationError` if the
-    cuts or the flow fail, with the reason.
+    ``faces : (m, 3) int64``.  ``map``: ``"conformal"`` (the paper's) or
+    ``"stretch"`` (:mod:`~sgi.codec.param.stretch`, from the conformal one).
+    Raises :class:`ParameterizationError` if the cuts, the flow or the
+    stretch minimization fail, with the reason, and if the map folds a face.
     """
+    if map not in MAPS:
+        raise ParameterizationError(f"map must be one of {', '.join(MAPS)}, not {map!r}")
     start = time.perf_counter()
     cut = cut_disks(vertices, faces, ends, cut_area, axis)
     V = vertices[cut.kept]
@@ -119,6 +135,11 @@ def parameterize(
     vertex_uv[loop0, 1] = 0.0
     vertex_uv[loop1, 1] = 1.0
     face_uv = unwrap_faces(vertex_uv, F)
+    if map == "stretch":
+        vertex_uv, figure = minimize_stretch(V, F, cut.loops, vertex_uv, face_uv)
+        face_uv = unwrap_faces(vertex_uv, F)
+    else:
+        figure = total_stretch(V, F, face_uv)
     return Parameterization(
         cut=cut,
         vertex_uv=vertex_uv,
@@ -127,6 +148,8 @@ def parameterize(
         flow=flow,
         seconds=time.perf_counter() - start,
         boundary_straightness=straightness,
+        map=map,
+        stretch=figure,
     )
 
 

@@ -1,0 +1,130 @@
+"""The stretch-minimizing map of the strip (issue 12): stretch, weights, bijectivity, sampling."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial import Delaunay
+from test_area import _star
+
+from sgi.codec.area import area_distortion
+from sgi.codec.geometry_image import geometry_image
+from sgi.codec.metrics import compare
+from sgi.codec.param import parameterize, signed_areas_2d
+from sgi.codec.param.stretch import l2_stretch, mean_value_weights, total_stretch
+from sgi.errors import ParameterizationError
+
+
+def test_l2_stretch_of_an_axis_scaling_is_sanders_formula():
+    # The face is the unit right triangle in the plane z = 0; its image is the
+    # same triangle scaled by (a, b): the map image -> surface has singular
+    # values 1/a and 1/b, so the L2 stretch is sqrt((1/a^2 + 1/b^2) / 2).
+    V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float)
+    F = np.array([[0, 1, 2]])
+    for a, b in [(1, 1), (2, 1), (0.5, 3)]:
+        corners = np.array([[[0, 0], [a, 0], [0, b]]], float)
+        stretch, signed = l2_stretch(V, F, corners)
+        assert stretch[0] == pytest.approx(np.sqrt((1 / a**2 + 1 / b**2) / 2))
+        assert signed[0] == pytest.approx(a * b / 2)
+    flipped = np.array([[[0, 0], [0, 1], [1, 0]]], float)
+    assert l2_stretch(V, F, flipped)[0][0] == np.inf
+    assert total_stretch(V, F, flipped) == np.inf
+
+
+def test_total_stretch_is_one_for_a_similarity_and_scale_free():
+    rng = np.random.default_rng(1)
+    V2 = rng.random((30, 2))
+    F = Delaunay(V2).simplices
+    F = np.where((signed_areas_2d(V2[F]) < 0)[:, None], F[:, ::-1], F)  # counter-clockwise
+    V = np.c_[V2, np.zeros(len(V2))]
+    rotation = np.array([[np.cos(0.7), -np.sin(0.7)], [np.sin(0.7), np.cos(0.7)]])
+    for scale in (1.0, 0.01, 40.0):
+        image = (V2 @ rotation.T) * scale
+        assert total_stretch(V, F, image[F]) == pytest.approx(1.0, rel=1e-9)
+    sheared = V2 @ np.array([[1.0, 0.8], [0.0, 1.0]]).T
+    assert total_stretch(V, F, sheared[F]) > 1.1
+
+
+def test_mean_value_weights_are_positive_and_reproduce_linear_functions():
+    # Floater's weights have linear precision: in a planar mesh, every interior
+    # vertex is the weighted mean of its neighbours.
+    rng = np.random.default_rng(3)
+    ring = np.c_[
+        np.cos(np.linspace(0, 2 * np.pi, 9)[:-1]), np.sin(np.linspace(0, 2 * np.pi, 9)[:-1])
+    ]
+    inner = 0.5 * (rng.random((12, 2)) - 0.5)
+    V2 = np.vstack([ring, inner])
+    F = Delaunay(V2).simplices
+    V = np.c_[V2, np.zeros(len(V2))]
+    rows, cols, w = mean_value_weights(V, F)
+    assert np.all(w > 0)
+    for i in range(8, len(V2)):
+        mine = rows == i
+        weights = np.bincount(cols[mine], weights=w[mine], minlength=len(V2))
+        mean = weights @ V2 / weights.sum()
+        np.testing.assert_allclose(mean, V2[i], atol=1e-12)
+
+
+def _bumpy_sphere(subdivisions: int = 4):
+    sphere = trimesh.creation.icosphere(subdivisions=subdivisions)
+    V = np.asarray(sphere.vertices, float) * [1.0, 0.7, 0.5]
+    return V, np.asarray(sphere.faces, np.int64)
+
+
+@pytest.fixture(scope="module")
+def ellipsoid():
+    V, F = _bumpy_sphere()
+    return V, F, parameterize(V, F, map="conformal"), parameterize(V, F, map="stretch")
+
+
+def test_the_map_keeps_the_strip_and_is_bijective(ellipsoid):
+    V, F, conformal, stretched = ellipsoid
+    assert stretched.map == "stretch" and conformal.map == "conformal"
+    cut = stretched.cut
+    for loop, row in zip(cut.loops, (0.0, 1.0), strict=True):
+        np.testing.assert_array_equal(stretched.vertex_uv[loop], conformal.vertex_uv[loop])
+        assert np.all(stretched.vertex_uv[loop, 1] == row)
+    uv = stretched.vertex_uv
+    assert np.all((uv[:, 0] >= 0) & (uv[:, 0] < 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= 1))
+    signed = signed_areas_2d(stretched.face_uv)
+    assert np.all(signed > 0)
+    # The faces tile the strip once: their areas add up to the rectangle's.
+    assert signed.sum() == pytest.approx(1.0, rel=1e-9)
+    assert stretched.stretch < conformal.stretch
+    assert stretched.stretch == pytest.approx(
+        total_stretch(V[cut.kept], cut.faces, stretched.face_uv)
+    )
+
+
+def test_lossless_gi_error_falls_as_the_square_of_the_pixel_size(ellipsoid):
+    # A smooth surface sampled on a regular grid and read back bilinearly has an
+    # error O(h^2): halving the pixel size divides it by about 4, while pixels
+    # are larger than the mesh's faces (2,562 vertices: about 50 x 50 faces'
+    # worth).  Finer, the piecewise-linear mesh's kinks take over and the rate
+    # falls towards O(h) (measured: ratios 3.74, 3.47, 2.59, 2.02 from 8 to 128).
+    V, F, _, stretched = ellipsoid
+    errors = [
+        compare(V, geometry_image(stretched, V, r, r).reconstruction, F)["d_r"]
+        for r in (8, 16, 32)
+    ]
+    ratios = np.array(errors[:-1]) / np.array(errors[1:])
+    assert np.all(ratios > 3.2), (errors, ratios)
+    assert np.all(ratios < 4.6), (errors, ratios)
+
+
+def test_bad_map_name_is_a_one_line_error():
+    V, F = _bumpy_sphere(2)
+    with pytest.raises(ParameterizationError, match="map must be one of"):
+        parameterize(V, F, map="polycube")
+
+
+@pytest.mark.slow
+def test_star_arms_get_their_share_of_the_rectangle():
+    V, F = _star()
+    conformal = parameterize(V, F, map="conformal")
+    assert area_distortion(conformal, V)["min"] < -10
+    stretched = parameterize(V, F, map="stretch")
+    after = area_distortion(stretched, V)
+    assert after["flipped_triangles"] == 0
+    assert after["area_within_1.5"] >= 0.9, after
