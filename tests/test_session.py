@@ -369,7 +369,9 @@ def test_batches_group_each_session_s_datagrams_and_tolerate_new_sessions(coded_
 
 def test_clients_asking_for_every_datagram_size_share_a_few_caches(coded_model):
     _, model = coded_model
-    config = ServerConfig(**{**CONFIG, "max_datagram": 1200, "max_sessions": 2000})
+    config = ServerConfig(
+        **{**CONFIG, "max_datagram": 1200, "max_sessions": 2000, "max_sessions_per_host": 2000}
+    )
     endpoint = ServerEndpoint({"spot": model}, config, b"s" * 32)
     asked = range(256, 1261)  # fewer than MAX_PENDING_REPLIES challenges at once
     clients = {
@@ -405,7 +407,9 @@ def test_a_loop_turn_visits_the_sessions_due_not_all_of_them(coded_model, monkey
 
     monkeypatch.setattr(session_module.ServerSession, "datagrams_to_send", counted)
     n = 40
-    config = ServerConfig(**{**CONFIG, "rate": 2e6 / 8, "max_datagram": 1200})
+    config = ServerConfig(
+        **{**CONFIG, "rate": 2e6 / 8, "max_datagram": 1200, "max_sessions_per_host": n}
+    )
     endpoint = ServerEndpoint({"spot": model}, config, b"s" * 32)
     clients = {("10.2.0.1", k + 1): ClientSession("spot", 0.0, connection_id=k) for k in range(n)}
     _challenged(endpoint, clients)
@@ -605,3 +609,152 @@ def test_the_moves_streams_make_are_the_table_s_and_cover_it(coded_model, monkey
         (C.CLOSING, C.CLOSED),
         (stopped_in, C.CLOSED),  # the server's close
     } <= made
+
+
+# --------------------------------------------------------------------------- issue 15
+
+
+def _open(endpoint, addr, cid, now, model="spot"):
+    """REQUEST, CHALLENGE, ECHO from ``addr`` at ``now``: the echo's bytes (the session is open)."""
+    endpoint.receive_datagram(bytes(wire.Request.padded(cid, model, 1200, 400)), addr, now)
+    (challenge,) = [d for d, a in endpoint.datagrams_to_send(now) if a == addr]
+    cookie = wire.parse_datagram(challenge).cookie
+    echo = bytes(wire.Echo(cid, cookie, model, 400))
+    endpoint.receive_datagram(echo, addr, now)
+    return echo
+
+
+def _answers(endpoint, now) -> list[wire.Packet]:
+    return [wire.parse_datagram(d) for d, _ in endpoint.datagrams_to_send(now)]
+
+
+def test_one_host_with_256_sockets_holds_four_sessions_and_another_host_is_served(coded_model):
+    _, model = coded_model
+    endpoint = ServerEndpoint({"spot": model}, ServerConfig(**CONFIG), b"s" * 32)
+    refused = []
+    for port in range(256):
+        _open(endpoint, ("10.9.0.1", 1000 + port), port, 0.0)
+        refused += [p for p in _answers(endpoint, 0.0) if isinstance(p, wire.Error)]
+    assert len(endpoint.sessions) == 4 == endpoint.config.max_sessions_per_host
+    assert len(refused) == 252 and {p.code for p in refused} == {wire.ErrorCode.BUSY}
+    _open(endpoint, ("10.9.0.2", 5), 9999, 0.0)  # a client on another host
+    assert 9999 in endpoint.sessions and endpoint.sessions_per_host == {
+        "10.9.0.1": 4,
+        "10.9.0.2": 1,
+    }
+
+
+def test_hosts_are_ipv4_addresses_and_ipv6_slash_64s():
+    from sgi.transport.session.server import host_key
+
+    assert host_key(("192.0.2.7", 1)) == host_key(("192.0.2.7", 2)) == "192.0.2.7"
+    assert host_key(("2001:db8:1:2::1", 1)) == host_key(("2001:db8:1:2:ffff::9", 1))
+    assert host_key(("2001:db8:1:2::1", 1)) != host_key(("2001:db8:1:3::1", 1))
+    assert host_key(("::ffff:192.0.2.7", 1)) == "192.0.2.7"
+    assert host_key(("fe80::1%eth0", 1)) == "fe80::/64"
+
+
+def test_reports_without_progress_expire_a_session_and_progress_keeps_it(coded_model):
+    _, model = coded_model
+    endpoint = ServerEndpoint({"spot": model}, ServerConfig(**CONFIG), b"s" * 32)
+    idle, busy = ("10.9.1.1", 1), ("10.9.1.2", 1)
+    _open(endpoint, idle, 1, 0.0)
+    _open(endpoint, busy, 2, 0.0)
+    timeout = endpoint.config.progress_timeout
+    closes = []
+    t = 0.0
+    while t < 3 * timeout:
+        t += 2.0  # a REPORT every 2 s, as the issue's attacker sent them
+        endpoint.handle_timer(t)
+        sent = endpoint.sessions[2].sequence if 2 in endpoint.sessions else 0
+        for cid, addr, received in ((1, idle, 0), (2, busy, sent)):
+            report = wire.Report(cid, received, 0, received, 0.0, 1.0)
+            endpoint.receive_datagram(bytes(report), addr, t)
+        closes += [p for p in _answers(endpoint, t) if isinstance(p, wire.Close)]
+    ended = {}
+    while (event := endpoint.next_event()) is not None:
+        if isinstance(event, SessionClosed):
+            ended[event.connection_id] = event
+    # The idle reporter is closed within a report period of the timeout, and told so.
+    assert ended[1].reason == "no progress" and ended[1].duration <= timeout + 2.0
+    assert [(c.connection_id, c.message) for c in closes] == [(1, "no progress")]
+    assert 1 not in endpoint.sessions and endpoint.sessions_per_host.get("10.9.1.1") is None
+    # A report cannot claim more than was sent: the peer that received it all
+    # is served on (its stream ended by the rounds, not by the progress timer).
+    assert ended.get(2) is None or ended[2].reason != "no progress"
+
+
+def test_a_report_claiming_more_than_was_sent_is_no_progress(coded_model):
+    _, model = coded_model
+    endpoint = ServerEndpoint({"spot": model}, ServerConfig(**CONFIG), b"s" * 32)
+    addr = ("10.9.2.1", 1)
+    _open(endpoint, addr, 1, 0.0)
+    for k in range(1, 12):
+        endpoint.handle_timer(2.0 * k)
+        liar = wire.Report(1, (1 << 31) + k, 0, (1 << 31) + k, 0.0, 1.0)
+        endpoint.receive_datagram(bytes(liar), addr, 2.0 * k)
+        endpoint.datagrams_to_send(2.0 * k)
+    assert 1 not in endpoint.sessions
+    reasons = [e.reason for e in iter(endpoint.next_event, None) if isinstance(e, SessionClosed)]
+    assert reasons == ["no progress"]
+
+
+def test_a_replayed_echo_opens_no_second_session(coded_model):
+    _, model = coded_model
+    endpoint = ServerEndpoint({"spot": model}, ServerConfig(**CONFIG), b"s" * 32)
+    addr = ("10.9.3.1", 1)
+    echo = _open(endpoint, addr, 7, 0.0)
+    assert 7 in endpoint.sessions
+    endpoint.datagrams_to_send(0.0)
+    endpoint.receive_datagram(bytes(wire.Close(7, wire.CloseReason.COMPLETE, "")), addr, 0.5)
+    endpoint.datagrams_to_send(0.5)
+    assert 7 not in endpoint.sessions
+    for k in range(10):  # replayed within the cookie's lifetime
+        endpoint.receive_datagram(echo, addr, 1.0 + k * 0.1)
+    answers = _answers(endpoint, 2.0)
+    assert 7 not in endpoint.sessions and endpoint.sessions_per_host == {}
+    assert answers and all(
+        isinstance(p, wire.Error) and p.code == wire.ErrorCode.BAD_COOKIE for p in answers
+    )
+    received, sent = endpoint.unvalidated_bytes(addr)
+    assert sent <= AMPLIFICATION_FACTOR * received
+    # The used cookies are forgotten once they could not be valid anyway.
+    lifetime = endpoint.config.cookie_lifetime
+    _open(endpoint, ("10.9.3.2", 1), 8, lifetime + 1.0)
+    assert len(endpoint._used_cookies) == 1
+
+
+def test_echoes_to_a_live_session_resend_nothing_and_a_nack_resends_its_chunks(coded_model):
+    _, model = coded_model
+    endpoint = ServerEndpoint({"spot": model}, ServerConfig(**{**CONFIG, "rate": 1e9}), b"s" * 32)
+    addr = ("10.9.4.1", 1)
+    echo = _open(endpoint, addr, 3, 0.0)
+    first = _answers(endpoint, 0.0)
+    count = next(p.count for p in first if isinstance(p, wire.ManifestChunk))
+    assert count >= 3
+    for k in range(10):
+        endpoint.receive_datagram(echo, addr, 0.01 * (k + 1))
+    again = _answers(endpoint, 0.2)
+    assert not [p for p in again if isinstance(p, wire.ManifestChunk)]
+    nack = wire.Report(3, 5, 0, 5, 0.0, 1.0, missing_chunks=(0, count - 1))
+    endpoint.receive_datagram(bytes(nack), addr, 0.3)
+    chunks = [p.index for p in _answers(endpoint, 0.3) if isinstance(p, wire.ManifestChunk)]
+    assert chunks == [0, count - 1]
+
+
+def test_ended_sessions_leave_no_state_behind(coded_model):
+    _, model = coded_model
+    endpoint = ServerEndpoint({"spot": model}, ServerConfig(**CONFIG), b"s" * 32)
+    for k in range(200):  # one client churning: open, close, again
+        t = 0.1 * k
+        addr = ("10.9.5.1", 2000 + k)
+        _open(endpoint, addr, k, t)
+        endpoint.datagrams_to_send(t)
+        endpoint.receive_datagram(bytes(wire.Close(k, wire.CloseReason.COMPLETE, "")), addr, t)
+        endpoint.datagrams_to_send(t)
+    endpoint.handle_timer(30.0)
+    endpoint.datagrams_to_send(30.0)
+    assert endpoint.sessions == {} and endpoint.sessions_per_host == {}
+    assert not endpoint._due_at and not endpoint._waiting and not endpoint._touched
+    # Used cookies: only those of the last cookie lifetime (10 s, one every 0.1 s).
+    assert len(endpoint._used_cookies) <= endpoint.config.cookie_lifetime / 0.1 + 1

@@ -15,6 +15,7 @@ moved only through the table in :mod:`sgi.transport.session.state`.
 from __future__ import annotations
 
 import heapq
+import ipaddress
 import itertools
 import math
 import os
@@ -37,12 +38,21 @@ MAX_UNVALIDATED_ADDRESSES = 4096
 #: Pre-validation answers queued at most (more are dropped, as a full socket would).
 MAX_PENDING_REPLIES = 1024
 DEFAULT_MAX_SESSIONS = 256
+#: Sessions one host (an IPv4 address, an IPv6 /64) may hold at once: one process
+#: with many sockets is one host, and cannot take every slot.
+DEFAULT_MAX_SESSIONS_PER_HOST = 4
+#: Cookies whose echo opened a session, remembered until they expire, at most
+#: (a replayed echo must not open a second one; when full, new sessions wait).
+MAX_USED_COOKIES = 65536
 #: Repair rounds after the first pass over the model.
 DEFAULT_MAX_ROUNDS = 8
 #: The token bucket holds at least this many seconds of the rate (and burst_datagrams).
 BURST_SECONDS = 0.002
 #: A session whose peer sends nothing for this long closes (seconds).
 DEFAULT_IDLE_TIMEOUT = 10.0
+#: A session whose peer's reports show nothing new received for this long closes
+#: (seconds): reports alone do not hold a slot.
+DEFAULT_PROGRESS_TIMEOUT = 10.0
 #: Seconds between the tries of a CLOSE that is not acknowledged, and tries in all.
 CLOSE_RETRY = 0.5
 CLOSE_TRIES = 3
@@ -59,8 +69,10 @@ class ServerConfig:
     ``max_datagram`` the largest datagram sent (a client may ask for less);
     ``prior`` the (loss, burst) assumed before the first report;
     ``adaptive`` False keeps the prior for the whole stream (the baseline);
-    ``equal`` protects with EEP instead of UEP; ``idle_timeout`` and
-    ``cookie_lifetime`` in seconds.
+    ``equal`` protects with EEP instead of UEP; ``max_sessions`` in all and
+    ``max_sessions_per_host`` from one host (:func:`host_key`);
+    ``idle_timeout`` (nothing heard), ``progress_timeout`` (nothing new
+    received by the peer, by its reports) and ``cookie_lifetime`` in seconds.
     """
 
     rate: float = 2e6 / 8
@@ -70,8 +82,10 @@ class ServerConfig:
     adaptive: bool = True
     equal: bool = False
     max_sessions: int = DEFAULT_MAX_SESSIONS
+    max_sessions_per_host: int = DEFAULT_MAX_SESSIONS_PER_HOST
     max_rounds: int = DEFAULT_MAX_ROUNDS
     idle_timeout: float = DEFAULT_IDLE_TIMEOUT
+    progress_timeout: float = DEFAULT_PROGRESS_TIMEOUT
     burst_datagrams: int = 4
     cookie_lifetime: float = 10.0
 
@@ -82,6 +96,26 @@ class ServerConfig:
             raise SGIError(f"datagram size must be 256..{wire.MAX_UDP_PAYLOAD}")
         if not (math.isfinite(self.rate) and self.rate > 0):
             raise SGIError(f"rate must be positive, got {self.rate}")
+        if not 1 <= self.max_sessions_per_host:
+            raise SGIError(f"sessions per host must be 1 or more, not {self.max_sessions_per_host}")
+
+
+def host_key(address: Address) -> str:
+    """The host a session limit counts ``address`` under: an IPv4 address, an IPv6 /64.
+
+    An IPv6 host is given a whole /64, so its addresses count as one;
+    IPv4-mapped IPv6 addresses count as their IPv4 address.  A name that is
+    not an IP address counts as itself.
+    """
+    try:
+        ip = ipaddress.ip_address(address[0].split("%", 1)[0])
+    except ValueError:
+        return address[0]
+    if ip.version == 6:
+        if ip.ipv4_mapped is not None:
+            return str(ip.ipv4_mapped)
+        return str(ipaddress.ip_network(f"{ip}/64", strict=False))
+    return str(ip)
 
 
 def served_datagram_size(asked: int, largest: int) -> int:
@@ -152,6 +186,9 @@ class ServerSession:
         self.state = ServerState.SENDING
         self.started = now
         self.last_heard = now
+        # When the peer's reports last showed more received than ever before.
+        self.last_progress = now
+        self._most_received = 0
         self.close_reason = ""
         self.bytes_sent = 0
         self.packets_sent = 0
@@ -190,11 +227,8 @@ class ServerSession:
         self.last_heard = now
         if self.state is ServerState.CLOSED:
             return
-        if isinstance(packet, wire.Echo):
-            # The client did not hear the manifest start: send what it lacks again.
-            self._queue_manifest(range(len(self._chunks)))
-        elif isinstance(packet, wire.Report):
-            self._on_report(packet)
+        if isinstance(packet, wire.Report):
+            self._on_report(packet, now)
         elif isinstance(packet, wire.Close):
             self._control.clear()
             self._data.clear()
@@ -204,7 +238,11 @@ class ServerSession:
             if self.state is ServerState.CLOSING:
                 self._set_closed(self.close_reason or "closed")
 
-    def _on_report(self, report: wire.Report) -> None:
+    def _on_report(self, report: wire.Report, now: float) -> None:
+        # Progress: more received than any report said before, and no more than was sent.
+        if self._most_received < report.received <= self.sequence:
+            self._most_received = report.received
+            self.last_progress = now
         self.reported_loss, self.reported_burst = report.loss_rate, report.mean_burst
         if self.config.adaptive and report.expected > 0:
             channel = channel_key(report.loss_rate, max(report.mean_burst, 1.0))
@@ -418,13 +456,16 @@ class ServerSession:
     def get_timer(self) -> float | None:
         """When (seconds) :meth:`handle_timer` or :meth:`datagrams_to_send` is due; None: never.
 
-        The earliest of the idle timeout, the bucket holding a full datagram
-        (if anything waits to be sent), the next CLOSE retry, and the end of
-        the wait for a report after a pass.
+        The earliest of the idle timeout, the progress timeout (not while
+        closing), the bucket holding a full datagram (if anything waits to be
+        sent), the next CLOSE retry, and the end of the wait for a report
+        after a pass.
         """
         if self.state is ServerState.CLOSED:
             return self.bucket.when(self.max_datagram) if self._control else None
         times = [self.last_heard + self.config.idle_timeout]
+        if self.state is not ServerState.CLOSING:
+            times.append(self.last_progress + self.config.progress_timeout)
         if self._control:
             times.append(self.bucket.when(self.max_datagram))
         elif self._data:
@@ -450,6 +491,19 @@ class ServerSession:
         # rounding can never leave a due timer unhandled (and the caller spinning).
         if now >= self.last_heard + self.config.idle_timeout:
             self._set_closed("idle timeout")
+            return
+        if (
+            self.state is not ServerState.CLOSING
+            and now >= self.last_progress + self.config.progress_timeout
+        ):
+            # Heard from, but nothing more received: a held slot, not a stream.  One
+            # CLOSE tells a real peer; none is waited for (the peer's timers end it).
+            self._data.clear()
+            self._control.clear()
+            self._queued_chunks.clear()
+            close = wire.Close(self.connection_id, wire.CloseReason.IDLE, "no progress")
+            self._control.append(bytes(close))
+            self._set_closed("no progress")
             return
         if self.state is ServerState.CLOSING and now >= self._close_sent_at + CLOSE_RETRY:
             if self._close_tries >= CLOSE_TRIES:
@@ -503,6 +557,9 @@ class ServerEndpoint:
         }
         self.cookies = wire.CookieJar(secret or os.urandom(32), self.config.cookie_lifetime)
         self.sessions: dict[int, ServerSession] = {}
+        self.sessions_per_host: dict[str, int] = {}
+        # Cookies that opened a session, with when they expire (in issue order).
+        self._used_cookies: OrderedDict[bytes, float] = OrderedDict()
         self._unvalidated: OrderedDict[Address, list[int]] = OrderedDict()
         self._replies: deque[tuple[bytes, Address]] = deque()
         self._events: deque[Event] = deque()
@@ -552,15 +609,28 @@ class ServerEndpoint:
                 self._reply(wire.Challenge(cid, self.cookies.issue(addr, cid, now)), addr)
         elif isinstance(packet, wire.Echo):
             self._count_received(addr, len(data))
+            host = host_key(addr)
+            self._expire_cookies(now)
             if not self.cookies.valid(packet.cookie, addr, cid, now):
                 self._reply(wire.Error(cid, wire.ErrorCode.BAD_COOKIE, "invalid cookie"), addr)
+            elif packet.cookie in self._used_cookies:
+                # A replay: the session this echo opened is over.
+                self._reply(wire.Error(cid, wire.ErrorCode.BAD_COOKIE, "cookie used"), addr)
             elif packet.model not in self.models:
                 unknown = f"no model {packet.model!r}"
                 self._reply(wire.Error(cid, wire.ErrorCode.UNKNOWN_MODEL, unknown), addr)
-            elif len(self.sessions) >= self.config.max_sessions:
+            elif self.sessions_per_host.get(host, 0) >= self.config.max_sessions_per_host:
+                busy = "too many sessions from this address"
+                self._reply(wire.Error(cid, wire.ErrorCode.BUSY, busy), addr)
+            elif (
+                len(self.sessions) >= self.config.max_sessions
+                or len(self._used_cookies) >= MAX_USED_COOKIES
+            ):
                 self._reply(wire.Error(cid, wire.ErrorCode.BUSY, "server busy"), addr)
             else:
                 self._unvalidated.pop(addr, None)
+                self._used_cookies[packet.cookie] = now + self.config.cookie_lifetime
+                self.sessions_per_host[host] = self.sessions_per_host.get(host, 0) + 1
                 self.sessions[cid] = ServerSession(
                     cid, addr, self.models[packet.model], packet.max_datagram, self.config, now
                 )
@@ -572,6 +642,12 @@ class ServerEndpoint:
             self._replies.append((bytes(wire.CloseAck(cid)), addr))
         else:
             self.dropped += 1
+
+    def _expire_cookies(self, now: float) -> None:
+        """Forget used cookies too old to be valid anyway (the oldest come first)."""
+        used = self._used_cookies
+        while used and next(iter(used.values())) < now:
+            used.popitem(last=False)
 
     def _count_received(self, addr: Address, size: int) -> None:
         counts = self._unvalidated.pop(addr, None) or [0, 0]
@@ -731,6 +807,12 @@ class ServerEndpoint:
         for cid in closed:
             session = self.sessions.pop(cid, None)
             if session is not None:  # not forgotten already while a caller waited
+                host = host_key(session.address)
+                left = self.sessions_per_host[host] - 1
+                if left:
+                    self.sessions_per_host[host] = left
+                else:
+                    del self.sessions_per_host[host]
                 self._due_at.pop(cid, None)
                 self._waiting.pop(cid, None)
                 self._touched.pop(cid, None)

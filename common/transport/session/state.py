@@ -13,7 +13,7 @@ Server session (:class:`~sgi.transport.session.server.ServerSession`)::
        ^                     |       ^                              |
        +--repair round-------+       +--------(later report)--------+
     any of those --rounds exhausted / server stopping--> CLOSING --ack--> CLOSED
-    any state but CLOSED --peer's CLOSE / idle timeout--> CLOSED
+    any state but CLOSED --peer's CLOSE / idle timeout / no progress--> CLOSED
 
 Client session (:class:`~sgi.transport.session.client.ClientSession`)::
 
