@@ -21,10 +21,11 @@ def add_cut_arguments(p) -> None:
     add_mesh_arguments(p)
     p.add_argument(
         "--cut-axis",
-        choices=CUT_AXES,
-        default="pca",
-        help="cut at the two extremes of this axis (default: the principal axis), or at a "
-        "pair of geodesically farthest vertices (geodesic)",
+        choices=("auto", *CUT_AXES),
+        default=constants.DEFAULT_CUT_AXIS,
+        help="cut at the two extremes of this axis (pca: the principal axis), at a pair of "
+        "geodesically farthest vertices (geodesic), or auto: the axis whose map has the least "
+        f"L2 stretch (default {constants.DEFAULT_CUT_AXIS})",
     )
     p.add_argument(
         "--cut-vertices",

@@ -32,6 +32,8 @@ DEFAULT_CUT_AREA = 0.01
 #: The map of the strip by default (``--param``): the conformal map spreads limbs
 #: over almost no pixels; see :mod:`sgi.codec.param.stretch` and bench.param.
 DEFAULT_MAP = "conformal"
+#: The cut axis by default (``--cut-axis``; ``"auto"``: chosen by measured stretch).
+DEFAULT_CUT_AXIS = "pca"
 
 #: An edge is flipped during the Ricci flow when ``cos a + cos b`` of its two
 #: opposite angles is below minus this (0 would flip back and forth on

@@ -10,12 +10,12 @@ pipeline, needs it: the flow targets the cylinder directly).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from sgi.codec import constants
-from sgi.codec.param.cut import CutMesh, cut_disks
+from sgi.codec.param.cut import CUT_AXES, CutMesh, cut_disks
 from sgi.codec.param.flow import FlowResult, IntrinsicTriangulation, ricci_flow
 from sgi.codec.param.layout import layout_faces
 from sgi.codec.param.stretch import minimize_stretch, total_stretch
@@ -24,6 +24,10 @@ from sgi.progress import Progress
 
 #: The maps of the strip :func:`parameterize` makes.
 MAPS = ("conformal", "stretch")
+#: ``axis="auto"`` stops at the principal axis when its map's L2 stretch is at
+#: most this (the compact shared meshes: spot 1.28, nefertiti 1.2; the limbed
+#: ones start at 2-40 and gain from another axis, hand 4.3 -> 2.5 along x).
+AUTO_ACCEPT_STRETCH = 1.6
 
 
 def canonical_annulus(uv: np.ndarray, modulus: float) -> np.ndarray:
@@ -58,6 +62,7 @@ class Parameterization:
         (the conformal map re-spread by :mod:`~sgi.codec.param.stretch`).
     stretch : the map's total L2 stretch (1 at best; inf if a face is
         flipped), see :func:`~sgi.codec.param.stretch.total_stretch`.
+    axis : the cut axis the ends came from (``"given"`` for explicit ends).
     """
 
     cut: CutMesh
@@ -69,6 +74,7 @@ class Parameterization:
     boundary_straightness: float = 0.0
     map: str = "conformal"
     stretch: float = float("nan")
+    axis: str = "pca"
 
     @property
     def conformal_uv(self) -> np.ndarray:
@@ -83,7 +89,7 @@ def parameterize(
     faces: np.ndarray,
     ends: tuple[int, int] | None = None,
     cut_area: float = constants.DEFAULT_CUT_AREA,
-    axis: str = "pca",
+    axis: str = constants.DEFAULT_CUT_AXIS,
     tol: float = constants.RICCI_CURVATURE_TOL,
     progress: Progress | None = None,
     map: str = constants.DEFAULT_MAP,
@@ -93,11 +99,17 @@ def parameterize(
     ``vertices : (n, 3) float64`` (unit-cube units recommended),
     ``faces : (m, 3) int64``.  ``map``: ``"conformal"`` (the paper's) or
     ``"stretch"`` (:mod:`~sgi.codec.param.stretch`, from the conformal one).
+    ``axis="auto"`` chooses the cut ends by measured distortion: the principal
+    axis, and when its map's L2 stretch is above :data:`AUTO_ACCEPT_STRETCH`
+    every other axis of :data:`~sgi.codec.param.cut.CUT_AXES` too, keeping
+    the map of least stretch.
     Raises :class:`ParameterizationError` if the cuts, the flow or the
     stretch minimization fail, with the reason, and if the map folds a face.
     """
     if map not in MAPS:
         raise ParameterizationError(f"map must be one of {', '.join(MAPS)}, not {map!r}")
+    if axis == "auto" and ends is None:
+        return _least_stretch(vertices, faces, cut_area, tol, progress, map)
     start = time.perf_counter()
     cut = cut_disks(vertices, faces, ends, cut_area, axis)
     V = vertices[cut.kept]
@@ -150,7 +162,27 @@ def parameterize(
         boundary_straightness=straightness,
         map=map,
         stretch=figure,
+        axis=axis if ends is None else "given",
     )
+
+
+def _least_stretch(vertices, faces, cut_area, tol, progress, map) -> Parameterization:
+    """:func:`parameterize` over the cut axes, the map of least L2 stretch (``axis="auto"``)."""
+    start = time.perf_counter()
+    best, errors = None, []
+    for axis in CUT_AXES:
+        try:
+            param = parameterize(vertices, faces, None, cut_area, axis, tol, progress, map)
+        except ParameterizationError as exc:
+            errors.append(f"{axis}: {exc}")
+            continue
+        if best is None or param.stretch < best.stretch:
+            best = param
+        if axis == CUT_AXES[0] and param.stretch <= AUTO_ACCEPT_STRETCH:
+            break
+    if best is None:
+        raise ParameterizationError("no cut axis gives a map: " + "; ".join(errors))
+    return replace(best, seconds=time.perf_counter() - start)
 
 
 def unwrap_faces(vertex_uv: np.ndarray, faces: np.ndarray) -> np.ndarray:
