@@ -260,7 +260,8 @@ def test_manifest_round_trip_and_validation(sgi_container):
         return msgpack.packb(d, use_bin_type=True)
 
     cases = [
-        lambda d: d.update(version=2),
+        lambda d: d.update(version=streaming.MANIFEST_VERSION + 1),
+        lambda d: d.update(version=1),  # units laid out one column range each
         lambda d: d.update(version=True),
         lambda d: d.update(name=7),
         lambda d: d.pop("header"),
