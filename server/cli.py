@@ -6,20 +6,26 @@ import argparse
 import asyncio
 import hashlib
 import json
+import os
 import signal
+import socket
 import sys
 from pathlib import Path
 
 from sgi.errors import SGIError
 from sgi.files import MESH_SUFFIXES, cache_dir
 from sgi.quantities import argument_type, number_in, parse_rate
-from sgi.transport.wire import DEFAULT_MAX_DATAGRAM, MAX_UDP_PAYLOAD
+from sgi.transport.wire import DEFAULT_MAX_DATAGRAM, MAX_MODEL_NAME, MAX_UDP_PAYLOAD
 
 # The codec and the sessions (numpy, scipy, OpenJPEG) are imported when serving
 # starts, so --help and argument errors answer at once.
 
 #: Version of the on-disk encode cache; bump when the encode options change meaning.
 CACHE_VERSION = 1
+#: Characters of a model's name kept in its cache files' names (the digest keeps them apart).
+CACHE_NAME_CHARS = 64
+#: Seconds an encode child has to end after SIGTERM before it is killed.
+CHILD_TERM_TIMEOUT = 2.0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -35,7 +41,9 @@ def build_parser() -> argparse.ArgumentParser:
             "what they sent), gets the manifest and then its blocks, paced at --rate by its own "
             "token bucket; its receiver reports set the protection of the blocks still to send "
             "and which units to repair. One JSON line per closed session on stderr. SIGINT or "
-            "SIGTERM closes every session and exits."
+            "SIGTERM closes every session and exits. A model that cannot be served is reported "
+            "in one line and skipped; with none left, or when the address cannot be bound, the "
+            "server exits with status 2."
         ),
     )
     p.add_argument("--models", required=True, metavar="DIR", help="directory of meshes / .sgi")
@@ -110,10 +118,22 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--eep", action="store_true", help="equal instead of unequal protection")
     p.add_argument(
+        "--repair",
+        action="store_true",
+        help="repair meshes encoded at start first (merge duplicate vertices, drop degenerate "
+        "faces, fill small holes: sgi encode --repair); STL files always need it",
+    )
+    p.add_argument(
         "--max-sessions",
         type=argument_type(number_in(int, 1, 100000), "sessions"),
         default=256,
         help="concurrent sessions at most (default 256; more get a busy error)",
+    )
+    p.add_argument(
+        "--max-sessions-per-host",
+        type=argument_type(number_in(int, 1, 100000), "sessions"),
+        default=4,
+        help="concurrent sessions from one host at most (an IPv4 address, an IPv6 /64; default 4)",
     )
     p.add_argument(
         "--cache-dir",
@@ -134,9 +154,24 @@ def _check(args) -> None:
     for r in args.res:
         if not r.isdigit() or not 16 <= int(r) <= 4096:
             raise SGIError(f"--res: {r} is not a side of 16..4096 pixels")
-    files = model_files(models)
+    try:
+        files = model_files(models)
+    except OSError as exc:
+        raise SGIError(f"--models {args.models}: {exc.strerror or exc}") from None
     if not files:
         raise SGIError(f"--models {args.models}: no .sgi or mesh files")
+
+
+def printable(text: str) -> str:
+    """``text`` with every character a terminal would act on escaped (newlines, ESC, bidi).
+
+    File names go into progress lines through it: a name cannot start a line
+    of its own or rewrite one.
+    """
+    return "".join(
+        c if c.isprintable() else c.encode("unicode_escape", "backslashreplace").decode("ascii")
+        for c in text
+    )
 
 
 def model_files(directory: Path) -> list[Path]:
@@ -148,74 +183,164 @@ def _encode_options(args) -> list[str]:
     options = ["--res", *args.res, "--bpp", str(args.bpp), "--tile-size", str(args.tile_size)]
     if args.split is not None:
         options += ["--split", *map(str, args.split)]
+    if getattr(args, "repair", False):
+        options.append("--repair")
     return options
 
 
+def _cache_name(stem: str) -> str:
+    """A model's name as the start of its cache files' names: short, and safe on any disk."""
+    kept = "".join(c if c.isalnum() or c in "-_." else "_" for c in stem[:CACHE_NAME_CHARS])
+    return kept or "model"
+
+
+async def end_process_group(proc: asyncio.subprocess.Process) -> None:
+    """End a child started in its own session, with everything it started: SIGTERM, then SIGKILL.
+
+    Waits for the child (reaped, never left to PID 1).
+    """
+    if proc.returncode is None:
+        for sig, wait in ((signal.SIGTERM, CHILD_TERM_TIMEOUT), (signal.SIGKILL, None)):
+            try:
+                os.killpg(proc.pid, sig)
+            except ProcessLookupError:
+                break
+            try:
+                await asyncio.wait_for(proc.wait(), wait)
+                break
+            except TimeoutError:
+                continue
+    await proc.wait()
+
+
 async def encode_mesh(path: Path, args, log) -> Path:
-    """The mesh's .sgi from the cache, or encoded by ``sgi encode`` in a child process."""
+    """The mesh's .sgi from the cache, or encoded by ``sgi encode`` in a child process.
+
+    The child runs in a process group of its own, owned by this call: if the
+    call is cancelled (the server is stopped) or fails, the group is ended
+    and the child reaped.  It reads the mesh through a link with a plain name
+    (its messages never carry the file's own name) and its stderr is passed
+    on escaped; a failure raises :class:`SGIError` with its last line.
+    """
     options = _encode_options(args)
     digest = hashlib.sha256(path.read_bytes())
     digest.update(json.dumps([CACHE_VERSION, options]).encode())
-    out = args.cache_dir / f"{path.stem}-{digest.hexdigest()[:16]}.sgi"
+    key = digest.hexdigest()[:16]
+    out = args.cache_dir / f"{_cache_name(path.stem)}-{key}.sgi"
+    shown = printable(path.name)
     if out.exists():
-        log(f"{path.name}: cached encode {out}")
+        log(f"{shown}: cached encode {printable(str(out))}")
         return out
     args.cache_dir.mkdir(parents=True, exist_ok=True)
-    log(f"{path.name}: encoding ({' '.join(options)})")
-    proc = await asyncio.create_subprocess_exec(
-        sys.executable,
-        "-m",
-        "sgi.tools.cli",
-        "encode",
-        str(path),
-        "-o",
-        str(out),
-        *options,
-        stdout=asyncio.subprocess.DEVNULL,
-        stderr=asyncio.subprocess.DEVNULL if args.quiet else None,
-    )
-    if await proc.wait() != 0:
-        raise SGIError(f"{path.name}: sgi encode failed (status {proc.returncode})")
+    link = args.cache_dir / f"input-{key}-{os.getpid()}{path.suffix.lower()}"
+    link.unlink(missing_ok=True)
+    link.symlink_to(path.resolve())
+    log(f"{shown}: encoding ({' '.join(options)})")
+    try:
+        proc = await asyncio.create_subprocess_exec(
+            sys.executable,
+            "-m",
+            "sgi.tools.cli",
+            "encode",
+            str(link),
+            "-o",
+            str(out),
+            *options,
+            stdin=asyncio.subprocess.DEVNULL,
+            stdout=asyncio.subprocess.DEVNULL,
+            stderr=asyncio.subprocess.PIPE,
+            start_new_session=True,
+        )
+        try:
+            last = ""
+            async for raw in proc.stderr:
+                line = printable(raw.decode("utf-8", "replace").rstrip("\r\n"))
+                if line.strip():
+                    last = line
+                    log(f"  {line}")
+            status = await proc.wait()
+        finally:
+            await end_process_group(proc)
+    finally:
+        link.unlink(missing_ok=True)
+    if status != 0:
+        reason = last.removeprefix("sgi: error: ").removeprefix("sgi encode: error: ")
+        raise SGIError(f"sgi encode failed (status {status}): {reason or 'no message'}")
     return out
 
 
-async def load_models(args, config, log) -> dict:
-    """Every model in ``--models``, cut into units; first-pass blocks precomputed."""
+def _model_name(path: Path) -> str:
+    """The name a model is requested by (its file's stem), checked against the protocol."""
+    name = path.stem
+    try:
+        size = len(name.encode("utf-8"))
+    except UnicodeEncodeError:
+        raise SGIError("the name is not valid UTF-8") from None
+    if size > MAX_MODEL_NAME:
+        raise SGIError(f"the name has {size} bytes, more than a request carries ({MAX_MODEL_NAME})")
+    return name
+
+
+async def load_models(args, config, log, warn=None) -> dict:
+    """Every servable model in ``--models``, cut into units; first-pass blocks precomputed.
+
+    A model that cannot be served (a mesh the encoder refuses, a damaged
+    .sgi, a file that cannot be read, a name the protocol cannot carry or one
+    already taken) is reported to ``warn`` in one line and skipped.  Raises
+    :class:`SGIError` when none is left.
+    """
+    warn = warn or log
+    files = model_files(Path(args.models))
+    models: dict = {}
+    for i, path in enumerate(files, 1):
+        shown = printable(path.name)
+        log(f"model {i}/{len(files)}: {shown}")
+        try:
+            name = _model_name(path)
+            if name in models:
+                raise SGIError(f"another model is named {printable(name)!r}")
+            models[name] = await load_model(path, name, args, config, log)
+        except (SGIError, OSError, ValueError) as exc:
+            reason = str(exc) if isinstance(exc, SGIError) else f"{type(exc).__name__}: {exc}"
+            warn(f"sgi-server: skipped {shown}: {printable(reason)}")
+    if not models:
+        raise SGIError(f"--models {printable(str(args.models))}: no model could be served")
+    return models
+
+
+async def load_model(path: Path, name: str, args, config, log):
+    """One model file as a :class:`ServedModel`, its first-pass blocks precomputed."""
     from sgi.codec.container import read_container
     from sgi.transport.session.server import ServedModel
     from sgi.transport.streaming import StreamableModel
 
-    files = model_files(Path(args.models))
-    models: dict[str, ServedModel] = {}
-    for i, path in enumerate(files, 1):
-        log(f"model {i}/{len(files)}: {path.name}")
-        sgi = path if path.suffix.lower() == ".sgi" else await encode_mesh(path, args, log)
-        container = await asyncio.to_thread(read_container, sgi)
-        model = await asyncio.to_thread(StreamableModel.from_container, path.stem, container)
-        if path.stem in models:
-            raise SGIError(f"two models are named {path.stem!r}")
-        served = models[path.stem] = ServedModel(model, config)
-        digest = hashlib.sha256(sgi.read_bytes()).hexdigest()[:16]
-        cache = served.cache(config.max_datagram)
-        blocks_file = args.cache_dir / (
-            f"{path.stem}-{digest}-blocks-v{CACHE_VERSION}-{cache.n_packets}x{cache.packet_size}"
-            f"-{'eep' if config.equal else 'uep'}-{config.prior[0]:g}-{config.prior[1]:g}.npz"
-        )
-        loaded = await asyncio.to_thread(cache.load, blocks_file) if blocks_file.exists() else 0
-        blocks = await asyncio.to_thread(precompute_first_pass, served, config)
-        if cache.computed:
-            args.cache_dir.mkdir(parents=True, exist_ok=True)
-            await asyncio.to_thread(cache.save, blocks_file)
-        log(
-            f"{path.stem}: {loaded} protected blocks from {blocks_file.name}"
-            if loaded
-            else f"{path.stem}: protected blocks cached in {blocks_file.name}"
-        )
-        log(
-            f"{path.stem}: {len(model.units)} units, {int(model.sizes.sum())} layer bytes, "
-            f"manifest {len(model.manifest)} bytes, {blocks} blocks precomputed"
-        )
-    return models
+    sgi = path if path.suffix.lower() == ".sgi" else await encode_mesh(path, args, log)
+    container = await asyncio.to_thread(read_container, sgi)
+    model = await asyncio.to_thread(StreamableModel.from_container, name, container)
+    served = ServedModel(model, config)
+    digest = hashlib.sha256(sgi.read_bytes()).hexdigest()[:16]
+    cache = served.cache(config.max_datagram)
+    blocks_file = args.cache_dir / (
+        f"{_cache_name(name)}-{digest}-blocks-v{CACHE_VERSION}-{cache.n_packets}x"
+        f"{cache.packet_size}-{'eep' if config.equal else 'uep'}-{config.prior[0]:g}-"
+        f"{config.prior[1]:g}.npz"
+    )
+    loaded = await asyncio.to_thread(cache.load, blocks_file) if blocks_file.exists() else 0
+    blocks = await asyncio.to_thread(precompute_first_pass, served, config)
+    if cache.computed:
+        args.cache_dir.mkdir(parents=True, exist_ok=True)
+        await asyncio.to_thread(cache.save, blocks_file)
+    shown = printable(name)
+    log(
+        f"{shown}: {loaded} protected blocks from {blocks_file.name}"
+        if loaded
+        else f"{shown}: protected blocks cached in {blocks_file.name}"
+    )
+    log(
+        f"{shown}: {len(model.units)} units, {int(model.sizes.sum())} layer bytes, "
+        f"manifest {len(model.manifest)} bytes, {blocks} blocks precomputed"
+    )
+    return served
 
 
 def precompute_first_pass(served, config) -> int:
@@ -236,7 +361,10 @@ def precompute_first_pass(served, config) -> int:
 async def run(args) -> int:
     from sgi.transport.session.server import ServerConfig, ServerEndpoint
 
-    log = (lambda line: None) if args.quiet else (lambda t: print(t, file=sys.stderr, flush=True))
+    def warn(line: str) -> None:
+        print(line, file=sys.stderr, flush=True)
+
+    log = (lambda line: None) if args.quiet else warn
     config = ServerConfig(
         rate=args.rate / 8.0,
         n_packets=args.block_packets,
@@ -245,6 +373,7 @@ async def run(args) -> int:
         adaptive=not args.no_adapt,
         equal=args.eep,
         max_sessions=args.max_sessions,
+        max_sessions_per_host=args.max_sessions_per_host,
     )
     # Signals first: a stop during the (long) loading ends it cleanly too, and a
     # shell's background job, which inherits SIGINT ignored, still gets one.
@@ -259,28 +388,56 @@ async def run(args) -> int:
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, request_stop)
-    loading = asyncio.create_task(load_models(args, config, log))
     stopper = asyncio.create_task(stop_requested.wait())
-    await asyncio.wait({loading, stopper}, return_when=asyncio.FIRST_COMPLETED)
-    if not loading.done():
-        loading.cancel()
-        print(json.dumps({"stopped": True, "sessions": 0}), flush=True)
-        return 0
-    stopper.cancel()
-    models = loading.result()
-    endpoint = ServerEndpoint(models, config)
-    from sgi.server.service import StreamServer
+    try:
+        # Before the (long) loading: an address that cannot be bound fails at once.
+        check_bind(args.host, args.port)
+        loading = asyncio.create_task(load_models(args, config, log, warn))
+        await asyncio.wait({loading, stopper}, return_when=asyncio.FIRST_COMPLETED)
+        if not loading.done():
+            loading.cancel()  # ends an encode child, and waits for it
+            await asyncio.gather(loading, return_exceptions=True)
+            print(json.dumps({"stopped": True, "sessions": 0}), flush=True)
+            return 0
+        models = loading.result()
+        endpoint = ServerEndpoint(models, config)
+        from sgi.server.service import StreamServer
 
-    server = StreamServer(endpoint, log=lambda line: print(line, file=sys.stderr, flush=True))
-    started = loop.create_future()
-    task = asyncio.create_task(server.serve(args.host, args.port, started))
-    host, port = await started
-    print(json.dumps({"listening": f"{host}:{port}", "models": sorted(models)}), flush=True)
-    if stop_requested.is_set():
-        server.stop()
-    await task
-    print(json.dumps({"stopped": True, "sessions": len(server.sessions_closed)}), flush=True)
+        server = StreamServer(endpoint, log=warn)
+        started = loop.create_future()
+        task = asyncio.create_task(server.serve(args.host, args.port, started))
+        # The bind may fail: then ``task`` ends (raising) and ``started`` is never set.
+        await asyncio.wait({task, started}, return_when=asyncio.FIRST_COMPLETED)
+        if not started.done():
+            started.cancel()
+            task.result()  # raises the bind's SGIError
+        host, port = started.result()
+        print(json.dumps({"listening": f"{host}:{port}", "models": sorted(models)}), flush=True)
+        if stop_requested.is_set():
+            server.stop()
+        await task
+    finally:
+        stopper.cancel()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.remove_signal_handler(sig)
+    print(json.dumps({"stopped": True, "sessions": server.closed.count}), flush=True)
     return 0
+
+
+def check_bind(host: str, port: int) -> None:
+    """Raise :class:`SGIError` (one line) if UDP ``host:port`` cannot be bound now.
+
+    A probe: the address is released at once and bound again to serve.
+    Port 0 (any free port) is always bindable if the host is.
+    """
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
+        family, _, _, _, address = infos[0]
+        with socket.socket(family, socket.SOCK_DGRAM) as probe:
+            probe.bind(address)
+    except OSError as exc:
+        reason = exc.strerror or str(exc)
+        raise SGIError(f"cannot listen on {printable(host)}:{port}: {reason}") from None
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -5,7 +5,8 @@ everything the protocol does; this module only moves datagrams between it
 and an asyncio-dgram socket, sleeps until its timer, computes the blocks
 sessions wait for in worker threads (the UEP search and the Reed-Solomon
 encode must not stall the other sessions' pacing), and logs one line per
-closed session.
+closed session.  Closed sessions are counted (:class:`ClosedSessions`), not
+kept: a server's memory does not grow with the sessions it has served.
 """
 
 from __future__ import annotations
@@ -16,10 +17,13 @@ import json
 import socket
 import struct
 import sys
+from collections import Counter
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 
 import asyncio_dgram
 
+from sgi.errors import SGIError
 from sgi.transport.session.events import Address, SessionClosed
 from sgi.transport.session.server import ServerEndpoint
 
@@ -153,6 +157,26 @@ def session_log_line(event: SessionClosed) -> str:
     )
 
 
+@dataclass
+class ClosedSessions:
+    """What the sessions closed so far add up to: counts, bytes, and why they closed.
+
+    ``reasons`` counts the closing words (a small set: ``"complete"``,
+    ``"idle timeout"``, ``"no progress"``, the peer's CLOSE reasons, ...).
+    """
+
+    count: int = 0
+    bytes_sent: int = 0
+    packets_sent: int = 0
+    reasons: Counter = field(default_factory=Counter)
+
+    def add(self, event: SessionClosed) -> None:
+        self.count += 1
+        self.bytes_sent += event.bytes_sent
+        self.packets_sent += event.packets_sent
+        self.reasons[event.reason] += 1
+
+
 class StreamServer:
     """Serve an endpoint on a bound socket until :meth:`stop`.
 
@@ -168,7 +192,7 @@ class StreamServer:
         self.endpoint = endpoint
         self.log = log or (lambda line: print(line, file=sys.stderr, flush=True))
         self.address: tuple[str, int] | None = None
-        self.sessions_closed: list[SessionClosed] = []
+        self.closed = ClosedSessions()
         self.sender: DatagramSender | None = None
         self._gso = gso
         self._wake = asyncio.Event()
@@ -176,8 +200,18 @@ class StreamServer:
         self._computing: set[tuple] = set()
 
     async def serve(self, host: str, port: int, started: asyncio.Future | None = None) -> None:
+        """Bind ``host:port``, set ``started`` to the bound address, serve until :meth:`stop`.
+
+        A bind that fails (the port in use, an address not local, a name that
+        does not resolve) raises :class:`~sgi.errors.SGIError`, with
+        ``started`` left unset: wait for this coroutine as well as for it.
+        """
         loop = asyncio.get_running_loop()
-        sock = await asyncio_dgram.bind((host, port))
+        try:
+            sock = await asyncio_dgram.bind((host, port))
+        except OSError as exc:
+            reason = exc.strerror or str(exc)
+            raise SGIError(f"cannot listen on {host}:{port}: {reason}") from None
         self.address = sock.sockname[:2]
         if started is not None and not started.done():
             started.set_result(self.address)
@@ -253,7 +287,7 @@ class StreamServer:
                 self._compute(cache, key)
             while (event := self.endpoint.next_event()) is not None:
                 if isinstance(event, SessionClosed):
-                    self.sessions_closed.append(event)
+                    self.closed.add(event)
                     self.log(session_log_line(event))
             if self._stopping:
                 stop_deadline = stop_deadline or now + 2.0
