@@ -93,7 +93,7 @@ def _stop(proc: subprocess.Popen) -> str:
 def _server(models: Path, rate: str, log: Path, cache: Path) -> tuple:
     """``sgi-server`` on the bench's coded model (a .sgi, served as it is)."""
     argv = [sys.executable, "-m", "sgi.server.cli", "--models", str(models), "--port", "0"]
-    argv += ["--rate", rate, "--quiet"]
+    argv += ["--rate", rate, "--quiet", "--max-sessions-per-host", "100000"]  # all on loopback
     argv += ["--cache-dir", str(cache)]
     proc, first = _start(argv, log)
     host, port = first["listening"].rsplit(":", 1)
@@ -198,7 +198,7 @@ async def _server_send_rate(
 
     loop = asyncio.get_running_loop()
     model = StreamableModel.from_container("m", read_container(container_path))
-    config = ServerConfig(rate=1e12, max_sessions=max(sessions, 1))
+    config = ServerConfig(rate=1e12, max_sessions=max(sessions, 1), max_sessions_per_host=1 << 30)
     served = ServedModel(model, config)
     sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sink.bind(("127.0.0.1", 0))
@@ -281,7 +281,7 @@ def _schedule_cost(container_path: Path, sessions: int, rate: float, apart: floa
     from sgi.transport.streaming import StreamableModel
 
     model = StreamableModel.from_container("m", read_container(container_path))
-    config = ServerConfig(rate=rate, max_sessions=sessions)
+    config = ServerConfig(rate=rate, max_sessions=sessions, max_sessions_per_host=max(sessions, 1))
     endpoint = ServerEndpoint({"m": ServedModel(model, config)}, config)
     clients = {
         ("10.0.0.1", k + 1): ClientSession("m", 0.0, connection_id=k) for k in range(sessions)

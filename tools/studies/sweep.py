@@ -203,6 +203,7 @@ def run(args):
             for protection in args.protection:
                 argv = launch.python_module("sgi.server.cli") + ["--models", str(models)]
                 argv += ["--port", "0", "--rate", args.rate, "--quiet"]
+                argv += ["--max-sessions-per-host", str(4 + args.parallel)]  # one host: loopback
                 if protection == "eep":
                     argv.append("--eep")
                 name = f"server-{protection}"
