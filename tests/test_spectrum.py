@@ -204,6 +204,22 @@ def test_cache_serves_second_solve_and_smaller_m(load_shared, cache_dir):
     assert not manifold_harmonics(mesh, 10, mass="voronoi").cached
 
 
+@pytest.mark.slow
+def test_a_larger_m_goes_on_from_the_cached_pairs(load_shared, cache_dir):
+    """The banded solve keeps the cached pairs (proved by inertia) and solves only the rest."""
+    mesh = load_shared("armadillo")
+    first = manifold_harmonics(mesh, 40)
+    grown = manifold_harmonics(mesh, 90)
+    assert not grown.cached and grown.size == 90
+    # The kept pairs are the cached ones, bit for bit: at least the lower three quarters.
+    np.testing.assert_array_equal(grown.vectors[:, :30], first.vectors[:, :30])
+    fresh = manifold_harmonics(mesh, 90, use_cache=False)
+    np.testing.assert_allclose(grown.values, fresh.values, rtol=1e-7, atol=1e-9)
+    gram = grown.vectors.T @ (grown.mass[:, None] * grown.vectors)
+    np.testing.assert_allclose(gram, np.eye(90), atol=1e-7)
+    assert manifold_harmonics(mesh, 90).cached  # the entry now holds all 90
+
+
 def test_error_measures_against_exact_values(load_shared):
     mesh = load_shared("spot")
     V, F = mesh.unit_vertices, mesh.faces

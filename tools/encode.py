@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import math
 import sys
 import time
@@ -11,17 +12,26 @@ from sgi.codec import model as codec
 from sgi.codec.constants import FILE_TILE_SIZE
 from sgi.codec.container import Container
 from sgi.codec.laplacian import MASS_KINDS
+from sgi.codec.lowpass import low_pass_layers
 from sgi.codec.metrics import compare
-from sgi.codec.spectrum import DENSE_LIMIT, manifold_harmonics
+from sgi.codec.spectrum import DENSE_LIMIT, harmonics_for_tolerances
 from sgi.errors import SGIError, SpectrumError
 from sgi.files import write_atomic
 from sgi.progress import Progress
 from sgi.tools.arguments import add_cache_argument
 from sgi.tools.param import add_cut_arguments, parameterize_from_args
 
-#: Eigenfunctions computed by default above DENSE_LIMIT vertices (below it a
-#: dense solve gives all of them at the same cost).
-DEFAULT_BANDED_M = 1000
+#: How the layers' low-pass reconstructions M_i are computed.  "exact": the
+#: manifold-harmonic basis truncated at m_i (the paper's definition);
+#: "filter": a Chebyshev filter of the Laplacian at each eps, no basis
+#: (:mod:`sgi.codec.lowpass`); "auto": exact up to DENSE_LIMIT vertices or
+#: when --m-max is a number, the filter above.  Measured (``python -m
+#: bench.lowpass``, see its docstring): nefertiti-35k at eps 0.04 / 0.01 the
+#: filter takes seconds where the banded basis takes minutes; spot (2,930
+#: vertices) the filter is faster too, but there the dense solve costs
+#: seconds and gives the paper's own layers, which the reproduction studies
+#: and the tests' counts (spot at 0.04 / 0.01: m = 72 / 1109) are about.
+LOWPASS_METHODS = ("auto", "filter", "exact")
 #: Tolerances by layer count when --eps is not given (the paper's Fig. 4 and Fig. 8).
 DEFAULT_EPS = {1: [], 2: [0.0075], 3: [0.04, 0.01]}
 #: Layers when neither --layers, --eps nor --res say.  Measured on spot (untiled,
@@ -104,10 +114,22 @@ def register(sub) -> None:
         f"(default {codec.DEFAULT_SPLIT_STEPS})",
     )
     p.add_argument(
+        "--lowpass",
+        choices=LOWPASS_METHODS,
+        default="auto",
+        help="how each layer's low-pass reconstruction M_i is computed: exact (the "
+        "manifold-harmonic basis, the paper's definition), filter (a polynomial filter of the "
+        f"Laplacian, no eigenvectors: large meshes) or auto (default: exact up to {DENSE_LIMIT} "
+        "vertices or with a numeric --m-max, the filter above)",
+    )
+    p.add_argument(
         "--m-max",
-        type=int,
-        help=f"eigenfunctions to compute (default: all up to {DENSE_LIMIT} vertices, "
-        f"else {DEFAULT_BANDED_M})",
+        type=_m_max,
+        default=None,
+        metavar="auto|N",
+        help=f"eigenfunctions of the exact basis: auto (default: all up to {DENSE_LIMIT} "
+        "vertices, above it predicted from the tolerances and grown until every one is met, "
+        "reusing cached pairs; refused at once when over the memory bound) or a number",
     )
     p.add_argument(
         "--grid-only",
@@ -119,6 +141,28 @@ def register(sub) -> None:
     add_cache_argument(p)
     p.add_argument("--quiet", action="store_true", help="no progress or report on stderr")
     p.set_defaults(func=run)
+
+
+def _m_max(token: str) -> int | None:
+    """``--m-max``: "auto" (None) or a positive count."""
+    if token.lower() == "auto":
+        return None
+    try:
+        value = int(token)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{token!r} is neither auto nor a number") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be auto or at least 1, not {value}")
+    return value
+
+
+def lowpass_method(requested: str, n_vertices: int, m_max: int | None) -> str:
+    """ "exact" or "filter" for ``--lowpass requested`` on an n-vertex mesh."""
+    if requested == "filter" and m_max is not None:
+        raise SGIError("--m-max: the filter computes no eigenfunctions (use --lowpass exact)")
+    if requested != "auto":
+        return requested
+    return "exact" if n_vertices <= DENSE_LIMIT or m_max is not None else "filter"
 
 
 def parse_resolutions(tokens: list[str] | None, layers: int, gi: bool) -> list[tuple[int, int]]:
@@ -205,28 +249,35 @@ def run(args):
     start = time.perf_counter()
     mesh, param = parameterize_from_args(args, quiet)
     stages["parameterization"] = time.perf_counter() - start
-    basis, tolerances = None, []
+    basis, tolerances, method = None, [], None
     if not args.gi and args.layers > 1:
-        m = args.m_max or (
-            mesh.n_vertices
-            if mesh.n_vertices <= DENSE_LIMIT
-            else min(DEFAULT_BANDED_M, mesh.n_vertices)
-        )
-        if not 1 <= m <= mesh.n_vertices:
-            raise SGIError(f"--m-max must be 1..{mesh.n_vertices}, not {m}")
+        method = lowpass_method(args.lowpass, mesh.n_vertices, args.m_max)
+        if args.m_max is not None and args.m_max > mesh.n_vertices:
+            raise SGIError(f"--m-max must be 1..{mesh.n_vertices}, not {args.m_max}")
         t = time.perf_counter()
-        progress = Progress("eigen-solve", enabled=not quiet)
-        basis = manifold_harmonics(
-            mesh, m, mass=args.mass, cache_dir=args.cache_dir, progress=progress
-        )
-        progress.done(f"{basis.size} eigenpairs" + (" (cached)" if basis.cached else ""))
-        stages["eigen_solve"] = time.perf_counter() - t
         tolerances = args.eps
+        if method == "exact":
+            progress = Progress("eigen-solve", enabled=not quiet)
+            basis = harmonics_for_tolerances(
+                mesh,
+                tolerances,
+                m_max=args.m_max,
+                mass=args.mass,
+                cache_dir=args.cache_dir,
+                progress=progress,
+            )
+            progress.done(f"{basis.size} eigenpairs" + (" (cached)" if basis.cached else ""))
+            stages["eigen_solve"] = time.perf_counter() - t
+        else:
+            progress = Progress("low-pass filter", enabled=not quiet)
+            basis = low_pass_layers(mesh, tolerances, mass=args.mass, progress=progress)
+            progress.done(f"cutoffs {[f'{c:.4g}' for c in basis.cutoffs]}, m {basis.counts}")
+            stages["low_pass"] = time.perf_counter() - t
     t = time.perf_counter()
     try:
         prepared = codec.prepare_model(mesh, param, resolutions, basis, tolerances, mass=args.mass)
     except SpectrumError as exc:
-        if basis is None or basis.size >= mesh.n_vertices:
+        if method != "exact" or basis.size >= mesh.n_vertices:
             raise
         raise SpectrumError(f"{exc} (--m-max; computed {basis.size})") from None
     stages["layers"] = time.perf_counter() - t
@@ -262,10 +313,26 @@ def run(args):
         figures = compare(mesh.unit_vertices, decoded.vertices, mesh.faces)
     result = summary(args.mesh, str(out), encoded, len(data), figures)
     result["grid_only"] = bool(args.grid_only)
+    result["lowpass"] = lowpass_summary(method, basis)
     result["seconds"] = stages
     if not quiet:
         print(describe(result), file=sys.stderr)
     return result
+
+
+def lowpass_summary(method: str | None, basis) -> dict | None:
+    """How the layers' M_i were computed (None for a GI)."""
+    if method is None:
+        return None
+    if method == "exact":
+        return {"method": "exact", "eigenfunctions": basis.size, "cached": basis.cached}
+    return {
+        "method": "filter",
+        "cutoffs": basis.cutoffs.tolist(),
+        "degrees": basis.degrees,
+        "max_residuals": basis.max_residuals.tolist(),
+        "lambda_max": basis.lambda_max,
+    }
 
 
 def grid_surface_figures(mesh, decoded: codec.DecodedModel, samples: int = 20000) -> dict:

@@ -67,7 +67,13 @@ DEFAULT_SHARPNESS = 0.05
 #: The search's rounds: (candidates per bracket, sharpness relative to the
 #: final one).  The first round spans the whole spectrum with a blunt, cheap
 #: filter; each later one narrows the bracket about tenfold and sharpens.
-ROUNDS = ((24, 8.0), (10, 2.5), (10, 1.0))
+ROUNDS = ((24, 8.0), (10, 2.5), (6, 1.0))
+#: The transition band spans at least this many eigenvalues (by Weyl's law,
+#: ``area lambda / (4 pi)`` below lambda): a cutoff low in the spectrum, where
+#: a relative width would hold less than one eigenvalue, gains nothing from a
+#: sharper and far costlier filter (nefertiti-35k at eps 0.04, m = 27: degree
+#: 7274 at a width of 5 %, about 2500 at 4 eigenvalues).
+MIN_TRANSITION_EIGENVALUES = 4.0
 #: The least degree of any filter, and the most (a cap on the work a cutoff
 #: very low in a very fine mesh's spectrum may ask for).
 MIN_DEGREE, MAX_DEGREE = 16, 40000
@@ -150,7 +156,11 @@ def spectrum_bound(
 
 
 def filter_degree(cutoff: float, lambda_max: float, sharpness: float) -> int:
-    """The degree whose transition is about ``sharpness * cutoff`` wide at ``cutoff``."""
+    """The degree whose transition is about ``sharpness * cutoff`` wide at ``cutoff``.
+
+    From ``theta ~ pi - 2 sqrt(lambda / lambda_max)`` near the bottom of the
+    spectrum and the Jackson kernel's width ``pi / (d + 1)`` in theta.
+    """
     ratio = max(lambda_max / max(cutoff, 1e-300), 1.0)
     d = math.ceil(math.pi * math.sqrt(ratio) / sharpness)
     return int(min(max(d, MIN_DEGREE), MAX_DEGREE))
@@ -308,6 +318,10 @@ def low_pass_to_tolerances(
     # The bracket of every eps: from Weyl's lambda_2 (below it only the mean
     # and the first few harmonics pass) to lambda_max (the identity, error 0).
     low0 = 4.0 * math.pi * 2.0 / area
+
+    def weyl(cutoff: float) -> float:
+        return max(area * cutoff / (4.0 * math.pi), 1.0)
+
     brackets: list[tuple[float | None, float | None]] = [(low0, lam_max) for _ in eps]
     best: list[tuple[float, np.ndarray, float, int] | None] = [None] * len(eps)
     schedule = list(ROUNDS)
@@ -323,7 +337,10 @@ def low_pass_to_tolerances(
             for c in [*_candidates(lo, hi, per_bracket), hi]:
                 owners.setdefault(float(c), set()).add(i)
         cutoffs = sorted(owners)
-        degrees = [filter_degree(c, lam_max, width) for c in cutoffs]
+        degrees = [
+            filter_degree(c, lam_max, max(width, MIN_TRANSITION_EIGENVALUES / weyl(c)))
+            for c in cutoffs
+        ]
         coefficients = [
             low_pass_coefficients(c, lam_max, d) for c, d in zip(cutoffs, degrees, strict=True)
         ]
@@ -370,7 +387,7 @@ def low_pass_to_tolerances(
         M = sp.diags(mass).tocsc()
         counts = [_count_below(K, M, c) for c in cut]
     else:
-        counts = [int(round(area * c / (4 * math.pi))) for c in cut]
+        counts = [round(weyl(c)) for c in cut]
     return LowPassReconstruction(
         tolerances=eps,
         cutoffs=cut,
