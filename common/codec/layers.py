@@ -8,7 +8,10 @@ reconstructions::
 
     SGI_1 = M_1,  SGI_i = M_i - M_{i-1},  SGI_l = M - M_{l-1},
 
-so they add up to the mesh M exactly, vertex by vertex.  Each layer is then
+so they add up to the mesh M exactly, vertex by vertex.  The M_i come from
+the exact basis, or, for large meshes, from a polynomial low-pass filter of
+the Laplacian at each eps (:mod:`sgi.codec.lowpass`: no eigenvectors, each
+M_i within its eps, its m_i the eigenvalues below the cutoff).  Each layer is then
 resampled by the shared parameterization onto a grid of its own resolution
 (:func:`common.geometry_image.resample`, linear in the signal) and quantized
 to 16 bits per channel (:mod:`sgi.codec.quantize`) with its own per-channel range, so a small

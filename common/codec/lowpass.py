@@ -61,8 +61,12 @@ from sgi.errors import SpectrumError
 #: Lanczos steps for the top of the spectrum (the bound only needs a few %).
 LANCZOS_STEPS = 40
 #: Relative width of the final filter's transition band around its cutoff.
-#: Measured on nefertiti-35k at eps 0.04 / 0.01 / 0.0075 against the exact
-#: basis (``python -m bench.lowpass``): see the report in that module.
+#: Measured against the exact basis (d_r between the filtered and the exact
+#: M_i over eps; counts against the exact rule's): spot at eps 0.04 / 0.01 /
+#: 0.0075, sharpness 0.05: 0.044 / 0.027 / 0.011, m 74 / 1189 / 1934 against
+#: 72 / 1109 / 1920; 0.1: 0.053 / 0.049 / 0.018; 0.2: 0.079 / 0.031 / 0.031.
+#: nefertiti-35k at 0.04 / 0.01, 0.05: 0.046 / 0.014, m 29 / 1408 against
+#: 27 / 1372.  The degree, and the time, grow as 1 / sharpness.
 DEFAULT_SHARPNESS = 0.05
 #: The search's rounds: (candidates per bracket, sharpness relative to the
 #: final one).  The first round spans the whole spectrum with a blunt, cheap
