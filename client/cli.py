@@ -8,6 +8,13 @@ decoded (:func:`common.streaming.decode_units`) and handed to
 ``progress.jsonl`` line), in a worker thread so the socket keeps being read.
 At the deadline, or when the server closes the stream, whatever has arrived is
 decoded with the missing slices concealed, and ``summary.json`` is written.
+
+A dead server is noticed (ICMP errors on the connected socket are handed to
+the session, which also watches for silence) and the model requested again,
+keeping every unit already recovered.  The run always ends with a summary and
+an exit status that tell the truth (:func:`exit_status`): a disk that refuses
+the output ends the stream at once, and the summary goes to stderr if it
+cannot be written either.
 With ``--preview-port`` every render is also published to the live MJPEG
 preview of :mod:`client.preview`.
 """
@@ -95,6 +102,11 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+#: Exit statuses: a final mesh written; nothing decoded (or the output could
+#: not be written); the server refused the request or the input was bad.
+EXIT_OK, EXIT_FAILED, EXIT_REFUSED = 0, 1, 2
+
+
 async def run_session(session, sock, wake: asyncio.Event, on_event=None) -> None:
     """Drive a :class:`~sgi.transport.session.client.ClientSession` until it closes.
 
@@ -113,6 +125,8 @@ async def run_session(session, sock, wake: asyncio.Event, on_event=None) -> None
         for data in session.datagrams_to_send(now):
             try:
                 await sock.send(data)
+            except ConnectionRefusedError:  # an ICMP error of an earlier datagram
+                session.receive_unreachable(loop.time())
             except (OSError, asyncio_dgram.TransportClosed):
                 pass  # retransmission timers cover it
         while (event := session.next_event()) is not None:
@@ -139,6 +153,7 @@ class StreamClient:
         self.writer = None
         self.log = log or (lambda text: None)
         self.error: str | None = None
+        self.disk_error: str | None = None  # the output could not be written
         self.stream_closed = None  # the session's StreamClosed
         self._wake = asyncio.Event()
         self._refined_layers = 0
@@ -168,8 +183,14 @@ class StreamClient:
                 data, _ = await sock.recv()
             except asyncio_dgram.TransportClosed:
                 return
+            except ConnectionRefusedError:
+                # ICMP port unreachable: the server is not up yet (the request's
+                # retransmissions go on), or it died (the session re-requests).
+                self.session.receive_unreachable(loop.time())
+                self._wake.set()
+                continue
             except OSError:
-                continue  # ICMP port unreachable before the server is up: keep trying
+                continue
             self.session.receive_datagram(data, None, loop.time())
             self._wake.set()
 
@@ -188,12 +209,31 @@ class StreamClient:
             self.stream_closed = event
 
     def _schedule_refine(self) -> None:
+        if self.disk_error is not None:
+            return
         if self._refining is not None and not self._refining.done():
             self._refine_again = True
             return
         self._refining = asyncio.create_task(self._refine())
 
     async def _refine(self, final: bool = False) -> None:
+        try:
+            await self._refine_and_write(final)
+        except OSError as exc:
+            # A full or read-only disk: nothing more can be kept, so the stream
+            # ends now rather than at the deadline.
+            self.disk_error = f"cannot write the output: {exc.strerror or exc}" + (
+                f": {exc.filename}" if exc.filename else ""
+            )
+            self.log(f"sgi-client: error: {self.disk_error}")
+            from sgi.transport import wire
+
+            self.session.close(
+                wire.CloseReason.ERROR, "client cannot write", asyncio.get_running_loop().time()
+            )
+            self._wake.set()
+
+    async def _refine_and_write(self, final: bool) -> None:
         if self._warm is not None:
             await self._warm
         while True:
@@ -245,10 +285,13 @@ class StreamClient:
 
     async def _summarize(self) -> dict:
         s = self.session
-        if s.manifest is not None and self.writer is None:
-            self.writer = self.make_writer()
+        if s.manifest is not None and self.writer is None and self.disk_error is None:
+            try:
+                self.writer = self.make_writer()
+            except OSError as exc:
+                self.disk_error = f"cannot write the output: {exc.strerror or exc}"
         last = self.writer.refinements[-1] if self.writer and self.writer.refinements else None
-        if s.manifest is not None and (last is None or not last.final):
+        if s.manifest is not None and (last is None or not last.final) and not self.disk_error:
             # The final refinement: everything, exact or concealed, marked final.
             await self._refine(final=True)
         from sgi.transport.streaming import decode_units
@@ -268,9 +311,41 @@ class StreamClient:
             "close_acknowledged": None if closed is None else closed.acknowledged,
             "deadline_reached": bool(s.close_reason.startswith("deadline")),
             "datagrams_dropped": s.dropped,
+            "server_unreachable": s.unreachable,
+            "resumes": s.resumes,
             "error": self.error,
+            "disk_error": self.disk_error,
         }
-        return totals if self.writer is None else self.writer.finish(totals)
+        refinements = self.writer.refinements if self.writer is not None else []
+        totals["status"] = _status(totals, bool(refinements) and self.disk_error is None)
+        if self.writer is None:
+            return {**totals, "final_mesh": None}
+        try:
+            return self.writer.finish(totals)
+        except OSError as exc:
+            self.disk_error = self.disk_error or f"cannot write the summary: {exc.strerror or exc}"
+            return {**totals, "disk_error": self.disk_error, "status": "error"}
+
+
+def _status(totals: dict, decoded: bool) -> str:
+    """``"complete"``, ``"partial"`` (a concealed or lower-layer decode) or ``"error"``."""
+    if not decoded or totals["error"] or totals["disk_error"]:
+        return "error"
+    return "complete" if totals["complete"] else "partial"
+
+
+def exit_status(summary: dict, session) -> tuple[int, str | None]:
+    """The exit status of a run and the one-line reason for a failed one."""
+    if summary.get("error"):
+        return EXIT_REFUSED, f"the server says: {summary['error']}"
+    if summary.get("disk_error"):
+        return EXIT_FAILED, summary["disk_error"]
+    if session.manifest is None:
+        return EXIT_FAILED, session.close_reason or "no manifest"
+    if summary.get("final_mesh") is None:
+        why = session.close_reason or "the stream ended"
+        return EXIT_FAILED, f"nothing decoded: the stream stopped after the manifest ({why})"
+    return EXIT_OK, None
 
 
 def _import_decoder() -> None:
@@ -321,14 +396,15 @@ async def run(args) -> int:
     finally:
         if preview is not None:
             await preview.close()
-    print(json.dumps(summary), flush=True)
-    if client.error is not None:
-        print(f"sgi-client: error: the server says: {client.error}", file=sys.stderr)
-        return 2
-    if session.manifest is None:
-        print(f"sgi-client: error: {session.close_reason or 'no manifest'}", file=sys.stderr)
-        return 1
-    return 0
+    line = json.dumps(summary)
+    try:
+        print(line, flush=True)
+    except OSError:  # stdout on the full disk too: the summary goes to stderr
+        print(line, file=sys.stderr, flush=True)
+    status, reason = exit_status(summary, session)
+    if reason is not None:
+        print(f"sgi-client: error: {reason}", file=sys.stderr)
+    return status
 
 
 def main(argv: list[str] | None = None) -> int:

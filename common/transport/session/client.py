@@ -45,6 +45,16 @@ MAX_RTO = 2.0
 MAX_TRIES = 8
 #: Tries of a CLOSE that is not acknowledged, either side.
 CLOSE_TRIES = 3
+#: A stream whose server says nothing for this many round trips, and at least
+#: MIN_SILENCE seconds, is taken for dead.  The floor is long because silence
+#: alone is ambiguous: a live server behind an outage is silent too (the loss
+#: tests' 50-datagram outage left 3 s of it), and one that has sent its last
+#: round waits quietly for the client to close; as long as a server waits for
+#: a silent client (10 s).  An ICMP error is the quick sign of a dead server.
+SILENCE_RTTS = 8
+MIN_SILENCE = 10.0
+#: Requests (with the RTO's backoff) a client sends to a dead server before it gives up.
+RESUME_TRIES = 5
 
 
 @dataclass
@@ -112,7 +122,15 @@ class _OpenBlock:
 
 
 class ClientSession:
-    """Request a model, validate, reassemble blocks, report, close.
+    """Request a model, validate, reassemble blocks, report, close; resume after a restart.
+
+    A dead server is noticed by the adapter's ICMP errors
+    (:meth:`receive_unreachable`) or by silence over :attr:`silence_timeout`.
+    The session then requests the model again under a new connection id,
+    with the retransmission backoff, :data:`RESUME_TRIES` times: a restarted
+    server (or proxy) starts a new stream, whose manifest is compared with
+    the one held, and every unit already recovered is kept.  Unanswered, the
+    session closes with a reason that says so.
 
     Parameters
     ----------
@@ -162,6 +180,17 @@ class ClientSession:
         self._next_report = math.inf
         self._progress_at = now
         self._close_code = wire.CloseReason.COMPLETE
+        self._last_heard = now
+        self._requested_at = now
+        #: Seconds from the first request to the challenge; None until measured.
+        self.rtt: float | None = None
+        self.unreachable = 0  # ICMP errors the adapter reported
+        self.resumes = 0  # streams restarted after a dead server
+        self._resume_phase: str | None = None  # None, "request" or "echo"
+        self._manifest_pending = False  # a resumed stream's manifest is being gathered
+        self._manifest_blob: bytes | None = None
+        self._received_before = 0  # packets of streams before a resume
+        self._lost_before = 0
         self._send_request()
 
     # ------------------------------------------------------------ output helpers
@@ -211,6 +240,7 @@ class ClientSession:
         if len(data) > self.max_datagram:
             self.dropped += 1  # larger than we asked for: refuse to buffer it
             return
+        self._last_heard = now
         try:
             self._dispatch(packet, now)
         except SGIError:  # inconsistent with the manifest or the block's other packets
@@ -219,8 +249,15 @@ class ClientSession:
     def _dispatch(self, packet: wire.Packet, now: float) -> None:
         if isinstance(packet, wire.Challenge):
             if self.state is ClientState.REQUESTING:
+                if self._tries == 1:
+                    self.rtt = now - self._requested_at
                 self.cookie = packet.cookie
                 self._enter(ClientState.VALIDATING)
+                self._send_echo()
+                self._arm(now, reset=True)
+            elif self._resume_phase == "request":
+                self.cookie = packet.cookie
+                self._resume_phase = "echo"
                 self._send_echo()
                 self._arm(now, reset=True)
         elif isinstance(packet, wire.Error):
@@ -241,11 +278,27 @@ class ClientSession:
         else:
             self.dropped += 1
 
+    def _restart_transport(self) -> None:
+        """The first packet of a resumed stream: its sequences and blocks start afresh."""
+        self._received_before += self.meter.received
+        self._lost_before += self.meter.lost + self._open_block_tail()
+        self.meter = LossMeter()
+        self._blocks.clear()
+        self._finished_blocks.clear()
+        self._early.clear()
+        self._chunks.clear()
+        self._chunk_count = 0
+        self._manifest_pending = True
+        self._resume_phase = None
+        self._retransmit_at = math.inf
+
     def _on_chunk(self, chunk: wire.ManifestChunk, now: float) -> None:
         if self.state not in (ClientState.VALIDATING, ClientState.MANIFEST, ClientState.STREAMING):
             return
+        if self._resume_phase == "echo":
+            self._restart_transport()
         self.meter.packet(chunk.sequence)
-        if self.manifest is not None:
+        if self.manifest is not None and not self._manifest_pending:
             return
         if chunk.total > self.max_manifest_bytes:
             raise ProtocolError(f"manifest of {chunk.total} bytes exceeds the client's limit")
@@ -272,23 +325,33 @@ class ClientSession:
             if len(blob) != self._manifest_total:
                 raise ProtocolError("manifest chunks do not add up to its length")
             try:
-                self.manifest = Manifest.parse(blob, max_unit_bytes=self.max_manifest_bytes * 64)
+                manifest = Manifest.parse(blob, max_unit_bytes=self.max_manifest_bytes * 64)
             except ProtocolError:
                 # A valid CRC on every chunk but a bad whole: start the manifest afresh.
                 self._chunks.clear()
                 self._chunk_count = 0
                 raise
             self._chunks.clear()
-            self._enter(ClientState.STREAMING)
+            resumed = self._manifest_pending
+            self._manifest_pending = False
+            if not resumed or blob != self._manifest_blob:
+                # A first manifest, or a restarted server serving another model
+                # under the name: what was recovered belongs to the old one.
+                self.units.clear()
+                self.manifest, self._manifest_blob = manifest, blob
+                self._events.append(ManifestReceived(self.manifest))
+            if self.state is not ClientState.STREAMING:
+                self._enter(ClientState.STREAMING)
             self._out.append(self._report(now))  # and one when the manifest is complete
-            self._events.append(ManifestReceived(self.manifest))
             while self._early:
                 self._absorb(self._early.popleft(), now, counted=True)
 
     def _on_data(self, packet: wire.Data, now: float) -> None:
         if self.state not in (ClientState.VALIDATING, ClientState.MANIFEST, ClientState.STREAMING):
             return
-        if self.manifest is None:
+        if self._resume_phase == "echo":
+            self._restart_transport()
+        if self.manifest is None or self._manifest_pending:
             if self.state is ClientState.VALIDATING:
                 # The manifest's start was lost; data proves validation.
                 self._enter(ClientState.MANIFEST)
@@ -364,12 +427,57 @@ class ClientSession:
             total += int(np.sum(~received & (seqs < self.meter.expected)))
         return total
 
+    def _open_block_tail(self) -> int:
+        """Rows of started blocks after the last packet seen: lost once the stream ended."""
+        total = 0
+        for block in self._blocks.values():
+            seqs = block.base + np.arange(block.n)
+            total += int(np.sum(~block.received & (seqs >= self.meter.expected)))
+        return total
+
     def counters(self) -> dict[str, int]:
+        """Packets received, lost and recovered, over every stream of the session.
+
+        While streaming, ``packets_lost`` counts gaps below the highest sequence
+        seen; once closed it also counts the rest of every block begun, which
+        a server that died or stopped never sent.
+        """
+        lost = self._lost_before + self.meter.lost
+        if self.state is ClientState.CLOSED:
+            lost += self._open_block_tail()
         return {
-            "packets_received": self.meter.received,
-            "packets_lost": self.meter.lost,
+            "packets_received": self._received_before + self.meter.received,
+            "packets_lost": lost,
             "packets_recovered": self.packets_recovered,
         }
+
+    @property
+    def silence_timeout(self) -> float:
+        """Seconds without a datagram after which a streaming server is taken for dead."""
+        rtt = self.rtt if self.rtt is not None else INITIAL_RTO
+        return max(SILENCE_RTTS * rtt, MIN_SILENCE)
+
+    def receive_unreachable(self, now: float) -> None:
+        """The adapter saw an ICMP error (port or host unreachable) at ``now`` (seconds).
+
+        Before the challenge the request's retransmissions go on (the server
+        may not be up yet); once streaming, the server is dead or restarting:
+        the session requests the model again at once.
+        """
+        self.unreachable += 1
+        if self.state in (ClientState.MANIFEST, ClientState.STREAMING) and (
+            self._resume_phase is None
+        ):
+            self._start_resume(now)
+
+    def _start_resume(self, now: float) -> None:
+        # A new connection id: nothing the old stream still has in flight can
+        # mix with the new one's blocks.
+        self.connection_id = int.from_bytes(os.urandom(8), "big")
+        self.resumes += 1
+        self._resume_phase = "request"
+        self._send_request()
+        self._arm(now, reset=True)
 
     def _report(self, now: float) -> bytes:
         room = wire.report_capacity(self.max_datagram)
@@ -430,7 +538,8 @@ class ClientSession:
             return self._retransmit_at
         times = [self._retransmit_at, self.deadline_at]
         if self.state in (ClientState.MANIFEST, ClientState.STREAMING):
-            times.append(self._next_report)
+            if self._resume_phase is None:
+                times += [self._next_report, self._last_heard + self.silence_timeout]
         return min(times)
 
     def handle_timer(self, now: float) -> None:
@@ -458,7 +567,8 @@ class ClientSession:
         if state in (ClientState.REQUESTING, ClientState.VALIDATING):
             if now >= self._retransmit_at:
                 if self._tries >= MAX_TRIES:
-                    self._set_closed("no answer from the server", False)
+                    refused = " (ICMP: port unreachable)" if self.unreachable else ""
+                    self._set_closed(f"no answer from the server{refused}", False)
                     return
                 if state is ClientState.REQUESTING:
                     self._send_request()
@@ -467,6 +577,25 @@ class ClientSession:
                 self._arm(now)
             return
         # MANIFEST or STREAMING
+        if self._resume_phase is not None:
+            if now >= self._retransmit_at:
+                if self._tries >= RESUME_TRIES:
+                    why = "unreachable" if self.unreachable else "silent"
+                    self._set_closed(
+                        f"server {why}: {self._tries} requests unanswered "
+                        f"for {now - self._last_heard:.1f} s",
+                        False,
+                    )
+                    return
+                if self._resume_phase == "request":
+                    self._send_request()
+                else:
+                    self._send_echo()
+                self._arm(now)
+            return
+        if now - self._last_heard >= self.silence_timeout:
+            self._start_resume(now)
+            return
         if now >= self._next_report:
             self._out.append(self._report(now))
             self._next_report = now + self.report_interval
