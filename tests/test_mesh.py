@@ -201,3 +201,86 @@ def test_shared_meshes_are_valid(load_shared):
         mesh = load_shared(name)
         report = analyze(mesh.vertices, mesh.faces)
         assert report.ok and report.genus == 0, (name, report.problems)
+
+
+# --------------------------------------------------------------------------- #
+# Errors that say what is wrong (issue 15)
+
+
+def test_a_directory_fifo_or_symlink_loop_is_named_for_what_it_is(tmp_path):
+    import os
+
+    from sgi.codec.mesh import load_mesh
+    from sgi.errors import MeshError
+
+    (tmp_path / "dir.ply").mkdir()
+    os.mkfifo(tmp_path / "pipe.ply")  # opening it would block: it must not be opened
+    (tmp_path / "a.ply").symlink_to(tmp_path / "b.ply")
+    (tmp_path / "b.ply").symlink_to(tmp_path / "a.ply")
+    (tmp_path / "dangling.ply").symlink_to(tmp_path / "nowhere.ply")
+    for name, message in (
+        ("dir.ply", "a directory, not a mesh file"),
+        ("pipe.ply", "a FIFO, not a mesh file"),
+        ("a.ply", "Too many levels of symbolic links"),
+        ("dangling.ply", "a broken symbolic link"),
+        ("missing.ply", "no such file"),
+    ):
+        with pytest.raises(MeshError, match=message):
+            load_mesh(tmp_path / name)
+
+
+@pytest.mark.parametrize("scale", [1e154, 1e-90, 1e-3, 1e6])
+def test_validation_is_scale_free(scale):
+    import warnings
+
+    from conftest import icosphere
+
+    from sgi.codec.mesh import analyze, mesh_from_arrays
+
+    V, F = icosphere(2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no overflow or underflow warnings either
+        report = analyze(V * scale, F)
+        assert report.ok, report.problems  # it was 161 duplicates at 1e154, 320 degenerate at 1e-90
+        assert report.duplicate_vertices == 0 and report.degenerate_faces == 0
+        mesh = mesh_from_arrays(V * scale, F)
+    np.testing.assert_allclose(mesh.unit_vertices, mesh_from_arrays(V, F).unit_vertices, atol=1e-12)
+
+
+def test_an_unused_vertex_is_refused_in_obj_as_in_ply_and_repair_removes_it(tmp_path):
+    import trimesh
+    from conftest import icosphere
+
+    from sgi.codec.mesh import load_mesh
+    from sgi.errors import MeshError
+
+    V, F = icosphere(1)
+    extra = np.vstack([V, [[3.0, 3.0, 3.0]]])  # vertex n is used by no face
+    trimesh.Trimesh(extra, F, process=False).export(tmp_path / "m.ply")
+    lines = [f"v {x} {y} {z}" for x, y, z in extra] + [
+        f"f {a + 1} {b + 1} {c + 1}" for a, b, c in F
+    ]
+    (tmp_path / "m.obj").write_text("\n".join(lines) + "\n")
+    for name in ("m.ply", "m.obj"):
+        with pytest.raises(MeshError, match="mesh has 1 vertices used by no face"):
+            load_mesh(tmp_path / name)
+        repaired = load_mesh(tmp_path / name, repair_mesh=True)
+        assert repaired.n_vertices == len(V)
+        assert "removed 1 vertices used by no face" in repaired.repairs
+        np.testing.assert_allclose(repaired.vertices, V, atol=1e-6)
+
+
+def test_a_missing_module_of_trimesh_is_named(tmp_path, monkeypatch):
+    import trimesh
+
+    from sgi.codec.mesh import load_mesh
+    from sgi.errors import MeshError
+
+    (tmp_path / "m.ply").write_bytes(b"ply\n")
+
+    def missing(*args, **kwargs):
+        raise ModuleNotFoundError("No module named 'charset_normalizer'", name="charset_normalizer")
+
+    monkeypatch.setattr(trimesh, "load", missing)
+    with pytest.raises(MeshError, match="trimesh needs the Python module 'charset_normalizer'"):
+        load_mesh(tmp_path / "m.ply")

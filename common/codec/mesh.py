@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import stat
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -141,11 +142,8 @@ def read_mesh_arrays(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     Returns ``V : (n, 3) float64`` and ``F : (m, 3) int64``.  Raises
     :class:`MeshError` if the file is missing, unreadable or holds no triangles.
     """
-    import trimesh
-
     path = Path(path)
-    if not path.is_file():
-        raise MeshError(f"{path}: no such file")
+    _check_regular_file(path)
     suffix = path.suffix.lower()
     if suffix not in MESH_SUFFIXES:
         raise MeshError(
@@ -153,9 +151,16 @@ def read_mesh_arrays(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
             f"use one of {', '.join(MESH_SUFFIXES)}"
         )
     try:
+        import trimesh
+
         # process=False keeps the file's vertex order and count: SGI layers,
         # cut vertices and error measures are all indexed by input vertex.
         loaded = trimesh.load(path, process=False, force="mesh")
+    except ImportError as exc:  # a module trimesh needs for this file is not installed
+        raise MeshError(
+            f"{path}: cannot read mesh: trimesh needs the Python module {exc.name!r}, "
+            "which is not installed"
+        ) from None
     except Exception as exc:  # trimesh raises many kinds; all mean "unreadable"
         raise MeshError(f"{path}: cannot read mesh ({type(exc).__name__}: {exc})") from None
     vertices = np.asarray(getattr(loaded, "vertices", np.empty((0, 3))), dtype=np.float64)
@@ -171,6 +176,46 @@ def read_mesh_arrays(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
 
 # --------------------------------------------------------------------------- #
 # Analysis
+
+
+def _check_regular_file(path: Path) -> None:
+    """:class:`MeshError` naming what ``path`` is when it is not a readable regular file."""
+    try:
+        mode = path.stat().st_mode  # follows symlinks; a loop raises ELOOP
+    except FileNotFoundError:
+        kind = "a broken symbolic link" if path.is_symlink() else "no such file"
+        raise MeshError(f"{path}: {kind}") from None
+    except OSError as exc:
+        raise MeshError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    kinds = ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISSOCK, "a socket"))
+    for test, kind in kinds:
+        if test(mode):
+            raise MeshError(f"{path}: {kind}, not a mesh file")
+    if not stat.S_ISREG(mode):
+        raise MeshError(f"{path}: not a regular file")
+
+
+def obj_vertex_lines(path: Path) -> int:
+    """The ``v`` lines of an OBJ file: trimesh drops vertices no face uses, even unprocessed."""
+    count = 0
+    with open(path, "rb") as f:
+        for line in f:
+            if line.startswith((b"v ", b"v\t")):
+                count += 1
+    return count
+
+
+def unit_scaled(vertices: np.ndarray) -> np.ndarray:
+    """``(n, 3)``: the vertices in their bounding box's units (longest side 1).
+
+    Validation works on these, so that a sphere scaled by 1e154 (whose squared
+    lengths overflow) or 1e-90 (whose areas underflow) is judged as the sphere.
+    """
+    lo, hi = vertices.min(axis=0), vertices.max(axis=0)
+    extent = float((hi - lo).max())
+    if not (np.isfinite(extent) and extent > 0):
+        return vertices
+    return (vertices - (lo + hi) / 2) / extent
 
 
 def _half_edges(faces: np.ndarray) -> np.ndarray:
@@ -194,6 +239,7 @@ def _face_areas2(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 def duplicate_vertex_groups(vertices: np.ndarray) -> np.ndarray:
     """For every vertex, the index of the first vertex at the same position."""
+    vertices = unit_scaled(vertices)
     lo = vertices.min(axis=0)
     diag = float(np.linalg.norm(vertices.max(axis=0) - lo)) or 1.0
     grid = np.round((vertices - lo) / (diag * constants.DUPLICATE_VERTEX_TOL))
@@ -202,6 +248,7 @@ def duplicate_vertex_groups(vertices: np.ndarray) -> np.ndarray:
 
 
 def _degenerate_mask(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    vertices = unit_scaled(vertices)
     diag = float(np.linalg.norm(vertices.max(axis=0) - vertices.min(axis=0))) or 1.0
     repeated = (
         (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 0] == faces[:, 2])
@@ -443,9 +490,17 @@ def load_mesh(path: str | os.PathLike | None = None, *, repair_mesh: bool = Fals
     """Load and validate a closed genus-0 mesh; ``None`` loads the bundled Spot."""
     path = Path(path) if path is not None else DEFAULT_MESH
     vertices, faces = read_mesh_arrays(path)
-    return mesh_from_arrays(
+    dropped = obj_vertex_lines(path) - len(vertices) if path.suffix.lower() == ".obj" else 0
+    if dropped > 0 and not repair_mesh:
+        # The rule of every other format (see analyze): unused vertices are refused.
+        raise MeshError(f"{path}: mesh has {dropped} vertices used by no face")
+    mesh = mesh_from_arrays(
         vertices, faces, repair_mesh=repair_mesh, name=str(path), source=str(path)
     )
+    if dropped > 0:
+        repairs = (*mesh.repairs, f"removed {dropped} vertices used by no face")
+        mesh = dataclasses.replace(mesh, repairs=repairs)
+    return mesh
 
 
 def save_mesh(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray) -> None:
