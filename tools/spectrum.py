@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import sys
@@ -12,7 +13,7 @@ import numpy as np
 from sgi.codec.laplacian import MASS_KINDS
 from sgi.codec.mesh import load_mesh, save_mesh
 from sgi.codec.metrics import compare
-from sgi.codec.spectrum import coefficient_magnitudes, manifold_harmonics, spectrum_report
+from sgi.codec.spectrum import coefficient_magnitudes, harmonics_for_tolerances, spectrum_report
 from sgi.errors import SGIError
 from sgi.files import check_output_dir, staged_output
 from sgi.progress import Progress
@@ -34,10 +35,11 @@ def register(sub) -> None:
     add_mesh_arguments(p)
     p.add_argument(
         "--m",
-        type=int,
+        type=_count_or_auto,
         default=300,
-        metavar="M",
-        help="number of eigenfunctions to compute (default 300)",
+        metavar="M|auto",
+        help="number of eigenfunctions to compute (default 300), or auto: as many as the "
+        "tolerances need (predicted by the low-pass filter's cutoff, grown until each is met)",
     )
     p.add_argument(
         "--eps",
@@ -66,8 +68,18 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
+def _count_or_auto(token: str) -> int | None:
+    """``--m``: a count, or "auto" (None)."""
+    if token.lower() == "auto":
+        return None
+    try:
+        return int(token)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{token!r} is neither a number nor auto") from None
+
+
 def _check_args(args) -> None:
-    if args.m < 1:
+    if args.m is not None and args.m < 1:
         raise SGIError(f"--m must be at least 1, not {args.m}")
     bad = [e for e in args.eps if not (math.isfinite(e) and e > 0)]
     if bad:
@@ -110,11 +122,12 @@ def run(args):
     progress = Progress("eigen-solve", enabled=not quiet)
     for action in mesh.repairs:
         progress.note(f"repair: {action}")
-    if args.m > mesh.n_vertices:
+    if args.m is not None and args.m > mesh.n_vertices:
         raise SGIError(f"--m {args.m} exceeds the mesh's {mesh.n_vertices} vertices")
-    basis = manifold_harmonics(
+    basis = harmonics_for_tolerances(
         mesh,
-        args.m,
+        sorted(set(args.eps), reverse=True),
+        m_max=args.m,
         mass=args.mass,
         cache_dir=args.cache_dir,
         use_cache=not args.no_cache,
@@ -127,7 +140,7 @@ def run(args):
         unit = mesh.unit_vertices
         coefficients = basis.transform(unit)
         picks = sorted(
-            {m for m in (10, 50, args.m) if m <= basis.size}
+            {m for m in (10, 50, basis.size) if m <= basis.size}
             | {lv["m"] for lv in report["tolerances"] if lv["m"]}
         )
         written, recon = [], []
