@@ -16,14 +16,21 @@ from sgi.codec.param import (
     canonical_annulus,
     cut_disks,
     cut_ends,
-    parameterize,
     quality,
     quasi_conformal_ratios,
     ricci_flow,
     signed_areas_2d,
     triangle_angles,
 )
+from sgi.codec.param import parameterize as _parameterize
 from sgi.errors import ParameterizationError
+
+
+def parameterize(vertices, faces, **options):
+    """The paper's conformal map (section 3.2), which this module tests; the
+    stretch-minimizing map built on it is tested in test_stretch.py."""
+    options.setdefault("axis", "pca")
+    return _parameterize(vertices, faces, map="conformal", **options)
 
 # --------------------------------------------------------------------------- #
 # Pieces
