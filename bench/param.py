@@ -2,6 +2,7 @@
 
     python -m bench.param                       # timing, 35k and 140k meshes
     python -m bench.param --cut-study           # cut size vs distortion and GI error
+    python -m bench.param --maps [--runs 3]     # conformal against stretch on the shared meshes
 
 Timing: on nefertiti (35k vertices) and on nefertiti subdivided once (140k),
 the whole parameterization (cuts, Ricci flow to 1e-8, layout) and the
@@ -14,6 +15,15 @@ issue's target is ``parameterization <= 0.25 x eigsh``.
 Cut study: for each shared mesh and each cut area, the area distortion and
 the lossless 16-bit GI error at 256 x 256, from which
 ``constants.DEFAULT_CUT_AREA`` was chosen.
+
+Maps (issue 12): for every shared mesh, the paper's conformal map (principal
+axis) and the stretch-minimizing map (``--cut-axis auto``): log area ratio
+(parameter share / surface share, weighted by surface area) p5 / p95 / min,
+flipped triangles, total L2 stretch, lossless 16-bit GI d_r at 256 and 512
+(unit-cube units, at the input's vertices), the point-to-surface RMS of the
+GI-512 grid mesh (the decode without connectivity: the image's own mesh,
+its ends closed by fans to the cut rows' means; 20,000 samples, seed 0), and
+the time of each (median of ``--runs``, in this process) with their ratio.
 
 Prints one JSON object on stdout; progress on stderr.
 """
@@ -186,6 +196,59 @@ def cut_study(areas: list[float], res: int) -> dict:
     return {"resolution": res, "rows": rows}
 
 
+def _map_row(param, V, F) -> dict:
+    import numpy as np
+
+    from sgi.codec.area import area_distortion
+    from sgi.codec.geometry_image import geometry_image, grid_mesh
+    from sgi.codec.metrics import compare, surface_distance
+
+    area = area_distortion(param, V)
+    row = {
+        "axis": param.axis,
+        "cut_ends": [int(e) for e in param.cut.ends],
+        "l2_stretch": param.stretch,
+        "log_area_p5": area["p5"],
+        "log_area_p95": area["p95"],
+        "log_area_min": area["min"],
+        "flipped_triangles": area["flipped_triangles"],
+    }
+    for res in (256, 512):
+        gi = geometry_image(param, V, res, res)
+        row[f"gi{res}_d_r"] = compare(V, gi.reconstruction, F)["d_r"]
+    GV, GF = grid_mesh(gi.positions)
+    distance = surface_distance(V, F, GV, GF, np.random.default_rng(0))
+    row["gi512_grid_p2s_rms"] = distance["p2s_rms"]
+    return row
+
+
+def maps(runs: int) -> dict:
+    import statistics
+
+    from sgi.codec.mesh import load_mesh
+    from sgi.codec.param import parameterize
+
+    rows = []
+    for path in sorted(SHARED.glob("*.ply")):
+        print(f"bench.param: {path.name}", file=sys.stderr, flush=True)
+        mesh = load_mesh(path)
+        V, F = mesh.unit_vertices, mesh.faces
+        row = {"mesh": path.name, "vertices": len(V)}
+        for name, kwargs in (
+            ("conformal", {"map": "conformal", "axis": "pca"}),
+            ("stretch", {"map": "stretch", "axis": "auto"}),
+        ):
+            seconds = []
+            for _ in range(runs):
+                start = time.perf_counter()
+                param = parameterize(V, F, **kwargs)
+                seconds.append(time.perf_counter() - start)
+            row[name] = {**_map_row(param, V, F), "seconds": statistics.median(seconds)}
+        row["time_ratio"] = row["stretch"]["seconds"] / row["conformal"]["seconds"]
+        rows.append(row)
+    return {"runs": runs, "rows": rows}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m bench.param", description=__doc__.split("\n\n")[0]
@@ -202,8 +265,14 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--cut-areas", type=float, nargs="+", default=[0.0, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05]
     )
+    parser.add_argument(
+        "--maps", action="store_true", help="conformal against stretch on the shared meshes"
+    )
+    parser.add_argument("--runs", type=int, default=3, help="timed runs per map (--maps)")
     args = parser.parse_args(argv)
-    if args.cut_study:
+    if args.maps:
+        result = maps(args.runs)
+    elif args.cut_study:
         result = cut_study(args.cut_areas, 256)
     else:
         if not args.mesh.is_file():

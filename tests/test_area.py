@@ -27,7 +27,7 @@ def _sphere(subdivisions: int = 3):
 @pytest.fixture(scope="module")
 def sphere():
     V, F = _sphere()
-    param = parameterize(V, F)
+    param = parameterize(V, F, map="conformal", axis="pca")
     return V, F, param, equalize_area(param, V)
 
 
@@ -143,7 +143,7 @@ def test_star_arms_get_their_share_of_the_rectangle():
     from sgi.codec.mesh import validate
 
     assert validate(V, F, "star").ok
-    param = parameterize(V, F)
+    param = parameterize(V, F, map="conformal", axis="pca")
     before = area_distortion(param, V)
     assert before["min"] < -10
     equal = equalize_area(param, V)

@@ -26,7 +26,10 @@ def spot(load_shared, tmp_path_factory):
     mesh = load_shared("spot")
     cache = tmp_path_factory.getbasetemp() / "issue4-harmonics"
     basis = manifold_harmonics(mesh, mesh.n_vertices, cache_dir=cache)
-    param = parameterize(mesh.unit_vertices, mesh.faces)
+    # The paper's map, whose split search keeps all three layers at 1 bpp (on the
+    # stretch map it gives every byte to layer 1, issue 13); the default map is
+    # what the command-line tests below encode with.
+    param = parameterize(mesh.unit_vertices, mesh.faces, map="conformal", axis="pca")
     return mesh, param, basis
 
 

@@ -75,7 +75,9 @@ def _bumpy_sphere(subdivisions: int = 4):
 @pytest.fixture(scope="module")
 def ellipsoid():
     V, F = _bumpy_sphere()
-    return V, F, parameterize(V, F, map="conformal"), parameterize(V, F, map="stretch")
+    # The same cuts for both (the stretch map's own default cut is smaller).
+    conformal = parameterize(V, F, map="conformal", axis="pca", cut_area=0.01)
+    return V, F, conformal, parameterize(V, F, map="stretch", axis="pca", cut_area=0.01)
 
 
 def test_the_map_keeps_the_strip_and_is_bijective(ellipsoid):
@@ -122,7 +124,7 @@ def test_bad_map_name_is_a_one_line_error():
 @pytest.mark.slow
 def test_star_arms_get_their_share_of_the_rectangle():
     V, F = _star()
-    conformal = parameterize(V, F, map="conformal")
+    conformal = parameterize(V, F, map="conformal", axis="pca")
     assert area_distortion(conformal, V)["min"] < -10
     stretched = parameterize(V, F, map="stretch")
     after = area_distortion(stretched, V)

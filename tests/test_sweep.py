@@ -49,8 +49,10 @@ def test_sweep_at_no_loss_reaches_the_offline_decode_and_writes_its_tables(tmp_p
         assert int(row["packets_received"]) > 0
         if float(row["loss"]) == 0:
             assert int(row["packets_lost"]) == 0
-            # To the round trip through the client's PLY in input units.
-            assert float(row["quality_db"]) == pytest.approx(offline["curvature_db"], abs=1e-6)
+            # To the round trip through the client's PLY in input units: float32
+            # coordinates move 10 log10(1/d_H) by about 1e-6 dB (1.1e-6 on Spot's
+            # stretch map), so 1e-5 dB, a relative 4e-7.
+            assert float(row["quality_db"]) == pytest.approx(offline["curvature_db"], abs=1e-5)
     # The proxy measured a loss near what it was told (2 x a few hundred packets).
     proxies = json.loads((out / "proxies.json").read_text())
     lossy = next(p for p in proxies if p["loss"] == 0.1)["final"]["to_client"]

@@ -37,12 +37,13 @@ def add_cut_arguments(p) -> None:
     p.add_argument(
         "--cut-area",
         type=float,
-        default=constants.DEFAULT_CUT_AREA,
+        default=None,
         help="fraction of the surface area each cut removes "
-        f"(default {constants.DEFAULT_CUT_AREA})",
+        "(default: conformal {conformal}, stretch {stretch})".format(**constants.CUT_AREA_BY_MAP),
     )
     p.add_argument(
         "--param",
+        dest="map",
         choices=MAPS,
         default=constants.DEFAULT_MAP,
         help="the map of the strip: conformal (the paper's, section 3.2; limbs get almost no "
@@ -65,7 +66,7 @@ def parameterize_from_args(args, quiet: bool = False):
         cut_area=args.cut_area,
         axis=args.cut_axis,
         progress=progress,
-        map=args.param,
+        map=args.map,
     )
     progress.done(
         f"{param.flow.iterations} Newton steps, curvature error {param.flow.curvature_error:.2e}, "

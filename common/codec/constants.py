@@ -29,11 +29,17 @@ RICCI_CURVATURE_TOL = 1e-8
 #: 0.01 is at or near the best on all three while the disks carry only
 #: 2-4.5 % of the vertices outside the image (0.02 doubles that for little).
 DEFAULT_CUT_AREA = 0.01
+#: The cut area each map uses unless told (``--cut-area``).  The stretch map
+#: spreads the ends' neighbourhoods itself, so its cuts can be tiny: then the
+#: grid mesh's flat caps cover almost nothing (lossless GI-512 grid-mesh
+#: point-to-surface RMS, cut area 0.01 -> 0.0005: spot 3.5e-3 -> 1.7e-4,
+#: nefertiti 1.6e-3 -> 8.7e-5, koala 2.6e-3 -> 1.1e-4, at the same d_r).
+CUT_AREA_BY_MAP = {"conformal": DEFAULT_CUT_AREA, "stretch": 0.0005}
 #: The map of the strip by default (``--param``): the conformal map spreads limbs
 #: over almost no pixels; see :mod:`sgi.codec.param.stretch` and bench.param.
-DEFAULT_MAP = "conformal"
+DEFAULT_MAP = "stretch"
 #: The cut axis by default (``--cut-axis``; ``"auto"``: chosen by measured stretch).
-DEFAULT_CUT_AXIS = "pca"
+DEFAULT_CUT_AXIS = "auto"
 
 #: An edge is flipped during the Ricci flow when ``cos a + cos b`` of its two
 #: opposite angles is below minus this (0 would flip back and forth on

@@ -444,6 +444,8 @@ def to_container(encoded: EncodedModel, grid_only: bool = False) -> Container:
             "removed_vertices": len(layout.removed),
             "modulus": p.param.modulus,
             "cut_ends": list(p.param.cut.ends),
+            "map": p.param.map,
+            "l2_stretch": p.param.stretch,
         },
         "spectrum": {"tolerances": p.tolerances, "counts": p.counts, "mass": p.mass},
         "tile_size": encoded.tile_size,

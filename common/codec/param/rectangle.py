@@ -88,7 +88,7 @@ def parameterize(
     vertices: np.ndarray,
     faces: np.ndarray,
     ends: tuple[int, int] | None = None,
-    cut_area: float = constants.DEFAULT_CUT_AREA,
+    cut_area: float | None = None,
     axis: str = constants.DEFAULT_CUT_AXIS,
     tol: float = constants.RICCI_CURVATURE_TOL,
     progress: Progress | None = None,
@@ -102,7 +102,9 @@ def parameterize(
     ``axis="auto"`` chooses the cut ends by measured distortion: the principal
     axis, and when its map's L2 stretch is above :data:`AUTO_ACCEPT_STRETCH`
     every other axis of :data:`~sgi.codec.param.cut.CUT_AXES` too, keeping
-    the map of least stretch.
+    the map of least stretch.  ``cut_area=None`` is the map's own default
+    (:data:`~sgi.codec.constants.CUT_AREA_BY_MAP`); with it, ``"auto"`` also
+    tries the principal axis at the conformal map's larger cut.
     Raises :class:`ParameterizationError` if the cuts, the flow or the
     stretch minimization fail, with the reason, and if the map folds a face.
     """
@@ -110,6 +112,8 @@ def parameterize(
         raise ParameterizationError(f"map must be one of {', '.join(MAPS)}, not {map!r}")
     if axis == "auto" and ends is None:
         return _least_stretch(vertices, faces, cut_area, tol, progress, map)
+    if cut_area is None:
+        cut_area = constants.CUT_AREA_BY_MAP[map]
     start = time.perf_counter()
     cut = cut_disks(vertices, faces, ends, cut_area, axis)
     V = vertices[cut.kept]
@@ -169,16 +173,22 @@ def parameterize(
 def _least_stretch(vertices, faces, cut_area, tol, progress, map) -> Parameterization:
     """:func:`parameterize` over the cut axes, the map of least L2 stretch (``axis="auto"``)."""
     start = time.perf_counter()
+    candidates = [(axis, cut_area) for axis in CUT_AXES]
+    if cut_area is None:
+        # The small cut leaves only the ends' 1-rings out of the image (the grid
+        # mesh's caps are then real geometry); a few shapes (scorpion: L2
+        # stretch 38 against 754) map far better with the larger one.
+        candidates.append((CUT_AXES[0], constants.DEFAULT_CUT_AREA))
     best, errors = None, []
-    for axis in CUT_AXES:
+    for axis, area in candidates:
         try:
-            param = parameterize(vertices, faces, None, cut_area, axis, tol, progress, map)
+            param = parameterize(vertices, faces, None, area, axis, tol, progress, map)
         except ParameterizationError as exc:
             errors.append(f"{axis}: {exc}")
             continue
         if best is None or param.stretch < best.stretch:
             best = param
-        if axis == CUT_AXES[0] and param.stretch <= AUTO_ACCEPT_STRETCH:
+        if best.stretch <= AUTO_ACCEPT_STRETCH:
             break
     if best is None:
         raise ParameterizationError("no cut axis gives a map: " + "; ".join(errors))
