@@ -32,6 +32,7 @@ def parameterize(vertices, faces, **options):
     options.setdefault("axis", "pca")
     return _parameterize(vertices, faces, map="conformal", **options)
 
+
 # --------------------------------------------------------------------------- #
 # Pieces
 

@@ -107,8 +107,7 @@ def test_lossless_gi_error_falls_as_the_square_of_the_pixel_size(ellipsoid):
     # falls towards O(h) (measured: ratios 3.74, 3.47, 2.59, 2.02 from 8 to 128).
     V, F, _, stretched = ellipsoid
     errors = [
-        compare(V, geometry_image(stretched, V, r, r).reconstruction, F)["d_r"]
-        for r in (8, 16, 32)
+        compare(V, geometry_image(stretched, V, r, r).reconstruction, F)["d_r"] for r in (8, 16, 32)
     ]
     ratios = np.array(errors[:-1]) / np.array(errors[1:])
     assert np.all(ratios > 3.2), (errors, ratios)
