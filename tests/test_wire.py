@@ -20,6 +20,8 @@ SAMPLES = [
     wire.Request.padded(CID, "armadillo", 1200, 1000),
     wire.Challenge(CID, bytes(range(20))),
     wire.Echo(CID, b"\x01" * 20, "spot", 900),
+    wire.Request.padded(CID, "spot", 1200, 1000, repair=False),
+    wire.Echo(CID, b"\x01" * 20, "spot", 900, repair=False),
     wire.ManifestChunk(CID, 3, 10, 11_000, b"manifest bytes"),
     wire.Data(CID, 77, 0, 5, 2, 16, 40, 1, 2, ((3, 4), (2, 9)), bytes(range(100))),
     wire.Report(CID, 100, 25, 125, 0.25, 2.5, (1, 7), (40, 41, 42)),  # f32-exact
@@ -198,6 +200,9 @@ def test_request_metadata_is_checked():
         ({"model": "s", "datagram": 10}, "request: datagram size 10 not in 256..65507"),
         ({"model": "s", "datagram": True}, "request metadata['datagram'] must be int, not bool"),
         ({"model": 7, "datagram": 1200}, "request metadata['model'] must be str, not int"),
+        ({"model": "s", "datagram": 300, "x": 1}, "request: metadata keys must be model and"),
+        ({"model": "s", "datagram": 300, "repair": 0}, "request metadata['repair'] must be bool"),
+        ({"model": "s", "datagram": 300, "repair": True}, "request: metadata repair, when"),
     ]:
         with pytest.raises(ProtocolError, match="^" + re.escape(message)):
             wire.parse_datagram(request(meta))
@@ -298,3 +303,20 @@ def test_a_plan_of_more_than_max_runs_is_refused_both_ways():
     runs = b"".join(struct.pack(">HB", 1, 2) for _ in plan)
     with pytest.raises(ProtocolError, match=f"data: {len(plan)} runs, need 1..{wire.MAX_RUNS}"):
         wire.parse_datagram(_with_payload(wire.PacketType.DATA, head + runs + b"x"))
+
+
+def test_forward_only_flag_is_a_key_only_when_set():
+    import msgpack
+
+    # Without the flag a request is byte for byte what it was before the key existed.
+    old_meta = msgpack.packb({"model": "spot", "datagram": 1200})
+    plain = bytes(wire.Request(CID, "spot", 1200))
+    assert plain[16:-4] == struct.pack(">H", len(old_meta)) + old_meta
+    assert wire.parse_datagram(plain).repair is True
+    forward = wire.Request.padded(CID, "spot", 1200, 1200, repair=False)
+    data = bytes(forward)
+    assert len(data) == 1200 == len(bytes(wire.Request.padded(CID, "spot", 1200, 1200)))
+    parsed = wire.parse_datagram(data)
+    assert parsed == forward and parsed.repair is False
+    echo = wire.parse_datagram(bytes(wire.Echo(CID, b"c" * 20, "spot", 1200, repair=False)))
+    assert echo.repair is False

@@ -24,10 +24,13 @@ Payloads (``meta`` is a msgpack map, length-prefixed with a u16):
 
 * REQUEST: u16 meta length, meta ``{"model": str, "datagram": int}``, then zero
   padding (a request is padded so the server's answer to it stays within
-  3x, as QUIC pads its Initial packets).
+  3x, as QUIC pads its Initial packets).  A forward-only request adds
+  ``"repair": false`` (each block once, no repair rounds); the key is absent
+  otherwise, so a request without it asks for repair, as before the key existed.
 * CHALLENGE: u8 cookie length, cookie.  The stateless address-validation
   token (:class:`CookieJar`), as QUIC's Retry.
-* ECHO: u8 cookie length, cookie, u16 meta length, meta as in REQUEST.
+* ECHO: u8 cookie length, cookie, u16 meta length, meta as in REQUEST (with its
+  ``repair`` key: the echo, not the request, opens the session).
 * MANIFEST: u16 chunk index, u16 chunk count, u32 manifest length, u32 sequence
   (shared with DATA, so the client measures loss from the first datagram), chunk bytes.
 * DATA: u32 sequence, u16 stream, u16 block, u8 index, u8 packets in the
@@ -248,16 +251,30 @@ def _read_meta(reader: _Reader) -> dict:
     return unpack_map(raw, ProtocolError, f"{reader.what}: metadata", max_bin_len=n, max_str_len=n)
 
 
-def _model_meta(meta: dict, what: str) -> tuple[str, int]:
-    if set(meta) != {"model", "datagram"}:
-        raise ProtocolError(f"{what}: metadata keys must be model and datagram")
+def _request_meta(model: str, max_datagram: int, repair: bool) -> bytes:
+    meta = {"model": model, "datagram": max_datagram}
+    if not repair:
+        meta["repair"] = False  # absent means True: old requests stay byte-identical
+    return _pack_meta(meta)
+
+
+def _model_meta(meta: dict, what: str) -> tuple[str, int, bool]:
+    """``(model, datagram, repair)`` of a REQUEST's or ECHO's metadata, checked."""
+    if not {"model", "datagram"} <= set(meta) <= {"model", "datagram", "repair"}:
+        raise ProtocolError(f"{what}: metadata keys must be model and datagram (and repair)")
     model = field(meta, "model", str, f"{what} metadata", ProtocolError)
     datagram = field(meta, "datagram", int, f"{what} metadata", ProtocolError)
+    repair = True
+    if "repair" in meta:
+        if field(meta, "repair", bool, f"{what} metadata", ProtocolError) is not False:
+            # Only ever written as false: one encoding of each request.
+            raise ProtocolError(f"{what}: metadata repair, when present, must be false")
+        repair = False
     if not 1 <= len(model) <= MAX_MODEL_NAME:
         raise ProtocolError(f"{what}: model name must be 1..{MAX_MODEL_NAME} characters")
     if not 256 <= datagram <= MAX_UDP_PAYLOAD:
         raise ProtocolError(f"{what}: datagram size {datagram} not in 256..{MAX_UDP_PAYLOAD}")
-    return model, datagram
+    return model, datagram, repair
 
 
 # --------------------------------------------------------------------------- types
@@ -265,32 +282,39 @@ def _model_meta(meta: dict, what: str) -> tuple[str, int]:
 
 @dataclass(frozen=True)
 class Request:
-    """Client -> server: stream me this model, in datagrams of at most ``max_datagram`` bytes."""
+    """Client -> server: stream me this model, in datagrams of at most ``max_datagram`` bytes.
+
+    ``repair`` False asks for a forward-only stream: each block once, with
+    the protection the server's allocator chose, and no repair rounds.
+    """
 
     TYPE: ClassVar[PacketType] = PacketType.REQUEST
     connection_id: int
     model: str
     max_datagram: int = DEFAULT_MAX_DATAGRAM
     padding: int = 0
+    repair: bool = True
 
     def __bytes__(self) -> bytes:
         _check_cid(self.connection_id)
-        meta = _pack_meta({"model": self.model, "datagram": self.max_datagram})
+        meta = _request_meta(self.model, self.max_datagram, self.repair)
         return _frame(self.TYPE, self.connection_id, meta + bytes(self.padding))
 
     @classmethod
-    def padded(cls, connection_id: int, model: str, size: int, max_datagram: int) -> Request:
+    def padded(
+        cls, connection_id: int, model: str, size: int, max_datagram: int, repair: bool = True
+    ) -> Request:
         """A request padded to ``size`` bytes on the wire (or unpadded if already longer)."""
-        bare = len(bytes(cls(connection_id, model, max_datagram)))
-        return cls(connection_id, model, max_datagram, max(0, size - bare))
+        bare = len(bytes(cls(connection_id, model, max_datagram, 0, repair)))
+        return cls(connection_id, model, max_datagram, max(0, size - bare), repair)
 
     @classmethod
     def _parse(cls, cid: int, flags: int, r: _Reader) -> Request:
-        model, datagram = _model_meta(_read_meta(r), "request")
+        model, datagram, repair = _model_meta(_read_meta(r), "request")
         pad = r.rest()
         if pad.count(0) != len(pad):
             raise ProtocolError("request: padding is not zero")
-        return cls(cid, model, datagram, len(pad))
+        return cls(cid, model, datagram, len(pad), repair)
 
 
 @dataclass(frozen=True)
@@ -326,12 +350,13 @@ class Echo:
     cookie: bytes
     model: str
     max_datagram: int = DEFAULT_MAX_DATAGRAM
+    repair: bool = True
 
     def __bytes__(self) -> bytes:
         _check_cid(self.connection_id)
         if len(self.cookie) > MAX_COOKIE:
             raise ProtocolError(f"cookie of {len(self.cookie)} bytes exceeds {MAX_COOKIE}")
-        meta = _pack_meta({"model": self.model, "datagram": self.max_datagram})
+        meta = _request_meta(self.model, self.max_datagram, self.repair)
         return _frame(self.TYPE, self.connection_id, bytes([len(self.cookie)]) + self.cookie + meta)
 
     @classmethod
@@ -340,9 +365,9 @@ class Echo:
         if n > MAX_COOKIE:
             raise ProtocolError(f"echo: cookie length {n} exceeds {MAX_COOKIE}")
         cookie = r.take(n, "cookie")
-        model, datagram = _model_meta(_read_meta(r), "echo")
+        model, datagram, repair = _model_meta(_read_meta(r), "echo")
         r.end()
-        return cls(cid, cookie, model, datagram)
+        return cls(cid, cookie, model, datagram, repair)
 
 
 @dataclass(frozen=True)
