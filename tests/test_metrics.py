@@ -1,4 +1,5 @@
-"""Connectivity-free surface distances (issue 4): checked against analytic truth."""
+"""Error measures checked against analytic truth: the d_H forms (issue 13) and the
+connectivity-free surface distances (issue 4)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,10 @@ import pytest
 import trimesh
 
 from sgi.codec.metrics import (
+    DH_FORMS,
     closest_points_on_triangles,
+    laplacian_coordinates,
+    mean_curvature_error,
     point_surface_distances,
     sample_surface,
     surface_distance,
@@ -140,3 +144,100 @@ def test_samples_are_uniform_by_area():
     assert np.allclose(pts[~in_first].mean(axis=0), [4, 1, 0], atol=0.02)
     with pytest.raises(ValueError):
         sample_surface(V, np.array([[0, 1, 1]]), 10, np.random.default_rng(0))
+
+
+# --------------------------------------------------------------------------- #
+# d_H in its three forms
+
+
+def _radial_and_tangential(L: np.ndarray, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    unit = V / np.linalg.norm(V, axis=1, keepdims=True)
+    radial = np.einsum("ij,ij->i", L, unit)
+    return radial, np.linalg.norm(L - radial[:, None] * unit, axis=1)
+
+
+def test_pointwise_form_is_2_over_r_on_a_sphere():
+    # Delta v -> 2 H n = (2 / r) n outward; the barycentric mass leaves the
+    # icosahedron's twelve valence-5 vertices about 15 % off, the rest within 2 %.
+    V, F = icosphere(4)
+    for r in (1.0, 0.25):
+        radial, tangential = _radial_and_tangential(laplacian_coordinates(r * V, F, "pointwise"), V)
+        assert np.median(radial) == pytest.approx(2 / r, rel=0.02)
+        assert np.all((radial > 0.99 * 2 / r) & (radial < 1.16 * 2 / r))
+        assert np.max(tangential) < 0.01 * 2 / r
+
+
+def test_integrated_form_adds_up_to_the_total_mean_curvature_of_a_sphere():
+    # sum_i (K v)_i . n_i -> integral of 2 H over the sphere = 8 pi r, and each
+    # vertex carries A_i (2 / r) with A_i ~ 1 / n: four times smaller per level.
+    V, F = icosphere(4)
+    r = 0.3
+    radial, tangential = _radial_and_tangential(laplacian_coordinates(r * V, F, "integrated"), V)
+    assert radial.sum() == pytest.approx(8 * np.pi * r, rel=2e-3)
+    assert np.max(tangential) < 0.01 * np.max(radial)
+    V3, F3 = icosphere(3)
+    coarse, _ = _radial_and_tangential(laplacian_coordinates(r * V3, F3, "integrated"), V3)
+    assert np.median(coarse) / np.median(radial) == pytest.approx(4.0, rel=0.02)
+
+
+def test_uniform_form_on_the_icosahedron_is_exact():
+    # Every vertex's five neighbours sit at angle acos(1/sqrt 5) from it, so
+    # their mean is (r / sqrt 5) n and delta = r (1 - 1/sqrt 5) n exactly.
+    ico = trimesh.creation.icosahedron()
+    V, F = np.asarray(ico.vertices, float), np.asarray(ico.faces, np.int64)
+    r = 2.5
+    L = laplacian_coordinates(r * V, F, "uniform")
+    unit = V / np.linalg.norm(V, axis=1, keepdims=True)
+    assert np.allclose(L, r * (1 - 1 / np.sqrt(5)) * unit, rtol=0, atol=1e-12)
+
+
+def test_each_form_scales_with_the_mesh_as_its_units_say():
+    V, F = icosphere(2)
+    rng = np.random.default_rng(4)
+    W = V + 0.01 * rng.normal(size=V.shape)
+    s = 3.0
+    power = {"integrated": 1, "pointwise": -1, "uniform": 1}
+    for form in DH_FORMS:
+        assert np.allclose(
+            laplacian_coordinates(s * V, F, form),
+            s ** power[form] * laplacian_coordinates(V, F, form),
+            rtol=1e-12,
+            atol=1e-12,
+        )
+        d = mean_curvature_error(V, W, F, form)
+        assert d > 0 and mean_curvature_error(V, V, F, form) == 0
+        assert mean_curvature_error(s * V, s * W, F, form) == pytest.approx(
+            s ** power[form] * d, rel=1e-12
+        )
+    with pytest.raises(ValueError, match="d_H form"):
+        laplacian_coordinates(V, F, "voronoi")
+
+
+def test_a_plane_has_no_mean_curvature():
+    # A jittered planar grid: the cotangent forms reproduce linear functions,
+    # so every interior vertex's vector is 0 whatever the triangles; the
+    # uniform one is 0 only on the regular grid and stays in the plane.
+    n = 9
+    x, y = np.meshgrid(np.arange(n, dtype=float), np.arange(n, dtype=float))
+    V = np.stack([x.ravel(), y.ravel(), np.zeros(n * n)], axis=1)
+    quads = np.array(
+        [[i * n + j, i * n + j + 1, (i + 1) * n + j] for i in range(n - 1) for j in range(n - 1)]
+    )
+    quads2 = np.array(
+        [
+            [i * n + j + 1, (i + 1) * n + j + 1, (i + 1) * n + j]
+            for i in range(n - 1)
+            for j in range(n - 1)
+        ]
+    )
+    F = np.concatenate([quads, quads2])
+    interior = ((x > 0) & (x < n - 1) & (y > 0) & (y < n - 1)).ravel()
+    assert np.allclose(laplacian_coordinates(V, F, "uniform")[interior], 0, atol=1e-12)
+    jitter = V.copy()
+    jitter[interior, :2] += np.random.default_rng(8).uniform(-0.2, 0.2, (interior.sum(), 2))
+    for form in DH_FORMS:
+        L = laplacian_coordinates(jitter, F, form)
+        assert np.allclose(L[:, 2], 0, atol=1e-12)
+        if form != "uniform":
+            assert np.allclose(L[interior], 0, atol=1e-12)
+    assert np.max(np.abs(laplacian_coordinates(jitter, F, "uniform")[interior])) > 0.01

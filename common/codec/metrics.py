@@ -8,8 +8,9 @@ so that both meshes are scaled the same way.
 from __future__ import annotations
 
 import numpy as np
+import scipy.sparse as sp
 
-from sgi.codec.laplacian import stiffness_matrix
+from sgi.codec.laplacian import mean_curvature_normal, stiffness_matrix
 
 
 def rms_error(reference: np.ndarray, other: np.ndarray) -> float:
@@ -23,6 +24,10 @@ def rms_error(reference: np.ndarray, other: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum((reference - other) ** 2, axis=1))))
 
 
+DH_FORMS = ("integrated", "pointwise", "uniform")
+"""The definitions of the vectors d_H compares, see :func:`laplacian_coordinates`."""
+
+
 def cotangent_laplacian_vectors(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """``K v``: the cotangent-Laplacian vector of every vertex, ``(n, 3) float64``.
 
@@ -32,19 +37,74 @@ def cotangent_laplacian_vectors(vertices: np.ndarray, faces: np.ndarray) -> np.n
     return stiffness_matrix(vertices, faces) @ vertices
 
 
-def mean_curvature_error(reference: np.ndarray, other: np.ndarray, faces: np.ndarray) -> float:
-    """d_H: RMS difference of the cotangent-Laplacian vectors of both meshes.
+def uniform_laplacian_vectors(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """``delta_i = v_i - (1 / |N(i)|) sum_{j in N(i)} v_j``, ``(n, 3) float64``.
 
-    Each mesh's Laplacian is built from its own geometry on the shared
-    ``faces : (m, 3) int64``.  We compare ``K v`` (the area-integrated
-    mean-curvature normal) rather than the pointwise ``M^{-1} K v``: the
-    pointwise one grows like 1 / (edge length) and puts 10 log10(1/d_H) far
-    below zero on unit-cube models, while ``K v`` gives the 20-40 dB scale of
-    the paper's Table 1 (35.8 dB, i.e. d_H = 2.6e-4, for Bimba).  The
-    pointwise vector is :func:`common.laplacian.mean_curvature_normal`.
+    The uniform-weight differential coordinates (Sorkine et al.; the paper's
+    reference [21]) over the edge neighbours ``N(i)`` of ``faces``.  Units of
+    length; on a regular mesh ``|delta_i|`` is about ``h^2 H`` for edge
+    length ``h``, and it has a tangential part where the mesh is irregular.
+    A vertex in no face gets 0.
     """
-    a = cotangent_laplacian_vectors(np.asarray(reference, float), faces)
-    b = cotangent_laplacian_vectors(np.asarray(other, float), faces)
+    V = np.asarray(vertices, dtype=np.float64)
+    F = np.asarray(faces, dtype=np.int64)
+    n = len(V)
+    edges = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    edges = np.unique(np.sort(edges, axis=1), axis=0)
+    rows = np.concatenate([edges[:, 0], edges[:, 1]])
+    cols = np.concatenate([edges[:, 1], edges[:, 0]])
+    adjacency = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
+    degree = np.asarray(adjacency.sum(axis=1)).ravel()
+    mean = (adjacency @ V) / np.maximum(degree, 1.0)[:, None]
+    return np.where(degree[:, None] > 0, V - mean, 0.0)
+
+
+def laplacian_coordinates(
+    vertices: np.ndarray, faces: np.ndarray, form: str = "integrated"
+) -> np.ndarray:
+    """The vector of every vertex that d_H compares, ``(n, 3) float64``.
+
+    ``form`` (one of :data:`DH_FORMS`):
+
+    - ``"integrated"``: ``K v`` (:func:`cotangent_laplacian_vectors`), the
+      mean-curvature normal ``2 H n`` integrated over the vertex's area
+      ``A_i``; units of length, so it scales like ``s`` with the mesh and
+      like ``A_i ~ 1 / n`` with the vertex density.
+    - ``"pointwise"``: ``Delta v = M^{-1} K v`` with the barycentric lumped
+      mass ``M = diag(A_i)`` (:func:`sgi.codec.laplacian.mean_curvature_normal`),
+      the paper's ``Delta v = H n`` (section 4; it converges to ``2 H n``);
+      units of 1 / length, scaling like ``1 / s``, independent of density on
+      a smooth surface (about ``2 / r`` on a sphere of radius ``r``).
+    - ``"uniform"``: :func:`uniform_laplacian_vectors`, units of length,
+      scaling like ``s`` and like the squared edge length.
+    """
+    V = np.asarray(vertices, dtype=np.float64)
+    F = np.asarray(faces, dtype=np.int64)
+    if form == "integrated":
+        return cotangent_laplacian_vectors(V, F)
+    if form == "pointwise":
+        return mean_curvature_normal(V, F)
+    if form == "uniform":
+        return uniform_laplacian_vectors(V, F)
+    raise ValueError(f"d_H form must be one of {DH_FORMS}, not {form!r}")
+
+
+def mean_curvature_error(
+    reference: np.ndarray, other: np.ndarray, faces: np.ndarray, form: str = "integrated"
+) -> float:
+    """d_H: RMS over the vertices of the difference of both meshes' Laplacian vectors.
+
+    ``d_H = sqrt(mean_i |L(v)_i - L(v')_i|^2)`` with ``L`` the
+    :func:`laplacian_coordinates` of ``form``, each mesh's built from its
+    own geometry on the shared ``faces : (m, 3) int64``.  The default
+    ``"integrated"`` compares ``K v`` (the area-integrated mean-curvature
+    normal): the pointwise one grows like 1 / (edge length) and puts
+    10 log10(1/d_H) far below zero on unit-cube models, while ``K v`` gives
+    the 20-40 dB scale of the paper's Table 1 (35.8 dB, i.e. d_H = 2.6e-4,
+    for Bimba).  ``"pointwise"`` is the paper's formula as written.
+    """
+    a = laplacian_coordinates(reference, faces, form)
+    b = laplacian_coordinates(other, faces, form)
     return rms_error(a, b)
 
 
