@@ -12,6 +12,8 @@ from sgi.codec.metrics import (
     closest_points_on_triangles,
     laplacian_coordinates,
     mean_curvature_error,
+    nearest_faces,
+    normal_db,
     point_surface_distances,
     sample_surface,
     surface_distance,
@@ -84,6 +86,11 @@ def test_distances_match_brute_force_on_mixed_triangle_sizes():
     rng = np.random.default_rng(3)
     points = rng.normal(size=(300, 3)) * 1.5
     assert np.allclose(point_surface_distances(points, V, F), _brute_force(points, V, F))
+    # and the face it names is one at that distance.
+    d, face = nearest_faces(points, V, F)
+    t = V[F[face]]
+    q = closest_points_on_triangles(points, t[:, 0], t[:, 1], t[:, 2])
+    assert np.allclose(np.linalg.norm(q - points, axis=1), d, rtol=0, atol=1e-12)
 
 
 def test_concentric_cubes_have_the_analytic_distances():
@@ -241,3 +248,52 @@ def test_a_plane_has_no_mean_curvature():
         if form != "uniform":
             assert np.allclose(L[interior], 0, atol=1e-12)
     assert np.max(np.abs(laplacian_coordinates(jitter, F, "uniform")[interior])) > 0.01
+
+
+# --------------------------------------------------------------------------- #
+# Normal-angle error
+
+
+def test_two_squares_at_an_angle_differ_by_that_angle_everywhere():
+    # Every point of one square is nearest to the other square's plane (the
+    # tilt is about their shared x axis and small), whose normal is the tilt away.
+    V = np.array([[0.0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]])
+    F = np.array([[0, 1, 2], [0, 2, 3]])
+    theta = 0.1
+    tilt = np.array(
+        [[1, 0, 0], [0, np.cos(theta), -np.sin(theta)], [0, np.sin(theta), np.cos(theta)]]
+    )
+    result = surface_distance(V, F, V @ tilt.T, F, np.random.default_rng(0), samples=2000)
+    assert result["normal_rms"] == pytest.approx(theta, rel=1e-9)
+    assert normal_db(result["normal_rms"]) == pytest.approx(20 * np.log10(np.pi / theta))
+    assert normal_db(np.pi) == 0 and normal_db(0.0) == float("inf")
+    # Reversed winding: every normal turned round, pi.
+    flipped = surface_distance(V, F, V, F[:, ::-1], np.random.default_rng(0), samples=500)
+    assert flipped["normal_rms"] == pytest.approx(np.pi) and flipped["p2s_rms"] < 1e-15
+
+
+def test_normal_angle_error_does_not_see_a_midpoint_subdivision():
+    # Subdividing both meshes keeps every surface point and its face normal,
+    # so the error is the same up to sampling (20000 samples: ~1 %).
+    V, F = icosphere(2)
+    W = V * (1 + 0.03 * np.random.default_rng(6).normal(size=(len(V), 1)))
+    coarse = surface_distance(V, F, W, F, np.random.default_rng(1))
+    V2, F2 = trimesh.remesh.subdivide(V, F)
+    W2, _ = trimesh.remesh.subdivide(W, F)
+    fine = surface_distance(V2, F2, W2, F2, np.random.default_rng(2))
+    assert coarse["normal_rms"] > 0.02
+    assert fine["normal_rms"] == pytest.approx(coarse["normal_rms"], rel=0.03)
+    assert fine["p2s_rms"] == pytest.approx(coarse["p2s_rms"], rel=0.03)
+
+
+def test_a_zero_area_nearest_face_counts_a_right_angle():
+    V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    F = np.array([[0, 1, 2]])
+    collapsed = np.zeros((3, 3))  # every vertex at one point, as "nothing shown"
+    sample = sample_surface(V, F, 10, np.random.default_rng(0))
+    assert sample.shape == (10, 3)
+    with pytest.raises(ValueError, match="no area"):
+        surface_distance(V, F, collapsed, F, np.random.default_rng(0), samples=10)
+    from sgi.codec.metrics import _angles
+
+    assert np.allclose(_angles(np.array([[0.0, 0, 1]]), np.zeros((1, 3))), np.pi / 2)

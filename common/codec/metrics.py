@@ -144,6 +144,11 @@ def sample_surface(
     uniform in it by the folded square-root-free map: ``(r1, r2)`` uniform in
     the unit square, folded into the triangle ``r1 + r2 <= 1``.
     """
+    return _sample_with_faces(vertices, faces, count, rng)[0]
+
+
+def _sample_with_faces(vertices, faces, count, rng):
+    """:func:`sample_surface`'s points and the ``(count,) int64`` face of each."""
     V = np.asarray(vertices, dtype=np.float64)
     F = np.asarray(faces, dtype=np.int64)
     a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
@@ -156,7 +161,16 @@ def sample_surface(
     fold = r.sum(axis=1) > 1.0
     r[fold] = 1.0 - r[fold]
     a, b, c = a[picked], b[picked], c[picked]
-    return a + r[:, :1] * (b - a) + r[:, 1:] * (c - a)
+    return a + r[:, :1] * (b - a) + r[:, 1:] * (c - a), picked
+
+
+def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """``(m, 3) float64`` unit normals by the winding; 0 for a zero-area face."""
+    V = np.asarray(vertices, dtype=np.float64)
+    F = np.asarray(faces, dtype=np.int64)
+    cross = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    length = np.linalg.norm(cross, axis=1, keepdims=True)
+    return np.divide(cross, length, out=np.zeros_like(cross), where=length > 0)
 
 
 def closest_points_on_triangles(
@@ -233,6 +247,19 @@ def point_surface_distances(
 ) -> np.ndarray:
     """``(k,) float64``: the exact distance of each point to the surface ``(vertices, faces)``.
 
+    The distances of :func:`nearest_faces`.
+    """
+    return nearest_faces(points, vertices, faces, candidates)[0]
+
+
+def nearest_faces(
+    points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, candidates: int = 8
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(k,) float64, (k,) int64``: each point's exact distance to the surface and its face.
+
+    The face is one whose nearest point is nearest to the point (on an edge
+    or corner shared by several, any of them).
+
     The triangles are grouped by their radius ``R`` (largest centroid-to-
     corner distance, groups a factor 4 apart).  In each group a KD-tree of
     the centroids gives each point its ``candidates`` nearest triangles and
@@ -254,6 +281,7 @@ def point_surface_distances(
     scale = max(float(radii.max()), 1e-300)
     group = np.floor(np.log(np.maximum(radii, scale * 1e-6) / scale) / np.log(4.0)).astype(int)
     best = np.full(len(p), np.inf)
+    best_face = np.zeros(len(p), dtype=np.int64)
     for g in np.unique(group)[::-1]:  # small triangles (most of them) first
         rows = np.flatnonzero(group == g)
         g_tri, g_radius = tri[rows], float(radii[rows].max())
@@ -268,12 +296,15 @@ def point_surface_distances(
             for j in range(tried, k):  # the nearer ones were measured in the last round
                 t = g_tri[nearest[:, j]]
                 q = closest_points_on_triangles(q_points, t[:, 0], t[:, 1], t[:, 2])
-                best[todo] = np.minimum(best[todo], np.linalg.norm(q - q_points, axis=1))
+                d = np.linalg.norm(q - q_points, axis=1)
+                nearer = d < best[todo]
+                best[todo[nearer]] = d[nearer]
+                best_face[todo[nearer]] = rows[nearest[nearer, j]]
             if k == len(rows):
                 break
             todo = todo[best[todo] > centroid_d[:, -1] - g_radius]
             k, tried = min(4 * k, len(rows)), k
-    return best
+    return best, best_face
 
 
 def surface_distance(
@@ -284,7 +315,7 @@ def surface_distance(
     rng: np.random.Generator,
     samples: int = 20000,
 ) -> dict:
-    """Symmetric point-to-surface RMS and Hausdorff distance between two surfaces.
+    """Symmetric point-to-surface RMS and Hausdorff distance, and normal-angle error.
 
     ``samples`` points uniform by area on each surface
     (:func:`sample_surface`, drawn from ``rng``), each one's exact distance
@@ -298,13 +329,25 @@ def surface_distance(
     sample sets, ``hausdorff`` = the largest distance either way (a sampled
     lower bound of the true Hausdorff distance), and the one-sided
     ``rms_ab``, ``rms_ba``, ``max_ab``, ``max_ba`` (``ab``: from points on
-    a to surface b).
+    a to surface b); ``normal_rms`` = the RMS over both sample sets of the
+    angle in radians between the face normal at each sample and the face
+    normal at its nearest point on the other surface (:func:`face_normals`;
+    a zero-area nearest face counts pi/2), with the one-sided
+    ``normal_rms_ab``, ``normal_rms_ba``.  Face normals are those a flat-
+    shaded render shows, and a midpoint subdivision keeps them.
     """
-    pa = sample_surface(vertices_a, faces_a, samples, rng)
-    pb = sample_surface(vertices_b, faces_b, samples, rng)
-    d_ab = point_surface_distances(pa, vertices_b, faces_b)
-    d_ba = point_surface_distances(pb, vertices_a, faces_a)
+    pa, fa = _sample_with_faces(vertices_a, faces_a, samples, rng)
+    pb, fb = _sample_with_faces(vertices_b, faces_b, samples, rng)
+    d_ab, near_b = nearest_faces(pa, vertices_b, faces_b)
+    d_ba, near_a = nearest_faces(pb, vertices_a, faces_a)
+    normals_a = face_normals(vertices_a, faces_a)
+    normals_b = face_normals(vertices_b, faces_b)
+    angle_ab = _angles(normals_a[fa], normals_b[near_b])
+    angle_ba = _angles(normals_b[fb], normals_a[near_a])
     return {
+        "normal_rms": float(np.sqrt(0.5 * (np.mean(angle_ab**2) + np.mean(angle_ba**2)))),
+        "normal_rms_ab": float(np.sqrt(np.mean(angle_ab**2))),
+        "normal_rms_ba": float(np.sqrt(np.mean(angle_ba**2))),
         "p2s_rms": float(np.sqrt(0.5 * (np.mean(d_ab**2) + np.mean(d_ba**2)))),
         "hausdorff": float(max(d_ab.max(), d_ba.max())),
         "rms_ab": float(np.sqrt(np.mean(d_ab**2))),
@@ -312,3 +355,16 @@ def surface_distance(
         "max_ab": float(d_ab.max()),
         "max_ba": float(d_ba.max()),
     }
+
+
+def _angles(n1: np.ndarray, n2: np.ndarray) -> np.ndarray:
+    """Angles in radians between rows of unit vectors by atan2 (exact near 0); pi/2 for a 0 row."""
+    angle = np.arctan2(np.linalg.norm(np.cross(n1, n2), axis=1), _dot(n1, n2))
+    zero = ~(np.any(n1 != 0, axis=1) & np.any(n2 != 0, axis=1))
+    return np.where(zero, np.pi / 2, angle)
+
+
+def normal_db(normal_rms: float) -> float:
+    """``20 log10(pi / normal_rms)`` in dB, ``normal_rms`` in radians: 0 dB is every
+    normal reversed, +6 dB each halving of the angle (inf when exact)."""
+    return float("inf") if normal_rms == 0 else float(20 * np.log10(np.pi / normal_rms))
