@@ -5,7 +5,18 @@ loaded) and the status line;
 ``GET /stream.mjpg`` is ``multipart/x-mixed-replace`` JPEG that sends each
 frame the moment it is published; ``GET /frame.jpg`` is the latest frame;
 ``GET /status`` is JSON (frames published, the latest frame's number and the
-caller's ``info`` about it, viewers, and whether the stream is complete).
+caller's ``info`` about it, the number of the frame whose mesh is served,
+viewers, and whether the stream is complete).
+
+The page also has a 3D view one can turn: ``GET /mesh.glb`` is the latest
+refinement's mesh (the GLB the client writes, handed to
+:meth:`~PreviewServer.publish_jpeg` with its frame; header ``X-Refinement``
+says whose), drawn by three.js with its OrbitControls, both vendored with
+their licence in ``static/`` (``GET /static/NAME`` serves only those files,
+:data:`STATIC_FILES`; nothing is fetched from elsewhere, so the page works
+offline).  The page loads the mesh again at each refinement and keeps the
+camera the user has turned to; without WebGL it hides the 3D view and the
+MJPEG image is the preview.
 When the caller says the stream is :meth:`~PreviewServer.complete`, the page
 says so, swaps the stream for the final still (``/frame.jpg?n=N``), which it
 keeps showing after the server has gone, and stops polling;
@@ -52,10 +63,13 @@ import html
 import io
 import ipaddress
 import json
+import os
 from collections import Counter
 from collections.abc import Iterable
 from dataclasses import dataclass
 from http import HTTPStatus
+from importlib import resources
+from pathlib import Path
 from typing import Any
 
 import h11
@@ -73,6 +87,15 @@ BOUNDARY = b"sgi-preview-frame-5f0c27e9b1d4"
 #: sending it ahead (parts are delimited by the boundary, not by a length)
 #: makes each frame appear the moment it is published.
 PART_SEPARATOR = b"\r\n--" + BOUNDARY + b"\r\nContent-Type: image/jpeg\r\n\r\n"
+#: Largest mesh the 3D view is sent, in bytes (a 512 x 512 geometry image's GLB is about 9 MB).
+MAX_MESH_BYTES = 64 * 1024 * 1024
+#: The files ``GET /static/NAME`` serves (package data of sgi.client), and their types.
+STATIC_FILES = {
+    "three.module.min.js": "text/javascript; charset=utf-8",
+    "OrbitControls.js": "text/javascript; charset=utf-8",
+    "viewer.js": "text/javascript; charset=utf-8",
+    "LICENSE.three": "text/plain; charset=utf-8",
+}
 
 
 def encode_jpeg(image: Any, quality: int = 85) -> tuple[bytes, tuple[int, int]]:
@@ -102,6 +125,32 @@ def encode_jpeg(image: Any, quality: int = 85) -> tuple[bytes, tuple[int, int]]:
     out = io.BytesIO()
     picture.save(out, format="JPEG", quality=quality)
     return out.getvalue(), picture.size
+
+
+def _static_file(name: str) -> bytes:
+    """The bytes of one of :data:`STATIC_FILES`."""
+    return (resources.files("sgi.client") / "static" / name).read_bytes()
+
+
+def _read_mesh(path: Path) -> bytes | None:
+    """A GLB file's bytes, or None if it is missing or larger than :data:`MAX_MESH_BYTES`."""
+    try:
+        with open(path, "rb") as f:
+            if os.fstat(f.fileno()).st_size > MAX_MESH_BYTES:
+                return None
+            data = f.read(MAX_MESH_BYTES + 1)
+    except OSError:
+        return None
+    return data if len(data) <= MAX_MESH_BYTES else None
+
+
+class _Mesh:
+    """The latest mesh: whose frame it came with, and its GLB (read from the file once)."""
+
+    def __init__(self, number: int, source: bytes | Path) -> None:
+        self.number = number
+        self.path = None if isinstance(source, bytes) else source
+        self.glb: bytes | None = source if isinstance(source, bytes) else None
 
 
 @dataclass(frozen=True)
@@ -142,11 +191,19 @@ _PAGE = """<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>{title}</title>
 <style>
 body {{ font: 14px sans-serif; margin: 1em; background: #222; color: #ddd; }}
+#views {{ display: flex; flex-wrap: wrap; gap: 1em; align-items: flex-start; }}
 img {{ display: block; max-width: 100%; background: #000; }}
+#view3d {{ display: block; width: 480px; height: 360px; background: #333; cursor: grab; }}
 #state {{ font-size: 18px; margin: 0.5em 0; }}
-</style></head>
+</style>
+<script type="importmap">{{"imports": {{"three": "/static/three.module.min.js"}}}}</script>
+</head>
 <body><h1>{title}</h1>
+<div id="views">
 <img id="preview" alt="live preview">
+<figure><canvas id="view3d" width="480" height="360"></canvas>
+<figcaption id="view3d-state">3D view: waiting for a mesh</figcaption></figure>
+</div>
 <p id="state">waiting for the first refinement</p>
 <pre id="status"></pre>
 <script>
@@ -154,6 +211,32 @@ img {{ display: block; max-width: 100%; background: #000; }}
 window.addEventListener("load", () => {{
   document.getElementById("preview").src = "/stream.mjpg";
 }});
+// The 3D view (static/viewer.js) sets window.sgiViewer once it has a WebGL context.
+// loadMesh(n) asks for refinement n's mesh; the latest one asked for is shown.
+let meshWanted = 0;
+let meshShown = 0;
+let meshLoading = false;
+async function loadMesh(number) {{
+  if (typeof number === "number") meshWanted = Math.max(meshWanted, number);
+  if (!window.sgiViewer || meshLoading) return;
+  meshLoading = true;
+  const caption = document.getElementById("view3d-state");
+  try {{
+    while (meshWanted > meshShown) {{
+      const wanted = meshWanted;
+      const answer = await fetch("/mesh.glb?n=" + wanted, {{cache: "no-store"}});
+      if (!answer.ok) throw new Error("HTTP " + answer.status);
+      const buffer = await answer.arrayBuffer();
+      window.sgiViewer.show(buffer);
+      meshShown = Math.max(wanted, Number(answer.headers.get("X-Refinement")) || 0);
+      caption.textContent = "3D view: refinement " + meshShown +
+        " (drag to turn, wheel to zoom, right-drag to pan)";
+    }}
+  }} catch (error) {{
+    caption.textContent = "3D view: cannot show the mesh (" + error.message + ")";
+  }}
+  meshLoading = false;
+}}
 function describe(status) {{
   const info = status.info || {{}};
   const step = status.frame === null ? "" : "refinement " + status.frame +
@@ -176,10 +259,24 @@ async function poll() {{
       // A still of the final frame stays on the page when the server has gone.
       document.getElementById("preview").src = "/frame.jpg?n=" + status.frame;
     }}
+    await loadMesh(status.mesh);
   }} catch (error) {{}}
   if (!complete) setTimeout(poll, 250);
 }}
 poll();
+</script>
+<script type="module">
+import {{ startViewer }} from "/static/viewer.js";
+const canvas = document.getElementById("view3d");
+const viewer = startViewer(canvas);
+if (viewer === null) {{
+  // No WebGL: the MJPEG image above is the preview.
+  canvas.style.display = "none";
+  document.getElementById("view3d-state").textContent = "3D view: this browser has no WebGL";
+}} else {{
+  window.sgiViewer = viewer;
+  loadMesh();  // whatever the polls asked for before the viewer was ready
+}}
 </script></body></html>
 """
 
@@ -234,6 +331,8 @@ class PreviewServer:
         self.send_timeout = send_timeout
         self._server: asyncio.base_events.Server | None = None
         self._latest: _Frame | None = None
+        self._mesh: _Mesh | None = None
+        self._static: dict[str, bytes] = {}
         self._frames = 0
         self._viewers: set[_Viewer] = set()
         # Insertion-ordered, so the first waiting one has waited longest.
@@ -314,9 +413,32 @@ class PreviewServer:
             return False
         return True
 
-    def publish_jpeg(self, jpeg: bytes, size: tuple[int, int], info: Any = None) -> int:
-        """Show an already encoded JPEG of ``size = (width, height)``; returns its number."""
+    def publish_jpeg(
+        self,
+        jpeg: bytes,
+        size: tuple[int, int],
+        info: Any = None,
+        mesh: bytes | str | os.PathLike | None = None,
+    ) -> int:
+        """Show an already encoded JPEG of ``size = (width, height)``; returns its number.
+
+        ``mesh`` is this refinement's GLB, as bytes or the path of a file that
+        stays in place (read off the event loop when a page first asks for it);
+        the 3D view shows the latest one given.  ConfigError if bytes are
+        longer than :data:`MAX_MESH_BYTES`.
+        """
+        if isinstance(mesh, bytes | bytearray | memoryview):
+            mesh = bytes(mesh)
+            if len(mesh) > MAX_MESH_BYTES:
+                raise ConfigError(
+                    f"a mesh of {len(mesh)} bytes is too large for the preview "
+                    f"(at most {MAX_MESH_BYTES})"
+                )
+        elif mesh is not None:
+            mesh = Path(mesh)
         self._frames += 1
+        if mesh is not None:
+            self._mesh = _Mesh(self._frames, mesh)
         self._latest = _Frame(self._frames, jpeg, tuple(size), jpeg + PART_SEPARATOR, info)
         for viewer in self._viewers:
             viewer.offer(self._latest)
@@ -331,6 +453,7 @@ class PreviewServer:
             "width": None if latest is None else latest.size[0],
             "height": None if latest is None else latest.size[1],
             "info": None if latest is None else latest.info,
+            "mesh": None if self._mesh is None else self._mesh.number,
             "viewers": len(self._viewers),
             "complete": self._complete,
         }
@@ -418,6 +541,27 @@ class PreviewServer:
             await self._respond(writer, ok, latest.jpeg, "image/jpeg", head_only)
             if complete and not head_only and latest is self._latest:
                 self._final_fetched.set()
+        elif path == "/mesh.glb" and self._mesh is not None:
+            mesh = self._mesh
+            if mesh.glb is None:
+                glb = await asyncio.to_thread(_read_mesh, mesh.path)
+                if glb is None:
+                    await self._respond(writer, HTTPStatus.NOT_FOUND, b"mesh unreadable\n")
+                    return
+                mesh.glb = glb  # read once, whoever asks next
+            await self._respond(
+                writer,
+                ok,
+                mesh.glb,
+                "model/gltf-binary",
+                head_only,
+                {"X-Refinement": str(mesh.number)},
+            )
+        elif path.startswith("/static/") and path[len("/static/") :] in STATIC_FILES:
+            name = path[len("/static/") :]
+            if name not in self._static:
+                self._static[name] = await asyncio.to_thread(_static_file, name)
+            await self._respond(writer, ok, self._static[name], STATIC_FILES[name], head_only)
         elif path == "/stream.mjpg" and len(self._viewers) >= self.max_viewers:
             await self._respond(writer, HTTPStatus.SERVICE_UNAVAILABLE, b"too many viewers\n")
         elif path == "/stream.mjpg":
@@ -484,11 +628,14 @@ class PreviewServer:
         body: bytes,
         content_type: str = "text/plain; charset=utf-8",
         head_only: bool = False,
+        headers: dict[str, str] | None = None,
     ) -> None:
+        extra = "".join(f"{name}: {value}\r\n" for name, value in (headers or {}).items())
         head = (
             f"HTTP/1.1 {status.value} {status.phrase}\r\n"
             f"Content-Type: {content_type}\r\n"
             f"Content-Length: {len(body)}\r\n"
+            f"{extra}"
             "Cache-Control: no-store\r\n"
             "X-Content-Type-Options: nosniff\r\n"
             "Connection: close\r\n\r\n"
