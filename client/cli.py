@@ -279,7 +279,7 @@ class StreamClient:
                         "seconds": round(record.seconds, 3),
                         "final": record.final,
                     }
-                    self.preview.publish_jpeg(jpeg, size, info)
+                    self.preview.publish_jpeg(jpeg, size, info, self.writer.glb_path(record))
             if final or not self._refine_again:
                 return
 

@@ -225,6 +225,10 @@ class RefinementWriter:
             self.refinements.append(record)
             return record, png
 
+    def glb_path(self, record: Refinement) -> Path | None:
+        """Where ``record``'s GLB is (None if none was written), e.g. for the live preview."""
+        return None if record.glb is None else self.out_dir / record.glb
+
     def finish(self, totals: Mapping) -> dict:
         """Write ``summary.json`` and return it.
 

@@ -125,6 +125,9 @@ def test_page_status_still_frame_and_errors():
     assert status == 200 and headers["Content-Type"].startswith("text/html")
     assert b'<img id="preview"' in body and b'.src = "/stream.mjpg"' in body
     assert b"spot &lt;preview&gt;" in body and int(headers["Content-Length"]) == len(body)
+    # The 3D view is built from the package's own files only: the page works offline.
+    assert b'<canvas id="view3d"' in body and b'"three": "/static/three.module.min.js"' in body
+    assert b"http://" not in body and b"https://" not in body
     assert json.loads(r["empty_status"][2])["frame"] is None
     assert r["no_frame"][0] == 404
     status = json.loads(r["status"][2])
@@ -387,6 +390,94 @@ def test_complete_is_shown_and_linger_ends_when_the_final_frame_is_fetched():
     assert frame_status == 200 and fetched is True
 
 
+def glb_file(path, vertices, faces) -> bytes:
+    """Write a GLB as the client does (sgi.codec.mesh.save_mesh); returns its bytes."""
+    from sgi.codec.mesh import save_mesh
+
+    save_mesh(path, np.asarray(vertices, float), np.asarray(faces, np.int64))
+    return path.read_bytes()
+
+
+TETRAHEDRON = (
+    [[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]],
+    [[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]],
+)
+
+
+def test_the_mesh_route_serves_the_latest_refinements_glb_and_nothing_else(tmp_path):
+    from importlib import resources
+
+    from sgi.client.preview import MAX_MESH_BYTES, STATIC_FILES
+    from sgi.errors import ConfigError
+
+    small = glb_file(tmp_path / "refine-01.glb", *TETRAHEDRON)
+    vertices, faces = TETRAHEDRON
+    large = glb_file(tmp_path / "refine-02.glb", np.asarray(vertices) * 2.0, faces)
+    assert small != large
+    jpeg, size = encode_jpeg(picture(RED))
+
+    async def scenario():
+        server = await started()
+        try:
+            r = {"none": await request(server, get("/mesh.glb"))}
+            server.publish_jpeg(jpeg, size, {"refinement": 1}, tmp_path / "refine-01.glb")
+            r["first"] = await request(server, get("/mesh.glb?n=1"))
+            server.publish_jpeg(jpeg, size, {"refinement": 2}, str(tmp_path / "refine-02.glb"))
+            server.publish_jpeg(jpeg, size, {"refinement": 3})  # a frame without a mesh
+            r["latest"] = await request(server, get("/mesh.glb?n=1"))
+            r["head"] = await request(server, get("/mesh.glb", "HEAD"))
+            r["status"] = json.loads((await request(server, get("/status")))[2])
+            for path in (
+                "/mesh.glb/",
+                "/mesh.glb/../preview.py",
+                "/refine-02.glb",
+                "/static/",
+                "/static/preview.py",
+                "/static/../preview.py",
+                "/static/%2e%2e/preview.py",
+                "/static//three.module.min.js",
+                "/static/three.module.min.js/",
+                "/client/static/viewer.js",
+            ):
+                r[path] = await request(server, get(path))
+            r["post"] = await request(server, get("/mesh.glb", "POST"))
+            r["static"] = {
+                name: await request(server, get(f"/static/{name}")) for name in STATIC_FILES
+            }
+            with pytest.raises(ConfigError, match="too large for the preview"):
+                server.publish_jpeg(jpeg, size, None, b"x" * (MAX_MESH_BYTES + 1))
+            server.publish_jpeg(jpeg, size, None, tmp_path / "gone.glb")
+            r["gone"] = await request(server, get("/mesh.glb"))
+            server.publish_jpeg(jpeg, size, None, bytearray(small))
+            r["bytes"] = await request(server, get("/mesh.glb"))
+            return r
+        finally:
+            await server.close()
+
+    r = asyncio.run(scenario())
+    assert r["none"][0] == 404
+    assert r["first"][0] == 200 and r["first"][2] == small
+    assert r["first"][1]["X-Refinement"] == "1"
+    assert r["first"][1]["Content-Type"] == "model/gltf-binary"
+    # Whatever the query asks, it is the latest mesh given, with the frame it came with.
+    status, headers, body = r["latest"]
+    assert status == 200 and body == large and headers["X-Refinement"] == "2"
+    assert int(headers["Content-Length"]) == len(large) and body[:4] == b"glTF"
+    assert r["head"][0] == 200 and r["head"][2] == b""
+    assert int(r["head"][1]["Content-Length"]) == len(large)
+    assert r["status"]["frame"] == 3 and r["status"]["mesh"] == 2
+    for path in (p for p in r if p.startswith("/")):
+        assert r[path][0] == 404, path
+    assert r["post"][0] == 405
+    package = resources.files("sgi.client") / "static"
+    for name, (status, headers, body) in r["static"].items():
+        assert status == 200 and body == (package / name).read_bytes(), name
+        assert headers["Content-Type"] == STATIC_FILES[name]
+    assert b"three.js authors" in r["static"]["LICENSE.three"][2]
+    assert r["gone"][0] == 404
+    assert r["bytes"][0] == 200 and r["bytes"][2] == small
+
+
 # ---------------------------------------------------------------- in a real browser
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -420,8 +511,9 @@ class BackgroundPreview:
         self.loop.close()
 
 
-@pytest.fixture
-def browser():
+@contextlib.contextmanager
+def chromium(*flags, window="800,600"):
+    """A headless Chromium driven by Selenium, with ``flags`` added."""
     if CHROMIUM is None or CHROMEDRIVER is None:
         pytest.skip("chromium and chromedriver are not installed")
     webdriver = pytest.importorskip("selenium.webdriver")
@@ -433,9 +525,9 @@ def browser():
     for argument in (
         "--headless=new",
         "--no-sandbox",
-        "--disable-gpu",
         "--disable-dev-shm-usage",
-        "--window-size=800,600",
+        f"--window-size={window}",
+        *flags,
     ):
         options.add_argument(argument)
     driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=options)
@@ -443,6 +535,25 @@ def browser():
         yield driver
     finally:
         driver.quit()
+
+
+@pytest.fixture
+def browser():
+    with chromium("--disable-gpu") as driver:
+        yield driver
+
+
+@pytest.fixture
+def webgl_browser():
+    """WebGL in software (SwiftShader), as on a machine without a GPU."""
+    with chromium("--use-angle=swiftshader", "--enable-unsafe-swiftshader", window="1200,900") as d:
+        yield d
+
+
+@pytest.fixture
+def browser_without_webgl():
+    with chromium("--disable-gpu", "--disable-3d-apis") as driver:
+        yield driver
 
 
 def wait_for_color(driver, element, color, timeout=30.0):
