@@ -1,0 +1,214 @@
+"""Validation of the quality measures (issue 13): which ones can the system trust?
+
+    python -m bench.quality                       # every shared mesh, JSON on stdout
+    python -m bench.quality --meshes spot koala   # some of them (stem prefixes)
+
+Measures, each as a figure in dB where higher is better:
+
+- ``dH_integrated``, ``dH_pointwise``, ``dH_uniform``: 10 log10(1 / d_H) with
+  d_H of :func:`sgi.codec.metrics.mean_curvature_error` in each of its
+  :data:`~sgi.codec.metrics.DH_FORMS` (K v; the paper's M^-1 K v; the
+  uniform differential coordinates), on the original's faces.
+- ``psnr``: 20 log10(1 / d_r), vertex to vertex.
+- ``p2s``: 20 log10(1 / p2s_rms), the connectivity-free point-to-surface RMS
+  of :func:`sgi.codec.metrics.surface_distance` (20,000 samples a side).
+- ``normal``: 20 log10(pi / normal_rms), the RMS angle between face normals
+  at each sample and at its nearest point on the other surface.
+
+All in the original's unit cube.  For every shared mesh: its parameterization
+(the default map), a 3-layer SGI (eps 0.04 / 0.01 at 128 / 128 / 256, the
+layers by the low-pass filter, 1 bpp with the split fixed at 0.4 / 0.3 / 0.3
+so that every layer has bytes, one tile per layer) decoded up to layer 1, 2
+and 3 (:func:`sgi.codec.model.decode_container` with ``upto_layer``), and the
+lossless GI-512 (the 512 x 512 geometry image read back at the vertices, no
+JPEG 2000).
+
+Checks (each measure gets a verdict per check and per mesh):
+
+- ``nothing_worst``: "nothing shown" (every vertex within 1e-6 of the
+  centroid: the mesh scaled by 1e-6 about it, so that its surface has an
+  area to sample) scores strictly below every decode.
+- ``layers_monotone``: layer 1..k+1 never scores below layer 1..k.
+- ``density_within_0.5dB``: the layer-1 decode against the original, and
+  the same two meshes each midpoint-subdivided once
+  (``trimesh.remesh.subdivide``: the same surfaces, four times the
+  triangles), score within 0.5 dB of each other.
+
+``paper_scale`` reports, for each d_H form, the lossless GI-512 figure of
+every mesh: the paper's Table 1 puts its Bimba (a bust) at about 35 dB.
+
+Progress on stderr; one JSON object on stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
+MEASURES = ("dH_integrated", "dH_pointwise", "dH_uniform", "psnr", "p2s", "normal")
+CHECKS = ("nothing_worst", "layers_monotone", "density_within_0.5dB")
+TOLERANCES = (0.04, 0.01)
+RESOLUTIONS = ((128, 128), (128, 128), (256, 256))
+SPLIT = (0.4, 0.3, 0.3)
+BPP = 1.0
+SAMPLES = 20000
+NOTHING_SCALE = 1e-6
+
+
+def scores(reference: np.ndarray, faces: np.ndarray, other: np.ndarray, seed: int = 0) -> dict:
+    """Every measure in dB of ``other`` against ``reference``, both ``(n, 3)`` on ``faces``."""
+    from sgi.codec.metrics import (
+        DH_FORMS,
+        curvature_db,
+        mean_curvature_error,
+        normal_db,
+        psnr,
+        rms_error,
+        surface_distance,
+    )
+
+    out = {
+        f"dH_{form}": curvature_db(mean_curvature_error(reference, other, faces, form))
+        for form in DH_FORMS
+    }
+    out["psnr"] = psnr(rms_error(reference, other))
+    distance = surface_distance(
+        reference, faces, other, faces, np.random.default_rng(seed), samples=SAMPLES
+    )
+    out["p2s"] = psnr(distance["p2s_rms"])
+    out["normal"] = normal_db(distance["normal_rms"])
+    return out
+
+
+def _decodes(mesh, param) -> dict:
+    """Unit-cube vertices of the 3-layer SGI decoded up to layer 1, 2, 3."""
+    from sgi.codec import model as codec
+    from sgi.codec.container import Container
+    from sgi.codec.lowpass import low_pass_layers
+
+    basis = low_pass_layers(mesh, TOLERANCES)
+    prepared = codec.prepare_model(mesh, param, RESOLUTIONS, basis, TOLERANCES)
+    target = codec.budget_bytes(prepared, bpp=BPP)
+    encoded = codec.encode_model(prepared, target, tile_size=None, split=SPLIT)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "model.sgi"
+        path.write_bytes(bytes(codec.to_container(encoded)))
+        container = Container.parse(path.read_bytes())
+    out = {}
+    for k in (1, 2, 3):
+        decoded = codec.decode_container(container, upto_layer=k)
+        out[f"sgi_upto_{k}"] = mesh.normalization.to_unit(
+            decoded.normalization.from_unit(decoded.vertices)
+        )
+    return out
+
+
+def _verdicts(table: dict, sub: dict) -> dict:
+    verdicts = {}
+    decodes = [k for k in table if k != "nothing"]
+    for measure in MEASURES:
+        nothing = table["nothing"][measure]
+        layers = [table[f"sgi_upto_{k}"][measure] for k in (1, 2, 3)]
+        steps = np.diff(layers)
+        gap = sub["sgi_upto_1"][measure] - table["sgi_upto_1"][measure]
+        verdicts[measure] = {
+            "nothing_worst": bool(all(nothing < table[k][measure] for k in decodes)),
+            "nothing_margin_dB": float(min(table[k][measure] for k in decodes) - nothing),
+            "layers_monotone": bool(np.all(steps >= 0)),
+            "layer_steps_dB": [float(s) for s in steps],
+            "density_within_0.5dB": bool(abs(gap) <= 0.5),
+            "density_gap_dB": float(gap),
+        }
+    return verdicts
+
+
+def mesh_row(path: Path) -> dict:
+    import trimesh
+
+    from sgi.codec.geometry_image import geometry_image
+    from sgi.codec.mesh import load_mesh
+    from sgi.codec.param import parameterize
+
+    start = time.perf_counter()
+    mesh = load_mesh(path)
+    V, F = mesh.unit_vertices, mesh.faces
+    param = parameterize(V, F)
+    candidates = _decodes(mesh, param)
+    candidates["gi512_lossless"] = geometry_image(param, V, 512, 512).reconstruction
+    centroid = V.mean(axis=0)
+    candidates["nothing"] = centroid + NOTHING_SCALE * (V - centroid)
+    table = {name: scores(V, F, W) for name, W in candidates.items()}
+    V2, F2 = trimesh.remesh.subdivide(V, F)
+    W2, _ = trimesh.remesh.subdivide(candidates["sgi_upto_1"], F)
+    subdivided = {"sgi_upto_1": scores(np.asarray(V2), np.asarray(F2), np.asarray(W2))}
+    return {
+        "mesh": path.name,
+        "vertices": len(V),
+        "scores_dB": table,
+        "subdivided_scores_dB": subdivided,
+        "verdicts": _verdicts(table, subdivided),
+        "seconds": time.perf_counter() - start,
+    }
+
+
+def summarize(rows: list[dict]) -> dict:
+    """Per measure: the checks it passed on every mesh, and the failures by mesh."""
+    out = {}
+    for measure in MEASURES:
+        out[measure] = {
+            check: {
+                "passed_on": sum(r["verdicts"][measure][check] for r in rows),
+                "of": len(rows),
+                "failed": [r["mesh"] for r in rows if not r["verdicts"][measure][check]],
+            }
+            for check in CHECKS
+        }
+        out[measure]["passes_all"] = all(out[measure][c]["passed_on"] == len(rows) for c in CHECKS)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bench.quality", description=__doc__)
+    parser.add_argument("--meshes", nargs="+", help="stem prefixes of the shared meshes")
+    args = parser.parse_args(argv)
+    paths = sorted(SHARED.glob("*.ply"))
+    if args.meshes:
+        paths = [p for p in paths if any(p.stem.startswith(m) for m in args.meshes)]
+    if not paths:
+        print(f"bench.quality: no shared mesh matches in {SHARED}", file=sys.stderr)
+        return 2
+    rows = []
+    for path in paths:
+        print(f"bench.quality: {path.name}", file=sys.stderr, flush=True)
+        rows.append(mesh_row(path))
+    result = {
+        "setup": {
+            "tolerances": TOLERANCES,
+            "resolutions": RESOLUTIONS,
+            "split": SPLIT,
+            "bpp": BPP,
+            "samples": SAMPLES,
+            "nothing_scale": NOTHING_SCALE,
+        },
+        "rows": rows,
+        "summary": summarize(rows),
+        "paper_scale": {
+            f"dH_{form}": {r["mesh"]: r["scores_dB"]["gi512_lossless"][f"dH_{form}"] for r in rows}
+            for form in ("integrated", "pointwise", "uniform")
+        },
+        "paper_bimba_gi_dB": 35.0,
+    }
+    json.dump(result, sys.stdout, indent=2)
+    sys.stdout.write("\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
