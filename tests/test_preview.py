@@ -619,3 +619,96 @@ def test_headless_chromium_is_told_the_stream_is_complete_and_keeps_the_final_fr
     assert state.startswith("stream complete: refinement 1, 3 layers") and "(final)" in state
     assert "/frame.jpg?n=1" in image.get_attribute("src")
     wait_for_color(browser, image, RED, timeout=5)
+
+
+BACKGROUND_3D = np.array([51, 51, 51])  # the 3D view's clear colour, #333333
+
+
+def canvas_pixels(element) -> np.ndarray:
+    """``(h, w, 3) int`` screenshot of a page element."""
+    return np.asarray(Image.open(io.BytesIO(element.screenshot_as_png)).convert("RGB"), int)
+
+
+def drawn_fraction(pixels: np.ndarray) -> float:
+    """Share of pixels that are not the 3D view's background."""
+    return float((np.abs(pixels - BACKGROUND_3D).max(axis=2) > 24).mean())
+
+
+def spot_glb(path) -> bytes:
+    """The bundled Spot as the client writes a refinement's GLB."""
+    from importlib import resources
+
+    import trimesh
+
+    with resources.as_file(resources.files("sgi.data") / "spot.ply") as ply:
+        mesh = trimesh.load(ply, process=False)
+    return glb_file(path, mesh.vertices, mesh.faces)
+
+
+@pytest.mark.timeout(120)
+def test_headless_chromium_draws_the_mesh_in_3d_and_a_drag_turns_it(webgl_browser, tmp_path):
+    from selenium.webdriver.common.action_chains import ActionChains
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    driver = webgl_browser
+    spot_glb(tmp_path / "refine-01.glb")
+    vertices, faces = TETRAHEDRON
+    glb_file(tmp_path / "refine-02.glb", np.asarray(vertices, float) * 0.3, faces)
+    jpeg, size = encode_jpeg(picture(RED))
+    with BackgroundPreview() as preview:
+
+        async def publish(number):
+            info = {"refinement": number}
+            path = tmp_path / f"refine-{number:02d}.glb"
+            return preview.server.publish_jpeg(jpeg, size, info, path)
+
+        driver.get(preview.server.url)
+        canvas = driver.find_element("id", "view3d")
+        caption = driver.find_element("id", "view3d-state")
+        assert preview.call(publish(1)) == 1
+        WebDriverWait(driver, 30).until(lambda d: "3D view: refinement 1" in caption.text)
+        before = canvas_pixels(canvas)
+        ActionChains(driver).move_to_element(canvas).click_and_hold().move_by_offset(
+            150, 40
+        ).release().perform()
+        WebDriverWait(driver, 10).until(
+            lambda d: np.abs(canvas_pixels(canvas) - before).max(axis=2).mean() > 0
+        )
+        turned = canvas_pixels(canvas)
+        assert preview.call(publish(2)) == 2
+        WebDriverWait(driver, 30).until(lambda d: "3D view: refinement 2" in caption.text)
+        second = canvas_pixels(canvas)
+        assert driver.find_element("id", "preview").is_displayed()  # the MJPEG image beside it
+    changed = (np.abs(turned - before).max(axis=2) > 24).mean()
+    print(f"drawn {drawn_fraction(before):.3f}, turned {drawn_fraction(turned):.3f}, ", end="")
+    print(f"changed {changed:.3f}, second {drawn_fraction(second):.3f}")
+    # Spot is drawn, filling much of the view but not all of it.
+    assert 0.1 < drawn_fraction(before) < 0.9, drawn_fraction(before)
+    # The drag turned the model: a good part of the picture changed, and it is still drawn.
+    assert changed > 0.05, changed
+    assert 0.1 < drawn_fraction(turned) < 0.9
+    # The next refinement replaced the mesh in the same view: a small tetrahedron now.
+    assert 0 < drawn_fraction(second) < drawn_fraction(turned) / 2
+
+
+@pytest.mark.timeout(120)
+def test_without_webgl_the_page_keeps_the_mjpeg_image(browser_without_webgl, tmp_path):
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    driver = browser_without_webgl
+    glb_file(tmp_path / "refine-01.glb", *TETRAHEDRON)
+    jpeg, size = encode_jpeg(picture(RED))
+    with BackgroundPreview() as preview:
+
+        async def publish():
+            return preview.server.publish_jpeg(
+                jpeg, size, {"refinement": 1}, tmp_path / "refine-01.glb"
+            )
+
+        driver.get(preview.server.url)
+        caption = driver.find_element("id", "view3d-state")
+        WebDriverWait(driver, 30).until(lambda d: "no WebGL" in caption.text)
+        preview.call(publish())
+        wait_for_color(driver, driver.find_element("id", "preview"), RED)
+        assert not driver.find_element("id", "view3d").is_displayed()
+        assert driver.execute_script("return window.sgiViewer === undefined")
