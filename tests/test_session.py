@@ -758,3 +758,140 @@ def test_ended_sessions_leave_no_state_behind(coded_model):
     assert not endpoint._due_at and not endpoint._waiting and not endpoint._touched
     # Used cookies: only those of the last cookie lifetime (10 s, one every 0.1 s).
     assert len(endpoint._used_cookies) <= endpoint.config.cookie_lifetime / 0.1 + 1
+
+
+# ---------------------------------------------------------------- forward-only (issue 18)
+
+
+def _forward_only_run(model, drop=frozenset(), deadline=30.0, client_repair=False, **config):
+    """A forward-only stream; ``drop`` the indices of server datagrams lost.
+
+    Returns the network, the client and every server datagram in send order.
+    """
+    config = {**CONFIG, "adaptive": False, **config}
+    endpoint = ServerEndpoint({"spot": model}, ServerConfig(**config), b"s" * 32)
+    sent: list[bytes] = []
+    original = endpoint.datagrams_to_send
+
+    def logged(now):
+        out = original(now)
+        sent.extend(data for data, _ in out)
+        return out
+
+    endpoint.datagrams_to_send = logged
+    client = ClientSession(
+        "spot", 0.0, connection_id=77, max_datagram=400, deadline=deadline, repair=client_repair
+    )
+    net = Network(endpoint, [client], lose_down=lambda i: i in drop)
+    net.run(until=60.0)
+    return net, client, sent
+
+
+def _data_blocks(sent: list[bytes]) -> dict[int, list[tuple[int, wire.Data]]]:
+    """Data datagrams by block number: ``[(send index, packet), ...]``."""
+    blocks: dict[int, list] = {}
+    for i, data in enumerate(sent):
+        packet = wire.parse_datagram(data)
+        if isinstance(packet, wire.Data):
+            blocks.setdefault(packet.block, []).append((i, packet))
+    return blocks
+
+
+def _block_units(packet: wire.Data) -> list[tuple[int, int]]:
+    """``(unit, w)`` of every unit a block carries, from one of its packets."""
+    w = [wv for count, wv in packet.runs for _ in range(count)]
+    return list(
+        zip(range(packet.first_unit, packet.first_unit + packet.unit_count), w, strict=True)
+    )
+
+
+@pytest.mark.parametrize("where", ["server", "request"])
+def test_forward_only_sends_each_block_once(coded_model, where):
+    container, model = coded_model
+    # The server forward-only for everyone, or (repairing by default) for one request.
+    server_repair = where == "request"
+    net, client, sent = _forward_only_run(model, repair=server_repair, client_repair=server_repair)
+    if where == "request":
+        assert _closed_events(net)[0].reason == "complete"
+        net, client, sent = _forward_only_run(model, client_repair=False)
+    (ended,) = _closed_events(net)
+    assert ended.rounds == 0 and client.state is ClientState.CLOSED and client.complete
+    # Every packet of every block went out exactly once.
+    blocks = _data_blocks(sent)
+    for packets in blocks.values():
+        assert [p.index for _, p in packets] == list(range(packets[0][1].n_packets))
+    fates = client.unit_fates(decode_units(client.manifest, client.units).layers_used)
+    assert fates == {
+        "units_direct": client.manifest.n_units,
+        "units_by_fec": 0,
+        "units_concealed": 0,
+        "units_missing": 0,
+    }
+
+
+def _lossy_plan(model):
+    """A reference stream of 4-packet blocks, and the losses the next two tests inflict.
+
+    One block lost whole (not the last, so its gap is seen), and the first
+    packet of another whose every run survives the loss of one packet.
+    """
+    _, _, reference = _forward_only_run(model, n_packets=4)
+    blocks = _data_blocks(reference)
+    numbers = sorted(blocks)
+    assert len(numbers) >= 3
+    lost_block = numbers[-2]
+
+    def one_loss_survives(b):
+        first = blocks[b][0][1]
+        return max(w for _, w in _block_units(first)) < first.n_packets
+
+    fec_block = next(b for b in numbers if b != lost_block and one_loss_survives(b))
+    drop = {i for i, _ in blocks[lost_block]} | {blocks[fec_block][0][0]}
+    return reference, blocks, lost_block, fec_block, frozenset(drop)
+
+
+def test_forward_only_counts_match_what_was_dropped(coded_model):
+    container, model = coded_model
+    reference, blocks, lost_block, fec_block, drop = _lossy_plan(model)
+    net, client, sent = _forward_only_run(model, drop=drop, n_packets=4)
+
+    def stream(datagrams):
+        kinds = (wire.ManifestChunk, wire.Data)
+        return [d for d in datagrams if isinstance(wire.parse_datagram(d), kinds)]
+
+    assert stream(sent) == stream(reference)  # the same stream (the losses are the network's)
+    (ended,) = _closed_events(net)
+    assert ended.rounds == 0 and ended.reason.startswith("forward only")
+    assert client.close_reason.startswith("server closed: forward only")
+    lost_units = {u for u, _ in _block_units(blocks[lost_block][0][1])}
+    fec_units = {u for u, _ in _block_units(blocks[fec_block][0][1])}
+    assert set(client.missing_units()) == lost_units
+    assert client.units_by_fec == fec_units
+    partial = decode_units(client.manifest, client.units)
+    fates = client.unit_fates(partial.layers_used)
+    used = set(client.manifest.sent_layers[: partial.layers_used])
+    concealed = {u for u in lost_units if int(client.manifest.unit_layers[u]) in used}
+    assert fates["units_by_fec"] == len(fec_units)
+    assert fates["units_concealed"] == len(concealed)
+    assert fates["units_missing"] == len(lost_units) - len(concealed)
+    assert fates["units_direct"] == client.manifest.n_units - len(lost_units) - len(fec_units)
+    assert client.counters()["packets_lost"] == len(drop)
+    for u, data in client.units.items():  # what arrived is the server's, byte for byte
+        assert data == model.units[u].data
+
+
+def test_forward_only_client_waits_no_longer_than_its_deadline(coded_model):
+    container, model = coded_model
+    _, _, _, _, drop = _lossy_plan(model)
+    _, _, lossy = _forward_only_run(model, drop=drop, n_packets=4)
+    closes = [i for i, d in enumerate(lossy) if isinstance(wire.parse_datagram(d), wire.Close)]
+    assert closes
+    # Every try of the server's CLOSE lost too: only the deadline ends the client's wait.
+    net, client, _ = _forward_only_run(
+        model, drop=drop | set(range(closes[0], closes[0] + 10)), deadline=3.0, n_packets=4
+    )
+    assert client.close_reason.startswith("deadline")
+    ends = [t for t, e in net.client_events[id(client)] if isinstance(e, StreamClosed)]
+    # The deadline, then the client's CLOSE tried three times, 0.3 s doubling.
+    assert ends and 3.0 <= ends[-1] <= 3.0 + 0.3 + 0.6 + 1.2 + 1e-9
+    assert client.missing_units()

@@ -138,6 +138,9 @@ class ClientSession:
     now : the request time (``deadline`` counts from it).
     connection_id : 64-bit id; random if omitted.
     deadline : seconds until the client stops waiting and closes.
+    repair : False asks for a forward-only stream (each block once, no repair
+        rounds): the session keeps what the FEC let through, and closes when
+        the server does or the deadline passes.
     """
 
     def __init__(
@@ -149,8 +152,10 @@ class ClientSession:
         deadline: float = 10.0,
         report_interval: float = DEFAULT_REPORT_INTERVAL,
         max_manifest_bytes: int = 1 << 26,
+        repair: bool = True,
     ):
         self.model = model
+        self.repair = repair
         self.connection_id = (
             int.from_bytes(os.urandom(8), "big") if connection_id is None else connection_id
         )
@@ -164,6 +169,8 @@ class ClientSession:
         self.manifest: Manifest | None = None
         self.meter = LossMeter()
         self.units: dict[int, bytes] = {}
+        #: Units recovered from a block with a packet lost before it decoded (by the FEC).
+        self.units_by_fec: set[int] = set()
         self.dropped = 0
         self.close_reason = ""
         self._chunks: dict[int, bytes] = {}
@@ -199,14 +206,22 @@ class ClientSession:
         self._out.append(
             bytes(
                 wire.Request.padded(
-                    self.connection_id, self.model, REQUEST_PADDED_SIZE, self.max_datagram
+                    self.connection_id,
+                    self.model,
+                    REQUEST_PADDED_SIZE,
+                    self.max_datagram,
+                    self.repair,
                 )
             )
         )
 
     def _send_echo(self) -> None:
         self._out.append(
-            bytes(wire.Echo(self.connection_id, self.cookie, self.model, self.max_datagram))
+            bytes(
+                wire.Echo(
+                    self.connection_id, self.cookie, self.model, self.max_datagram, self.repair
+                )
+            )
         )
 
     def _enter(self, state: ClientState) -> None:
@@ -338,6 +353,7 @@ class ClientSession:
                 # A first manifest, or a restarted server serving another model
                 # under the name: what was recovered belongs to the old one.
                 self.units.clear()
+                self.units_by_fec.clear()
                 self.manifest, self._manifest_blob = manifest, blob
                 self._events.append(ManifestReceived(self.manifest))
             if self.state is not ClientState.STREAMING:
@@ -390,6 +406,9 @@ class ClientSession:
 
     def _decode_block(self, number: int, block: _OpenBlock) -> None:
         units = recover_units(block.plan, block.rows, block.received)
+        # A packet missing below the last one arrived: its rows came from the FEC.
+        last = int(np.flatnonzero(block.received)[-1])
+        by_fec = not block.received[:last].all()
         new = []
         for i, (u, data) in enumerate(zip(block.unit_ids, units, strict=True)):
             if data is not None and not block.done[i]:
@@ -397,6 +416,8 @@ class ClientSession:
                 if u not in self.units:
                     self.units[u] = data
                     new.append(u)
+                    if by_fec:
+                        self.units_by_fec.add(u)
         if block.done.all():
             del self._blocks[number]
             self._finished_blocks[number] = (block.signature, block.base, block.received)
@@ -426,6 +447,28 @@ class ClientSession:
             seqs = base + np.arange(received.size)
             total += int(np.sum(~received & (seqs < self.meter.expected)))
         return total
+
+    def unit_fates(self, layers_used: int) -> dict[str, int]:
+        """How each unit of the manifest ended, given the decode's ``layers_used``.
+
+        ``units_direct`` arrived with no packet of their block lost before it
+        decoded; ``units_by_fec`` were recovered although one was;
+        ``units_concealed`` are missing from a layer that contributed to the
+        decode (their tiles concealed); ``units_missing`` are missing from a
+        layer that did not.  The four add up to the manifest's units.
+        """
+        if self.manifest is None:
+            return {"units_direct": 0, "units_by_fec": 0, "units_concealed": 0, "units_missing": 0}
+        absent = [u for u in range(self.manifest.n_units) if u not in self.units]
+        layers = self.manifest.unit_layers
+        used = set(self.manifest.sent_layers[:layers_used])
+        concealed = sum(1 for u in absent if int(layers[u]) in used)
+        return {
+            "units_direct": len(self.units) - len(self.units_by_fec),
+            "units_by_fec": len(self.units_by_fec),
+            "units_concealed": concealed,
+            "units_missing": len(absent) - concealed,
+        }
 
     def _open_block_tail(self) -> int:
         """Rows of started blocks after the last packet seen: lost once the stream ended."""
@@ -488,7 +531,8 @@ class ClientSession:
             stalled = now - self._progress_at > 2 * self.report_interval
             top = self._chunk_count if stalled else max(self._chunks, default=-1)
             chunks = [i for i in range(top) if i not in self._chunks][:room]
-        units = self.missing_units()[: max(room - len(chunks), 0)]
+        # Forward-only: no unit will be sent again, so none is asked for.
+        units = self.missing_units()[: max(room - len(chunks), 0)] if self.repair else []
         meter = self.meter
         report = wire.Report(
             self.connection_id,

@@ -8,8 +8,12 @@ schedules the sessions on a timer heap.  A :class:`ServerSession` sends the
 manifest, then the model's units in FEC blocks paced by a
 :class:`~sgi.transport.session.pacing.TokenBucket`, protected for the loss its
 client reports, then repair rounds for what the client still lacks, then
-closes.  Its state is a :class:`~sgi.transport.session.state.ServerState`,
-moved only through the table in :mod:`sgi.transport.session.state`.
+closes.  A forward-only session (``ServerConfig.repair`` False, or a request
+with ``repair`` False) sends each block once and no repair rounds: after the
+pass it waits for a report that saw its end (answering only for missing
+manifest chunks, without which nothing decodes), then closes.  Its state is
+a :class:`~sgi.transport.session.state.ServerState`, moved only through the
+table in :mod:`sgi.transport.session.state`.
 """
 
 from __future__ import annotations
@@ -69,7 +73,8 @@ class ServerConfig:
     ``max_datagram`` the largest datagram sent (a client may ask for less);
     ``prior`` the (loss, burst) assumed before the first report;
     ``adaptive`` False keeps the prior for the whole stream (the baseline);
-    ``equal`` protects with EEP instead of UEP; ``max_sessions`` in all and
+    ``equal`` protects with EEP instead of UEP; ``repair`` False makes every
+    session forward-only (a client may ask for that itself); ``max_sessions`` in all and
     ``max_sessions_per_host`` from one host (:func:`host_key`);
     ``idle_timeout`` (nothing heard), ``progress_timeout`` (nothing new
     received by the peer, by its reports) and ``cookie_lifetime`` in seconds.
@@ -81,6 +86,7 @@ class ServerConfig:
     prior: tuple[float, float] = (0.05, 2.0)
     adaptive: bool = True
     equal: bool = False
+    repair: bool = True
     max_sessions: int = DEFAULT_MAX_SESSIONS
     max_sessions_per_host: int = DEFAULT_MAX_SESSIONS_PER_HOST
     max_rounds: int = DEFAULT_MAX_ROUNDS
@@ -173,8 +179,11 @@ class ServerSession:
         max_datagram: int,
         config: ServerConfig,
         now: float,
+        repair: bool = True,
     ):
         self.connection_id, self.address = connection_id, address
+        #: False: forward-only (each block once, no repair rounds).
+        self.repair = repair and config.repair
         self.served, self.config = served, config
         self.model = served.model
         self.max_datagram = served_datagram_size(max_datagram, config.max_datagram)
@@ -292,6 +301,9 @@ class ServerSession:
         if not heard_end and now < wait_until:  # same sum as the timer: no float spin
             self._wake_at = wait_until
             self._enter(ServerState.AWAITING_REPORT)
+            return
+        if not self.repair:
+            self._send_close(wire.CloseReason.COMPLETE, "forward only: every block sent once", now)
             return
         missing = self._last_missing if self._last_missing is not None else ()
         if missing and self.rounds < self.config.max_rounds:
@@ -632,7 +644,13 @@ class ServerEndpoint:
                 self._used_cookies[packet.cookie] = now + self.config.cookie_lifetime
                 self.sessions_per_host[host] = self.sessions_per_host.get(host, 0) + 1
                 self.sessions[cid] = ServerSession(
-                    cid, addr, self.models[packet.model], packet.max_datagram, self.config, now
+                    cid,
+                    addr,
+                    self.models[packet.model],
+                    packet.max_datagram,
+                    self.config,
+                    now,
+                    repair=packet.repair,
                 )
                 self._touched[cid] = None
                 self._events.append(SessionStarted(cid, addr, packet.model))
