@@ -255,11 +255,12 @@ async function poll() {{
     document.getElementById("state").textContent = describe(status);
     document.getElementById("status").textContent = JSON.stringify(status, null, 1);
     complete = status.complete;
+    // The mesh first: fetching the final still may end the server's linger.
+    await loadMesh(status.mesh);
     if (complete && status.frame !== null) {{
       // A still of the final frame stays on the page when the server has gone.
       document.getElementById("preview").src = "/frame.jpg?n=" + status.frame;
     }}
-    await loadMesh(status.mesh);
   }} catch (error) {{}}
   if (!complete) setTimeout(poll, 250);
 }}
