@@ -712,3 +712,76 @@ def test_without_webgl_the_page_keeps_the_mjpeg_image(browser_without_webgl, tmp
         wait_for_color(driver, driver.find_element("id", "preview"), RED)
         assert not driver.find_element("id", "view3d").is_displayed()
         assert driver.execute_script("return window.sgiViewer === undefined")
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(180)
+def test_headless_chromium_turns_the_refinements_of_a_running_sgi_client(webgl_browser, tmp_path):
+    """The real thing: sgi-server streams Spot to sgi-client, whose preview Chromium watches."""
+    import signal
+    import subprocess
+    import sys
+
+    from conftest import SPOT
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    driver = webgl_browser
+    models = tmp_path / "models"
+    models.mkdir()
+    shutil.copy(SPOT, models / "spot.ply")
+    server = subprocess.Popen(
+        [sys.executable, "-m", "sgi.server.cli", "--models", str(models), "--port", "0"]
+        + ["--cache-dir", str(tmp_path / "cache"), "--res", "64", "64", "128", "--bpp", "2"]
+        + ["--tile-size", "32", "--split", "0.4", "0.3", "0.3", "--rate", "100kbit"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    client = None
+    try:
+        line = server.stdout.readline()
+        assert line, server.stderr.read()
+        address = json.loads(line)["listening"]
+        out = tmp_path / "out"
+        client = subprocess.Popen(
+            [sys.executable, "-m", "sgi.client.cli", "--server", address, "--model", "spot"]
+            + ["--out", str(out), "--deadline", "60s", "--preview-port", "0"]
+            + ["--preview-linger", "60s"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        lines = []
+        while not any(text.startswith("preview on ") for text in lines):
+            lines.append(client.stderr.readline())
+            assert lines[-1], "".join(lines)
+        url = lines[-1].split()[-1]
+        driver.get(url)
+        # Every caption the 3D view shows, as it shows it.
+        driver.execute_script(
+            "const caption = document.getElementById('view3d-state');"
+            "window.captions = [caption.textContent];"
+            "new MutationObserver(() => window.captions.push(caption.textContent))"
+            ".observe(caption, {childList: true, characterData: true, subtree: true});"
+        )
+        # The client's linger ends when the page has fetched the final still.
+        stdout, stderr = client.communicate(timeout=120)
+        assert client.returncode == 0, "".join(lines) + stderr
+        summary = json.loads(stdout)
+        final = summary["refinements"]
+        state = driver.find_element("id", "state")
+        WebDriverWait(driver, 30).until(lambda d: "stream complete" in state.text)
+        canvas = driver.find_element("id", "view3d")
+        drawn = drawn_fraction(canvas_pixels(canvas))
+        captions = driver.execute_script("return window.captions")
+    finally:
+        for process in (client, server):
+            if process is not None and process.poll() is None:
+                process.send_signal(signal.SIGINT)
+                process.communicate(timeout=30)
+    print(f"{final} refinements; captions {captions}; drawn {drawn:.3f}")
+    assert final >= 2 and summary["complete"]
+    # The server has gone; the page keeps the final refinement in 3D, drawn.
+    assert f"3D view: refinement {final} " in captions[-1]
+    assert f"refinement {final}" in state.text and "(final)" in state.text
+    assert 0.1 < drawn < 0.9
