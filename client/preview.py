@@ -46,6 +46,7 @@ Usage::
     preview = PreviewServer("127.0.0.1", 8080)
     await preview.start()
     preview.publish(png_bytes_or_rgb_array, info={"layers": 2})
+    preview.publish_jpeg(jpeg, (width, height), {"layers": 3}, mesh="out/refine-02.glb")
     preview.complete()
     await preview.linger(5.0)
     await preview.close()
