@@ -297,3 +297,64 @@ def test_a_zero_area_nearest_face_counts_a_right_angle():
     from sgi.codec.metrics import _angles
 
     assert np.allclose(_angles(np.array([[0.0, 0, 1]]), np.zeros((1, 3))), np.pi / 2)
+
+
+# --------------------------------------------------------------------------- #
+# The split search's objective (issue 13, --objective)
+
+
+@pytest.fixture(scope="module")
+def bumpy_prepared():
+    from sgi.codec import model as codec
+    from sgi.codec.mesh import Mesh, Normalization
+    from sgi.codec.param import parameterize
+    from sgi.codec.spectrum import manifold_harmonics
+
+    V, F = icosphere(3)
+    V = V * (1 + 0.08 * np.sin(4 * V[:, :1]) * np.cos(3 * V[:, 1:2]))
+    mesh = Mesh(V, F, Normalization.of(V))
+    basis = manifold_harmonics(mesh, mesh.n_vertices, use_cache=False)
+    param = parameterize(mesh.unit_vertices, F)
+    return codec.prepare_model(mesh, param, [(32, 32), (64, 64)], basis, (0.02,))
+
+
+def test_the_split_search_minimizes_the_objective_it_is_given(bumpy_prepared):
+    from sgi.codec import model as codec
+    from sgi.errors import CodecError
+
+    p = bumpy_prepared
+    V, F = p.mesh.unit_vertices, p.mesh.faces
+    target = codec.budget_bytes(p, bpp=1.5)
+    chosen = {}
+    for objective in codec.OBJECTIVES:
+        enc = codec.encode_model(p, target, None, split_steps=4, objective=objective)
+        tried = enc.search.tried
+        assert enc.search.objective == objective and len(tried) == 4
+        best = min(tried, key=lambda t: (t[objective], t["d_r"]))
+        assert enc.split == best["split"]
+        chosen[objective] = tuple(enc.split)
+        # each recorded figure is the objective of what the decoder will produce
+        value = codec.split_objective(objective, V, enc.vertices, F)
+        assert value == pytest.approx(best[objective], rel=1e-12)
+        if objective == "d_H":
+            assert value == mean_curvature_error(V, enc.vertices, F)
+    # the objective decides: here d_H keeps one layer where d_r shares the bytes
+    assert chosen["d_H"] != chosen["d_r"]
+    with pytest.raises(CodecError, match="objective"):
+        codec.encode_model(p, target, None, split_steps=4, objective="ssim")
+
+
+def test_sgi_encode_takes_the_objective_and_refuses_others(capsys):
+    from sgi.codec import model as codec
+    from sgi.tools.cli import build_parser
+
+    parser = build_parser()
+    args = parser.parse_args(["encode", "m.ply", "-o", "m.sgi"])
+    assert args.objective == codec.DEFAULT_OBJECTIVE == "d_H"
+    assert (
+        parser.parse_args(["encode", "m.ply", "-o", "m.sgi", "--objective", "p2s"]).objective
+        == "p2s"
+    )
+    with pytest.raises(SystemExit) as exit_info:
+        parser.parse_args(["encode", "m.ply", "-o", "m.sgi", "--objective", "ssim"])
+    assert exit_info.value.code == 2 and "invalid choice: 'ssim'" in capsys.readouterr().err

@@ -54,9 +54,10 @@ def register(sub) -> None:
             "resample each layer at its own resolution, quantize it to 16 bits per channel and "
             "code it as one rate-controlled JPEG 2000 codestream. The budget (--bpp: bits of all "
             "layers per pixel of the highest-resolution layer, or --bytes) is shared between "
-            "the layers by searching the split of least d_H. With --gi, the conventional "
-            "geometry image instead (one layer, no eigen-solve). Every encode is checked to be "
-            "within 5% of its byte target and to decode at a plausible PSNR."
+            "the layers by searching the split of least --objective (d_H by default). "
+            "With --gi, the conventional geometry image instead (one layer, no eigen-solve). "
+            "Every encode is checked to be within 5% of its byte target and to decode at a "
+            "plausible PSNR."
         ),
     )
     add_cut_arguments(p)
@@ -112,6 +113,14 @@ def register(sub) -> None:
         default=codec.DEFAULT_SPLIT_STEPS,
         help="the split search tries shares in multiples of 1/STEPS "
         f"(default {codec.DEFAULT_SPLIT_STEPS})",
+    )
+    p.add_argument(
+        "--objective",
+        choices=codec.OBJECTIVES,
+        default=codec.DEFAULT_OBJECTIVE,
+        help="what the split search minimizes: d_H (integrated mean-curvature error), d_r "
+        "(RMS vertex error), p2s (point-to-surface RMS) or normal (RMS normal angle at "
+        f"closest points); default {codec.DEFAULT_OBJECTIVE}",
     )
     p.add_argument(
         "--lowpass",
@@ -293,6 +302,7 @@ def run(args):
         split=args.split,
         split_steps=args.split_steps,
         progress=progress,
+        objective=args.objective,
     )
     progress.done(f"{encoded.search.encodes} layer encodes, split {encoded.split}")
     stages["jpeg2000"] = time.perf_counter() - t
@@ -384,6 +394,7 @@ def summary(mesh_name: str, path: str, encoded: codec.EncodedModel, file_bytes: 
         "side_info_bytes": file_bytes - encoded.layer_bytes,
         "split": encoded.split,
         "split_search": {
+            "objective": encoded.search.objective,
             "steps": encoded.search.steps,
             "encodes": encoded.search.encodes,
             "tried": encoded.search.tried,

@@ -63,7 +63,7 @@ from sgi.codec.layers import (
     quantize_layers,
 )
 from sgi.codec.mesh import Mesh, Normalization
-from sgi.codec.metrics import compare, mean_curvature_error, rms_error
+from sgi.codec.metrics import compare, mean_curvature_error, rms_error, surface_distance
 from sgi.codec.param import Parameterization
 from sgi.codec.quantize import dequantize
 from sgi.codec.spectrum import HarmonicBasis
@@ -72,6 +72,16 @@ from sgi.errors import CodecError, ContainerError
 KINDS = ("sgi", "gi")
 #: Default number of budget shares the split search tries per layer.
 DEFAULT_SPLIT_STEPS = 8
+#: What the split search minimizes (:func:`split_objective`).  "d_H": the
+#: integrated mean-curvature error (the default, as in the paper's section 5);
+#: "d_r": RMS vertex error; "p2s": connectivity-free point-to-surface RMS;
+#: "normal": RMS normal angle at closest points.  The default stays d_H until a
+#: validation supports another (``python -m bench.quality``, issue 13).
+OBJECTIVES = ("d_H", "d_r", "p2s", "normal")
+DEFAULT_OBJECTIVE = "d_H"
+#: Samples a side for the sampled objectives in the split search (seeded 0, so
+#: every candidate is measured at the same points of the original).
+OBJECTIVE_SAMPLES = 5000
 #: Image coordinates are 32-bit fixed point: 16 bits moved armadillo's vertices in its
 #: thin limbs (squeezed into a few pixels) far enough to fold triangles (lossless GI
 #: 512: d_H 3.7e7 with 16-bit uv, 3.19e-3 with 32-bit or exact uv, 3.25e-3 float32).
@@ -228,6 +238,7 @@ class SplitSearch:
     """The split search's record: each tried split and what it decoded to."""
 
     steps: int
+    objective: str = DEFAULT_OBJECTIVE
     tried: list[dict] = field(default_factory=list)
     failed: list[dict] = field(default_factory=list)
     encodes: int = 0
@@ -281,6 +292,28 @@ def _splits(layers: int, steps: int) -> list[tuple[int, ...]]:
     return out
 
 
+def split_objective(
+    objective: str, reference: np.ndarray, vertices: np.ndarray, faces: np.ndarray
+) -> float:
+    """The figure the split search minimizes (unit-cube units; lower is better).
+
+    ``reference, vertices : (n, 3) float64`` on the shared ``faces``; ``objective``
+    one of :data:`OBJECTIVES`: d_H (integrated), d_r, the point-to-surface RMS or
+    the RMS normal angle in radians of :func:`sgi.codec.metrics.surface_distance`
+    (``OBJECTIVE_SAMPLES`` a side, seed 0).
+    """
+    if objective == "d_H":
+        return mean_curvature_error(reference, vertices, faces)
+    if objective == "d_r":
+        return rms_error(reference, vertices)
+    if objective in ("p2s", "normal"):
+        distance = surface_distance(
+            reference, faces, vertices, faces, np.random.default_rng(0), OBJECTIVE_SAMPLES
+        )
+        return distance["p2s_rms" if objective == "p2s" else "normal_rms"]
+    raise CodecError(f"objective must be one of {OBJECTIVES}, not {objective!r}")
+
+
 def encode_model(
     prepared: PreparedModel,
     target_bytes: int,
@@ -289,8 +322,12 @@ def encode_model(
     split_steps: int = DEFAULT_SPLIT_STEPS,
     progress=None,
     layer_fractions: Sequence[float] = (1.0,),
+    objective: str = DEFAULT_OBJECTIVE,
 ) -> EncodedModel:
-    """Code every layer to its share of ``target_bytes`` and pick the split of least d_H.
+    """Code every layer to its share of ``target_bytes`` and pick the split of least ``objective``.
+
+    ``objective`` one of :data:`OBJECTIVES` (:func:`split_objective`); ties go
+    to the smaller d_r.
 
     ``layer_fractions`` gives every layer's codestream JPEG 2000 quality layers
     (cumulative byte shares, see :func:`sgi.codec.jp2k.encode_lossy`), each coded
@@ -319,7 +356,9 @@ def encode_model(
             raise CodecError(f"split steps must be >= 1, got {split_steps}")
         steps = split_steps
         candidates = [tuple(p / steps for p in parts) for parts in _splits(n_layers, steps)]
-    search = SplitSearch(steps)
+    if objective not in OBJECTIVES:
+        raise CodecError(f"objective must be one of {OBJECTIVES}, not {objective!r}")
+    search = SplitSearch(steps, objective)
     V = prepared.mesh.unit_vertices
     faces = prepared.mesh.faces
     cache: dict[tuple[int, float], jp2k.LossyEncoding | str] = {}
@@ -367,10 +406,13 @@ def encode_model(
         vertices = _decoded_vertices(prepared, encs)
         d_h = mean_curvature_error(V, vertices, faces)
         d_r = rms_error(V, vertices)
+        value = d_h if objective == "d_H" else split_objective(objective, V, vertices, faces)
         total = sum(len(e.codestream) for e in encs if e is not None)
-        search.tried.append({"split": list(shares), "d_H": d_h, "d_r": d_r, "bytes": total})
-        if best is None or (d_h, d_r) < (best[0], best[1]):
-            best = (d_h, d_r, list(shares), encs, vertices)
+        search.tried.append(
+            {"split": list(shares), "d_H": d_h, "d_r": d_r, objective: value, "bytes": total}
+        )
+        if best is None or (value, d_r) < (best[0], best[1]):
+            best = (value, d_r, list(shares), encs, vertices)
     if best is None:
         first = search.failed[0]["reason"] if search.failed else "no split"
         raise CodecError(f"no split of {target_bytes} bytes between the layers codes: {first}")
