@@ -96,6 +96,12 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"largest datagram to accept (default {DEFAULT_MAX_DATAGRAM})",
     )
     p.add_argument(
+        "--no-repair",
+        action="store_true",
+        help="ask for a forward-only stream: each FEC block once, no repair rounds; what "
+        "arrived is decoded and concealed when the server closes or at --deadline",
+    )
+    p.add_argument(
         "--no-render", action="store_true", help="write meshes and progress but no renders"
     )
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
@@ -304,6 +310,9 @@ class StreamClient:
             "slices_concealed": 0 if partial is None else partial.slices_concealed,
             "units_received": len(s.units),
             "units_total": 0 if s.manifest is None else s.manifest.n_units,
+            # How each unit ended: arrived whole, recovered by FEC, concealed, missing.
+            **s.unit_fates(0 if partial is None else partial.layers_used),
+            "repair": s.repair,
             "layers_complete": 0 if partial is None else partial.layers_complete,
             "layers_total": 0 if s.manifest is None else len(s.manifest.sent_layers),
             "complete": s.complete,
@@ -386,7 +395,13 @@ async def run(args) -> int:
             view_direction=tuple(view_direction(*args.view)),
         )
 
-    session = ClientSession(args.model, started, max_datagram=args.datagram, deadline=args.deadline)
+    session = ClientSession(
+        args.model,
+        started,
+        max_datagram=args.datagram,
+        deadline=args.deadline,
+        repair=not args.no_repair,
+    )
     client = StreamClient(session, make_writer, preview, log)
     try:
         summary = await client.run(args.server)

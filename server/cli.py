@@ -118,6 +118,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--eep", action="store_true", help="equal instead of unequal protection")
     p.add_argument(
+        "--no-repair",
+        action="store_true",
+        help="forward only: send each FEC block once, with the protection the allocator "
+        "chose, and no repair rounds (a client may ask for this itself); what the FEC "
+        "does not recover stays lost",
+    )
+    p.add_argument(
         "--repair",
         action="store_true",
         help="repair meshes encoded at start first (merge duplicate vertices, drop degenerate "
@@ -372,6 +379,7 @@ async def run(args) -> int:
         prior=(args.assume_loss, args.assume_burst),
         adaptive=not args.no_adapt,
         equal=args.eep,
+        repair=not args.no_repair,
         max_sessions=args.max_sessions,
         max_sessions_per_host=args.max_sessions_per_host,
     )

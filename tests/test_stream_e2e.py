@@ -419,3 +419,87 @@ def test_anti_amplification_for_an_address_that_never_echoes(spot_sgi):
     sent, received, kinds, sessions = asyncio.run(scenario())
     assert 0 < received <= 3 * sent
     assert kinds <= {wire.Challenge, wire.Error} and sessions == 0
+
+
+# --------------------------------------------------------------------------- forward only
+
+
+def test_cli_forward_only_through_a_lossy_proxy_conceals_what_the_fec_lost(spot_sgi, tmp_path):
+    path, container, model = spot_sgi
+    models = tmp_path / "models"
+    models.mkdir()
+    shutil.copy(path, models / "spot.sgi")
+    channel = GilbertElliott.from_loss_and_burst(0.2, 2.0)
+    config = ForwardingConfig(to_client=LinkModel(channel=channel), seed=3)
+    server, port = _start_server(
+        models,
+        tmp_path / "cache",
+        "--rate",
+        "4Mbit",
+        "--block-packets",
+        "16",
+        "--no-repair",
+        "--no-adapt",  # the protection chosen for no loss, whatever the client reports
+        "--assume-loss",
+        "0",
+    )
+    out = tmp_path / "out"
+
+    async def scenario():
+        proxy = LossyProxy(config, (LOOPBACK, 0), (LOOPBACK, port))
+        await proxy.start()
+        host, proxy_port = proxy.listen_address
+        client = await asyncio.create_subprocess_exec(
+            sys.executable,
+            "-m",
+            "sgi.client.cli",
+            "--server",
+            f"{host}:{proxy_port}",
+            "--model",
+            "spot",
+            "--out",
+            str(out),
+            "--deadline",
+            "8s",
+            "--no-repair",
+            "--no-render",
+            stdout=asyncio.subprocess.PIPE,
+            stderr=asyncio.subprocess.PIPE,
+        )
+        stdout, stderr = await asyncio.wait_for(client.communicate(), 120)
+        report = proxy.report()
+        await proxy.close()
+        return client.returncode, stdout.decode(), stderr.decode(), report
+
+    try:
+        code, stdout, stderr, report = asyncio.run(scenario())
+    finally:
+        server.send_signal(signal.SIGINT)
+        _, server_log = server.communicate(timeout=30)
+    summary = json.loads(stdout)
+    down = report[TO_CLIENT]
+    assert down["loss_rate"] == pytest.approx(0.2, abs=0.08)
+    # One pass and no repair round, so the server ended the stream well before the deadline.
+    (session,) = [json.loads(x) for x in server_log.splitlines() if x.startswith("{")]
+    # The server ends the stream after one pass (or the client, if it has every unit).
+    assert session["repair_rounds"] == 0, session
+    assert session["end"] == "complete" or session["end"].startswith("forward only"), session
+    assert summary["repair"] is False and not summary["deadline_reached"], summary
+    assert summary["end"] == "complete" or summary["end"].startswith("server closed: forward")
+    # Each packet went out once: the server sent no more than the manifest and the blocks.
+    assert down["packets"] <= session["packets_sent"] + 1  # and the challenge
+    # What every unit became adds up, and agrees with the other counts.
+    fates = [summary[k] for k in ("units_direct", "units_by_fec", "units_concealed")]
+    assert sum(fates) + summary["units_missing"] == summary["units_total"]
+    assert summary["units_direct"] + summary["units_by_fec"] == summary["units_received"]
+    assert summary["units_by_fec"] > 0  # at 20 % loss the FEC recovered some units
+    lost = summary["units_total"] - summary["units_received"]
+    assert (lost > 0) == (not summary["complete"])
+    assert summary["packets_received"] + summary["packets_lost"] <= down["packets"]
+    if summary["final_mesh"] is not None:
+        assert code == 0
+        vertices = _final_mesh(out, summary)
+        assert vertices.shape == _offline_vertices(container).shape
+        assert np.all(np.isfinite(vertices))
+    else:
+        assert code == 1  # the base layer itself was lost: nothing to show
