@@ -62,7 +62,13 @@ SAMPLES = 20000
 NOTHING_SCALE = 1e-6
 
 
-def scores(reference: np.ndarray, faces: np.ndarray, other: np.ndarray, seed: int = 0) -> dict:
+def scores(
+    reference: np.ndarray,
+    faces: np.ndarray,
+    other: np.ndarray,
+    seed: int = 0,
+    samples: int = SAMPLES,
+) -> dict:
     """Every measure in dB of ``other`` against ``reference``, both ``(n, 3)`` on ``faces``."""
     from sgi.codec.metrics import (
         DH_FORMS,
@@ -80,7 +86,7 @@ def scores(reference: np.ndarray, faces: np.ndarray, other: np.ndarray, seed: in
     }
     out["psnr"] = psnr(rms_error(reference, other))
     distance = surface_distance(
-        reference, faces, other, faces, np.random.default_rng(seed), samples=SAMPLES
+        reference, faces, other, faces, np.random.default_rng(seed), samples=samples
     )
     out["p2s"] = psnr(distance["p2s_rms"])
     out["normal"] = normal_db(distance["normal_rms"])

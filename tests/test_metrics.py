@@ -358,3 +358,43 @@ def test_sgi_encode_takes_the_objective_and_refuses_others(capsys):
     with pytest.raises(SystemExit) as exit_info:
         parser.parse_args(["encode", "m.ply", "-o", "m.sgi", "--objective", "ssim"])
     assert exit_info.value.code == 2 and "invalid choice: 'ssim'" in capsys.readouterr().err
+
+
+def test_bench_quality_scores_rank_noise_and_nothing_on_a_sphere():
+    # Every measure in dB: less noise scores higher, "nothing shown" (the
+    # sphere shrunk to a point) lowest, and the verdicts read those numbers
+    # as the checks say.
+    from bench.quality import CHECKS, MEASURES, _verdicts, scores
+
+    V, F = icosphere(3)
+    noise = np.random.default_rng(9).normal(size=V.shape)
+    table = {
+        f"sgi_upto_{k}": scores(V, F, V + sigma * noise, samples=2000)
+        for k, sigma in ((1, 3e-3), (2, 1e-3), (3, 3e-4))
+    }
+    table["nothing"] = scores(V, F, 1e-6 * V, samples=2000)
+    assert set(table["nothing"]) == set(MEASURES)
+    for measure in MEASURES:
+        row = [table[k][measure] for k in ("nothing", "sgi_upto_1", "sgi_upto_2", "sgi_upto_3")]
+        assert np.all(np.diff(row) > 0), (measure, row)
+    # d_r of N(0, sigma^2 I_3) noise is sigma sqrt(3); the d_H forms are linear in
+    # small noise, so a factor 10 / 3 less noise is 10 log10(10 / 3) = 5.2 dB.
+    assert table["sgi_upto_2"]["psnr"] == pytest.approx(-20 * np.log10(1e-3 * np.sqrt(3)), abs=0.3)
+    for form in ("dH_integrated", "dH_pointwise", "dH_uniform"):
+        step = table["sgi_upto_3"][form] - table["sgi_upto_2"][form]
+        assert step == pytest.approx(10 * np.log10(10 / 3), abs=0.05)
+    # Noise of a third of an edge (~0.1) scores below nothing in the curvature
+    # and normal measures (they do not see size), never in the distances.
+    rough = scores(V, F, V + 3e-2 * noise, samples=2000)
+    for measure in MEASURES:
+        below = rough[measure] < table["nothing"][measure]
+        assert below == (measure in ("dH_integrated", "dH_uniform", "normal")), measure
+    sub = {
+        "sgi_upto_1": {m: table["sgi_upto_1"][m] + (0.6 if m == "p2s" else 0.1) for m in MEASURES}
+    }
+    verdicts = _verdicts(table, sub)
+    for measure in MEASURES:
+        assert all(verdicts[measure][c] for c in CHECKS[:2])
+        assert verdicts[measure]["density_within_0.5dB"] == (measure != "p2s")
+    table["sgi_upto_2"]["normal"] = table["sgi_upto_3"]["normal"] + 1
+    assert not _verdicts(table, sub)["normal"]["layers_monotone"]
