@@ -33,6 +33,13 @@ Checks (each measure gets a verdict per check and per mesh):
   the same two meshes each midpoint-subdivided once
   (``trimesh.remesh.subdivide``: the same surfaces, four times the
   triangles), score within 0.5 dB of each other.
+- ``folded_below_smooth``: two displacements of the original along its
+  vertex normals, each scaled to the layer-1 decode's d_r: a smooth one
+  (``sin(6 pi x) cos(4 pi y)`` of the unit-cube coordinates, all over) and
+  a folded one (the ``FOLD_SHARE`` of the vertices nearest a seeded vertex,
+  each pushed in or out by a seeded random sign: spikes and flipped
+  triangles in one patch).  At equal d_r the folded one scores strictly
+  lower (d_r itself cannot pass: it ties by construction).
 
 ``paper_scale`` reports, for each d_H form, the lossless GI-512 figure of
 every mesh: the paper's Table 1 puts its Bimba (a bust) at about 35 dB.
@@ -53,13 +60,14 @@ import numpy as np
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
 MEASURES = ("dH_integrated", "dH_pointwise", "dH_uniform", "psnr", "p2s", "normal")
-CHECKS = ("nothing_worst", "layers_monotone", "density_within_0.5dB")
+CHECKS = ("nothing_worst", "layers_monotone", "density_within_0.5dB", "folded_below_smooth")
 TOLERANCES = (0.04, 0.01)
 RESOLUTIONS = ((128, 128), (128, 128), (256, 256))
 SPLIT = (0.4, 0.3, 0.3)
 BPP = 1.0
 SAMPLES = 20000
 NOTHING_SCALE = 1e-6
+FOLD_SHARE = 0.02
 
 
 def scores(
@@ -116,9 +124,28 @@ def _decodes(mesh, param) -> dict:
     return out
 
 
+def displacements(vertices: np.ndarray, faces: np.ndarray, d_r: float, seed: int = 0) -> dict:
+    """``{"smooth": (n, 3), "folded": (n, 3)}``: the original displaced to RMS ``d_r``."""
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    V = np.asarray(vertices, dtype=np.float64)
+    normals = np.asarray(trimesh.Trimesh(V, faces, process=False).vertex_normals)
+    rng = np.random.default_rng(seed)
+    smooth = np.sin(6 * np.pi * V[:, 0]) * np.cos(4 * np.pi * V[:, 1])
+    folded = np.zeros(len(V))
+    count = max(3, int(round(FOLD_SHARE * len(V))))
+    _, patch = cKDTree(V).query(V[rng.integers(len(V))], k=count)
+    folded[patch] = rng.choice([-1.0, 1.0], size=count)
+    return {
+        name: V + (d_r / np.sqrt(np.mean(field**2))) * field[:, None] * normals
+        for name, field in (("smooth", smooth), ("folded", folded))
+    }
+
+
 def _verdicts(table: dict, sub: dict) -> dict:
     verdicts = {}
-    decodes = [k for k in table if k != "nothing"]
+    decodes = [k for k in table if k not in ("nothing", "smooth", "folded")]
     for measure in MEASURES:
         nothing = table["nothing"][measure]
         layers = [table[f"sgi_upto_{k}"][measure] for k in (1, 2, 3)]
@@ -131,6 +158,8 @@ def _verdicts(table: dict, sub: dict) -> dict:
             "layer_steps_dB": [float(s) for s in steps],
             "density_within_0.5dB": bool(abs(gap) <= 0.5),
             "density_gap_dB": float(gap),
+            "folded_below_smooth": bool(table["folded"][measure] < table["smooth"][measure]),
+            "folded_minus_smooth_dB": float(table["folded"][measure] - table["smooth"][measure]),
         }
     return verdicts
 
@@ -150,6 +179,8 @@ def mesh_row(path: Path) -> dict:
     candidates["gi512_lossless"] = geometry_image(param, V, 512, 512).reconstruction
     centroid = V.mean(axis=0)
     candidates["nothing"] = centroid + NOTHING_SCALE * (V - centroid)
+    d_r = float(np.sqrt(np.mean(np.sum((candidates["sgi_upto_1"] - V) ** 2, axis=1))))
+    candidates.update(displacements(V, F, d_r))
     table = {name: scores(V, F, W) for name, W in candidates.items()}
     V2, F2 = trimesh.remesh.subdivide(V, F)
     W2, _ = trimesh.remesh.subdivide(candidates["sgi_upto_1"], F)
@@ -202,6 +233,7 @@ def main(argv: list[str] | None = None) -> int:
             "bpp": BPP,
             "samples": SAMPLES,
             "nothing_scale": NOTHING_SCALE,
+            "fold_share": FOLD_SHARE,
         },
         "rows": rows,
         "summary": summarize(rows),

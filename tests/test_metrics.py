@@ -15,6 +15,7 @@ from sgi.codec.metrics import (
     nearest_faces,
     normal_db,
     point_surface_distances,
+    rms_error,
     sample_surface,
     surface_distance,
 )
@@ -373,6 +374,7 @@ def test_bench_quality_scores_rank_noise_and_nothing_on_a_sphere():
         for k, sigma in ((1, 3e-3), (2, 1e-3), (3, 3e-4))
     }
     table["nothing"] = scores(V, F, 1e-6 * V, samples=2000)
+    table["smooth"] = table["folded"] = table["sgi_upto_1"]
     assert set(table["nothing"]) == set(MEASURES)
     for measure in MEASURES:
         row = [table[k][measure] for k in ("nothing", "sgi_upto_1", "sgi_upto_2", "sgi_upto_3")]
@@ -395,6 +397,19 @@ def test_bench_quality_scores_rank_noise_and_nothing_on_a_sphere():
     verdicts = _verdicts(table, sub)
     for measure in MEASURES:
         assert all(verdicts[measure][c] for c in CHECKS[:2])
+        assert not verdicts[measure]["folded_below_smooth"]  # a tie is not below
         assert verdicts[measure]["density_within_0.5dB"] == (measure != "p2s")
     table["sgi_upto_2"]["normal"] = table["sgi_upto_3"]["normal"] + 1
     assert not _verdicts(table, sub)["normal"]["layers_monotone"]
+
+
+def test_bench_quality_displacements_have_the_d_r_asked_and_fold_one_patch():
+    from bench.quality import FOLD_SHARE, displacements
+
+    V, F = icosphere(3)
+    moved = displacements(V, F, 0.01)
+    for W in moved.values():
+        assert rms_error(V, W) == pytest.approx(0.01, rel=1e-12)
+    offsets = np.linalg.norm(moved["folded"] - V, axis=1)
+    assert np.count_nonzero(offsets) == round(FOLD_SHARE * len(V))
+    assert np.allclose(offsets[offsets > 0], offsets.max())  # every spike the same height
