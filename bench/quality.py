@@ -2,6 +2,7 @@
 
     python -m bench.quality                       # every shared mesh, JSON on stdout
     python -m bench.quality --meshes spot koala   # some of them (stem prefixes)
+    python -m bench.quality --table A.json B.json # the validation table of earlier runs
 
 Measures, each as a figure in dB where higher is better:
 
@@ -211,10 +212,38 @@ def summarize(rows: list[dict]) -> dict:
     return out
 
 
+def markdown(rows: list[dict]) -> str:
+    """The validation table (measure by check, passes over meshes) and the paper-scale table."""
+    summary = summarize(rows)
+    lines = ["| measure | " + " | ".join(CHECKS) + " | all |", "|---" * (len(CHECKS) + 2) + "|"]
+    for measure in MEASURES:
+        cells = []
+        for check in CHECKS:
+            c = summary[measure][check]
+            failed = ", ".join(Path(m).stem for m in c["failed"])
+            cells.append(f"{c['passed_on']}/{c['of']}" + (f" (fails: {failed})" if failed else ""))
+        verdict = "yes" if summary[measure]["passes_all"] else "no"
+        lines.append(f"| {measure} | " + " | ".join(cells) + f" | {verdict} |")
+    lines += [
+        "",
+        "| lossless GI-512, dB | " + " | ".join(Path(r["mesh"]).stem for r in rows) + " |",
+    ]
+    lines.append("|---" * (len(rows) + 1) + "|")
+    for measure in MEASURES:
+        figures = [r["scores_dB"]["gi512_lossless"][measure] for r in rows]
+        lines.append(f"| {measure} | " + " | ".join(f"{x:.1f}" for x in figures) + " |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench.quality", description=__doc__)
     parser.add_argument("--meshes", nargs="+", help="stem prefixes of the shared meshes")
+    parser.add_argument("--table", nargs="+", metavar="JSON", help="print earlier runs' table")
     args = parser.parse_args(argv)
+    if args.table:
+        rows = [row for name in args.table for row in json.loads(Path(name).read_text())["rows"]]
+        print(markdown(rows))
+        return 0
     paths = sorted(SHARED.glob("*.ply"))
     if args.meshes:
         paths = [p for p in paths if any(p.stem.startswith(m) for m in args.meshes)]
