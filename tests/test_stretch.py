@@ -12,7 +12,12 @@ from sgi.codec.area import area_distortion
 from sgi.codec.geometry_image import geometry_image
 from sgi.codec.metrics import compare
 from sgi.codec.param import parameterize, signed_areas_2d
-from sgi.codec.param.stretch import l2_stretch, mean_value_weights, total_stretch
+from sgi.codec.param.stretch import (
+    balanced_stretch,
+    l2_stretch,
+    mean_value_weights,
+    total_stretch,
+)
 from sgi.errors import ParameterizationError
 
 
@@ -30,6 +35,24 @@ def test_l2_stretch_of_an_axis_scaling_is_sanders_formula():
     flipped = np.array([[[0, 0], [0, 1], [1, 0]]], float)
     assert l2_stretch(V, F, flipped)[0][0] == np.inf
     assert total_stretch(V, F, flipped) == np.inf
+
+
+def test_balanced_stretch_blends_l2_and_area_stretch_per_face():
+    # One face, its image scaled by (a, b): L2 stretch s = sqrt((1/a^2 + 1/b^2)/2),
+    # area stretch sqrt(A / a_f) = 1/sqrt(a b); the figure's normalization
+    # sqrt(a_f / A) = sqrt(a b) makes a similarity score 1.
+    V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float)
+    F = np.array([[0, 1, 2]])
+    a, b = 3.0, 0.5
+    corners = np.array([[[0, 0], [a, 0], [0, b]]], float)
+    s = np.sqrt((1 / a**2 + 1 / b**2) / 2)
+    for beta in (0.0, 0.5, 1.0):
+        expected = s ** (1 - beta) * (1 / np.sqrt(a * b)) ** beta * np.sqrt(a * b)
+        assert balanced_stretch(V, F, corners, balance=beta) == pytest.approx(expected)
+    assert balanced_stretch(V, F, corners, balance=0.0) == pytest.approx(
+        total_stretch(V, F, corners)
+    )
+    assert balanced_stretch(V, F, corners, balance=1.0) == pytest.approx(1.0)  # area-preserving
 
 
 def test_total_stretch_is_one_for_a_similarity_and_scale_free():
@@ -94,8 +117,10 @@ def test_the_map_keeps_the_strip_and_is_bijective(ellipsoid):
     # The faces tile the strip once: their areas add up to the rectangle's.
     assert signed.sum() == pytest.approx(1.0, rel=1e-9)
     assert stretched.stretch < conformal.stretch
-    assert stretched.stretch == pytest.approx(
-        total_stretch(V[cut.kept], cut.faces, stretched.face_uv)
+    V_cut = V[cut.kept]
+    assert stretched.stretch == pytest.approx(balanced_stretch(V_cut, cut.faces, stretched.face_uv))
+    assert total_stretch(V_cut, cut.faces, stretched.face_uv) < total_stretch(
+        V_cut, cut.faces, conformal.face_uv
     )
 
 

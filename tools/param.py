@@ -25,7 +25,7 @@ def add_cut_arguments(p) -> None:
         default=constants.DEFAULT_CUT_AXIS,
         help="cut at the two extremes of this axis (pca: the principal axis), at a pair of "
         "geodesically farthest vertices (geodesic), or auto: the axis whose map has the least "
-        f"L2 stretch (default {constants.DEFAULT_CUT_AXIS})",
+        f"stretch (default {constants.DEFAULT_CUT_AXIS})",
     )
     p.add_argument(
         "--cut-vertices",
@@ -47,7 +47,7 @@ def add_cut_arguments(p) -> None:
         choices=MAPS,
         default=constants.DEFAULT_MAP,
         help="the map of the strip: conformal (the paper's, section 3.2; limbs get almost no "
-        "pixels) or stretch (the conformal map re-spread to minimize L2 stretch, so every part "
+        "pixels) or stretch (the conformal map re-spread to minimize stretch, so every part "
         f"of the surface is sampled; default {constants.DEFAULT_MAP})",
     )
     p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
@@ -70,7 +70,7 @@ def parameterize_from_args(args, quiet: bool = False):
     )
     progress.done(
         f"{param.flow.iterations} Newton steps, curvature error {param.flow.curvature_error:.2e}, "
-        f"{param.map} map, L2 stretch {param.stretch:.3g}"
+        f"{param.map} map, stretch {param.stretch:.3g}"
     )
     return mesh, param
 

@@ -18,15 +18,15 @@ from sgi.codec import constants
 from sgi.codec.param.cut import CUT_AXES, CutMesh, cut_disks
 from sgi.codec.param.flow import FlowResult, IntrinsicTriangulation, ricci_flow
 from sgi.codec.param.layout import layout_faces
-from sgi.codec.param.stretch import minimize_stretch, total_stretch
+from sgi.codec.param.stretch import balanced_stretch, minimize_stretch
 from sgi.errors import ParameterizationError
 from sgi.progress import Progress
 
 #: The maps of the strip :func:`parameterize` makes.
 MAPS = ("conformal", "stretch")
-#: ``axis="auto"`` stops at the principal axis when its map's L2 stretch is at
-#: most this (the compact shared meshes: spot 1.28, nefertiti 1.2; the limbed
-#: ones start at 2-40 and gain from another axis, hand 4.3 -> 2.5 along x).
+#: ``axis="auto"`` stops at the first map whose balanced stretch is at most this
+#: (stretch maps on the principal axis: spot 1.13, koala 1.20, hand 1.28; the
+#: scorpion's is 3.3 along its geodesic axis, against far more along the others).
 AUTO_ACCEPT_STRETCH = 1.6
 
 
@@ -60,8 +60,8 @@ class Parameterization:
         stretch minimization.
     map : ``"conformal"`` (the paper's map, section 3.2) or ``"stretch"``
         (the conformal map re-spread by :mod:`~sgi.codec.param.stretch`).
-    stretch : the map's total L2 stretch (1 at best; inf if a face is
-        flipped), see :func:`~sgi.codec.param.stretch.total_stretch`.
+    stretch : the map's balanced stretch (1 at best; inf if a face is
+        flipped), see :func:`~sgi.codec.param.stretch.balanced_stretch`.
     axis : the cut axis the ends came from (``"given"`` for explicit ends).
     """
 
@@ -100,7 +100,7 @@ def parameterize(
     ``faces : (m, 3) int64``.  ``map``: ``"conformal"`` (the paper's) or
     ``"stretch"`` (:mod:`~sgi.codec.param.stretch`, from the conformal one).
     ``axis="auto"`` chooses the cut ends by measured distortion: the principal
-    axis, and when its map's L2 stretch is above :data:`AUTO_ACCEPT_STRETCH`
+    axis, and when its map's stretch is above :data:`AUTO_ACCEPT_STRETCH`
     every other axis of :data:`~sgi.codec.param.cut.CUT_AXES` too, keeping
     the map of least stretch.  ``cut_area=None`` is the map's own default
     (:data:`~sgi.codec.constants.CUT_AREA_BY_MAP`); with it, ``"auto"`` also
@@ -155,7 +155,7 @@ def parameterize(
         vertex_uv, figure = minimize_stretch(V, F, cut.loops, vertex_uv, face_uv)
         face_uv = unwrap_faces(vertex_uv, F)
     else:
-        figure = total_stretch(V, F, face_uv)
+        figure = balanced_stretch(V, F, face_uv)
     return Parameterization(
         cut=cut,
         vertex_uv=vertex_uv,
@@ -171,7 +171,7 @@ def parameterize(
 
 
 def _least_stretch(vertices, faces, cut_area, tol, progress, map) -> Parameterization:
-    """:func:`parameterize` over the cut axes, the map of least L2 stretch (``axis="auto"``)."""
+    """:func:`parameterize` over the cut axes, the map of least stretch (``axis="auto"``)."""
     start = time.perf_counter()
     candidates = [(axis, cut_area) for axis in CUT_AXES]
     if cut_area is None:

@@ -5,9 +5,10 @@ an ear or a wing shrinks exponentially with its length over its girth (on
 the shared meshes to e^-43 of its share of the surface), and a geometry image
 then samples it with almost no pixels.  This module keeps the paper's domain,
 the periodic rectangle [0, 1) x [0, 1] with the two cuts on its first and
-last rows, and moves the interior vertices inside it to minimize Sander et
-al.'s L2 geometric stretch (SIGGRAPH 2001), by the reweighting scheme of
-Yoshizawa, Belyaev and Seidel (SMI 2004):
+last rows, and moves the interior vertices inside it to minimize a stretch
+measure (Sander et al.'s L2 geometric stretch, SIGGRAPH 2001, balanced with
+the area stretch, :data:`BALANCE`), by the reweighting scheme of Yoshizawa,
+Belyaev and Seidel (SMI 2004):
 
 1. Every vertex is a convex combination of its neighbours with Floater's
    mean-value weights of the 3D mesh (positive on any triangulation), the
@@ -17,7 +18,7 @@ Yoshizawa, Belyaev and Seidel (SMI 2004):
    domains): no triangle can flip, whatever the weights.
 2. Each round divides the weights towards every vertex by its stretch to the
    power ``eta``: a region sampled too sparsely pulls less on its neighbours
-   and spreads out.  The round is kept when the total L2 stretch falls, else
+   and spreads out.  The round is kept when the total stretch falls, else
    ``eta`` is halved and the round is tried again from the best weights.
 
 The period crossings of the conformal map are kept: an edge that crosses the
@@ -44,6 +45,13 @@ from sgi.codec.param.cut import face_areas
 from sgi.codec.param.layout import signed_areas_2d
 from sgi.errors import ParameterizationError
 
+#: The measure minimized blends L2 stretch and area stretch, ``s^(1-b) a^b``
+#: (b = this): L2 stretch alone leaves over-sampled slivers unpenalized (a face
+#: of the scorpion grew to half the image's width), area alone lets faces turn
+#: anisotropic.  Lossless GI-512 d_r, b = 0 / 0.5 / 1, principal-axis cuts:
+#: scorpion 6.8e-2 / 8.8e-3 / 5.0e-3, hand 1.4e-3 / 2.3e-4 / 3.2e-4,
+#: armadillo 5.3e-4 / 4.5e-4 / 5.2e-4, spot 3.2e-4 / 3.2e-4 / 5.2e-4.
+BALANCE = 0.5
 #: Rounds of reweighting at most; the shared meshes settle in 5-40.
 DEFAULT_ROUNDS = 60
 #: Stop when a round lowers the total stretch by less than this factor.
@@ -87,12 +95,25 @@ def total_stretch(vertices: np.ndarray, faces: np.ndarray, corners: np.ndarray) 
     ``A_f`` the surface and ``a_f`` the parameter areas: scale-free, so a map
     and the same map scaled have the same figure.
     """
+    return balanced_stretch(vertices, faces, corners, balance=0.0)
+
+
+def balanced_stretch(
+    vertices: np.ndarray, faces: np.ndarray, corners: np.ndarray, balance: float = BALANCE
+) -> float:
+    """The measure the map minimizes: :func:`total_stretch` of ``s^(1-b) a^b`` per face.
+
+    ``s`` the face's L2 stretch, ``a = sqrt(A_f / a_f)`` its area stretch, ``b =
+    balance``; 1 at best (a similarity everywhere), inf if a face is flipped,
+    scale-free.  ``balance=0`` is the plain L2 stretch.
+    """
     stretch, signed = l2_stretch(vertices, faces, corners)
     if not np.all(np.isfinite(stretch)):
         return float("inf")
     area = face_areas(vertices, faces)
     total = area.sum()
-    return float(np.sqrt((area * stretch**2).sum() / total) * np.sqrt(signed.sum() / total))
+    measure = stretch ** (1 - balance) * np.sqrt(area / signed) ** balance
+    return float(np.sqrt((area * measure**2).sum() / total) * np.sqrt(signed.sum() / total))
 
 
 def mean_value_weights(vertices: np.ndarray, faces: np.ndarray):
@@ -144,7 +165,7 @@ def minimize_stretch(
     ``loops`` its two boundary loops (held fixed), ``vertex_uv : (n, 2)`` and
     ``face_uv : (m, 3, 2)`` the conformal map (u periodic, corners unwrapped).
     Returns ``(vertex_uv (n, 2), stretch)``: the new coordinates, u in [0, 1),
-    and the map's :func:`total_stretch`.  Raises
+    and the map's :func:`balanced_stretch`.  Raises
     :class:`ParameterizationError` if no round gives a bijective map (which a
     valid mesh should never see).  ``progress(done, total, text)`` per round.
     """
@@ -193,29 +214,32 @@ def minimize_stretch(
     best_uv, best_w, best = None, w, float("inf")
     # The first round reweights the mean-value weights by the conformal map's
     # stretch (a collapsed face counts as the most stretched one).
-    face_stretch, _ = l2_stretch(V, F, face_uv)
+    face_stretch, parameter_area = l2_stretch(V, F, face_uv)
     finite = np.isfinite(face_stretch)
     if not finite.any():
         face_stretch = np.ones(len(F))
     face_stretch[~finite] = face_stretch[finite].max() if finite.any() else 1.0
     failures = 0
     for step in range(rounds):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            area_stretch = np.sqrt(surface / parameter_area)
+        area_stretch = np.where(np.isfinite(area_stretch), area_stretch, face_stretch)
+        measure = face_stretch ** (1 - BALANCE) * area_stretch**BALANCE
         per_vertex = np.sqrt(
-            np.bincount(F.ravel(), weights=np.repeat(surface * face_stretch**2, 3), minlength=n)
-            / star
+            np.bincount(F.ravel(), weights=np.repeat(surface * measure**2, 3), minlength=n) / star
         )
         per_vertex /= np.exp(np.mean(np.log(per_vertex)))
         weights = best_w / per_vertex[cols] ** eta
         weights /= np.median(weights)
         new_uv = solve(weights)
         corners = corners_of(new_uv)
-        figure = total_stretch(V, F, corners) if admissible(corners) else float("inf")
+        figure = balanced_stretch(V, F, corners) if admissible(corners) else float("inf")
         if progress is not None:
             progress(step + 1, rounds, f"stretch {figure:.4g}")
         if figure < best:
             gain = best / figure
             best_uv, best_w, best = new_uv, weights, figure
-            face_stretch, _ = l2_stretch(V, F, corners)
+            face_stretch, parameter_area = l2_stretch(V, F, corners)
             eta = min(1.0, 1.5 * eta)
             if gain < 1 + MIN_GAIN:
                 break
