@@ -895,3 +895,41 @@ def test_forward_only_client_waits_no_longer_than_its_deadline(coded_model):
     # The deadline, then the client's CLOSE tried three times, 0.3 s doubling.
     assert ends and 3.0 <= ends[-1] <= 3.0 + 0.3 + 0.6 + 1.2 + 1e-9
     assert client.missing_units()
+
+
+def test_forward_only_sends_the_manifest_again_until_the_client_has_it(coded_model):
+    container, model = coded_model
+    config = {**CONFIG, "adaptive": False, "repair": False}
+    endpoint = ServerEndpoint({"spot": model}, ServerConfig(**config), b"s" * 32)
+    sent: list[bytes] = []
+    original = endpoint.datagrams_to_send
+
+    def logged(now):
+        out = original(now)
+        sent.extend(data for data, _ in out)
+        return out
+
+    endpoint.datagrams_to_send = logged
+    dropped = []
+
+    def lose(i):
+        # The last manifest chunk, its first three times out (the pass has long
+        # ended by the third): the server must not close before the client has it.
+        packet = wire.parse_datagram(sent[i])
+        last = isinstance(packet, wire.ManifestChunk) and packet.index == packet.count - 1
+        if last and len(dropped) < 3:
+            dropped.append(i)
+            return True
+        return False
+
+    client = ClientSession("spot", 0.0, connection_id=78, max_datagram=400, deadline=30.0)
+    net = Network(endpoint, [client], lose_down=lose)
+    net.run(until=60.0)
+    assert len(dropped) == 3
+    assert client.manifest is not None and client.complete
+    (ended,) = _closed_events(net)
+    assert ended.rounds == 0
+    # No unit went out twice: only the manifest chunk was sent again.
+    blocks = _data_blocks(sent)
+    for packets in blocks.values():
+        assert [p.index for _, p in packets] == list(range(packets[0][1].n_packets))

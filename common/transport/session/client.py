@@ -527,8 +527,9 @@ class ClientSession:
         chunks = []
         if self.manifest is None and self._chunk_count:
             # Chunks go out in order: a gap below the highest one seen is a loss; the
-            # ones above are in flight, unless nothing has come for two report periods.
-            stalled = now - self._progress_at > 2 * self.report_interval
+            # ones above are in flight, unless nothing has come for two report periods
+            # or a block's data has (the server sends the whole manifest first).
+            stalled = now - self._progress_at > 2 * self.report_interval or bool(self._early)
             top = self._chunk_count if stalled else max(self._chunks, default=-1)
             chunks = [i for i in range(top) if i not in self._chunks][:room]
         # Forward-only: no unit will be sent again, so none is asked for.

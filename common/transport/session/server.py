@@ -220,6 +220,12 @@ class ServerSession:
         self._pass_done_at = 0.0  # when the state last went SENDING -> AWAITING_REPORT
         self._last_missing: tuple[int, ...] | None = None
         self._last_report_expected = 0
+        # Forward-only: when a report last came, whether it lacked manifest chunks,
+        # when a chunk last left, and the reports after the pass that lacked some.
+        self._last_report_at = -math.inf
+        self._peer_lacks_manifest = False
+        self._last_chunk_at = -math.inf
+        self._manifest_waits = 0
         self._close_sent_at = 0.0
         self._close_code = wire.CloseReason.COMPLETE
         self._close_tries = 0
@@ -259,6 +265,10 @@ class ServerSession:
                 self.channel = channel
                 self._wanted = None  # the next block is protected for what was measured
         self._queue_manifest(c for c in report.missing_chunks if c < len(self._chunks))
+        self._last_report_at = now
+        self._peer_lacks_manifest = bool(report.missing_chunks)
+        if self._peer_lacks_manifest and self.state is ServerState.AWAITING_REPORT:
+            self._manifest_waits += 1
         self._last_missing = tuple(u for u in report.missing_units if u < len(self.model.units))
         self._last_report_expected = max(self._last_report_expected, report.expected)
 
@@ -303,6 +313,19 @@ class ServerSession:
             self._enter(ServerState.AWAITING_REPORT)
             return
         if not self.repair:
+            # No unit is sent again, but the manifest is: without it nothing decodes.
+            # Close once a report after the last chunk sent lacks none (or after a wait).
+            since = max(self._pass_done_at, self._last_chunk_at)
+            wait_until = since + 4 * DEFAULT_REPORT_INTERVAL
+            settled = (
+                heard_end
+                and not self._peer_lacks_manifest
+                and self._last_report_at >= self._last_chunk_at
+            )
+            if not settled and now < wait_until and self._manifest_waits <= self.config.max_rounds:
+                self._wake_at = wait_until
+                self._enter(ServerState.AWAITING_REPORT)
+                return
             self._send_close(wire.CloseReason.COMPLETE, "forward only: every block sent once", now)
             return
         missing = self._last_missing if self._last_missing is not None else ()
@@ -421,6 +444,7 @@ class ServerSession:
                 out.append(stamp(chunks[head], cid, self.sequence & 0xFFFFFFFF))
                 queued.discard(head)
                 self.sequence += 1
+                self._last_chunk_at = now
             else:
                 out.append(head)
             sent += 1
