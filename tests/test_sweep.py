@@ -67,6 +67,7 @@ def test_sweep_bad_arguments_exit_2_with_no_output(tmp_path):
         ["--runs", "0"],
         ["--model", "no-such-mesh"],
         ["--burst", "0.5"],
+        ["--assume-loss", "0.9"],
     ):
         proc = _sgi("sweep", "--out", str(tmp_path / "x"), *bad, timeout=120)
         assert proc.returncode == 2, (bad, proc.stderr)
@@ -211,3 +212,35 @@ def test_the_default_demo_loses_packets_refines_in_steps_and_starts_clean(tmp_pa
     assert not (out / "refine-07.ply").exists() and not (out / "logs" / "old.log").exists()
     assert (out / "notes.txt").read_text() == "the user's own"
     assert (out / "contact.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.slow
+def test_forward_only_sweep_loses_quality_with_loss(tmp_path):
+    # Issue 18: without repair rounds, what the FEC does not recover is concealed,
+    # so quality moves with loss.  Protected for no loss (and kept so), at 20 %
+    # Spot's 128-128-256 SGI conceals a few units in every run.
+    out = tmp_path / "sweep"
+    settings = ["--loss", "0", "0.2", "--runs", "2", "--codecs", "sgi", "--protection", "uep"]
+    settings += ["--no-repair", "--no-adapt", "--assume-loss", "0"]
+    settings += ["--res", "128", "128", "256", "--bpp", "8"]
+    proc = _sgi("sweep", *settings, "--no-render", "--out", str(out), "--json")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = {s["loss"]: s for s in json.loads(proc.stdout)["settings"]}
+    clean, lossy = result[0.0], result[0.2]
+    assert clean["quality_db_sem"] == pytest.approx(0, abs=1e-9)  # every run the same decode
+    assert clean["base_lost_share"] == 0 and clean["bytes_per_run"] > 0
+    # Below the lossless figure by more than its standard error (or the base layer lost).
+    if lossy["base_lost_share"] < 1:
+        assert lossy["quality_db"] + 2 * lossy["quality_db_sem"] < clean["quality_db"], lossy
+    assert lossy["bytes_per_run"] >= clean["bytes_per_run"] * 0.5
+    rows = list(csv.DictReader(open(out / "sweep.csv")))
+    for row in rows:
+        fates = sum(int(row[k] or 0) for k in ("units_by_fec", "units_concealed", "units_missing"))
+        if float(row["loss"]) == 0:
+            assert fates == 0 and row["end"] in (
+                "complete",
+                "server closed: forward only: every block sent once",
+            )
+        else:
+            assert int(row["units_concealed"]) + int(row["units_missing"]) > 0 or row["error"]
+    assert "± s.e." in (out / "sweep.md").read_text()

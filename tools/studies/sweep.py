@@ -7,14 +7,22 @@ model through it, one after another.  Each client's final mesh is compared
 with the original (10 log10(1/d_H), d_r in the unit cube), and its
 ``summary.json`` gives the time to the first preview.  Writes the two
 encoded models (``models/``), ``sweep.csv``
-(one row per client run), ``sweep.md`` (mean and standard deviation per
-setting, with the loss the proxies measured; times are medians from the
-request), ``sweep.png`` and the logs of
-every process into --out.
+(one row per client run), ``sweep.md`` (per setting: the mean quality ± its
+standard error over the runs that decoded, the share of runs that lost the
+base layer, the bytes the server sent through the proxy per run, and the
+loss the proxy measured; times are medians from the request), ``sweep.png``
+and the logs of every process into --out.
 
-The proxy gives each client its own Gilbert-Elliott channel seeded from
-``(seed, client number)``, so with ``--parallel 1`` a sweep is reproduced
-run for run; with more clients at once their numbering follows arrival.
+With ``--no-repair`` the servers stream forward only (each block once, with
+the protection the allocator chose, no repair rounds) and the clients ask
+for it: what the FEC does not recover is concealed, so quality moves with
+loss.  With repair, every unit arrives in the end and loss shows in time.
+
+Each (loss, protection, codec) gets its own proxy, which gives each client
+its own Gilbert-Elliott channel seeded from ``(seed, client number)``: run
+``k`` of SGI and of GI meet the same channel, and with ``--parallel 1`` a
+sweep is reproduced run for run; with more clients at once their numbering
+follows arrival.
 """
 
 from __future__ import annotations
@@ -55,6 +63,9 @@ CSV_FIELDS = (
     "packets_lost",
     "packets_recovered",
     "slices_concealed",
+    "units_by_fec",
+    "units_concealed",
+    "units_missing",
     "end",
     "error",
 )
@@ -110,6 +121,21 @@ def register(sub) -> None:
     p.add_argument("--deadline", default="10s", help="client deadline (default 10s)")
     p.add_argument("--seed", type=int, default=1, help="proxy seed (default 1)")
     p.add_argument("--parallel", type=int, default=1, help="clients at once (default 1)")
+    p.add_argument(
+        "--no-repair",
+        action="store_true",
+        help="forward only: each block once, no repair rounds (quality then moves with loss)",
+    )
+    p.add_argument(
+        "--no-adapt",
+        action="store_true",
+        help="servers keep the assumed channel whatever clients report",
+    )
+    p.add_argument(
+        "--assume-loss",
+        type=float,
+        help="loss rate the servers protect for until a client reports (default the server's)",
+    )
     p.add_argument("--no-render", action="store_true", help="clients write no renders")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     p.set_defaults(func=run)
@@ -140,6 +166,8 @@ def _check(args) -> None:
         raise SGIError(f"--runs must be 1..10000, not {args.runs}")
     if not 1 <= args.parallel <= 64:
         raise SGIError(f"--parallel must be 1..64, not {args.parallel}")
+    if args.assume_loss is not None and not 0.0 <= args.assume_loss <= 0.5:
+        raise SGIError(f"--assume-loss must be in [0, 0.5], got {args.assume_loss}")
     if not (math.isfinite(args.bpp) and args.bpp > 0):
         raise SGIError(f"--bpp must be positive, got {args.bpp}")
     parse_rate(args.rate)
@@ -184,7 +212,6 @@ def run(args):
     _check(args)
     mesh_path = resolve_model(args.model)
     original = load_mesh(mesh_path)
-    deadline = parse_duration(args.deadline)
     stem = mesh_path.stem
     rows: list[dict] = []
     proxy_stats: list[dict] = []
@@ -203,6 +230,17 @@ def run(args):
             for protection in args.protection:
                 argv = launch.python_module("sgi.server.cli") + ["--models", str(models)]
                 argv += ["--port", "0", "--rate", args.rate, "--quiet"]
+                if args.no_repair:
+                    argv.append("--no-repair")
+                if args.no_adapt:
+                    argv.append("--no-adapt")
+                if args.assume_loss is not None:
+                    argv += [
+                        "--assume-loss",
+                        str(args.assume_loss),
+                        "--assume-burst",
+                        str(args.burst),
+                    ]
                 argv += ["--max-sessions-per-host", str(4 + args.parallel)]  # one host: loopback
                 if protection == "eep":
                     argv.append("--eep")
@@ -212,40 +250,18 @@ def run(args):
                 servers[protection] = server.first["listening"]
             for loss in args.loss:
                 for protection, upstream in servers.items():
-                    argv = launch.python_module("sgi.netem.cli") + ["--listen", "127.0.0.1:0"]
-                    argv += ["--upstream", upstream, "--seed", str(args.seed)]
-                    if loss > 0:
-                        argv += ["--loss", str(loss), "--burst", str(args.burst)]
-                    proxy = launch.Service(
-                        f"netem-{protection}-{loss:g}", argv, logs, launch.SERVICE_START_TIMEOUT
-                    )
-                    services.append(proxy)
-                    jobs = []
                     for codec in args.codecs:
-                        for k in range(args.runs):
-                            out = scratch / "runs" / f"{codec}-{protection}-{loss:g}-{k:03d}"
-                            argv = launch.python_module("sgi.client.cli")
-                            argv += ["--server", proxy.first["listen"], "--model", names[codec]]
-                            argv += ["--out", str(out), "--quiet"]
-                            argv += ["--deadline", args.deadline]
-                            if args.no_render:
-                                argv.append("--no-render")
-                            key = {"codec": codec, "protection": protection, "loss": loss}
-                            log = logs / f"client-{out.name}.log"
-                            command = launch.Command(argv, log, deadline + CLIENT_TIMEOUT_MARGIN)
-                            jobs.append((key | {"burst": args.burst, "run": k}, command, out))
-                    print(
-                        f"sweep: loss {loss:g}, {protection}: {len(jobs)} clients",
-                        file=sys.stderr,
-                    )
-                    outcomes = launch.run_all([command for _, command, _ in jobs], args.parallel)
-                    for (key, _, out), outcome in zip(jobs, outcomes, strict=True):
-                        # A client stopped at its timeout is reported as exit status -1.
-                        code = -1 if outcome.timed_out else outcome.returncode
-                        rows.append(_row(original, key, out, code))
-                    proxy.stop()
-                    final = next((x for x in reversed(proxy.lines) if isinstance(x, dict)), {})
-                    proxy_stats.append({"loss": loss, "protection": protection, "final": final})
+                        rows += _setting(
+                            args,
+                            original,
+                            names[codec],
+                            upstream,
+                            logs,
+                            scratch,
+                            services,
+                            proxy_stats,
+                            {"codec": codec, "protection": protection, "loss": loss},
+                        )
         finally:
             for service in services:
                 service.stop()
@@ -253,12 +269,50 @@ def run(args):
         table = _table(rows, proxy_stats)
         (scratch / "sweep.md").write_text(table)
         (scratch / "proxies.json").write_text(json.dumps(proxy_stats, indent=1) + "\n")
-        _plot(scratch / "sweep.png", rows, stem)
-    summary = _summary(rows)
+        _plot(scratch / "sweep.png", rows, proxy_stats, stem)
+    summary = _summary(rows, proxy_stats)
     if not args.json:
         print(table, file=sys.stderr)
         print(f"sweep: results in {args.out}", file=sys.stderr)
     return {"out": str(args.out), "model": str(mesh_path), "settings": summary}
+
+
+def _setting(args, original, name, upstream, logs, scratch, services, proxy_stats, key):
+    """The ``--runs`` clients of one (codec, protection, loss) through their own proxy."""
+    codec, protection, loss = key["codec"], key["protection"], key["loss"]
+    deadline = parse_duration(args.deadline)
+    argv = launch.python_module("sgi.netem.cli") + ["--listen", "127.0.0.1:0"]
+    argv += ["--upstream", upstream, "--seed", str(args.seed)]
+    if loss > 0:
+        argv += ["--loss", str(loss), "--burst", str(args.burst)]
+    proxy = launch.Service(
+        f"netem-{codec}-{protection}-{loss:g}", argv, logs, launch.SERVICE_START_TIMEOUT
+    )
+    services.append(proxy)
+    jobs = []
+    for k in range(args.runs):
+        out = scratch / "runs" / f"{codec}-{protection}-{loss:g}-{k:03d}"
+        argv = launch.python_module("sgi.client.cli")
+        argv += ["--server", proxy.first["listen"], "--model", name]
+        argv += ["--out", str(out), "--quiet", "--deadline", args.deadline]
+        if args.no_render:
+            argv.append("--no-render")
+        if args.no_repair:
+            argv.append("--no-repair")
+        log = logs / f"client-{out.name}.log"
+        command = launch.Command(argv, log, deadline + CLIENT_TIMEOUT_MARGIN)
+        jobs.append((key | {"burst": args.burst, "run": k}, command, out))
+    print(f"sweep: loss {loss:g}, {protection}, {codec}: {len(jobs)} clients", file=sys.stderr)
+    outcomes = launch.run_all([command for _, command, _ in jobs], args.parallel)
+    rows = []
+    for (row_key, _, out), outcome in zip(jobs, outcomes, strict=True):
+        # A client stopped at its timeout is reported as exit status -1.
+        code = -1 if outcome.timed_out else outcome.returncode
+        rows.append(_row(original, row_key, out, code))
+    proxy.stop()
+    final = next((x for x in reversed(proxy.lines) if isinstance(x, dict)), {})
+    proxy_stats.append({"loss": loss, "protection": protection, "codec": codec, "final": final})
+    return rows
 
 
 def _row(original, key: dict, out: Path, code: int) -> dict:
@@ -292,28 +346,51 @@ def _groups(rows):
     return out
 
 
-def _stat(values) -> tuple[float, float]:
+def _stat(values) -> tuple[float, float, int]:
+    """Mean, sample standard deviation and count of the finite ``values``."""
     v = np.array([x for x in values if x is not None and np.isfinite(x)], float)
     if v.size == 0:
-        return float("nan"), float("nan")
-    return float(v.mean()), float(v.std(ddof=1)) if v.size > 1 else 0.0
+        return float("nan"), float("nan"), 0
+    return float(v.mean()), float(v.std(ddof=1)) if v.size > 1 else 0.0, int(v.size)
 
 
-def _summary(rows) -> list[dict]:
+def base_lost(row: dict) -> bool:
+    """Packets arrived but no layer contributed to a decode: the base layer was lost."""
+    return bool(row.get("packets_received")) and not row["layers_used"]
+
+
+def _summary(rows, proxy_stats=()) -> list[dict]:
+    """Per (codec, protection, loss): quality mean ± standard error, base-layer losses, bytes.
+
+    The quality statistics are over the runs that decoded something; the runs
+    that lost the base layer are counted in ``base_lost_share`` instead.
+    ``bytes_per_run`` is what the server sent through the setting's proxy
+    (downstream bytes it received) divided by the runs.
+    """
+    sent, measured = {}, {}
+    for p in proxy_stats:
+        down = p["final"].get("to_client", {})
+        sent[(p.get("codec"), p["protection"], p["loss"])] = down.get("bytes")
+        measured[(p.get("codec"), p["protection"], p["loss"])] = down.get("loss_rate")
     out = []
     for (codec, protection, loss), group in sorted(_groups(rows).items()):
-        quality, quality_std = _stat(r["quality_db"] for r in group)
+        quality, quality_std, n = _stat(r["quality_db"] for r in group)
         ttfp = [r["time_to_first_preview"] for r in group if r["time_to_first_preview"]]
         ttfq = [r["time_to_final_quality"] for r in group if r["time_to_final_quality"]]
+        total = sent.get((codec, protection, loss))
         out.append(
             {
                 "codec": codec,
                 "protection": protection,
                 "loss": loss,
+                "measured_loss": measured.get((codec, protection, loss)),
                 "runs": len(group),
                 "failed": sum(1 for r in group if r.get("error")),
                 "quality_db": quality,
                 "quality_db_std": quality_std,
+                "quality_db_sem": quality_std / math.sqrt(n) if n else float("nan"),
+                "base_lost_share": sum(map(base_lost, group)) / len(group),
+                "bytes_per_run": None if total is None else total / len(group),
                 "time_to_first_preview_median": float(np.median(ttfp)) if ttfp else None,
                 "time_to_final_quality_median": float(np.median(ttfq)) if ttfq else None,
                 "layers_used_mean": _stat(r["layers_used"] for r in group)[0],
@@ -323,29 +400,28 @@ def _summary(rows) -> list[dict]:
 
 
 def _table(rows, proxy_stats) -> str:
-    measured = {}
-    for p in proxy_stats:
-        down = p["final"].get("to_client", {})
-        measured[(p["protection"], p["loss"])] = down.get("loss_rate")
     lines = [
-        "| codec | protection | loss | measured loss | runs | 10 log10(1/d_H) dB | "
-        "layers used | first preview s | final quality s | failed |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| codec | protection | loss | measured loss | runs | 10 log10(1/d_H) dB ± s.e. | "
+        "base lost | kB sent per run | layers used | first preview s | final quality s | "
+        "failed |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for s in _summary(rows):
-        m = measured.get((s["protection"], s["loss"]))
+    for s in _summary(rows, proxy_stats):
+        m = s["measured_loss"]
         ttfp, ttfq = s["time_to_first_preview_median"], s["time_to_final_quality_median"]
+        kb = s["bytes_per_run"]
         lines.append(
             f"| {s['codec'].upper()} | {s['protection'].upper()} | {s['loss']:g} | "
             f"{'' if m is None else f'{m:.3f}'} | {s['runs']} | "
-            f"{s['quality_db']:.2f} ± {s['quality_db_std']:.2f} | "
+            f"{s['quality_db']:.2f} ± {s['quality_db_sem']:.2f} | "
+            f"{100 * s['base_lost_share']:.1f} % | {'' if kb is None else f'{kb / 1e3:.1f}'} | "
             f"{s['layers_used_mean']:.2f} | {'' if ttfp is None else f'{ttfp:.2f}'} | "
             f"{'' if ttfq is None else f'{ttfq:.2f}'} | {s['failed']} |"
         )
     return "\n".join(lines) + "\n"
 
 
-def _plot(path: Path, rows, mesh_name: str) -> None:
+def _plot(path: Path, rows, proxy_stats, mesh_name: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -353,15 +429,18 @@ def _plot(path: Path, rows, mesh_name: str) -> None:
 
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
     series: dict[tuple, list] = {}
-    for s in _summary(rows):
+    for s in _summary(rows, proxy_stats):
         series.setdefault((s["codec"], s["protection"]), []).append(s)
     for (codec, protection), points in sorted(series.items()):
-        loss = [p["loss"] * 100 for p in points]
+        # Against the loss the proxy measured (the nominal rate where it said nothing).
+        loss = [
+            100 * (p["loss"] if p["measured_loss"] is None else p["measured_loss"]) for p in points
+        ]
         label = f"{codec.upper()} {protection.upper()}"
         ax1.errorbar(
             loss,
             [p["quality_db"] for p in points],
-            yerr=[p["quality_db_std"] for p in points],
+            yerr=[p["quality_db_sem"] for p in points],
             marker="o",
             capsize=3,
             label=label,
@@ -373,7 +452,11 @@ def _plot(path: Path, rows, mesh_name: str) -> None:
                 style,
                 label=f"{label}, {key.replace('_', ' ')}",
             )
-    ax1.set(xlabel="loss rate (%)", ylabel="10 log10(1/d_H) (dB)", title=f"{mesh_name}: quality")
+    ax1.set(
+        xlabel="measured loss rate (%)",
+        ylabel="10 log10(1/d_H) (dB)",
+        title=f"{mesh_name}: quality",
+    )
     ax2.set(xlabel="loss rate (%)", ylabel="seconds from the request", title="medians")
     for ax in (ax1, ax2):
         ax.grid(alpha=0.3)
