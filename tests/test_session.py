@@ -933,3 +933,28 @@ def test_forward_only_sends_the_manifest_again_until_the_client_has_it(coded_mod
     blocks = _data_blocks(sent)
     for packets in blocks.values():
         assert [p.index for _, p in packets] == list(range(packets[0][1].n_packets))
+
+
+def test_forward_only_keeps_the_units_whose_rows_arrived_in_a_block_short_of_w(coded_model):
+    container, model = coded_model
+    _, _, reference = _forward_only_run(model, n_packets=8)
+    blocks = _data_blocks(reference)
+    number = min(blocks)
+    first = blocks[number][0][1]
+    w_min = min(w for _, w in first.runs)
+    keep = w_min - 1  # below every run's w: the FEC decodes nothing of this block
+    assert keep >= 1
+    drop = frozenset(i for i, p in blocks[number] if p.index >= keep)
+    net, client, _ = _forward_only_run(model, drop=drop, n_packets=8)
+    from sgi.transport.streaming import block_plan, surviving_units
+
+    ids = tuple(range(first.first_unit, first.first_unit + first.unit_count))
+    layout = block_plan(
+        client.manifest.unit_sizes, ids, first.runs, first.n_packets, len(first.payload)
+    )
+    rows = np.arange(first.n_packets) < keep
+    expected = {u for u, ok in zip(ids, surviving_units(layout, rows), strict=True) if ok}
+    assert expected  # the first unit's rows come first
+    got = {u for u in client.units if u in ids}
+    assert got == expected
+    assert not expected & client.units_by_fec  # its own rows, not the FEC

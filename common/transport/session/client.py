@@ -404,11 +404,12 @@ class ClientSession:
         if count in thresholds or count >= max(thresholds):
             self._decode_block(packet.block, block)
 
-    def _decode_block(self, number: int, block: _OpenBlock) -> None:
+    def _decode_block(self, number: int, block: _OpenBlock, salvage: bool = False) -> None:
         units = recover_units(block.plan, block.rows, block.received)
         # A packet missing below the last one arrived: its rows came from the FEC.
+        # Salvaged (below every threshold), only units whose own rows all arrived.
         last = int(np.flatnonzero(block.received)[-1])
-        by_fec = not block.received[:last].all()
+        by_fec = not salvage and not block.received[:last].all()
         new = []
         for i, (u, data) in enumerate(zip(block.unit_ids, units, strict=True)):
             if data is not None and not block.done[i]:
@@ -565,8 +566,22 @@ class ClientSession:
         self._out.append(bytes(wire.Close(self.connection_id, reason, message)))
         self._arm(now, reset=True)
 
+    def _salvage_open_blocks(self) -> None:
+        """At the end: the units of blocks short of every threshold whose own rows all arrived.
+
+        A block is decoded as its packets reach a run's ``w``; one that never
+        does may still hold units whose systematic rows all came (the rest of
+        its packets lost or never sent, as in a forward-only stream).
+        """
+        if self.manifest is None or self._manifest_pending:
+            return
+        for number, block in list(self._blocks.items()):
+            if block.received.any():
+                self._decode_block(number, block, salvage=True)
+
     def _set_closed(self, reason: str, acknowledged: bool) -> None:
         if self.state is not ClientState.CLOSED:
+            self._salvage_open_blocks()
             self._enter(ClientState.CLOSED)
             self.close_reason = reason
             self._events.append(StreamClosed(reason, acknowledged))
