@@ -222,7 +222,7 @@ def test_forward_only_sweep_loses_quality_with_loss(tmp_path):
     out = tmp_path / "sweep"
     settings = ["--loss", "0", "0.2", "--runs", "2", "--codecs", "sgi", "--protection", "uep"]
     settings += ["--no-repair", "--no-adapt", "--assume-loss", "0"]
-    settings += ["--res", "128", "128", "256", "--bpp", "8"]
+    settings += ["--res", "128", "128", "256", "--bpp", "8", "--simulate", "30"]
     proc = _sgi("sweep", *settings, "--no-render", "--out", str(out), "--json")
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = {s["loss"]: s for s in json.loads(proc.stdout)["settings"]}
@@ -244,3 +244,10 @@ def test_forward_only_sweep_loses_quality_with_loss(tmp_path):
         else:
             assert int(row["units_concealed"]) + int(row["units_missing"]) > 0 or row["error"]
     assert "± s.e." in (out / "sweep.md").read_text()
+    # The simulation of the same first pass: equal without loss; at 20 % a loose
+    # bound, as two runs end to end say little.
+    assert clean["simulated_quality_db"] == pytest.approx(clean["quality_db"], abs=1e-5)
+    assert clean["agreement_z"] == 0
+    if lossy["base_lost_share"] < 1:
+        assert abs(lossy["quality_db"] - lossy["simulated_quality_db"]) < 4.0, lossy
+    assert "simulated dB" in (out / "comparison.md").read_text()

@@ -136,6 +136,15 @@ def register(sub) -> None:
         type=float,
         help="loss rate the servers protect for until a client reports (default the server's)",
     )
+    p.add_argument(
+        "--simulate",
+        type=int,
+        default=0,
+        metavar="RUNS",
+        help="with --no-repair --no-adapt: also simulate each setting's first pass over RUNS "
+        "seeded loss patterns and print the end-to-end means beside the simulated ones "
+        "(comparison.md)",
+    )
     p.add_argument("--no-render", action="store_true", help="clients write no renders")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     p.set_defaults(func=run)
@@ -168,6 +177,10 @@ def _check(args) -> None:
         raise SGIError(f"--parallel must be 1..64, not {args.parallel}")
     if args.assume_loss is not None and not 0.0 <= args.assume_loss <= 0.5:
         raise SGIError(f"--assume-loss must be in [0, 0.5], got {args.assume_loss}")
+    if args.simulate and not (args.no_repair and args.no_adapt):
+        raise SGIError("--simulate needs --no-repair and --no-adapt (the simulation's stream)")
+    if not 0 <= args.simulate <= 100000:
+        raise SGIError(f"--simulate must be 0..100000 runs, not {args.simulate}")
     if not (math.isfinite(args.bpp) and args.bpp > 0):
         raise SGIError(f"--bpp must be positive, got {args.bpp}")
     parse_rate(args.rate)
@@ -271,6 +284,30 @@ def run(args):
         (scratch / "proxies.json").write_text(json.dumps(proxy_stats, indent=1) + "\n")
         _plot(scratch / "sweep.png", rows, proxy_stats, stem)
     summary = _summary(rows, proxy_stats)
+    if args.simulate:
+        from sgi.codec.container import read_container
+        from sgi.transport.streaming import StreamableModel
+
+        prior = (0.05 if args.assume_loss is None else args.assume_loss, args.burst)
+        for s in summary:
+            path = Path(args.out) / "models" / f"{stem}-{s['codec']}.sgi"
+            model = StreamableModel.from_container(path.stem, read_container(path))
+            s.update(
+                simulate_forward_only(
+                    model,
+                    original,
+                    s["loss"],
+                    args.burst,
+                    args.simulate,
+                    args.seed,
+                    s["protection"] == "eep",
+                    prior,
+                )
+            )
+        comparison = _comparison(summary)
+        (Path(args.out) / "comparison.md").write_text(comparison)
+        if not args.json:
+            print(comparison, file=sys.stderr)
     if not args.json:
         print(table, file=sys.stderr)
         print(f"sweep: results in {args.out}", file=sys.stderr)
@@ -313,6 +350,100 @@ def _setting(args, original, name, upstream, logs, scratch, services, proxy_stat
     final = next((x for x in reversed(proxy.lines) if isinstance(x, dict)), {})
     proxy_stats.append({"loss": loss, "protection": protection, "codec": codec, "final": final})
     return rows
+
+
+def simulate_forward_only(model, original, loss, burst, runs, seed, equal, prior) -> dict:
+    """The simulated expectation of a forward-only, non-adaptive setting, for comparison.
+
+    The server's first pass is rebuilt as the server builds it (the same
+    blocks of ``ServerConfig``'s packets and datagram size, protected for
+    ``prior = (loss, burst)``, ``equal`` for EEP), and ``runs`` Gilbert-Elliott
+    loss patterns of ``(loss, burst)`` over its data packets in send order
+    (seeded by ``seed``; the manifest taken as delivered, since it is repaired)
+    give the surviving units (:func:`~sgi.transport.streaming.surviving_units`),
+    decoded with concealment as the client decodes and measured as the sweep
+    measures.  Returns the mean quality, its standard error, the share of runs
+    that lost the base layer, and ``runs``.
+    """
+    from sgi.transport.channel import GilbertElliott
+    from sgi.transport.session.server import ServedModel, ServerConfig
+    from sgi.transport.streaming import (
+        Manifest,
+        block_plan,
+        channel_key,
+        decode_units,
+        surviving_units,
+    )
+
+    config = ServerConfig(prior=prior, equal=equal, adaptive=False)
+    cache = ServedModel(model, config).cache(config.max_datagram)
+    blocks, pending = [], list(range(len(model.units)))
+    while pending:
+        block = cache.compute(cache.key(pending, channel_key(*prior), equal))
+        blocks.append(block)
+        sent = set(block.unit_ids)
+        pending = [u for u in pending if u not in sent]
+    layouts = [block_plan(model.sizes, b.unit_ids, b.runs, *b.packets.shape) for b in blocks]
+    manifest = Manifest.parse(model.manifest)
+    total = sum(b.packets.shape[0] for b in blocks)
+    if loss > 0:
+        channel = GilbertElliott.from_loss_and_burst(loss, burst)
+        lost = channel.sample_losses(np.random.default_rng(seed), total, blocks=runs)
+    else:
+        lost = np.zeros((runs, total), bool)
+    memo: dict[frozenset, float] = {}
+    qualities = []
+    for pattern in lost:
+        alive, start = set(), 0
+        for block, layout in zip(blocks, layouts, strict=True):
+            n = block.packets.shape[0]
+            flags = surviving_units(layout, ~pattern[start : start + n])
+            alive.update(u for u, ok in zip(block.unit_ids, flags, strict=True) if ok)
+            start += n
+        key = frozenset(alive)
+        if key not in memo:
+            partial = decode_units(manifest, {u: model.units[u].data for u in key})
+            if partial.decoded is None:
+                memo[key] = float("nan")
+            else:
+                d = partial.decoded
+                unit = original.normalization.to_unit(d.normalization.from_unit(d.vertices))
+                memo[key] = compare(original.unit_vertices, unit, original.faces)["curvature_db"]
+        qualities.append(memo[key])
+    q = np.array(qualities)
+    decoded = q[np.isfinite(q)]
+    sem = float(decoded.std(ddof=1) / math.sqrt(decoded.size)) if decoded.size > 1 else 0.0
+    return {
+        "simulated_quality_db": float(decoded.mean()) if decoded.size else float("nan"),
+        "simulated_quality_db_sem": sem,
+        "simulated_base_lost_share": float(np.mean(~np.isfinite(q))),
+        "simulated_runs": runs,
+    }
+
+
+def _comparison(summary: list[dict]) -> str:
+    """The sweep's end-to-end means beside the simulated expectations, as a Markdown table."""
+    lines = [
+        "| codec | protection | loss | end to end dB ± s.e. | simulated dB ± s.e. | "
+        "difference / combined s.e. | base lost (e2e, sim.) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for s in summary:
+        if "simulated_quality_db" not in s:
+            continue
+        combined = math.hypot(s["quality_db_sem"], s["simulated_quality_db_sem"])
+        diff = s["quality_db"] - s["simulated_quality_db"]
+        # No spread (no loss): equal to float32 PLY rounding (1e-5 dB) is agreement.
+        ratio = diff / combined if combined > 0 else (0.0 if abs(diff) < 1e-5 else math.inf)
+        s["agreement_z"] = ratio
+        lines.append(
+            f"| {s['codec'].upper()} | {s['protection'].upper()} | {s['loss']:g} | "
+            f"{s['quality_db']:.2f} ± {s['quality_db_sem']:.2f} | "
+            f"{s['simulated_quality_db']:.2f} ± {s['simulated_quality_db_sem']:.2f} | "
+            f"{ratio:+.2f} | {100 * s['base_lost_share']:.1f} %, "
+            f"{100 * s['simulated_base_lost_share']:.1f} % |"
+        )
+    return "\n".join(lines) + "\n"
 
 
 def _row(original, key: dict, out: Path, code: int) -> dict:
