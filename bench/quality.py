@@ -45,14 +45,14 @@ Checks (each measure gets a verdict per check and per mesh):
 ``paper_scale`` reports, for each d_H form, the lossless GI-512 figure of
 every mesh: the paper's Table 1 puts its Bimba (a bust) at about 35 dB.
 
-Measured (2026-12-15, every shared mesh, ``python -m bench.quality``; 4 to 12
-minutes a mesh on 2 busy cores): only ``normal`` passes all four checks on
+Measured (2026-12-15, every shared mesh, ``python -m bench.quality``; 45 s (koala)
+to 458 s (nefertiti) a mesh on 2 busy cores): only ``normal`` passes all four checks on
 all six meshes (its least margins: nothing 3.6 dB below the worst decode and
 the fold 0.01 dB below the smooth displacement, both on scorpion).
 ``dH_integrated`` ranks nothing shown above a decode on 4 of 6 and moves by
 3.8-4.4 dB under subdivision (K v ~ vertex area); ``dH_pointwise`` fails the
-density check (1.5-2.5 dB), the fold check everywhere and puts a lossless
-GI-512 at -2 to -16 dB; ``dH_uniform`` fails nothing shown on 2 and moves
+density check (1.5-2.5 dB), the fold check everywhere, a layer on nefertiti and puts a lossless
+GI-512 at -2 to -16 dB; ``dH_uniform`` fails nothing shown on 2, a layer on armadillo, and moves
 3.7-4.5 dB; ``psnr`` ties the fold by construction; ``p2s`` misses the fold
 on spot (+0.38 dB).  The paper's scale (about 35 dB for a lossless GI of its
 Bimba) is that of ``dH_uniform``: lossless GI-512 35.0 (armadillo) to 39.0
