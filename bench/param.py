@@ -19,7 +19,7 @@ the lossless 16-bit GI error at 256 x 256, from which
 Maps (issue 12): for every shared mesh, the paper's conformal map (principal
 axis) and the stretch-minimizing map (``--cut-axis auto``): log area ratio
 (parameter share / surface share, weighted by surface area) p5 / p95 / min,
-flipped triangles, total L2 stretch, lossless 16-bit GI d_r at 256 and 512
+flipped triangles, the stretch the map minimizes, lossless 16-bit GI d_r at 256 and 512
 (unit-cube units, at the input's vertices), the point-to-surface RMS of the
 GI-512 grid mesh (the decode without connectivity: the image's own mesh,
 its ends closed by fans to the cut rows' means; 20,000 samples, seed 0), and
@@ -207,7 +207,7 @@ def _map_row(param, V, F) -> dict:
     row = {
         "axis": param.axis,
         "cut_ends": [int(e) for e in param.cut.ends],
-        "l2_stretch": param.stretch,
+        "stretch": param.stretch,
         "log_area_p5": area["p5"],
         "log_area_p95": area["p95"],
         "log_area_min": area["min"],

@@ -487,7 +487,7 @@ def to_container(encoded: EncodedModel, grid_only: bool = False) -> Container:
             "modulus": p.param.modulus,
             "cut_ends": list(p.param.cut.ends),
             "map": p.param.map,
-            "l2_stretch": p.param.stretch,
+            "stretch": p.param.stretch,
         },
         "spectrum": {"tolerances": p.tolerances, "counts": p.counts, "mass": p.mass},
         "tile_size": encoded.tile_size,

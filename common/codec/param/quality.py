@@ -56,7 +56,7 @@ def quality(param: Parameterization, vertices: np.ndarray) -> dict:
     finite = np.isfinite(log_ratio)
     return {
         "map": param.map,
-        "l2_stretch": param.stretch,
+        "stretch": param.stretch,
         "vertices": int(len(vertices)),
         "cylinder_vertices": int(len(V)),
         "removed_vertices": int(len(param.cut.removed)),
