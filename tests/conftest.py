@@ -52,3 +52,20 @@ def icosphere(subdivisions: int) -> tuple[np.ndarray, np.ndarray]:
 
     sphere = trimesh.creation.icosphere(subdivisions=subdivisions, radius=1.0)
     return np.asarray(sphere.vertices, float), np.asarray(sphere.faces, np.int64)
+
+
+def star_body(arms: int = 5, length: float = 2.5, radius: float = 0.22):
+    """A closed genus-0 star: a sphere pushed out along five directions into thin arms."""
+    V, F = icosphere(5)
+    import trimesh
+
+    dirs = trimesh.creation.icosphere(subdivisions=0).vertices[:arms]
+    dirs = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+    cos = V @ dirs.T
+    best = cos.argmax(axis=1)
+    c = cos[np.arange(len(V)), best]
+    # Points within an angle of an arm's axis move out along it: a thin limb.
+    threshold = np.cos(radius)
+    t = np.clip((c - threshold) / (1 - threshold), 0, 1)
+    r = 1 + length * t**0.5
+    return V * r[:, None], F

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.fft as sfft
-import trimesh
+from conftest import icosphere, star_body
 
 from sgi.codec.area import (
     _DiffusionFlow,
@@ -19,14 +19,9 @@ from sgi.codec.param import parameterize, signed_areas_2d
 from sgi.errors import ParameterizationError
 
 
-def _sphere(subdivisions: int = 3):
-    mesh = trimesh.creation.icosphere(subdivisions=subdivisions)
-    return np.asarray(mesh.vertices, float), np.asarray(mesh.faces, np.int64)
-
-
 @pytest.fixture(scope="module")
 def sphere():
-    V, F = _sphere()
+    V, F = icosphere(3)
     param = parameterize(V, F, map="conformal", axis="pca")
     return V, F, param, equalize_area(param, V)
 
@@ -122,24 +117,9 @@ def test_bad_arguments_are_one_line_errors(sphere):
         equalize_area(param, V, grid=2)
 
 
-def _star(arms: int = 5, length: float = 2.5, radius: float = 0.22):
-    """A closed genus-0 star: a sphere pushed out along five directions into thin arms."""
-    V, F = _sphere(5)
-    dirs = trimesh.creation.icosphere(subdivisions=0).vertices[:arms]
-    dirs = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
-    cos = V @ dirs.T
-    best = cos.argmax(axis=1)
-    c = cos[np.arange(len(V)), best]
-    # Points within an angle of an arm's axis move out along it: a thin limb.
-    threshold = np.cos(radius)
-    t = np.clip((c - threshold) / (1 - threshold), 0, 1)
-    r = 1 + length * t**0.5
-    return V * r[:, None], F
-
-
 @pytest.mark.slow
 def test_star_arms_get_their_share_of_the_rectangle():
-    V, F = _star()
+    V, F = star_body()
     from sgi.codec.mesh import validate
 
     assert validate(V, F, "star").ok

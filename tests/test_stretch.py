@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import trimesh
+from conftest import star_body
 from scipy.spatial import Delaunay
-from test_area import _star
 
 from sgi.codec.area import area_distortion
 from sgi.codec.geometry_image import geometry_image
@@ -147,7 +147,7 @@ def test_bad_map_name_is_a_one_line_error():
 
 @pytest.mark.slow
 def test_star_arms_get_their_share_of_the_rectangle():
-    V, F = _star()
+    V, F = star_body()
     conformal = parameterize(V, F, map="conformal", axis="pca")
     assert area_distortion(conformal, V)["min"] < -10
     stretched = parameterize(V, F, map="stretch")
