@@ -9,6 +9,7 @@ from sgi.errors import AllocationError
 from sgi.transport import fec
 from sgi.transport.channel import GilbertElliott
 from sgi.transport.uep import (
+    DEFAULT_MAX_BASE_LOSS,
     allocate_equal_protection,
     allocate_unequal_protection,
     decodable_probabilities,
@@ -45,6 +46,12 @@ def brute_force(sizes, gains, n, budget_columns, pmf):
     return best, best_w
 
 
+def base_loss(w, pmf):
+    """P(the base layer is lost) for ``w_1 = w``: more than ``N - w`` of ``N`` packets lost."""
+    n = pmf.size - 1
+    return float(sum(pmf[m] for m in range(n + 1) if n - m < w))
+
+
 def random_case(rng):
     n = int(rng.integers(3, 10))
     layers = int(rng.integers(1, 4))
@@ -74,7 +81,9 @@ def check_constraints(alloc, sizes, n, budget):
 def test_dynamic_programme_matches_brute_force(seed):
     rng = np.random.default_rng(seed)
     sizes, gains, n, budget, ch = random_case(rng)
-    alloc = allocate_unequal_protection(sizes, gains, n, packet_size=budget, channel=ch)
+    alloc = allocate_unequal_protection(
+        sizes, gains, n, packet_size=budget, channel=ch, max_base_loss=None
+    )
     check_constraints(alloc, sizes, n, budget)
     pmf = ch.loss_pmf(n)
     best, _ = brute_force(sizes, gains, n, budget, pmf)
@@ -92,7 +101,9 @@ def test_unequal_at_least_equal_protection(seed):
         eep = allocate_equal_protection(sizes, gains, n, packet_size=budget, channel=ch)
     except AllocationError:
         return
-    uep = allocate_unequal_protection(sizes, gains, n, packet_size=budget, channel=ch)
+    uep = allocate_unequal_protection(
+        sizes, gains, n, packet_size=budget, channel=ch, max_base_loss=None
+    )
     check_constraints(eep, sizes, n, budget)
     assert len(set(eep.source_rows)) == 1
     assert uep.expected_gain >= eep.expected_gain - 1e-12
@@ -202,3 +213,64 @@ def test_allocation_predicts_decoding_under_sampled_gilbert_elliott_loss():
         assert all(o == layer for o, layer, good in zip(out, layers, ok, strict=True) if good)
         flags.append(ok)
     assert 0 < np.mean(flags, axis=0)[2] < 1
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_base_layer_loss_cap_matches_brute_force(seed):
+    # The capped optimum: the best E over the w whose base layer is lost with
+    # probability <= the cap, when such a w_1 fits; else the plain optimum.
+    rng = np.random.default_rng(300 + seed)
+    sizes, gains, n, budget, ch = random_case(rng)
+    cap = float(rng.choice([0.005, 0.05, 0.2]))
+    pmf = ch.loss_pmf(n)
+    alloc = allocate_unequal_protection(
+        sizes, gains, n, packet_size=budget, channel=ch, max_base_loss=cap
+    )
+    check_constraints(alloc, sizes, n, budget)
+    feasible = [
+        w for w in range(1, n + 1) if -(-sizes[0] // w) <= budget and base_loss(w, pmf) <= cap
+    ]
+    best = 0.0
+    for w in product(range(n + 1), repeat=len(sizes)):
+        sent = [x for x in w if x]
+        if any(w[i] == 0 and w[i + 1] > 0 for i in range(len(w) - 1)):
+            continue
+        if any(a > b for a, b in zip(sent, sent[1:], strict=False)):
+            continue
+        if sum(-(-s // x) for s, x in zip(sizes, w, strict=True) if x) > budget:
+            continue
+        if feasible and w[0] not in feasible:
+            continue
+        best = max(best, gain_by_received_count(w, gains, pmf))
+    assert alloc.expected_gain == pytest.approx(best, rel=1e-12, abs=1e-15)
+    if feasible and alloc.source_rows[0]:
+        assert 1.0 - alloc.decodable[0] <= cap + 1e-12
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_capped_unequal_at_least_equal_protection_that_keeps_the_base(seed):
+    # An EEP allocation that meets the cap is one the capped UEP may choose.
+    rng = np.random.default_rng(500 + seed)
+    sizes, gains, n, budget, ch = random_case(rng)
+    try:
+        eep = allocate_equal_protection(sizes, gains, n, packet_size=budget, channel=ch)
+    except AllocationError:
+        return
+    uep = allocate_unequal_protection(sizes, gains, n, packet_size=budget, channel=ch)
+    if 1.0 - eep.decodable[0] <= DEFAULT_MAX_BASE_LOSS:
+        assert uep.expected_gain >= eep.expected_gain - 1e-12
+
+
+def test_base_layer_cap_at_twenty_percent_bursty_loss():
+    # Three 1 kB layers in 64 packets of 64 bytes at 20 % loss, mean burst 2: the
+    # plain optimum risks the base layer for the others; the cap keeps it.
+    ch = GilbertElliott.from_loss_and_burst(0.2, 2.0)
+    sizes, gains, n, m = [1000, 1000, 1000], [10.0, 6.0, 4.0], 64, 64
+    plain = allocate_unequal_protection(
+        sizes, gains, n, packet_size=m, channel=ch, max_base_loss=None
+    )
+    capped = allocate_unequal_protection(sizes, gains, n, packet_size=m, channel=ch)
+    pmf = ch.loss_pmf(n)
+    assert base_loss(capped.source_rows[0], pmf) <= DEFAULT_MAX_BASE_LOSS
+    assert base_loss(plain.source_rows[0], pmf) > DEFAULT_MAX_BASE_LOSS
+    assert capped.expected_gain <= plain.expected_gain

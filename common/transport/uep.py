@@ -40,6 +40,11 @@ from sgi.errors import AllocationError
 from sgi.transport.channel import GilbertElliott
 from sgi.transport.fec import MAX_PACKETS, columns_needed
 
+#: The base layer's loss probability the unequal allocation keeps to when the
+#: budget allows (issue 13: losing layer 1 shows nothing at all, which no
+#: expected-gain trade-off should accept more often than this).
+DEFAULT_MAX_BASE_LOSS = 0.005
+
 
 @dataclass(frozen=True)
 class Allocation:
@@ -160,6 +165,7 @@ def allocate_unequal_protection(
     budget_bytes: int | None = None,
     channel: GilbertElliott | None = None,
     loss_pmf: np.ndarray | None = None,
+    max_base_loss: float | None = DEFAULT_MAX_BASE_LOSS,
 ) -> Allocation:
     """The exact UEP optimum of section 6.1 for one block.
 
@@ -179,6 +185,12 @@ def allocate_unequal_protection(
         Loss model; the block starts in its stationary law.
     loss_pmf : (N + 1,) float64, optional
         Or the law of lost packets per block directly.
+    max_base_loss : float or None
+        Keep the base layer: only base-layer ``w_1`` whose loss probability
+        ``1 - F(N - w_1)`` is at most this are allowed, when one of them fits
+        the budget (else the constraint is dropped and the allocation's
+        ``decodable[0]`` says what the base layer gets).  ``None``: the plain
+        optimum.
 
     Returns
     -------
@@ -188,12 +200,20 @@ def allocate_unequal_protection(
         the fewest layers, then to the strongest protection of the top layer.
         If not even the base layer fits, nothing is sent (all ``w_i = 0``).
     """
+    if max_base_loss is not None and not 0 <= max_base_loss < 1:
+        raise AllocationError(f"max_base_loss must be in [0, 1), not {max_base_loss}")
     sizes, r, budget, pmf = _check_inputs(
         layer_sizes, gains, n_packets, packet_size, budget_bytes, channel, loss_pmf
     )
     n, layers = n_packets, sizes.size
     cdf = np.cumsum(pmf)
     w_all = np.arange(1, n + 1)
+    base_allowed = np.ones(n, dtype=bool)
+    if max_base_loss is not None:
+        # 1 - cdf with a little slack for the sum's rounding.
+        safe = (1.0 - cdf[n - w_all] <= max_base_loss + 1e-12) & (-(-sizes[0] // w_all) <= budget)
+        if safe.any():
+            base_allowed = safe
     # Row w - 1 of each table is for w_i = w.
     prefix_best = np.zeros((n, budget + 1))  # max_{w' <= w} V_{i-1}[w', c]
     prefix_arg: list[np.ndarray] = []
@@ -205,7 +225,7 @@ def allocate_unequal_protection(
         v = np.full((n, budget + 1), -np.inf)
         for w in range(1, n + 1):
             c0 = int(cost[w - 1])
-            if c0 <= budget:
+            if c0 <= budget and (i or base_allowed[w - 1]):
                 v[w - 1, c0:] = gain[w - 1] + prefix_best[w - 1, : budget + 1 - c0]
         values.append(v)
         top = int(np.argmax(v[:, budget]))
