@@ -71,8 +71,15 @@ def test_numbers_are_in_range_and_agree_with_the_channel(study):
     _, result = study
     levels = result["group_levels_db"]
     for row in result["cells"]:
-        level = levels[row["codec"]][f"{row['source_bpp']:g}"]["db"]
+        key = "normal_db" if row["measure"] == "normal" else "db"
+        level = levels[row["codec"]][f"{row['source_bpp']:g}"][key]
         assert row["min_db"] - 1e-9 <= row["mean_db"] <= max(level) + 1e-9
+        # Every cell in both measures: the table's and the paper's d_H.
+        dh = levels[row["codec"]][f"{row['source_bpp']:g}"]["db"]
+        assert min(dh) - 1e-9 <= row["mean_dh_db"] <= max(dh) + 1e-9
+        assert row["mean_db"] == pytest.approx(
+            row["mean_normal_db"] if row["measure"] == "normal" else row["mean_dh_db"]
+        )
         assert row["std_db"] >= 0 and 0 <= row["layer1_lost"] <= 1
         assert row["lossless_db"] == pytest.approx(level[-1])
         if row["codec"] == "SGI":
@@ -89,3 +96,33 @@ def test_bad_arguments_exit_2_and_write_nothing(tmp_path, capsys):
         assert main(["study", "table1", "--out", str(out), *bad]) == 2
         assert "error" in capsys.readouterr().err
         assert not out.exists()
+
+
+def test_the_default_measure_is_the_normal_angle_and_nothing_scores_a_random_direction(study):
+    _, result = study
+    assert result["measure"] == "normal" and result["objective"] == "normal"
+    # The RMS angle between a fixed direction and uniformly random ones, by sampling.
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(400_000, 3))
+    angles = np.arccos(np.clip(d[:, 2] / np.linalg.norm(d, axis=1), -1, 1))
+    assert result["normal_nothing_rad"] == pytest.approx(np.sqrt(np.mean(angles**2)), rel=2e-3)
+    for levels in result["group_levels_db"].values():
+        for level in levels.values():
+            # Nothing shown scores below every decode, and each group adds quality.
+            assert level["normal_db"][0] < min(level["normal_db"][1:])
+
+
+def test_unequal_protection_keeps_the_base_layer(study):
+    from sgi.transport.uep import DEFAULT_MAX_BASE_LOSS
+
+    _, result = study
+    for row in result["cells"]:
+        if row["scheme"] != "UEP" or row["codec"] != "SGI":
+            continue
+        n, m = row["n_packets"], row["packet_size"]
+        size = int(row["group_bytes"].split("/")[0])
+        cdf = np.cumsum(GilbertElliott.from_loss_and_burst(row["loss"], row["burst"]).loss_pmf(n))
+        feasible = [w for w in range(1, n + 1) if -(-size // w) <= m and 1 - cdf[n - w] <= 0.005]
+        w1 = int(row["source_rows"].split("/")[0])
+        if feasible:
+            assert 1 - cdf[n - w1] <= DEFAULT_MAX_BASE_LOSS + 1e-12

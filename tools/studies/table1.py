@@ -15,8 +15,10 @@ unequal (UEP) Reed-Solomon protection.  Per cell:
    (:func:`protection_groups`): the SGI layers, or with ``--sgi-quality-layers``
    above 1 their quality layers; the GI's quality layers.
 2. *R_i.*  The distortion reductions are measured, not modelled: ``D_i`` is
-   d_H of the decode of groups 1..i, ``D_0`` that of nothing at all (every
-   Laplacian vector zero, d_H = rms |K v|), ``R_i = D_{i-1} - D_i``.
+   the distortion (the RMS normal angle, or d_H) of the decode of groups 1..i,
+   ``D_0`` that of nothing at all (d_H: every Laplacian vector zero, d_H =
+   rms |K v|), ``R_i = D_{i-1} - D_i``.  UEP keeps the base layer
+   (:data:`sgi.transport.uep.DEFAULT_MAX_BASE_LOSS`).
 3. *Protection.*  The block is ``N = Q // M`` packets of ``M = --packet-size``
    bytes.  For every source rate that fits, UEP is
    :func:`sgi.transport.uep.allocate_unequal_protection` and EEP
@@ -33,9 +35,18 @@ unequal (UEP) Reed-Solomon protection.  Per cell:
    (:func:`sgi.transport.streaming.decode_units`) and measured.  A decode
    depends only on the set of surviving units, so decodes are memoized by it.
 
-The cell is the mean of 10 log10(1/d_H) over the runs, with its standard
-deviation and the fraction of runs that lost layer 1 (nothing shown: d_H of
-nothing); the same runs' PSNR (20 log10(1/d_r)) is reported too.  Packets
+The cell is the mean quality over the runs in ``--measure``, with its
+standard deviation and the fraction of runs that lost layer 1 (nothing
+shown).  The default measure is the normal angle, 20 log10(pi / RMS angle
+between the normals at closest points) of
+:func:`sgi.codec.metrics.surface_distance` (4,000 samples a side, seed 0),
+the one measure that passed every check of ``python -m bench.quality``;
+nothing shown scores the angle to a random direction
+(:data:`NOTHING_NORMAL_RMS`, 5.3 dB).  Every cell also reports the paper's
+10 log10(1/d_H) (nothing shown: d_H of nothing) and PSNR (20 log10(1/d_r)),
+so the table can be read in the paper's own measure.  The allocation's
+``R_i`` (step 2) are in the same measure's distortion unless ``--objective``
+says otherwise.  Packets
 are small because the budgets are: 0.40 bpp is 3,277 bytes in all, so the
 default ``M = 64`` bytes gives N = 51..70 packets (N must be 2..255), enough
 packets for the loss rate to mean something.
@@ -65,6 +76,7 @@ from sgi.codec.metrics import (
     mean_curvature_error,
     psnr,
     rms_error,
+    surface_distance,
 )
 from sgi.errors import CodecError, SGIError
 from sgi.files import check_output_dir, staged_output
@@ -83,6 +95,17 @@ DEFAULT_TOLERANCES = (0.02, 0.012)
 DEFAULT_PACKET_SIZE = 64
 DEFAULT_SOURCE_BPP = tuple(round(0.15 + 0.025 * k, 3) for k in range(17))  # 0.15 .. 0.55
 SCHEMES = ("EEP", "UEP")
+#: The quality measures a cell is reported in (``--measure`` picks the table's and
+#: the allocation's): "normal", 20 log10(pi / RMS normal angle) at closest points
+#: (:func:`sgi.codec.metrics.surface_distance`), the one measure that passed every
+#: check of ``python -m bench.quality``; "d_H", the paper's 10 log10(1 / d_H).
+MEASURES = ("normal", "d_H")
+DEFAULT_MEASURE = "normal"
+#: Surface samples a side for the normal angle, drawn with seed 0 for every decode.
+NORMAL_SAMPLES = 4000
+#: RMS angle (radians) between a normal and a uniformly random direction,
+#: sqrt((pi^2 - 4) / 2): the normal error of "nothing shown" (layer 1 lost).
+NOTHING_NORMAL_RMS = math.sqrt((math.pi**2 - 4.0) / 2.0)
 CSV_FIELDS = (
     "mesh",
     "codec",
@@ -105,6 +128,11 @@ CSV_FIELDS = (
     "min_db",
     "mean_psnr_db",
     "std_psnr_db",
+    "measure",
+    "mean_normal_db",
+    "std_normal_db",
+    "mean_dh_db",
+    "std_dh_db",
     "layer1_lost",
     "concealed",
     "runs",
@@ -199,11 +227,20 @@ def register(studies) -> None:
         help="concealment of lost slices (default: harmonic on every layer)",
     )
     p.add_argument(
+        "--measure",
+        choices=MEASURES,
+        default=DEFAULT_MEASURE,
+        help="the quality the table and the plot show: normal = 20 log10(pi / RMS normal "
+        "angle at closest points, 4,000 samples a side; default), d_H = the paper's "
+        "10 log10(1/d_H); every cell reports both",
+    )
+    p.add_argument(
         "--objective",
-        choices=("d_H", "db", "d_r"),
-        default="d_H",
-        help="what the allocation minimizes in expectation: d_H (the paper's section 6.1, "
-        "default), -10 log10(1/d_H) (the figure the table averages) or d_r",
+        choices=("measure", "d_H", "db", "d_r", "normal"),
+        default="measure",
+        help="what the allocation minimizes in expectation: measure = the --measure's "
+        "distortion (default), d_H (the paper's section 6.1), -10 log10(1/d_H), d_r, or the "
+        "RMS normal angle",
     )
     p.add_argument("--m-max", type=int, help="eigenfunctions to compute (default as `sgi encode`)")
     add_cache_argument(p)
@@ -296,13 +333,13 @@ class Source:
         objective: str = "d_H",
     ):
         self.mesh = mesh
-        model = streaming.StreamableModel.from_container("table1", container)
+        model = streaming.StreamableModel.from_container("table1", container, side_units=False)
         self.payloads = tuple(u.data for u in model.units)
         self.manifest = streaming.Manifest.parse(model.manifest)
         self.groups = protection_groups(container, self.manifest, by_quality)
         self.d_nothing = d_nothing
         self.conceal = conceal
-        self.memo: dict[frozenset, tuple[float, float, bool, bool]] = {}
+        self.memo: dict[frozenset, tuple[float, float, float, bool, bool]] = {}
         # D_i: decode of groups 1..i, whole (i = 0: nothing).
         prefixes = [
             self.decode(frozenset(int(u) for g in self.groups[:i] for u in g))
@@ -310,13 +347,15 @@ class Source:
         ]
         self.levels = [d[0] for d in prefixes]
         self.levels_r = [d[1] for d in prefixes]
-        # What the allocation minimizes in expectation: d_H (the paper), -10 log10(1/d_H)
-        # or d_r.
+        self.levels_normal = [d[2] for d in prefixes]
+        # What the allocation minimizes in expectation: d_H (the paper), -10 log10(1/d_H),
+        # d_r or the RMS normal angle.
         levels = np.asarray(self.levels)
         self.costs = {
             "d_H": levels,
             "db": np.log10(levels) * 10.0,
             "d_r": np.asarray(self.levels_r),
+            "normal": np.asarray(self.levels_normal),
         }[objective]
         # R_i = cost_{i-1} - cost_i.  A group that alone makes things worse (a coarse
         # decode can have a larger d_H than nothing at all) gets R_i = 0 here; the
@@ -344,11 +383,12 @@ class Source:
         ids = np.concatenate(order)
         return ids, streaming.block_layout(self.manifest.unit_sizes[ids], rows, n, size)
 
-    def decode(self, key: frozenset) -> tuple[float, float, bool, bool]:
-        """``(d_H, d_r, layer 1 lost, anything concealed)`` of the decode of these units.
+    def decode(self, key: frozenset) -> tuple[float, float, float, bool, bool]:
+        """``(d_H, d_r, normal RMS angle, layer 1 lost, anything concealed)`` of these units.
 
         With layer 1 lost nothing is shown: every vertex at the centroid, so the
-        Laplacian vectors are zero (d_H = rms |K v|) and d_r is the RMS radius.
+        Laplacian vectors are zero (d_H = rms |K v|), d_r is the RMS radius and the
+        normal angle that of a random direction (:data:`NOTHING_NORMAL_RMS`).
         """
         if key not in self.memo:
             units = {u: self.payloads[u] for u in key}
@@ -356,12 +396,20 @@ class Source:
             V = self.mesh.unit_vertices
             if partial.decoded is None:
                 radius = rms_error(V, np.broadcast_to(V.mean(axis=0), V.shape))
-                self.memo[key] = (self.d_nothing, radius, True, False)
+                self.memo[key] = (self.d_nothing, radius, NOTHING_NORMAL_RMS, True, False)
             else:
-                vertices = partial.decoded.vertices
-                d_h = mean_curvature_error(V, vertices, self.mesh.faces)
-                d_r = rms_error(V, vertices)
-                self.memo[key] = (d_h, d_r, False, partial.pixels_concealed > 0)
+                decoded = partial.decoded
+                d_h = mean_curvature_error(V, decoded.vertices, self.mesh.faces)
+                d_r = rms_error(V, decoded.vertices)
+                normal = surface_distance(
+                    V,
+                    self.mesh.faces,
+                    decoded.vertices,
+                    decoded.faces,
+                    np.random.default_rng(0),
+                    samples=NORMAL_SAMPLES,
+                )["normal_rms"]
+                self.memo[key] = (d_h, d_r, normal, False, partial.pixels_concealed > 0)
         return self.memo[key]
 
 
@@ -427,7 +475,7 @@ def run(args):
                         quality > 1,
                         d_nothing,
                         conceal,
-                        args.objective,
+                        args.measure if args.objective == "measure" else args.objective,
                     )
                 except SGIError as exc:
                     failures.append({"codec": name, "source_bpp": rate, "error": str(exc)})
@@ -452,7 +500,7 @@ def run(args):
                 patterns = channel.sample_losses(rng, n, blocks=args.runs)
                 for name in ("SGI", "GI"):
                     for scheme in SCHEMES:
-                        row = _cell(sources[name], scheme, n, size, pmf, patterns)
+                        row = _cell(sources[name], scheme, n, size, pmf, patterns, args.measure)
                         row.update(
                             mesh=args.mesh,
                             codec=name,
@@ -467,7 +515,7 @@ def run(args):
         _write_csv(scratch / "table1.csv", rows)
         table = _markdown(rows, budgets, losses, args)
         (scratch / "table1.md").write_text(table)
-        _plot(scratch / "table1.png", rows, budgets, losses, str(args.mesh))
+        _plot(scratch / "table1.png", rows, budgets, losses, str(args.mesh), args.measure)
     findings = _findings(rows, budgets, losses)
     print(table, file=sys.stderr)
     return {
@@ -478,14 +526,20 @@ def run(args):
         "seed": args.seed,
         "burst": args.burst,
         "packet_size": args.packet_size,
-        "objective": args.objective,
+        "measure": args.measure,
+        "objective": args.measure if args.objective == "measure" else args.objective,
         "tolerances": list(args.tolerances),
         "quality_layers": {"GI": args.gi_quality_layers, "SGI": args.sgi_quality_layers},
         "d_H_nothing": d_nothing,
+        "normal_nothing_rad": NOTHING_NORMAL_RMS,
         # Per codec and source rate: 10 log10(1/D_i) of the decodes of groups 1..i, i = 0..l.
         "group_levels_db": {
             name: {
-                f"{r:g}": {"bytes": list(s.sizes), "db": [curvature_db(d) for d in s.levels]}
+                f"{r:g}": {
+                    "bytes": list(s.sizes),
+                    "db": [curvature_db(d) for d in s.levels],
+                    "normal_db": [normal_db(a) for a in s.levels_normal],
+                }
                 for r, s in sources[name]
             }
             for name in sources
@@ -497,7 +551,12 @@ def run(args):
     }
 
 
-def _cell(sources, scheme, n, size, pmf, patterns) -> dict:
+def normal_db(angle: float) -> float:
+    """20 log10(pi / angle): the normal measure in dB (0 dB: every normal reversed)."""
+    return 20.0 * math.log10(math.pi / angle)
+
+
+def _cell(sources, scheme, n, size, pmf, patterns, measure: str = DEFAULT_MEASURE) -> dict:
     """Choose the source rate and protection of a cell, then simulate its runs."""
     best = None
     for rate, src in sources:
@@ -519,16 +578,23 @@ def _cell(sources, scheme, n, size, pmf, patterns) -> dict:
         return {"scheme": scheme, "n_packets": n, "packet_size": size, "runs": 0}
     cost, rate, src, alloc = best
     ids, layout = src.block(alloc.source_rows, n, size)
-    quality, psnr_db, lost, concealed = [], [], 0, 0
+    dh_db, normal, psnr_db, lost, concealed = [], [], [], 0, 0
     for pattern in patterns:
         key = frozenset(ids[streaming.surviving_units(layout, ~pattern)].tolist())
-        d_h, d_r, first_lost, hidden = src.decode(key)
-        quality.append(curvature_db(d_h))
+        d_h, d_r, angle, first_lost, hidden = src.decode(key)
+        dh_db.append(curvature_db(d_h))
+        normal.append(normal_db(angle))
         psnr_db.append(psnr(d_r))
         lost += first_lost
         concealed += hidden
-    quality, psnr_db = np.asarray(quality), np.asarray(psnr_db)
+    dh_db, normal, psnr_db = np.asarray(dh_db), np.asarray(normal), np.asarray(psnr_db)
+    quality = normal if measure == "normal" else dh_db
     runs = len(patterns)
+
+    def std(x):
+        return float(x.std(ddof=1)) if runs > 1 else 0.0
+
+    lossless = src.levels_normal[-1] if measure == "normal" else src.lossless_d_h
     return {
         "scheme": scheme,
         "n_packets": n,
@@ -538,13 +604,18 @@ def _cell(sources, scheme, n, size, pmf, patterns) -> dict:
         "group_bytes": "/".join(str(s) for s in src.sizes),
         "source_rows": "/".join(str(w) for w in alloc.source_rows),
         "used_bytes": alloc.used_bytes,
-        "lossless_db": curvature_db(src.lossless_d_h),
+        "lossless_db": normal_db(lossless) if measure == "normal" else curvature_db(lossless),
         "expected_cost": cost,
+        "measure": measure,
         "mean_db": float(quality.mean()),
-        "std_db": float(quality.std(ddof=1)) if runs > 1 else 0.0,
+        "std_db": std(quality),
         "min_db": float(quality.min()),
         "mean_psnr_db": float(psnr_db.mean()),
-        "std_psnr_db": float(psnr_db.std(ddof=1)) if runs > 1 else 0.0,
+        "std_psnr_db": std(psnr_db),
+        "mean_normal_db": float(normal.mean()),
+        "std_normal_db": std(normal),
+        "mean_dh_db": float(dh_db.mean()),
+        "std_dh_db": std(dh_db),
         "layer1_lost": lost / runs,
         "concealed": concealed / runs,
         "runs": runs,
@@ -572,15 +643,27 @@ def _markdown(rows, budgets, losses, args) -> str:
     head = "| {} bpp | " + " | ".join(f"{x:.0%}" for x in losses) + " |"
     rule = "|---|" + "---|" * len(losses)
     out = [
-        f"Table 1 on {args.mesh}: mean 10 log10(1/d_H) over {args.runs} runs "
+        f"Table 1 on {args.mesh}: mean {MEASURE_LABELS[args.measure]} over {args.runs} runs "
         f"(± std; lost: runs that lost layer 1), Gilbert-Elliott mean burst {args.burst:g}, "
         f"packets of {args.packet_size} bytes, seed {args.seed}.",
         "",
     ]
+    other = "d_H" if args.measure == "normal" else "normal"
+    other_mean, other_std = (
+        ("mean_dh_db", "std_dh_db")
+        if other == "d_H"
+        else (
+            "mean_normal_db",
+            "std_normal_db",
+        )
+    )
     blocks = [(s, "mean_db", "std_db", True) for s in SCHEMES]
+    blocks += [(f"{s} {other}", other_mean, other_std, False) for s in SCHEMES]
     blocks += [(f"{s} PSNR", "mean_psnr_db", "std_psnr_db", False) for s in SCHEMES]
     for title, mean, std, with_lost in blocks:
-        if not with_lost and title.startswith(SCHEMES[0]):
+        if title == f"{SCHEMES[0]} {other}":
+            out += [f"The same runs in {MEASURE_LABELS[other]}:", ""]
+        if title == f"{SCHEMES[0]} PSNR":
             out += [
                 "The same runs in PSNR = 20 log10(1/d_r) (nothing shown: every vertex at "
                 "the centroid):",
@@ -603,7 +686,13 @@ def _markdown(rows, budgets, losses, args) -> str:
     return "\n".join(out)
 
 
-def _plot(path, rows, budgets, losses, mesh_name) -> None:
+MEASURE_LABELS = {
+    "normal": "20 log10(pi / normal angle)",
+    "d_H": "10 log10(1/d_H)",
+}
+
+
+def _plot(path, rows, budgets, losses, mesh_name, measure: str = DEFAULT_MEASURE) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -623,11 +712,16 @@ def _plot(path, rows, budgets, losses, mesh_name) -> None:
         for (name, scheme), style in styles.items():
             pts = [_lookup(rows, name, scheme, bpp, x) for x in losses]
             xs = [100 * x for x, r in zip(losses, pts, strict=True) if r and r.get("runs")]
-            ys = [r["mean_db"] for r in pts if r and r.get("runs")]
-            ax.plot(xs, ys, style, label=f"{name} {scheme}")
+            ok = [r for r in pts if r and r.get("runs")]
+            ys = [r["mean_db"] for r in ok]
+            se = [r["std_db"] / math.sqrt(r["runs"]) for r in ok]
+            runs = ok[0]["runs"] if ok else 0
+            ax.errorbar(
+                xs, ys, yerr=se, fmt=style, capsize=2, label=f"{name} {scheme} ({runs} runs)"
+            )
         ax.set(title=f"{bpp:.2f} bpp", xlabel="packet loss (%)")
         ax.grid(alpha=0.3)
-    axes[0].set_ylabel("mean 10 log10(1/d_H) (dB)")
+    axes[0].set_ylabel(f"mean {MEASURE_LABELS[measure]} (dB)")
     axes[-1].legend(fontsize=8)
     fig.suptitle(mesh_name, fontsize=9)
     fig.savefig(path, dpi=110)
@@ -636,7 +730,7 @@ def _plot(path, rows, budgets, losses, mesh_name) -> None:
 
 def _findings(rows, budgets, losses) -> dict:
     """The paper's three claims, cell by cell."""
-    sgi_above, uep_ge, total_codec, total_scheme = [], [], 0, 0
+    sgi_above, uep_ge, uep_within_2se, total_codec, total_scheme = [], [], [], 0, 0
     for scheme in SCHEMES:
         for bpp in budgets:
             for loss in losses:
@@ -652,6 +746,11 @@ def _findings(rows, budgets, losses) -> dict:
                 e, u = (_lookup(rows, name, sch, bpp, loss) for sch in SCHEMES)
                 if e and u and e.get("runs") and u.get("runs"):
                     total_scheme += 1
+                    se = math.hypot(
+                        e["std_db"] / math.sqrt(e["runs"]), u["std_db"] / math.sqrt(u["runs"])
+                    )
+                    if u["mean_db"] >= e["mean_db"] - 2 * se:
+                        uep_within_2se.append([name, bpp, loss])
                     if u["mean_db"] >= e["mean_db"]:
                         uep_ge.append([name, bpp, loss])
                     else:
@@ -673,6 +772,19 @@ def _findings(rows, budgets, losses) -> dict:
     return {
         "sgi_above_gi_cells": f"{len(sgi_above)}/{total_codec}",
         "uep_at_least_eep_cells": f"{len(uep_ge)}/{total_scheme}",
+        "uep_at_least_eep_within_2se_cells": f"{len(uep_within_2se)}/{total_scheme}",
+        "layer1_lost_max": {
+            f"{name} {scheme}": max(
+                (
+                    r["layer1_lost"]
+                    for r in rows
+                    if r["codec"] == name and r["scheme"] == scheme and r.get("runs")
+                ),
+                default=None,
+            )
+            for name in ("SGI", "GI")
+            for scheme in SCHEMES
+        },
         "uep_below_eep": violations,
         "uep_drop_first_to_last_loss": drops,
     }
