@@ -17,6 +17,15 @@ their licence in ``static/`` (``GET /static/NAME`` serves only those files,
 offline).  The page loads the mesh again at each refinement and keeps the
 camera the user has turned to; without WebGL it hides the 3D view and the
 MJPEG image is the preview.
+Below them, a timeline of the stream: ``GET /timeline`` is JSON of the
+packets received, lost and recovered by FEC so far, sampled over time from
+the counters the caller hands :meth:`~PreviewServer.watch` (the client's
+``ClientSession.counters``) and kept in a :class:`PacketTimeline`, with the
+time of each refinement published; ``static/timeline.js`` draws it on a
+canvas.  The 3D view starts from the renders' view (``view``, azimuth and
+elevation in degrees, as ``sgi-client --view``), framed as
+:func:`sgi.render.fit_camera` frames them, so it matches the MJPEG image until
+it is turned.
 When the caller says the stream is :meth:`~PreviewServer.complete`, the page
 says so, swaps the stream for the final still (``/frame.jpg?n=N``), which it
 keeps showing after the server has gone, and stops polling;
@@ -43,8 +52,9 @@ is refused with 421.
 
 Usage::
 
-    preview = PreviewServer("127.0.0.1", 8080)
+    preview = PreviewServer("127.0.0.1", 8080, view=(30.0, 20.0))
     await preview.start()
+    preview.watch(session.counters)  # on the event loop; sampled until complete()
     preview.publish(png_bytes_or_rgb_array, info={"layers": 2})
     preview.publish_jpeg(jpeg, (width, height), {"layers": 3}, mesh="out/refine-02.glb")
     preview.complete()
@@ -64,9 +74,11 @@ import html
 import io
 import ipaddress
 import json
+import math
 import os
-from collections import Counter
-from collections.abc import Iterable
+import time
+from collections import Counter, deque
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from http import HTTPStatus
 from importlib import resources
@@ -78,6 +90,7 @@ import numpy as np
 from PIL import Image
 
 from sgi.errors import ConfigError
+from sgi.render import DEFAULT_VIEW, FILL, YFOV, view_direction
 
 #: Longest request line plus headers accepted, in bytes.
 MAX_REQUEST_HEAD = 8192
@@ -90,13 +103,109 @@ BOUNDARY = b"sgi-preview-frame-5f0c27e9b1d4"
 PART_SEPARATOR = b"\r\n--" + BOUNDARY + b"\r\nContent-Type: image/jpeg\r\n\r\n"
 #: Largest mesh the 3D view is sent, in bytes (a 512 x 512 geometry image's GLB is about 9 MB).
 MAX_MESH_BYTES = 64 * 1024 * 1024
+#: Samples a timeline keeps; beyond, every other older one is dropped (its shape stays).
+MAX_TIMELINE_SAMPLES = 2048
+#: Refinements a timeline keeps (the latest ones).
+MAX_TIMELINE_REFINEMENTS = 512
+#: Seconds between two samples of the watched counters.
+TIMELINE_INTERVAL = 0.05
+#: The counters a timeline samples, as ``ClientSession.counters()`` names them.
+TIMELINE_COUNTERS = ("packets_received", "packets_lost", "packets_recovered")
 #: The files ``GET /static/NAME`` serves (package data of sgi.client), and their types.
 STATIC_FILES = {
     "three.module.min.js": "text/javascript; charset=utf-8",
     "OrbitControls.js": "text/javascript; charset=utf-8",
     "viewer.js": "text/javascript; charset=utf-8",
+    "timeline.js": "text/javascript; charset=utf-8",
     "LICENSE.three": "text/plain; charset=utf-8",
 }
+
+
+class PacketTimeline:
+    """Packets received, lost and recovered over time, and when each refinement came.
+
+    Sans I/O: the caller hands it counts and times (seconds since the
+    request) and it keeps them, bounded.  A sample is kept only when a count
+    changed, so an idle stream adds nothing; past :data:`MAX_TIMELINE_SAMPLES`
+    every other older sample is dropped (the first and the latest stay, and
+    the counts only ever step up, so the curve keeps its shape).
+
+    Counts are cumulative: ``lost`` counts every packet missing from the
+    sequence so far, ``recovered`` those of them whose block the FEC rebuilt
+    whole anyway (``ClientSession.counters``'s meaning).
+    """
+
+    def __init__(
+        self,
+        max_samples: int = MAX_TIMELINE_SAMPLES,
+        max_refinements: int = MAX_TIMELINE_REFINEMENTS,
+    ) -> None:
+        if max_samples < 2:
+            raise ValueError(f"a timeline keeps at least 2 samples, not {max_samples}")
+        self.max_samples = max_samples
+        self.times: list[float] = []
+        self.counts: list[tuple[int, int, int]] = []
+        self.refinements: deque[dict[str, Any]] = deque(maxlen=max_refinements)
+        self.latest = 0.0  # the latest time seen, sample or not
+        self.end: float | None = None
+
+    def sample(self, seconds: float, counters: Mapping[str, int]) -> bool:
+        """Record ``counters`` (:data:`TIMELINE_COUNTERS`, missing ones 0) at ``seconds``.
+
+        Returns whether a sample was kept (False when no count changed).
+        """
+        counts = tuple(int(counters.get(name, 0)) for name in TIMELINE_COUNTERS)
+        seconds = max(float(seconds), self.latest)  # time never runs back
+        self.latest = seconds
+        if self.counts and counts == self.counts[-1]:
+            return False
+        self.times.append(seconds)
+        self.counts.append(counts)
+        if len(self.times) > self.max_samples:
+            # Thin the older ones: keep the first, every other one, and the latest.
+            keep = list(range(0, len(self.times) - 1, 2)) + [len(self.times) - 1]
+            self.times = [self.times[i] for i in keep]
+            self.counts = [self.counts[i] for i in keep]
+        return True
+
+    def refinement(self, seconds: float, frame: int, info: Any = None) -> None:
+        """Refinement ``frame`` shown at ``seconds``; ``info`` may say ``layers`` and ``final``."""
+        info = info if isinstance(info, Mapping) else {}
+        layers = info.get("layers")
+        self.refinements.append(
+            {
+                "frame": int(frame),
+                "seconds": float(seconds),
+                "layers": layers if isinstance(layers, int) else None,
+                "final": bool(info.get("final", False)),
+            }
+        )
+        self.latest = max(self.latest, float(seconds))
+
+    def finish(self, seconds: float, counters: Mapping[str, int] | None = None) -> None:
+        """The stream ended at ``seconds``, with these final ``counters`` if given."""
+        if counters is not None:
+            self.sample(seconds, counters)
+        self.latest = max(self.latest, float(seconds))
+        self.end = self.latest
+
+    def to_json(self) -> dict[str, Any]:
+        """``{"seconds", "end", "samples": {"seconds", "received", "lost", "recovered"},
+        "refinements": [{"frame", "seconds", "layers", "final"}]}``."""
+        received, lost, recovered = (
+            (list(c) for c in zip(*self.counts, strict=True)) if (self.counts) else ([], [], [])
+        )
+        return {
+            "seconds": round(self.latest, 4),
+            "end": None if self.end is None else round(self.end, 4),
+            "samples": {
+                "seconds": [round(t, 4) for t in self.times],
+                "received": received,
+                "lost": lost,
+                "recovered": recovered,
+            },
+            "refinements": [{**r, "seconds": round(r["seconds"], 4)} for r in self.refinements],
+        }
 
 
 def encode_jpeg(image: Any, quality: int = 85) -> tuple[bytes, tuple[int, int]]:
@@ -194,18 +303,24 @@ _PAGE = """<!doctype html>
 body {{ font: 14px sans-serif; margin: 1em; background: #222; color: #ddd; }}
 #views {{ display: flex; flex-wrap: wrap; gap: 1em; align-items: flex-start; }}
 img {{ display: block; max-width: 100%; background: #000; }}
+figure {{ margin: 0; }}
 #view3d {{ display: block; width: 480px; height: 360px; background: #333; cursor: grab; }}
+#timeline {{ display: block; width: 960px; max-width: 100%; height: 220px; background: #2a2a2a; }}
 #state {{ font-size: 18px; margin: 0.5em 0; }}
+.key {{ display: inline-block; width: 0.8em; height: 0.8em; margin: 0 0.3em 0 0.8em; }}
 </style>
 <script type="importmap">{{"imports": {{"three": "/static/three.module.min.js"}}}}</script>
+<script src="/static/timeline.js"></script>
 </head>
 <body><h1>{title}</h1>
+<p id="state">waiting for the first refinement</p>
 <div id="views">
 <img id="preview" alt="live preview">
-<figure><canvas id="view3d" width="480" height="360"></canvas>
+<figure><canvas id="view3d" width="480" height="360" data-camera="{camera}"></canvas>
 <figcaption id="view3d-state">3D view: waiting for a mesh</figcaption></figure>
 </div>
-<p id="state">waiting for the first refinement</p>
+<figure><canvas id="timeline" width="960" height="220"></canvas>
+<figcaption id="timeline-legend">packets: none yet</figcaption></figure>
 <pre id="status"></pre>
 <script>
 // The stream never ends: started after the load event, it does not keep the page loading.
@@ -240,14 +355,24 @@ async function loadMesh(number) {{
 }}
 function describe(status) {{
   const info = status.info || {{}};
-  const step = status.frame === null ? "" : "refinement " + status.frame +
-    (info.layers === undefined ? "" : ", " + info.layers + " layers") +
+  const layers = info.layers === undefined ? "" :
+    ", " + info.layers + (info.layers === 1 ? " layer" : " layers");
+  const step = status.frame === null ? "" : "refinement " + status.frame + layers +
     (info.seconds === undefined ? "" : " at " + info.seconds + " s");
   if (status.complete) {{
     return status.frame === null ? "stream ended: nothing decoded"
                                  : "stream complete: " + step + " (final)";
   }}
   return status.frame === null ? "waiting for the first refinement" : "streaming: " + step;
+}}
+// The timeline (static/timeline.js): what it drew last is window.sgiTimelineDrawn.
+async function updateTimeline() {{
+  const timeline = await (await fetch("/timeline", {{cache: "no-store"}})).json();
+  if (window.sgiTimeline) {{
+    const drawn = window.sgiTimeline.draw(document.getElementById("timeline"), timeline);
+    document.getElementById("timeline-legend").innerHTML = window.sgiTimeline.legend(drawn);
+    window.sgiTimelineDrawn = drawn;
+  }}
 }}
 async function poll() {{
   let complete = false;
@@ -256,6 +381,8 @@ async function poll() {{
     document.getElementById("state").textContent = describe(status);
     document.getElementById("status").textContent = JSON.stringify(status, null, 1);
     complete = status.complete;
+    // After the status: once it says complete, this timeline holds the final counts.
+    await updateTimeline();
     // The mesh first: fetching the final still may end the server's linger.
     await loadMesh(status.mesh);
     if (complete && status.frame !== null) {{
@@ -270,7 +397,7 @@ poll();
 <script type="module">
 import {{ startViewer }} from "/static/viewer.js";
 const canvas = document.getElementById("view3d");
-const viewer = startViewer(canvas);
+const viewer = startViewer(canvas, JSON.parse(canvas.dataset.camera));
 if (viewer === null) {{
   // No WebGL: the MJPEG image above is the preview.
   canvas.style.display = "none";
@@ -306,6 +433,8 @@ class PreviewServer:
         Seconds a viewer may take to accept one frame before it is dropped.
     allowed_hosts : names, besides IP literals, ``localhost`` and ``host``,
         that the ``Host`` header may give (e.g. the name a proxy serves it under).
+    view : (azimuth, elevation) in degrees the 3D view starts from (the
+        renders' view, :func:`sgi.render.view_direction`).
     """
 
     def __init__(
@@ -321,6 +450,7 @@ class PreviewServer:
         request_timeout: float = 5.0,
         send_timeout: float = 30.0,
         allowed_hosts: Iterable[str] = (),
+        view: tuple[float, float] = DEFAULT_VIEW,
     ) -> None:
         self.host, self.port = host, port
         self.title = title
@@ -331,6 +461,15 @@ class PreviewServer:
         self.allowed_hosts = {h.lower() for h in allowed_hosts} | {host.lower()}
         self.request_timeout = request_timeout
         self.send_timeout = send_timeout
+        self.view = (float(view[0]), float(view[1]))
+        direction = view_direction(*self.view)
+        if not np.all(np.isfinite(direction)):
+            raise ConfigError(f"the preview's view must be finite degrees, not {view}")
+        self._direction = [round(float(c), 6) for c in direction]
+        self.timeline = PacketTimeline()
+        self._origin = time.monotonic()
+        self._counters: Callable[[], Mapping[str, int]] | None = None
+        self._sampler: asyncio.Task | None = None
         self._server: asyncio.base_events.Server | None = None
         self._latest: _Frame | None = None
         self._mesh: _Mesh | None = None
@@ -370,6 +509,7 @@ class PreviewServer:
 
     async def close(self) -> None:
         """Stop listening and close every connection."""
+        self._stop_sampling()
         if self._server is not None:
             self._server.close()
         for viewer in list(self._viewers):
@@ -400,8 +540,50 @@ class PreviewServer:
         return self.publish_jpeg(jpeg, size, info)
 
     def complete(self) -> None:
-        """Say the stream has ended: the latest frame is the final one (pages say so)."""
+        """Say the stream has ended: the latest frame is the final one (pages say so).
+
+        The watched counters, if any, are sampled a last time and no more.
+        """
+        self._stop_sampling()
+        counters = self._counters() if self._counters is not None else None
+        self.timeline.finish(self._seconds(), counters)
         self._complete = True
+
+    def watch(
+        self,
+        counters: Callable[[], Mapping[str, int]],
+        interval: float = TIMELINE_INTERVAL,
+        origin: float | None = None,
+    ) -> None:
+        """Sample ``counters()`` every ``interval`` seconds into :attr:`timeline`, until complete.
+
+        Call it on the event loop's thread.  ``counters`` returns the
+        :data:`TIMELINE_COUNTERS` (``ClientSession.counters`` does); it is
+        called on the loop, so it must be quick.  ``origin`` is the
+        ``time.monotonic()`` the timeline counts from (default now: the
+        request's time, if called when it is made).
+        """
+        if not interval > 0:
+            raise ValueError(f"the sampling interval must be positive, not {interval}")
+        self._stop_sampling()
+        self._origin = time.monotonic() if origin is None else origin
+        self._counters = counters
+        self.timeline.sample(self._seconds(), counters())
+        self._sampler = asyncio.get_running_loop().create_task(self._sample_every(interval))
+
+    async def _sample_every(self, interval: float) -> None:
+        while True:
+            await asyncio.sleep(interval)
+            self.timeline.sample(self._seconds(), self._counters())
+
+    def _stop_sampling(self) -> None:
+        if self._sampler is not None:
+            self._sampler.cancel()
+            self._sampler = None
+
+    def _seconds(self) -> float:
+        """Seconds since the timeline's origin."""
+        return time.monotonic() - self._origin
 
     async def linger(self, seconds: float) -> bool:
         """Wait until a page has fetched the final still, or ``seconds``; whether one did.
@@ -442,6 +624,12 @@ class PreviewServer:
         if mesh is not None:
             self._mesh = _Mesh(self._frames, mesh)
         self._latest = _Frame(self._frames, jpeg, tuple(size), jpeg + PART_SEPARATOR, info)
+        # The caller's own time of the refinement (the client's, since its request) if it
+        # gives one, so the page's marks agree with what it says; else the time now.
+        seconds = info.get("seconds") if isinstance(info, Mapping) else None
+        if not (isinstance(seconds, int | float) and math.isfinite(seconds) and seconds >= 0):
+            seconds = self._seconds()
+        self.timeline.refinement(seconds, self._frames, info)
         for viewer in self._viewers:
             viewer.offer(self._latest)
         return self._frames
@@ -458,6 +646,16 @@ class PreviewServer:
             "mesh": None if self._mesh is None else self._mesh.number,
             "viewers": len(self._viewers),
             "complete": self._complete,
+            "view": list(self.view),
+        }
+
+    def _camera(self) -> dict[str, Any]:
+        """How the 3D view frames the first mesh: as :func:`sgi.render.fit_camera` does."""
+        return {
+            "direction": self._direction,
+            "up": [0.0, 1.0, 0.0],
+            "yfov_degrees": round(math.degrees(YFOV), 6),
+            "fill": FILL,
         }
 
     def buffered_bytes(self) -> int:
@@ -533,10 +731,17 @@ class PreviewServer:
         head_only = method == "HEAD"
         ok = HTTPStatus.OK
         if path in ("/", "/index.html"):
-            page = _PAGE.format(title=html.escape(self.title)).encode()
+            page = _PAGE.format(
+                title=html.escape(self.title),
+                camera=html.escape(json.dumps(self._camera())),
+            ).encode()
             await self._respond(writer, ok, page, "text/html; charset=utf-8", head_only)
         elif path == "/status":
             body = json.dumps(self.status(), default=str).encode()
+            await self._respond(writer, ok, body, "application/json", head_only)
+        elif path == "/timeline":
+            timeline = {**self.timeline.to_json(), "complete": self._complete}
+            body = json.dumps(timeline).encode()
             await self._respond(writer, ok, body, "application/json", head_only)
         elif path == "/frame.jpg" and self._latest is not None:
             latest, complete = self._latest, self._complete

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import html
 import io
 import json
 import shutil
@@ -487,11 +488,14 @@ CHROMEDRIVER = shutil.which("chromedriver")
 class BackgroundPreview:
     """A PreviewServer on its own event loop in a thread, for blocking browser calls."""
 
+    def __init__(self, **kwargs):
+        self.kwargs = kwargs
+
     def __enter__(self):
         self.loop = asyncio.new_event_loop()
         self.thread = threading.Thread(target=self.loop.run_forever, daemon=True)
         self.thread.start()
-        self.server = PreviewServer("127.0.0.1", 0)
+        self.server = PreviewServer("127.0.0.1", 0, **self.kwargs)
         self.call(self.server.start())
         return self
 
@@ -716,8 +720,12 @@ def test_without_webgl_the_page_keeps_the_mjpeg_image(browser_without_webgl, tmp
 
 @pytest.mark.slow
 @pytest.mark.timeout(180)
-def test_headless_chromium_turns_the_refinements_of_a_running_sgi_client(webgl_browser, tmp_path):
-    """The real thing: sgi-server streams Spot to sgi-client, whose preview Chromium watches."""
+def test_headless_chromium_watches_a_running_sgi_client_through_a_lossy_proxy(
+    webgl_browser, tmp_path
+):
+    """The real thing: sgi-server streams Spot through a 5 % lossy sgi-netem to sgi-client,
+    whose preview Chromium watches: each refinement is shown, the timeline's counts are the
+    client's own, and the 3D view, started from the client's --view, keeps the final mesh."""
     import signal
     import subprocess
     import sys
@@ -725,28 +733,42 @@ def test_headless_chromium_turns_the_refinements_of_a_running_sgi_client(webgl_b
     from conftest import SPOT
     from selenium.webdriver.support.ui import WebDriverWait
 
+    from sgi.render import view_direction
+
     driver = webgl_browser
+    view = (60.0, 25.0)
     models = tmp_path / "models"
     models.mkdir()
     shutil.copy(SPOT, models / "spot.ply")
     server = subprocess.Popen(
         [sys.executable, "-m", "sgi.server.cli", "--models", str(models), "--port", "0"]
         + ["--cache-dir", str(tmp_path / "cache"), "--res", "64", "64", "128", "--bpp", "2"]
-        + ["--tile-size", "32", "--split", "0.4", "0.3", "0.3", "--rate", "100kbit"],
+        + ["--tile-size", "32", "--split", "0.4", "0.3", "0.3", "--rate", "100kbit"]
+        + ["--block-packets", "8"],  # as sgi demo: each layer in blocks of its own
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
     )
-    client = None
+    netem = client = None
     try:
         line = server.stdout.readline()
         assert line, server.stderr.read()
         address = json.loads(line)["listening"]
+        netem = subprocess.Popen(
+            [sys.executable, "-m", "sgi.netem.cli", "--listen", "127.0.0.1:0"]
+            + ["--upstream", address, "--loss", "0.05", "--burst", "2", "--seed", "2"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        line = netem.stdout.readline()
+        assert line, netem.stderr.read()
+        proxy = json.loads(line)["listen"]
         out = tmp_path / "out"
         client = subprocess.Popen(
-            [sys.executable, "-m", "sgi.client.cli", "--server", address, "--model", "spot"]
+            [sys.executable, "-m", "sgi.client.cli", "--server", proxy, "--model", "spot"]
             + ["--out", str(out), "--deadline", "60s", "--preview-port", "0"]
-            + ["--preview-linger", "60s"],
+            + ["--preview-linger", "60s", "--view", "60,25"],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
@@ -757,12 +779,15 @@ def test_headless_chromium_turns_the_refinements_of_a_running_sgi_client(webgl_b
             assert lines[-1], "".join(lines)
         url = lines[-1].split()[-1]
         driver.get(url)
-        # Every caption the 3D view shows, as it shows it.
+        # Every state line and 3D caption the page shows, as it shows it.
         driver.execute_script(
-            "const caption = document.getElementById('view3d-state');"
-            "window.captions = [caption.textContent];"
-            "new MutationObserver(() => window.captions.push(caption.textContent))"
-            ".observe(caption, {childList: true, characterData: true, subtree: true});"
+            "window.seen = {};"
+            "for (const id of ['view3d-state', 'state']) {"
+            "  const element = document.getElementById(id);"
+            "  window.seen[id] = [element.textContent];"
+            "  new MutationObserver(() => window.seen[id].push(element.textContent))"
+            "  .observe(element, {childList: true, characterData: true, subtree: true});"
+            "}"
         )
         # The client's linger ends when the page has fetched the final still.
         stdout, stderr = client.communicate(timeout=120)
@@ -771,17 +796,212 @@ def test_headless_chromium_turns_the_refinements_of_a_running_sgi_client(webgl_b
         final = summary["refinements"]
         state = driver.find_element("id", "state")
         WebDriverWait(driver, 30).until(lambda d: "stream complete" in state.text)
+        legend = driver.find_element("id", "timeline-legend")
+        WebDriverWait(driver, 30).until(lambda d: legend.text.startswith("packets in"))
+        drawn = driver.execute_script("return window.sgiTimelineDrawn")
+        colors = driver.execute_script("return window.sgiTimeline.COLORS")
+        timeline = canvas_pixels(driver.find_element("id", "timeline"))
         canvas = driver.find_element("id", "view3d")
-        drawn = drawn_fraction(canvas_pixels(canvas))
-        captions = driver.execute_script("return window.captions")
+        drawn_3d = drawn_fraction(canvas_pixels(canvas))
+        where = driver.execute_script("return window.sgiViewer.view()")
+        seen = driver.execute_script("return window.seen")
     finally:
-        for process in (client, server):
+        for process in (client, netem, server):
             if process is not None and process.poll() is None:
                 process.send_signal(signal.SIGINT)
                 process.communicate(timeout=30)
-    print(f"{final} refinements; captions {captions}; drawn {drawn:.3f}")
-    assert final >= 2 and summary["complete"]
-    # The server has gone; the page keeps the final refinement in 3D, drawn.
-    assert f"3D view: refinement {final} " in captions[-1]
+    progress = [json.loads(x) for x in (out / "progress.jsonl").read_text().splitlines()]
+    print(f"{final} refinements; seen {seen}; timeline {drawn}; 3D drawn {drawn_3d:.3f}")
+    assert final >= 2 and summary["complete"] and len(progress) == final
+    # Each refinement was on the page, in order, with its layers.
+    states = [text for text in seen["state"] if "refinement" in text]
+    for record in progress:
+        layers = record["layers_complete"]
+        shown = f"refinement {record['index']}, {layers} layer{'s' if layers > 1 else ''}"
+        assert any(shown in text for text in states), (shown, states)
+    # The timeline drew the client's own final counts and a mark per refinement.
+    counts = (summary["packets_received"], summary["packets_lost"], summary["packets_recovered"])
+    assert (drawn["received"], drawn["lost"], drawn["recovered"]) == counts
+    assert summary["packets_lost"] > 0  # the proxy's loss is on the page
+    assert drawn["refinements"] == final and drawn["complete"] is True
+    assert drawn["marks"] == sorted(drawn["marks"])
+    assert color_share(timeline, colors["received"], 30) > 0.0005
+    assert color_share(timeline, colors["lost"], 30) > 0.0001  # a short line, few packets
+    # The server has gone; the page keeps the final refinement in 3D, drawn from --view.
+    assert f"3D view: refinement {final} " in seen["view3d-state"][-1]
     assert f"refinement {final}" in state.text and "(final)" in state.text
-    assert 0.1 < drawn < 0.9
+    assert 0.1 < drawn_3d < 0.9
+    assert np.allclose(where["direction"], view_direction(*view), atol=1e-6)
+
+
+# ---------------------------------------------------------------- the packet timeline
+
+
+def test_the_timeline_keeps_changes_only_and_thins_old_samples_keeping_the_curve():
+    from sgi.client.preview import PacketTimeline
+
+    timeline = PacketTimeline(max_samples=8)
+    counts = {"packets_received": 0, "packets_lost": 0, "packets_recovered": 0}
+    assert timeline.sample(0.0, counts) is True
+    assert timeline.sample(0.1, counts) is False  # nothing changed: nothing kept
+    truth = []
+    for k in range(1, 40):
+        counts = {"packets_received": 3 * k, "packets_lost": k // 4, "packets_recovered": k // 8}
+        assert timeline.sample(0.1 * k, counts) is True
+        truth.append((0.1 * k, (3 * k, k // 4, k // 8)))
+    assert timeline.sample(1.0, counts) is False  # a time in the past is taken as now
+    assert timeline.latest == pytest.approx(3.9)
+    assert 2 <= len(timeline.times) <= 8
+    # The first sample and the latest stay; what is kept is what was given, in order.
+    assert timeline.times[0] == 0.0 and timeline.counts[-1] == (117, 9, 4)
+    assert timeline.times == sorted(timeline.times)
+    given = dict(truth)
+    for t, c in zip(timeline.times[1:], timeline.counts[1:], strict=True):
+        assert given[t] == c
+    timeline.refinement(1.25, 1, {"layers": 1, "final": False, "seconds": 1.25})
+    timeline.refinement(4.5, 2, {"layers": "3"})  # a layer count that is not a number: none
+    timeline.finish(5.0, {"packets_received": 120, "packets_lost": 9, "packets_recovered": 4})
+    data = json.loads(json.dumps(timeline.to_json()))
+    assert data["end"] == 5.0 and data["seconds"] == 5.0
+    assert data["samples"]["received"][-1] == 120 and data["samples"]["seconds"][-1] == 5.0
+    assert len(data["samples"]["seconds"]) == len(data["samples"]["lost"]) <= 8
+    assert data["refinements"] == [
+        {"frame": 1, "seconds": 1.25, "layers": 1, "final": False},
+        {"frame": 2, "seconds": 4.5, "layers": None, "final": False},
+    ]
+    with pytest.raises(ValueError):
+        PacketTimeline(max_samples=1)
+
+
+def test_the_preview_samples_the_watched_counters_until_complete():
+    counts = {"packets_received": 0, "packets_lost": 0, "packets_recovered": 0}
+
+    async def scenario():
+        server = await started(view=(120.0, -10.0))
+        try:
+            empty = json.loads((await request(server, get("/timeline")))[2])
+            server.watch(lambda: dict(counts), interval=0.01)
+            for k in range(1, 6):
+                counts["packets_received"] = 10 * k
+                counts["packets_lost"] = k // 2
+                await asyncio.sleep(0.05)
+            server.publish(picture(RED), info={"refinement": 1, "layers": 2, "seconds": 0.2})
+            server.publish(picture(BLUE))  # no time given: the time it was published
+            counts.update(packets_received=77, packets_lost=5, packets_recovered=2)
+            server.complete()
+            counts["packets_received"] = 1000  # after the end: never sampled
+            await asyncio.sleep(0.05)
+            timeline = json.loads((await request(server, get("/timeline")))[2])
+            status = json.loads((await request(server, get("/status")))[2])
+            page = (await request(server, get("/")))[2]
+            return empty, timeline, status, page
+        finally:
+            await server.close()
+
+    empty, timeline, status, page = asyncio.run(scenario())
+    assert empty["samples"]["seconds"] == [] and empty["refinements"] == []
+    assert empty["complete"] is False and empty["end"] is None
+    samples = timeline["samples"]
+    assert timeline["complete"] is True and timeline["end"] == samples["seconds"][-1]
+    assert (samples["received"][-1], samples["lost"][-1], samples["recovered"][-1]) == (77, 5, 2)
+    # Every count stepped through on the way was sampled, in order.
+    assert samples["received"] == sorted(samples["received"])
+    assert {10, 20, 30, 40, 50} <= set(samples["received"])
+    first, second = timeline["refinements"]
+    assert first == {"frame": 1, "seconds": 0.2, "layers": 2, "final": False}
+    assert second["frame"] == 2 and 0.2 < second["seconds"] <= timeline["end"]
+    # The page frames the 3D view from the view it was given, as the renders do.
+    from sgi.render import view_direction
+
+    assert status["view"] == [120.0, -10.0]
+    camera = json.loads(html.unescape(page.split(b'data-camera="')[1].split(b'"')[0].decode()))
+    assert np.allclose(camera["direction"], view_direction(120.0, -10.0), atol=1e-6)
+    assert camera["fill"] == 0.9 and camera["yfov_degrees"] == pytest.approx(30.0)
+    assert b'<canvas id="timeline"' in page and b'src="/static/timeline.js"' in page
+
+
+def color_share(pixels: np.ndarray, color: str, tolerance: int = 40) -> float:
+    """Share of ``(h, w, 3)`` pixels within ``tolerance`` of a ``#rrggbb`` colour."""
+    rgb = np.array([int(color[k : k + 2], 16) for k in (1, 3, 5)])
+    return float((np.abs(pixels - rgb).max(axis=2) <= tolerance).mean())
+
+
+def render_silhouette(vertices, faces, view, size=(480, 360)) -> np.ndarray:
+    """``(h, w) bool``: where sgi.render draws the mesh (black on its white background)."""
+    from sgi.render import render_mesh, view_direction
+
+    black = np.zeros((len(vertices), 3), np.uint8)
+    pixels = render_mesh(
+        vertices, faces, size, vertex_colors=black, view_direction=view_direction(*view)
+    )
+    return pixels.astype(int).sum(axis=2) < 600
+
+
+@pytest.mark.timeout(120)
+def test_headless_chromium_draws_the_timeline_and_frames_the_3d_view_as_the_renders(
+    webgl_browser, tmp_path
+):
+    """The timeline shows the counts watched and a mark per refinement; the 3D view starts
+    where the renders look from (a view that is not the default), framed as they are."""
+    import trimesh
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    from sgi.render import view_direction
+
+    driver = webgl_browser
+    view = (-70.0, 35.0)
+    spot_glb(tmp_path / "refine-01.glb")
+    mesh = trimesh.load(tmp_path / "refine-01.glb", force="mesh", process=False)
+    jpeg, size = encode_jpeg(picture(RED))
+    counts = {"packets_received": 0, "packets_lost": 0, "packets_recovered": 0}
+    with BackgroundPreview(view=view) as preview:
+
+        async def watch():
+            preview.server.watch(lambda: dict(counts), interval=0.02)
+
+        async def publish(number):
+            info = {"refinement": number, "layers": number}  # marked when published
+            return preview.server.publish_jpeg(jpeg, size, info, tmp_path / "refine-01.glb")
+
+        async def complete():
+            preview.server.complete()
+
+        driver.get(preview.server.url)
+        preview.call(watch())
+        for k in range(1, 31):
+            counts["packets_received"] = 2 * k
+            counts["packets_lost"] = k // 6
+            counts["packets_recovered"] = k // 15
+            if k in (10, 20):
+                preview.call(publish(k // 10))
+            threading.Event().wait(0.02)
+        preview.call(publish(3))
+        preview.call(complete())
+        legend = driver.find_element("id", "timeline-legend")
+        WebDriverWait(driver, 30).until(lambda d: legend.text.startswith("packets in"))
+        drawn = driver.execute_script("return window.sgiTimelineDrawn")
+        colors = driver.execute_script("return window.sgiTimeline.COLORS")
+        timeline = canvas_pixels(driver.find_element("id", "timeline"))
+        caption = driver.find_element("id", "view3d-state")
+        WebDriverWait(driver, 30).until(lambda d: "3D view: refinement 3" in caption.text)
+        where = driver.execute_script("return window.sgiViewer.view()")
+        view3d = canvas_pixels(driver.find_element("id", "view3d"))
+    print(f"drawn {drawn}; legend {legend.text!r}")
+    assert (drawn["received"], drawn["lost"], drawn["recovered"]) == (60, 5, 2)
+    assert drawn["refinements"] == 3 and drawn["complete"] is True
+    assert "60 received" in legend.text and "5 lost" in legend.text and "2 of them" in legend.text
+    marks = drawn["marks"]
+    assert marks == sorted(marks) and marks[0] < marks[1] < marks[2]
+    # Each series is on the canvas in its colour.
+    for name in ("received", "lost", "recovered", "refinement"):
+        assert color_share(timeline, colors[name], 30) > 0.0005, name
+    # The 3D view looks from the renders' direction, and frames Spot as sgi.render does.
+    assert np.allclose(where["direction"], view_direction(*view), atol=1e-6)
+    drawn_3d = np.abs(view3d - BACKGROUND_3D).max(axis=2) > 24
+    rendered = render_silhouette(np.asarray(mesh.vertices), np.asarray(mesh.faces), view)
+    overlap = (drawn_3d & rendered).sum() / (drawn_3d | rendered).sum()
+    print(
+        f"3D view {drawn_3d.mean():.3f} of the canvas, render {rendered.mean():.3f}, "
+        f"IoU {overlap:.3f}"
+    )
+    assert overlap > 0.9, overlap

@@ -1,10 +1,14 @@
 // The preview's 3D view: the latest refinement's GLB in three.js, turned with OrbitControls.
 //
-// startViewer(canvas) returns null when the browser has no WebGL (the page then
-// keeps only the MJPEG image), else {show(buffer)}: show() replaces the mesh by
-// the GLB in an ArrayBuffer, keeping the camera the user has chosen (the camera is
-// fitted to the first mesh only).  parseGlb reads the GLB the client writes (one
-// mesh, one triangle primitive, tightly packed POSITION and indices).
+// startViewer(canvas, framing) returns null when the browser has no WebGL (the page
+// then keeps only the MJPEG image), else {show(buffer), view()}: show() replaces the
+// mesh by the GLB in an ArrayBuffer, keeping the camera the user has chosen (the
+// camera is fitted to the first mesh only); view() is where the camera is (position,
+// target, direction from the target).  framing is {direction, up, yfov_degrees, fill},
+// as the preview page gives it: the renders' view (sgi-client --view), so the first
+// picture is framed as sgi.render.fit_camera frames the MJPEG image.  parseGlb reads
+// the GLB the client writes (one mesh, one triangle primitive, tightly packed
+// POSITION and indices).
 import * as THREE from "three";
 import { OrbitControls } from "/static/OrbitControls.js";
 
@@ -13,13 +17,18 @@ const CHUNK_JSON = 0x4e4f534a;
 const CHUNK_BIN = 0x004e4942;
 const COMPONENTS = { SCALAR: 1, VEC2: 2, VEC3: 3, VEC4: 4 };
 const ARRAYS = { 5121: Uint8Array, 5123: Uint16Array, 5125: Uint32Array, 5126: Float32Array };
-// Direction from the model's centre to the camera: azimuth 30, elevation 20 degrees
-// (sgi.render's DEFAULT_VIEW, a three-quarter front view of a model facing -z).
-const VIEW = new THREE.Vector3(
-  Math.sin(Math.PI / 6) * Math.cos(Math.PI / 9),
-  Math.sin(Math.PI / 9),
-  -Math.cos(Math.PI / 6) * Math.cos(Math.PI / 9),
-);
+// Without a camera from the page: azimuth 30, elevation 20 degrees (sgi.render's
+// DEFAULT_VIEW, a three-quarter front view of a model facing -z), as the renders.
+const DEFAULT_CAMERA = {
+  direction: [
+    Math.sin(Math.PI / 6) * Math.cos(Math.PI / 9),
+    Math.sin(Math.PI / 9),
+    -Math.cos(Math.PI / 6) * Math.cos(Math.PI / 9),
+  ],
+  up: [0, 1, 0],
+  yfov_degrees: 30,
+  fill: 0.9,
+};
 
 export function parseGlb(buffer) {
   const view = new DataView(buffer);
@@ -72,7 +81,51 @@ export function parseGlb(buffer) {
   return geometry;
 }
 
-export function startViewer(canvas) {
+// Camera position and orbit target that frame `positions` (a flat xyz array) seen from
+// `direction`: sgi.render.fit_camera's rule.  The camera aims at the middle of the
+// model's extent across the view and backs off until every vertex projects within
+// `fill` of the frame's half-extents; it orbits about the middle of the depth too.
+export function fitCamera(positions, camera, aspect) {
+  const z = new THREE.Vector3(...camera.direction).normalize();
+  const up = new THREE.Vector3(...camera.up);
+  const x = new THREE.Vector3().crossVectors(up, z);
+  if (x.length() < 1e-8) x.crossVectors(new THREE.Vector3(1, 0, 0), z);
+  x.normalize();
+  const y = new THREE.Vector3().crossVectors(z, x);
+  const low = [Infinity, Infinity, Infinity];
+  const high = [-Infinity, -Infinity, -Infinity];
+  const n = positions.length / 3;
+  const a = new Float64Array(n);
+  const b = new Float64Array(n);
+  const c = new Float64Array(n);
+  for (let i = 0; i < n; i++) {
+    const px = positions[3 * i];
+    const py = positions[3 * i + 1];
+    const pz = positions[3 * i + 2];
+    a[i] = px * x.x + py * x.y + pz * x.z;
+    b[i] = px * y.x + py * y.y + pz * y.z;
+    c[i] = px * z.x + py * z.y + pz * z.z;
+    const values = [a[i], b[i], c[i]];
+    for (let k = 0; k < 3; k++) {
+      low[k] = Math.min(low[k], values[k]);
+      high[k] = Math.max(high[k], values[k]);
+    }
+  }
+  const mid = [0, 1, 2].map((k) => (low[k] + high[k]) / 2);
+  const tanY = camera.fill * Math.tan(THREE.MathUtils.degToRad(camera.yfov_degrees) / 2);
+  const tanX = tanY * aspect;
+  let distance = 0;
+  for (let i = 0; i < n; i++) {
+    const reach = Math.max(Math.abs(a[i] - mid[0]) / tanX, Math.abs(b[i] - mid[1]) / tanY);
+    distance = Math.max(distance, c[i] + reach);
+  }
+  const centre = new THREE.Vector3().addScaledVector(x, mid[0]).addScaledVector(y, mid[1]);
+  const position = centre.clone().addScaledVector(z, distance);
+  const target = centre.clone().addScaledVector(z, mid[2]);
+  return { position, target, depth: distance - mid[2] };
+}
+
+export function startViewer(canvas, framing = DEFAULT_CAMERA) {
   let renderer;
   try {
     renderer = new THREE.WebGLRenderer({ canvas, antialias: true });
@@ -82,7 +135,9 @@ export function startViewer(canvas) {
   renderer.setPixelRatio(window.devicePixelRatio || 1);
   renderer.setClearColor(0x333333);
   const scene = new THREE.Scene();
-  const camera = new THREE.PerspectiveCamera(30, 1, 0.01, 100);
+  const view = { ...DEFAULT_CAMERA, ...(framing || {}) };
+  const camera = new THREE.PerspectiveCamera(view.yfov_degrees, 1, 0.01, 100);
+  camera.up.set(...view.up); // before OrbitControls, which orbits about it
   scene.add(camera);
   scene.add(new THREE.HemisphereLight(0xffffff, 0x444444, 1.2));
   const key = new THREE.DirectionalLight(0xffffff, 1.6);
@@ -98,25 +153,29 @@ export function startViewer(canvas) {
   controls.enableDamping = false;
   let mesh = null;
 
-  function draw() {
-    const width = canvas.clientWidth;
-    const height = canvas.clientHeight;
+  function resize() {
+    const width = canvas.clientWidth || canvas.width;
+    const height = canvas.clientHeight || canvas.height;
     if (canvas.width !== Math.round(width * renderer.getPixelRatio())) {
       renderer.setSize(width, height, false);
-      camera.aspect = width / Math.max(height, 1);
-      camera.updateProjectionMatrix();
     }
+    camera.aspect = width / Math.max(height, 1);
+    camera.updateProjectionMatrix();
+  }
+
+  function draw() {
+    resize();
     renderer.render(scene, camera);
   }
   controls.addEventListener("change", draw);
 
-  function fit(sphere) {
-    const fov = THREE.MathUtils.degToRad(camera.fov);
-    const distance = sphere.radius / Math.sin(fov / 2) / 0.9;
-    camera.near = distance / 100;
-    camera.far = distance * 100;
-    camera.position.copy(sphere.center).addScaledVector(VIEW, distance);
-    controls.target.copy(sphere.center);
+  function fit(geometry) {
+    resize();
+    const framed = fitCamera(geometry.getAttribute("position").array, view, camera.aspect);
+    camera.near = Math.max(framed.depth / 100, 1e-6);
+    camera.far = framed.depth * 100;
+    camera.position.copy(framed.position);
+    controls.target.copy(framed.target);
     camera.updateProjectionMatrix();
     controls.update();
   }
@@ -131,11 +190,20 @@ export function startViewer(canvas) {
       mesh.geometry.dispose();
       mesh.geometry = geometry;
     }
-    if (first) fit(geometry.boundingSphere);
+    if (first) fit(geometry);
     draw();
+  }
+
+  function where() {
+    const direction = camera.position.clone().sub(controls.target).normalize();
+    return {
+      position: camera.position.toArray(),
+      target: controls.target.toArray(),
+      direction: direction.toArray(),
+    };
   }
 
   window.addEventListener("resize", draw);
   draw();
-  return { show };
+  return { show, view: where };
 }
