@@ -371,7 +371,7 @@ async def run(args) -> int:
     if args.preview_port is not None:
         from sgi.client.preview import PreviewServer
 
-        preview = PreviewServer(args.preview_host, args.preview_port)
+        preview = PreviewServer(args.preview_host, args.preview_port, view=args.view)
         await preview.start()
         log(f"preview on http://{args.preview_host}:{preview.address[1]}/")
     startup = 0.0
@@ -402,6 +402,8 @@ async def run(args) -> int:
         deadline=args.deadline,
         repair=not args.no_repair,
     )
+    if preview is not None:
+        preview.watch(session.counters, origin=request_time)  # the page's packet timeline
     client = StreamClient(session, make_writer, preview, log)
     try:
         summary = await client.run(args.server)
