@@ -35,8 +35,10 @@ def test_target_parses_or_raises_the_project_error(name, tmp_path):
     assert (result["crashes"], result["hangs"], result["over_memory"]) == (0, 0, 0)
     assert result["inputs"] == inputs
     assert result["peak_rss_mb"] < 256
-    # The mutants reach the parser's insides: some are refused, some accepted.
-    assert 0 < result["rejected"] < inputs
+    # The mutants reach the parser's insides: some are refused, some accepted
+    # (a session target refuses by counting, never by raising).
+    assert result["rejected"] < inputs
+    assert (result["rejected"] == 0) if target.strict else (result["rejected"] > 0)
 
 
 @pytest.mark.parametrize("name", sorted(TARGETS))

@@ -27,7 +27,14 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fuzz.targets import CONTEXT, CORPUS, TARGETS, frame_payload, units_input  # noqa: E402
+from fuzz.targets import (  # noqa: E402
+    CONTEXT,
+    CORPUS,
+    TARGETS,
+    frame_payload,
+    records_input,
+    units_input,
+)
 
 _TYPE_TARGETS = {
     1: "request",
@@ -128,7 +135,8 @@ def main(argv=None) -> int:
     (CONTEXT / "units.bin").write_bytes(b"".join(u.data for u in model.units))
 
     by_type: dict[int, list[bytes]] = defaultdict(list)
-    for d in capture_stream(model):
+    captured = capture_stream(model)
+    for d in captured:
         by_type[d[3]].append(d)
     whole = []
     for ptype, name in _TYPE_TARGETS.items():
@@ -138,6 +146,22 @@ def main(argv=None) -> int:
         _write(CORPUS / name, [frame_payload(d) for d in chosen])
         whole += chosen[:2]
     _write(CORPUS / "datagram", whole)
+
+    # The sessions: client 100's datagrams each way, in order, cut to fit 60 kB.
+    mine = [d for d in captured if int.from_bytes(d[6:14], "big") == 100]
+    down = [d for d in mine if d[3] in (2, 4, 5, 7, 8, 9)]
+    up = [d for d in mine if d[3] in (1, 3, 6, 7, 8)]
+    for name, seq in (("client_session", down), ("server_endpoint", up)):
+        seeds = []
+        for cut in (len(seq), 12, 4):
+            records, size = [], 0
+            for d in seq[:cut]:
+                if size + len(d) + 3 > 60_000:
+                    break
+                records.append((0, d))
+                size += len(d) + 3
+            seeds.append(records_input(records))
+        _write(CORPUS / name, seeds)
 
     _write(CORPUS / "manifest", [model.manifest])
     _write(CORPUS / "container", [sgi_bytes])

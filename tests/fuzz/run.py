@@ -100,9 +100,12 @@ def worker(args) -> int:
     signal.signal(signal.SIGALRM, signal.SIG_DFL)  # a hang ends the process, even inside C
     started = time.perf_counter()
     done, stopped = 0, None
+    deadline = started + args.max_seconds if args.max_seconds else None
     for i, data in enumerate(generate(corpus, args.seed, args.inputs, target.extra)):
         if i < args.start:
             continue
+        if deadline is not None and time.perf_counter() > deadline:
+            break
         if state is not None:
             _STATE.pack_into(state, 0, i, counts["crashes"], counts["rejected"], counts["warnings"])
         signal.setitimer(signal.ITIMER_REAL, args.time_limit)
@@ -212,6 +215,7 @@ def run_target(
     engine: str = "mutate",
     nice: int = 0,
     timeout: float | None = None,
+    max_seconds: float | None = None,
 ) -> dict:
     """Fuzz ``target`` with ``inputs`` inputs in worker processes; the JSON line as a dict.
 
@@ -234,6 +238,8 @@ def run_target(
             cmd += ["--time-limit", str(time_limit), "--rss-limit-mb", str(rss_limit_mb)]
             if failures is not None:
                 cmd += ["--failures", str(failures)]
+            if max_seconds is not None:
+                cmd += ["--max-seconds", str(max(1.0, max_seconds - seconds))]
             if nice:
                 cmd = ["nice", "-n", str(nice), *cmd]  # nice execs: the same process
             env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
@@ -263,7 +269,7 @@ def run_target(
                     total["over_memory"] += 1
                     start = result["failures"][-1]["index"] + 1
                 elif proc.returncode == 0:
-                    break
+                    break  # all inputs, or out of time
                 else:
                     raise RuntimeError(f"fuzz worker failed ({proc.returncode}): {stderr[-2000:]}")
             elif proc.returncode == -signal.SIGALRM:
@@ -287,6 +293,7 @@ def run_target(
         "target": target,
         "engine": "mutate",
         "seed": seed,
+        "inputs_requested": inputs,
         **total,
         "peak_rss_mb": peak,
         "baseline_rss_mb": baseline,
@@ -375,6 +382,9 @@ def main(argv=None) -> int:
     parser.add_argument("--rss-limit-mb", type=float, default=256.0)
     parser.add_argument("--failures", help="folder for crashing, hanging, over-memory inputs")
     parser.add_argument("--nice", type=int, default=0)
+    parser.add_argument(
+        "--max-seconds", type=float, help="stop early after this long (the line says how many ran)"
+    )
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--start", type=int, default=0, help=argparse.SUPPRESS)
     parser.add_argument("--state", help=argparse.SUPPRESS)
@@ -396,6 +406,7 @@ def main(argv=None) -> int:
         failures,
         args.engine,
         args.nice,
+        max_seconds=args.max_seconds,
     )
     print(json.dumps(result), flush=True)
     return 0 if not (result["crashes"] or result["hangs"] or result["over_memory"]) else 1

@@ -24,6 +24,12 @@ Targets, and what their input is:
   :meth:`StreamableModel.from_container` (the server's load).
 * ``container_crc`` -- the same, with the header's and every section's CRC
   recomputed first, so that mutations reach the header and the codestreams.
+* ``client_session``, ``server_endpoint`` -- beyond the parsers, the session
+  state machines: the input is a sequence of datagrams (u8 flags, u16
+  length, bytes; unless a flag says otherwise each gets the session's
+  connection id and a valid CRC) fed to a client session, or to a server
+  endpoint serving Spot from two addresses, with their timers and sends
+  between them.  Stricter: nothing a peer sends may raise at all.
 * ``jp2k_units`` -- the JPEG 2000 codestreams as the client receives them:
   the real manifest of Spot, and the input as a presence bitmap (one bit a
   unit) followed by the units' bytes back to back (each unit as long as the
@@ -58,6 +64,8 @@ class Target:
     extra: tuple[Mutation, ...] = ()
     #: Expected cost class: "fast" (microseconds an input) or "decode" (a JPEG 2000 decode).
     cost: str = "fast"
+    #: True for the session targets, which may not raise even an SGIError.
+    strict: bool = False
 
     @property
     def corpus_dir(self) -> Path:
@@ -250,6 +258,106 @@ def jp2k_units(data: bytes) -> None:
     decode_units(m, units)
 
 
+# --------------------------------------------------------------------------- sessions
+
+
+def datagram_records(data: bytes) -> list[tuple[int, bytes]]:
+    """``[(flags, datagram), ...]`` of a session target's input: u8 flags, u16 length, bytes."""
+    out, at = [], 0
+    while at + 3 <= len(data):
+        flags, length = data[at], int.from_bytes(data[at + 1 : at + 3], "big")
+        out.append((flags, data[at + 3 : at + 3 + length]))
+        at += 3 + length
+    return out
+
+
+def records_input(records: list[tuple[int, bytes]]) -> bytes:
+    """The inverse of :func:`datagram_records`."""
+    return b"".join(bytes([f]) + len(d).to_bytes(2, "big") + d for f, d in records)
+
+
+def _fix_datagram(flags: int, datagram: bytes, cid: int) -> bytes:
+    """Unless ``flags`` says not to: the session's connection id and a valid CRC."""
+    if len(datagram) < 20:
+        return datagram
+    body = bytearray(datagram[:-4])
+    if not flags & 1:
+        body[6:14] = cid.to_bytes(8, "big")
+    if not flags & 2:
+        return bytes(body) + zlib.crc32(body).to_bytes(4, "big")
+    return bytes(body) + datagram[-4:]
+
+
+def _no_raise(what: str, call, *args) -> None:
+    from sgi.errors import SGIError
+
+    try:
+        call(*args)
+    except SGIError as exc:  # a session must count and drop, not raise
+        raise AssertionError(f"{what} raised {type(exc).__name__}: {exc}") from None
+
+
+def client_session(data: bytes) -> None:
+    """A client session fed the server's datagrams of the input; nothing may raise."""
+    from sgi.transport.session.client import ClientSession
+
+    session = ClientSession("spot", 0.0, connection_id=100, max_datagram=600, deadline=30.0)
+    session.datagrams_to_send(0.0)
+    now = 0.0
+    for flags, datagram in datagram_records(data):
+        now += 0.002 if flags & 4 else 0.05
+        _no_raise(
+            "receive_datagram",
+            session.receive_datagram,
+            _fix_datagram(flags, datagram, 100),
+            None,
+            now,
+        )
+        timer = session.get_timer()
+        if timer is not None and timer <= now:
+            _no_raise("handle_timer", session.handle_timer, now)
+        while session.next_event() is not None:
+            pass
+        session.datagrams_to_send(now)
+    _no_raise("handle_timer", session.handle_timer, now + 60.0)
+    session.datagrams_to_send(now + 60.0)
+
+
+@cache
+def _served_model():
+    from sgi.codec.container import Container
+    from sgi.transport.session.server import ServedModel, ServerConfig
+    from sgi.transport.streaming import StreamableModel
+
+    sgi = next(iter(sorted((CORPUS / "container").glob("seed-*.bin")))).read_bytes()
+    config = ServerConfig(rate=200_000, n_packets=8, max_datagram=600)
+    model = StreamableModel.from_container("spot", Container.parse(sgi))
+    return ServedModel(model, config), config
+
+
+def server_endpoint(data: bytes) -> None:
+    """The server endpoint fed a client's datagrams (from two addresses); nothing may raise."""
+    from sgi.transport.session.server import ServerEndpoint
+
+    served, config = _served_model()
+    endpoint = ServerEndpoint({"spot": served}, config, b"k" * 32)
+    now = 0.0
+    for flags, datagram in datagram_records(data):
+        now += 0.002 if flags & 4 else 0.05
+        address = ("10.0.0.1", 5000) if not flags & 8 else ("10.0.0.2", 5001)
+        fixed = _fix_datagram(flags, datagram, 100)
+        _no_raise("receive_datagram", endpoint.receive_datagram, fixed, address, now)
+        timer = endpoint.get_timer()
+        if timer is not None and timer <= now:
+            _no_raise("handle_timer", endpoint.handle_timer, now)
+        endpoint.compute_wanted_blocks()
+        endpoint.datagrams_to_send(now)
+        while endpoint.next_event() is not None:
+            pass
+    _no_raise("handle_timer", endpoint.handle_timer, now + 60.0)
+    endpoint.datagrams_to_send(now + 60.0)
+
+
 def _selftest(data: bytes) -> None:
     """A target with one bug of each kind, so the runner is shown to catch them."""
     import time
@@ -288,6 +396,8 @@ TARGETS: dict[str, Target] = {
         Target("container", container, cost="decode"),
         Target("container_crc", container_crc, (container_header_tree,), cost="decode"),
         Target("jp2k_units", jp2k_units, cost="decode"),
+        Target("client_session", client_session, cost="decode", strict=True),
+        Target("server_endpoint", server_endpoint, cost="decode", strict=True),
     )
 }
 #: Not a parser: the runner's own test (tests/test_fuzz.py).
