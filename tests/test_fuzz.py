@@ -54,6 +54,20 @@ def test_every_corpus_input_holds_the_invariant(name):
             pass
 
 
+KNOWN = [(name, p) for name, t in sorted(TARGETS.items()) for p in t.known()]
+
+
+@pytest.mark.xfail(
+    reason="open findings reported to the lead; rename known-* to regress-* once fixed"
+)
+@pytest.mark.parametrize(("name", "path"), KNOWN, ids=[f"{n}-{p.stem}" for n, p in KNOWN])
+def test_known_crashes_are_still_open(name, path):
+    try:
+        TARGETS[name].run(path.read_bytes())
+    except SGIError:
+        pass
+
+
 def test_the_seeds_are_accepted_and_the_corpus_is_small():
     for name, target in TARGETS.items():
         seeds = sorted(target.corpus_dir.glob("seed-*.bin"))

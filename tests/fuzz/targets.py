@@ -18,7 +18,8 @@ Targets, and what their input is:
 * ``manifest`` -- the reassembled manifest blob, through
   :meth:`sgi.transport.streaming.Manifest.parse` as the client calls it; a
   manifest that parses is then decoded, as the client would, with the real
-  units of Spot resized to what it declares (:func:`decode_units`).
+  units of Spot resized to what it declares (:func:`decode_units`): once
+  with every third tile-part missing (concealed), once with every unit.
 * ``container`` -- an ``.sgi`` file: :meth:`Container.parse`, then
   :func:`sgi.codec.model.decode_container` (``sgi decode``) and
   :meth:`StreamableModel.from_container` (the server's load).
@@ -72,8 +73,15 @@ class Target:
         return CORPUS / self.name
 
     def corpus(self) -> list[bytes]:
-        """The seed inputs, sorted by file name (seeds first, regressions after)."""
-        return [p.read_bytes() for p in sorted(self.corpus_dir.glob("*.bin"))]
+        """The seed inputs (``seed-*``, then ``regress-*``: inputs of crashes since fixed)."""
+        names = sorted(self.corpus_dir.glob("seed-*.bin")) + sorted(
+            self.corpus_dir.glob("regress-*.bin")
+        )
+        return [p.read_bytes() for p in names]
+
+    def known(self) -> list[Path]:
+        """Inputs of crashes found and reported but not fixed yet (``known-*``)."""
+        return sorted(self.corpus_dir.glob("known-*.bin"))
 
 
 # --------------------------------------------------------------------------- datagrams
@@ -137,6 +145,7 @@ _MANIFEST_UNIT_BYTES = 1 << 20
 def manifest(data: bytes) -> None:
     import numpy as np
 
+    from sgi.errors import SGIError
     from sgi.transport.streaming import Manifest, decode_units, layers_complete
 
     # As the client parses it (sgi.transport.session.client: 64 x its manifest cap).
@@ -151,6 +160,13 @@ def manifest(data: bytes) -> None:
         units[i] = (base + bytes(max(0, size - len(base))))[:size]
         total += size
     layers_complete(m, np.ones(m.n_units, dtype=bool))
+    # As a lossy stream leaves it (every third tile-part missing: the concealing
+    # path), and as a clean one does: each on its own, as a client meets either.
+    tiles = m.unit_tiles.tolist()
+    try:
+        decode_units(m, {i: u for i, u in units.items() if not (tiles[i] >= 0 and i % 3 == 0)})
+    except SGIError:
+        pass
     decode_units(m, units)
 
 
