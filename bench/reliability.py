@@ -86,8 +86,11 @@ def check_fuzz(inputs: int | None, nice: int) -> None:
 # --------------------------------------------------------------------------- declared sizes
 
 
-def declared_size_file(sgi: bytes, side: int) -> bytes:
-    """``sgi`` (a real file) with layer 1 declaring ``side x side`` in its header and its SIZ."""
+def declared_size_file(sgi: bytes, side: int, tile: int | None = None) -> bytes:
+    """``sgi`` (a real file) with layer 1 declaring ``side x side`` in its header and its SIZ.
+
+    ``tile`` also changes the SIZ's tile size (the tile-parts keep their indices).
+    """
     import struct
 
     from sgi.codec.container import Container
@@ -101,6 +104,8 @@ def declared_size_file(sgi: bytes, side: int) -> bytes:
     cs = bytearray(sections["layer1"])
     at = cs.index(b"\xff\x51")  # SIZ: marker, Lsiz, Rsiz, Xsiz, Ysiz, ...
     struct.pack_into(">II", cs, at + 6, side, side)
+    if tile is not None:
+        struct.pack_into(">II", cs, at + 22, tile, tile)  # after Xsiz, Ysiz, XOsiz, YOsiz
     sections["layer1"] = bytes(cs)
     return bytes(Container(header, sections, c.version))
 
@@ -110,9 +115,9 @@ def check_declared_size(sgi_path: Path) -> None:
 
     sgi = sgi_path.read_bytes()
     with tempfile.TemporaryDirectory() as scratch:
-        for side in (1024, 2048, 4096, 8192):
-            path = Path(scratch) / f"declared-{side}.sgi"
-            path.write_bytes(declared_size_file(sgi, side))
+        for side, tile in ((1024, None), (2048, None), (4096, None), (8192, None), (8192, 128)):
+            path = Path(scratch) / f"declared-{side}-{tile}.sgi"
+            path.write_bytes(declared_size_file(sgi, side, tile))
             rc, _, err, peak = run_measured(
                 sgi_command("decode", path, "-o", Path(scratch) / f"out-{side}.ply")
             )
@@ -120,6 +125,7 @@ def check_declared_size(sgi_path: Path) -> None:
                 {
                     "check": "declared_size",
                     "side": side,
+                    "tile": tile or "as encoded (32)",
                     "file_bytes": path.stat().st_size,
                     "exit": rc,
                     "message": err.strip().splitlines()[-1][:200] if err.strip() else "",
