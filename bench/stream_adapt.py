@@ -213,6 +213,10 @@ def main(argv=None) -> int:
                 "--tile-size",
                 "64",
                 "--quiet",
+                "--connectivity",
+                "raw",
+                "--budget-scope",
+                "layers",
             ],
             check=True,
         )

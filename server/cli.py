@@ -188,6 +188,8 @@ def model_files(directory: Path) -> list[Path]:
 
 def _encode_options(args) -> list[str]:
     options = ["--res", *args.res, "--bpp", str(args.bpp), "--tile-size", str(args.tile_size)]
+    # The file the streaming manifest reads (issue 14 made grid-only the encode default).
+    options += ["--connectivity", "raw", "--budget-scope", "layers"]
     if args.split is not None:
         options += ["--split", *map(str, args.split)]
     if getattr(args, "repair", False):

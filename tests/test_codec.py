@@ -264,6 +264,8 @@ def cli_model(spot, tmp_path_factory):
     out = tmp_path_factory.mktemp("cli")
     cache = tmp_path_factory.getbasetemp() / "issue4-harmonics"
     common = ("--tile-size", 64, "--split-steps", 4, "--json", "--quiet")
+    # The input's connectivity and order, the layers' budget (issue 14 changed the defaults).
+    common += ("--connectivity", "raw", "--budget-scope", "layers")
     sgi, sgi_json = _sgi(
         "encode", "-o", out / "m.sgi", "--res", 64, 64, 128, "--bpp", 0.8, *common, cache=cache
     )
@@ -476,6 +478,8 @@ def test_grid_only_commands_encode_decode_and_eval(tmp_path):
         "--bpp",
         1.0,
         "--grid-only",
+        "--budget-scope",
+        "layers",
         "--json",
         "--quiet",
     )

@@ -72,7 +72,7 @@ def _with_header(header_obj, payload=b"", version=FORMAT_VERSION, reserved=b"\0\
     ("make", "message"),
     [
         (lambda d: b"\x89PNG\r\n\x1a\n" + d[8:], "bad magic"),
-        (lambda d: d[:8] + bytes([3]) + d[9:], "version 3 is not supported"),
+        (lambda d: d[:8] + bytes([4]) + d[9:], "version 4 is not supported"),
         (lambda d: d[:8] + bytes([0]) + d[9:], "version 0 is not supported"),
         (lambda d: d[:9] + b"\0\0\1" + d[12:], "reserved"),
         (lambda d: d[:24] + bytes([d[24] ^ 1]) + d[25:], "header CRC"),
@@ -181,7 +181,7 @@ def test_read_container_names_the_file(tmp_path, sample):
 def test_version_2_round_trips_and_version_1_stays_the_default(sample):
     from sgi.codec.container import GRID_ONLY_VERSION, SUPPORTED_VERSIONS
 
-    assert FORMAT_VERSION == 1 and SUPPORTED_VERSIONS == (1, 2) and GRID_ONLY_VERSION == 2
+    assert FORMAT_VERSION == 1 and SUPPORTED_VERSIONS == (1, 2, 3) and GRID_ONLY_VERSION == 2
     v2 = Container(sample.header, sample.sections, version=2)
     data = bytes(v2)
     assert data[8] == 2 and bytes(sample)[8] == 1

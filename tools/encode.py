@@ -52,9 +52,12 @@ def register(sub) -> None:
             "Parameterize MESH, split its geometry into spectral layers by the tolerance rule "
             "(SGI_1 = M_1, SGI_i = M_i - M_{i-1}, SGI_l = M - M_{l-1}; the paper, section 3.3), "
             "resample each layer at its own resolution, quantize it to 16 bits per channel and "
-            "code it as one rate-controlled JPEG 2000 codestream. The budget (--bpp: bits of all "
-            "layers per pixel of the highest-resolution layer, or --bytes) is shared between "
-            "the layers by searching the split of least --objective (d_H by default). "
+            "code it as one rate-controlled JPEG 2000 codestream. The budget (--bpp: bits per "
+            "pixel of the highest-resolution layer, or --bytes) counts every byte of the file "
+            "(--budget-scope total, the default) or the layers alone (layers, the paper's bpp); "
+            "the layers' share is split between them by searching the split of least "
+            "--objective (d_H by default). The file holds the layers alone and decodes to the "
+            "grid mesh unless --connectivity keeps the input's mesh. "
             "With --gi, the conventional geometry image instead (one layer, no eigen-solve). "
             "Every encode is checked to be within 5% of its byte target and to decode at a "
             "plausible PSNR."
@@ -89,9 +92,20 @@ def register(sub) -> None:
     budget.add_argument(
         "--bpp",
         type=float,
-        help="bits of all layers per pixel of the highest-resolution layer (default 0.4)",
+        help="bits per pixel of the highest-resolution layer (default 0.4): of the whole file "
+        "with --budget-scope total, of the layer codestreams with --budget-scope layers",
     )
-    budget.add_argument("--bytes", type=int, help="byte budget of all layer codestreams")
+    budget.add_argument(
+        "--bytes", type=int, help="byte budget: the whole file, or the layers (--budget-scope)"
+    )
+    p.add_argument(
+        "--budget-scope",
+        choices=codec.BUDGET_SCOPES,
+        default="total",
+        help="what --bpp / --bytes count: total (default: every byte a decoder needs, the "
+        "container's prefix and header, side information and all layers) or layers (the "
+        "layer codestreams only, the paper's bpp)",
+    )
     p.add_argument(
         "--tile-size",
         type=int,
@@ -141,10 +155,32 @@ def register(sub) -> None:
         "reusing cached pairs; refused at once when over the memory bound) or a number",
     )
     p.add_argument(
+        "--connectivity",
+        nargs="?",
+        const="draco",
+        choices=codec.SIDE_CODINGS,
+        default=None,
+        metavar="CODING",
+        help="keep the input's connectivity: the file also carries its faces, every vertex's "
+        "image coordinates and the cut-disk values, and decodes to the input's mesh. draco (the "
+        "default CODING): Draco's edgebreaker and quantized, predicted image coordinates (a "
+        "compact version-3 file; decodes in Draco's vertex order); raw: zlib'd int32 faces and "
+        "32-bit coordinates in the input's vertex order (version 1, whole codestreams). Without "
+        "it the file holds only the layers and decodes to the grid mesh of the top layer's image",
+    )
+    p.add_argument(
+        "--uv-bits",
+        type=int,
+        choices=codec.UV_BITS,
+        metavar="B",
+        help="--connectivity draco: image-coordinate bits (default: the fewest of "
+        f"{codec.UV_BITS[0]}..{codec.UV_BITS[-1]} within {codec.UV_BITS_TOLERANCE:.0%} of the "
+        "32-bit lossless d_r)",
+    )
+    p.add_argument(
         "--grid-only",
         action="store_true",
-        help="write only the layers and their ranges (no faces, image coordinates or cut-disk "
-        "values): a smaller file that decodes to the grid mesh of the top layer's image",
+        help="the default now (a file of the layers alone); kept so older scripts run",
     )
     p.add_argument("--mass", choices=MASS_KINDS, default="barycentric", help="lumped mass matrix")
     add_cache_argument(p)
@@ -247,6 +283,10 @@ def _check_args(args) -> None:
         raise SGIError(f"--bytes must be positive, not {args.bytes}")
     if args.bpp is not None and not (math.isfinite(args.bpp) and args.bpp > 0):
         raise SGIError(f"--bpp must be positive and finite, not {args.bpp}")
+    if args.grid_only and args.connectivity is not None:
+        raise SGIError("--grid-only and --connectivity contradict each other")
+    if args.uv_bits is not None and args.connectivity != "draco":
+        raise SGIError("--uv-bits needs --connectivity draco")
 
 
 def run(args):
@@ -290,39 +330,56 @@ def run(args):
             raise
         raise SpectrumError(f"{exc} (--m-max; computed {basis.size})") from None
     stages["layers"] = time.perf_counter() - t
+    grid_only = args.connectivity is None
+    if args.connectivity == "draco":
+        t = time.perf_counter()
+        prepared = codec.compact_side(prepared, args.uv_bits)
+        stages["side_information"] = time.perf_counter() - t
+    compact = args.connectivity != "raw"
     target = codec.budget_bytes(
         prepared, bpp=None if args.bytes else (args.bpp or 0.4), nbytes=args.bytes
     )
     t = time.perf_counter()
     progress = Progress("jpeg 2000", enabled=not quiet)
-    encoded = codec.encode_model(
-        prepared,
-        target,
-        tile_size=args.tile_size or None,
-        split=args.split,
-        split_steps=args.split_steps,
-        progress=progress,
-        objective=args.objective,
-    )
+    options = {
+        "tile_size": args.tile_size or None,
+        "split": args.split,
+        "split_steps": args.split_steps,
+        "progress": progress,
+        "objective": args.objective,
+    }
+    if args.budget_scope == "total":
+        encoded = codec.encode_total(prepared, target, grid_only, compact, **options)
+    else:
+        encoded = codec.encode_model(prepared, target, **options)
+        encoded.budget = {"scope": "layers"}
     progress.done(f"{encoded.search.encodes} layer encodes, split {encoded.split}")
     stages["jpeg2000"] = time.perf_counter() - t
     t = time.perf_counter()
-    container = codec.to_container(encoded, grid_only=args.grid_only)
+    container = codec.to_container(encoded, grid_only=grid_only, compact=compact)
     data = bytes(container)
     write_atomic(out, data)
     stages["container"] = time.perf_counter() - t
     # What the decoder will produce is what the encoder measured: check it.
     decoded = codec.decode_container(Container.parse(data))
-    if args.grid_only:
+    if grid_only:
         # The grid mesh shares no connectivity with the input: d_r and d_H are
         # those of the layers decoded at the input's vertices, the surface
         # distance that of the grid mesh the file decodes to.
         figures = compare(mesh.unit_vertices, encoded.vertices, mesh.faces)
         figures.update(grid_surface_figures(mesh, decoded))
     else:
-        figures = compare(mesh.unit_vertices, decoded.vertices, mesh.faces)
+        figures = codec.evaluate(mesh, decoded)
     result = summary(args.mesh, str(out), encoded, len(data), figures)
-    result["grid_only"] = bool(args.grid_only)
+    # A compact file's layers lose COM and share main headers: its layer bytes.
+    result["codestream_bytes"] = encoded.layer_bytes
+    result["layer_bytes"] = decoded.layer_bytes
+    result["bpp"] = 8.0 * decoded.layer_bytes / prepared.top_pixels
+    result["side_info_bytes"] = len(data) - decoded.layer_bytes
+    result["grid_only"] = grid_only
+    result["connectivity"] = args.connectivity
+    result["format_version"] = container.version
+    result["bytes_by_part"] = file_breakdown(container)
     result["lowpass"] = lowpass_summary(method, basis)
     result["seconds"] = stages
     if not quiet:
@@ -390,7 +447,12 @@ def summary(mesh_name: str, path: str, encoded: codec.EncodedModel, file_bytes: 
         "size_error": encoded.layer_bytes / encoded.target_bytes - 1.0,
         "pixels": p.top_pixels,
         "bpp": encoded.bpp,
+        "budget_scope": (encoded.budget or {}).get("scope", "layers"),
+        "budget_bytes": (encoded.budget or {}).get("total_bytes", encoded.target_bytes),
         "file_bytes": file_bytes,
+        "total_bytes": file_bytes,
+        "bits_per_vertex": 8.0 * file_bytes / p.mesh.n_vertices,
+        "total_bpp": 8.0 * file_bytes / p.top_pixels,
         "side_info_bytes": file_bytes - encoded.layer_bytes,
         "split": encoded.split,
         "split_search": {
@@ -405,6 +467,21 @@ def summary(mesh_name: str, path: str, encoded: codec.EncodedModel, file_bytes: 
     }
 
 
+def file_breakdown(container: Container) -> dict:
+    """Bytes of a file by part: prefix and header, side sections, layer sections."""
+    sections = container.sections
+    layer_names = {f"layer{k + 1}" for k in range(len(container.header.get("layers", [])))}
+    side = sum(len(b) for n, b in sections.items() if n not in layer_names and n != "main_headers")
+    layers = sum(len(b) for n, b in sections.items() if n in layer_names)
+    total = len(bytes(container))
+    return {
+        "header": total - sum(len(b) for b in sections.values()),
+        "side_information": side,
+        "main_headers": len(sections.get("main_headers", b"")),
+        "layers": layers,
+    }
+
+
 def describe(result: dict) -> str:
     layers = ", ".join(
         f"{x['width']}x{x['height']}"
@@ -415,7 +492,9 @@ def describe(result: dict) -> str:
     return (
         f"{result['output']}: {result['kind'].upper()} [{layers}], {result['layer_bytes']} layer "
         f"bytes of {result['target_bytes']} ({result['bpp']:.3f} bpp, split "
-        f"{[round(s, 3) for s in result['split']]}), file {result['file_bytes']} bytes; "
+        f"{[round(s, 3) for s in result['split']]}), file {result['file_bytes']} bytes "
+        f"({result['total_bpp']:.3f} bpp, {result['bits_per_vertex']:.2f} bits per vertex; "
+        f"budget scope {result['budget_scope']}); "
         f"d_r {result['d_r']:.3e} ({result['psnr_db']:.2f} dB), d_H {result['d_H']:.3e} "
         f"({result['curvature_db']:.2f} dB)"
         + (

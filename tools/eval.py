@@ -21,7 +21,9 @@ def register(sub) -> None:
             "of the cotangent-Laplacian vectors) and 10 log10(1/d_H), with the layer bytes, the "
             "file bytes and bits per pixel (layer bits per pixel of the top layer). A grid-only "
             "file shares no connectivity with ORIGINAL: it gets the symmetric point-to-surface "
-            "RMS and Hausdorff distance of its grid mesh instead (20000 samples a side, seed 0)."
+            "RMS and Hausdorff distance of its grid mesh instead (20000 samples a side, seed 0). "
+            "Bytes: the file's total, its layers' and the rest (header and side information), "
+            "and bits per input vertex."
         ),
     )
     p.add_argument("original", metavar="ORIGINAL", help="the mesh the model was encoded from")
@@ -45,6 +47,8 @@ def run(args):
     budget = decoded.header.get("budget", {})
     pixels = budget.get("pixels") if isinstance(budget, dict) else None
     layer_bytes = decoded.layer_bytes
+    total = os.path.getsize(args.model)
+    per_pixel = isinstance(pixels, int) and pixels > 0
     result = {
         "original": args.original,
         "model": args.model,
@@ -53,22 +57,32 @@ def run(args):
         "layers_used": decoded.layers_used,
         **figures,
         "bytes": layer_bytes,
-        "file_bytes": os.path.getsize(args.model),
-        "bpp": 8.0 * layer_bytes / pixels if isinstance(pixels, int) and pixels > 0 else None,
+        "file_bytes": total,
+        "total_bytes": total,
+        "side_info_bytes": total - layer_bytes,
+        "bits_per_vertex": 8.0 * total / original.n_vertices,
+        "bpp": 8.0 * layer_bytes / pixels if per_pixel else None,
+        "total_bpp": 8.0 * total / pixels if per_pixel else None,
+        "vertex_order": decoded.vertex_order,
     }
     if not args.json and decoded.grid_only:
         print(
             f"{args.model}: grid-only; grid mesh to ORIGINAL point-to-surface RMS "
             f"{figures['p2s_rms']:.4e}, Hausdorff {figures['hausdorff']:.4e} (unit cube), "
-            f"{layer_bytes} layer bytes, {result['file_bytes']} file bytes",
+            f"{layer_bytes} layer bytes, {total} file bytes "
+            f"({result['bits_per_vertex']:.2f} bits per input vertex)",
             file=sys.stderr,
         )
     elif not args.json:
         print(
             f"{args.model}: d_r {figures['d_r']:.4e} (PSNR {figures['psnr_db']:.2f} dB), "
             f"d_H {figures['d_H']:.4e} ({figures['curvature_db']:.2f} dB), {layer_bytes} layer "
-            f"bytes, {result['file_bytes']} file bytes"
-            + (f", {result['bpp']:.3f} bpp" if result["bpp"] is not None else ""),
+            f"bytes, {total} file bytes ({result['bits_per_vertex']:.2f} bits per input vertex)"
+            + (
+                f", {result['bpp']:.3f} bpp of layers, {result['total_bpp']:.3f} in all"
+                if result["bpp"] is not None
+                else ""
+            ),
             file=sys.stderr,
         )
     return result

@@ -5,7 +5,7 @@ Layout (big-endian)::
     offset  size  field
     0       8     magic  b"\\x89SGI\\r\\n\\x1a\\n" (a high byte and line endings,
                   as PNG's, so a text-mode transfer is caught at once)
-    8       1     format version (1, or 2 for grid-only files)
+    8       1     format version (1; 2 for grid-only files; 3 for compact ones)
     9       3     reserved, zero
     12      4     header length H
     16      4     CRC-32 of the header
@@ -49,8 +49,12 @@ FORMAT_VERSION = 1
 #: Version 2 allows files that a version-1 reader could not decode: grid-only
 #: models (header ``"grid_only": true``) without the connectivity sections.
 GRID_ONLY_VERSION = 2
+#: Version 3: compact files (header ``"compact": true``): layer codestreams
+#: without COM and with their main headers in one shared section, and the
+#: original connectivity, where present, Draco-coded (header ``"side"``).
+COMPACT_VERSION = 3
 #: Versions this reader accepts.
-SUPPORTED_VERSIONS = (1, 2)
+SUPPORTED_VERSIONS = (1, 2, 3)
 _PREFIX = struct.Struct(">8sB3sIII")
 #: Refuse headers above this before unpacking them (a real one is a few kB).
 MAX_HEADER_BYTES = 1 << 24

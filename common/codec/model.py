@@ -45,14 +45,23 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Sequence
-from dataclasses import dataclass, field
+import zlib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from sgi.codec import jp2k
+from sgi.codec import connectivity, jp2k
 from sgi.codec.constants import JP2K_DEFAULT_TILE_SIZE, JP2K_RATE_TOLERANCE
-from sgi.codec.container import GRID_ONLY_VERSION, Container, header_get, pack_array, unpack_array
+from sgi.codec.container import (
+    COMPACT_VERSION,
+    GRID_ONLY_VERSION,
+    Container,
+    header_get,
+    pack_array,
+    unpack_array,
+)
+from sgi.codec.container import FORMAT_VERSION as FORMAT_VERSION_RAW
 from sgi.codec.geometry_image import grid_mesh, sample_bilinear
 from sgi.codec.layers import (
     QuantizedLayer,
@@ -91,6 +100,22 @@ _U_SCALE, _V_SCALE = 1 << 32, (1 << 32) - 1
 MAX_MESH_VERTICES = 1 << 21
 #: A layer's width and height at most: what ``sgi encode --res`` accepts.
 MAX_LAYER_SIDE = 8192
+#: How the original connectivity travels: "raw" (format version 1: zlib'd int32
+#: faces, 32-bit uv, in the input's vertex order) or "draco" (version 3, one
+#: Draco mesh, :mod:`sgi.codec.connectivity`; decodes in Draco's vertex order).
+SIDE_CODINGS = ("raw", "draco")
+#: Image-coordinate bits the "draco" coding tries (:func:`compact_side`): the
+#: fewest whose lossless reconstruction's d_r is within UV_BITS_TOLERANCE of the
+#: 32-bit one.  Measured on spot (GI 256, lossless d_r 6.742e-4 with 32-bit uv):
+#: 12 bits 7.03e-4 (6,222 B), 13 bits 6.80e-4 (7,280 B), 14 bits 6.761e-4
+#: (8,430 B), 16 bits 6.744e-4 (12,098 B).
+UV_BITS = tuple(range(10, 21))
+UV_BITS_TOLERANCE = 0.01
+#: The header's "param" keys a compact file keeps (the decoder's counts).
+COMPACT_PARAM_KEYS = ("cylinder_vertices", "removed_vertices")
+#: What a budget counts: "total" every byte of the file (prefix, header, side
+#: information, layers), "layers" the layer codestreams only (the paper's bpp).
+BUDGET_SCOPES = ("total", "layers")
 
 
 def quantize_uv(vertex_uv: np.ndarray) -> np.ndarray:
@@ -154,6 +179,23 @@ def reconstruct_vertices(
     return out, image
 
 
+@dataclass(frozen=True)
+class CompactSide:
+    """The "draco" side information of a prepared model.
+
+    ``data`` the Draco section (:func:`sgi.codec.connectivity.encode_side`),
+    ``bits`` its image-coordinate bits, ``order : (n,) int64`` Draco's vertex
+    order (``order[i]`` the input index of decoded vertex ``i``),
+    ``removed_rows : (r,) int64`` the input's cut-disk vertex rows of
+    ``removed_values`` in Draco order.
+    """
+
+    data: bytes
+    bits: int
+    order: np.ndarray
+    removed_rows: np.ndarray
+
+
 # --------------------------------------------------------------------------- #
 # Preparing the layers
 
@@ -175,6 +217,7 @@ class PreparedModel:
     resolutions: list[tuple[int, int]]
     quantized: list[QuantizedLayer]
     mass: str = "barycentric"
+    side: CompactSide | None = None  # None: the raw (version-1) side sections
 
     @property
     def top_pixels(self) -> int:
@@ -229,6 +272,48 @@ def prepare_model(
     )
 
 
+def compact_side(prepared: PreparedModel, bits: int | None = None) -> PreparedModel:
+    """``prepared`` with its side information coded by Draco (format version 3).
+
+    The layout's image coordinates become the ones the decoder will read
+    back (quantized to ``bits``; None: the fewest of :data:`UV_BITS` whose
+    lossless d_r is within :data:`UV_BITS_TOLERANCE` of the 32-bit one), so
+    an encode of the returned model measures exactly what the file decodes
+    to.  Raises :class:`CodecError` if Draco's traversal of the image
+    coordinates differs from its traversal of the input (it must not).
+    """
+    mesh, layout = prepared.mesh, prepared.layout
+    V = mesh.unit_vertices
+    order, draco_faces = connectivity.draco_order(V, mesh.faces)
+    reference = rms_error(V, prepared.lossless_reconstruction())
+    tries = [bits] if bits is not None else list(UV_BITS)
+    best = None
+    for b in tries:
+        data = connectivity.encode_side(
+            layout.n_vertices, mesh.faces, layout.kept, layout.vertex_uv, b
+        )
+        faces, removed, uv = connectivity.decode_side(data, layout.n_vertices, len(mesh.faces))
+        if not np.array_equal(faces, draco_faces):
+            raise CodecError("Draco traversed the image coordinates differently from the mesh")
+        kept_input = order[np.setdiff1d(np.arange(layout.n_vertices), removed)]
+        if not np.array_equal(np.sort(order[removed]), layout.removed):
+            raise CodecError("the Draco section does not keep the cut-disk flags")
+        vertex_uv = np.empty_like(layout.vertex_uv)
+        # The layout lists kept vertices ascending in input order.
+        rank = np.searchsorted(layout.kept, kept_input)
+        vertex_uv[rank] = uv
+        candidate = replace(
+            prepared,
+            layout=Layout(layout.n_vertices, mesh.faces, layout.removed, layout.kept, vertex_uv),
+            side=CompactSide(data, b, order, np.searchsorted(layout.removed, order[removed])),
+        )
+        best = candidate
+        d_r = rms_error(V, candidate.lossless_reconstruction())
+        if d_r <= reference * (1.0 + UV_BITS_TOLERANCE):
+            break
+    return best
+
+
 # --------------------------------------------------------------------------- #
 # Rate control and the split search
 
@@ -255,6 +340,7 @@ class EncodedModel:
     encodings: list[jp2k.LossyEncoding | None]
     vertices: np.ndarray  # (n, 3) unit-cube reconstruction the decoder will produce
     search: SplitSearch
+    budget: dict | None = None  # what the header's "budget" adds (scope, total target)
 
     @property
     def layer_bytes(self) -> int:
@@ -278,6 +364,86 @@ def budget_bytes(
     if not (math.isfinite(bpp) and bpp > 0):
         raise CodecError(f"bits per pixel must be positive and finite, got {bpp}")
     return int(round(bpp * prepared.top_pixels / 8.0))
+
+
+def file_overhead(
+    prepared: PreparedModel,
+    grid_only: bool,
+    total_bytes: int,
+    tile_size: int | None = JP2K_DEFAULT_TILE_SIZE,
+    compact: bool | None = None,
+) -> int:
+    """Bytes of a file besides its layer codestreams: prefix, header, side sections.
+
+    Measured on the container itself with every layer entry at its widest
+    (``total_bytes`` each, a PSNR) and no codestream bytes; a compact file's
+    shared main headers are layer bytes here (its layers are coded with them
+    inline and lose their COM markers in the file, which :func:`encode_total`
+    gives back to the layers).
+    """
+    n, total_bytes = len(prepared.quantized), int(total_bytes)
+    placeholder = [(b"", total_bytes, 0.0)] * n
+    budget = {"scope": "total", "total_bytes": int(total_bytes)}
+    container = _container(
+        prepared, tile_size, total_bytes, [1.0 / n] * n, placeholder, grid_only, compact, budget
+    )
+    return len(bytes(container))
+
+
+#: :func:`encode_total` codes the layers once more, at the split it found,
+#: when the file misses its total by more than this fraction.
+TOTAL_RETARGET = 0.01
+
+
+def encode_total(
+    prepared: PreparedModel,
+    total_bytes: int,
+    grid_only: bool = False,
+    compact: bool | None = None,
+    tile_size: int | None = JP2K_DEFAULT_TILE_SIZE,
+    split: Sequence[float] | None = None,
+    **options,
+) -> EncodedModel:
+    """:func:`encode_model` to a budget of the whole file: every byte a decoder needs.
+
+    The layers get ``total_bytes`` less :func:`file_overhead`; the split is
+    searched at that target, and when the written file (:func:`to_container`
+    with ``grid_only`` and ``compact``) misses ``total_bytes`` by more than
+    :data:`TOTAL_RETARGET`, the layers are coded once more at that split,
+    retargeted by the miss.  Raises :class:`CodecError` when the header and
+    side information alone exceed the budget, or the file misses it by more
+    than the rate tolerance.
+    """
+    total_bytes = int(total_bytes)
+    overhead = file_overhead(prepared, grid_only, total_bytes, tile_size, compact)
+    budget = {"scope": "total", "total_bytes": total_bytes}
+    layers = total_bytes - overhead
+    if layers < 16 * len(prepared.quantized):
+        raise CodecError(
+            f"a budget of {total_bytes} bytes does not cover the {overhead} bytes of header and "
+            "side information with room for the layers"
+        )
+    encoded = encode_model(prepared, layers, tile_size, split=split, **options)
+    encoded.budget = budget
+    size = len(bytes(to_container(encoded, grid_only, compact)))
+    if abs(size - total_bytes) > TOTAL_RETARGET * total_bytes:
+        again = encode_model(
+            prepared,
+            encoded.target_bytes + total_bytes - size,
+            tile_size,
+            split=encoded.split,
+            **{k: v for k, v in options.items() if k != "split_steps"},
+        )
+        again.search = encoded.search
+        again.budget = budget
+        encoded = again
+        size = len(bytes(to_container(encoded, grid_only, compact)))
+    if abs(size / total_bytes - 1.0) > JP2K_RATE_TOLERANCE:
+        raise CodecError(
+            f"the file is {size} bytes, more than {JP2K_RATE_TOLERANCE:.0%} off the budget of "
+            f"{total_bytes}"
+        )
+    return encoded
 
 
 def _splits(layers: int, steps: int) -> list[tuple[int, ...]]:
@@ -439,39 +605,96 @@ def _decoded_vertices(prepared: PreparedModel, encs) -> np.ndarray:
 # The container
 
 
-def to_container(encoded: EncodedModel, grid_only: bool = False) -> Container:
+def to_container(
+    encoded: EncodedModel, grid_only: bool = False, compact: bool | None = None
+) -> Container:
     """The ``.sgi`` container of an encoding (header and sections, see the module doc).
 
     ``grid_only``: leave out the connectivity, image coordinates and cut-disk
-    values (a version-2 file that decodes to the grid mesh).
+    values (a file that decodes to the grid mesh).  ``compact`` (default:
+    whether the model's side information is Draco-coded, :func:`compact_side`):
+    a version-3 file whose layer codestreams lose OpenJPEG's COM marker and
+    share their main headers in one ``main_headers`` section; False keeps
+    every codestream whole (versions 1 and 2, what the streaming manifest reads).
     """
-    p = encoded.prepared
+    return _container(
+        encoded.prepared,
+        encoded.tile_size,
+        encoded.target_bytes,
+        encoded.split,
+        [
+            None if e is None else (e.codestream, e.target_bytes, float(e.psnr_db))
+            for e in encoded.encodings
+        ],
+        grid_only,
+        compact,
+        encoded.budget,
+    )
+
+
+def _container(
+    p: PreparedModel,
+    tile_size: int | None,
+    target_bytes: int,
+    split: Sequence[float],
+    layers: Sequence[tuple[bytes, int, float] | None],
+    grid_only: bool,
+    compact: bool | None,
+    budget: dict | None = None,
+) -> Container:
     mesh, layout = p.mesh, p.layout
-    layers = []
-    if grid_only:
-        sections = {}
-    else:
-        sections = {
-            "faces": pack_array(layout.faces, "<i4"),
-            "removed": pack_array(layout.removed, "<i4"),
-            "vertex_uv": pack_array(quantize_uv(p.param.vertex_uv), "<u4"),
-            "removed_values": pack_array(np.stack([q.removed for q in p.quantized]), "<u2"),
-        }
-    for k, (q, e, (w, h)) in enumerate(
-        zip(p.quantized, encoded.encodings, p.resolutions, strict=True)
-    ):
-        layers.append(
-            {
-                "width": w,
-                "height": h,
-                "min": q.low.tolist(),
-                "max": q.high.tolist(),
-                "bytes": 0 if e is None else len(e.codestream),
-                "target_bytes": 0 if e is None else e.target_bytes,
-                "psnr_db": None if e is None else float(e.psnr_db),
+    if compact is None:
+        compact = p.side is not None
+    if p.side is not None and not compact and not grid_only:
+        raise CodecError("Draco-coded side information needs a compact (version 3) file")
+    sections: dict[str, bytes] = {}
+    side_coding = None
+    if not grid_only:
+        if p.side is None:
+            side_coding = "raw"
+            sections = {
+                "faces": pack_array(layout.faces, "<i4"),
+                "removed": pack_array(layout.removed, "<i4"),
+                "vertex_uv": pack_array(quantize_uv(p.param.vertex_uv), "<u4"),
+                "removed_values": pack_array(np.stack([q.removed for q in p.quantized]), "<u2"),
             }
-        )
-        sections[f"layer{k + 1}"] = b"" if e is None else e.codestream
+        else:
+            side_coding = "draco"
+            rows = p.side.removed_rows
+            sections = {
+                "mesh_draco": p.side.data,
+                "removed_values": pack_array(
+                    np.stack([q.removed[rows] for q in p.quantized]), "<u2"
+                ),
+            }
+    entries, bodies, headers = [], [], []
+    for q, layer, (w, h) in zip(p.quantized, layers, p.resolutions, strict=True):
+        entry = {"width": w, "height": h, "min": q.low.tolist(), "max": q.high.tolist()}
+        if layer is None:
+            entry.update(bytes=0, target_bytes=0, psnr_db=None)
+            bodies.append(b"")
+        else:
+            codestream, target, psnr = layer
+            entry.update(target_bytes=target, psnr_db=psnr)
+            if compact and not codestream:
+                # file_overhead's placeholder: no bytes, the widest entry.
+                head, body = b"", b""
+                entry.update(bytes=target, main_header_bytes=target)
+                headers.append(head)
+                bodies.append(body)
+            elif compact:
+                head, body = _split_main_header(codestream)
+                headers.append(head)
+                entry.update(bytes=len(body), main_header_bytes=len(head))
+                bodies.append(body)
+            else:
+                entry["bytes"] = len(codestream) or target  # or file_overhead's placeholder
+                bodies.append(codestream)
+        entries.append(entry)
+    if compact:
+        sections["main_headers"] = zlib.compress(b"".join(headers), 9)
+    for k, body in enumerate(bodies):
+        sections[f"layer{k + 1}"] = body
     header = {
         "kind": p.kind,
         "mesh": {
@@ -490,20 +713,128 @@ def to_container(encoded: EncodedModel, grid_only: bool = False) -> Container:
             "stretch": p.param.stretch,
         },
         "spectrum": {"tolerances": p.tolerances, "counts": p.counts, "mass": p.mass},
-        "tile_size": encoded.tile_size,
+        "tile_size": tile_size,
         "budget": {
-            "target_bytes": encoded.target_bytes,
+            "target_bytes": target_bytes,
             "pixels": p.top_pixels,
-            "layer_bytes": encoded.layer_bytes,
-            "bpp": encoded.bpp,
+            "layer_bytes": sum(len(x[0]) for x in layers if x is not None),
+            "bpp": 8.0 * sum(len(x[0]) for x in layers if x is not None) / p.top_pixels,
+            **(budget or {}),
         },
-        "split": [float(s) for s in encoded.split],
-        "layers": layers,
+        "split": [float(s) for s in split],
+        "layers": entries,
     }
+    if side_coding == "draco":
+        header["side"] = {
+            "coding": "draco",
+            "uv_bits": p.side.bits,
+            "compression_level": connectivity.COMPRESSION_LEVEL,
+        }
     if grid_only:
         header["grid_only"] = True
-        return Container(header, sections, GRID_ONLY_VERSION)
-    return Container(header, sections)
+    if compact:
+        # What only the encoder's report needs stays out of a compact file
+        # (spot, GI grid-only: 673 header bytes of a 3.3 kB file before).
+        for entry in entries:
+            entry.pop("target_bytes", None)
+            entry.pop("psnr_db", None)
+        for key in ("layer_bytes", "bpp"):
+            header["budget"].pop(key)
+        header["param"] = {k: header["param"][k] for k in COMPACT_PARAM_KEYS}
+        header["compact"] = True
+        return Container(header, sections, COMPACT_VERSION)
+    return Container(header, sections, GRID_ONLY_VERSION if grid_only else FORMAT_VERSION_RAW)
+
+
+def _split_main_header(codestream: bytes) -> tuple[bytes, bytes]:
+    """``(main header without COM, tile-parts)`` of a codestream (its EOC dropped)."""
+    parsed = jp2k.Codestream.parse(codestream)
+    if bytes(parsed) != codestream:
+        raise CodecError("a layer codestream does not split into its tile-parts")
+    head = jp2k.strip_markers(parsed.main_header, (jp2k.COM,))
+    return head, b"".join(part.data for part in parsed.tile_parts)
+
+
+def format_version(header: Mapping) -> int:
+    """The format version a container with this header is written as.
+
+    For whoever rebuilds a container from a header and sections (the
+    streaming client): 3 for compact files, 2 for grid-only ones, else 1.
+    """
+    if header.get("compact") is True:
+        return COMPACT_VERSION
+    return GRID_ONLY_VERSION if header.get("grid_only") is True else FORMAT_VERSION_RAW
+
+
+def layer_codestreams(container: Container) -> list[bytes]:
+    """Every layer's whole codestream (b"" for a layer not sent), as OpenJPEG decodes it.
+
+    A compact file's layers are rebuilt from the shared main headers and
+    their tile-parts (without COM: the same pixels, fewer bytes); other
+    files' sections are their codestreams.
+    """
+    entries = header_get(container.header, "layers", list)
+    return [_layer_entry(container, k, entry)[3] for k, entry in enumerate(entries)]
+
+
+def _main_headers(container: Container, entries: list) -> list[bytes | None]:
+    """Each layer's main header of a compact file (None for a layer not sent)."""
+    if not is_compact(container):
+        return [None] * len(entries)
+    sizes = []
+    for k, entry in enumerate(entries):
+        where = f"layers[{k}]"
+        if not isinstance(entry, dict):
+            raise ContainerError(f"{where} must be a map")
+        sent = header_get(entry, "bytes", int, where) > 0
+        size = header_get(entry, "main_header_bytes", int, where) if sent else 0
+        if sent and not 0 < size <= 1 << 16:
+            raise ContainerError(f"{where}: main header of {size} bytes")
+        sizes.append(size if sent else None)
+    need = sum(s for s in sizes if s)
+    try:
+        inflater = zlib.decompressobj()
+        raw = inflater.decompress(container.section("main_headers"), need + 1)
+        complete = inflater.eof and not inflater.unused_data
+    except zlib.error as exc:
+        raise ContainerError(f"section 'main_headers' does not decompress: {exc}") from None
+    if len(raw) != need or not complete:
+        raise ContainerError(f"section 'main_headers' holds {len(raw)} bytes, the layers {need}")
+    out, offset = [], 0
+    for size in sizes:
+        if size is None:
+            out.append(None)
+            continue
+        out.append(raw[offset : offset + size])
+        offset += size
+    return out
+
+
+def is_compact(container: Container) -> bool:
+    """Whether the file is a compact one (version 3: shared main headers, no COM)."""
+    flag = container.header.get("compact", False)
+    if not isinstance(flag, bool):
+        raise ContainerError(f"header['compact'] must be a bool, not {type(flag).__name__}")
+    if flag and container.version < COMPACT_VERSION:
+        raise ContainerError(
+            f"compact files are format version {COMPACT_VERSION}, this one says {container.version}"
+        )
+    return flag
+
+
+def side_coding(container: Container) -> str | None:
+    """How the side information is coded: "raw", "draco", or None for a grid-only file."""
+    if is_grid_only(container):
+        return None
+    side = container.header.get("side")
+    if side is None:
+        return "raw"
+    coding = header_get(side, "coding", str, "side") if isinstance(side, dict) else None
+    if coding != "draco":
+        raise ContainerError(f"unknown side-information coding {coding!r}")
+    if not is_compact(container):
+        raise ContainerError("Draco-coded side information needs a compact (version 3) file")
+    return coding
 
 
 def is_grid_only(container: Container) -> bool:
@@ -547,12 +878,25 @@ class DecodedModel:
 
     @property
     def layer_bytes(self) -> int:
-        return sum(layer["bytes"] for layer in self.header["layers"])
+        """Bytes of the layer codestreams (a compact file's main headers included, no COM)."""
+        return sum(
+            layer["bytes"] + (layer.get("main_header_bytes", 0) if layer["bytes"] else 0)
+            for layer in self.header["layers"]
+        )
 
     @property
     def grid_only(self) -> bool:
         """Decoded from a grid-only file: ``vertices``, ``faces`` are the grid mesh."""
         return self.header.get("grid_only") is True
+
+    @property
+    def vertex_order(self) -> str:
+        """ "input" (the input's vertex order), "draco" (Draco's, see
+        :func:`sgi.codec.connectivity.draco_order`) or "grid" (the grid mesh)."""
+        if self.grid_only:
+            return "grid"
+        side = self.header.get("side")
+        return "draco" if isinstance(side, dict) and side.get("coding") == "draco" else "input"
 
 
 def _float_list(value, length: int, where: str) -> np.ndarray:
@@ -591,6 +935,15 @@ def read_layout(container: Container) -> tuple[Layout, Normalization]:
         )
     if not (math.isfinite(scale) and scale > 0):
         raise ContainerError(f"normalization scale must be positive, got {scale}")
+    norm = Normalization(tuple(float(c) for c in center), float(scale))
+    if side_coding(container) == "draco":
+        faces, removed, uv = connectivity.decode_side(container.section("mesh_draco"), n, f)
+        if len(removed) != r:
+            raise ContainerError(
+                f"the Draco section flags {len(removed)} cut-disk vertices, header {r}"
+            )
+        kept = np.setdiff1d(np.arange(n), removed)
+        return Layout(n, faces, removed, kept, uv), norm
     faces = unpack_array(container.section("faces"), "<i4", (f, 3), "faces").astype(np.int64)
     if faces.min() < 0 or faces.max() >= n:
         raise ContainerError(f"face indices leave 0..{n - 1}")
@@ -601,11 +954,12 @@ def read_layout(container: Container) -> tuple[Layout, Normalization]:
     uv = unpack_array(container.section("vertex_uv"), "<u4", (n_cut, 2), "vertex_uv")
     if np.any(uv[:, 1] > _V_SCALE):
         raise ContainerError("vertex v coordinates exceed 1")
-    norm = Normalization(tuple(float(c) for c in center), float(scale))
     return Layout(n, faces, removed, kept, dequantize_uv(uv)), norm
 
 
-def _layer_entry(container: Container, k: int, entry) -> tuple[int, int, dict, bytes]:
+def _layer_entry(
+    container: Container, k: int, entry, main_header: bytes | None = None
+) -> tuple[int, int, dict, bytes]:
     """``(width, height, ranges, codestream)`` of layer ``k``, every size checked.
 
     The codestream's own image size (its SIZ marker) must be the header's:
@@ -628,6 +982,10 @@ def _layer_entry(container: Container, k: int, entry) -> tuple[int, int, dict, b
     codestream = container.section(f"layer{k + 1}")
     if len(codestream) != nbytes:
         raise ContainerError(f"{where}: {len(codestream)} codestream bytes, header {nbytes}")
+    if codestream and is_compact(container):
+        if main_header is None:
+            main_header = _main_headers(container, header_get(container.header, "layers", list))[k]
+        codestream = main_header + codestream + b"\xff\xd9"
     if codestream:
         grid = jp2k.Codestream.parse(codestream).grid
         if (grid.width, grid.height) != (w, hh):
@@ -664,7 +1022,8 @@ def decode_container(container: Container, upto_layer: int | None = None) -> Dec
         upto_layer = n_layers
     if not 1 <= upto_layer <= n_layers:
         raise ContainerError(f"--upto-layer must be in 1..{n_layers}, got {upto_layer}")
-    layers = [_layer_entry(container, k, entry) for k, entry in enumerate(entries)]
+    heads = _main_headers(container, entries)
+    layers = [_layer_entry(container, k, e, heads[k]) for k, e in enumerate(entries)]
     if layout is not None:
         r = len(layout.removed)
         removed_q = unpack_array(
@@ -697,11 +1056,14 @@ def evaluate(original: Mesh, decoded: DecodedModel) -> dict:
     normalization is still compared fairly).  Raises :class:`ContainerError`
     if the connectivity differs.
     """
-    if original.n_vertices != len(decoded.vertices) or not np.array_equal(
-        original.faces, decoded.faces
-    ):
+    reference, faces = original.unit_vertices, original.faces
+    if decoded.vertex_order == "draco" and original.n_vertices == len(decoded.vertices):
+        # The decode is in Draco's order: put the original in it too.
+        order, faces = connectivity.draco_order(reference, faces)
+        reference = reference[order]
+    if original.n_vertices != len(decoded.vertices) or not np.array_equal(faces, decoded.faces):
         raise ContainerError(
             "the model was not encoded from this mesh (vertex count or faces differ)"
         )
     mine = original.normalization.to_unit(decoded.normalization.from_unit(decoded.vertices))
-    return compare(original.unit_vertices, mine, original.faces)
+    return compare(reference, mine, faces)

@@ -20,7 +20,7 @@ The names below are the package's interface; import them from here
 (``from sgi.codec import jp2k``), the modules are its implementation.
 """
 
-from sgi.codec.jp2k.codestream import Codestream, TileGrid, TilePart
+from sgi.codec.jp2k.codestream import COM, Codestream, TileGrid, TilePart, strip_markers
 from sgi.codec.jp2k.openjpeg import (
     decode,
     encode_lossless,
@@ -38,6 +38,7 @@ from sgi.codec.jp2k.rate import (
 from sgi.codec.jp2k.slices import Spliced, splice_slices, split_slices, strip_tile_indexing
 
 __all__ = [
+    "COM",
     "Codestream",
     "LossyEncoding",
     "Spliced",
@@ -53,6 +54,7 @@ __all__ = [
     "resolutions_for",
     "splice_slices",
     "split_slices",
+    "strip_markers",
     "strip_tile_indexing",
     "tile_mean_psnr_uint16",
 ]

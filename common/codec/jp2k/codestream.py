@@ -24,6 +24,7 @@ from sgi.errors import CodecError
 SOC, SOT, SOD, EOC = 0xFF4F, 0xFF90, 0xFF93, 0xFFD9
 SIZ, COD, QCD = 0xFF51, 0xFF52, 0xFF5C
 TLM, PLM, PPM = 0xFF55, 0xFF57, 0xFF60
+COM = 0xFF64
 #: Main-header markers that index tile-parts and so go stale when some are removed.
 TILE_INDEXING_MARKERS = (TLM, PLM)
 #: Markers without a length field (T.800 A.1.3; 0xFF30-0xFF3F are reserved ones).
@@ -159,6 +160,25 @@ def marker_segment(data: bytes, offset: int, limit: int) -> tuple[int, int]:
             f"marker 0x{marker:04X} at byte {offset}: length {length} runs past byte {limit}"
         )
     return marker, 2 + length
+
+
+def strip_markers(main_header: bytes, markers: Iterable[int]) -> bytes:
+    """A standalone main header (SOC up to the first SOT) without the given marker segments.
+
+    For COM (OpenJPEG's 39-byte "Created by OpenJPEG version ..." comment),
+    which no decoder needs: the codestream decodes to the same pixels
+    without it.  Raises :class:`CodecError` for a header that does not parse.
+    """
+    main_header = bytes(main_header)
+    parse_main_header(main_header, standalone=True)
+    drop = set(markers)
+    kept, offset = [main_header[:2]], 2
+    while offset < len(main_header):
+        marker, size = marker_segment(main_header, offset, len(main_header))
+        if marker not in drop:
+            kept.append(main_header[offset : offset + size])
+        offset += size
+    return b"".join(kept)
 
 
 def _parse_siz(data: bytes, offset: int, size: int) -> TileGrid:
