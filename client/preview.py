@@ -109,6 +109,8 @@ MAX_TIMELINE_SAMPLES = 2048
 MAX_TIMELINE_REFINEMENTS = 512
 #: Seconds between two samples of the watched counters.
 TIMELINE_INTERVAL = 0.05
+#: A sample of the counters may take 1/this of the time between samples, at most.
+SAMPLING_SHARE_INVERSE = 20
 #: The counters a timeline samples, as ``ClientSession.counters()`` names them.
 TIMELINE_COUNTERS = ("packets_received", "packets_lost", "packets_recovered")
 #: The files ``GET /static/NAME`` serves (package data of sgi.client), and their types.
@@ -572,9 +574,14 @@ class PreviewServer:
         self._sampler = asyncio.get_running_loop().create_task(self._sample_every(interval))
 
     async def _sample_every(self, interval: float) -> None:
+        wait = interval
         while True:
-            await asyncio.sleep(interval)
+            await asyncio.sleep(wait)
+            started = time.perf_counter()
             self.timeline.sample(self._seconds(), self._counters())
+            # Counters that are slow to count (a session of thousands of blocks) are
+            # sampled less often, so sampling takes at most 1/20 of the event loop.
+            wait = max(interval, SAMPLING_SHARE_INVERSE * (time.perf_counter() - started))
 
     def _stop_sampling(self) -> None:
         if self._sampler is not None:

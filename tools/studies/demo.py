@@ -33,7 +33,7 @@ import socket
 import sys
 from pathlib import Path
 
-from sgi.codec.mesh import DEFAULT_MESH
+from sgi.codec.mesh import DEFAULT_MESH, load_mesh
 from sgi.errors import SGIError
 from sgi.files import check_output_dir, write_atomic
 from sgi.quantities import parse_duration, parse_rate
@@ -44,8 +44,14 @@ from sgi.tools.studies.sweep import resolve_model
 CLIENT_TIMEOUT_MARGIN = 120.0
 #: Budget of the served model: bits per top-layer pixel (three layers on Spot).
 DEMO_BPP = 12.0
+#: The layers' shares of the budget: the split of least d_H the server's search finds
+#: for Spot at :data:`DEMO_BPP` (18 layer encodes, about 5 s of a 2-core machine's
+#: cold start, 6 of its 24 s), fixed so a first run codes 3 layers instead.
+DEMO_SPLIT = (0.25, 0.25, 0.5)
 #: Packets per FEC block: small, so each layer is recovered on its own.
 DEMO_BLOCK_PACKETS = 8
+#: Pixel size of the contact sheet's captions.
+CAPTION_FONT_SIZE = 18
 #: Seconds a child gets for each of SIGINT and SIGTERM when the demo is stopped.
 STOP_GRACE_ON_SIGNAL = 2.0
 #: What a run of the demo writes in --out, removed before the next run writes.
@@ -99,6 +105,21 @@ def register(sub) -> None:
         help=f"budget of the served model, layer bits per top-layer pixel (default {DEMO_BPP:g}:"
         " on Spot at the server's 64/64/128 layers the split search then keeps all three "
         "layers; at 1 bpp it codes only the base)",
+    )
+    p.add_argument(
+        "--split",
+        type=float,
+        nargs=3,
+        default=DEMO_SPLIT,
+        metavar="SHARE",
+        help="the layers' shares of the budget, adding up to 1 (default "
+        + " ".join(f"{x:g}" for x in DEMO_SPLIT)
+        + ": the split the search finds for Spot, so the first run need not search)",
+    )
+    p.add_argument(
+        "--search-split",
+        action="store_true",
+        help="let the server search the split of least d_H instead (a slower first run)",
     )
     p.add_argument("--deadline", default="30s", help="client deadline (default 30s)")
     p.add_argument(
@@ -154,6 +175,11 @@ def run(args):
         raise SGIError(f"--bpp must be positive, got {args.bpp}")
     if args.burst < 1.0:
         raise SGIError(f"--burst must be >= 1, got {args.burst}")
+    if min(args.split) < 0 or args.split[0] <= 0 or abs(sum(args.split) - 1.0) > 1e-6:
+        raise SGIError(
+            f"--split needs 3 shares >= 0 adding up to 1, the first > 0; got "
+            f"{' '.join(f'{x:g}' for x in args.split)}"
+        )
     deadline = parse_duration(args.deadline)
     linger = parse_duration(args.preview_linger)
     parse_rate(args.rate)  # the server would refuse it only after its encode
@@ -198,6 +224,8 @@ def _run(args, mesh, out, logs, models, port, deadline, linger):
         server_argv = launch.python_module("sgi.server.cli") + ["--models", str(models)]
         server_argv += ["--port", "0", "--rate", args.rate, "--bpp", str(args.bpp)]
         server_argv += ["--block-packets", str(DEMO_BLOCK_PACKETS)]
+        if not args.search_split:
+            server_argv += ["--split", *(repr(float(x)) for x in args.split)]
         server = launch.Service("server", server_argv, logs, launch.SERVER_START_TIMEOUT)
         services.append(server)
         netem_argv = launch.python_module("sgi.netem.cli") + ["--listen", "127.0.0.1:0"]
@@ -236,6 +264,13 @@ def _run(args, mesh, out, logs, models, port, deadline, linger):
     summary = json.loads((out / "summary.json").read_text())
     records = [json.loads(line) for line in (out / "progress.jsonl").read_text().splitlines()]
     renders = [r["png"] for r in records if r.get("png")]
+    datagram = _mean_datagram_bytes(logs / "server.log")
+    original = load_mesh(mesh)
+    for record in records:
+        record["quality"] = (
+            refinement_quality(original, out / record["ply"]) if record.get("ply") else {}
+        )
+        record["bytes"] = _bytes_received(record, datagram)
     contact = write_contact_sheet(out, records)
     if not args.json:
         _print_summary(summary, records, final, out, contact, args)
@@ -244,9 +279,88 @@ def _run(args, mesh, out, logs, models, port, deadline, linger):
         "renders": renders,
         "contact_sheet": contact,
         "preview": None if port is None else f"http://127.0.0.1:{port}/",
+        "refinements": [
+            {
+                "index": r["index"],
+                "seconds": r["seconds"],
+                "layers_complete": r["layers_complete"],
+                "layers_total": r["layers_total"],
+                "packets_received": r["packets_received"],
+                "bytes": r["bytes"],
+                "quality": r["quality"],
+            }
+            for r in records
+        ],
         "summary": summary,
         "netem": final,
     }
+
+
+def refinement_quality(original, path: Path) -> dict:
+    """How near a refinement's mesh (a file in the input's units) is to ``original``.
+
+    Both in the original's unit cube.  With the original's connectivity (a
+    decode that rebuilt every input vertex): ``d_r``, ``d_H`` and
+    ``curvature_db`` = 10 log10(1/d_H), the paper's figure; with any other (a
+    grid mesh) the surface distance both ways, ``p2s_rms`` and ``hausdorff``
+    (20000 points a side, seed 0).  Empty if the file cannot be read.
+    """
+    import numpy as np
+
+    from sgi.codec.mesh import read_mesh_arrays
+    from sgi.codec.metrics import compare, surface_distance
+
+    try:
+        vertices, faces = read_mesh_arrays(path)
+    except SGIError:
+        return {}
+    unit = original.normalization.to_unit(vertices)
+    if len(vertices) == original.n_vertices and np.array_equal(faces, original.faces):
+        figures = compare(original.unit_vertices, unit, faces)
+        return {k: figures[k] for k in ("d_r", "d_H", "curvature_db")}
+    d = surface_distance(
+        original.unit_vertices, original.faces, unit, faces, np.random.default_rng(0), 20000
+    )
+    return {"p2s_rms": d["p2s_rms"], "hausdorff": d["hausdorff"]}
+
+
+def quality_label(quality: dict) -> str:
+    """``d_H 26.2 dB`` (10 log10(1/d_H)) or ``p2s 1.2e-03`` (unit cube), or ``""``."""
+    if "curvature_db" in quality:
+        return f"d_H {quality['curvature_db']:.1f} dB"
+    if "p2s_rms" in quality:
+        return f"p2s {quality['p2s_rms']:.1e}"
+    return ""
+
+
+def _mean_datagram_bytes(server_log: Path) -> float | None:
+    """Bytes per datagram the server sent its session (its log's JSON line), or None."""
+    with contextlib.suppress(OSError):
+        for line in reversed(server_log.read_text(errors="replace").splitlines()):
+            with contextlib.suppress(ValueError):
+                record = json.loads(line)
+                if isinstance(record, dict) and record.get("packets_sent"):
+                    return record["bytes_sent"] / record["packets_sent"]
+    return None
+
+
+def _bytes_received(record: dict, datagram: float | None) -> dict:
+    """Bytes received by a refinement: the client's count if it has one, else an estimate.
+
+    ``{"bytes": N, "exact": bool}``; the estimate is its packets at the server's
+    mean datagram size, or ``{}`` without either.
+    """
+    if isinstance(record.get("bytes_received"), int):
+        return {"bytes": record["bytes_received"], "exact": True}
+    if datagram is None:
+        return {}
+    return {"bytes": round(record["packets_received"] * datagram), "exact": False}
+
+
+def _bytes_label(received: dict) -> str:
+    if not received:
+        return ""
+    return f"{'' if received['exact'] else '~'}{received['bytes'] / 1000:.1f} kB"
 
 
 def _last_error(log: Path) -> str:
@@ -275,9 +389,14 @@ def _print_summary(summary, records, netem, out, contact, args) -> None:
     )
     for r in records:
         concealed = f", {r['slices_concealed']} slices concealed" if r["slices_concealed"] else ""
+        figures = ", ".join(
+            x for x in (_bytes_label(r.get("bytes", {})), quality_label(r.get("quality", {}))) if x
+        )
         _say(
             f"  refinement {r['index']}: {r['layers_complete']}/{r['layers_total']} layers at "
-            f"{r['seconds']:.2f} s{concealed}{' (final)' if r['final'] else ''}  {r['png']}",
+            f"{r['seconds']:.2f} s, {r['packets_received']} packets"
+            f"{', ' + figures if figures else ''}{concealed}{' (final)' if r['final'] else ''}"
+            f"  {r['png']}",
             args,
         )
     _say(
@@ -287,9 +406,34 @@ def _print_summary(summary, records, netem, out, contact, args) -> None:
     )
 
 
+def contact_captions(record: dict) -> tuple[str, str]:
+    """The two caption lines of a refinement on the contact sheet."""
+    first = (
+        f"refinement {record['index']}: {record['layers_complete']}/{record['layers_total']} "
+        f"layers at {record['seconds']:.2f} s"
+    )
+    second = ", ".join(
+        x
+        for x in (
+            f"{record['packets_received']} packets",
+            _bytes_label(record.get("bytes", {})),
+            quality_label(record.get("quality", {})),
+            f"{record['slices_concealed']} slices concealed"
+            if record.get("slices_concealed")
+            else "",
+        )
+        if x
+    )
+    return first, second
+
+
 def write_contact_sheet(out: Path, records: list[dict]) -> str | None:
-    """All refinements side by side, each captioned, as ``out/contact.png``; its name."""
-    from PIL import Image, ImageDraw
+    """All refinements side by side, each captioned, as ``out/contact.png``; its name.
+
+    Each caption says the refinement's layers and time, its packets (and bytes,
+    and quality, when the records have them: see :func:`refinement_quality`).
+    """
+    from PIL import Image, ImageDraw, ImageFont
 
     from sgi.codec.png import encode_png
 
@@ -298,16 +442,21 @@ def write_contact_sheet(out: Path, records: list[dict]) -> str | None:
         return None
     images = [Image.open(path).convert("RGB") for _, path in shots]
     width, height = max(i.width for i in images), max(i.height for i in images)
-    caption = 36
+    font = ImageFont.load_default(size=CAPTION_FONT_SIZE)
+    caption = 3 * CAPTION_FONT_SIZE
     sheet = Image.new("RGB", (width * len(images), height + caption), "white")
     draw = ImageDraw.Draw(sheet)
     for k, ((record, _), image) in enumerate(zip(shots, images, strict=True)):
         sheet.paste(image, (k * width, caption))
-        text = (
-            f"refinement {record['index']}: {record['layers_complete']}/{record['layers_total']} "
-            f"layers, {record['seconds']:.2f} s, {record['packets_received']} packets"
-        )
-        draw.text((k * width + 8, 10), text, fill=(0, 0, 0))
+        for line, text in enumerate(contact_captions(record)):
+            draw.text(
+                (k * width + 10, 6 + line * (CAPTION_FONT_SIZE + 4)),
+                text,
+                fill=(0, 0, 0),
+                font=font,
+            )
+        if k:
+            draw.line([(k * width, 0), (k * width, height + caption)], fill=(200, 200, 200))
     import numpy as np
 
     write_atomic(out / "contact.png", encode_png(np.asarray(sheet)))
