@@ -173,3 +173,70 @@ def test_shared_meshes_map_bijectively_with_their_limbs_sampled(load_shared, nam
         assert -1.5 <= area["p5"] and area["p95"] <= 1.5, area
     gi = geometry_image(param, V, 512, 512)
     assert compare(V, gi.reconstruction, F)["d_r"] <= max_d_r
+
+
+def with_scan_defects(V, F, count, seed=0):
+    """``V, F`` with what scans have, ``count`` of each: self-intersections, slivers, needles.
+
+    Self-intersections: vertices pushed inwards by three mean edge lengths along
+    their normal (their faces pierce the surface behind them).  Slivers: edges
+    split at 1e-3 of their length (two faces with a 1e-3 side each).  Needles:
+    faces whose third corner is moved to within 1e-6 of the midpoint of the
+    other two (a near-180-degree angle).  Still closed, genus 0 and consistently
+    oriented, so the map must stay bijective.
+    """
+    from sgi.codec.geometry_image import vertex_normals
+
+    rng = np.random.default_rng(seed)
+    V, F = V.copy(), F.copy()
+    mean_edge = np.linalg.norm(V[F[:, 0]] - V[F[:, 1]], axis=1).mean()
+    pushed = rng.choice(len(V), count, replace=False)
+    V[pushed] -= 3 * mean_edge * vertex_normals(V, F)[pushed]
+    faces, vertices = F.tolist(), V.tolist()
+    used: set[int] = set()
+    for fi in rng.permutation(len(faces)):
+        if len(used) >= 2 * count:
+            break
+        a, b = faces[fi][0], faces[fi][1]
+        pair = [g for g in range(len(faces)) if {a, b} <= set(faces[g])]
+        if used & set(pair):
+            continue
+        new = len(vertices)
+        vertices.append(list((1 - 1e-3) * np.asarray(vertices[a]) + 1e-3 * np.asarray(vertices[b])))
+        for g in pair:
+            f = faces[g]
+            r = next(r for r in range(3) if {f[r], f[(r + 1) % 3]} == {a, b})
+            p, q, c = f[r], f[(r + 1) % 3], f[(r + 2) % 3]
+            faces[g] = [p, new, c]
+            faces.append([new, q, c])
+        used.update(pair)
+    V, F = np.asarray(vertices), np.asarray(faces)
+    for fi in rng.choice(len(F), count, replace=False):
+        a, b, c = F[fi]
+        mid = 0.5 * (V[a] + V[b])
+        V[c] = mid + 1e-6 * (V[c] - mid)
+    return V, F
+
+
+def test_scan_defects_keep_the_map_bijective():
+    V0, F0 = _bumpy_sphere()
+    V, F = with_scan_defects(V0, F0, count=8)
+    param = parameterize(V, F)
+    assert area_distortion(param, V)["flipped_triangles"] == 0
+    assert np.all(signed_areas_2d(param.face_uv) > 0)
+    # The defects cost at most a few times the clean surface's sampling error.
+    clean = geometry_image(parameterize(V0, F0), V0, 256, 256)
+    defective = geometry_image(param, V, 256, 256)
+    d_r_clean = compare(V0, clean.reconstruction, F0)["d_r"]
+    assert compare(V, defective.reconstruction, F)["d_r"] < 10 * d_r_clean
+
+
+@pytest.mark.slow
+def test_scan_defects_on_thin_limbs_keep_the_map_bijective():
+    # Measured (hand-8k, 20 of each: 0 flips, GI-512 d_r 2.3e-4 to 2.8e-4 against 2.3e-4
+    # clean; scorpion-6k, 200 self-intersections: 0 flips, 4.5e-3).
+    V, F = with_scan_defects(*star_body(), count=30)
+    param = parameterize(V, F)
+    area = area_distortion(param, V)
+    assert area["flipped_triangles"] == 0
+    assert area["area_within_1.5"] >= 0.85, area
