@@ -331,9 +331,12 @@ class Source:
         d_nothing: float,
         conceal,
         objective: str = "d_H",
+        model: streaming.StreamableModel | None = None,
     ):
+        """``model``: the units as a server streams them (default: cut from ``container``)."""
         self.mesh = mesh
-        model = streaming.StreamableModel.from_container("table1", container, side_units=False)
+        if model is None:
+            model = streaming.StreamableModel.from_container("table1", container, side_units=False)
         self.payloads = tuple(u.data for u in model.units)
         self.manifest = streaming.Manifest.parse(model.manifest)
         self.groups = protection_groups(container, self.manifest, by_quality)
@@ -577,17 +580,9 @@ def _cell(sources, scheme, n, size, pmf, patterns, measure: str = DEFAULT_MEASUR
     if best is None:
         return {"scheme": scheme, "n_packets": n, "packet_size": size, "runs": 0}
     cost, rate, src, alloc = best
-    ids, layout = src.block(alloc.source_rows, n, size)
-    dh_db, normal, psnr_db, lost, concealed = [], [], [], 0, 0
-    for pattern in patterns:
-        key = frozenset(ids[streaming.surviving_units(layout, ~pattern)].tolist())
-        d_h, d_r, angle, first_lost, hidden = src.decode(key)
-        dh_db.append(curvature_db(d_h))
-        normal.append(normal_db(angle))
-        psnr_db.append(psnr(d_r))
-        lost += first_lost
-        concealed += hidden
-    dh_db, normal, psnr_db = np.asarray(dh_db), np.asarray(normal), np.asarray(psnr_db)
+    sim = simulate(src, [src.block(alloc.source_rows, n, size)], patterns)
+    dh_db, normal, psnr_db = sim["dh_db"], sim["normal_db"], sim["psnr_db"]
+    lost, concealed = int(sim["layer1_lost"].sum()), int(sim["concealed"].sum())
     quality = normal if measure == "normal" else dh_db
     runs = len(patterns)
 
@@ -621,6 +616,39 @@ def _cell(sources, scheme, n, size, pmf, patterns, measure: str = DEFAULT_MEASUR
         "runs": runs,
         "distinct_decodes": len(src.memo),
     }
+
+
+def simulate(src: Source, blocks, patterns: np.ndarray) -> dict[str, np.ndarray]:
+    """Every loss pattern's decode, measured: a cell's simulation, over any blocks.
+
+    ``blocks`` are ``(unit ids, BlockLayout)`` in send order (a cell has one;
+    ``sgi sweep --simulate`` passes a server's first pass), ``patterns`` a
+    ``(runs, packets) bool`` array, True where a packet is lost, the blocks'
+    packets one after another.  Each run's surviving units
+    (:func:`sgi.transport.streaming.surviving_units`) are decoded with
+    concealment and measured by :meth:`Source.decode`.  Returns ``(runs,)``
+    arrays: ``dh_db`` (10 log10(1/d_H)), ``normal_db``, ``psnr_db`` (layer 1
+    lost: the figures of nothing shown), ``layer1_lost`` and ``concealed``.
+    """
+    patterns = np.asarray(patterns, dtype=bool)
+    total = sum(layout.n_packets for _, layout in blocks)
+    if patterns.ndim != 2 or patterns.shape[1] != total:
+        raise SGIError(f"loss patterns of shape {patterns.shape} for blocks of {total} packets")
+    out: dict[str, list] = {k: [] for k in ("dh_db", "normal_db", "psnr_db")}
+    out |= {"layer1_lost": [], "concealed": []}
+    for pattern in patterns:
+        alive, start = [], 0
+        for ids, layout in blocks:
+            got = ~pattern[start : start + layout.n_packets]
+            alive += np.asarray(ids)[streaming.surviving_units(layout, got)].tolist()
+            start += layout.n_packets
+        d_h, d_r, angle, first_lost, hidden = src.decode(frozenset(alive))
+        out["dh_db"].append(curvature_db(d_h))
+        out["normal_db"].append(normal_db(angle))
+        out["psnr_db"].append(psnr(d_r))
+        out["layer1_lost"].append(first_lost)
+        out["concealed"].append(hidden)
+    return {k: np.asarray(v) for k, v in out.items()}
 
 
 def _write_csv(path, rows) -> None:
