@@ -52,8 +52,18 @@ _LISTED = 20
 _STATE = struct.Struct("<4Q")
 
 
-def _rss_mb() -> float:
+def _maxrss_mb() -> float:
+    """``ru_maxrss``: cheap, an upper bound (Linux keeps the pre-exec image's, the launcher's)."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _rss_mb() -> float:
+    """This process's own peak RSS since its exec (``VmHWM``), in MiB."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    return _maxrss_mb()
 
 
 def _save(folder: Path | None, target: str, kind: str, data: bytes) -> str | None:
@@ -130,7 +140,7 @@ def worker(args) -> int:
         finally:
             signal.setitimer(signal.ITIMER_REAL, 0)
         done += 1
-        if _rss_mb() > args.rss_limit_mb:
+        if _maxrss_mb() > args.rss_limit_mb and _rss_mb() > args.rss_limit_mb:
             failures.append(
                 {
                     "kind": "over_memory",
@@ -221,7 +231,8 @@ def run_target(
 
     A worker that dies on a hang (SIGALRM) or stops at an over-memory input is
     replaced by one that starts at the next input, so every input is tried.
-    ``peak_rss_mb`` is the largest of the workers'.
+    ``peak_rss_mb`` is the largest of the workers' own (``VmHWM``; for a
+    worker killed by a hang, ``wait4``'s ``ru_maxrss``, an upper bound).
     """
     if engine == "atheris":
         return _run_atheris(target, inputs, seed, time_limit, rss_limit_mb, failures, nice, timeout)
@@ -252,7 +263,6 @@ def run_target(
                 err.seek(0)
                 stderr = err.read()
             workers += 1
-            peak = max(peak, usage.ru_maxrss / 1024.0)  # this worker's own peak, even if killed
             out.seek(0)
             lines = [json.loads(ln) for ln in out.read().splitlines() if ln.startswith("{")]
             listed += [ln["event"] for ln in lines if "event" in ln]
@@ -261,6 +271,7 @@ def run_target(
                 result = lines[-1]
                 for key in ("inputs", "crashes", "rejected", "warnings"):
                     total[key] += result[key]
+                peak = max(peak, result["peak_rss_mb"])
                 baseline = result["baseline_rss_mb"] if baseline is None else baseline
                 seconds += result["seconds"]
                 listed += result["failures"]
@@ -280,6 +291,8 @@ def run_target(
                 total["crashes"] += crashes
                 total["rejected"] += rejected
                 total["warnings"] += warned
+                # Killed: only the kernel's figure, which may include the launcher's image.
+                peak = max(peak, usage.ru_maxrss / 1024.0)
                 seconds += time_limit  # at least (the worker's own clock died with it)
                 data = _regenerate(target, seed, index)
                 listed.append(
