@@ -91,3 +91,50 @@ def test_a_total_budget_below_the_side_information_is_refused(spot_gi):
     _, prepared = spot_gi
     with pytest.raises(CodecError, match="does not cover"):
         codec.encode_total(codec.compact_side(prepared), 3000, False, tile_size=None)
+
+
+def _sgi(*args):
+    import json
+    import subprocess
+    import sys
+
+    proc = subprocess.run(
+        [sys.executable, "-m", "sgi.tools.cli", *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    return proc, (json.loads(proc.stdout) if proc.returncode == 0 and "--json" in args else None)
+
+
+@pytest.mark.slow
+def test_encode_defaults_to_a_grid_only_file_of_the_whole_budget(tmp_path):
+    from conftest import shared_mesh_path
+
+    spot = shared_mesh_path("spot")
+    grid, draco = tmp_path / "g.sgi", tmp_path / "d.sgi"
+    proc, enc = _sgi("encode", spot, "--gi", "--res", 128, "-o", grid, "--json", "--quiet")
+    assert proc.returncode == 0, proc.stderr
+    assert enc["grid_only"] and enc["budget_scope"] == "total" and enc["format_version"] == 3
+    budget = round(0.4 * 128 * 128 / 8)
+    assert enc["budget_bytes"] == budget and abs(enc["total_bytes"] / budget - 1) <= 0.05
+    assert enc["total_bytes"] == grid.stat().st_size
+    assert enc["bits_per_vertex"] == pytest.approx(8 * enc["total_bytes"] / 2930)
+    proc, info = _sgi("info", grid, "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert info["total_bytes"] == enc["total_bytes"] and info["layer_bytes"] == enc["layer_bytes"]
+    parts = info["bytes_by_part"]
+    assert sum(parts.values()) == enc["total_bytes"] and parts["side_information"] == 0
+    args = ("--gi", "--res", 128, "--bytes", 12000, "--connectivity", "--json", "--quiet")
+    proc, enc = _sgi("encode", spot, "-o", draco, *args)
+    assert proc.returncode == 0, proc.stderr
+    assert enc["connectivity"] == "draco" and enc["side_info_bytes"] < 9000
+    proc, ev = _sgi("eval", spot, draco, "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert ev["vertex_order"] == "draco" and ev["total_bytes"] == enc["total_bytes"]
+    for key in ("d_r", "d_H"):
+        assert ev[key] == pytest.approx(enc[key], rel=1e-9)
+    small = ("--gi", "--connectivity", "--bytes", 900)
+    proc, _ = _sgi("encode", spot, "-o", tmp_path / "x.sgi", *small)
+    assert proc.returncode == 2 and "does not cover" in proc.stderr
+    assert not (tmp_path / "x.sgi").exists()

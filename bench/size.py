@@ -1,0 +1,141 @@
+"""Every byte of a file (issue 14): total bytes against layer bytes, beside Draco.
+
+``python -m bench.size [--meshes DIR] [--bpp 0.1 0.2 0.4 1] [--res 256]``
+
+For every mesh in DIR (default the shared meshes) one JSON line per row on
+stdout:
+
+* ``"mode": "grid"``: the default ``sgi encode`` file (grid-only, compact,
+  the budget over the whole file) of a GI at each ``--bpp`` of the top
+  layer: total bytes, layer bytes, their ratio, the grid mesh's
+  point-to-surface RMS against the input (unit cube, 20000 samples, seed 0);
+* ``"mode": "draco"`` / ``"raw"``: the original-connectivity file, side
+  information coded by Draco or raw, the *layers* at each bpp (the side
+  information exceeds small total budgets): total, layer and side bytes, d_r;
+* ``"mode": "draco_mesh"``: DracoPy on the whole mesh at 8, 10, 12, 14
+  quantization bits (compression level 10): bytes, p2s RMS, d_r (vertex by
+  vertex in Draco's order), and the ratio of our Draco-coded side
+  information to it.
+
+The GI is the one-layer case so that no eigen-solve is needed (the side
+information and the header do not depend on the layer count but for a few
+bytes per layer).  The baseline figures are measured in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from sgi.codec import connectivity
+from sgi.codec import model as codec
+from sgi.codec.container import Container
+from sgi.codec.geometry_image import grid_mesh
+from sgi.codec.mesh import load_mesh
+from sgi.codec.metrics import rms_error, surface_distance
+from sgi.codec.param import parameterize
+
+SHARED = Path("/work/shared/meshes")
+SAMPLES = 20000
+DRACO_BITS = (8, 10, 12, 14)
+
+
+def _p2s(mesh, vertices, faces) -> float:
+    d = surface_distance(
+        mesh.unit_vertices, mesh.faces, vertices, faces, np.random.default_rng(0), SAMPLES
+    )
+    return d["p2s_rms"]
+
+
+def rows_for(path: Path, bpps, res: int):
+    mesh = load_mesh(path)
+    t = time.perf_counter()
+    param = parameterize(mesh.unit_vertices, mesh.faces)
+    prepared = codec.prepare_model(mesh, param, [(res, res)])
+    compact = codec.compact_side(prepared)
+    base = {"mesh": path.stem, "vertices": mesh.n_vertices, "faces": len(mesh.faces)}
+    base["prepare_seconds"] = time.perf_counter() - t
+    side = len(compact.side.data)
+    draco = {}
+    V = mesh.unit_vertices
+    order, draco_faces = connectivity.draco_order(V, mesh.faces)
+    for bits in DRACO_BITS:
+        data = connectivity._draco().encode(
+            V, mesh.faces.astype(np.uint32), quantization_bits=bits, compression_level=10
+        )
+        points, faces = connectivity._decode(data)
+        same = np.array_equal(faces, draco_faces)
+        draco[bits] = len(data)
+        yield {
+            **base,
+            "mode": "draco_mesh",
+            "bits": bits,
+            "total_bytes": len(data),
+            "bits_per_vertex": 8 * len(data) / mesh.n_vertices,
+            "p2s_rms": _p2s(mesh, points, faces),
+            "d_r": rms_error(V[order], points) if same else None,
+            "our_side_bytes": side,
+            "side_over_draco": side / len(data),
+        }
+    for bpp in bpps:
+        target = codec.budget_bytes(prepared, bpp=bpp)
+        row = {**base, "bpp": bpp, "target_bytes": target}
+        try:
+            enc = codec.encode_total(prepared, target, grid_only=True, tile_size=None)
+            data = bytes(codec.to_container(enc, grid_only=True))
+            decoded = codec.decode_container(Container.parse(data))
+            yield {
+                **row,
+                "mode": "grid",
+                "scope": "total",
+                "total_bytes": len(data),
+                "layer_bytes": decoded.layer_bytes,
+                "total_over_layers": len(data) / decoded.layer_bytes,
+                "bits_per_vertex": 8 * len(data) / mesh.n_vertices,
+                "p2s_rms": _p2s(mesh, *grid_mesh(decoded.image)),
+            }
+        except Exception as exc:  # a budget too small is a row, not a crash
+            yield {**row, "mode": "grid", "error": str(exc)}
+        for mode, prep, compact_file in (("draco", compact, True), ("raw", prepared, False)):
+            try:
+                enc = codec.encode_model(prep, target, None)
+                data = bytes(codec.to_container(enc, compact=compact_file))
+                decoded = codec.decode_container(Container.parse(data))
+                yield {
+                    **row,
+                    "mode": mode,
+                    "scope": "layers",
+                    "total_bytes": len(data),
+                    "layer_bytes": decoded.layer_bytes,
+                    "side_bytes": len(data) - decoded.layer_bytes,
+                    "bits_per_vertex": 8 * len(data) / mesh.n_vertices,
+                    "d_r": codec.evaluate(mesh, decoded)["d_r"],
+                    "uv_bits": prep.side.bits if prep.side is not None else 32,
+                }
+            except Exception as exc:
+                yield {**row, "mode": mode, "error": str(exc)}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bench.size", description=__doc__)
+    parser.add_argument("--meshes", type=Path, default=SHARED)
+    parser.add_argument("--bpp", type=float, nargs="+", default=[0.1, 0.2, 0.4, 1.0])
+    parser.add_argument("--res", type=int, default=256)
+    args = parser.parse_args(argv)
+    paths = sorted(args.meshes.glob("*.ply")) if args.meshes.is_dir() else [args.meshes]
+    if not paths:
+        print(f"bench.size: error: no .ply meshes in {args.meshes}", file=sys.stderr)
+        return 2
+    for path in paths:
+        for row in rows_for(path, args.bpp, args.res):
+            print(json.dumps(row), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
