@@ -23,6 +23,8 @@ from sgi.transport.session.server import ServerEndpoint
 #: A 3-layer SGI of spot: 64/64/128 pixels, 32-pixel tiles, about 4 kB of layers.
 SPOT_ENCODE = ["--res", "64", "64", "128", "--bpp", "2", "--split", "0.4", "0.3", "0.3"]
 SPOT_ENCODE += ["--tile-size", "32", "--quiet"]
+#: The file the streaming manifest reads: layer budget, raw side sections (issue 14).
+SPOT_ENCODE += ["--connectivity", "raw", "--budget-scope", "layers"]
 
 
 def encode_spot(out: Path) -> Path:
@@ -38,13 +40,31 @@ def encode_spot(out: Path) -> Path:
     return path
 
 
-def synthetic_container(cache_dir: Path):
+def grid_only_copy(container):
+    """``container`` without its side information: the grid-only file of the same layers.
+
+    What ``to_container(..., grid_only=True)`` writes for the encoding (a file
+    already grid-only is returned as it is).
+    """
+    from sgi.codec import model as codec
+    from sgi.codec.container import GRID_ONLY_VERSION, Container
+    from sgi.transport.streaming import side_section_names
+
+    if codec.is_grid_only(container):
+        return container
+    side = set(side_section_names(container))
+    layers = {k: v for k, v in container.sections.items() if k not in side}
+    return Container({**container.header, "grid_only": True}, layers, GRID_ONLY_VERSION)
+
+
+def synthetic_container(cache_dir: Path, grid_only: bool = False):
     """A 3-layer SGI coded in memory, as :data:`SPOT_ENCODE` codes Spot.
 
     The shape is an ellipsoid with bumps of a few spherical-harmonic degrees
     (a 2,562-vertex icosphere), so each layer has content: 64/64/128 pixels,
     tolerances 0.04 and 0.01, 32-pixel tiles, 2 bits per top-layer pixel,
-    split 0.4/0.3/0.3.  Returns the :class:`~sgi.codec.container.Container`.
+    split 0.4/0.3/0.3.  Returns the :class:`~sgi.codec.container.Container`,
+    with the original connectivity's side information unless ``grid_only``.
     """
     import numpy as np
     import trimesh
@@ -65,7 +85,7 @@ def synthetic_container(cache_dir: Path):
     prepared = codec.prepare_model(mesh, param, resolutions, basis, [0.04, 0.01])
     budget = codec.budget_bytes(prepared, bpp=2.0)
     encoded = codec.encode_model(prepared, budget, 32, split=[0.4, 0.3, 0.3])
-    return codec.to_container(encoded)
+    return codec.to_container(encoded, grid_only=grid_only)
 
 
 @dataclass

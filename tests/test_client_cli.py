@@ -36,7 +36,8 @@ CONFIG = {"rate": 20_000, "n_packets": 8, "max_datagram": 400}
 
 @pytest.fixture(scope="module")
 def coded(tmp_path_factory):
-    container = synthetic_container(tmp_path_factory.mktemp("client-harmonics"))
+    # Grid-only, as sgi encode writes by default (issue 14): the data are the layers.
+    container = synthetic_container(tmp_path_factory.mktemp("client-harmonics"), grid_only=True)
     return container, StreamableModel.from_container("spot", container)
 
 

@@ -36,7 +36,23 @@ CONFIG = dict(rate=100_000, n_packets=8, max_datagram=400)
 
 @pytest.fixture(scope="module")
 def coded_model(tmp_path_factory):
+    """4 kB of layers behind a 40 kB manifest (the side information inline, as the Table 1
+    study cuts it): the manifest machinery (chunks, their repair) gets exercised."""
     container = synthetic_container(tmp_path_factory.mktemp("session-harmonics"))
+    return container, StreamableModel.from_container("spot", container, side_units=False)
+
+
+@pytest.fixture(scope="module")
+def side_model(coded_model):
+    """The same model as the server cuts it: about 40 kB of side units first, in the blocks."""
+    container, _ = coded_model
+    return container, StreamableModel.from_container("spot", container)
+
+
+@pytest.fixture(scope="module")
+def grid_model(tmp_path_factory):
+    """The same layers, grid-only: no side information, the stream is its layers."""
+    container = synthetic_container(tmp_path_factory.mktemp("session-harmonics"), grid_only=True)
     return container, StreamableModel.from_container("spot", container)
 
 
@@ -453,11 +469,12 @@ def test_manifest_parse_refuses_inconsistent_tables(coded_model):
     Manifest.parse(model.manifest)
     for mutate in (
         lambda m: m.update(version=MANIFEST_VERSION + 1),
-        lambda m: m.update(version=1),  # units laid out one column range each
-        lambda m: m["units"].__setitem__(0, [0, 0, 10]),  # no main header first
-        lambda m: m["units"].__setitem__(1, [2, 0, 10]),  # layers out of order
-        lambda m: m["units"].__setitem__(2, [0, 0, 0]),  # empty unit
-        lambda m: m["side"].pop("faces"),
+        lambda m: m.update(version=2),  # side information in the manifest
+        lambda m: m["units"].__setitem__(0, None),  # no base layer
+        lambda m: m["units"].pop(),  # a layer without its list
+        lambda m: m["units"][0][1].__setitem__(1, 0),  # empty unit
+        lambda m: m["units"][0].__setitem__(0, [0]),  # tiles for 4 tile-parts
+        lambda m: m["side"].append(["uv", -1]),
         lambda m: m.update(units=[]),
     ):
         broken = msgpack.unpackb(model.manifest, raw=False)
@@ -939,22 +956,50 @@ def test_forward_only_keeps_the_units_whose_rows_arrived_in_a_block_short_of_w(c
     container, model = coded_model
     _, _, reference = _forward_only_run(model, n_packets=8)
     blocks = _data_blocks(reference)
-    number = min(blocks)
-    first = blocks[number][0][1]
-    w_min = min(w for _, w in first.runs)
-    keep = w_min - 1  # below every run's w: the FEC decodes nothing of this block
-    assert keep >= 1
-    drop = frozenset(i for i, p in blocks[number] if p.index >= keep)
-    net, client, _ = _forward_only_run(model, drop=drop, n_packets=8)
     from sgi.transport.streaming import block_plan, surviving_units
 
-    ids = tuple(range(first.first_unit, first.first_unit + first.unit_count))
-    layout = block_plan(
-        client.manifest.unit_sizes, ids, first.runs, first.n_packets, len(first.payload)
-    )
-    rows = np.arange(first.n_packets) < keep
-    expected = {u for u, ok in zip(ids, surviving_units(layout, rows), strict=True) if ok}
-    assert expected  # the first unit's rows come first
+    # The first block in which w - 1 rows (below every run's w: the FEC decodes
+    # nothing of it) still hold a unit whole: the base layer kept at 0.5 % loss
+    # (issue 13) can need more rows for its header than w - 1.
+    for number in sorted(blocks):
+        first = blocks[number][0][1]
+        keep = min(w for _, w in first.runs) - 1
+        ids = tuple(range(first.first_unit, first.first_unit + first.unit_count))
+        layout = block_plan(model.sizes, ids, first.runs, first.n_packets, len(first.payload))
+        rows = np.arange(first.n_packets) < keep
+        expected = {u for u, ok in zip(ids, surviving_units(layout, rows), strict=True) if ok}
+        if keep >= 1 and expected:
+            break
+    assert expected
+    drop = frozenset(i for i, p in blocks[number] if p.index >= keep)
+    net, client, _ = _forward_only_run(model, drop=drop, n_packets=8)
     got = {u for u in client.units if u in ids}
     assert got == expected
     assert not expected & client.units_by_fec  # its own rows, not the FEC
+
+
+# --------------------------------------------------------------------------- issue 14
+
+
+@pytest.mark.parametrize("which", ["side", "grid"])
+def test_streams_as_the_server_cuts_them_decode_exactly_through_loss(which, side_model, grid_model):
+    """Side information in the blocks (or none): a one-datagram manifest, exact decodes."""
+    container, model = side_model if which == "side" else grid_model
+    reference = codec.decode_container(container)
+    assert len(model.manifest) <= wire.manifest_chunk_size(wire.DEFAULT_MAX_DATAGRAM)
+    for lose in (None, lambda i: i % 5 == 4, lambda i: i % 7 == 3, lambda i: 6 <= i < 30):
+        net, (client,) = _run(model, lose_down=lose, lose_up=lambda i: i == 3)
+        assert client.complete and client.state is ClientState.CLOSED
+        partial = decode_units(client.manifest, client.units)
+        assert partial.exact
+        np.testing.assert_array_equal(partial.decoded.vertices, reference.vertices)
+        np.testing.assert_array_equal(partial.decoded.faces, reference.faces)
+        # Every unit the client holds is the server's, byte for byte.
+        assert all(data == model.units[u].data for u, data in client.units.items())
+    # The first refinement is the base layer, and with side units it needs them all.
+    layers = [e for _, e in net.client_events[id(client)] if isinstance(e, UnitsRecovered)]
+    first = next(e for e in layers if e.layers_complete >= 1)
+    got = {u for e in layers[: layers.index(first) + 1] for u in e.unit_ids}
+    manifest = client.manifest
+    assert set(manifest.side_units.tolist()) <= got
+    assert set(manifest.layer_units(0).tolist()) <= got

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import trimesh
 from conftest import SPOT
-from stream_helpers import encode_spot
+from stream_helpers import encode_spot, grid_only_copy
 
 from sgi.client.cli import StreamClient
 from sgi.client.refine import RefinementWriter
@@ -299,10 +299,13 @@ class CuttingForwarder:
 
 
 def test_deadline_conceals_what_did_not_arrive(spot_sgi, tmp_path):
-    _, container, model = spot_sgi
-    # The challenge, the manifest and the first w packets of the first block, w the
-    # source rows of its first run of units: those units recover, and of the later
-    # runs exactly the units whose bytes lie wholly in those w rows.
+    _, full, _ = spot_sgi
+    # Grid-only (the first block is the base layer's, not side units): the challenge,
+    # the manifest and the first w packets of the first block, w the source rows of
+    # its first run of units: those units recover, and of the later runs exactly the
+    # units whose bytes lie wholly in those w rows.
+    container = grid_only_copy(full)
+    model = StreamableModel.from_container("spot", container)
     chunks = -(-len(model.manifest) // (wire.DEFAULT_MAX_DATAGRAM - wire.OVERHEAD - 12))
     # Not adaptive: the first block is the one protected for the prior, computed here.
     config = ServerConfig(rate=2e6 / 8, n_packets=16, adaptive=False)
@@ -425,10 +428,12 @@ def test_anti_amplification_for_an_address_that_never_echoes(spot_sgi):
 
 
 def test_cli_forward_only_through_a_lossy_proxy_conceals_what_the_fec_lost(spot_sgi, tmp_path):
-    path, container, model = spot_sgi
+    _, full, _ = spot_sgi
+    # Grid-only (the blocks are the layers', with room for parity even at no assumed loss).
+    container = grid_only_copy(full)
     models = tmp_path / "models"
     models.mkdir()
-    shutil.copy(path, models / "spot.sgi")
+    (models / "spot.sgi").write_bytes(bytes(container))
     channel = GilbertElliott.from_loss_and_burst(0.2, 2.0)
     config = ForwardingConfig(to_client=LinkModel(channel=channel), seed=3)
     server, port = _start_server(

@@ -57,8 +57,10 @@ def gi_container(spot):
     return codec.to_container(encoded)
 
 
-def _cut(container):
-    model = streaming.StreamableModel.from_container("spot", container)
+def _cut(container, side_units=False):
+    """The model cut as the Table 1 study cuts it (side information in the manifest), or
+    as the stream does (``side_units``: side information as the first units)."""
+    model = streaming.StreamableModel.from_container("spot", container, side_units=side_units)
     return model, streaming.Manifest.parse(model.manifest)
 
 
@@ -247,12 +249,14 @@ def test_corrupt_packets_count_as_lost(sgi_container):
 
 
 def test_manifest_round_trip_and_validation(sgi_container):
-    model, manifest = _cut(sgi_container)
+    model, manifest = _cut(sgi_container, side_units=True)
     raw = msgpack.unpackb(model.manifest, raw=False)
     assert raw["version"] == streaming.MANIFEST_VERSION and raw["name"] == "spot"
     assert np.array_equal(manifest.unit_sizes, model.sizes)
     assert manifest.unit_layers.tolist() == [u.layer for u in model.units]
+    assert manifest.unit_tiles.tolist() == [u.tile for u in model.units]
     assert manifest.unit_parts.tolist() == [u.part for u in model.units]
+    assert manifest.container_version == sgi_container.version
 
     def mutated(change):
         d = msgpack.unpackb(model.manifest, raw=False)
@@ -261,19 +265,29 @@ def test_manifest_round_trip_and_validation(sgi_container):
 
     cases = [
         lambda d: d.update(version=streaming.MANIFEST_VERSION + 1),
-        lambda d: d.update(version=1),  # units laid out one column range each
+        lambda d: d.update(version=2),  # side information in the manifest, unprotected
         lambda d: d.update(version=True),
         lambda d: d.update(name=7),
+        lambda d: d.update(format=0),
+        lambda d: d.update(format=True),
         lambda d: d.pop("header"),
         lambda d: d["header"].update(layers=[]),
-        lambda d: d["side"].pop("faces"),
-        lambda d: d["side"].update(faces="text"),
-        lambda d: d["units"].__setitem__(0, [0, 0, 10]),  # no main header first
-        lambda d: d["units"].__setitem__(1, [2, 0, 10]),  # layers out of order
-        lambda d: d["units"].__setitem__(2, [0, 0, 0]),  # empty unit
-        lambda d: d["units"].__setitem__(2, [0, -2, 10]),  # no such tile
-        lambda d: d["units"].__setitem__(2, [0, True, 10]),
-        lambda d: d["units"].__setitem__(2, [0, 1]),
+        lambda d: d.update(side="faces"),
+        lambda d: d["side"].append(["faces", 10]),  # twice
+        lambda d: d["side"].append(["layer2", 10]),  # a layer's name
+        lambda d: d["side"].append(["uv", -1]),
+        lambda d: d["side"].append(["uv", True]),
+        lambda d: d["side"].append(["uv"]),
+        lambda d: d["inline"].update(faces=b"x"),  # also a side unit
+        lambda d: d["inline"].update(uv="text"),
+        lambda d: d["units"].__setitem__(0, None),  # no base layer
+        lambda d: d["units"].pop(),  # a layer without its list
+        lambda d: d["units"][0][1].__setitem__(1, 0),  # empty unit
+        lambda d: d["units"][0][1].__setitem__(1, True),
+        lambda d: d["units"][0].__setitem__(0, [0, 1]),  # tiles for 4 tile-parts
+        lambda d: d["units"][0].__setitem__(0, [0, 1, 2, -1]),  # no such tile
+        lambda d: d["units"][0].__setitem__(1, []),  # not even a main header
+        lambda d: d["units"][0].pop(),
         lambda d: d.update(units="many"),
         lambda d: d.update(units=[]),
     ]
@@ -287,8 +301,13 @@ def test_manifest_round_trip_and_validation(sgi_container):
     rng = np.random.default_rng(0)
     for _ in range(300):
         d = msgpack.unpackb(model.manifest, raw=False)
-        entry = d["units"][rng.integers(len(d["units"]))]
-        entry[rng.integers(3)] = int(rng.integers(-3, 70000))
+        layer = d["units"][rng.integers(len(d["units"]))]
+        if rng.random() < 0.5:
+            sizes = layer[1]
+            sizes[rng.integers(len(sizes))] = int(rng.integers(-3, 70000))
+        else:
+            entry = d["side"][rng.integers(len(d["side"]))]
+            entry[1] = int(rng.integers(-3, 1 << 30))
         try:
             streaming.Manifest.parse(msgpack.packb(d, use_bin_type=True))
         except ProtocolError:
@@ -328,6 +347,11 @@ def test_the_study_and_the_stream_cut_and_lay_out_identically(spot, sgi_containe
         assert np.array_equal(getattr(source.manifest, name), getattr(manifest, name))
     assert source.manifest.side == manifest.side and source.manifest.header == manifest.header
     assert source.sizes == tuple(int(manifest.unit_sizes[g].sum()) for g in _by_layer(manifest))
+    # The stream's cut is the study's with the side information as units in front.
+    stream, stream_manifest = _cut(sgi_container, side_units=True)
+    side = stream_manifest.side_units
+    assert side.tolist() == list(range(side.size)) and side.size > 0
+    assert stream.units[side.size :] == model.units and stream_manifest.side == {}
     # The stream's block for these units and w, rebuilt by a receiver from its runs,
     # is the study's layout, and its packets are the study's packets.
     n, m = 24, 64
@@ -346,3 +370,93 @@ def test_the_study_and_the_stream_cut_and_lay_out_identically(spot, sgi_containe
     rows = [w[u.layer] for u in model.units]
     assert layout == streaming.block_layout(model.sizes, rows, n, m)
     assert layout.plan.source_rows == w  # one run per layer
+
+
+def test_the_stream_sends_side_information_as_units_protected_like_the_base_layer(
+    sgi_container,
+):
+    """Nothing unprotected: side sections ride first in the blocks, the manifest only names them."""
+    model, manifest = _cut(sgi_container, side_units=True)
+    sides = {s: sgi_container.section(s) for s in streaming.side_section_names(sgi_container)}
+    assert set(sides) == {"faces", "removed", "vertex_uv", "removed_values"}
+    assert manifest.side == {} and len(model.manifest) < 1200  # one datagram
+    assert [n for n, _ in manifest.side_sections] == list(sides)
+    ids = manifest.side_units
+    assert model.side_bytes == sum(len(b) for b in sides.values()) == manifest.unit_sizes[ids].sum()
+    assert manifest.unit_sizes[ids].max() <= streaming.SIDE_UNIT_BYTES
+    assert set(manifest.unit_layers[ids].tolist()) == {0}
+    everything = {u: unit.data for u, unit in enumerate(model.units)}
+    assert manifest.side_data(everything) == sides
+    partial = streaming.decode_units(manifest, everything)
+    reference = codec.decode_container(sgi_container)
+    assert partial.exact and np.array_equal(partial.decoded.vertices, reference.vertices)
+    # One side unit lost: nothing decodes, the base layer counts as incomplete.
+    for lost in (int(ids[0]), int(ids[-1])):
+        rest = {u: d for u, d in everything.items() if u != lost}
+        partial = streaming.decode_units(manifest, rest)
+        assert partial.decoded is None and partial.layers_complete == 0
+        assert partial.slices_concealed == 4 + 4 + 16
+        have = np.ones(manifest.n_units, dtype=bool)
+        have[lost] = False
+        assert streaming.layers_complete(manifest, have) == 0
+    # In the stream's block the side units come first, with the base layer's protection
+    # at least: no more source rows than layer 1's main header (UEP's constraint 1).
+    n, m = 64, 1100
+    for key in ((0.1, 2.0), (0.02, 1.0), (0.3, 4.0)):
+        block = streaming.build_block(model, range(len(model.units)), n, m, key)
+        assert block.unit_ids[: ids.size] == tuple(ids.tolist())
+        rows = dict(zip(block.unit_ids, block.source_rows, strict=True))
+        header = int(manifest.layer_units(0)[0])
+        assert header in rows and max(rows[int(u)] for u in ids) <= rows[header]
+        assert all(rows[header] <= w for w in block.source_rows[ids.size :])
+
+
+@pytest.fixture(scope="module")
+def grid_container(spot):
+    mesh, param, basis = spot
+    prepared = codec.prepare_model(mesh, param, [(64, 64), (64, 64), (128, 128)], basis, EPS)
+    enc = codec.encode_model(prepared, 2400, TILE, split=[0.4, 0.25, 0.35])
+    return codec.to_container(enc, grid_only=True)
+
+
+def test_a_grid_only_stream_has_a_one_datagram_manifest_and_decodes_as_the_file(grid_container):
+    from sgi.transport import wire
+
+    model, manifest = _cut(grid_container, side_units=True)
+    assert model.side_bytes == 0 and manifest.side_units.size == 0
+    assert len(model.manifest) <= wire.manifest_chunk_size(wire.DEFAULT_MAX_DATAGRAM)
+    # What the decoder does not read stays home; what it reads is the file's.
+    header = manifest.header
+    for key in streaming.DESCRIPTIVE_KEYS + ("param",):
+        assert key not in header
+    assert "hash" not in header["mesh"]
+    assert header["mesh"]["center"] == grid_container.header["mesh"]["center"]
+    everything = {u: unit.data for u, unit in enumerate(model.units)}
+    partial = streaming.decode_units(manifest, everything)
+    reference = codec.decode_container(grid_container)
+    assert partial.exact and partial.decoded.grid_only
+    assert np.array_equal(partial.decoded.vertices, reference.vertices)
+    assert np.array_equal(partial.decoded.faces, reference.faces)
+    # The base layer alone is the file decoded to its first layer.
+    base = {int(u): everything[int(u)] for u in manifest.layer_units(0)}
+    first = streaming.decode_units(manifest, base)
+    assert first.layers_complete == 1
+    np.testing.assert_array_equal(
+        first.decoded.vertices, codec.decode_container(grid_container, 1).vertices
+    )
+    # A lost tile of layer 3 is concealed on the grid: same grid, other positions.
+    lost = int(manifest.layer_units(2)[5])
+    concealed = streaming.decode_units(manifest, {u: d for u, d in everything.items() if u != lost})
+    assert concealed.pixels_concealed == TILE * TILE and concealed.layers_used == 3
+    assert np.array_equal(concealed.decoded.faces, reference.faces)
+    moved = np.abs(concealed.decoded.vertices - reference.vertices).max(axis=1)
+    assert 0 < np.count_nonzero(moved) <= TILE * TILE + 2
+
+
+def test_a_block_holds_consecutive_units_only(sgi_container):
+    """Data packets name a block's units by the first and a count: a gap ends the block."""
+    model, manifest = _cut(sgi_container)
+    block = streaming.build_block(model, [1, 2, 3, 4, 6, 7], 8, 400, (0.05, 2.0))
+    assert block.unit_ids == (1, 2, 3, 4)
+    rest = streaming.build_block(model, [6, 7, 9], 8, 400, (0.05, 2.0))
+    assert rest.unit_ids == (6, 7)

@@ -41,6 +41,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import re
 import struct
 from collections import OrderedDict
 from collections.abc import Mapping, Sequence
@@ -52,6 +53,8 @@ from sgi.codec import jp2k
 from sgi.codec import model as codec
 from sgi.codec.conceal import DEFAULT_METHODS, METHODS, conceal_layer
 from sgi.codec.container import Container, unpack_array
+from sgi.codec.geometry_image import grid_mesh
+from sgi.codec.layers import compose
 from sgi.codec.quantize import dequantize
 from sgi.errors import (
     AllocationError,
@@ -68,10 +71,27 @@ from sgi.transport import fec, wire
 from sgi.transport.channel import GilbertElliott
 from sgi.transport.uep import allocate_equal_protection, allocate_unequal_protection
 
-#: Side sections of the container the client needs before any layer.
-SIDE_SECTIONS = ("faces", "removed", "vertex_uv", "removed_values")
 #: Manifest format, bumped when a client of the previous one could not read it.
-MANIFEST_VERSION = 2  # 2: the units of a run laid out together (partial recovery)
+#: 3: side information as units inside the blocks; the header without what the
+#: decoder does not read; the unit table per layer (2: the units of a run laid
+#: out together, partial recovery).
+MANIFEST_VERSION = 3
+#: A side section is cut into units of at most this many bytes (equal pieces): a
+#: unit must fit a block, and the small blocks of the session tests hold 2.9 kB.
+SIDE_UNIT_BYTES = 1024
+#: Share of the base layer's gain all side units get together (shared by bytes):
+#: positive, so the allocation never drops them for free, and small, so that,
+#: coming first and needing at least the protection of what follows (UEP's
+#: constraint 1), they get exactly the base layer's main header's.
+SIDE_GAIN_SHARE = 0.01
+#: Header entries no decoder reads (the encode's budget, split, spectrum and tile
+#: size; the mesh's content hash; per layer its rate-control record): the manifest
+#: leaves them out.  A layer's ``bytes`` is rebuilt from its units.
+DESCRIPTIVE_KEYS = ("budget", "split", "spectrum", "tile_size")
+DESCRIPTIVE_MESH_KEYS = ("hash",)
+DESCRIPTIVE_LAYER_KEYS = ("bytes", "target_bytes", "psnr_db")
+#: The section names of layer codestreams; every other section is side information.
+_LAYER_SECTION = re.compile(r"layer[1-9][0-9]*\Z")
 #: Most units a model may have (unit ids are u16 on the wire).
 MAX_UNITS = 0xFFFF
 #: Most units one block carries (bounds the UEP search and the plan in every packet).
@@ -88,8 +108,9 @@ DEFAULT_TARGET_PACKETS = 48
 #: Format of the files :meth:`BlockCache.save` writes; bumped when the packet
 #: layout changes (2: units of a run laid out together).
 BLOCK_FILE_VERSION = 2
-#: Unit ``tile`` of a main header.
+#: Unit ``tile`` of a main header, and of a piece of side information.
 HEADER_TILE = -1
+SIDE_TILE = -2
 #: JPEG 2000 COM (comment) marker.
 COM_MARKER = 0xFF64
 _EOC = b"\xff\xd9"
@@ -146,7 +167,8 @@ class StreamableModel:
     ``gains : (units,) float64`` are the UEP's ``R_i``: each layer's gain
     shared among its tile-parts by bytes, the main header a small share (it
     is needed for all of them, and comes first, so it is protected at least
-    as much as any of them).
+    as much as any of them), the side units (first of all) a smaller one
+    (:data:`SIDE_GAIN_SHARE`).
     """
 
     name: str
@@ -160,18 +182,40 @@ class StreamableModel:
         """``(units,) int64``: bytes per unit."""
         return np.array([len(u.data) for u in self.units], dtype=np.int64)
 
+    @property
+    def layer_bytes(self) -> int:
+        """Bytes of the layers' units (main headers and tile-parts, no side information)."""
+        return sum(len(u.data) for u in self.units if u.tile != SIDE_TILE)
+
+    @property
+    def side_bytes(self) -> int:
+        """Bytes of the side units (0 for a grid-only model)."""
+        return sum(len(u.data) for u in self.units if u.tile == SIDE_TILE)
+
     @classmethod
     def from_container(
-        cls, name: str, container: Container, layer_gains: Sequence[float] | None = None
+        cls,
+        name: str,
+        container: Container,
+        layer_gains: Sequence[float] | None = None,
+        side_units: bool = True,
     ) -> StreamableModel:
         """Cut a decodable container into units.
 
         Parameters
         ----------
         name : the model's name on the wire.
-        container : an SGI or GI container (:func:`sgi.codec.model.to_container`).
+        container : an SGI or GI container (:func:`sgi.codec.model.to_container`),
+            grid-only or not.
         layer_gains : (l,) float, optional
             Distortion reduction each layer brings; default ``0.5 ** k``.
+        side_units : bool
+            True (the stream): every section that is not a layer codestream
+            (connectivity, image coordinates, cut-disk values: whatever the
+            container holds besides its layers) is cut into units of at most
+            :data:`SIDE_UNIT_BYTES`, sent first, in the base layer, protected
+            like it.  False (the Table 1 study, as the paper): they ride in
+            the manifest and are not counted.
         """
         header = container.header
         entries = header.get("layers")
@@ -183,11 +227,27 @@ class StreamableModel:
         layer_gains = np.asarray(layer_gains, dtype=np.float64)
         if layer_gains.shape != (n_layers,) or np.any(layer_gains < 0):
             raise SGIError(f"need {n_layers} non-negative layer gains, got {layer_gains}")
+        side_names = side_section_names(container)
         units: list[Unit] = []
         gains: list[float] = []
+        inline: dict[str, bytes] = {}
+        if side_units:
+            total_side = max(sum(len(container.sections[s]) for s in side_names), 1)
+            for s in side_names:
+                data, offset = container.sections[s], 0
+                for size in side_pieces(len(data)):
+                    units.append(Unit(0, SIDE_TILE, data[offset : offset + size]))
+                    gains.append(layer_gains[0] * SIDE_GAIN_SHARE * size / total_side)
+                    offset += size
+        else:
+            inline = {s: container.sections[s] for s in side_names}
+        table: list[list | None] = []
         for k in range(n_layers):
             codestream = container.section(f"layer{k + 1}")
             if not codestream:
+                if k == 0:
+                    raise ContainerError("the first layer is empty")
+                table.append(None)
                 continue
             layer = cut_units(k, codestream)
             total = sum(len(u.data) for u in layer)
@@ -196,30 +256,82 @@ class StreamableModel:
                 # the allocation never drops it for free.
                 gains.append(layer_gains[k] * max(len(u.data) / total, 0.01))
             units += layer
-        if not units or units[0].layer != 0:
-            raise ContainerError("the first layer is empty")
+            tiles = [u.tile for u in layer[1:]]
+            # Tiles in order, one tile-part each (the usual case) go without a list.
+            in_order = tiles == list(range(len(tiles)))
+            table.append([None if in_order else tiles, [len(u.data) for u in layer]])
         if len(units) > MAX_UNITS:
             raise SGIError(f"{len(units)} units, more than the wire's {MAX_UNITS}")
         manifest = {
             "version": MANIFEST_VERSION,
             "name": name,
-            "header": header,
-            "side": {s: container.section(s) for s in SIDE_SECTIONS},
-            "units": [[u.layer, u.tile, len(u.data)] for u in units],
+            "format": container.version,
+            "header": decoding_header(header),
+            "side": [[s, len(container.sections[s])] for s in side_names] if side_units else [],
+            "inline": inline,
+            "units": table,
         }
         return cls(name, tuple(units), np.asarray(gains), pack_map(manifest), n_layers)
+
+
+def side_section_names(container: Container) -> list[str]:
+    """The container's side sections, in file order: every section but the layer codestreams."""
+    return [s for s in container.sections if not _LAYER_SECTION.match(s)]
+
+
+def side_pieces(length: int) -> list[int]:
+    """Bytes of the units a side section of ``length`` bytes is cut into.
+
+    As few as :data:`SIDE_UNIT_BYTES` allows, of equal size (the first ones a
+    byte longer when it does not divide); none for an empty section.
+    """
+    if length <= 0:
+        return []
+    count = -(-length // SIDE_UNIT_BYTES)
+    size, longer = divmod(length, count)
+    return [size + 1] * longer + [size] * (count - longer)
+
+
+def decoding_header(header: Mapping) -> dict:
+    """The container header less what no decoder reads (:data:`DESCRIPTIVE_KEYS` and the like).
+
+    A grid-only model's ``param`` goes too (the grid mesh needs no vertex
+    counts of the cut); the layer table keeps every layer's size and range.
+    """
+    out = {k: v for k, v in header.items() if k not in DESCRIPTIVE_KEYS and k != "sections"}
+    if out.get("grid_only") is True:
+        out.pop("param", None)
+    if isinstance(out.get("mesh"), dict):
+        out["mesh"] = {k: v for k, v in out["mesh"].items() if k not in DESCRIPTIVE_MESH_KEYS}
+    if isinstance(out.get("layers"), list):
+        out["layers"] = [
+            {k: v for k, v in e.items() if k not in DESCRIPTIVE_LAYER_KEYS}
+            if isinstance(e, dict)
+            else e
+            for e in out["layers"]
+        ]
+    return out
 
 
 # --------------------------------------------------------------------------- manifest
 
 
+def _is_int(x) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
 @dataclass(frozen=True)
 class Manifest:
-    """The client's view of a model: header, side sections and the unit table.
+    """The client's view of a model: header, side information and the unit table.
 
     ``unit_layers``, ``unit_tiles``, ``unit_sizes``, ``unit_parts`` are
-    ``(u,) int64``: 0-based layer, tile (-1 for a main header), bytes, and the
-    tile-part's index within its tile (units of a tile come in codestream order).
+    ``(u,) int64``: 0-based layer, tile (-1 for a main header, -2 for a side
+    unit), bytes, and the tile-part's index within its tile (units of a tile
+    come in codestream order).  ``side_sections`` names the side sections
+    carried as units, ``(name, bytes)`` in unit order (they are the first
+    units, of layer 0); ``side`` holds those carried in the manifest itself
+    (none in a stream).  ``container_version`` is the ``.sgi`` format version
+    the header belongs to.
     """
 
     name: str
@@ -229,6 +341,8 @@ class Manifest:
     unit_tiles: np.ndarray
     unit_sizes: np.ndarray
     n_layers: int
+    side_sections: tuple[tuple[str, int], ...] = ()
+    container_version: int = 1
 
     @property
     def n_units(self) -> int:
@@ -237,7 +351,12 @@ class Manifest:
     @property
     def sent_layers(self) -> list[int]:
         """0-based layers with units (an encode may leave upper layers empty)."""
-        return sorted(set(self.unit_layers.tolist()))
+        return sorted(set(self.unit_layers[self.unit_tiles != SIDE_TILE].tolist()))
+
+    @property
+    def side_units(self) -> np.ndarray:
+        """Unit ids of the side information, in order (empty for a grid-only model)."""
+        return np.flatnonzero(self.unit_tiles == SIDE_TILE)
 
     @property
     def unit_parts(self) -> np.ndarray:
@@ -247,15 +366,28 @@ class Manifest:
             parts = np.zeros(self.n_units, dtype=np.int64)
             pairs = zip(self.unit_layers.tolist(), self.unit_tiles.tolist(), strict=True)
             for i, key in enumerate(pairs):
-                if key[1] != HEADER_TILE:
+                if key[1] >= 0:
                     parts[i] = seen.get(key, 0)
                     seen[key] = parts[i] + 1
             self.__dict__["_parts"] = parts  # frozen: cache without an attribute write
         return parts
 
     def layer_units(self, layer: int) -> np.ndarray:
-        """Unit ids of a 0-based layer, its main header first."""
-        return np.flatnonzero(self.unit_layers == layer)
+        """Unit ids of a 0-based layer's codestream, its main header first (no side units)."""
+        return np.flatnonzero((self.unit_layers == layer) & (self.unit_tiles != SIDE_TILE))
+
+    def side_data(self, units: Mapping[int, bytes]) -> dict[str, bytes] | None:
+        """Every side section, the manifest's and the units'; None while a side unit is missing."""
+        out = dict(self.side)
+        ids = self.side_units.tolist()
+        if not all(u in units for u in ids):
+            return None
+        at = 0
+        for name, length in self.side_sections:
+            count = len(side_pieces(length))
+            out[name] = b"".join(units[u] for u in ids[at : at + count])
+            at += count
+        return out
 
     @classmethod
     def parse(cls, data: bytes, max_unit_bytes: int = 1 << 28) -> Manifest:
@@ -265,39 +397,81 @@ class Manifest:
         if version != MANIFEST_VERSION:
             raise ProtocolError(f"manifest version {version}, this reader knows {MANIFEST_VERSION}")
         name = field(raw, "name", str, "manifest", ProtocolError)
+        container_version = field(raw, "format", int, "manifest", ProtocolError)
         header = field(raw, "header", dict, "manifest", ProtocolError)
-        side = field(raw, "side", dict, "manifest", ProtocolError)
-        units = field(raw, "units", list, "manifest", ProtocolError)
-        if set(side) != set(SIDE_SECTIONS):
-            raise ProtocolError(f"manifest: side sections must be {SIDE_SECTIONS}")
-        for s in SIDE_SECTIONS:
-            field(side, s, bytes, "manifest side", ProtocolError)
+        side = field(raw, "side", list, "manifest", ProtocolError)
+        inline = field(raw, "inline", dict, "manifest", ProtocolError)
+        table = field(raw, "units", list, "manifest", ProtocolError)
+        if not 1 <= container_version <= 255:
+            raise ProtocolError(f"manifest: container format {container_version} out of range")
         layers = field(header, "layers", list, "manifest header", ProtocolError)
         if not 1 <= len(layers) <= 16:
             raise ProtocolError("manifest: the header needs 1..16 layers")
-        if not 1 <= len(units) <= MAX_UNITS:
-            raise ProtocolError(f"manifest: unit table must have 1..{MAX_UNITS} entries")
-        ok = all(
-            isinstance(u, list)
-            and len(u) == 3
-            and all(isinstance(x, int) and not isinstance(x, bool) for x in u)
-            for u in units
-        )
-        table = np.asarray(units, dtype=np.int64) if ok else None
-        if table is None or table.shape != (len(units), 3):
-            raise ProtocolError("manifest: unit entries must be [layer, tile, bytes] ints")
-        lay, tiles, sizes = table.T
-        if np.any(lay < 0) or np.any(lay >= len(layers)) or np.any(np.diff(lay) < 0):
-            raise ProtocolError("manifest: unit layers must ascend within the layer table")
-        if np.any(sizes < 1) or int(sizes.sum()) > max_unit_bytes:
+        if len(table) != len(layers):
+            raise ProtocolError(f"manifest: {len(table)} unit lists for {len(layers)} layers")
+        names: set[str] = set()
+        sections: list[tuple[str, int]] = []
+        for entry in side:
+            if not (
+                isinstance(entry, list)
+                and len(entry) == 2
+                and isinstance(entry[0], str)
+                and _is_int(entry[1])
+                and 0 <= entry[1] <= max_unit_bytes
+            ):
+                raise ProtocolError("manifest: side entries must be [name, bytes]")
+            sections.append((entry[0], entry[1]))
+        for s, body in inline.items():
+            if not isinstance(body, bytes):
+                raise ProtocolError(f"manifest: inline section {s!r:.40} must be bytes")
+        for s in [s for s, _ in sections] + list(inline):
+            if s in names or _LAYER_SECTION.match(s) or s == "sections":
+                raise ProtocolError(f"manifest: side section {s!r:.40} repeated or reserved")
+            names.add(s)
+        lay: list[int] = []
+        tiles: list[int] = []
+        sizes: list[int] = []
+        for _, length in sections:
+            pieces = side_pieces(length)
+            lay += [0] * len(pieces)
+            tiles += [SIDE_TILE] * len(pieces)
+            sizes += pieces
+        for k, entry in enumerate(table):
+            if entry is None and k > 0:
+                continue
+            if not (isinstance(entry, list) and len(entry) == 2 and isinstance(entry[1], list)):
+                raise ProtocolError(f"manifest: layer {k + 1}'s units must be [tiles, sizes]")
+            part_tiles, part_sizes = entry
+            if not 1 <= len(part_sizes) <= MAX_UNITS or not all(_is_int(x) for x in part_sizes):
+                raise ProtocolError(f"manifest: layer {k + 1}'s unit sizes must be ints")
+            n_parts = len(part_sizes) - 1
+            if part_tiles is None:
+                part_tiles = list(range(n_parts))
+            if not (
+                isinstance(part_tiles, list)
+                and len(part_tiles) == n_parts
+                and all(_is_int(t) and 0 <= t <= 0xFFFF for t in part_tiles)
+            ):
+                raise ProtocolError(f"manifest: layer {k + 1}'s tiles must be {n_parts} tile ids")
+            lay += [k] * len(part_sizes)
+            tiles += [HEADER_TILE, *part_tiles]
+            sizes += part_sizes
+            if len(sizes) > MAX_UNITS:
+                raise ProtocolError(f"manifest: more than {MAX_UNITS} units")
+        unit_sizes = np.asarray(sizes, dtype=np.int64)
+        if np.any(unit_sizes < 1) or int(unit_sizes.sum()) > max_unit_bytes:
             raise ProtocolError("manifest: unit sizes must be positive and bounded")
-        if np.any(tiles < HEADER_TILE) or np.any(tiles > 0xFFFF) or lay[0] != 0:
-            raise ProtocolError("manifest: bad tile index, or the base layer has no units")
-        for k in np.unique(lay):
-            first = np.flatnonzero(lay == k)[0]
-            if tiles[first] != HEADER_TILE or np.sum(tiles[lay == k] == HEADER_TILE) != 1:
-                raise ProtocolError(f"manifest: layer {k + 1} must start with one main header")
-        return cls(name, header, dict(side), lay.copy(), tiles.copy(), sizes.copy(), len(layers))
+        return cls(
+            name,
+            header,
+            dict(inline),
+            np.asarray(lay, dtype=np.int64),
+            np.asarray(tiles, dtype=np.int64),
+            unit_sizes,
+            len(layers),
+            tuple(sections),
+            container_version,
+        )
 
 
 # --------------------------------------------------------------------------- block layout
@@ -569,6 +743,9 @@ def build_block(
 ) -> Block:
     """Protect a prefix of ``candidates`` (unit ids, priority order) in one block.
 
+    The prefix is of consecutive unit ids (the wire names a block's units by
+    the first and a count), as many as fit.
+
     The allocation is UEP's exact optimum for the channel ``key`` (or EEP
     with ``equal``) over as many candidates as could fit with no parity at
     all; it sends a prefix of them.  Raises :class:`AllocationError` if not
@@ -580,6 +757,11 @@ def build_block(
     for u in candidates[:MAX_UNITS_PER_BLOCK]:
         size = int(sizes_all[u])
         if ids and (total + size > n_packets * packet_size or len(ids) >= packet_size):
+            break
+        if ids and int(u) != ids[-1] + 1:
+            # A data packet names its block's units by the first and a count: they
+            # must be consecutive (a repair of units 1-4 and 6 labelled 1-5 had the
+            # client take unit 5's place for 6, and lay out 1-4 wrongly).
             break
         ids.append(int(u))
         total += size
@@ -743,7 +925,12 @@ class PartialDecode:
 
 
 def layers_complete(manifest: Manifest, have: np.ndarray) -> int:
-    """Sent layers, from the base up, whose every unit is in ``have : (u,) bool``."""
+    """Sent layers, from the base up, whose every unit is in ``have : (u,) bool``.
+
+    The side units count as the base layer's.
+    """
+    if not have[manifest.side_units].all():
+        return 0  # the base layer needs the side information
     done = 0
     for k in manifest.sent_layers:
         if not have[manifest.layer_units(k)].all():
@@ -757,8 +944,10 @@ def _tile_count(manifest: Manifest, layer: int) -> int:
     return len(set(tiles[tiles != HEADER_TILE].tolist()))
 
 
-def _container(manifest: Manifest, codestreams: Mapping[int, bytes]) -> Container:
-    sections = dict(manifest.side)
+def _container(
+    manifest: Manifest, codestreams: Mapping[int, bytes], side: Mapping[str, bytes]
+) -> Container:
+    sections = dict(side)
     header = dict(manifest.header)
     layers = []
     for k, entry in enumerate(header["layers"]):
@@ -767,7 +956,7 @@ def _container(manifest: Manifest, codestreams: Mapping[int, bytes]) -> Containe
         layers.append({**entry, "bytes": len(data)} if isinstance(entry, dict) else entry)
     header["layers"] = layers
     header.pop("sections", None)
-    return Container(header, sections)
+    return Container(header, sections, manifest.container_version)
 
 
 def conceal_methods(n_layers: int, conceal: str | Sequence[str] | None = None) -> tuple[str, ...]:
@@ -811,6 +1000,10 @@ def decode_units(
     complete = layers_complete(manifest, have)
     sent_layers = manifest.sent_layers
     prefix = sent_layers[:complete]
+    side = manifest.side_data(units)
+    if side is None:
+        # Without the side information nothing decodes (it came first, most protected).
+        return PartialDecode(None, 0, 0, sum(_tile_count(manifest, k) for k in sent_layers), False)
     if not any(have[manifest.layer_units(k)].any() for k in sent_layers[complete:]):
         # Whole layers from the base up: the offline decoder's path, exactly.
         missing = sum(_tile_count(manifest, k) for k in sent_layers[complete:])
@@ -820,28 +1013,35 @@ def decode_units(
             k: b"".join(units[int(u)] for u in manifest.layer_units(k)) + _EOC for k in prefix
         }
         decoded = codec.decode_container(
-            _container(manifest, codestreams), upto_layer=prefix[-1] + 1
+            _container(manifest, codestreams, side), upto_layer=prefix[-1] + 1
         )
         exact = complete == len(sent_layers)
         return PartialDecode(decoded, complete, complete, 0 if exact else missing, exact)
-    return _decode_concealed(manifest, units, have, complete, methods)
+    return _decode_concealed(manifest, units, side, have, complete, methods)
 
 
 def _decode_concealed(
     manifest: Manifest,
     units: Mapping[int, bytes],
+    side: Mapping[str, bytes],
     have: np.ndarray,
     complete: int,
     methods: tuple[str, ...],
 ) -> PartialDecode:
-    container = _container(manifest, {})
-    layout, norm = codec.read_layout(container)
+    container = _container(manifest, {}, side)
+    grid_only = codec.is_grid_only(container)
     entries = container.header["layers"]
-    r = len(layout.removed)
     n_layers = len(entries)
-    removed_q = unpack_array(
-        container.section("removed_values"), "<u2", (n_layers, r, 3), "removed_values"
-    )
+    if grid_only:
+        layout, norm = None, codec.read_normalization(container)
+    else:
+        layout, norm = codec.read_layout(container)
+        removed_q = unpack_array(
+            container.section("removed_values"),
+            "<u2",
+            (n_layers, len(layout.removed), 3),
+            "removed_values",
+        )
     parts = manifest.unit_parts
     images: list[np.ndarray | None] = []
     removed_values = []
@@ -849,7 +1049,8 @@ def _decode_concealed(
     pixels = 0
     for k, entry in enumerate(entries):
         ranges = {"min": entry["min"], "max": entry["max"]}
-        removed_values.append(dequantize(removed_q[k][None], ranges)[0])
+        if layout is not None:
+            removed_values.append(dequantize(removed_q[k][None], ranges)[0])
         ids = manifest.layer_units(k)
         if ids.size == 0:
             images.append(None)
@@ -876,8 +1077,13 @@ def _decode_concealed(
     used = sum(im is not None for im in images)
     if images[0] is None:
         return PartialDecode(None, complete, 0, slices_missing, False)
-    vertices, image = codec.reconstruct_vertices(layout, images, removed_values)
-    decoded = codec.DecodedModel(
-        container.header["kind"], vertices, layout.faces, image, norm, used, container.header
-    )
+    kind = container.header["kind"]
+    if layout is None:
+        # The grid mesh of the composed image, as the offline decoder of a grid-only file.
+        image = compose(images)
+        vertices, faces = grid_mesh(image)
+    else:
+        vertices, image = codec.reconstruct_vertices(layout, images, removed_values)
+        faces = layout.faces
+    decoded = codec.DecodedModel(kind, vertices, faces, image, norm, used, container.header)
     return PartialDecode(decoded, complete, used, slices_missing, False, pixels)
