@@ -17,7 +17,9 @@ Checks, each against a real component:
   and never echo; bytes the server sent each of them over bytes each sent.
   Replayed ECHOs: a client completes the handshake, closes, then its
   captured ECHO is replayed 10 times from its address; bytes the server
-  sent back after the first replay over bytes replayed.  Target: <= 3x.
+  sent back after the first replay over bytes replayed.  And 10 replays into
+  a live session: manifest bytes sent again over bytes replayed (the
+  manifest goes out again only on request).  Target: <= 3x.
 * ``sessions_per_address`` -- 16 sockets of one address handshake with the
   same server; how many it gives a session (MANIFEST or DATA) and how many
   it refuses (ERROR busy).  Target: <= 4.
@@ -255,6 +257,29 @@ def check_amplification(models: Path, cache: Path) -> None:
                 "bytes_out_after": sum(map(len, after)),
                 "ratio": round(sum(map(len, after)) / replayed, 3),
                 "answer_types": kinds,
+                "target": 3.0,
+            }
+        )
+        sock.close()
+        # Replayed echo into a live session: does the manifest go out again?
+        sock, echo, _ = _handshake(server, 778)
+        first = _drain(sock, 1.0)
+        replayed = 0
+        for _ in range(10):
+            sock.send(echo)
+            replayed += len(echo)
+        after = _drain(sock, 1.0)
+        manifest_before = [d for d in first if d[3] == wire.PacketType.MANIFEST]
+        manifest_after = [d for d in after if d[3] == wire.PacketType.MANIFEST]
+        emit(
+            {
+                "check": "amplification",
+                "case": "10 replays of a live session's ECHO",
+                "manifest_datagrams_before": len(manifest_before),
+                "manifest_datagrams_after_replays": len(manifest_after),
+                "bytes_replayed": replayed,
+                "manifest_bytes_after": sum(map(len, manifest_after)),
+                "ratio": round(sum(map(len, manifest_after)) / replayed, 3),
                 "target": 3.0,
             }
         )
