@@ -21,8 +21,10 @@ def register(sub) -> None:
             "Decode the layers of MODEL.sgi (up to --upto-layer), upsample the lower ones to the "
             "resolution of the highest one present and add them (the paper, Fig. 8), and write "
             "the mesh in the input's units: with the input's connectivity (every vertex sampled "
-            "at its own image coordinates, the cut-disk vertices from the file), or with --grid "
-            "the closed grid mesh of the decoded image."
+            "at its own image coordinates, the cut-disk vertices from the file; in the input's "
+            "vertex order, or in Draco's for a file of `sgi encode --connectivity draco`), or "
+            "with --grid the closed grid mesh of the decoded image (what a grid-only file, "
+            "`sgi encode`'s default, always decodes to)."
         ),
     )
     p.add_argument("model", metavar="MODEL.sgi", help="file written by `sgi encode`")
@@ -74,6 +76,7 @@ def run(args):
         "image": [w, h],
         "grid": bool(args.grid or decoded.grid_only),
         "grid_only": decoded.grid_only,
+        "vertex_order": "grid" if args.grid else decoded.vertex_order,
         "vertices": int(len(V)),
         "faces": int(len(F)),
     }
