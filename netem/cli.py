@@ -17,6 +17,15 @@ Each client and each direction has its own channel, all seeded from
 ``--seed`` (see :mod:`sgi.transport.forwarding`); ``--delay``, ``--jitter`` and
 ``--rate`` are one-way and apply to both directions, ``--loss-direction``
 says which directions lose.
+
+With ``--receivers 0.02,0.1,0.2`` it is a fan-out relay instead (the
+multicast-like case, :mod:`sgi.transport.fanout`): one session with the
+server, each datagram of it copied to a receiver per listening port (``--listen
+H:P`` binds ``P``, ``P+1``, ...; the listening line lists them), receiver ``i``
+through its own Gilbert-Elliott channel of loss ``i`` and ``--burst``; the
+statistics are per receiver.  Loss only: no delay, jitter or rate.
+
+    sgi-netem --listen 127.0.0.1:9001 --upstream 127.0.0.1:9000 --receivers 0.02,0.2 --burst 2
 """
 
 from __future__ import annotations
@@ -31,9 +40,11 @@ import sys
 from typing import Any
 
 from sgi.errors import SGIError
+from sgi.netem.fanout import FanoutProxy
 from sgi.netem.proxy import LossyProxy
 from sgi.quantities import argument_type, number_in, parse_duration, parse_host_port, parse_rate
 from sgi.transport.channel import GilbertElliott
+from sgi.transport.fanout import FanoutConfig
 from sgi.transport.forwarding import ForwardingConfig, LinkModel
 
 PROG = "sgi-netem"
@@ -112,6 +123,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of every channel (default 0)")
     parser.add_argument(
+        "--receivers",
+        metavar="LOSS,LOSS,...",
+        help="fan-out relay: one server session copied to a receiver per port, each at its "
+        "own loss rate (with --burst), e.g. 0.02,0.1,0.2",
+    )
+    parser.add_argument(
+        "--join-wait",
+        type=argument_type(parse_duration, "duration"),
+        default=5.0,
+        help="with --receivers: how long the first request waits for the other receivers "
+        "(default 5s)",
+    )
+    parser.add_argument(
         "--stats-every",
         type=argument_type(parse_duration, "duration"),
         default=0.0,
@@ -136,7 +160,42 @@ def channel_from_args(args: argparse.Namespace) -> GilbertElliott | None:
     return GilbertElliott.from_loss_and_burst(args.loss, burst)
 
 
-def config_from_args(args: argparse.Namespace) -> ForwardingConfig:
+def fanout_config_from_args(args: argparse.Namespace) -> FanoutConfig:
+    """The fan-out relay ``--receivers`` describes; SGIError for options it does not take."""
+    for flag, value, default in (
+        ("--loss", args.loss, 0.0),
+        ("--gemodel", args.gemodel, None),
+        ("--delay", args.delay, 0.0),
+        ("--jitter", args.jitter, 0.0),
+        ("--rate", args.rate, None),
+    ):
+        if value != default:
+            raise SGIError(f"{flag} does not go with --receivers (each receiver's loss is listed)")
+    if args.loss_direction == "to-server":
+        raise SGIError("--receivers loses toward the receivers: --loss-direction both or to-client")
+    try:
+        rates = [float(x) for x in args.receivers.split(",")]
+    except ValueError:
+        raise SGIError(
+            f"--receivers takes loss rates like 0.02,0.2, not {args.receivers!r}"
+        ) from None
+    channels = []
+    for loss in rates:
+        if not 0.0 <= loss < 1.0:
+            raise SGIError(f"--receivers: loss rates must be in [0, 1), got {loss:g}")
+        burst = 1.0 / (1.0 - loss) if args.burst is None else args.burst
+        channels.append(None if loss == 0 else GilbertElliott.from_loss_and_burst(loss, burst))
+    return FanoutConfig(
+        tuple(channels),
+        return_loss=args.loss_direction == "both",
+        join_wait=args.join_wait,
+        seed=args.seed,
+    )
+
+
+def config_from_args(args: argparse.Namespace) -> ForwardingConfig | FanoutConfig:
+    if args.receivers is not None:
+        return fanout_config_from_args(args)
     channel = channel_from_args(args)
 
     def model(lossy: bool) -> LinkModel:
@@ -173,27 +232,35 @@ def _allow_descriptors(wanted: int) -> None:
 
 
 async def run(
-    config: ForwardingConfig,
+    config: ForwardingConfig | FanoutConfig,
     listen: tuple[str, int],
     upstream: tuple[str, int],
     stats_every: float = 0.0,
 ) -> int:
-    """Forward until SIGINT or SIGTERM; print the listening line, stats and the final line."""
-    _allow_descriptors(config.max_flows + 64)
+    """Forward until SIGINT or SIGTERM; print the listening line, stats and the final line.
+
+    A :class:`FanoutConfig` makes it the fan-out relay: ``listen`` is then a
+    list of addresses, one per receiver.
+    """
+    fanout = isinstance(config, FanoutConfig)
+    if not fanout:
+        _allow_descriptors(config.max_flows + 64)
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
     for signum in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(signum, stop.set)
-    proxy = LossyProxy(config, listen, upstream)
+    proxy = (FanoutProxy if fanout else LossyProxy)(config, listen, upstream)
     await proxy.start()
     started = loop.time()
-    host, port = proxy.listen_address[:2]
+    bound = proxy.listen_addresses if fanout else [proxy.listen_address]
+    names = [f"{a[0]}:{a[1]}" for a in bound]
     _emit(
         {
             "event": "listening",
-            "listen": f"{host}:{port}",
+            "listen": names if fanout else names[0],
             "upstream": f"{upstream[0]}:{upstream[1]}",
             "seed": config.seed,
+            **({"receivers": config.receivers} if fanout else {}),
         }
     )
     stopping = asyncio.ensure_future(stop.wait())

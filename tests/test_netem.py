@@ -462,3 +462,135 @@ def test_ipv6_clients_and_server():
         return reply
 
     assert asyncio.run(scenario()) == b"over six"
+
+
+# ---------------------------------------------------------------- the fan-out relay (issue 18)
+
+
+def test_fanout_relay_over_udp_copies_one_stream_through_each_receivers_channel():
+    # A scripted server on a real socket: it challenges the one request the relay
+    # sends, takes the one echo, then sends n numbered datagrams of its session.
+    # Each receiver gets them under its own connection id, through its own channel.
+    from sgi.netem.fanout import FanoutProxy
+    from sgi.transport import wire
+    from sgi.transport.fanout import FanoutConfig
+
+    n = 3000
+    channel = GilbertElliott.from_loss_and_burst(0.2, 2.0)
+
+    async def scenario():
+        server = EchoServer(echo=False)
+        host, port = await server.start()
+        proxy = FanoutProxy(FanoutConfig((None, channel), seed=4), LOOPBACK, (host, port))
+        await proxy.start()
+        receivers = [await asyncio_dgram.connect(a[:2]) for a in proxy.listen_addresses]
+        cids = [11, 22]
+        for cid, r in zip(cids, receivers, strict=True):
+            await r.send(bytes(wire.Request.padded(cid, "m", 1200, 1200, repair=False)))
+        await until(lambda: len(server.received) == 1)
+        request, relay = server.received[0]
+        assert wire.parse_datagram(request).connection_id == 11  # the leader's, as it came
+        await server.stream.send(bytes(wire.Challenge(11, b"c" * 20)), relay)
+        arrived = [0, 0]  # every datagram each receiver got
+        for i, (cid, r) in enumerate(zip(cids, receivers, strict=True)):
+            while True:  # receiver 1's copy may be lost: the relay sends it again
+                data, _ = await asyncio.wait_for(r.recv(), 5)
+                arrived[i] += 1
+                if isinstance(wire.parse_datagram(data), wire.Challenge):
+                    break
+            assert wire.parse_datagram(data) == wire.Challenge(cid, b"c" * 20)
+            await r.send(bytes(wire.Echo(cid, b"c" * 20, "m", 1200, False)))
+        await until(lambda: len(server.received) == 2)
+        assert wire.parse_datagram(server.received[1][0]) == wire.Echo(
+            11, b"c" * 20, "m", 1200, False
+        )
+        got = [[], []]
+
+        async def take(i):
+            while True:
+                packet = wire.parse_datagram((await receivers[i].recv())[0])
+                arrived[i] += 1
+                if isinstance(packet, wire.ManifestChunk):
+                    assert packet.connection_id == cids[i]
+                    got[i].append(packet.sequence)
+
+        readers = [asyncio.create_task(take(i)) for i in range(2)]
+        for s in range(n):
+            chunk = wire.ManifestChunk(11, 0, 1, 100, bytes(100), sequence=s)
+            await server.stream.send(bytes(chunk), relay)
+            if s % 10 == 9:  # gently: the kernel must not drop at the relay's socket
+                await asyncio.sleep(0.002)
+
+        def everything_arrived():
+            report = proxy.report()
+            forwarded = [r["to_receiver"]["forwarded"] for r in report["receivers"]]
+            taken = report["upstream"]["to_client"]["packets"] == n + 1
+            return taken and arrived == forwarded
+
+        await until(everything_arrived)
+        for task in readers:
+            task.cancel()
+        # Both close: the relay acknowledges each, then closes upstream under the leader's id.
+        for cid, r in zip(cids, receivers, strict=True):
+            await r.send(bytes(wire.Close(cid, wire.CloseReason.DEADLINE, "deadline")))
+        await until(lambda: len(server.received) == 3)
+        closed = wire.parse_datagram(server.received[2][0])
+        report = proxy.report()
+        await proxy.close()
+        server.close()
+        for r in receivers:
+            r.close()
+        return got, closed, report
+
+    got, closed, report = asyncio.run(scenario())
+    assert sorted(got[0]) == list(range(n))  # the lossless receiver: every copy
+    kept = np.zeros(n, bool)
+    kept[got[1]] = True
+    down = report["receivers"][1]["to_receiver"]
+    assert down["forwarded"] == down["packets"] - down["lost"]
+    check_against_model(~kept, channel)
+    assert isinstance(closed, wire.Close) and closed.connection_id == 11
+    assert report["streams"] == {"started": 1, "ended": 1, "open": False}
+    assert report["upstream"]["to_client"]["packets"] == n + 1
+
+
+def test_cli_fanout_lists_a_port_per_receiver_and_reports_each():
+    proc = subprocess.Popen(
+        netem_command(
+            "--listen", "127.0.0.1:0", "--upstream", "127.0.0.1:9", "--receivers", "0,0.2"
+        ),
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        listening = json.loads(proc.stdout.readline())
+        proc.send_signal(signal.SIGTERM)
+        final = json.loads(proc.stdout.readline())
+        assert proc.wait(30) == 0
+    finally:
+        proc.kill()
+    assert listening["receivers"] == 2 and len(set(listening["listen"])) == 2
+    assert [r["model"]["loss_rate"] for r in final["receivers"]] == pytest.approx([0.0, 0.2])
+    assert final["streams"]["started"] == 0
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--receivers", "0.1,x"], "loss rates like"),
+        (["--receivers", "0.1,1.2"], "in [0, 1)"),
+        (["--receivers", "0.1", "--delay", "10ms"], "--delay does not go with --receivers"),
+        (["--receivers", "0.1", "--loss", "0.1"], "--loss does not go with --receivers"),
+        (["--receivers", "0.1", "--loss-direction", "to-server"], "to-client"),
+    ],
+)
+def test_cli_fanout_refuses_what_it_does_not_do(args, message):
+    proc = subprocess.run(
+        netem_command("--listen", "127.0.0.1:0", "--upstream", "127.0.0.1:9", *args),
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert proc.returncode == 2 and proc.stdout == ""
+    (error,) = proc.stderr.strip().splitlines()
+    assert error.startswith("sgi-netem: error: ") and message in error

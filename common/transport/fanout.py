@@ -22,18 +22,28 @@ The receivers are unmodified clients; the relay speaks for them as one:
   CRC recomputed by :mod:`sgi.transport.wire`), after that receiver's channel
   decides whether it is lost.  The server's cookie challenge is copied too;
   a receiver that asks again after its copy was lost gets the challenge
-  again.  One ECHO goes upstream (the cookie opens one session), once every
-  receiver has echoed (or ``join_wait`` seconds after the challenge): the
-  first block then finds every receiver validated, as a multicast group is
-  joined before the transmission starts.
-* *Reports.*  Every receiver's REPORT replaces that receiver's last one, and
-  a merged REPORT goes upstream: the union of the missing manifest chunks
-  and units (each repair round then reaches every receiver, as a multicast
-  NACK union would; forward-only receivers ask for no units, so only the
+  again, and the relay itself sends it again every :data:`CHALLENGE_RETRY`
+  seconds to each receiver that has not echoed.  One ECHO goes upstream (the
+  cookie opens one session), once every receiver has echoed (or
+  ``join_wait`` seconds after the challenge): the first block then finds
+  every receiver validated, as a multicast group is joined before the
+  transmission starts.
+* *Reports.*  Every receiver's REPORT replaces that receiver's last one.
+  Once every receiver still open has reported, a merged REPORT
+  (:func:`merge_reports`) goes upstream, at most one per
+  :data:`REPORT_INTERVAL` (a client's own cadence, so the server counts its
+  waits as for one client): the union of the missing manifest chunks and
+  units (each repair round then reaches every receiver, as a multicast NACK
+  union would; forward-only receivers ask for no units, so only the
   manifest, without which nothing decodes, is ever sent again), the highest
-  ``received`` and ``expected`` (progress, and the end of the pass, seen by
-  anyone), and the loss rate and burst of the receiver that measured the
-  most loss (an adaptive server then protects for the worst receiver).
+  ``received`` (progress), the lowest ``expected`` (the end of the pass
+  seen by everyone), and the loss rate and burst of the receiver that
+  measured the most loss (an adaptive server then protects for the worst
+  receiver).  A receiver that has not reported yet holds the merged reports
+  back for up to :data:`REPORT_HOLD` seconds (a report speaking only for the
+  others would tell the server that nobody lacks anything); one that says
+  nothing for that long (it lost everything, or its reports are lost) no
+  longer does.
 * *Close.*  A receiver's CLOSE is acknowledged by the relay itself.  The
   server's CLOSE is acknowledged upstream at once and copied to every
   receiver still open, again every :data:`CLOSE_RETRY` seconds until each has
@@ -72,6 +82,12 @@ from sgi.transport.forwarding import (
     Outgoing,
 )
 
+#: Seconds between merged reports upstream (the client's report interval), and the
+#: longest a receiver that has not reported holds a merged report back.
+REPORT_INTERVAL = 0.25
+REPORT_HOLD = 2 * REPORT_INTERVAL
+#: Seconds between the relay's copies of the challenge to receivers that have not echoed.
+CHALLENGE_RETRY = 0.25
 #: Seconds between the relay's copies of the server's CLOSE to a receiver, and copies in all.
 CLOSE_RETRY = 0.25
 CLOSE_TRIES = 10
@@ -185,6 +201,10 @@ class _Stream:
         "close",
         "close_tries",
         "close_at",
+        "report_due",
+        "due_since",
+        "reported_at",
+        "challenge_at",
     )
 
     def __init__(self, number: int, request: wire.Request, now: float) -> None:
@@ -201,6 +221,10 @@ class _Stream:
         self.close: wire.Close | None = None  # the server's, while copies go out
         self.close_tries = 0
         self.close_at = math.inf  # the next copy
+        self.report_due = False  # a receiver's report came since the last merged one
+        self.due_since = math.inf  # when the first report since the last merged one came
+        self.reported_at = -math.inf  # when the last merged report went upstream
+        self.challenge_at = math.inf  # the relay's next copy of the challenge
 
     @property
     def cid(self) -> int:
@@ -214,8 +238,8 @@ def merge_reports(cid: int, reports: list[wire.Report], capacity: int) -> wire.R
     """One REPORT under ``cid`` that speaks for several receivers' last ``reports``.
 
     Missing chunks and units: the sorted unions, chunks first, at most
-    ``capacity`` numbers together.  ``received`` and ``expected``: the
-    largest.  ``lost``, ``loss_rate`` and ``mean_burst``: those of the
+    ``capacity`` numbers together.  ``received``: the largest; ``expected``:
+    the smallest.  ``lost``, ``loss_rate`` and ``mean_burst``: those of the
     report with the highest loss rate.
     """
     worst = max(reports, key=lambda r: r.loss_rate)
@@ -225,7 +249,7 @@ def merge_reports(cid: int, reports: list[wire.Report], capacity: int) -> wire.R
         cid,
         max(r.received for r in reports),
         worst.lost,
-        max(r.expected for r in reports),
+        min(r.expected for r in reports),
         worst.loss_rate,
         worst.mean_burst,
         tuple(chunks),
@@ -319,6 +343,7 @@ class FanoutCore:
             stream.challenge = packet
             if stream.phase == _REQUESTED:
                 stream.phase, stream.challenged_at = _OPEN, now
+                stream.challenge_at = now + CHALLENGE_RETRY
         elif isinstance(packet, wire.Close):
             if stream.phase == _CLOSING:
                 return  # a retry: the relay has acknowledged, and copies on its own
@@ -350,7 +375,7 @@ class FanoutCore:
             times.append(stream.started_at + self.config.join_wait)
         elif stream.echo is not None:
             times.append(stream.challenged_at + self.config.join_wait)
-        return min(times + [stream.close_at])
+        return min(times + [self._report_time(stream), stream.challenge_at, stream.close_at])
 
     def handle_timer(self, now: float) -> None:
         stream = self._stream
@@ -361,6 +386,10 @@ class FanoutCore:
             self._start(stream)
         if stream.echo is not None and now >= stream.challenged_at + wait:
             self._send_echo(stream)
+        if now >= stream.challenge_at:
+            self._copy_challenge(stream, now)
+        if stream.report_due:
+            self._merged_report(stream, now)
         if now >= stream.close_at:
             self._copy_close(stream, now)
         if self._stream is stream and now >= stream.last_heard + self.config.idle_timeout:
@@ -457,10 +486,9 @@ class FanoutCore:
                     self._send_echo(stream)
         elif isinstance(packet, wire.Report):
             receiver.report = packet
-            reports = [r.report for r in stream.open_receivers() if r.report is not None]
-            if reports:
-                capacity = wire.report_capacity(stream.request.max_datagram)
-                self._up(bytes(merge_reports(stream.cid, reports, capacity)))
+            if not stream.report_due:
+                stream.report_due, stream.due_since = True, now
+            self._merged_report(stream, now)
         elif isinstance(packet, wire.Close):
             self._down(receiver, bytes(wire.CloseAck(receiver.cid)))
             receiver.closed = True
@@ -477,6 +505,29 @@ class FanoutCore:
         else:
             self.dropped += 1
 
+    @staticmethod
+    def _report_time(stream: _Stream) -> float:
+        """When the next merged report may go: a report interval after the last one, and
+        once every open receiver has reported or :data:`REPORT_HOLD` has passed."""
+        if not stream.report_due:
+            return math.inf
+        when = stream.reported_at + REPORT_INTERVAL
+        if any(r.report is None for r in stream.open_receivers()):
+            when = max(when, stream.due_since + REPORT_HOLD)
+        return when
+
+    def _merged_report(self, stream: _Stream, now: float) -> None:
+        """The merged report upstream, if it is time (:meth:`_report_time`)."""
+        if now < self._report_time(stream):
+            return
+        stream.report_due, stream.due_since = False, math.inf
+        reports = [r.report for r in stream.open_receivers() if r.report is not None]
+        if not reports:
+            return
+        capacity = wire.report_capacity(stream.request.max_datagram)
+        self._up(bytes(merge_reports(stream.cid, reports, capacity)))
+        stream.reported_at = now
+
     def _copy_close(self, stream: _Stream, now: float) -> None:
         """The server's CLOSE to every receiver still open; the stream ends after the last try."""
         waiting = stream.open_receivers()
@@ -491,10 +542,21 @@ class FanoutCore:
         stream.close_tries += 1
         stream.close_at = now + CLOSE_RETRY
 
+    def _copy_challenge(self, stream: _Stream, now: float) -> None:
+        """The challenge again to every receiver that has not echoed, until the echo goes."""
+        if stream.echo_sent or stream.phase != _OPEN:
+            stream.challenge_at = math.inf
+            return
+        for receiver in stream.open_receivers():
+            if not receiver.echoed:
+                self._down(receiver, self._restamp(stream.challenge, receiver.cid))
+        stream.challenge_at = now + CHALLENGE_RETRY
+
     def _send_echo(self, stream: _Stream) -> None:
         if stream.echo is not None:
             self._up(self._restamp(stream.echo, stream.cid))
             stream.echo, stream.echo_sent = None, True
+        stream.challenge_at = math.inf
 
     def _end(self, stream: _Stream, why: str) -> None:
         if self._stream is stream:
