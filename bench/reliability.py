@@ -466,6 +466,7 @@ def check_soak(models: Path, cache: Path, sgi_path: Path, minutes: float) -> Non
         host, port = first["listen"].rsplit(":", 1)
         via = (host, int(port))
         counts = {"started": 0, "complete": 0, "right_model": 0, "failed": 0}
+        reasons: dict[str, int] = {}
         samples: list[tuple[float, float]] = []
         t0 = time.monotonic()
 
@@ -478,6 +479,8 @@ def check_soak(models: Path, cache: Path, sgi_path: Path, minutes: float) -> Non
                 counts["right_model"] += all(s.units.get(i) == data for i, data in enumerate(truth))
             else:
                 counts["failed"] += 1
+                reason = str(s.close_reason)[:60]
+                reasons[reason] = reasons.get(reason, 0) + 1
 
         async def run():
             end = t0 + minutes * 60.0
@@ -508,6 +511,7 @@ def check_soak(models: Path, cache: Path, sgi_path: Path, minutes: float) -> Non
                 "minutes": round(elapsed / 60, 2),
                 "loss": 0.05,
                 **counts,
+                "failure_reasons": reasons,
                 "rss_reference_at_s": round(reference[0], 1),
                 "rss_reference_mb": round(reference[1], 1),
                 "rss_end_mb": round(end_rss, 1),
