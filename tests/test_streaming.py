@@ -122,7 +122,9 @@ def test_units_cover_the_codestreams(sgi_container, gi_container):
     with pytest.raises(CodecError, match="layer_tile_parts"):
         pixels = jp2k.decode(gi_container.section("layer1"))
         codestream = jp2k.encode_with_cratios(pixels, [200, 100], TILE)
-        bad = codec.Container(gi_container.header, {**gi_container.sections, "layer1": codestream})
+        entry = {**gi_container.header["layers"][0], "bytes": len(codestream)}
+        header = {**gi_container.header, "layers": [entry]}
+        bad = codec.Container(header, {**gi_container.sections, "layer1": codestream})
         table1.protection_groups(bad, _cut(bad)[1], by_quality_layer=True)
 
 
@@ -460,3 +462,33 @@ def test_a_block_holds_consecutive_units_only(sgi_container):
     assert block.unit_ids == (1, 2, 3, 4)
     rest = streaming.build_block(model, [6, 7, 9], 8, 400, (0.05, 2.0))
     assert rest.unit_ids == (6, 7)
+
+
+@pytest.mark.parametrize("side", ["raw", "draco", "grid"])
+def test_compact_files_stream_their_whole_codestreams_and_decode_as_the_file(spot, side):
+    """Shared main headers (version 3 files) are cut back into whole codestreams; the
+    client rebuilds the compact file, Draco-coded side information included."""
+    mesh, param, basis = spot
+    prepared = codec.prepare_model(mesh, param, [(64, 64), (64, 64), (128, 128)], basis, EPS)
+    if side == "draco":
+        prepared = codec.compact_side(prepared)
+    enc = codec.encode_model(prepared, 2400, TILE, split=[0.4, 0.25, 0.35])
+    container = codec.to_container(enc, grid_only=side == "grid", compact=True)
+    assert codec.is_compact(container) and "main_headers" in container.sections
+    model, manifest = _cut(container, side_units=True)
+    assert "main_headers" not in dict(manifest.side_sections)
+    for k, codestream in enumerate(codec.layer_codestreams(container)):
+        units = [model.units[u] for u in manifest.layer_units(k)]
+        assert jp2k.Codestream.parse(b"".join(u.data for u in units) + b"\xff\xd9").grid
+        assert np.array_equal(
+            jp2k.decode(b"".join(u.data for u in units) + b"\xff\xd9"), jp2k.decode(codestream)
+        )
+    everything = {u: unit.data for u, unit in enumerate(model.units)}
+    partial = streaming.decode_units(manifest, everything)
+    reference = codec.decode_container(container)
+    assert partial.exact
+    np.testing.assert_array_equal(partial.decoded.vertices, reference.vertices)
+    np.testing.assert_array_equal(partial.decoded.faces, reference.faces)
+    lost = int(manifest.layer_units(2)[3])
+    concealed = streaming.decode_units(manifest, {u: d for u, d in everything.items() if u != lost})
+    assert concealed.pixels_concealed == TILE * TILE and concealed.decoded is not None

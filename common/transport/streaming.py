@@ -41,8 +41,10 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import math
 import re
 import struct
+import zlib
 from collections import OrderedDict
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -52,7 +54,7 @@ import numpy as np
 from sgi.codec import jp2k
 from sgi.codec import model as codec
 from sgi.codec.conceal import DEFAULT_METHODS, METHODS, conceal_layer
-from sgi.codec.container import Container, unpack_array
+from sgi.codec.container import Container, header_get, unpack_array
 from sgi.codec.geometry_image import grid_mesh
 from sgi.codec.layers import compose
 from sgi.codec.quantize import dequantize
@@ -90,8 +92,9 @@ SIDE_GAIN_SHARE = 0.01
 DESCRIPTIVE_KEYS = ("budget", "split", "spectrum", "tile_size")
 DESCRIPTIVE_MESH_KEYS = ("hash",)
 DESCRIPTIVE_LAYER_KEYS = ("bytes", "target_bytes", "psnr_db")
-#: The section names of layer codestreams; every other section is side information.
-_LAYER_SECTION = re.compile(r"layer[1-9][0-9]*\Z")
+#: The sections of the layer codestreams (a compact file's shared main headers too);
+#: every other section is side information.
+_LAYER_SECTION = re.compile(r"(layer[1-9][0-9]*|main_headers)\Z")
 #: Most units a model may have (unit ids are u16 on the wire).
 MAX_UNITS = 0xFFFF
 #: Most units one block carries (bounds the UEP search and the plan in every packet).
@@ -242,8 +245,10 @@ class StreamableModel:
         else:
             inline = {s: container.sections[s] for s in side_names}
         table: list[list | None] = []
+        # Whole codestreams (a compact file's rebuilt from its shared main headers).
+        codestreams = codec.layer_codestreams(container)
         for k in range(n_layers):
-            codestream = container.section(f"layer{k + 1}")
+            codestream = codestreams[k]
             if not codestream:
                 if k == 0:
                     raise ContainerError("the first layer is empty")
@@ -442,8 +447,10 @@ class Manifest:
             if not (isinstance(entry, list) and len(entry) == 2 and isinstance(entry[1], list)):
                 raise ProtocolError(f"manifest: layer {k + 1}'s units must be [tiles, sizes]")
             part_tiles, part_sizes = entry
-            if not 1 <= len(part_sizes) <= MAX_UNITS or not all(_is_int(x) for x in part_sizes):
-                raise ProtocolError(f"manifest: layer {k + 1}'s unit sizes must be ints")
+            if not 1 <= len(part_sizes) <= MAX_UNITS or not all(
+                _is_int(x) and 1 <= x <= max_unit_bytes for x in part_sizes
+            ):
+                raise ProtocolError(f"manifest: layer {k + 1}'s unit sizes must be positive ints")
             n_parts = len(part_sizes) - 1
             if part_tiles is None:
                 part_tiles = list(range(n_parts))
@@ -945,15 +952,28 @@ def _tile_count(manifest: Manifest, layer: int) -> int:
 
 
 def _container(
-    manifest: Manifest, codestreams: Mapping[int, bytes], side: Mapping[str, bytes]
+    manifest: Manifest,
+    codestreams: Mapping[int, tuple[bytes, bytes]],
+    side: Mapping[str, bytes],
 ) -> Container:
+    """The container the units rebuild: ``codestreams`` maps a layer to (main header,
+    tile-parts), a compact file's layers go as it writes them (shared main headers)."""
     sections = dict(side)
     header = dict(manifest.header)
-    layers = []
+    compact = header.get("compact") is True
+    layers, heads = [], []
     for k, entry in enumerate(header["layers"]):
-        data = codestreams.get(k, b"")
+        head, parts = codestreams.get(k, (b"", b""))
+        data = parts if compact else (head + parts + _EOC if head else b"")
         sections[f"layer{k + 1}"] = data
-        layers.append({**entry, "bytes": len(data)} if isinstance(entry, dict) else entry)
+        if isinstance(entry, dict):
+            entry = {**entry, "bytes": len(data)}
+            if compact:
+                entry["main_header_bytes"] = len(head)
+        layers.append(entry)
+        heads.append(head)
+    if compact:
+        sections["main_headers"] = zlib.compress(b"".join(heads), 9)
     header["layers"] = layers
     header.pop("sections", None)
     return Container(header, sections, manifest.container_version)
@@ -1009,15 +1029,37 @@ def decode_units(
         missing = sum(_tile_count(manifest, k) for k in sent_layers[complete:])
         if not prefix:
             return PartialDecode(None, 0, 0, missing, False)
-        codestreams = {
-            k: b"".join(units[int(u)] for u in manifest.layer_units(k)) + _EOC for k in prefix
-        }
+        codestreams = {}
+        for k in prefix:
+            ids = manifest.layer_units(k).tolist()
+            codestreams[k] = (units[ids[0]], b"".join(units[u] for u in ids[1:]))
         decoded = codec.decode_container(
             _container(manifest, codestreams, side), upto_layer=prefix[-1] + 1
         )
         exact = complete == len(sent_layers)
         return PartialDecode(decoded, complete, complete, 0 if exact else missing, exact)
     return _decode_concealed(manifest, units, side, have, complete, methods)
+
+
+def _layer_shape(k: int, entry) -> tuple[int, int, dict]:
+    """``(width, height, ranges)`` of a layer-table entry, checked (:class:`ContainerError`)."""
+    where = f"layers[{k}]"
+    if not isinstance(entry, dict):
+        raise ContainerError(f"{where} must be a map")
+    width = header_get(entry, "width", int, where)
+    height = header_get(entry, "height", int, where)
+    if not (2 <= width <= codec.MAX_LAYER_SIDE and 2 <= height <= codec.MAX_LAYER_SIDE):
+        raise ContainerError(f"{where}: resolution {width} x {height} out of range")
+    ranges = {}
+    for key in ("min", "max"):
+        value = header_get(entry, key, list, where)
+        if len(value) != 3 or not all(
+            isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+            for v in value
+        ):
+            raise ContainerError(f"{where}.{key} must be 3 finite numbers")
+        ranges[key] = value
+    return width, height, ranges
 
 
 def _decode_concealed(
@@ -1030,7 +1072,8 @@ def _decode_concealed(
 ) -> PartialDecode:
     container = _container(manifest, {}, side)
     grid_only = codec.is_grid_only(container)
-    entries = container.header["layers"]
+    kind = header_get(container.header, "kind", str)
+    entries = [_layer_shape(k, entry) for k, entry in enumerate(container.header["layers"])]
     n_layers = len(entries)
     if grid_only:
         layout, norm = None, codec.read_normalization(container)
@@ -1047,8 +1090,7 @@ def _decode_concealed(
     removed_values = []
     slices_missing = 0
     pixels = 0
-    for k, entry in enumerate(entries):
-        ranges = {"min": entry["min"], "max": entry["max"]}
+    for k, (width, height, ranges) in enumerate(entries):
         if layout is not None:
             removed_values.append(dequantize(removed_q[k][None], ranges)[0])
         ids = manifest.layer_units(k)
@@ -1064,8 +1106,8 @@ def _decode_concealed(
             slices_missing += n_tiles
             continue
         spliced = jp2k.splice_slices(units[header_id], [units[u] for u in present])
-        decoded_pixels = jp2k.decode(spliced.codestream, shape=(entry["height"], entry["width"]))
-        if decoded_pixels.shape != (entry["height"], entry["width"], 3):
+        decoded_pixels = jp2k.decode(spliced.codestream, shape=(height, width))
+        if decoded_pixels.shape != (height, width, 3):
             raise ContainerError(f"layer {k + 1}: decoded {decoded_pixels.shape}")
         image = dequantize(decoded_pixels, ranges)
         missing = spliced.missing
@@ -1077,7 +1119,6 @@ def _decode_concealed(
     used = sum(im is not None for im in images)
     if images[0] is None:
         return PartialDecode(None, complete, 0, slices_missing, False)
-    kind = container.header["kind"]
     if layout is None:
         # The grid mesh of the composed image, as the offline decoder of a grid-only file.
         image = compose(images)
