@@ -137,6 +137,13 @@ def register(sub) -> None:
         f"closest points); default {codec.DEFAULT_OBJECTIVE}",
     )
     p.add_argument(
+        "--progressive",
+        action="store_true",
+        help="search only splits that refine in every layer: each layer gets bytes and the "
+        "decode of layers 1..k improves --objective with every k (a stream's split; falls back "
+        "to the plain best, and says so, when none does)",
+    )
+    p.add_argument(
         "--lowpass",
         choices=LOWPASS_METHODS,
         default="auto",
@@ -347,6 +354,7 @@ def run(args):
         "split_steps": args.split_steps,
         "progress": progress,
         "objective": args.objective,
+        "progressive": args.progressive,
     }
     if args.budget_scope == "total":
         encoded = codec.encode_total(prepared, target, grid_only, compact, **options)
@@ -457,6 +465,8 @@ def summary(mesh_name: str, path: str, encoded: codec.EncodedModel, file_bytes: 
         "split": encoded.split,
         "split_search": {
             "objective": encoded.search.objective,
+            "progressive": encoded.search.progressive,
+            "progressive_met": encoded.search.progressive_met,
             "steps": encoded.search.steps,
             "encodes": encoded.search.encodes,
             "tried": encoded.search.tried,

@@ -327,6 +327,10 @@ class SplitSearch:
     tried: list[dict] = field(default_factory=list)
     failed: list[dict] = field(default_factory=list)
     encodes: int = 0
+    #: Asked for a split that refines in every layer (``encode_model(progressive=True)``),
+    #: and whether one was found (else the plain best was kept).
+    progressive: bool = False
+    progressive_met: bool | None = None
 
 
 @dataclass
@@ -489,11 +493,19 @@ def encode_model(
     progress=None,
     layer_fractions: Sequence[float] = (1.0,),
     objective: str = DEFAULT_OBJECTIVE,
+    progressive: bool = False,
 ) -> EncodedModel:
     """Code every layer to its share of ``target_bytes`` and pick the split of least ``objective``.
 
     ``objective`` one of :data:`OBJECTIVES` (:func:`split_objective`); ties go
     to the smaller d_r.
+
+    ``progressive``: a stream's split.  Only splits that give every layer bytes
+    and whose decodes of layers 1..k improve ``objective`` strictly with every
+    k are candidates (a client then sees one better refinement per layer);
+    the least final ``objective`` among them wins.  When no split of the
+    search qualifies the plain best is kept and ``search.progressive_met`` is
+    False.
 
     ``layer_fractions`` gives every layer's codestream JPEG 2000 quality layers
     (cumulative byte shares, see :func:`sgi.codec.jp2k.encode_lossy`), each coded
@@ -524,7 +536,7 @@ def encode_model(
         candidates = [tuple(p / steps for p in parts) for parts in _splits(n_layers, steps)]
     if objective not in OBJECTIVES:
         raise CodecError(f"objective must be one of {OBJECTIVES}, not {objective!r}")
-    search = SplitSearch(steps, objective)
+    search = SplitSearch(steps, objective, progressive=progressive)
     V = prepared.mesh.unit_vertices
     faces = prepared.mesh.faces
     cache: dict[tuple[int, float], jp2k.LossyEncoding | str] = {}
@@ -554,7 +566,24 @@ def encode_model(
                 progress(len(cache), None, f"layer {k + 1} at {target} bytes")
         return cache[key]
 
+    prefix_values: dict[tuple, float] = {}
+
+    def refines(shares, encs, final: float) -> bool:
+        """Every layer has bytes and each prefix decode beats the one below it."""
+        if any(share == 0 for share in shares):
+            return False
+        values = []
+        for k in range(1, n_layers):
+            key = tuple(round(x, 9) for x in shares[:k])
+            if key not in prefix_values:
+                prefix = _decoded_vertices(prepared, [*encs[:k], *([None] * (n_layers - k))])
+                prefix_values[key] = split_objective(objective, V, prefix, faces)
+            values.append(prefix_values[key])
+        values.append(final)
+        return all(a > b for a, b in zip(values, values[1:], strict=False))
+
     best = None
+    best_progressive = None
     for shares in candidates:
         encs, reason = [], None
         for k, share in enumerate(shares):
@@ -579,6 +608,16 @@ def encode_model(
         )
         if best is None or (value, d_r) < (best[0], best[1]):
             best = (value, d_r, list(shares), encs, vertices)
+        if (
+            progressive
+            and (best_progressive is None or (value, d_r) < best_progressive[:2])
+            and refines(shares, encs, value)
+        ):
+            best_progressive = (value, d_r, list(shares), encs, vertices)
+    if progressive:
+        search.progressive_met = best_progressive is not None
+        if best_progressive is not None:
+            best = best_progressive
     if best is None:
         first = search.failed[0]["reason"] if search.failed else "no split"
         raise CodecError(f"no split of {target_bytes} bytes between the layers codes: {first}")
