@@ -244,10 +244,73 @@ def test_forward_only_sweep_loses_quality_with_loss(tmp_path):
         else:
             assert int(row["units_concealed"]) + int(row["units_missing"]) > 0 or row["error"]
     assert "± s.e." in (out / "sweep.md").read_text()
-    # The simulation of the same first pass: equal without loss; at 20 % a loose
-    # bound, as two runs end to end say little.
+    # The Table 1 simulation of the same first pass: equal without loss (d_H; the
+    # normal angle moves with the float32 PLY); at 20 % see the agreement test.
     assert clean["simulated_quality_db"] == pytest.approx(clean["quality_db"], abs=1e-5)
     assert clean["agreement_z"] == 0
-    if lossy["base_lost_share"] < 1:
-        assert abs(lossy["quality_db"] - lossy["simulated_quality_db"]) < 4.0, lossy
-    assert "simulated dB" in (out / "comparison.md").read_text()
+    assert "agreement:" in (out / "comparison.md").read_text()
+
+
+@pytest.mark.slow
+def test_forward_only_sweep_agrees_with_the_table1_simulation(tmp_path, monkeypatch):
+    # Issue 18, a small version of the agreement check: the sweep's end-to-end mean
+    # and the Table 1 study's simulation of the same stream (its own simulate(), over
+    # the server's blocks) agree within a loose 4 combined standard errors at 12 %
+    # loss, protected for 5 %, and the simulation is the study's code path.
+    from sgi.tools.studies import table1
+
+    calls = []
+    original = table1.simulate
+    monkeypatch.setattr(
+        table1, "simulate", lambda *a, **k: calls.append(a) or original(*a, **k), raising=True
+    )
+    out = tmp_path / "sweep"
+    settings = ["--loss", "0.12", "--runs", "8", "--codecs", "sgi", "--protection", "uep"]
+    settings += ["--no-repair", "--no-adapt", "--assume-loss", "0.05", "--simulate", "200"]
+    proc = _sgi("sweep", *settings, "--no-render", "--out", str(out), "--json")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    (cell,) = json.loads(proc.stdout)["settings"]
+    assert cell["simulated_runs"] == 200 and cell["e2e_runs"] >= 7
+    assert abs(cell["agreement_z"]) < 4, cell
+    assert abs(cell["base_lost_share"] - cell["simulated_base_lost_share"]) < 0.5, cell
+    # The simulation is table1.simulate (in-process check of the same function).
+    from sgi.codec.mesh import DEFAULT_MESH, load_mesh
+    from sgi.tools.studies import sweep
+
+    src, model = sweep._source(out / "models" / "spot-sgi.sgi", load_mesh(DEFAULT_MESH))
+    runs = sweep.simulate_forward_only(src, model, 0.12, 2.0, 5, 1, False, (0.05, 2.0))
+    assert len(calls) == 1 and set(runs) >= {"dh_db", "normal_db", "layer1_lost"}
+    assert runs["dh_db"].shape == (5,)
+
+
+@pytest.mark.slow
+def test_sweep_one_stream_to_receivers_at_their_own_loss(tmp_path):
+    # Issue 18, the multicast-like case over real UDP: one server session per run
+    # through the fan-out relay, a lossless receiver and one at 30 %.
+    out = tmp_path / "sweep"
+    settings = ["--receivers", "0,0.3", "--runs", "2", "--codecs", "sgi", "--protection", "uep"]
+    settings += ["--no-repair", "--no-adapt", "--assume-loss", "0.05"]
+    proc = _sgi("sweep", *settings, "--no-render", "--out", str(out), "--json")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = {s["loss"]: s for s in json.loads(proc.stdout)["settings"]}
+    clean, lossy = result[0.0], result[0.3]
+    # The lossless receiver decodes the file the server streamed, exactly.
+    mesh = load_mesh(DEFAULT_MESH)
+    offline = codec.evaluate(
+        mesh, codec.decode_container(read_container(out / "models" / "spot-sgi.sgi"))
+    )
+    assert clean["quality_db"] == pytest.approx(offline["curvature_db"], abs=1e-5)
+    assert clean["failed"] == 0 and clean["measured_loss"] == 0
+    # One stream served both: the same bytes per run, one server session per run.
+    assert clean["bytes_per_run"] == lossy["bytes_per_run"] > 0
+    sessions = (out / "logs" / "server-uep.log").read_text().strip().splitlines()
+    assert len(sessions) == 2
+    assert 0.1 < lossy["measured_loss"] < 0.5
+    rows = list(csv.DictReader(open(out / "sweep.csv")))
+    assert sorted((r["receiver"], r["run"]) for r in rows) == [
+        ("0", "0"),
+        ("0", "1"),
+        ("1", "0"),
+        ("1", "1"),
+    ]
+    assert "kB sent per run" in (out / "sweep.md").read_text()

@@ -23,6 +23,13 @@ its own Gilbert-Elliott channel seeded from ``(seed, client number)``: run
 ``k`` of SGI and of GI meet the same channel, and with ``--parallel 1`` a
 sweep is reproduced run for run; with more clients at once their numbering
 follows arrival.
+
+With ``--receivers 0.02,0.1,0.2`` (instead of ``--loss``) the sweep is the
+multicast-like case: per (protection, codec) one ``sgi-netem --receivers``
+fan-out relay holds one session with the server and copies it to one client
+per loss rate, each through its own channel (:mod:`sgi.transport.fanout`);
+each run is one stream to all of them at once.  The tables then have a row
+per receiver (its loss rate), and the bytes per run are the one stream's.
 """
 
 from __future__ import annotations
@@ -51,8 +58,10 @@ CSV_FIELDS = (
     "protection",
     "loss",
     "burst",
+    "receiver",
     "run",
     "quality_db",
+    "normal_db",
     "d_H",
     "d_r",
     "layers_used",
@@ -69,6 +78,9 @@ CSV_FIELDS = (
     "end",
     "error",
 )
+DEFAULT_LOSS = (0.0, 0.02, 0.05, 0.12, 0.2)
+#: How far the client's float32 PLY moves a quality figure (dB): measured 1.1e-6 on Spot.
+PLY_ROUNDING_DB = 1e-5
 #: Seconds a client may run past its --deadline before it is stopped.
 CLIENT_TIMEOUT_MARGIN = 60.0
 
@@ -96,8 +108,13 @@ def register(sub) -> None:
         "--loss",
         type=float,
         nargs="+",
-        default=[0.0, 0.02, 0.05, 0.12, 0.2],
-        help="loss rates of the proxy (default 0 0.02 0.05 0.12 0.2)",
+        help=f"loss rates of the proxy (default {' '.join(map(str, DEFAULT_LOSS))})",
+    )
+    p.add_argument(
+        "--receivers",
+        metavar="LOSS,LOSS,...",
+        help="one stream to many receivers: a fan-out relay copies each server's one session "
+        "to a client per loss rate, each through its own channel (instead of --loss)",
     )
     p.add_argument("--burst", type=float, default=2.0, help="mean loss-burst length (default 2)")
     p.add_argument("--runs", type=int, default=20, help="clients per setting (default 20)")
@@ -167,6 +184,20 @@ def resolve_model(text: str) -> Path:
 
 
 def _check(args) -> None:
+    args.fanout = args.receivers is not None
+    if args.fanout:
+        if args.loss is not None:
+            raise SGIError("--receivers lists the loss rates: no --loss with it")
+        try:
+            args.loss = [float(x) for x in args.receivers.split(",")]
+        except ValueError:
+            raise SGIError(
+                f"--receivers takes loss rates like 0,0.2, not {args.receivers!r}"
+            ) from None
+        if len(set(args.loss)) != len(args.loss) or not 1 <= len(args.loss) <= 64:
+            raise SGIError(f"--receivers needs 1..64 distinct loss rates, got {args.receivers}")
+    elif args.loss is None:
+        args.loss = list(DEFAULT_LOSS)
     if not args.loss or any(not (0.0 <= x < 1.0) for x in args.loss):
         raise SGIError(f"--loss must be in [0, 1), got {args.loss}")
     if not (math.isfinite(args.burst) and args.burst >= 1.0):
@@ -193,6 +224,7 @@ def _check(args) -> None:
 def _encode(mesh_path: Path, out: Path, args, gi: bool, log_dir: Path) -> None:
     argv = launch.python_module("sgi.tools.cli") + ["encode", str(mesh_path), "-o", str(out)]
     argv += ["--quiet", "--bpp", str(args.bpp), "--tile-size", str(args.tile_size)]
+    argv += ["--connectivity", "raw", "--budget-scope", "layers"]  # the streamed file
     if gi:
         argv += ["--gi", "--res", args.res[-1]]
     else:
@@ -205,9 +237,19 @@ def _encode(mesh_path: Path, out: Path, args, gi: bool, log_dir: Path) -> None:
 
 
 def _final_quality(original, client_dir: Path, summary: dict) -> dict:
+    """The client's final mesh against the original: 10 log10(1/d_H), the normal angle, d_r.
+
+    ``normal_db`` is the Table 1 study's default measure, computed as it
+    computes it (:func:`sgi.codec.metrics.surface_distance` at its sample
+    count and seed).
+    """
+    from sgi.codec.metrics import surface_distance
+    from sgi.tools.studies.table1 import NORMAL_SAMPLES, normal_db
+
     name = summary.get("final_mesh")
     if not name or not (client_dir / name).is_file():
-        return {"quality_db": float("nan"), "d_H": float("nan"), "d_r": float("nan")}
+        nan = float("nan")
+        return {"quality_db": nan, "normal_db": nan, "d_H": nan, "d_r": nan}
     import trimesh
 
     mesh = trimesh.load(client_dir / name, process=False)
@@ -215,7 +257,20 @@ def _final_quality(original, client_dir: Path, summary: dict) -> dict:
         raise SGIError(f"{client_dir / name}: not the connectivity of the original mesh")
     unit = original.normalization.to_unit(np.asarray(mesh.vertices, float))
     c = compare(original.unit_vertices, unit, original.faces)
-    return {"quality_db": c["curvature_db"], "d_H": c["d_H"], "d_r": c["d_r"]}
+    angle = surface_distance(
+        original.unit_vertices,
+        original.faces,
+        unit,
+        original.faces,
+        np.random.default_rng(0),
+        samples=NORMAL_SAMPLES,
+    )["normal_rms"]
+    return {
+        "quality_db": c["curvature_db"],
+        "normal_db": normal_db(angle),
+        "d_H": c["d_H"],
+        "d_r": c["d_r"],
+    }
 
 
 # --------------------------------------------------------------------------- the sweep
@@ -261,7 +316,20 @@ def run(args):
                 server = launch.Service(name, argv, logs, launch.SERVER_START_TIMEOUT)
                 services.append(server)
                 servers[protection] = server.first["listening"]
-            for loss in args.loss:
+            for protection, upstream in servers.items() if args.fanout else ():
+                for codec in args.codecs:
+                    rows += _fanout_setting(
+                        args,
+                        original,
+                        names[codec],
+                        upstream,
+                        logs,
+                        scratch,
+                        services,
+                        proxy_stats,
+                        {"codec": codec, "protection": protection},
+                    )
+            for loss in () if args.fanout else args.loss:
                 for protection, upstream in servers.items():
                     for codec in args.codecs:
                         rows += _setting(
@@ -285,25 +353,19 @@ def run(args):
         _plot(scratch / "sweep.png", rows, proxy_stats, stem)
     summary = _summary(rows, proxy_stats)
     if args.simulate:
-        from sgi.codec.container import read_container
-        from sgi.transport.streaming import StreamableModel
-
         prior = (0.05 if args.assume_loss is None else args.assume_loss, args.burst)
+        sources = {}
+        groups = _groups(rows)
         for s in summary:
-            path = Path(args.out) / "models" / f"{stem}-{s['codec']}.sgi"
-            model = StreamableModel.from_container(path.stem, read_container(path))
-            s.update(
-                simulate_forward_only(
-                    model,
-                    original,
-                    s["loss"],
-                    args.burst,
-                    args.simulate,
-                    args.seed,
-                    s["protection"] == "eep",
-                    prior,
-                )
+            if s["codec"] not in sources:
+                path = Path(args.out) / "models" / f"{stem}-{s['codec']}.sgi"
+                sources[s["codec"]] = _source(path, original)
+            src, model = sources[s["codec"]]
+            equal = s["protection"] == "eep"
+            simulated = simulate_forward_only(
+                src, model, s["loss"], args.burst, args.simulate, args.seed, equal, prior
             )
+            s.update(_agreement(simulated, groups[(s["codec"], s["protection"], s["loss"])], src))
         comparison = _comparison(summary)
         (Path(args.out) / "comparison.md").write_text(comparison)
         if not args.json:
@@ -317,7 +379,6 @@ def run(args):
 def _setting(args, original, name, upstream, logs, scratch, services, proxy_stats, key):
     """The ``--runs`` clients of one (codec, protection, loss) through their own proxy."""
     codec, protection, loss = key["codec"], key["protection"], key["loss"]
-    deadline = parse_duration(args.deadline)
     argv = launch.python_module("sgi.netem.cli") + ["--listen", "127.0.0.1:0"]
     argv += ["--upstream", upstream, "--seed", str(args.seed)]
     if loss > 0:
@@ -329,16 +390,8 @@ def _setting(args, original, name, upstream, logs, scratch, services, proxy_stat
     jobs = []
     for k in range(args.runs):
         out = scratch / "runs" / f"{codec}-{protection}-{loss:g}-{k:03d}"
-        argv = launch.python_module("sgi.client.cli")
-        argv += ["--server", proxy.first["listen"], "--model", name]
-        argv += ["--out", str(out), "--quiet", "--deadline", args.deadline]
-        if args.no_render:
-            argv.append("--no-render")
-        if args.no_repair:
-            argv.append("--no-repair")
-        log = logs / f"client-{out.name}.log"
-        command = launch.Command(argv, log, deadline + CLIENT_TIMEOUT_MARGIN)
-        jobs.append((key | {"burst": args.burst, "run": k}, command, out))
+        command = _client_command(args, proxy.first["listen"], name, out, logs)
+        jobs.append((key | {"burst": args.burst, "receiver": "", "run": k}, command, out))
     print(f"sweep: loss {loss:g}, {protection}, {codec}: {len(jobs)} clients", file=sys.stderr)
     outcomes = launch.run_all([command for _, command, _ in jobs], args.parallel)
     rows = []
@@ -352,97 +405,202 @@ def _setting(args, original, name, upstream, logs, scratch, services, proxy_stat
     return rows
 
 
-def simulate_forward_only(model, original, loss, burst, runs, seed, equal, prior) -> dict:
-    """The simulated expectation of a forward-only, non-adaptive setting, for comparison.
+def _client_command(args, server: str, name: str, out: Path, logs: Path) -> launch.Command:
+    argv = launch.python_module("sgi.client.cli")
+    argv += ["--server", server, "--model", name]
+    argv += ["--out", str(out), "--quiet", "--deadline", args.deadline]
+    if args.no_render:
+        argv.append("--no-render")
+    if args.no_repair:
+        argv.append("--no-repair")
+    log = logs / f"client-{out.name}.log"
+    return launch.Command(argv, log, parse_duration(args.deadline) + CLIENT_TIMEOUT_MARGIN)
 
-    The server's first pass is rebuilt as the server builds it (the same
-    blocks of ``ServerConfig``'s packets and datagram size, protected for
-    ``prior = (loss, burst)``, ``equal`` for EEP), and ``runs`` Gilbert-Elliott
-    loss patterns of ``(loss, burst)`` over its data packets in send order
-    (seeded by ``seed``; the manifest taken as delivered, since it is repaired)
-    give the surviving units (:func:`~sgi.transport.streaming.surviving_units`),
-    decoded with concealment as the client decodes and measured as the sweep
-    measures.  Returns the mean quality, its standard error, the share of runs
-    that lost the base layer, and ``runs``.
+
+def _fanout_setting(args, original, name, upstream, logs, scratch, services, proxy_stats, key):
+    """``--runs`` streams of one (codec, protection), each to a client per receiver loss rate."""
+    codec, protection = key["codec"], key["protection"]
+    argv = launch.python_module("sgi.netem.cli") + ["--listen", "127.0.0.1:0"]
+    argv += ["--upstream", upstream, "--seed", str(args.seed), "--receivers", args.receivers]
+    argv += ["--burst", str(args.burst)]
+    relay = launch.Service(f"fanout-{codec}-{protection}", argv, logs, launch.SERVICE_START_TIMEOUT)
+    services.append(relay)
+    ports = relay.first["listen"]
+    print(
+        f"sweep: {protection}, {codec}: {args.runs} streams to {len(ports)} receivers",
+        file=sys.stderr,
+    )
+    rows = []
+    for k in range(args.runs):
+        jobs = []
+        for i, (loss, server) in enumerate(zip(args.loss, ports, strict=True)):
+            out = scratch / "runs" / f"{codec}-{protection}-r{i}-{loss:g}-{k:03d}"
+            row_key = key | {"loss": loss, "burst": args.burst, "receiver": i, "run": k}
+            jobs.append((row_key, _client_command(args, server, name, out, logs), out))
+        outcomes = launch.run_all([command for _, command, _ in jobs], len(jobs))
+        for (row_key, _, out), outcome in zip(jobs, outcomes, strict=True):
+            code = -1 if outcome.timed_out else outcome.returncode
+            rows.append(_row(original, row_key, out, code))
+    relay.stop()
+    final = next((x for x in reversed(relay.lines) if isinstance(x, dict)), {})
+    sent = final.get("upstream", {}).get("to_client", {})
+    for i, receiver in enumerate(final.get("receivers", [])):
+        down = receiver["to_receiver"]
+        # The one stream's bytes (what the server sent), and this receiver's channel.
+        link = {**down, "bytes": sent.get("bytes"), "receiver_bytes": down["bytes"]}
+        proxy_stats.append(
+            {
+                "loss": args.loss[i],
+                "protection": protection,
+                "codec": codec,
+                "receiver": i,
+                "final": {"to_client": link, "relay": final},
+            }
+        )
+    return rows
+
+
+def _source(path: Path, original):
+    """``(Source, StreamableModel)``: the Table 1 study's source of a streamed ``.sgi``.
+
+    Its units are the server's (the model as ``sgi-server`` loads it), its
+    decodes and measures the study's own; groups are the SGI layers.
     """
+    from sgi.codec.container import read_container
+    from sgi.codec.metrics import cotangent_laplacian_vectors, rms_error
+    from sgi.tools.studies import table1
+    from sgi.transport.streaming import StreamableModel
+
+    container = read_container(path)
+    model = StreamableModel.from_container(path.stem, container)
+    V, F = original.unit_vertices, original.faces
+    d_nothing = rms_error(cotangent_laplacian_vectors(V, F), np.zeros_like(V))
+    return table1.Source(original, container, False, d_nothing, None, model=model), model
+
+
+def simulate_forward_only(src, model, loss, burst, runs, seed, equal, prior) -> dict:
+    """The Table 1 simulation of a forward-only, non-adaptive setting: per-run figures.
+
+    The server's first pass is rebuilt as the server builds it (the blocks
+    of ``ServerConfig``'s packets and datagram size, protected for ``prior =
+    (loss, burst)``, ``equal`` for EEP); ``runs`` Gilbert-Elliott loss
+    patterns of ``(loss, burst)`` over its data packets in send order (seeded
+    by ``seed``; the manifest taken as delivered, since it is repaired) go
+    through :func:`sgi.tools.studies.table1.simulate`, the study's own
+    simulation of a cell, with ``src`` and the served ``model``
+    (:func:`_source`).  Returns its ``(runs,)`` arrays.
+    """
+    from sgi.tools.studies import table1
     from sgi.transport.channel import GilbertElliott
     from sgi.transport.session.server import ServedModel, ServerConfig
-    from sgi.transport.streaming import (
-        Manifest,
-        block_plan,
-        channel_key,
-        decode_units,
-        surviving_units,
-    )
+    from sgi.transport.streaming import block_plan, channel_key
 
     config = ServerConfig(prior=prior, equal=equal, adaptive=False)
     cache = ServedModel(model, config).cache(config.max_datagram)
     blocks, pending = [], list(range(len(model.units)))
     while pending:
         block = cache.compute(cache.key(pending, channel_key(*prior), equal))
-        blocks.append(block)
+        layout = block_plan(model.sizes, block.unit_ids, block.runs, *block.packets.shape)
+        blocks.append((np.array(block.unit_ids), layout))
         sent = set(block.unit_ids)
         pending = [u for u in pending if u not in sent]
-    layouts = [block_plan(model.sizes, b.unit_ids, b.runs, *b.packets.shape) for b in blocks]
-    manifest = Manifest.parse(model.manifest)
-    total = sum(b.packets.shape[0] for b in blocks)
+    total = sum(layout.n_packets for _, layout in blocks)
     if loss > 0:
         channel = GilbertElliott.from_loss_and_burst(loss, burst)
         lost = channel.sample_losses(np.random.default_rng(seed), total, blocks=runs)
     else:
         lost = np.zeros((runs, total), bool)
-    memo: dict[frozenset, float] = {}
-    qualities = []
-    for pattern in lost:
-        alive, start = set(), 0
-        for block, layout in zip(blocks, layouts, strict=True):
-            n = block.packets.shape[0]
-            flags = surviving_units(layout, ~pattern[start : start + n])
-            alive.update(u for u, ok in zip(block.unit_ids, flags, strict=True) if ok)
-            start += n
-        key = frozenset(alive)
-        if key not in memo:
-            partial = decode_units(manifest, {u: model.units[u].data for u in key})
-            if partial.decoded is None:
-                memo[key] = float("nan")
-            else:
-                d = partial.decoded
-                unit = original.normalization.to_unit(d.normalization.from_unit(d.vertices))
-                memo[key] = compare(original.unit_vertices, unit, original.faces)["curvature_db"]
-        qualities.append(memo[key])
-    q = np.array(qualities)
-    decoded = q[np.isfinite(q)]
-    sem = float(decoded.std(ddof=1) / math.sqrt(decoded.size)) if decoded.size > 1 else 0.0
-    return {
-        "simulated_quality_db": float(decoded.mean()) if decoded.size else float("nan"),
-        "simulated_quality_db_sem": sem,
-        "simulated_base_lost_share": float(np.mean(~np.isfinite(q))),
-        "simulated_runs": runs,
-    }
+    return table1.simulate(src, blocks, lost)
+
+
+#: The measures compared: (summary key, the simulation's per-run array, the row's field).
+MEASURES = (("normal_db", "normal_db", "normal_db"), ("quality_db", "dh_db", "quality_db"))
+
+
+def _mean_sem(values) -> tuple[float, float]:
+    v = np.asarray(values, float)
+    if v.size == 0:
+        return float("nan"), float("nan")
+    return float(v.mean()), float(v.std(ddof=1) / math.sqrt(v.size)) if v.size > 1 else 0.0
+
+
+def _agreement(simulated: dict, rows: list[dict], src) -> dict:
+    """The end-to-end runs and the simulated ones in the Table 1 study's convention.
+
+    A run that lost the base layer counts as the study counts it, at the
+    figure of nothing shown (``Source.decode`` of no units); runs that failed
+    otherwise (no summary, an error before any packet) are left out.
+    """
+    from sgi.codec.metrics import curvature_db
+    from sgi.tools.studies.table1 import normal_db
+
+    nothing = src.decode(frozenset())
+    nothing_figures = {"quality_db": curvature_db(nothing[0]), "normal_db": normal_db(nothing[2])}
+    out = {"simulated_runs": int(simulated["dh_db"].size)}
+    out["simulated_base_lost_share"] = float(simulated["layer1_lost"].mean())
+    for key, sim_key, field in MEASURES:
+        e2e = []
+        for row in rows:
+            value = row.get(field)
+            if value is not None and np.isfinite(value):
+                e2e.append(value)
+            elif base_lost(row):
+                e2e.append(nothing_figures[key])
+        out[f"e2e_{key}"], out[f"e2e_{key}_sem"] = _mean_sem(e2e)
+        out[f"simulated_{key}"], out[f"simulated_{key}_sem"] = _mean_sem(simulated[sim_key])
+        out["e2e_runs"] = len(e2e)
+    return out
+
+
+def _z(s: dict, key: str) -> float:
+    """(end to end - simulated) / combined standard error, in the Table 1 convention."""
+    combined = math.hypot(s[f"e2e_{key}_sem"], s[f"simulated_{key}_sem"])
+    diff = s[f"e2e_{key}"] - s[f"simulated_{key}"]
+    # No spread (every run the same decode): equal to the float32 rounding of the
+    # client's PLY (1e-5 dB) is agreement; a spread below that rounding is none.
+    if not math.isfinite(diff):
+        return math.nan
+    if combined < PLY_ROUNDING_DB:
+        return 0.0 if abs(diff) < PLY_ROUNDING_DB else math.inf
+    return diff / combined
 
 
 def _comparison(summary: list[dict]) -> str:
-    """The sweep's end-to-end means beside the simulated expectations, as a Markdown table."""
+    """The end-to-end means beside the Table 1 simulation's, per setting, as Markdown.
+
+    Both in the study's convention (a run that lost the base layer at the
+    figure of nothing shown), in the default measure (the normal angle) and
+    in 10 log10(1/d_H); the last line counts the settings within 2 combined
+    standard errors.
+    """
     lines = [
-        "| codec | protection | loss | end to end dB ± s.e. | simulated dB ± s.e. | "
-        "difference / combined s.e. | base lost (e2e, sim.) |",
-        "|---|---|---|---|---|---|---|",
+        "| codec | protection | loss | normal dB e2e ± s.e. | simulated | z | "
+        "d_H dB e2e ± s.e. | simulated | z | base lost (e2e, sim.) | runs (e2e, sim.) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
+    within = total = 0
     for s in summary:
         if "simulated_quality_db" not in s:
             continue
-        combined = math.hypot(s["quality_db_sem"], s["simulated_quality_db_sem"])
-        diff = s["quality_db"] - s["simulated_quality_db"]
-        # No spread (no loss): equal to float32 PLY rounding (1e-5 dB) is agreement.
-        ratio = diff / combined if combined > 0 else (0.0 if abs(diff) < 1e-5 else math.inf)
-        s["agreement_z"] = ratio
+        cells = []
+        for key, _, _ in MEASURES:
+            z = _z(s, key)
+            s["agreement_z" if key == "quality_db" else f"agreement_z_{key}"] = z
+            total += 1
+            within += abs(z) <= 2
+            cells.append(
+                f"{s[f'e2e_{key}']:.2f} ± {s[f'e2e_{key}_sem']:.2f} | "
+                f"{s[f'simulated_{key}']:.2f} ± {s[f'simulated_{key}_sem']:.2f} | {z:+.2f}"
+            )
         lines.append(
             f"| {s['codec'].upper()} | {s['protection'].upper()} | {s['loss']:g} | "
-            f"{s['quality_db']:.2f} ± {s['quality_db_sem']:.2f} | "
-            f"{s['simulated_quality_db']:.2f} ± {s['simulated_quality_db_sem']:.2f} | "
-            f"{ratio:+.2f} | {100 * s['base_lost_share']:.1f} %, "
-            f"{100 * s['simulated_base_lost_share']:.1f} % |"
+            + " | ".join(cells)
+            + f" | {100 * s['base_lost_share']:.1f} %, "
+            f"{100 * s['simulated_base_lost_share']:.1f} % | "
+            f"{s['e2e_runs']}, {s['simulated_runs']} |"
         )
+    lines.append("")
+    lines.append(f"agreement: {within} of {total} (setting, measure) within 2 combined s.e.")
     return "\n".join(lines) + "\n"
 
 
@@ -506,6 +664,7 @@ def _summary(rows, proxy_stats=()) -> list[dict]:
     out = []
     for (codec, protection, loss), group in sorted(_groups(rows).items()):
         quality, quality_std, n = _stat(r["quality_db"] for r in group)
+        normal, normal_std, n_normal = _stat(r.get("normal_db") for r in group)
         ttfp = [r["time_to_first_preview"] for r in group if r["time_to_first_preview"]]
         ttfq = [r["time_to_final_quality"] for r in group if r["time_to_final_quality"]]
         total = sent.get((codec, protection, loss))
@@ -520,6 +679,8 @@ def _summary(rows, proxy_stats=()) -> list[dict]:
                 "quality_db": quality,
                 "quality_db_std": quality_std,
                 "quality_db_sem": quality_std / math.sqrt(n) if n else float("nan"),
+                "normal_db": normal,
+                "normal_db_sem": normal_std / math.sqrt(n_normal) if n_normal else float("nan"),
                 "base_lost_share": sum(map(base_lost, group)) / len(group),
                 "bytes_per_run": None if total is None else total / len(group),
                 "time_to_first_preview_median": float(np.median(ttfp)) if ttfp else None,
@@ -532,10 +693,10 @@ def _summary(rows, proxy_stats=()) -> list[dict]:
 
 def _table(rows, proxy_stats) -> str:
     lines = [
-        "| codec | protection | loss | measured loss | runs | 10 log10(1/d_H) dB ± s.e. | "
-        "base lost | kB sent per run | layers used | first preview s | final quality s | "
-        "failed |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| codec | protection | loss | measured loss | runs | normal angle dB ± s.e. | "
+        "10 log10(1/d_H) dB ± s.e. | base lost | kB sent per run | layers used | "
+        "first preview s | final quality s | failed |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for s in _summary(rows, proxy_stats):
         m = s["measured_loss"]
@@ -544,6 +705,7 @@ def _table(rows, proxy_stats) -> str:
         lines.append(
             f"| {s['codec'].upper()} | {s['protection'].upper()} | {s['loss']:g} | "
             f"{'' if m is None else f'{m:.3f}'} | {s['runs']} | "
+            f"{s['normal_db']:.2f} ± {s['normal_db_sem']:.2f} | "
             f"{s['quality_db']:.2f} ± {s['quality_db_sem']:.2f} | "
             f"{100 * s['base_lost_share']:.1f} % | {'' if kb is None else f'{kb / 1e3:.1f}'} | "
             f"{s['layers_used_mean']:.2f} | {'' if ttfp is None else f'{ttfp:.2f}'} | "
