@@ -124,5 +124,6 @@ def test_unequal_protection_keeps_the_base_layer(study):
         cdf = np.cumsum(GilbertElliott.from_loss_and_burst(row["loss"], row["burst"]).loss_pmf(n))
         feasible = [w for w in range(1, n + 1) if -(-size // w) <= m and 1 - cdf[n - w] <= 0.005]
         w1 = int(row["source_rows"].split("/")[0])
+        assert row["layer1_loss_probability"] == pytest.approx(1 - cdf[n - w1], abs=1e-12)
         if feasible:
             assert 1 - cdf[n - w1] <= DEFAULT_MAX_BASE_LOSS + 1e-12

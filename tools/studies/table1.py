@@ -7,8 +7,9 @@ unequal (UEP) Reed-Solomon protection.  Per cell:
 
 1. *Source rate.*  Every codec is encoded once at each source rate of a grid
    (``--source-bpp``) by :func:`sgi.codec.model.encode_model` (the SGI's split
-   search; the GI with ``--gi-quality-layers`` JPEG 2000 quality layers, one
-   tile-part each) and cut into units by the stream's packetizer
+   search, in the table's measure: the normal angle, or d_H; the GI with
+   ``--gi-quality-layers`` JPEG 2000 quality layers, one tile-part each) and
+   cut into units by the stream's packetizer
    (:class:`sgi.transport.streaming.StreamableModel`: main headers and
    tile-parts, COM markers stripped), whose manifest the study decodes from.
    The units are gathered into *groups*, the classes protected unequally
@@ -134,6 +135,7 @@ CSV_FIELDS = (
     "mean_dh_db",
     "std_dh_db",
     "layer1_lost",
+    "layer1_loss_probability",
     "concealed",
     "runs",
     "distinct_decodes",
@@ -471,6 +473,8 @@ def run(args):
                         tile,
                         split_steps=args.split_steps,
                         layer_fractions=_fractions(quality),
+                        # The split that is best in the table's own measure.
+                        objective="normal" if args.measure == "normal" else "d_H",
                     )
                     src = Source(
                         mesh,
@@ -612,6 +616,8 @@ def _cell(sources, scheme, n, size, pmf, patterns, measure: str = DEFAULT_MEASUR
         "mean_dh_db": float(dh_db.mean()),
         "std_dh_db": std(dh_db),
         "layer1_lost": lost / runs,
+        # Exactly, from the Gilbert-Elliott law (the runs above are its sample).
+        "layer1_loss_probability": 1.0 - alloc.decodable[0],
         "concealed": concealed / runs,
         "runs": runs,
         "distinct_decodes": len(src.memo),
@@ -801,6 +807,18 @@ def _findings(rows, budgets, losses) -> dict:
         "sgi_above_gi_cells": f"{len(sgi_above)}/{total_codec}",
         "uep_at_least_eep_cells": f"{len(uep_ge)}/{total_scheme}",
         "uep_at_least_eep_within_2se_cells": f"{len(uep_within_2se)}/{total_scheme}",
+        "layer1_loss_probability_max": {
+            f"{name} {scheme}": max(
+                (
+                    r["layer1_loss_probability"]
+                    for r in rows
+                    if r["codec"] == name and r["scheme"] == scheme and r.get("runs")
+                ),
+                default=None,
+            )
+            for name in ("SGI", "GI")
+            for scheme in SCHEMES
+        },
         "layer1_lost_max": {
             f"{name} {scheme}": max(
                 (
