@@ -41,7 +41,7 @@ from sgi.codec.metrics import rms_error, surface_distance
 from sgi.codec.param import parameterize
 
 SHARED = Path("/work/shared/meshes")
-SAMPLES = 20000
+SAMPLES = 5000
 DRACO_BITS = (8, 10, 12, 14)
 
 
