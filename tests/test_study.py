@@ -50,6 +50,8 @@ def test_rd_study_on_spot_writes_csv_plots_and_strip(tmp_path, tmp_path_factory)
         "rd",
         "--out",
         out,
+        "--budget-scope",
+        "layers",  # what this test asserts: the layers' budget, Draco given their bytes
         "--configs",
         "gi:96",
         "sgi:0.04:48/96",

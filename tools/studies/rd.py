@@ -63,6 +63,8 @@ CSV_FIELDS = (
     "grid_p2s_rms",
     "grid_hausdorff",
     "grid_file_bytes",
+    "total_bytes",
+    "bits_per_vertex",
     "draco_bits",
     "draco_faces",
     "encodes",
@@ -91,6 +93,15 @@ def register(sub) -> None:
     )
     add_cut_arguments(p)
     p.add_argument("--out", required=True, metavar="DIR", help="directory for CSV and plots")
+    p.add_argument(
+        "--budget-scope",
+        choices=codec.BUDGET_SCOPES,
+        default="total",
+        help="total (default): each budget is the whole grid-only file of GI and SGI (header "
+        "and layers, as `sgi encode` writes it) and the whole Draco file, and the plots' axis "
+        "is the whole file's bits per top-layer pixel; layers: the layer codestreams only "
+        "(the paper's bpp), Draco given the layers' bytes",
+    )
     p.add_argument(
         "--configs",
         nargs="+",
@@ -213,10 +224,13 @@ def run(args):
                 row["bpp_target"] = bpp
                 row["target_bytes"] = codec.budget_bytes(prepared, bpp=bpp)
                 start = time.perf_counter()
+                total_scope = args.budget_scope == "total"
                 try:
-                    enc = codec.encode_model(
+                    encode = codec.encode_total if total_scope else codec.encode_model
+                    enc = encode(
                         prepared,
                         row["target_bytes"],
+                        *((True,) if total_scope else ()),
                         tile_size=args.tile_size or None,
                         split_steps=args.split_steps,
                     )
@@ -232,6 +246,11 @@ def run(args):
                         **figures,
                         **_surface_figures(mesh, enc, args.samples, args.seed),
                     )
+                    # The grid-only file `sgi encode` writes: what a total budget counts.
+                    row["total_bytes"] = row["grid_file_bytes"]
+                    row["bits_per_vertex"] = 8.0 * row["total_bytes"] / mesh.n_vertices
+                    if total_scope:
+                        row["bpp"] = 8.0 * row["total_bytes"] / prepared.top_pixels
                     decodes[(config["name"], bpp)] = (enc.vertices, mesh.faces)
                 row["seconds"] = time.perf_counter() - start
                 rows.append(row)
@@ -263,6 +282,8 @@ def run(args):
                     row.update(
                         layer_bytes=len(result.data),
                         file_bytes=len(result.data),
+                        total_bytes=len(result.data),
+                        bits_per_vertex=8.0 * len(result.data) / mesh.n_vertices,
                         bpp=8.0 * len(result.data) / pixels,
                         p2s_rms=result.distance["p2s_rms"],
                         hausdorff=result.distance["hausdorff"],
@@ -277,7 +298,7 @@ def run(args):
             progress.done(f"{len(budgets)} budgets")
             names.append("Draco")
         _write_csv(scratch / "rd.csv", rows)
-        _plot(scratch, rows, names, args.mesh)
+        _plot(scratch, rows, names, args.mesh, args.budget_scope)
         files = ["rd.csv", "rd_psnr.png", "rd_dH.png", "rd_p2s.png"]
         if not args.no_renders and decodes:
             strip = _strip(mesh, decodes, names, budgets)
@@ -304,7 +325,13 @@ def _write_csv(path, rows) -> None:
     path.write_text(buf.getvalue())
 
 
-def _plot(directory, rows, names, mesh_name) -> None:
+_XLABEL = {
+    "layers": "bits per pixel (top layer; layers only)",
+    "total": "bits per pixel (top layer; whole file: header and layers, Draco's whole file)",
+}
+
+
+def _plot(directory, rows, names, mesh_name, scope: str = "layers") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -321,7 +348,7 @@ def _plot(directory, rows, names, mesh_name) -> None:
                 ax.plot([r["bpp"] for r in ok], [r[key] for r in ok], "o-", label=name)
         if log:
             ax.set_yscale("log")
-        ax.set(xlabel="bits per pixel (top layer)", ylabel=ylabel, title=str(mesh_name))
+        ax.set(xlabel=_XLABEL[scope], ylabel=ylabel, title=str(mesh_name))
         ax.grid(alpha=0.3)
         ax.legend()
         fig.savefig(directory / fname, dpi=110)
@@ -348,7 +375,7 @@ def _plot(directory, rows, names, mesh_name) -> None:
                     label=f"{name} grid mesh",
                 )
         ax.set_yscale("log")
-        ax.set(xlabel="bits per pixel (top layer)", ylabel=ylabel, title=str(mesh_name))
+        ax.set(xlabel=_XLABEL[scope], ylabel=ylabel, title=str(mesh_name))
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)
     fig.savefig(directory / "rd_p2s.png", dpi=110)
@@ -431,7 +458,7 @@ def _surface_figures(mesh, enc: codec.EncodedModel, samples: int, seed: int) -> 
         "file_bytes": len(bytes(codec.to_container(enc))),
         "grid_p2s_rms": as_grid["p2s_rms"],
         "grid_hausdorff": as_grid["hausdorff"],
-        "grid_file_bytes": len(bytes(codec.to_container(enc, grid_only=True))),
+        "grid_file_bytes": len(bytes(codec.to_container(enc, grid_only=True, compact=True))),
     }
 
 
