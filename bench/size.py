@@ -8,7 +8,7 @@ stdout:
 * ``"mode": "grid"``: the default ``sgi encode`` file (grid-only, compact,
   the budget over the whole file) of a GI at each ``--bpp`` of the top
   layer: total bytes, layer bytes, their ratio, the grid mesh's
-  point-to-surface RMS against the input (unit cube, 20000 samples, seed 0);
+  point-to-surface RMS against the input (unit cube, 5000 samples a side, seed 0);
 * ``"mode": "draco"`` / ``"raw"``: the original-connectivity file, side
   information coded by Draco or raw, the *layers* at each bpp (the side
   information exceeds small total budgets): total, layer and side bytes, d_r;
