@@ -6,7 +6,9 @@ The invariant checked per input: the target returns or raises
 :class:`sgi.errors.SGIError` (anything else is a *crash*); it ends within
 ``--time-limit`` seconds (else a *hang*: ``SIGALRM`` at its default action
 ends the process wherever it is, OpenJPEG included, and the launcher goes on
-from the next input in a new process); the process's peak RSS stays below
+from the next input in a new process; the limit is wall-clock, so the input
+is run again alone, not niced, and only a second timeout counts as a hang,
+a first one alone as ``timeouts_not_reproduced``); the process's peak RSS stays below
 ``--rss-limit-mb`` (else *over_memory*, again the launcher restarts, so each
 such input is counted on its own).  A crash, hang or over-memory input is
 saved under ``--failures`` (and listed with its index: the seeded engine
@@ -237,6 +239,7 @@ def run_target(
     if engine == "atheris":
         return _run_atheris(target, inputs, seed, time_limit, rss_limit_mb, failures, nice, timeout)
     total = {"inputs": 0, "crashes": 0, "hangs": 0, "over_memory": 0, "rejected": 0, "warnings": 0}
+    total["timeouts_not_reproduced"] = 0
     peak, baseline, seconds, listed, first_warnings = 0.0, None, 0.0, [], []
     start, workers = 0, 0
     with tempfile.NamedTemporaryFile() as state, tempfile.TemporaryFile("w+") as out:
@@ -286,7 +289,6 @@ def run_target(
             elif proc.returncode == -signal.SIGALRM:
                 state.seek(0)
                 index, crashes, rejected, warned = _STATE.unpack(state.read(_STATE.size))
-                total["hangs"] += 1
                 total["inputs"] += index + 1 - start
                 total["crashes"] += crashes
                 total["rejected"] += rejected
@@ -295,8 +297,13 @@ def run_target(
                 peak = max(peak, usage.ru_maxrss / 1024.0)
                 seconds += time_limit  # at least (the worker's own clock died with it)
                 data = _regenerate(target, seed, index)
+                # The limit is wall-clock: a niced worker on a busy machine can miss it.
+                # Run the input again alone, not niced; only a second timeout is a hang.
+                again = _alone(target, seed, index, time_limit, rss_limit_mb, timeout)
+                kind = "hang" if again == -signal.SIGALRM else "timeout_not_reproduced"
+                total["hangs" if kind == "hang" else "timeouts_not_reproduced"] += 1
                 listed.append(
-                    {"kind": "hang", "index": index, "saved": _save(failures, target, "hang", data)}
+                    {"kind": kind, "index": index, "saved": _save(failures, target, kind, data)}
                 )
                 start = index + 1
             else:
@@ -318,6 +325,15 @@ def run_target(
         "failures": listed[:_LISTED],
         "first_warnings": first_warnings[:5],
     }
+
+
+def _alone(target, seed, index, time_limit, rss_limit_mb, timeout) -> int:
+    """Exit status of a fresh worker that runs input ``index`` only."""
+    cmd = [sys.executable, __file__, target, "--worker", "--inputs", str(index + 1)]
+    cmd += ["--seed", str(seed), "--start", str(index)]
+    cmd += ["--time-limit", str(time_limit), "--rss-limit-mb", str(rss_limit_mb)]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+    return subprocess.run(cmd, capture_output=True, env=env, timeout=timeout).returncode
 
 
 def _regenerate(target: str, seed: int, index: int) -> bytes:
