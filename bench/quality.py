@@ -73,7 +73,9 @@ from pathlib import Path
 import numpy as np
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
-MEASURES = ("dH_integrated", "dH_pointwise", "dH_uniform", "psnr", "p2s", "normal")
+MEASURES = ("dH_integrated", "dH_pointwise", "dH_uniform", "psnr", "p2s", "normal", "ssim_render")
+#: The measures of the meshes alone (``ssim_render`` renders them: seconds a mesh).
+GEOMETRIC = MEASURES[:-1]
 CHECKS = ("nothing_worst", "layers_monotone", "density_within_0.5dB", "folded_below_smooth")
 TOLERANCES = (0.04, 0.01)
 RESOLUTIONS = ((128, 128), (128, 128), (256, 256))
@@ -82,6 +84,15 @@ BPP = 1.0
 SAMPLES = 20000
 NOTHING_SCALE = 1e-6
 FOLD_SHARE = 0.02
+#: (azimuth, elevation) in degrees of the ``ssim_render`` views: the eight
+#: corners of a cube around the model, every side seen from two of them.
+VIEWS = tuple(
+    (azimuth, elevation)
+    for elevation in (np.degrees(np.arctan(1 / np.sqrt(2))), -np.degrees(np.arctan(1 / np.sqrt(2))))
+    for azimuth in (45.0, 135.0, 225.0, 315.0)
+)
+#: (width, height) of each ``ssim_render`` view, pixels.
+RENDER_SIZE = (256, 256)
 
 
 def scores(
@@ -90,8 +101,13 @@ def scores(
     other: np.ndarray,
     seed: int = 0,
     samples: int = SAMPLES,
+    measures: tuple[str, ...] = MEASURES,
+    views: list[np.ndarray] | None = None,
 ) -> dict:
-    """Every measure in dB of ``other`` against ``reference``, both ``(n, 3)`` on ``faces``."""
+    """The ``measures`` in dB of ``other`` against ``reference``, both ``(n, 3)`` on ``faces``.
+
+    ``views``: the reference's :func:`render_views`, when already rendered.
+    """
     from sgi.codec.metrics import (
         DH_FORMS,
         curvature_db,
@@ -105,14 +121,58 @@ def scores(
     out = {
         f"dH_{form}": curvature_db(mean_curvature_error(reference, other, faces, form))
         for form in DH_FORMS
+        if f"dH_{form}" in measures
     }
-    out["psnr"] = psnr(rms_error(reference, other))
-    distance = surface_distance(
-        reference, faces, other, faces, np.random.default_rng(seed), samples=samples
-    )
-    out["p2s"] = psnr(distance["p2s_rms"])
-    out["normal"] = normal_db(distance["normal_rms"])
-    return out
+    if "psnr" in measures:
+        out["psnr"] = psnr(rms_error(reference, other))
+    if "p2s" in measures or "normal" in measures:
+        distance = surface_distance(
+            reference, faces, other, faces, np.random.default_rng(seed), samples=samples
+        )
+        if "p2s" in measures:
+            out["p2s"] = psnr(distance["p2s_rms"])
+        if "normal" in measures:
+            out["normal"] = normal_db(distance["normal_rms"])
+    if "ssim_render" in measures:
+        if views is None:
+            views = render_views(reference, faces, reference)
+        out["ssim_render"] = ssim_render_db(views, render_views(other, faces, reference))
+    return {m: out[m] for m in measures}
+
+
+def render_views(vertices: np.ndarray, faces: np.ndarray, frame: np.ndarray) -> list[np.ndarray]:
+    """:data:`VIEWS` renders of the mesh, ``(h, w) float64`` luminance 0..255 each.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64, faces : (m, 3) int64: the mesh drawn.
+    frame : (k, 3) float64, the points each view's camera frames (the
+        original's vertices, so that an original and its decode are seen by
+        the same camera under the same lights).
+    """
+    from sgi.image_quality import luminance
+    from sgi.render import render_mesh, view_direction
+
+    return [
+        luminance(
+            render_mesh(
+                vertices,
+                faces,
+                size=RENDER_SIZE,
+                view_direction=view_direction(azimuth, elevation),
+                frame=frame,
+            )
+        )
+        for azimuth, elevation in VIEWS
+    ]
+
+
+def ssim_render_db(reference_views: list[np.ndarray], views: list[np.ndarray]) -> float:
+    """``-10 log10(1 - mean SSIM)`` over the views, dB: 100 for identical renders."""
+    from sgi.image_quality import ssim, ssim_db
+
+    values = [ssim(a, b) for a, b in zip(reference_views, views, strict=True)]
+    return ssim_db(float(np.mean(values)))
 
 
 def _decodes(mesh, param) -> dict:
@@ -157,10 +217,15 @@ def displacements(vertices: np.ndarray, faces: np.ndarray, d_r: float, seed: int
     }
 
 
+def _measures(rows: list[dict]) -> list[str]:
+    """The measures every row scored, in :data:`MEASURES` order."""
+    return [m for m in MEASURES if all(m in r["verdicts"] for r in rows)]
+
+
 def _verdicts(table: dict, sub: dict) -> dict:
     verdicts = {}
     decodes = [k for k in table if k not in ("nothing", "smooth", "folded")]
-    for measure in MEASURES:
+    for measure in table["nothing"]:
         nothing = table["nothing"][measure]
         layers = [table[f"sgi_upto_{k}"][measure] for k in (1, 2, 3)]
         steps = np.diff(layers)
@@ -178,7 +243,7 @@ def _verdicts(table: dict, sub: dict) -> dict:
     return verdicts
 
 
-def mesh_row(path: Path) -> dict:
+def mesh_row(path: Path, measures: tuple[str, ...] = MEASURES) -> dict:
     import trimesh
 
     from sgi.codec.geometry_image import geometry_image
@@ -195,10 +260,13 @@ def mesh_row(path: Path) -> dict:
     candidates["nothing"] = centroid + NOTHING_SCALE * (V - centroid)
     d_r = float(np.sqrt(np.mean(np.sum((candidates["sgi_upto_1"] - V) ** 2, axis=1))))
     candidates.update(displacements(V, F, d_r))
-    table = {name: scores(V, F, W) for name, W in candidates.items()}
-    V2, F2 = trimesh.remesh.subdivide(V, F)
+    views = render_views(V, F, V) if "ssim_render" in measures else None
+    table = {
+        name: scores(V, F, W, measures=measures, views=views) for name, W in candidates.items()
+    }
+    V2, F2 = (np.asarray(a) for a in trimesh.remesh.subdivide(V, F))
     W2, _ = trimesh.remesh.subdivide(candidates["sgi_upto_1"], F)
-    subdivided = {"sgi_upto_1": scores(np.asarray(V2), np.asarray(F2), np.asarray(W2))}
+    subdivided = {"sgi_upto_1": scores(V2, F2, np.asarray(W2), measures=measures)}
     return {
         "mesh": path.name,
         "vertices": len(V),
@@ -212,7 +280,7 @@ def mesh_row(path: Path) -> dict:
 def summarize(rows: list[dict]) -> dict:
     """Per measure: the checks it passed on every mesh, and the failures by mesh."""
     out = {}
-    for measure in MEASURES:
+    for measure in _measures(rows):
         out[measure] = {
             check: {
                 "passed_on": sum(r["verdicts"][measure][check] for r in rows),
@@ -229,7 +297,7 @@ def markdown(rows: list[dict]) -> str:
     """The validation table (measure by check, passes over meshes) and the paper-scale table."""
     summary = summarize(rows)
     lines = ["| measure | " + " | ".join(CHECKS) + " | all |", "|---" * (len(CHECKS) + 2) + "|"]
-    for measure in MEASURES:
+    for measure in _measures(rows):
         cells = []
         for check in CHECKS:
             c = summary[measure][check]
@@ -242,7 +310,7 @@ def markdown(rows: list[dict]) -> str:
         "| lossless GI-512, dB | " + " | ".join(Path(r["mesh"]).stem for r in rows) + " |",
     ]
     lines.append("|---" * (len(rows) + 1) + "|")
-    for measure in MEASURES:
+    for measure in _measures(rows):
         figures = [r["scores_dB"]["gi512_lossless"][measure] for r in rows]
         lines.append(f"| {measure} | " + " | ".join(f"{x:.1f}" for x in figures) + " |")
     return "\n".join(lines)
@@ -252,7 +320,15 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench.quality", description=__doc__)
     parser.add_argument("--meshes", nargs="+", help="stem prefixes of the shared meshes")
     parser.add_argument("--table", nargs="+", metavar="JSON", help="print earlier runs' table")
+    parser.add_argument(
+        "--measures",
+        nargs="+",
+        choices=MEASURES,
+        default=list(MEASURES),
+        help="compute only these measures (default: all)",
+    )
     args = parser.parse_args(argv)
+    measures = tuple(m for m in MEASURES if m in args.measures)
     if args.table:
         rows = [row for name in args.table for row in json.loads(Path(name).read_text())["rows"]]
         print(markdown(rows))
@@ -266,7 +342,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for path in paths:
         print(f"bench.quality: {path.name}", file=sys.stderr, flush=True)
-        rows.append(mesh_row(path))
+        rows.append(mesh_row(path, measures))
     result = {
         "setup": {
             "tolerances": TOLERANCES,
@@ -276,12 +352,16 @@ def main(argv: list[str] | None = None) -> int:
             "samples": SAMPLES,
             "nothing_scale": NOTHING_SCALE,
             "fold_share": FOLD_SHARE,
+            "measures": measures,
+            "views": VIEWS,
+            "render_size": RENDER_SIZE,
         },
         "rows": rows,
         "summary": summarize(rows),
         "paper_scale": {
             f"dH_{form}": {r["mesh"]: r["scores_dB"]["gi512_lossless"][f"dH_{form}"] for r in rows}
             for form in ("integrated", "pointwise", "uniform")
+            if f"dH_{form}" in measures
         },
         "paper_bimba_gi_dB": 35.0,
     }

@@ -127,6 +127,7 @@ def render_mesh(
     extra: list[tuple[np.ndarray, np.ndarray, tuple]] | None = None,
     view_direction: tuple[float, float, float] = (0.0, 0.0, 1.0),
     up: tuple[float, float, float] = (0.0, 1.0, 0.0),
+    frame: np.ndarray | None = None,
 ) -> np.ndarray:
     """Render a triangle mesh offscreen; returns ``(height, width, 3) uint8``.
 
@@ -143,6 +144,9 @@ def render_mesh(
         (:func:`view_direction` makes one from an azimuth and an elevation);
         the camera frames the model as :func:`fit_camera` says.
     up : the world's up, kept upright in the picture.
+    frame : (k, 3) float64, the points the camera frames instead of
+        ``vertices`` (the same camera and lights for two meshes: frame both
+        on one of them).
     """
     pyrender = _pyrender()
     import trimesh
@@ -182,7 +186,10 @@ def render_mesh(
         )
 
     width, height = size
-    pose = fit_camera(V, np.asarray(view_direction, float), np.asarray(up, float), width / height)
+    framed = V if frame is None else np.asarray(frame, float)
+    pose = fit_camera(
+        framed, np.asarray(view_direction, float), np.asarray(up, float), width / height
+    )
     scene.add(pyrender.PerspectiveCamera(yfov=YFOV, aspectRatio=width / height), pose=pose)
     # Key light from above and to the side of the camera, fill from the camera.
     x, y, z = pose[:3, 0], pose[:3, 1], pose[:3, 2]

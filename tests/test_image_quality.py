@@ -18,6 +18,7 @@ from sgi.image_quality import (
     ssim_db,
     ssim_map,
 )
+from tests.conftest import icosphere
 
 
 def picture(seed: int, shape=(40, 48)) -> np.ndarray:
@@ -122,3 +123,39 @@ def test_mismatched_or_too_small_pictures_are_refused():
         ssim(np.zeros((10, 20)), np.zeros((10, 20)))
     with pytest.raises(ValueError, match=r"\(h, w\) or \(h, w, 3\)"):
         luminance(np.zeros((4, 4, 4)))
+
+
+def drawn_width(pixels: np.ndarray) -> int:
+    """Columns of a render that hold anything but the white background."""
+    return int(np.count_nonzero((pixels < 250).any(axis=2).any(axis=0)))
+
+
+@pytest.mark.slow
+def test_a_render_framed_on_another_mesh_uses_that_mesh_s_camera():
+    # ssim_render sees a decode with the camera framed on the original: a
+    # sphere of half the radius, framed on the whole one, spans half as many
+    # columns (the view is perspective, so within a few pixels).
+    from sgi.render import render_mesh
+
+    V, F = icosphere(2)
+    whole = render_mesh(V, F, size=(128, 128), view_direction=(0, 0, 1))
+    half = render_mesh(0.5 * V, F, size=(128, 128), view_direction=(0, 0, 1), frame=V)
+    alone = render_mesh(0.5 * V, F, size=(128, 128), view_direction=(0, 0, 1))
+    assert drawn_width(half) == pytest.approx(drawn_width(whole) / 2, abs=3)
+    assert drawn_width(alone) == pytest.approx(drawn_width(whole), abs=2)
+
+
+@pytest.mark.slow
+def test_ssim_render_is_top_for_the_original_and_falls_with_noise_down_to_nothing_shown():
+    from bench.quality import VIEWS, render_views, scores
+
+    V, F = icosphere(3)
+    views = render_views(V, F, V)
+    assert len(views) == len(VIEWS) == 8 and views[0].dtype == np.float64
+    noise = np.random.default_rng(3).normal(size=V.shape)
+    figures = [
+        scores(V, F, W, measures=("ssim_render",), views=views)["ssim_render"]
+        for W in (1e-6 * V, V + 1e-2 * noise, V + 1e-3 * noise, V)
+    ]
+    assert np.all(np.diff(figures) > 0), figures
+    assert figures[-1] == pytest.approx(ssim_db(1.0))  # identical renders

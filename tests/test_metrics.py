@@ -365,8 +365,13 @@ def test_bench_quality_scores_rank_noise_and_nothing_on_a_sphere():
     # Every measure in dB: less noise scores higher, "nothing shown" (the
     # sphere shrunk to a point) lowest, and the verdicts read those numbers
     # as the checks say.
-    from bench.quality import CHECKS, MEASURES, _verdicts, scores
+    from functools import partial
 
+    from bench.quality import CHECKS, _verdicts
+    from bench.quality import GEOMETRIC as MEASURES
+    from bench.quality import scores as all_scores
+
+    scores = partial(all_scores, measures=MEASURES)  # ssim_render: tests/test_image_quality.py
     V, F = icosphere(3)
     noise = np.random.default_rng(9).normal(size=V.shape)
     table = {
