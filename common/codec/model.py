@@ -113,6 +113,9 @@ UV_BITS = tuple(range(10, 21))
 UV_BITS_TOLERANCE = 0.01
 #: The header's "param" keys a compact file keeps (the decoder's counts).
 COMPACT_PARAM_KEYS = ("cylinder_vertices", "removed_vertices")
+#: Hex digits of the mesh's content hash a compact file keeps (64 bits: it
+#: names the source, it does not secure it).
+COMPACT_HASH_CHARS = 16
 #: What a budget counts: "total" every byte of the file (prefix, header, side
 #: information, layers), "layers" the layer codestreams only (the paper's bpp).
 BUDGET_SCOPES = ("total", "layers")
@@ -773,13 +776,20 @@ def _container(
         header["grid_only"] = True
     if compact:
         # What only the encoder's report needs stays out of a compact file
-        # (spot, GI grid-only: 673 header bytes of a 3.3 kB file before).
+        # (spot, GI grid-only at 0.4 bpp: 673 header bytes of a 3.3 kB file
+        # before, 550 without the per-layer report, about 400 after the rest).
         for entry in entries:
             entry.pop("target_bytes", None)
             entry.pop("psnr_db", None)
-        for key in ("layer_bytes", "bpp"):
+        for key in ("layer_bytes", "bpp", "target_bytes"):
             header["budget"].pop(key)
-        header["param"] = {k: header["param"][k] for k in COMPACT_PARAM_KEYS}
+        header["mesh"]["hash"] = header["mesh"]["hash"][:COMPACT_HASH_CHARS]
+        if grid_only:
+            del header["param"]  # the cut's counts serve only the original connectivity
+        else:
+            header["param"] = {k: header["param"][k] for k in COMPACT_PARAM_KEYS}
+        if p.kind == "gi":
+            del header["spectrum"]  # no layers by tolerance
         header["compact"] = True
         return Container(header, sections, COMPACT_VERSION)
     return Container(header, sections, GRID_ONLY_VERSION if grid_only else FORMAT_VERSION_RAW)
