@@ -26,6 +26,7 @@ import asyncio_dgram
 from sgi.errors import SGIError
 from sgi.transport.session.events import Address, SessionClosed
 from sgi.transport.session.server import ServerEndpoint
+from sgi.transport.streaming import StreamableModel
 
 #: Linux's UDP generic segmentation offload (4.18 and later): one ``sendmsg`` of
 #: equal-sized segments leaves as that many datagrams.
@@ -139,22 +140,33 @@ class DatagramSender:
             done += self.send(datagrams[done:], addr)
 
 
-def session_log_line(event: SessionClosed) -> str:
-    """The one line per session: bytes sent, duration, the client's reported loss."""
-    return json.dumps(
-        {
-            "session": f"{event.connection_id:016x}",
-            "client": f"{event.address[0]}:{event.address[1]}",
-            "model": event.model,
-            "bytes_sent": event.bytes_sent,
-            "packets_sent": event.packets_sent,
-            "duration_s": round(event.duration, 4),
-            "reported_loss": round(event.reported_loss, 5),
-            "reported_burst": round(event.reported_burst, 3),
-            "repair_rounds": event.rounds,
-            "end": event.reason,
-        }
-    )
+def session_log_line(event: SessionClosed, model: StreamableModel | None = None) -> str:
+    """The one line per session: bytes sent, duration, the client's reported loss.
+
+    With the ``model`` streamed, also what the bytes bought (issue 14): its
+    layer bytes, every byte sent over them (manifest and all datagrams, the
+    FEC's parity included) and bits per vertex of the mesh it was coded from.
+    """
+    line = {
+        "session": f"{event.connection_id:016x}",
+        "client": f"{event.address[0]}:{event.address[1]}",
+        "model": event.model,
+        "bytes_sent": event.bytes_sent,
+        "packets_sent": event.packets_sent,
+        "duration_s": round(event.duration, 4),
+        "reported_loss": round(event.reported_loss, 5),
+        "reported_burst": round(event.reported_burst, 3),
+        "repair_rounds": event.rounds,
+        "end": event.reason,
+    }
+    if model is not None:
+        line["layer_bytes"] = model.layer_bytes
+        line["side_bytes"] = model.side_bytes
+        line["sent_over_layers"] = round(event.bytes_sent / max(model.layer_bytes, 1), 4)
+        vertices = model.input_vertices
+        if vertices:
+            line["bits_per_input_vertex"] = round(event.bytes_sent * 8 / vertices, 3)
+    return json.dumps(line)
 
 
 @dataclass
@@ -288,7 +300,8 @@ class StreamServer:
             while (event := self.endpoint.next_event()) is not None:
                 if isinstance(event, SessionClosed):
                     self.closed.add(event)
-                    self.log(session_log_line(event))
+                    served = self.endpoint.models.get(event.model)
+                    self.log(session_log_line(event, getattr(served, "model", None)))
             if self._stopping:
                 stop_deadline = stop_deadline or now + 2.0
                 if not self.endpoint.sessions or now >= stop_deadline:

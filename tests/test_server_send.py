@@ -175,3 +175,36 @@ def test_send_all_waits_for_a_full_buffer_and_keeps_the_order(tmp_path):
         right.close()
     assert received == group[:1] + group
     assert sender.stalled == 0
+
+
+def test_the_log_line_and_the_summary_say_what_the_stream_cost(tmp_path):
+    """Issue 14: total bytes over the layers' and bits per input vertex, server and client."""
+    import json
+
+    from stream_helpers import synthetic_container
+
+    from sgi.client.cli import stream_bytes
+    from sgi.server.service import session_log_line
+    from sgi.transport.session.events import SessionClosed
+    from sgi.transport.streaming import Manifest, StreamableModel
+
+    container = synthetic_container(tmp_path, grid_only=True)
+    model = StreamableModel.from_container("spot", container)
+    # Units hold no COM marker (39 bytes) and no EOC (2) of each codestream.
+    layers = sum(len(container.section(f"layer{k}")) for k in (1, 2, 3)) - 3 * (39 + 2)
+    assert model.layer_bytes == layers and model.side_bytes == 0
+    vertices = container.header["mesh"]["vertices"]
+    assert model.input_vertices == vertices == 2562
+    event = SessionClosed(1, ("127.0.0.1", 9), "spot", 5000, 7, 0.1, 0.0, 0.0, "complete", 0)
+    line = json.loads(session_log_line(event, model))
+    assert line["layer_bytes"] == layers and line["side_bytes"] == 0
+    assert line["sent_over_layers"] == round(5000 / layers, 4)
+    assert line["bits_per_input_vertex"] == round(5000 * 8 / 2562, 3)
+    assert "layer_bytes" not in json.loads(session_log_line(event))
+    summary = stream_bytes(Manifest.parse(model.manifest), 5000)
+    assert summary == {
+        "bytes_received": 5000,
+        "layer_bytes": layers,
+        "bits_per_input_vertex": round(5000 * 8 / 2562, 3),
+    }
+    assert stream_bytes(None, 40)["layer_bytes"] is None

@@ -474,7 +474,7 @@ def test_manifest_parse_refuses_inconsistent_tables(coded_model):
         lambda m: m["units"].pop(),  # a layer without its list
         lambda m: m["units"][0][1].__setitem__(1, 0),  # empty unit
         lambda m: m["units"][0].__setitem__(0, [0]),  # tiles for 4 tile-parts
-        lambda m: m["side"].append(["uv", -1]),
+        lambda m: m.setdefault("side", []).append(["uv", -1]),
         lambda m: m.update(units=[]),
     ):
         broken = msgpack.unpackb(model.manifest, raw=False)

@@ -444,9 +444,9 @@ def test_cli_forward_only_through_a_lossy_proxy_conceals_what_the_fec_lost(spot_
         "--block-packets",
         "16",
         "--no-repair",
-        "--no-adapt",  # the protection chosen for no loss, whatever the client reports
+        "--no-adapt",  # the protection chosen for 2 % loss, whatever the client reports
         "--assume-loss",
-        "0",
+        "0.02",  # (at 0 the blocks carry no parity at all: nothing for the FEC to recover)
     )
     out = tmp_path / "out"
 

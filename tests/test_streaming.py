@@ -280,8 +280,14 @@ def test_manifest_round_trip_and_validation(sgi_container):
         lambda d: d["side"].append(["uv", -1]),
         lambda d: d["side"].append(["uv", True]),
         lambda d: d["side"].append(["uv"]),
-        lambda d: d["inline"].update(faces=b"x"),  # also a side unit
-        lambda d: d["inline"].update(uv="text"),
+        lambda d: d.setdefault("inline", {}).update(faces=b"x"),  # also a side unit
+        lambda d: d.setdefault("inline", {}).update(uv="text"),
+        lambda d: d.update(inline=[]),
+        lambda d: d["header"]["layers"][0].pop(),  # [w, h, min]
+        lambda d: d["header"]["layers"][0].append([]),  # a fifth that is not a map
+        lambda d: d["header"]["layers"][0].append({"width": 3}),  # a field twice
+        lambda d: d["header"]["layers"].__setitem__(0, None),  # nil, and not grid-only
+        lambda d: d["header"]["layers"].__setitem__(1, "64x64"),
         lambda d: d["units"].__setitem__(0, None),  # no base layer
         lambda d: d["units"].pop(),  # a layer without its list
         lambda d: d["units"][0][1].__setitem__(1, 0),  # empty unit
@@ -358,6 +364,8 @@ def test_the_study_and_the_stream_cut_and_lay_out_identically(spot, sgi_containe
     # is the study's layout, and its packets are the study's packets.
     n, m = 24, 64
     block = streaming.build_block(model, range(len(model.units)), n, m, (0.1, 2.0))
+    assert block.packets.shape[0] == n and block.packets.shape[1] <= m
+    m = block.packets.shape[1]  # as long as the columns used
     receiver = streaming.block_plan(manifest.unit_sizes, block.unit_ids, block.runs, n, m)
     study = streaming.block_layout(
         manifest.unit_sizes[list(block.unit_ids)], block.source_rows, n, m
@@ -429,6 +437,12 @@ def test_a_grid_only_stream_has_a_one_datagram_manifest_and_decodes_as_the_file(
     assert len(model.manifest) <= wire.manifest_chunk_size(wire.DEFAULT_MAX_DATAGRAM)
     # What the decoder does not read stays home; what it reads is the file's.
     header = manifest.header
+    # Layer entries travel as [w, h, min, max] and come back as the file's maps.
+    raw = msgpack.unpackb(model.manifest, raw=False)
+    assert all(isinstance(e, list) and len(e) == 4 for e in raw["header"]["layers"])
+    assert "side" not in raw and "inline" not in raw
+    for entry, mine in zip(grid_container.header["layers"], header["layers"], strict=True):
+        assert all(mine[k] == entry[k] for k in ("width", "height", "min", "max"))
     for key in streaming.DESCRIPTIVE_KEYS + ("param",):
         assert key not in header
     assert "hash" not in header["mesh"]
@@ -492,3 +506,21 @@ def test_compact_files_stream_their_whole_codestreams_and_decode_as_the_file(spo
     lost = int(manifest.layer_units(2)[3])
     concealed = streaming.decode_units(manifest, {u: d for u, d in everything.items() if u != lost})
     assert concealed.pixels_concealed == TILE * TILE and concealed.decoded is not None
+
+
+def test_a_grid_only_layer_not_sent_costs_the_manifest_nothing(spot):
+    """The split left layers 2 and 3 empty: nil in the manifest, a placeholder after."""
+    mesh, param, basis = spot
+    prepared = codec.prepare_model(mesh, param, [(64, 64), (64, 64), (128, 128)], basis, EPS)
+    enc = codec.encode_model(prepared, 2400, TILE, split=[1.0, 0.0, 0.0])
+    container = codec.to_container(enc, grid_only=True)
+    model, manifest = _cut(container, side_units=True)
+    raw = msgpack.unpackb(model.manifest, raw=False)
+    assert raw["header"]["layers"][1:] == [None, None] and raw["units"][1:] == [None, None]
+    assert manifest.header["layers"][1] == streaming.UNSENT_LAYER
+    everything = {u: unit.data for u, unit in enumerate(model.units)}
+    partial = streaming.decode_units(manifest, everything)
+    assert partial.exact
+    np.testing.assert_array_equal(
+        partial.decoded.vertices, codec.decode_container(container).vertices
+    )

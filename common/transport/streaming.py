@@ -109,8 +109,9 @@ MAX_PACKET_SIZE = 65507
 #: Packets per block :func:`choose_block` aims at when no packet size is given.
 DEFAULT_TARGET_PACKETS = 48
 #: Format of the files :meth:`BlockCache.save` writes; bumped when the packet
-#: layout changes (2: units of a run laid out together).
-BLOCK_FILE_VERSION = 2
+#: layout changes (2: units of a run laid out together; 3: packets no longer than
+#: their columns, the units of a block consecutive).
+BLOCK_FILE_VERSION = 3
 #: Unit ``tile`` of a main header, and of a piece of side information.
 HEADER_TILE = -1
 SIDE_TILE = -2
@@ -195,6 +196,13 @@ class StreamableModel:
         """Bytes of the side units (0 for a grid-only model)."""
         return sum(len(u.data) for u in self.units if u.tile == SIDE_TILE)
 
+    @property
+    def input_vertices(self) -> int | None:
+        """Vertices of the mesh it was coded from (the header's), None if it does not say."""
+        mesh = unpack_map(self.manifest, ProtocolError, "manifest")["header"].get("mesh")
+        count = mesh.get("vertices") if isinstance(mesh, dict) else None
+        return count if isinstance(count, int) and count > 0 else None
+
     @classmethod
     def from_container(
         cls,
@@ -271,11 +279,14 @@ class StreamableModel:
             "version": MANIFEST_VERSION,
             "name": name,
             "format": container.version,
-            "header": decoding_header(header),
-            "side": [[s, len(container.sections[s])] for s in side_names] if side_units else [],
-            "inline": inline,
+            "header": _wire_header(decoding_header(header), [t is not None for t in table]),
             "units": table,
         }
+        # Both optional (a grid-only model has neither).
+        if side_units and side_names:
+            manifest["side"] = [[s, len(container.sections[s])] for s in side_names]
+        if inline:
+            manifest["inline"] = inline
         return cls(name, tuple(units), np.asarray(gains), pack_map(manifest), n_layers)
 
 
@@ -316,6 +327,50 @@ def decoding_header(header: Mapping) -> dict:
             for e in out["layers"]
         ]
     return out
+
+
+#: A grid-only model's layer that is not sent: its size and range are never read
+#: (:func:`sgi.codec.layers.compose` skips it), so the manifest leaves it out and
+#: the client writes this in its place.
+UNSENT_LAYER = {"width": 2, "height": 2, "min": [0.0, 0.0, 0.0], "max": [0.0, 0.0, 0.0]}
+_LAYER_FIELDS = ("width", "height", "min", "max")
+
+
+def _wire_header(header: dict, sent: Sequence[bool]) -> dict:
+    """The header as the manifest carries it: layer entries as ``[w, h, min, max(, rest)]``
+    lists (the keys cost a fifth of a small manifest), a grid-only model's unsent
+    layers as nil."""
+    grid_only = header.get("grid_only") is True
+    layers = []
+    for entry, is_sent in zip(header["layers"], sent, strict=True):
+        if grid_only and not is_sent:
+            layers.append(None)
+        elif isinstance(entry, dict) and all(k in entry for k in _LAYER_FIELDS):
+            rest = {k: v for k, v in entry.items() if k not in _LAYER_FIELDS}
+            layers.append([entry[k] for k in _LAYER_FIELDS] + ([rest] if rest else []))
+        else:
+            layers.append(entry)
+    return {**header, "layers": layers}
+
+
+def _read_header(header: dict, sent: Sequence[bool]) -> dict:
+    """Inverse of :func:`_wire_header`; :class:`ProtocolError` for an entry of neither form."""
+    grid_only = header.get("grid_only") is True
+    layers = []
+    for k, (entry, is_sent) in enumerate(zip(header["layers"], sent, strict=True)):
+        if entry is None and grid_only and not is_sent:
+            entry = dict(UNSENT_LAYER)
+        elif isinstance(entry, list):
+            if len(entry) not in (4, 5) or (len(entry) == 5 and not isinstance(entry[4], dict)):
+                raise ProtocolError(f"manifest: layer {k + 1}'s entry must be [w, h, min, max]")
+            rest = entry[4] if len(entry) == 5 else {}
+            if set(rest) & set(_LAYER_FIELDS):
+                raise ProtocolError(f"manifest: layer {k + 1}'s entry repeats its fields")
+            entry = {**dict(zip(_LAYER_FIELDS, entry[:4], strict=True)), **rest}
+        elif not isinstance(entry, dict):
+            raise ProtocolError(f"manifest: layer {k + 1}'s entry must be a list or a map")
+        layers.append(entry)
+    return {**header, "layers": layers}
 
 
 # --------------------------------------------------------------------------- manifest
@@ -404,8 +459,8 @@ class Manifest:
         name = field(raw, "name", str, "manifest", ProtocolError)
         container_version = field(raw, "format", int, "manifest", ProtocolError)
         header = field(raw, "header", dict, "manifest", ProtocolError)
-        side = field(raw, "side", list, "manifest", ProtocolError)
-        inline = field(raw, "inline", dict, "manifest", ProtocolError)
+        side = field(raw, "side", list, "manifest", ProtocolError) if "side" in raw else []
+        inline = field(raw, "inline", dict, "manifest", ProtocolError) if "inline" in raw else {}
         table = field(raw, "units", list, "manifest", ProtocolError)
         if not 1 <= container_version <= 255:
             raise ProtocolError(f"manifest: container format {container_version} out of range")
@@ -468,6 +523,9 @@ class Manifest:
         unit_sizes = np.asarray(sizes, dtype=np.int64)
         if np.any(unit_sizes < 1) or int(unit_sizes.sum()) > max_unit_bytes:
             raise ProtocolError("manifest: unit sizes must be positive and bounded")
+        header = _read_header(
+            header, [k == 0 or entry is not None for k, entry in enumerate(table)]
+        )
         return cls(
             name,
             header,
@@ -740,6 +798,30 @@ def channel_of(key: tuple[float, float]) -> GilbertElliott:
     return GilbertElliott.from_loss_and_burst(loss, burst)
 
 
+def least_protection(source_rows: Sequence[int], loss_pmf: np.ndarray) -> list[int]:
+    """``source_rows`` with every tie of the allocation broken toward less parity.
+
+    Each sent unit's ``w`` (last first, never above the next unit's: UEP's
+    constraint 1) is raised as long as its probability of being decodable,
+    ``F(N - w)`` for the loss law ``loss_pmf : (N + 1,)``, stays exactly what
+    it was.  On a channel that loses nothing every ``w`` becomes ``N``: no
+    parity, where the optimum, indifferent, had spent the block on it (a
+    lossless 4 kB stream sent 9.9 kB).  On a lossy channel ``F`` falls with
+    every ``w`` and nothing changes.
+    """
+    n = loss_pmf.shape[0] - 1
+    cdf = np.cumsum(loss_pmf)
+    w = [int(x) for x in source_rows]
+    upper = n
+    for i in range(len(w) - 1, -1, -1):
+        if w[i] == 0:
+            continue
+        while w[i] < upper and cdf[n - w[i] - 1] >= cdf[n - w[i]]:
+            w[i] += 1
+        upper = w[i]
+    return w
+
+
 def build_block(
     model: StreamableModel,
     candidates: Sequence[int],
@@ -751,7 +833,9 @@ def build_block(
     """Protect a prefix of ``candidates`` (unit ids, priority order) in one block.
 
     The prefix is of consecutive unit ids (the wire names a block's units by
-    the first and a count), as many as fit.
+    the first and a count), as many as fit.  The packets are at most
+    ``packet_size`` bytes: as many as the allocation's columns; a block without
+    parity has as few packets as its bytes need.
 
     The allocation is UEP's exact optimum for the channel ``key`` (or EEP
     with ``equal``) over as many candidates as could fit with no parity at
@@ -798,7 +882,7 @@ def build_block(
         alloc = allocate_unequal_protection(
             sizes, gains, n_packets, packet_size=packet_size, channel=channel
         )
-        w = list(alloc.source_rows)
+        w = least_protection(alloc.source_rows, channel.loss_pmf(n_packets))
     sent = [i for i, x in enumerate(w) if x > 0]
     if not sent:
         # Even the base unit's best protection fits nowhere: send it bare.
@@ -812,9 +896,22 @@ def build_block(
     if changes.size >= MAX_RUNS:
         n_sent = int(changes[MAX_RUNS - 1])
     ids, w = ids[:n_sent], w[:n_sent]
+    if all(x == n_packets for x in w):
+        # No parity at all (a channel believed lossless): as few packets as the
+        # bytes need, not N thin ones (32 packets of 128 bytes for a 4 kB model
+        # paid 32 datagram headers).  Each packet says how many its block has.
+        n_packets = max(1, -(-int(sizes[:n_sent].sum()) // packet_size))
+        w = [n_packets] * len(w)
     # The allocation counted ceil(S / w) columns per unit; a run's units laid out
     # together need at most that many, so the layout always fits.
     layout = block_layout([int(s) for s in sizes[:n_sent]], w, n_packets, packet_size)
+    # Packets as long as the columns the runs use: a block the allocation left
+    # narrower than M goes without the padding (a 4 kB model in 32 packets of
+    # 1170 bytes used 512 columns and sent 658 bytes of zeros in each packet).
+    # The receiver takes M from the packet's length.
+    used = sum(layout.plan.columns)
+    if used < packet_size:
+        layout = block_layout(layout.unit_sizes, w, n_packets, used)
     packets = pack_units(layout, [model.units[u].data for u in ids])
     packets.flags.writeable = False
     return Block(tuple(ids), tuple(int(x) for x in w), packets)
@@ -873,7 +970,11 @@ class BlockCache:
             index.append(
                 [list(key[0]), list(key[1]), key[2], list(block.unit_ids), list(block.source_rows)]
             )
-        document = {"version": BLOCK_FILE_VERSION, "blocks": index}
+        document = {
+            "version": BLOCK_FILE_VERSION,
+            "shape": [self.n_packets, self.packet_size],
+            "blocks": index,
+        }
         arrays["index"] = np.frombuffer(json.dumps(document).encode(), dtype=np.uint8)
         buffer = io.BytesIO()
         np.savez(buffer, **arrays)
@@ -891,10 +992,13 @@ class BlockCache:
                 document = json.loads(bytes(data["index"]).decode())
                 if not isinstance(document, dict) or document.get("version") != BLOCK_FILE_VERSION:
                     return 0
+                if document.get("shape") != [self.n_packets, self.packet_size]:
+                    return 0  # blocks of another shape (a block may be smaller than it)
                 blocks = []
                 for i, (cands, channel, equal, ids, rows) in enumerate(document["blocks"]):
                     packets = np.array(data[f"packets{i}"], dtype=np.uint8)
-                    if packets.shape != (self.n_packets, self.packet_size) or not ids:
+                    n, m = packets.shape
+                    if not (1 <= n <= self.n_packets and 1 <= m <= self.packet_size and ids):
                         return 0
                     if max(ids) >= len(self.model.units) or len(ids) != len(rows):
                         return 0
