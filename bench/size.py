@@ -1,6 +1,6 @@
 """Every byte of a file (issue 14): total bytes against layer bytes, beside Draco.
 
-``python -m bench.size [--meshes DIR] [--bpp 0.1 0.2 0.4 1] [--res 256]``
+``python -m bench.size [--meshes DIR|MESH ...] [--bpp 0.1 0.2 0.4 1] [--res 256]``
 
 For every mesh in DIR (default the shared meshes) one JSON line per row on
 stdout:
@@ -123,11 +123,12 @@ def rows_for(path: Path, bpps, res: int):
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench.size", description=__doc__)
-    parser.add_argument("--meshes", type=Path, default=SHARED)
+    parser.add_argument("--meshes", type=Path, nargs="+", default=[SHARED], help="files or dirs")
     parser.add_argument("--bpp", type=float, nargs="+", default=[0.1, 0.2, 0.4, 1.0])
     parser.add_argument("--res", type=int, default=256)
     args = parser.parse_args(argv)
-    paths = sorted(args.meshes.glob("*.ply")) if args.meshes.is_dir() else [args.meshes]
+    paths = [p for m in args.meshes for p in (sorted(m.glob("*.ply")) if m.is_dir() else [m])]
+    paths.sort(key=lambda p: p.stat().st_size)  # the small meshes' rows first
     if not paths:
         print(f"bench.size: error: no .ply meshes in {args.meshes}", file=sys.stderr)
         return 2
