@@ -28,7 +28,8 @@ COPY netem/ netem/
 COPY tools/ tools/
 # Every dependency is declared, the renderer included (arcade-pyrender, a
 # pyrender fork that accepts a PyOpenGL which can use OSMesa): pip check is clean.
-RUN pip install . \
+# The catalog extra is Dask, which compose's profile dask runs (issue 17).
+RUN pip install ".[catalog]" \
  && pip check
 # The bundled model the server serves by default (also installed as package data).
 COPY common/data/ data/

@@ -10,6 +10,16 @@
 # streams.  The channel and the stream are set from the environment, e.g.
 # SGI_LOSS=0.2 SGI_BURST=3 SGI_SEED=7 SGI_BPP=2 docker-compose up ...  The proxy prints
 # its measured loss (JSON) every 5 s and when compose stops it.
+#
+# The profile `dask` encodes a catalog on a Dask cluster of its own: a
+# scheduler and two workers (one thread each), and `encode`, which runs
+# `sgi encode DIR -o OUTDIR --scheduler tcp://scheduler:8786` over the
+# meshes in SGI_CATALOG (default: the bundled Spot) into ./out/catalog:
+#
+#   docker-compose --profile dask run --rm encode
+#
+# The workers share no volume with `encode`: each mesh travels to its worker as
+# bytes and its .sgi comes back the same way (tools/catalog.py).
 version: "3.8"
 
 x-sgi-image: &sgi-image
@@ -99,6 +109,48 @@ services:
         condition: service_healthy
       netem:
         condition: service_started
+
+  scheduler:
+    <<: *sgi-image
+    profiles: ["dask"]
+    command: ["dask", "scheduler", "--host", "0.0.0.0", "--port", "8786", "--no-dashboard"]
+
+  worker-1: &dask-worker
+    <<: *sgi-image
+    profiles: ["dask"]
+    command:
+      - dask
+      - worker
+      - tcp://scheduler:8786
+      - --nthreads
+      - "1"
+      - --no-dashboard
+    volumes:
+      - sgi-cache:/root/.cache/sgi
+    depends_on:
+      - scheduler
+
+  worker-2: *dask-worker
+
+  encode:
+    <<: *sgi-image
+    profiles: ["dask"]
+    command:
+      - sgi
+      - encode
+      - /catalog
+      - -o
+      - /out
+      - --scheduler
+      - tcp://scheduler:8786
+      - --json
+    volumes:
+      - ${SGI_CATALOG:-./common/data}:/catalog:ro
+      - ./out/catalog:/out
+    depends_on:
+      - scheduler
+      - worker-1
+      - worker-2
 
 networks:
   sgi:

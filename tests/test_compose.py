@@ -2,9 +2,11 @@
 
 ``docker-compose config`` validates the file and resolves it, and each
 service's command line is then parsed by the program's own argument parser, so
-the compose file cannot drift from the CLIs.  Where a Docker engine runs,
-``SGI_COMPOSE_TEST=1`` also builds the image and runs the three containers
-(``SGI_BASE_IMAGE`` names the base where Docker Hub is out of reach; see
+the compose file cannot drift from the CLIs.  The profile ``dask`` (issue 17)
+adds a Dask scheduler, two workers and ``encode``, a catalog encode on them;
+its commands are parsed by dask's own command-line parsers and ``sgi``'s.
+Where a Docker engine runs, ``SGI_COMPOSE_TEST=1`` also builds the image and
+runs the three containers (``SGI_BASE_IMAGE`` names the base where Docker Hub is out of reach; see
 scripts/docker_base.sh).
 """
 
@@ -28,7 +30,10 @@ PROGRAMS = {
     "sgi-server": "sgi.server.cli",
     "sgi-netem": "sgi.netem.cli",
     "sgi-client": "sgi.client.cli",
+    "sgi": "sgi.tools.cli",
 }
+#: The services of the profile ``dask``, started only with ``--profile dask``.
+DASK_PROFILE = {"scheduler", "worker-1", "worker-2", "encode"}
 
 pytestmark = pytest.mark.skipif(COMPOSE is None, reason="docker-compose is not installed")
 
@@ -71,6 +76,11 @@ def _resolved_json(env: tuple) -> str:
     return parsed.stdout
 
 
+def default_services(config: dict) -> dict:
+    """The services ``docker-compose up`` starts without a ``--profile``."""
+    return {n: s for n, s in config["services"].items() if not s.get("profiles")}
+
+
 def option(command: list[str], name: str) -> str:
     return command[command.index(name) + 1]
 
@@ -88,13 +98,15 @@ def test_compose_config_is_valid():
     proc = compose("config", "-q")
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout == ""
-    assert compose("config", "--services").stdout.split() == ["server", "netem", "client"]
+    # docker-compose 1.x lists every service here, those of a profile too.
+    listed = compose("config", "--services").stdout.split()
+    assert listed[:3] == ["server", "netem", "client"] and set(listed[3:]) == DASK_PROFILE
     assert compose("config", "--volumes").stdout.split() == ["sgi-cache"]
 
 
 def test_three_services_from_the_repository_image_on_one_network():
     config = resolved()
-    services = config["services"]
+    services = default_services(config)
     assert set(services) == {"server", "netem", "client"}
     for name, service in services.items():
         assert Path(service["build"]["context"]) == REPO, name
@@ -141,6 +153,8 @@ def test_every_command_line_parses_with_its_programs_own_parser():
     scripts = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["scripts"]
     for name, service in resolved()["services"].items():
         program, *args = service["command"]
+        if program == "dask":
+            continue  # test_the_dask_profile_commands_parse_with_dasks_own_parsers
         module = PROGRAMS[program]
         assert scripts[program] == f"{module}:main"
         parsed = importlib.import_module(module).build_parser().parse_args(args)
@@ -172,7 +186,8 @@ def test_dockerfile_installs_what_bootstrap_installs():
     # The renderer is a declared dependency (no --no-deps install beside pip's
     # resolver), and both routes end with a clean pip check.
     assert "--no-deps" not in dockerfile and "pyrender==" not in bootstrap
-    assert re.search(r"^RUN pip install \. \\\n && pip check$", dockerfile, re.M)
+    # The catalog extra: the profile dask's scheduler and workers run the image's dask.
+    assert re.search(r'^RUN pip install "\.\[catalog\]" \\\n && pip check$', dockerfile, re.M)
     assert "pip check" in bootstrap
     dependencies = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["dependencies"]
     assert any(d.startswith("arcade-pyrender") for d in dependencies)
@@ -183,6 +198,56 @@ def test_dockerfile_installs_what_bootstrap_installs():
         assert f"COPY {folder}/ {folder}/" in dockerfile
     ignored = (REPO / ".dockerignore").read_text().split()
     assert ".venv" in ignored and ".git" in ignored
+
+
+def test_the_dask_profile_is_a_scheduler_two_workers_and_an_encode_that_uses_them():
+    services = resolved()["services"]
+    assert DASK_PROFILE <= set(services)
+    for name in DASK_PROFILE:
+        service = services[name]
+        assert service["profiles"] == ["dask"], name
+        assert Path(service["build"]["context"]) == REPO, name
+        assert service["image"] == services["server"]["image"], name  # the project's image
+        assert list(service["networks"]) == ["sgi"], name
+    scheduler = services["scheduler"]["command"]
+    assert scheduler[:2] == ["dask", "scheduler"]
+    address = f"tcp://scheduler:{option(scheduler, '--port')}"
+    for name in ("worker-1", "worker-2"):
+        worker = services[name]["command"]
+        assert worker[:3] == ["dask", "worker", address], name
+        assert option(worker, "--nthreads") == "1"
+        assert "scheduler" in services[name]["depends_on"]
+    encode = services["encode"]["command"]
+    assert encode[:2] == ["sgi", "encode"] and option(encode, "--scheduler") == address
+    assert set(services["encode"]["depends_on"]) == {"scheduler", "worker-1", "worker-2"}
+    # The catalog is read from a mount, the files land in ./out (ignored by git).
+    mounts = dict(m.split(":")[1::-1][:2] for m in services["encode"]["volumes"])
+    assert Path(mounts[encode[2]]) == REPO / "common" / "data"  # SGI_CATALOG's default
+    assert Path(mounts[option(encode, "-o")]).is_relative_to(REPO / "out")
+    mounts = dict(
+        m.split(":")[1::-1][:2]
+        for m in resolved({"SGI_CATALOG": "/srv/meshes"})["services"]["encode"]["volumes"]
+    )
+    assert mounts[encode[2]] == "/srv/meshes"
+
+
+def test_the_dask_profile_commands_parse_with_dasks_own_parsers():
+    pytest.importorskip("distributed")
+    from distributed.cli.dask_scheduler import main as dask_scheduler
+    from distributed.cli.dask_worker import main as dask_worker
+
+    from sgi.tools.cli import build_parser
+
+    services = resolved()["services"]
+    _, _, *args = services["scheduler"]["command"]
+    assert dask_scheduler.make_context("dask scheduler", args).params["dashboard"] is False
+    for name in ("worker-1", "worker-2"):
+        _, _, *args = services[name]["command"]
+        params = dask_worker.make_context("dask worker", args).params
+        assert params["nthreads"] == 1 and params["scheduler"] == "tcp://scheduler:8786"
+    _, *args = services["encode"]["command"]
+    parsed = build_parser().parse_args(args)
+    assert parsed.scheduler == "tcp://scheduler:8786" and parsed.json
 
 
 def _engine_answers() -> bool:

@@ -18,6 +18,7 @@ from sgi.codec.spectrum import DENSE_LIMIT, harmonics_for_tolerances
 from sgi.errors import SGIError, SpectrumError
 from sgi.files import write_atomic
 from sgi.progress import Progress
+from sgi.tools import catalog
 from sgi.tools.arguments import add_cache_argument
 from sgi.tools.param import add_cut_arguments, parameterize_from_args
 
@@ -64,7 +65,13 @@ def register(sub) -> None:
         ),
     )
     add_cut_arguments(p)
-    p.add_argument("-o", "--output", required=True, metavar="MODEL.sgi", help="file to write")
+    p.add_argument(
+        "-o",
+        "--output",
+        required=True,
+        metavar="MODEL.sgi",
+        help="file to write (MESH a directory: the directory of one <stem>.sgi per mesh)",
+    )
     p.add_argument("--gi", action="store_true", help="the conventional geometry image baseline")
     p.add_argument(
         "--layers",
@@ -192,6 +199,7 @@ def register(sub) -> None:
     p.add_argument("--mass", choices=MASS_KINDS, default="barycentric", help="lumped mass matrix")
     add_cache_argument(p)
     p.add_argument("--quiet", action="store_true", help="no progress or report on stderr")
+    catalog.add_arguments(p)
     p.set_defaults(func=run)
 
 
@@ -296,7 +304,17 @@ def _check_args(args) -> None:
         raise SGIError("--uv-bits needs --connectivity draco")
 
 
+def _check_catalog_args(args) -> None:
+    """The options of a catalog's encodes, checked before any cluster starts."""
+    _check_args(args)
+    parse_resolutions(args.res, args.layers, args.gi)
+    lowpass_method(args.lowpass, 0, args.m_max)
+
+
 def run(args):
+    if Path(args.mesh).is_dir():  # a catalog: one task per mesh, each this function
+        return catalog.run(args, check=_check_catalog_args, encode=run)
+    catalog.refuse_catalog_options(args)
     _check_args(args)
     out = check_output_file(args.output)
     resolutions = parse_resolutions(args.res, args.layers, args.gi)
