@@ -4,7 +4,8 @@
 
 * The ``.sgi``: Spot encoded by ``sgi encode`` as the streaming tests encode it
   (:data:`stream_helpers.SPOT_ENCODE`, 3 layers, 64/64/128 pixels, 32-pixel
-  tiles), unless ``--sgi`` names one.
+  tiles), unless ``--sgi`` names files (the committed corpus: today's compact
+  file, version 3, streamed, and a full version-1 file of the same encode).
 * The datagrams: the real server endpoint streams that model to real client
   sessions (the sans-I/O state machines of :mod:`sgi.transport.session`, on
   :class:`stream_helpers.Network`'s explicit clock) at 10 % loss both ways,
@@ -114,19 +115,25 @@ def _write(folder: Path, items: list[bytes]) -> None:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--sgi", type=Path, help="an .sgi file (default: encode Spot)")
+    parser.add_argument(
+        "--sgi",
+        type=Path,
+        nargs="+",
+        help=".sgi files, the first streamed, all container seeds (default: encode Spot)",
+    )
     args = parser.parse_args(argv)
 
     from sgi.codec.container import Container
     from sgi.transport.streaming import StreamableModel
 
     with tempfile.TemporaryDirectory() as scratch:
-        path = args.sgi
-        if path is None:
+        paths = args.sgi
+        if paths is None:
             from stream_helpers import encode_spot
 
-            path = encode_spot(Path(scratch))
-        sgi_bytes = path.read_bytes()
+            paths = [encode_spot(Path(scratch))]
+        files = [p.read_bytes() for p in paths]
+    sgi_bytes = files[0]
     container = Container.parse(sgi_bytes)
     model = StreamableModel.from_container("spot", container)
 
@@ -164,8 +171,8 @@ def main(argv=None) -> int:
         _write(CORPUS / name, seeds)
 
     _write(CORPUS / "manifest", [model.manifest])
-    _write(CORPUS / "container", [sgi_bytes])
-    _write(CORPUS / "container_crc", [sgi_bytes])
+    _write(CORPUS / "container", files)
+    _write(CORPUS / "container_crc", files)
 
     units = [u.data for u in model.units]
     n = len(units)
