@@ -166,6 +166,8 @@ class StreamClient:
         self._refining: asyncio.Task | None = None
         self._refine_again = False
         self._warm: asyncio.Task | None = None
+        #: Every byte of every datagram that arrived (manifest, data with parity, control).
+        self.bytes_received = 0
 
     async def run(self, server: tuple[str, int]) -> dict:
         loop = asyncio.get_running_loop()
@@ -197,6 +199,7 @@ class StreamClient:
                 continue
             except OSError:
                 continue
+            self.bytes_received += len(data)
             self.session.receive_datagram(data, None, loop.time())
             self._wake.set()
 
@@ -324,6 +327,7 @@ class StreamClient:
             "resumes": s.resumes,
             "error": self.error,
             "disk_error": self.disk_error,
+            **stream_bytes(s.manifest, self.bytes_received),
         }
         refinements = self.writer.refinements if self.writer is not None else []
         totals["status"] = _status(totals, bool(refinements) and self.disk_error is None)
@@ -334,6 +338,22 @@ class StreamClient:
         except OSError as exc:
             self.disk_error = self.disk_error or f"cannot write the summary: {exc.strerror or exc}"
             return {**totals, "disk_error": self.disk_error, "status": "error"}
+
+
+def stream_bytes(manifest, received: int) -> dict:
+    """What the stream cost (issue 14): every byte received, the layers' bytes, bits per
+    vertex of the mesh the model was coded from (None where the manifest did not come)."""
+    out = {"bytes_received": received, "layer_bytes": None, "bits_per_input_vertex": None}
+    if manifest is None:
+        return out
+    from sgi.transport.streaming import SIDE_TILE
+
+    out["layer_bytes"] = int(manifest.unit_sizes[manifest.unit_tiles != SIDE_TILE].sum())
+    mesh = manifest.header.get("mesh")
+    vertices = mesh.get("vertices") if isinstance(mesh, dict) else None
+    if isinstance(vertices, int) and vertices > 0:
+        out["bits_per_input_vertex"] = round(received * 8 / vertices, 3)
+    return out
 
 
 def _status(totals: dict, decoded: bool) -> str:

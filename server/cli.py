@@ -63,8 +63,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--bpp",
         type=float,
-        default=1.0,
-        help="budget of meshes encoded at start, bits per top-layer pixel (default 1.0)",
+        default=2.0,
+        help="budget of meshes encoded at start, bits per top-layer pixel (default 2.0: at "
+        "1.0 the 32-pixel tiles' headers leave no split of Spot that refines in three steps)",
     )
     p.add_argument(
         "--res",
@@ -85,7 +86,8 @@ def build_parser() -> argparse.ArgumentParser:
         nargs=3,
         metavar="SHARE",
         help="fix the layers' shares of the budget for meshes encoded at start "
-        "(default: the split of least d_H)",
+        "(default: the split of least normal-angle error among those where every layer "
+        "refines the one below, sgi encode --objective normal --progressive)",
     )
     p.add_argument(
         "--datagram",
@@ -188,8 +190,11 @@ def model_files(directory: Path) -> list[Path]:
 
 def _encode_options(args) -> list[str]:
     options = ["--res", *args.res, "--bpp", str(args.bpp), "--tile-size", str(args.tile_size)]
-    # The file the streaming manifest reads (issue 14 made grid-only the encode default).
-    options += ["--connectivity", "raw", "--budget-scope", "layers"]
+    # Grid-only (sgi encode's default, issue 14): the stream is the layers alone.
+    # --bpp stays the layers' bits per top-layer pixel, as this server documents it.
+    options += ["--budget-scope", "layers"]
+    # The stream's split: three refinements, each better in the normal-angle measure.
+    options += ["--objective", "normal", "--progressive"]
     if args.split is not None:
         options += ["--split", *map(str, args.split)]
     if getattr(args, "repair", False):

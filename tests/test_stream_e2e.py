@@ -179,7 +179,13 @@ def test_cli_lossless_final_mesh_equals_the_offline_decode(tmp_path):
     # One log line for the session, and the server's own final line.
     sessions = [json.loads(x) for x in stderr.splitlines() if x.startswith("{")]
     assert len(sessions) == 1 and sessions[0]["end"] == "complete"
-    assert sessions[0]["bytes_sent"] > 50_000 and sessions[0]["reported_loss"] == 0
+    session = sessions[0]
+    # Grid-only (issue 14): every byte sent is the layers', their parity and a small manifest.
+    assert session["bytes_sent"] > session["layer_bytes"] > 0 and session["reported_loss"] == 0
+    assert session["side_bytes"] == 0
+    assert session["bits_per_input_vertex"] == round(session["bytes_sent"] * 8 / 2930, 3)
+    assert summary["bytes_received"] >= session["bytes_sent"] - 200  # less the pre-validation
+    assert summary["layer_bytes"] == session["layer_bytes"]
     assert json.loads(stdout.splitlines()[-1]) == {"stopped": True, "sessions": 1}
     # The protected first-pass blocks were cached on disk next to the encode.
     assert len(list(cache.glob("spot-*-blocks-*.npz"))) == 1
