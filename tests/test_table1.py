@@ -100,7 +100,7 @@ def test_bad_arguments_exit_2_and_write_nothing(tmp_path, capsys):
 
 def test_the_default_measure_is_the_normal_angle_and_nothing_scores_a_random_direction(study):
     _, result = study
-    assert result["measure"] == "normal" and result["objective"] == "normal"
+    assert result["measure"] == "normal" and result["objective"] == "normal_db"
     # The RMS angle between a fixed direction and uniformly random ones, by sampling.
     rng = np.random.default_rng(0)
     d = rng.normal(size=(400_000, 3))

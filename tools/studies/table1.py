@@ -46,8 +46,10 @@ nothing shown scores the angle to a random direction
 (:data:`NOTHING_NORMAL_RMS`, 5.3 dB).  Every cell also reports the paper's
 10 log10(1/d_H) (nothing shown: d_H of nothing) and PSNR (20 log10(1/d_r)),
 so the table can be read in the paper's own measure.  The allocation's
-``R_i`` (step 2) are in the same measure's distortion unless ``--objective``
-says otherwise.  Packets
+``R_i`` (step 2) are differences of the figure the table averages (the
+measure in dB), so that the allocation maximizes the expected table figure,
+unless ``--objective`` says otherwise (``--objective d_H`` is the paper's
+section 6.1).  Packets
 are small because the budgets are: 0.40 bpp is 3,277 bytes in all, so the
 default ``M = 64`` bytes gives N = 51..70 packets (N must be 2..255), enough
 packets for the loss rate to mean something.
@@ -238,15 +240,23 @@ def register(studies) -> None:
     )
     p.add_argument(
         "--objective",
-        choices=("measure", "d_H", "db", "d_r", "normal"),
+        choices=("measure", "d_H", "db", "d_r", "normal", "normal_db"),
         default="measure",
-        help="what the allocation minimizes in expectation: measure = the --measure's "
-        "distortion (default), d_H (the paper's section 6.1), -10 log10(1/d_H), d_r, or the "
-        "RMS normal angle",
+        help="what the allocation minimizes in expectation: measure = minus the figure the "
+        "table averages, in dB (default: normal_db, or db with --measure d_H), d_H (the paper's "
+        "section 6.1), db = -10 log10(1/d_H), d_r, normal = the RMS normal angle, normal_db = "
+        "-20 log10(pi / angle)",
     )
     p.add_argument("--m-max", type=int, help="eigenfunctions to compute (default as `sgi encode`)")
     add_cache_argument(p)
     p.set_defaults(func=run)
+
+
+def _objective(args) -> str:
+    """The allocation's cost: ``--objective``, with "measure" the table's own dB figure."""
+    if args.objective == "measure":
+        return "normal_db" if args.measure == "normal" else "db"
+    return args.objective
 
 
 def _check_args(args) -> None:
@@ -361,6 +371,7 @@ class Source:
             "db": np.log10(levels) * 10.0,
             "d_r": np.asarray(self.levels_r),
             "normal": np.asarray(self.levels_normal),
+            "normal_db": np.log10(np.asarray(self.levels_normal)) * 20.0,
         }[objective]
         # R_i = cost_{i-1} - cost_i.  A group that alone makes things worse (a coarse
         # decode can have a larger d_H than nothing at all) gets R_i = 0 here; the
@@ -482,7 +493,7 @@ def run(args):
                         quality > 1,
                         d_nothing,
                         conceal,
-                        args.measure if args.objective == "measure" else args.objective,
+                        _objective(args),
                     )
                 except SGIError as exc:
                     failures.append({"codec": name, "source_bpp": rate, "error": str(exc)})
@@ -534,7 +545,7 @@ def run(args):
         "burst": args.burst,
         "packet_size": args.packet_size,
         "measure": args.measure,
-        "objective": args.measure if args.objective == "measure" else args.objective,
+        "objective": _objective(args),
         "tolerances": list(args.tolerances),
         "quality_layers": {"GI": args.gi_quality_layers, "SGI": args.sgi_quality_layers},
         "d_H_nothing": d_nothing,
