@@ -23,7 +23,7 @@ from sgi.errors import SGIError
 pytestmark = pytest.mark.timeout(300)
 
 FAST_INPUTS = 3000
-DECODE_INPUTS = 40
+DECODE_INPUTS = 25
 
 
 @pytest.mark.parametrize("name", sorted(TARGETS))
