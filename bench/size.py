@@ -86,8 +86,8 @@ def rows_for(path: Path, bpps, res: int):
         target = codec.budget_bytes(prepared, bpp=bpp)
         row = {**base, "bpp": bpp, "target_bytes": target}
         try:
-            enc = codec.encode_total(prepared, target, grid_only=True, tile_size=None)
-            data = bytes(codec.to_container(enc, grid_only=True))
+            enc = codec.encode_total(prepared, target, True, True, tile_size=None)
+            data = bytes(codec.to_container(enc, grid_only=True, compact=True))
             decoded = codec.decode_container(Container.parse(data))
             yield {
                 **row,

@@ -230,7 +230,7 @@ def run(args):
                     enc = encode(
                         prepared,
                         row["target_bytes"],
-                        *((True,) if total_scope else ()),
+                        *((True, True) if total_scope else ()),  # grid-only, compact
                         tile_size=args.tile_size or None,
                         split_steps=args.split_steps,
                     )
