@@ -3,6 +3,7 @@
     python -m bench.quality                       # every shared mesh, JSON on stdout
     python -m bench.quality --meshes spot koala   # some of them (stem prefixes)
     python -m bench.quality --table A.json B.json # the validation table of earlier runs
+    python -m bench.quality --measures ssim_render normal   # only these measures
 
 Measures, each as a figure in dB where higher is better:
 
@@ -15,6 +16,13 @@ Measures, each as a figure in dB where higher is better:
   of :func:`sgi.codec.metrics.surface_distance` (20,000 samples a side).
 - ``normal``: 20 log10(pi / normal_rms), the RMS angle between face normals
   at each sample and at its nearest point on the other surface.
+- ``ssim_render``: -10 log10(1 - SSIM), the SSIM of :mod:`sgi.image_quality`
+  (Wang et al. 2004, on BT.601 luminance) averaged over :data:`VIEWS`, the
+  eight cube-corner directions, each a :data:`RENDER_SIZE` render by
+  :func:`sgi.render.render_mesh` (its smooth shading and lights) of the
+  original and of the candidate under the same camera, framed on the
+  original; identical renders score 100 dB, nothing shown renders as
+  background.
 
 All in the original's unit cube.  For every shared mesh: its parameterization
 (the default map), a 3-layer SGI (eps 0.04 / 0.01 at 128 / 128 / 256, the
@@ -57,6 +65,22 @@ GI-512 at -2 to -16 dB; ``dH_uniform`` fails nothing shown on 2, a layer on arma
 on spot (+0.38 dB).  The paper's scale (about 35 dB for a lossless GI of its
 Bimba) is that of ``dH_uniform``: lossless GI-512 35.0 (armadillo) to 39.0
 (hand), 27.3 on scorpion; ``dH_integrated`` gives 25.7 to 37.5, 31 at the median.
+
+Measured (2026-12-21, every shared mesh, ``nice -n 10 python -m bench.quality
+--measures ssim_render normal``; 25.5 min for the six on 2 busy cores, 105 s
+(spot) to 504 s (nefertiti) a mesh): ``ssim_render`` passes three checks on
+all six and fails the fold on all six.  Nothing shown scores lowest, but
+only 0.5 (scorpion, hand) to 3.0 dB (spot) below the layer-1 decode (the
+background, drawn alike in both, holds most windows); every layer scores
+higher (steps +0.46 to +5.85 dB); subdivision moves it -0.33 to -0.02 dB.
+The folded displacement scores 6.0 (scorpion) to 9.8 dB (spot) *above* the
+smooth one of the same d_r, though the fold is plain to see in the renders
+and the smooth ripple hardly: SSIM pools by the mean, and the ripple moves
+every silhouette by about a pixel (on koala at d_r 0.004, 80 % of the
+ripple's SSIM deficit lies within 5 px of a silhouette; even the worst 1 %
+of windows rank the ripple below the fold).  ``normal`` passes all four
+again, with the same figures as on 2026-12-15.  Lossless GI-512 in
+``ssim_render``: 15.9 (scorpion) to 26.5 dB (hand).
 
 Progress on stderr; one JSON object on stdout.
 """
