@@ -1,6 +1,7 @@
 """Streaming over loopback: the server against a bare send loop, 50 paced clients, first preview.
 
     python -m bench.stream [--load-sessions 1024] [--repeats 7] [--clients 50] [--rate 2Mbit]
+    python -m bench.stream --only first-preview --meshes spot koala-4k ... [--assume-loss 0]
 
 Three measurements in one run, each against a baseline taken in the same run:
 
@@ -18,11 +19,17 @@ Three measurements in one run, each against a baseline taken in the same run:
    pacing each at ``--rate``; every client counts the data packets missing
    from its sequence numbers.  Target: none lost (no send-side bursts that a
    receive buffer drops), each session near its rate.
-3. **Time to first preview.**  A real ``sgi-client`` (render included); the
-   physical limit is the bytes a lossless link must carry before the first
-   layer decodes (manifest and the blocks up to it, measured by a bare
-   session in this process) at ``--rate``, plus one warm render of the
-   decoded model, timed here.  Target: within 1.5 x.
+3. **Time to first preview.**  A real ``sgi-client`` (render included),
+   for ``--model`` or every one of ``--meshes``; the limit is the base
+   layer's bytes (the units the first refinement needs: layer 1's, and the
+   side information's when the file has any) at ``--rate``, plus one round
+   trip (the request's challenge, measured here) and one warm render of the
+   decoded model, timed here (issue 14: not the manifest, which used to be
+   most of it).  Target: within 1.5 x, with a base layer of at most 4 kB.
+   Beside it, what the stream cost: the manifest, the layers, and every
+   byte the server sent the real client (manifest and all datagrams with the
+   FEC's parity, the server's log line) over the layer bytes and per input
+   vertex (issue 14's target for grid-only models: at most 1.1 x the layers).
 
 4. **Scheduling.**  ``--schedule-sessions`` sessions paced at ``--rate``,
    sans-I/O on an explicit clock (the endpoint alone, no sockets): the
@@ -90,11 +97,11 @@ def _stop(proc: subprocess.Popen) -> str:
     return proc.stdout.read()
 
 
-def _server(models: Path, rate: str, log: Path, cache: Path) -> tuple:
+def _server(models: Path, rate: str, log: Path, cache: Path, extra=()) -> tuple:
     """``sgi-server`` on the bench's coded model (a .sgi, served as it is)."""
     argv = [sys.executable, "-m", "sgi.server.cli", "--models", str(models), "--port", "0"]
     argv += ["--rate", rate, "--quiet", "--max-sessions-per-host", "100000"]  # all on loopback
-    argv += ["--cache-dir", str(cache)]
+    argv += ["--cache-dir", str(cache), *extra]
     proc, first = _start(argv, log)
     host, port = first["listening"].rsplit(":", 1)
     return proc, (host, int(port))
@@ -159,10 +166,12 @@ async def _concurrent_sessions(server, model: str, clients: int) -> list[dict]:
 async def _first_layer_bytes(server, model: str) -> dict:
     """Bytes a lossless link carries from the request until layer 1 decodes."""
     loop = asyncio.get_running_loop()
-    seen = {"bytes": 0, "first_layer_bytes": None, "first_layer_seconds": None}
+    seen = {"bytes": 0, "first_layer_bytes": None, "first_layer_seconds": None, "rtt": None}
     start = loop.time()
 
     def count(size, now, event=None):
+        if seen["rtt"] is None and size:
+            seen["rtt"] = now - start  # the request's challenge: one round trip
         seen["bytes"] += size
         if event is not None and event.layers_complete >= 1 and seen["first_layer_bytes"] is None:
             seen["first_layer_bytes"] = seen["bytes"]
@@ -344,6 +353,106 @@ def _warm_render_seconds(model: Path, repeats: int = 5) -> float:
 
 # --------------------------------------------------------------------------- main
 
+PARTS = ("rate", "scheduling", "paced", "first-preview")
+#: Where ``--meshes`` names are looked up (the tests' variable, then the checkout's sibling).
+SHARED_MESHES = Path(
+    os.environ.get("SGI_SHARED_MESHES", Path(__file__).resolve().parents[2] / "shared" / "meshes")
+)
+
+
+def _mesh_path(token: str) -> Path:
+    path = Path(token)
+    if path.suffix:
+        return path
+    if token == "spot" and not (SHARED_MESHES / "spot.ply").exists():
+        return Path(DEFAULT_MESH)
+    return SHARED_MESHES / f"{token}.ply"
+
+
+def _encode(mesh: Path, out: Path, args) -> None:
+    """The mesh coded as ``sgi-server`` codes it (grid-only, ``--bpp`` of the layers)."""
+    argv = [sys.executable, "-m", "sgi.tools.cli", "encode", str(mesh), "-o", str(out)]
+    argv += ["--res", *args.res, "--bpp", str(args.bpp), "--tile-size", "32", "--quiet"]
+    argv += ["--budget-scope", "layers"]
+    subprocess.run(argv, check=True, capture_output=True)
+
+
+def _model_figures(container_path: Path) -> dict:
+    """Bytes of the manifest, the layers, the side information and the base layer."""
+    from sgi.codec.container import read_container
+    from sgi.transport.streaming import SIDE_TILE, StreamableModel
+
+    container = read_container(container_path)
+    model = StreamableModel.from_container(container_path.stem, container)
+    layer0 = sum(len(u.data) for u in model.units if u.layer == 0 and u.tile != SIDE_TILE)
+    return {
+        "file_bytes": container_path.stat().st_size,
+        "grid_only": container.header.get("grid_only") is True,
+        "input_vertices": int(container.header["mesh"]["vertices"]),
+        "manifest_bytes": len(model.manifest),
+        "layer_bytes": model.layer_bytes,
+        "side_bytes": model.side_bytes,
+        "base_layer_bytes": layer0,
+        # What the first refinement waits for: the side units (if any) and layer 1's.
+        "first_refinement_bytes": layer0 + model.side_bytes,
+    }
+
+
+def _first_preview(mesh: Path, container_path: Path, args, rate: float, work: Path, cache: Path):
+    """A real client's time to the first preview against the base layer's limit, and bytes."""
+    name = container_path.stem
+    models = container_path.parent
+    figures = _model_figures(container_path)
+    extra = ["--assume-loss", str(args.assume_loss)]
+    fast, fast_addr = _server(models, "100Gbit", work / f"{name}-fast.log", cache, extra)
+    try:
+        first = asyncio.run(_first_layer_bytes(fast_addr, name))
+    finally:
+        _stop(fast)
+    log = work / f"{name}-paced.log"
+    paced, paced_addr = _server(models, args.rate, log, cache, extra)
+    try:
+        out = work / f"{name}-client"
+        argv = ["--server", f"{paced_addr[0]}:{paced_addr[1]}", "--model", name]
+        argv += ["--out", str(out), "--quiet"]
+        proc = subprocess.run(
+            [sys.executable, "-m", "sgi.client.cli", *argv],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        time.sleep(0.3)
+    finally:
+        _stop(paced)
+    (session,) = _session_lines(log) or [{}]
+    summary = json.loads((out / "summary.json").read_text()) if proc.returncode == 0 else {}
+    render = _warm_render_seconds(mesh)
+    rtt = first["rtt"] or 0.0
+    transmission = figures["first_refinement_bytes"] * 8 / rate
+    limit = transmission + rtt + render
+    ttfp = summary.get("time_to_first_preview")
+    sent = session.get("bytes_sent")
+    return {
+        "mesh": mesh.stem,
+        **figures,
+        "client_exit": proc.returncode,
+        "time_to_first_preview": ttfp,
+        "transmission_seconds": transmission,
+        "rtt_seconds": rtt,
+        "warm_render_seconds": render,
+        "limit_seconds": limit,
+        "ratio": None if not ttfp else ttfp / limit,
+        "target": 1.5,
+        "met": bool(ttfp and ttfp / limit <= 1.5 and figures["base_layer_bytes"] <= 4096),
+        # The old limit's numerator: every byte until layer 1 decoded, manifest included.
+        "bytes_until_first_layer": first["first_layer_bytes"],
+        "stream_bytes": sent,
+        "stream_over_layers": None if not sent else sent / figures["layer_bytes"],
+        "stream_bits_per_input_vertex": None if not sent else sent * 8 / figures["input_vertices"],
+        "stream_target": 1.1,
+        "assume_loss": args.assume_loss,
+    }
+
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.stream", description=__doc__.split("\n")[0])
@@ -355,6 +464,26 @@ def main(argv=None) -> int:
     p.add_argument("--bpp", type=float, default=2.0, help="budget of the served model (2)")
     p.add_argument("--res", nargs="+", default=["64", "64", "128"], help="its layer resolutions")
     p.add_argument("--model", default=str(DEFAULT_MESH), help="mesh to serve (bundled Spot)")
+    p.add_argument(
+        "--meshes",
+        nargs="+",
+        metavar="MESH",
+        help="measure the first preview on each (names in $SGI_SHARED_MESHES or paths)",
+    )
+    p.add_argument(
+        "--sgi",
+        metavar="DIR",
+        help="serve DIR/NAME.sgi for each mesh instead of encoding it here",
+    )
+    p.add_argument(
+        "--only", nargs="+", choices=PARTS, default=list(PARTS), help="measurements to run (all)"
+    )
+    p.add_argument(
+        "--assume-loss",
+        type=float,
+        default=0.05,
+        help="the first-preview servers' loss before a report (sgi-server's 0.05)",
+    )
     p.add_argument("--repeats", type=int, default=7, help="repeats of the rate comparison (7)")
     p.add_argument(
         "--schedule-sessions", type=int, default=200, help="sessions of the scheduling test (200)"
@@ -362,131 +491,97 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     rate = parse_rate(args.rate)
     work = Path(tempfile.mkdtemp(prefix="bench-stream-"))
-    cache = Path(os.environ.get("SGI_CACHE_DIR", Path.home() / ".cache" / "sgi")) / "server"
+    cache = work / "server-cache"  # fresh: blocks cached by an older packetizer never served
+
+    def coded(mesh: Path) -> Path:
+        folder = work / "models" / mesh.stem
+        path = folder / f"{mesh.stem}.sgi"
+        if path.exists():
+            return path
+        folder.mkdir(parents=True)
+        if args.sgi:
+            shutil.copy(Path(args.sgi) / path.name, path)
+        else:
+            _encode(mesh, path, args)
+        return path
+
     try:
-        models = work / "models"
-        models.mkdir()
-        model_path = Path(args.model)
+        model_path = _mesh_path(args.model)
         name = model_path.stem
-        container_path = models / f"{name}.sgi"
-        # Coded here, as the server would code it, so every measurement streams this file.
-        subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "sgi.tools.cli",
-                "encode",
-                str(model_path),
-                "-o",
-                str(container_path),
-                "--res",
-                *args.res,
-                "--bpp",
-                str(args.bpp),
-                "--tile-size",
-                "32",
-                "--quiet",
-                "--connectivity",
-                "raw",
-                "--budget-scope",
-                "layers",
-            ],
-            check=True,
-            capture_output=True,
-        )
         result = {"model": name, "bpp": args.bpp, "res": args.res, "datagram": DATAGRAM}
+        served_here = {"rate", "scheduling", "paced"} & set(args.only) or not args.meshes
+        container_path = coded(model_path) if served_here else None
+        models = None if container_path is None else container_path.parent
 
         # 1. sustained datagram rate: the server's send path against a bare send loop.
-        fast, fast_addr = _server(models, "100Gbit", work / "server-fast.log", cache)
-        try:
-            first = asyncio.run(_first_layer_bytes(fast_addr, name))
-        finally:
-            _stop(fast)
-        runs = [
-            asyncio.run(_rate_pair(container_path, args.load_sessions)) for _ in range(args.repeats)
-        ]
-        ratios = [r["server_datagrams_per_s"] / r["bare_datagrams_per_s"] for r in runs]
-        result["datagram_rate"] = {
-            "model_file": container_path.name,
-            "sessions": args.load_sessions,
-            "runs": runs,
-            "bare_median": float(np.median([r["bare_datagrams_per_s"] for r in runs])),
-            "server_median": float(np.median([r["server_datagrams_per_s"] for r in runs])),
-            "ratio_median": float(np.median(ratios)),
-            "server_no_gso_median": float(
-                np.median([r["server_no_gso_datagrams_per_s"] for r in runs])
-            ),
-            "ratio_no_gso_median": float(
-                np.median(
-                    [r["server_no_gso_datagrams_per_s"] / r["bare_datagrams_per_s"] for r in runs]
-                )
-            ),
-            "target": 0.7,
-            "met": bool(np.median(ratios) >= 0.7),
-        }
+        if "rate" in args.only:
+            runs = [
+                asyncio.run(_rate_pair(container_path, args.load_sessions))
+                for _ in range(args.repeats)
+            ]
+            ratios = [r["server_datagrams_per_s"] / r["bare_datagrams_per_s"] for r in runs]
+            no_gso = [r["server_no_gso_datagrams_per_s"] / r["bare_datagrams_per_s"] for r in runs]
+            result["datagram_rate"] = {
+                "model_file": container_path.name,
+                "sessions": args.load_sessions,
+                "runs": runs,
+                "bare_median": float(np.median([r["bare_datagrams_per_s"] for r in runs])),
+                "server_median": float(np.median([r["server_datagrams_per_s"] for r in runs])),
+                "ratio_median": float(np.median(ratios)),
+                "server_no_gso_median": float(
+                    np.median([r["server_no_gso_datagrams_per_s"] for r in runs])
+                ),
+                "ratio_no_gso_median": float(np.median(no_gso)),
+                "target": 0.7,
+                "met": bool(np.median(ratios) >= 0.7),
+            }
 
         # 4. (first: no sockets) the scheduler, sessions arriving apart against at once.
-        together = _schedule_cost(container_path, args.schedule_sessions, rate / 8, 0.0)
-        apart = _schedule_cost(container_path, args.schedule_sessions, rate / 8, 1e-4)
-        result["scheduling"] = {
-            "together": together,
-            "apart": apart,
-            "apart_over_together_per_datagram": apart["cpu_us_per_datagram"]
-            / together["cpu_us_per_datagram"],
-            "keeps_up": apart["cpu_seconds_per_second"] < 1.0,
-        }
+        if "scheduling" in args.only:
+            together = _schedule_cost(container_path, args.schedule_sessions, rate / 8, 0.0)
+            apart = _schedule_cost(container_path, args.schedule_sessions, rate / 8, 1e-4)
+            result["scheduling"] = {
+                "together": together,
+                "apart": apart,
+                "apart_over_together_per_datagram": apart["cpu_us_per_datagram"]
+                / together["cpu_us_per_datagram"],
+                "keeps_up": apart["cpu_seconds_per_second"] < 1.0,
+            }
 
         # 2. many clients at once, each paced at --rate.
-        paced, paced_addr = _server(models, args.rate, work / "server-paced.log", cache)
-        try:
-            t0 = time.monotonic()
-            clients = asyncio.run(_concurrent_sessions(paced_addr, name, args.clients))
-            wall = time.monotonic() - t0
-            time.sleep(0.3)
-            lines = _session_lines(work / "server-paced.log")
+        if "paced" in args.only:
+            paced, paced_addr = _server(models, args.rate, work / "server-paced.log", cache)
+            try:
+                t0 = time.monotonic()
+                clients = asyncio.run(_concurrent_sessions(paced_addr, name, args.clients))
+                wall = time.monotonic() - t0
+                time.sleep(0.3)
+                lines = _session_lines(work / "server-paced.log")
+            finally:
+                _stop(paced)
+            rates = [x["bytes_sent"] * 8 / x["duration_s"] for x in lines if x["duration_s"] > 0]
+            lost = sum(c["packets_lost"] for c in clients)
+            result["paced_clients"] = {
+                "clients": args.clients,
+                "complete": sum(c["complete"] for c in clients),
+                "packets_received": sum(c["packets_received"] for c in clients),
+                "packets_lost": lost,
+                "session_rate_bits_median": float(np.median(rates)) if rates else None,
+                "configured_rate_bits": rate,
+                "wall_seconds": wall,
+                "target": "no packet lost",
+                "met": lost == 0 and all(c["complete"] for c in clients),
+            }
 
-            # 3. a real client's time to the first preview at --rate.
-            out = work / "client"
-            server = f"{paced_addr[0]}:{paced_addr[1]}"
-            argv = ["--server", server, "--model", name, "--out", str(out), "--quiet"]
-            proc = subprocess.run(
-                [sys.executable, "-m", "sgi.client.cli", *argv],
-                capture_output=True,
-                text=True,
-                timeout=120,
-            )
-        finally:
-            _stop(paced)
-        rates = [x["bytes_sent"] * 8 / x["duration_s"] for x in lines if x["duration_s"] > 0]
-        lost = sum(c["packets_lost"] for c in clients)
-        result["paced_clients"] = {
-            "clients": args.clients,
-            "complete": sum(c["complete"] for c in clients),
-            "packets_received": sum(c["packets_received"] for c in clients),
-            "packets_lost": lost,
-            "session_rate_bits_median": float(np.median(rates)) if rates else None,
-            "configured_rate_bits": rate,
-            "wall_seconds": wall,
-            "target": "no packet lost",
-            "met": lost == 0 and all(c["complete"] for c in clients),
-        }
-        summary = json.loads((out / "summary.json").read_text()) if proc.returncode == 0 else {}
-        render = _warm_render_seconds(model_path)
-        limit = None
-        if first["first_layer_bytes"] is not None:
-            limit = first["first_layer_bytes"] * 8 / rate + render
-        ttfp = summary.get("time_to_first_preview")
-        result["first_preview"] = {
-            "client_exit": proc.returncode,
-            "time_to_first_preview": ttfp,
-            "first_layer_bytes": first["first_layer_bytes"],
-            "transmission_seconds": None if limit is None else limit - render,
-            "warm_render_seconds": render,
-            "physical_limit_seconds": limit,
-            "ratio": None if not (ttfp and limit) else ttfp / limit,
-            "target": 1.5,
-            "met": bool(ttfp and limit and ttfp / limit <= 1.5),
-        }
+        # 3. a real client's time to the first preview at --rate, per mesh.
+        if "first-preview" in args.only:
+            meshes = [_mesh_path(m) for m in args.meshes] if args.meshes else [model_path]
+            previews = []
+            for mesh in meshes:
+                path = coded(mesh)
+                previews.append(_first_preview(mesh, path, args, rate, work, cache))
+                print(json.dumps(previews[-1]), file=sys.stderr, flush=True)
+            result["first_preview"] = previews if args.meshes else previews[0]
     finally:
         shutil.rmtree(work, ignore_errors=True)
     print(json.dumps(result, indent=1))

@@ -394,15 +394,19 @@ async def run(args) -> int:
         preview = PreviewServer(args.preview_host, args.preview_port, view=args.view)
         await preview.start()
         log(f"preview on http://{args.preview_host}:{preview.address[1]}/")
-    startup = 0.0
+    t0 = time.monotonic()
     if not args.no_render:
         # The renderer's start (pyrender's import, the first OSMesa context: about
         # 2 s, ten renders' worth) is paid before the request, as a viewer has its
         # renderer up before it asks for a model; summary.json says how long.
-        t0 = time.monotonic()
         warm_up_renderer()
+    # So is the decoder's import (the codec, glymur, OpenJPEG: ~0.5 s cold): a
+    # 4 kB base layer arrives in 20 ms at 2 Mbit/s, and the first preview waited
+    # for the import instead (issue 14).
+    await asyncio.to_thread(_import_decoder)
+    if not args.no_render:
         await asyncio.to_thread(wait_for_renderer)
-        startup = time.monotonic() - t0
+    startup = time.monotonic() - t0
     started = loop.time()
     request_time = time.monotonic()
 
