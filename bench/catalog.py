@@ -17,6 +17,12 @@ tasks' own seconds summed (``task_seconds``), meshes encoded and failed, and
 the load average before and after (the machine may be shared: figures taken
 under load say so).  Speed-ups are baseline over run, on both clocks; the
 issue's target is 1.7 for two workers against one.  One JSON object on stdout.
+
+Measured 2026-12-21 on the 2-core machine shared with other agents (load
+average 20 falling to 15 during the runs, the command niced), with the
+defaults above: 1 worker 878 s wall (854 s after the cluster's start, tasks
+842 s; nefertiti-35k alone 250 s), 2 workers 457 s (448 s): 1.92x wall, 1.91x
+after the start.  The load fell between the runs, which favours the second.
 """
 
 from __future__ import annotations
