@@ -952,6 +952,41 @@ def test_forward_only_sends_the_manifest_again_until_the_client_has_it(coded_mod
         assert [p.index for _, p in packets] == list(range(packets[0][1].n_packets))
 
 
+def test_forward_only_a_lost_one_datagram_manifest_is_asked_for_and_sent_again(grid_model):
+    # A grid-only model's manifest is one datagram: lost (twice), the client has no chunk
+    # count to list gaps in, so it asks for chunk 0 itself and the server sends it again.
+    container, model = grid_model
+    config = {**CONFIG, "adaptive": False, "repair": False}
+    endpoint = ServerEndpoint({"spot": model}, ServerConfig(**config), b"s" * 32)
+    sent: list[bytes] = []
+    original = endpoint.datagrams_to_send
+
+    def logged(now):
+        out = original(now)
+        sent.extend(data for data, _ in out)
+        return out
+
+    endpoint.datagrams_to_send = logged
+    dropped = []
+
+    def lose(i):
+        if isinstance(wire.parse_datagram(sent[i]), wire.ManifestChunk) and len(dropped) < 2:
+            dropped.append(i)
+            return True
+        return False
+
+    client = ClientSession("spot", 0.0, connection_id=79, max_datagram=1200, deadline=30.0)
+    assert len(model.manifest) <= wire.manifest_chunk_size(1200)  # one chunk
+    net = Network(endpoint, [client], lose_down=lose)
+    net.run(until=60.0)
+    assert len(dropped) == 2
+    assert client.manifest is not None and client.complete
+    partial = decode_units(client.manifest, client.units)
+    np.testing.assert_array_equal(
+        partial.decoded.vertices, codec.decode_container(container).vertices
+    )
+
+
 def test_forward_only_keeps_the_units_whose_rows_arrived_in_a_block_short_of_w(coded_model):
     container, model = coded_model
     _, _, reference = _forward_only_run(model, n_packets=8)

@@ -526,13 +526,18 @@ class ClientSession:
     def _report(self, now: float) -> bytes:
         room = wire.report_capacity(self.max_datagram)
         chunks = []
-        if self.manifest is None and self._chunk_count:
+        if self.manifest is None:
             # Chunks go out in order: a gap below the highest one seen is a loss; the
             # ones above are in flight, unless nothing has come for two report periods
             # or a block's data has (the server sends the whole manifest first).
             stalled = now - self._progress_at > 2 * self.report_interval or bool(self._early)
-            top = self._chunk_count if stalled else max(self._chunks, default=-1)
-            chunks = [i for i in range(top) if i not in self._chunks][:room]
+            if self._chunk_count:
+                top = self._chunk_count if stalled else max(self._chunks, default=-1)
+                chunks = [i for i in range(top) if i not in self._chunks][:room]
+            elif stalled and room:
+                # Not one chunk yet (a one-datagram manifest lost): ask for the first,
+                # which says how many there are; even a forward-only server resends it.
+                chunks = [0]
         # Forward-only: no unit will be sent again, so none is asked for.
         units = self.missing_units()[: max(room - len(chunks), 0)] if self.repair else []
         meter = self.meter
