@@ -188,8 +188,8 @@ def register(sub) -> None:
         choices=codec.UV_BITS,
         metavar="B",
         help="--connectivity draco: image-coordinate bits (default: the fewest of "
-        f"{codec.UV_BITS[0]}..{codec.UV_BITS[-1]} within {codec.UV_BITS_TOLERANCE:.0%} of the "
-        "32-bit lossless d_r)",
+        f"{codec.UV_BITS[0]}..{codec.UV_BITS[-1]} within "
+        f"{codec.UV_BITS_TOLERANCE * 100:.0f}%% of the 32-bit lossless d_r)",
     )
     p.add_argument(
         "--grid-only",
