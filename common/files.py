@@ -40,6 +40,7 @@ def staged_output(directory: str | os.PathLike):
 
     If the body raises, nothing reaches ``directory`` (neither it nor missing
     parents are created), so bad input never leaves partial output behind.
+    A file or folder of an earlier run with the same name is replaced.
     The scratch directory sits in the nearest existing ancestor, so the final
     moves stay on one file system.
     """
@@ -51,7 +52,12 @@ def staged_output(directory: str | os.PathLike):
         yield scratch
         directory.mkdir(parents=True, exist_ok=True)
         for item in sorted(scratch.iterdir()):
-            os.replace(item, directory / item.name)
+            target = directory / item.name
+            if target.is_dir() and not target.is_symlink():
+                # An earlier run's folder of the same name: this run's replaces it
+                # (os.replace cannot move a folder onto a non-empty one).
+                shutil.rmtree(target)
+            os.replace(item, target)
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
 

@@ -31,3 +31,14 @@ def test_unusable_targets_are_refused(tmp_path):
         check_output_dir(blocker)
     with pytest.raises(SGIError, match="is not a directory"):
         check_output_dir(blocker / "sub")
+
+
+def test_staged_output_replaces_an_earlier_runs_folder(tmp_path):
+    out = tmp_path / "out"
+    for run in ("first", "second"):
+        with staged_output(out) as scratch:
+            (scratch / "logs").mkdir()
+            (scratch / "logs" / f"{run}.log").write_text(run)
+            (scratch / "result.json").write_text(run)
+    assert sorted(p.name for p in (out / "logs").iterdir()) == ["second.log"]
+    assert (out / "result.json").read_text() == "second"
