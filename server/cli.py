@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import hashlib
 import json
 import os
@@ -138,6 +139,16 @@ def build_parser() -> argparse.ArgumentParser:
         default=256,
         help="concurrent sessions at most (default 256; more get a busy error)",
     )
+    p.add_argument(
+        "--workers",
+        type=argument_type(number_in(int, 1, 64), "workers"),
+        default=1,
+        help="server processes sharing the port (SO_REUSEPORT) and one cookie key, so an "
+        "address validated by one is valid at all; the kernel keeps each client on one; "
+        "the session limits are shared out between them (default 1)",
+    )
+    # A worker of --workers: bind with SO_REUSEPORT, the cookie key from the environment.
+    p.add_argument("--reuse-port", action="store_true", help=argparse.SUPPRESS)
     p.add_argument(
         "--max-sessions-per-host",
         type=argument_type(number_in(int, 1, 100000), "sessions"),
@@ -372,14 +383,167 @@ def precompute_first_pass(served, config) -> int:
     return count
 
 
-async def run(args) -> int:
-    from sgi.transport.session.server import ServerConfig, ServerEndpoint
+#: The environment variable that hands the workers of ``--workers`` their cookie key (hex).
+SECRET_ENV = "SGI_SERVER_SECRET"
+#: Seconds a worker has to say it listens.
+WORKER_START_TIMEOUT = 600.0
+
+
+def worker_secret() -> bytes:
+    """The cookie key a ``--workers`` parent gave this worker (32 bytes)."""
+    try:
+        secret = bytes.fromhex(os.environ[SECRET_ENV])
+    except (KeyError, ValueError):
+        raise SGIError(
+            f"--reuse-port is for the workers of --workers ({SECRET_ENV} unset)"
+        ) from None
+    if len(secret) != 32:
+        raise SGIError(f"{SECRET_ENV} must hold 32 bytes, not {len(secret)}")
+    return secret
+
+
+def _worker_argv(argv: list[str], args) -> list[str]:
+    """This command line for one worker: no --workers, the shared port, --reuse-port.
+
+    The session limits are shared out: each worker holds ``limit // N`` (at
+    least 1), so the server as a whole still holds at most ``--max-sessions``,
+    and one address at most ``--max-sessions-per-host`` (when N is at most
+    that), wherever the kernel sends its datagrams.
+    """
+    replaced = ("--workers", "--port", "--max-sessions", "--max-sessions-per-host")
+    out, skip = [], False
+    for token in argv:
+        if skip:
+            skip = False
+            continue
+        if token in replaced:
+            skip = True
+            continue
+        if token.startswith(tuple(f"{flag}=" for flag in replaced)):
+            continue
+        out.append(token)
+    n = args.workers
+    return [
+        *out,
+        "--port",
+        str(args.port),
+        "--max-sessions",
+        str(max(1, args.max_sessions // n)),
+        "--max-sessions-per-host",
+        str(max(1, args.max_sessions_per_host // n)),
+        "--reuse-port",
+    ]
+
+
+async def run_workers(args, argv: list[str]) -> int:
+    """``--workers N``: load the models once (filling the caches), then N workers on one port.
+
+    Each worker is ``sgi-server`` itself with the same options, bound with
+    ``SO_REUSEPORT`` and given one cookie key through :data:`SECRET_ENV`, in a
+    process group of its own that this process ends (SIGTERM, then SIGKILL)
+    when it stops, when a worker fails to start, or when any worker exits.
+    Prints one ``listening`` line (with ``workers``) once every worker
+    listens, and at the end the sessions of all.
+    """
 
     def warn(line: str) -> None:
         print(line, file=sys.stderr, flush=True)
 
     log = (lambda line: None) if args.quiet else warn
-    config = ServerConfig(
+    loop = asyncio.get_running_loop()
+    stop_requested = asyncio.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop_requested.set)
+    workers: list[asyncio.subprocess.Process] = []
+    probe = None
+    try:
+        check_bind(args.host, args.port)
+        config = _server_config(args)
+        stopper = asyncio.create_task(stop_requested.wait())
+        loading = asyncio.create_task(load_models(args, config, log, warn))
+        await asyncio.wait({loading, stopper}, return_when=asyncio.FIRST_COMPLETED)
+        if not loading.done():
+            loading.cancel()
+            await asyncio.gather(loading, return_exceptions=True)
+            print(json.dumps({"stopped": True, "sessions": 0}), flush=True)
+            return 0
+        models = sorted(loading.result())
+        port = args.port
+        if port == 0:
+            # One free port for all: held (SO_REUSEPORT) until every worker has bound it.
+            family, _, _, _, address = socket.getaddrinfo(args.host, 0, type=socket.SOCK_DGRAM)[0]
+            probe = socket.socket(family, socket.SOCK_DGRAM)
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+            probe.bind(address)
+            port = probe.getsockname()[1]
+        env = {**os.environ, SECRET_ENV: os.urandom(32).hex()}
+        for _ in range(args.workers):
+            workers.append(
+                await asyncio.create_subprocess_exec(
+                    sys.executable,
+                    "-m",
+                    "sgi.server.cli",
+                    *_worker_argv(argv, argparse.Namespace(**{**vars(args), "port": port})),
+                    stdin=asyncio.subprocess.DEVNULL,
+                    stdout=asyncio.subprocess.PIPE,
+                    env=env,
+                    start_new_session=True,
+                )
+            )
+        for proc in workers:
+            line = await asyncio.wait_for(proc.stdout.readline(), WORKER_START_TIMEOUT)
+            try:
+                listening = json.loads(line)["listening"]
+            except (ValueError, KeyError, TypeError):
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(proc.wait(), CHILD_TERM_TIMEOUT)
+                raise SGIError(
+                    f"a worker did not start (status {proc.returncode}); its error is above"
+                ) from None
+        if probe is not None:
+            probe.close()
+            probe = None
+        host = listening.rsplit(":", 1)[0]
+        print(
+            json.dumps({"listening": f"{host}:{port}", "models": models, "workers": len(workers)}),
+            flush=True,
+        )
+        exits = [asyncio.create_task(proc.wait()) for proc in workers]
+        stopper = asyncio.create_task(stop_requested.wait())
+        done, _ = await asyncio.wait({stopper, *exits}, return_when=asyncio.FIRST_COMPLETED)
+        failed = [p for p in workers if p.returncode not in (None, 0)]
+        per_worker = []
+        for proc in workers:
+            if proc.returncode is None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(proc.pid, signal.SIGTERM)
+        for proc in workers:
+            rest = await proc.stdout.read()
+            await end_process_group(proc)
+            count = 0
+            for text in rest.decode("utf-8", "replace").splitlines():
+                with contextlib.suppress(ValueError, TypeError, AttributeError):
+                    count += int(json.loads(text).get("sessions", 0))
+            per_worker.append(count)
+        stopper.cancel()
+        if failed and stopper not in done:
+            raise SGIError(f"a worker exited with status {failed[0].returncode}")
+        summary = {"stopped": True, "sessions": sum(per_worker), "per_worker": per_worker}
+        print(json.dumps(summary), flush=True)
+        return 0
+    finally:
+        if probe is not None:
+            probe.close()
+        for proc in workers:
+            await end_process_group(proc)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.remove_signal_handler(sig)
+
+
+def _server_config(args):
+    from sgi.transport.session.server import ServerConfig
+
+    return ServerConfig(
         rate=args.rate / 8.0,
         n_packets=args.block_packets,
         max_datagram=args.datagram,
@@ -390,6 +554,16 @@ async def run(args) -> int:
         max_sessions=args.max_sessions,
         max_sessions_per_host=args.max_sessions_per_host,
     )
+
+
+async def run(args) -> int:
+    from sgi.transport.session.server import ServerEndpoint
+
+    def warn(line: str) -> None:
+        print(line, file=sys.stderr, flush=True)
+
+    log = (lambda line: None) if args.quiet else warn
+    config = _server_config(args)
     # Signals first: a stop during the (long) loading ends it cleanly too, and a
     # shell's background job, which inherits SIGINT ignored, still gets one.
     loop = asyncio.get_running_loop()
@@ -406,7 +580,7 @@ async def run(args) -> int:
     stopper = asyncio.create_task(stop_requested.wait())
     try:
         # Before the (long) loading: an address that cannot be bound fails at once.
-        check_bind(args.host, args.port)
+        check_bind(args.host, args.port, args.reuse_port)
         loading = asyncio.create_task(load_models(args, config, log, warn))
         await asyncio.wait({loading, stopper}, return_when=asyncio.FIRST_COMPLETED)
         if not loading.done():
@@ -415,12 +589,14 @@ async def run(args) -> int:
             print(json.dumps({"stopped": True, "sessions": 0}), flush=True)
             return 0
         models = loading.result()
-        endpoint = ServerEndpoint(models, config)
+        endpoint = ServerEndpoint(models, config, worker_secret() if args.reuse_port else None)
         from sgi.server.service import StreamServer
 
         server = StreamServer(endpoint, log=warn)
         started = loop.create_future()
-        task = asyncio.create_task(server.serve(args.host, args.port, started))
+        task = asyncio.create_task(
+            server.serve(args.host, args.port, started, reuse_port=args.reuse_port)
+        )
         # The bind may fail: then ``task`` ends (raising) and ``started`` is never set.
         await asyncio.wait({task, started}, return_when=asyncio.FIRST_COMPLETED)
         if not started.done():
@@ -439,7 +615,7 @@ async def run(args) -> int:
     return 0
 
 
-def check_bind(host: str, port: int) -> None:
+def check_bind(host: str, port: int, reuse_port: bool = False) -> None:
     """Raise :class:`SGIError` (one line) if UDP ``host:port`` cannot be bound now.
 
     A probe: the address is released at once and bound again to serve.
@@ -449,6 +625,8 @@ def check_bind(host: str, port: int) -> None:
         infos = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
         family, _, _, _, address = infos[0]
         with socket.socket(family, socket.SOCK_DGRAM) as probe:
+            if reuse_port:  # a worker of --workers: beside its siblings on the port
+                probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
             probe.bind(address)
     except OSError as exc:
         reason = exc.strerror or str(exc)
@@ -457,9 +635,14 @@ def check_bind(host: str, port: int) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
     try:
         _check(args)
+        if args.reuse_port:
+            worker_secret()  # a worker without its key fails before loading anything
+        if args.workers > 1:
+            return asyncio.run(run_workers(args, argv))
         return asyncio.run(run(args))
     except SGIError as exc:
         print(f"sgi-server: error: {exc}", file=sys.stderr)

@@ -211,8 +211,17 @@ class StreamServer:
         self._stopping = False
         self._computing: set[tuple] = set()
 
-    async def serve(self, host: str, port: int, started: asyncio.Future | None = None) -> None:
+    async def serve(
+        self,
+        host: str,
+        port: int,
+        started: asyncio.Future | None = None,
+        reuse_port: bool = False,
+    ) -> None:
         """Bind ``host:port``, set ``started`` to the bound address, serve until :meth:`stop`.
+
+        ``reuse_port``: bind with ``SO_REUSEPORT``, beside other workers on the same
+        port (the kernel sends each client's datagrams, by their addresses, to one).
 
         A bind that fails (the port in use, an address not local, a name that
         does not resolve) raises :class:`~sgi.errors.SGIError`, with
@@ -220,7 +229,7 @@ class StreamServer:
         """
         loop = asyncio.get_running_loop()
         try:
-            sock = await asyncio_dgram.bind((host, port))
+            sock = await asyncio_dgram.bind((host, port), reuse_port=reuse_port or None)
         except OSError as exc:
             reason = exc.strerror or str(exc)
             raise SGIError(f"cannot listen on {host}:{port}: {reason}") from None

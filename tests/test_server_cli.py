@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
 import signal
 import socket
 import subprocess
@@ -369,3 +370,87 @@ def test_the_server_keeps_no_record_per_closed_session():
     assert closed.count == 20100 and closed.bytes_sent == 20100 * 1000
     assert closed.reasons == {"x": 20100}
     assert grown < 20000 * 8  # well under a byte per session, let alone 510
+
+
+# --------------------------------------------------------------------------- issue 17: --workers
+
+
+def test_a_cookie_of_one_worker_is_valid_at_another_with_the_shared_key():
+    secret = bytes(range(32))
+    issuer, other = wire.CookieJar(secret, 10.0), wire.CookieJar(secret, 10.0)
+    cookie = issuer.issue(("192.0.2.7", 4000), 99, now=5.0)
+    assert other.valid(cookie, ("192.0.2.7", 4000), 99, now=6.0)
+    assert not wire.CookieJar(bytes(32), 10.0).valid(cookie, ("192.0.2.7", 4000), 99, now=6.0)
+
+
+def test_workers_share_one_port_each_serves_clients_and_all_end_with_the_parent(good_sgi, tmp_path):
+    from sgi.client.cli import StreamClient
+    from sgi.client.refine import RefinementWriter
+    from sgi.transport.session.client import ClientSession
+
+    models = tmp_path / "models"
+    models.mkdir()
+    (models / "m.sgi").write_bytes(good_sgi)
+    proc = _start(
+        models, tmp_path / "cache", "--quiet", "--workers", "2", "--max-sessions-per-host", "32"
+    )
+    try:
+        info = _listening(proc)
+        port = int(info["listening"].rsplit(":", 1)[1])
+        assert info["workers"] == 2 and info["models"] == ["m"]
+        workers = [c for c in _children(proc.pid) if "--reuse-port" in _cmdline(c)]
+        assert len(workers) == 2
+
+        async def scenario(clients: int):
+            loop = asyncio.get_running_loop()
+            start = time.monotonic()
+            runs = []
+            for i in range(clients):
+                session = ClientSession("m", loop.time(), deadline=20.0)
+                out = tmp_path / f"out{i}"
+                runs.append(
+                    StreamClient(
+                        session, lambda out=out: RefinementWriter(out, start, render_size=None)
+                    ).run((LOOPBACK, port))
+                )
+            return await asyncio.gather(*runs)
+
+        # 16 clients, 16 source ports: the kernel spreads them over the two workers
+        # (all on one: probability 2 ** -15).
+        summaries = asyncio.run(scenario(16))
+    finally:
+        status, out, _ = _stop(proc, signal.SIGTERM)
+    assert all(s["complete"] for s in summaries)
+    assert status == 0
+    stopped = json.loads(out.strip().splitlines()[-1])
+    assert stopped["sessions"] == 16 and len(stopped["per_worker"]) == 2
+    assert min(stopped["per_worker"]) >= 1, stopped
+    assert not any(_alive(w) for w in workers)
+
+
+def test_a_worker_without_its_key_exits_2(good_sgi, tmp_path):
+    models = tmp_path / "models"
+    models.mkdir()
+    (models / "m.sgi").write_bytes(good_sgi)
+    env = {k: v for k, v in os.environ.items() if k != "SGI_SERVER_SECRET"}
+    done = subprocess.run(
+        _argv(models, tmp_path / "cache", "--reuse-port"), capture_output=True, text=True, env=env
+    )
+    assert done.returncode == 2
+    assert done.stderr.strip().splitlines() == [
+        "sgi-server: error: --reuse-port is for the workers of --workers (SGI_SERVER_SECRET unset)"
+    ]
+
+
+def test_with_two_workers_one_address_still_holds_four_sessions(good_sgi, tmp_path):
+    models = tmp_path / "models"
+    models.mkdir()
+    (models / "m.sgi").write_bytes(good_sgi)
+    proc = _start(models, tmp_path / "cache", "--quiet", "--workers", "2")
+    try:
+        port = int(_listening(proc)["listening"].rsplit(":", 1)[1])
+        granted, refused = asyncio.run(_hold_sessions((LOOPBACK, port), 64, "127.0.0.2"))
+    finally:
+        _stop(proc, signal.SIGTERM)
+    # Each worker holds 4 // 2 per address; 64 sockets reach both (all on one: 2 ** -63).
+    assert (granted, refused) == (4, 60)
