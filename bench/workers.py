@@ -1,0 +1,130 @@
+"""Server throughput: ``sgi-server --workers N`` against one process, sessions on loopback.
+
+    python -m bench.workers --workers 1 2 --seconds 20 --concurrency 32
+
+For each ``--workers`` value (the first is the baseline, timed in the same
+run) a real ``sgi-server`` serves the bundled Spot, encoded once into a
+cache shared by the runs (grid-only, the server's defaults), at a rate no
+client limits (``--rate 1Gbit``) and with session limits no client reaches.
+``--concurrency`` real client sessions (:class:`sgi.client.cli.StreamClient`
+over UDP, no renders), each from its own socket so the kernel spreads them
+over the workers, fetch the model again and again for ``--seconds``.
+Reported per run: sessions completed and failed, datagrams the clients
+received, both per second, and the load average before and after (the
+machine may be shared).  The speed-up is run over baseline, in datagrams per
+second.  One JSON object on stdout.
+
+The clients run in this one process, on the same cores as the server: with
+2 cores, one server worker and the clients already share the machine, so the
+figure is a lower bound of what a second worker buys on a host of its own.
+
+Measured 2026-12-21 (load average 2.1-2.7, ``--seconds 15 --concurrency 32``):
+1 worker 69.4 datagrams/s (11.6 sessions/s), 2 workers 83.0 (13.8): 1.19x.
+The clients bound it: each session decodes and writes its meshes in this
+process (Spot grid-only is 6 datagrams a session), so the server is far
+from busy; a load generator without decodes would measure the server.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _start_server(models: Path, cache: Path, workers: int) -> tuple[subprocess.Popen, int]:
+    argv = [sys.executable, "-m", "sgi.server.cli", "--models", str(models), "--port", "0"]
+    argv += ["--cache-dir", str(cache), "--rate", "1Gbit", "--quiet", "--workers", str(workers)]
+    argv += ["--max-sessions", "100000", "--max-sessions-per-host", "100000"]
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    line = proc.stdout.readline()
+    if not line:
+        raise SystemExit(f"bench.workers: sgi-server --workers {workers} did not start")
+    return proc, int(json.loads(line)["listening"].rsplit(":", 1)[1])
+
+
+async def _load(port: int, seconds: float, concurrency: int, out: Path) -> dict:
+    from sgi.client.cli import StreamClient
+    from sgi.client.refine import RefinementWriter
+    from sgi.transport.session.client import ClientSession
+
+    loop = asyncio.get_running_loop()
+    end = loop.time() + seconds
+    totals = {"sessions": 0, "failed": 0, "datagrams": 0}
+
+    async def one_client(k: int) -> None:
+        while loop.time() < end:
+            session = ClientSession("spot", loop.time(), deadline=10.0)
+            start = time.monotonic()
+            folder = out / f"c{k}"
+            client = StreamClient(
+                session, lambda f=folder, s=start: RefinementWriter(f, s, render_size=None)
+            )
+            try:
+                summary = await client.run(("127.0.0.1", port))
+            except Exception:  # a failed session is counted, the load goes on
+                totals["failed"] += 1
+                continue
+            totals["sessions" if summary.get("complete") else "failed"] += 1
+            totals["datagrams"] += session.counters()["packets_received"]
+
+    started = time.perf_counter()
+    await asyncio.gather(*(one_client(k) for k in range(concurrency)))
+    elapsed = time.perf_counter() - started
+    return {
+        **totals,
+        "seconds": elapsed,
+        "sessions_per_second": totals["sessions"] / elapsed,
+        "datagrams_per_second": totals["datagrams"] / elapsed,
+    }
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m bench.workers", description=__doc__.split("\n\n")[0]
+    )
+    parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--seconds", type=float, default=20.0, help="load per run (default 20)")
+    parser.add_argument("--concurrency", type=int, default=32, help="clients at once (32)")
+    args = parser.parse_args(argv)
+    if any(w < 1 for w in args.workers) or args.seconds <= 0 or args.concurrency < 1:
+        parser.error("--workers >= 1, --seconds > 0 and --concurrency >= 1")
+    work = Path(tempfile.mkdtemp(prefix="bench-workers-"))
+    try:
+        models = work / "models"
+        models.mkdir()
+        shutil.copy(REPO / "common" / "data" / "spot.ply", models / "spot.ply")
+        cache = work / "cache"
+        runs = []
+        for workers in args.workers:
+            proc, port = _start_server(models, cache, workers)
+            try:
+                before = os.getloadavg()[0]
+                result = asyncio.run(_load(port, args.seconds, args.concurrency, work / "out"))
+                result.update(workers=workers, load_before=before, load_after=os.getloadavg()[0])
+            finally:
+                proc.send_signal(signal.SIGTERM)
+                proc.communicate(timeout=60)
+            runs.append(result)
+            print(f"bench.workers: {workers} worker(s): {result}", file=sys.stderr, flush=True)
+        base = runs[0]["datagrams_per_second"]
+        for run in runs:
+            run["speedup"] = run["datagrams_per_second"] / base if base else None
+        print(json.dumps({"concurrency": args.concurrency, "seconds": args.seconds, "runs": runs}))
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
