@@ -180,7 +180,10 @@ def _check_parameterization(V, F, param):
 
 def test_sphere_maps_conformally_with_the_mercator_modulus():
     V, F = icosphere(4)
-    param = parameterize(V, F)
+    # A sphere has no principal axis (equal moments): PCA picks its ends by rounding, and
+    # with trimesh 5's icosphere it lands on two of the icosahedron's degree-5 vertices,
+    # whose jagged cut loops put the modulus 2.3 % off (0.2 % along x or z).  Cut along z.
+    param = parameterize(V, F, axis="z")
     q = _check_parameterization(V, F, param)
     assert q["quasi_conformal"]["mean"] <= 1.05
     # Mercator: a sphere without polar caps of angular radius a is a cylinder
