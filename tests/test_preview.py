@@ -770,7 +770,10 @@ def test_headless_chromium_watches_a_running_sgi_client_through_a_lossy_proxy(
         client = subprocess.Popen(
             [sys.executable, "-m", "sgi.client.cli", "--server", proxy, "--model", "spot"]
             + ["--out", str(out), "--deadline", "60s", "--preview-port", "0"]
-            + ["--preview-linger", "60s", "--view", "60,25"],
+            + ["--preview-linger", "60s", "--view", "60,25"]
+            # The demo's datagrams (tools/studies/demo.py DEMO_DATAGRAM): the grid-only
+            # stream in 1200-byte datagrams is too few packets for 5 % loss to show.
+            + ["--datagram", "400"],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,

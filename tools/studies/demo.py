@@ -15,9 +15,12 @@ What it is set up to show (measured on Spot):
   (:data:`DEMO_BPP`; at the server's 1 bpp the split search codes only the
   base layer) in FEC blocks of 8 packets (:data:`DEMO_BLOCK_PACKETS`), so
   its three layers travel in separate blocks and each is decoded on its own.
-- Loss that happens: about 80 packets at 200 kbit/s over about 4 s; with the
-  proxy's seed 2 at 5 % its measured downstream loss is near the nominal one
-  (with seed 1 it lost none of 51 packets of the 4-bpp stream the demo used to send).
+- Loss that happens: the grid-only stream (about 25 kB of layers, no side
+  information) in datagrams of at most 400 bytes (:data:`DEMO_DATAGRAM`), about
+  95 packets at 64 kbit/s over about 4-5 s; with the proxy's seed 6 at 5 % its
+  measured downstream loss is 4.9 % and the three layers arrive apart (measured
+  2026-12-21, seeds 1-8: seed 1 lost none, seeds 4, 7 and 8 gave 1-2 refinements
+  because a lost packet of layer 2 waited for the repair round).
 
 Its children are its own: SIGINT or SIGTERM stops every process it started
 (the server's encode child with it), and a run first removes what an earlier
@@ -50,6 +53,10 @@ DEMO_BPP = 12.0
 DEMO_SPLIT = (0.25, 0.25, 0.5)
 #: Packets per FEC block: small, so each layer is recovered on its own.
 DEMO_BLOCK_PACKETS = 8
+#: The client's largest datagram: the grid-only stream (no side information since
+#: issue 14) is about 25 kB of layers, 22 datagrams of 1200 bytes, too few for 5 %
+#: loss to show; at 400 bytes it is about 90 packets, as the demo's stream was.
+DEMO_DATAGRAM = 400
 #: Pixel size of the contact sheet's captions.
 CAPTION_FONT_SIZE = 18
 #: Seconds a child gets for each of SIGINT and SIGTERM when the demo is stopped.
@@ -89,14 +96,15 @@ def register(sub) -> None:
     p.add_argument(
         "--seed",
         type=int,
-        default=2,
-        help="proxy seed (default 2: on Spot the measured loss is near the nominal 5 %%)",
+        default=6,
+        help="proxy seed (default 6: on Spot the measured loss is near the nominal 5 %% and "
+        "the three layers arrive apart)",
     )
     p.add_argument(
         "--rate",
-        default="200kbit",
-        help="server rate per client, e.g. 200kbit, 2Mbit (default 200kbit: about 4 s of "
-        "stream, so each refinement can be watched)",
+        default="64kbit",
+        help="server rate per client, e.g. 64kbit, 2Mbit (default 64kbit: about 4 s of the "
+        "grid-only stream, so each refinement can be watched)",
     )
     p.add_argument(
         "--bpp",
@@ -241,6 +249,7 @@ def _run(args, mesh, out, logs, models, port, deadline, linger):
         )
         client_argv = launch.python_module("sgi.client.cli") + ["--server", netem.first["listen"]]
         client_argv += ["--model", mesh.stem, "--out", str(out), "--deadline", args.deadline]
+        client_argv += ["--datagram", str(DEMO_DATAGRAM)]
         if port is not None:
             client_argv += ["--preview-port", str(port), "--preview-linger", args.preview_linger]
             _say(f"preview: http://127.0.0.1:{port}/ (open it now: the stream starts)", args)
