@@ -780,13 +780,9 @@ def test_ended_sessions_leave_no_state_behind(coded_model):
 # ---------------------------------------------------------------- forward-only (issue 18)
 
 
-def _forward_only_run(model, drop=frozenset(), deadline=30.0, client_repair=False, **config):
-    """A forward-only stream; ``drop`` the indices of server datagrams lost.
-
-    Returns the network, the client and every server datagram in send order.
-    """
-    config = {**CONFIG, "adaptive": False, **config}
-    endpoint = ServerEndpoint({"spot": model}, ServerConfig(**config), b"s" * 32)
+def _logged_endpoint(model, **config) -> tuple[ServerEndpoint, list[bytes]]:
+    """A server endpoint for ``model`` and the list every datagram it sends is appended to."""
+    endpoint = ServerEndpoint({"spot": model}, ServerConfig(**{**CONFIG, **config}), b"s" * 32)
     sent: list[bytes] = []
     original = endpoint.datagrams_to_send
 
@@ -796,6 +792,15 @@ def _forward_only_run(model, drop=frozenset(), deadline=30.0, client_repair=Fals
         return out
 
     endpoint.datagrams_to_send = logged
+    return endpoint, sent
+
+
+def _forward_only_run(model, drop=frozenset(), deadline=30.0, client_repair=False, **config):
+    """A forward-only stream; ``drop`` the indices of server datagrams lost.
+
+    Returns the network, the client and every server datagram in send order.
+    """
+    endpoint, sent = _logged_endpoint(model, **{"adaptive": False, **config})
     client = ClientSession(
         "spot", 0.0, connection_id=77, max_datagram=400, deadline=deadline, repair=client_repair
     )
@@ -916,17 +921,7 @@ def test_forward_only_client_waits_no_longer_than_its_deadline(coded_model):
 
 def test_forward_only_sends_the_manifest_again_until_the_client_has_it(coded_model):
     container, model = coded_model
-    config = {**CONFIG, "adaptive": False, "repair": False}
-    endpoint = ServerEndpoint({"spot": model}, ServerConfig(**config), b"s" * 32)
-    sent: list[bytes] = []
-    original = endpoint.datagrams_to_send
-
-    def logged(now):
-        out = original(now)
-        sent.extend(data for data, _ in out)
-        return out
-
-    endpoint.datagrams_to_send = logged
+    endpoint, sent = _logged_endpoint(model, adaptive=False, repair=False)
     dropped = []
 
     def lose(i):
@@ -956,17 +951,7 @@ def test_forward_only_a_lost_one_datagram_manifest_is_asked_for_and_sent_again(g
     # A grid-only model's manifest is one datagram: lost (twice), the client has no chunk
     # count to list gaps in, so it asks for chunk 0 itself and the server sends it again.
     container, model = grid_model
-    config = {**CONFIG, "adaptive": False, "repair": False}
-    endpoint = ServerEndpoint({"spot": model}, ServerConfig(**config), b"s" * 32)
-    sent: list[bytes] = []
-    original = endpoint.datagrams_to_send
-
-    def logged(now):
-        out = original(now)
-        sent.extend(data for data, _ in out)
-        return out
-
-    endpoint.datagrams_to_send = logged
+    endpoint, sent = _logged_endpoint(model, adaptive=False, repair=False)
     dropped = []
 
     def lose(i):
