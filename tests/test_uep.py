@@ -29,10 +29,15 @@ def gain_by_received_count(w, gains, pmf):
     return total
 
 
-def brute_force(sizes, gains, n, budget_columns, pmf):
-    """Best E over every w in {0..N}^l with sent layers a prefix, w non-decreasing, in budget."""
+def brute_force(sizes, gains, n, budget_columns, pmf, base_rows=None):
+    """Best E over every w in {0..N}^l with sent layers a prefix, w non-decreasing, in budget.
+
+    ``base_rows``: if given, only these ``w_1`` (the base layer's source rows).
+    """
     best, best_w = 0.0, (0,) * len(sizes)
     for w in product(range(n + 1), repeat=len(sizes)):
+        if base_rows is not None and w[0] not in base_rows:
+            continue
         sent = [x for x in w if x]
         if any(w[i] == 0 and w[i + 1] > 0 for i in range(len(w) - 1)):
             continue  # a layer above an unsent one
@@ -230,18 +235,7 @@ def test_base_layer_loss_cap_matches_brute_force(seed):
     feasible = [
         w for w in range(1, n + 1) if -(-sizes[0] // w) <= budget and base_loss(w, pmf) <= cap
     ]
-    best = 0.0
-    for w in product(range(n + 1), repeat=len(sizes)):
-        sent = [x for x in w if x]
-        if any(w[i] == 0 and w[i + 1] > 0 for i in range(len(w) - 1)):
-            continue
-        if any(a > b for a, b in zip(sent, sent[1:], strict=False)):
-            continue
-        if sum(-(-s // x) for s, x in zip(sizes, w, strict=True) if x) > budget:
-            continue
-        if feasible and w[0] not in feasible:
-            continue
-        best = max(best, gain_by_received_count(w, gains, pmf))
+    best, _ = brute_force(sizes, gains, n, budget, pmf, base_rows=feasible or None)
     assert alloc.expected_gain == pytest.approx(best, rel=1e-12, abs=1e-15)
     if feasible and alloc.source_rows[0]:
         assert 1.0 - alloc.decodable[0] <= cap + 1e-12
