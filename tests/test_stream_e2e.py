@@ -498,7 +498,9 @@ def test_cli_forward_only_through_a_lossy_proxy_conceals_what_the_fec_lost(spot_
     assert summary["repair"] is False and not summary["deadline_reached"], summary
     assert summary["end"] == "complete" or summary["end"].startswith("server closed: forward")
     # Each packet went out once: the server sent no more than the manifest and the blocks.
-    assert down["packets"] <= session["packets_sent"] + 1  # and the challenge
+    # Plus the challenge, once more for each REQUEST or ECHO the client had to repeat
+    # because the proxy dropped it upstream (20 %: a second challenge in a CI run).
+    assert down["packets"] <= session["packets_sent"] + 3
     # What every unit became adds up, and agrees with the other counts.
     fates = [summary[k] for k in ("units_direct", "units_by_fec", "units_concealed")]
     assert sum(fates) + summary["units_missing"] == summary["units_total"]
