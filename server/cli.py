@@ -509,7 +509,6 @@ async def run_workers(args, argv: list[str]) -> int:
             flush=True,
         )
         exits = [asyncio.create_task(proc.wait()) for proc in workers]
-        stopper = asyncio.create_task(stop_requested.wait())
         done, _ = await asyncio.wait({stopper, *exits}, return_when=asyncio.FIRST_COMPLETED)
         failed = [p for p in workers if p.returncode not in (None, 0)]
         per_worker = []
