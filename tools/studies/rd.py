@@ -3,18 +3,24 @@
 One parameterization and one eigen-solve serve every configuration; each
 configuration is encoded at every budget with the split search of
 :func:`common.codec.encode_model`, and its decode measured against the mesh
-(d_r and PSNR, d_H and 10 log10(1/d_H)).
+(d_r and PSNR, d_H and 10 log10(1/d_H)).  Every budget is in bits per pixel
+of the largest top layer among the configurations (512 x 512 in the paper's
+Fig. 8), so a GI-256 and a GI-512 at one budget get the same bytes.
 
 Every codec is also measured with one figure that needs no shared
 connectivity (:func:`common.metrics.surface_distance`: symmetric
 point-to-surface RMS and Hausdorff distance from area-weighted samples on
-both surfaces, unit-cube units, seeded): GI and SGI decoded at the input's
-vertices, their grid mesh (what a grid-only file decodes to, ``grid_*``),
-and the baseline a user would pick instead, Draco on the decimated original
+both surfaces, unit-cube units, seeded), and with it the project's default
+quality measure, the normal angle (``normal_db`` = 20 log10(pi / RMS angle
+between the normals at closest points), :func:`common.metrics.normal_db`):
+GI and SGI decoded at the input's vertices, their grid mesh (what a
+grid-only file decodes to, ``grid_*``), and the baseline a user would
+pick instead, Draco on the decimated original
 (:func:`common.draco.encode_to_budget`), whose whole file gets the same
-byte budget as the layers.  Writes ``rd.csv``, ``rd_psnr.png``,
-``rd_dH.png``, ``rd_p2s.png`` and ``strip.png`` (renders at three budgets)
-into DIR.
+byte budget as the layers.  The split search minimizes ``--objective``
+(default the normal angle, d_H the paper's).  Writes ``rd.csv``,
+``rd_psnr.png``, ``rd_dH.png``, ``rd_normal.png``, ``rd_p2s.png`` and
+``strip.png`` (renders at three budgets) into DIR.
 """
 
 from __future__ import annotations
@@ -30,7 +36,7 @@ import numpy as np
 from sgi.codec import model as codec
 from sgi.codec.constants import FILE_TILE_SIZE
 from sgi.codec.geometry_image import grid_mesh
-from sgi.codec.metrics import compare, surface_distance
+from sgi.codec.metrics import compare, normal_db, surface_distance
 from sgi.codec.png import encode_png
 from sgi.codec.spectrum import DENSE_LIMIT, manifold_harmonics
 from sgi.errors import SGIError
@@ -57,16 +63,21 @@ CSV_FIELDS = (
     "psnr_db",
     "d_H",
     "curvature_db",
+    "normal_rms",
+    "normal_db",
     "p2s_rms",
     "hausdorff",
     "file_bytes",
     "grid_p2s_rms",
     "grid_hausdorff",
+    "grid_normal_rms",
+    "grid_normal_db",
     "grid_file_bytes",
     "total_bytes",
     "bits_per_vertex",
     "draco_bits",
     "draco_faces",
+    "objective",
     "encodes",
     "seconds",
     "error",
@@ -84,11 +95,12 @@ def register(sub) -> None:
         "rd",
         help="rate-distortion of GI against SGI (the paper's Fig. 7 and 8)",
         description=(
-            "Encode MESH as every configuration at every budget (bits of all layers per "
-            "pixel of the top layer), decode, and measure d_r, PSNR, d_H and 10 log10(1/d_H) "
-            "against MESH. Configurations are gi:N[xM] or sgi:EPS[,EPS...]:R1/R2/... (R as N "
-            "or WxH). Writes rd.csv, rd_psnr.png, rd_dH.png and strip.png (renders at the "
-            "lowest, a middle and the highest budget) into --out."
+            "Encode MESH as every configuration at every budget (bits per pixel of the largest "
+            "top layer among the configurations), decode, and measure d_r, PSNR, d_H and 10 "
+            "log10(1/d_H), the normal angle 20 log10(pi / RMS angle) and the point-to-surface "
+            "distances against MESH. Configurations are gi:N[xM] or sgi:EPS[,EPS...]:R1/R2/... "
+            "(R as N or WxH). Writes rd.csv, rd_psnr.png, rd_dH.png, rd_normal.png, rd_p2s.png "
+            "and strip.png (renders at the lowest, a middle and the highest budget) into --out."
         ),
     )
     add_cut_arguments(p)
@@ -128,6 +140,13 @@ def register(sub) -> None:
         type=int,
         default=4,
         help="split search in multiples of 1/STEPS of the budget (default 4)",
+    )
+    p.add_argument(
+        "--objective",
+        choices=codec.OBJECTIVES,
+        default="normal",
+        help="what the split search minimizes: normal (RMS normal angle, default), d_H (the "
+        "paper's), d_r, p2s",
     )
     p.add_argument("--m-max", type=int, help="eigenfunctions to compute (default as `sgi encode`)")
     add_cache_argument(p)
@@ -209,6 +228,8 @@ def run(args):
             )
             progress.done(f"{basis.size} eigenpairs" + (" (cached)" if basis.cached else ""))
         rows, decodes = [], {}
+        # Budgets are bits per pixel of the largest top layer (as Draco's below).
+        pixels = max(w * h for c in configs for w, h in c["res"])
         progress = Progress("rd study")
         total = len(configs) * len(budgets)
         for ci, config in enumerate(configs):
@@ -222,7 +243,8 @@ def run(args):
             for bi, bpp in enumerate(budgets):
                 row = {"mesh": args.mesh, "config": config["name"], "kind": config["kind"]}
                 row["bpp_target"] = bpp
-                row["target_bytes"] = codec.budget_bytes(prepared, bpp=bpp)
+                row["target_bytes"] = int(round(bpp * pixels / 8.0))
+                row["objective"] = args.objective
                 start = time.perf_counter()
                 total_scope = args.budget_scope == "total"
                 try:
@@ -233,6 +255,7 @@ def run(args):
                         *((True, True) if total_scope else ()),  # grid-only, compact
                         tile_size=args.tile_size or None,
                         split_steps=args.split_steps,
+                        objective=args.objective,
                     )
                 except SGIError as exc:
                     row["error"] = str(exc)
@@ -249,8 +272,8 @@ def run(args):
                     # The grid-only file `sgi encode` writes: what a total budget counts.
                     row["total_bytes"] = row["grid_file_bytes"]
                     row["bits_per_vertex"] = 8.0 * row["total_bytes"] / mesh.n_vertices
-                    if total_scope:
-                        row["bpp"] = 8.0 * row["total_bytes"] / prepared.top_pixels
+                    counted = row["total_bytes"] if total_scope else enc.layer_bytes
+                    row["bpp"] = 8.0 * counted / pixels
                     decodes[(config["name"], bpp)] = (enc.vertices, mesh.faces)
                 row["seconds"] = time.perf_counter() - start
                 rows.append(row)
@@ -258,10 +281,7 @@ def run(args):
         progress.done(f"{len(rows)} encodes")
         names = [c["name"] for c in configs]
         if not args.no_draco:
-            # The same byte budget as the layers of the configuration with the
-            # most top-layer pixels (all of them in the default set).
-            reference = max(configs, key=lambda c: max(w * h for w, h in c["res"]))
-            pixels = max(w * h for w, h in reference["res"])
+            # The same byte budget as the layers.
             progress = Progress("draco baseline")
             for bi, bpp in enumerate(budgets):
                 row = {"mesh": args.mesh, "config": "Draco", "kind": "draco", "bpp_target": bpp}
@@ -287,6 +307,7 @@ def run(args):
                         bpp=8.0 * len(result.data) / pixels,
                         p2s_rms=result.distance["p2s_rms"],
                         hausdorff=result.distance["hausdorff"],
+                        **_normal_figures(result.distance),
                         draco_bits=result.quantization_bits,
                         draco_faces=result.faces_kept,
                         encodes=result.encodes,
@@ -299,7 +320,7 @@ def run(args):
             names.append("Draco")
         _write_csv(scratch / "rd.csv", rows)
         _plot(scratch, rows, names, args.mesh, args.budget_scope)
-        files = ["rd.csv", "rd_psnr.png", "rd_dH.png", "rd_p2s.png"]
+        files = ["rd.csv", "rd_psnr.png", "rd_dH.png", "rd_normal.png", "rd_p2s.png"]
         if not args.no_renders and decodes:
             strip = _strip(mesh, decodes, names, budgets)
             (scratch / "strip.png").write_bytes(encode_png(strip))
@@ -340,17 +361,28 @@ def _plot(directory, rows, names, mesh_name, scope: str = "layers") -> None:
     for key, ylabel, fname, log in (
         ("psnr_db", "PSNR = 20 log10(1/d_r) (dB)", "rd_psnr.png", False),
         ("d_H", "d_H (unit cube)", "rd_dH.png", True),
+        ("normal_db", "normal angle 20 log10(pi / RMS angle) (dB)", "rd_normal.png", False),
     ):
         fig, ax = plt.subplots(figsize=(5.5, 4), constrained_layout=True)
-        for name in names:
+        for i, name in enumerate(names):
             ok = [r for r in rows if r["config"] == name and r.get(key) is not None]
             if ok:
-                ax.plot([r["bpp"] for r in ok], [r[key] for r in ok], "o-", label=name)
+                x, y = [r["bpp"] for r in ok], [r[key] for r in ok]
+                ax.plot(x, y, "o-", color=f"C{i}", label=name)
+            grid = [r for r in ok if r.get(f"grid_{key}") is not None]
+            if grid:
+                ax.plot(
+                    [r["bpp"] for r in grid],
+                    [r[f"grid_{key}"] for r in grid],
+                    "x--",
+                    color=f"C{i}",
+                    label=f"{name} grid mesh",
+                )
         if log:
             ax.set_yscale("log")
         ax.set(xlabel=_XLABEL[scope], ylabel=ylabel, title=str(mesh_name))
         ax.grid(alpha=0.3)
-        ax.legend()
+        ax.legend(fontsize=7)
         fig.savefig(directory / fname, dpi=110)
         plt.close(fig)
     # Connectivity-free: every codec, and the grid meshes (dashed) of GI and SGI.
@@ -408,11 +440,20 @@ def _strip(mesh, decodes, names, budgets, size: int = 220) -> np.ndarray:
 
 
 def _summary(rows, budgets) -> dict:
-    """Per budget, the configuration of least d_H and of least point-to-surface RMS and
-    Hausdorff distance; the budgets where an SGI beats every GI (d_H) and Draco (p2s)."""
+    """Per budget, the configuration of least d_H, of highest normal-angle dB and of least
+    point-to-surface RMS and Hausdorff distance; the budgets where an SGI beats every GI
+    (d_H, and the normal angle) and Draco (p2s)."""
     best, best_p2s, best_hausdorff, sgi_wins, sgi_beats_draco = {}, {}, {}, [], []
+    best_normal, sgi_wins_normal = {}, []
     for bpp in budgets:
         ok = [r for r in rows if r["bpp_target"] == bpp and "error" not in r]
+        with_normal = [r for r in ok if r.get("normal_db") is not None]
+        if with_normal:
+            best_normal[f"{bpp:g}"] = max(with_normal, key=lambda r: r["normal_db"])["config"]
+            gi = [r["normal_db"] for r in with_normal if r["kind"] == "gi"]
+            sgi = [r["normal_db"] for r in with_normal if r["kind"] == "sgi"]
+            if gi and sgi and max(sgi) > max(gi):
+                sgi_wins_normal.append(bpp)
         with_dh = [r for r in ok if r.get("d_H") is not None]
         if with_dh:
             best[f"{bpp:g}"] = min(with_dh, key=lambda r: r["d_H"])["config"]
@@ -430,9 +471,11 @@ def _summary(rows, budgets) -> dict:
                 sgi_beats_draco.append(bpp)
     return {
         "least_d_H": best,
+        "highest_normal_db": best_normal,
         "least_p2s_rms": best_p2s,
         "least_hausdorff": best_hausdorff,
         "sgi_lower_d_H_at_bpp": sgi_wins,
+        "sgi_higher_normal_db_at_bpp": sgi_wins_normal,
         "sgi_lower_p2s_than_draco_at_bpp": sgi_beats_draco,
     }
 
@@ -455,16 +498,26 @@ def _surface_figures(mesh, enc: codec.EncodedModel, samples: int, seed: int) -> 
     return {
         "p2s_rms": at_vertices["p2s_rms"],
         "hausdorff": at_vertices["hausdorff"],
+        **_normal_figures(at_vertices),
         "file_bytes": len(bytes(codec.to_container(enc))),
         "grid_p2s_rms": as_grid["p2s_rms"],
         "grid_hausdorff": as_grid["hausdorff"],
+        **_normal_figures(as_grid, "grid_"),
         "grid_file_bytes": len(bytes(codec.to_container(enc, grid_only=True, compact=True))),
     }
 
 
+def _normal_figures(distance: dict, prefix: str = "") -> dict:
+    """``{prefix}normal_rms`` (radians) and ``{prefix}normal_db`` of a
+    :func:`~common.metrics.surface_distance` result."""
+    angle = distance["normal_rms"]
+    return {f"{prefix}normal_rms": angle, f"{prefix}normal_db": normal_db(angle)}
+
+
 def _table(rows) -> str:
     lines = [
-        f"{'config':>18} {'bpp':>6} {'bytes':>7} {'PSNR':>7} {'d_H':>10} {'p2s RMS':>10} "
+        f"{'config':>18} {'bpp':>6} {'bytes':>7} {'PSNR':>7} {'d_H':>10} {'normal':>7} "
+        f"{'p2s RMS':>10} "
         f"{'Hausdorff':>10} {'grid p2s':>10} split / Draco bits, faces"
     ]
 
@@ -483,7 +536,8 @@ def _table(rows) -> str:
         psnr_text = f"{'-':>7}" if r.get("psnr_db") is None else f"{r['psnr_db']:7.2f}"
         lines.append(
             f"{r['config']:>18} {r['bpp']:6.3f} {r['layer_bytes']:7d} {psnr_text} "
-            f"{num(r.get('d_H'), '10.4e')} {num(r.get('p2s_rms'), '10.4e')} "
+            f"{num(r.get('d_H'), '10.4e')} {num(r.get('normal_db'), '7.2f')} "
+            f"{num(r.get('p2s_rms'), '10.4e')} "
             f"{num(r.get('hausdorff'), '10.4e')} {num(r.get('grid_p2s_rms'), '10.4e')} {extra}"
         )
     return "\n".join(lines)
