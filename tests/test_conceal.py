@@ -81,3 +81,28 @@ def test_edges_and_degenerate_masks():
     one[1, 2] = True
     # A single missing pixel is the mean of its four neighbours.
     assert harmonic_fill(image, one)[1, 2] == pytest.approx((5 + 7 + 2 + 10) / 4)
+
+
+def test_huge_but_finite_values_fill_without_overflow():
+    """Regression (issue 15): a manifest's huge layer ranges gave an overflow in the stencil sums.
+
+    The fill is a weighted mean of the known pixels (the discrete maximum
+    principle), so it is finite and inside their range whatever their size.
+    """
+    h, w = 6, 8
+    rng = np.random.default_rng(5)
+    image = rng.uniform(-1.0, 1.0, size=(h, w, 3)) * np.array([1.7e308, 1e-300, 1.0])
+    image[0, :, 0] = 1.7e308
+    image[-1, :, 0] = -1.7e308
+    missing = np.zeros((h, w), bool)
+    missing[2:4, 3:6] = True
+    with np.errstate(all="raise"):
+        filled = harmonic_fill(image, missing)
+    assert np.isfinite(filled).all()
+    known = image[~missing]
+    assert (filled[missing] <= known.max(axis=0)).all()
+    assert (filled[missing] >= known.min(axis=0)).all()
+    # Scaling is linear: the same fill as the image scaled down by 2**1000 (exact in floats).
+    small = harmonic_fill(np.ldexp(image, -1000), missing)
+    np.testing.assert_allclose(np.ldexp(small[..., 0], 1000), filled[..., 0], rtol=1e-12)
+    np.testing.assert_array_equal(filled[~missing], image[~missing])

@@ -109,15 +109,34 @@ def harmonic_fill(image: np.ndarray, missing: np.ndarray) -> np.ndarray:
     cols = np.concatenate([ub, ua, np.arange(n)])
     data = np.concatenate([-np.ones(2 * ua.size), degree[miss].astype(np.float64)])
     system = sp.csc_matrix((data, (rows, cols)), shape=(n, n))
+    # Each channel scaled by a power of two (exact in floats) to |x| <= 1: the
+    # stencil sums of huge but finite values (a hostile manifest's layer
+    # ranges) would overflow, while the fill, a weighted mean of the known
+    # pixels, always lies within their range.
+    scale = _power_of_two_scale(flat[~miss])
+    known = np.ldexp(flat, -scale)
     # Right-hand side: the known neighbours' values, edge by edge.
     rhs = np.zeros((n, flat.shape[1]))
     edge_a = miss[a] & ~miss[b]
-    np.add.at(rhs, unknown[a[edge_a]], flat[b[edge_a]])
+    np.add.at(rhs, unknown[a[edge_a]], known[b[edge_a]])
     edge_b = miss[b] & ~miss[a]
-    np.add.at(rhs, unknown[b[edge_b]], flat[a[edge_b]])
+    np.add.at(rhs, unknown[b[edge_b]], known[a[edge_b]])
     solution = spla.splu(system).solve(rhs)
-    flat[miss] = solution
+    # Rounding must not carry the fill past the known range (nor, near the
+    # largest float, to infinity).
+    solution = np.clip(solution, known[~miss].min(axis=0), known[~miss].max(axis=0))
+    flat[miss] = np.ldexp(solution, scale)
     return out
+
+
+def _power_of_two_scale(values: np.ndarray) -> np.ndarray:
+    """Per column of ``values (k, c)``, the exponent ``e`` with ``max |x| <= 2**e`` (0 for zeros).
+
+    Returns ``(c,) int32``; non-finite values are left out of the maximum.
+    """
+    magnitude = np.where(np.isfinite(values), np.abs(values), 0.0).max(axis=0, initial=0.0)
+    _, exponent = np.frexp(magnitude)  # magnitude = m * 2**e, 0.5 <= m < 1
+    return exponent.astype(np.int32)
 
 
 def conceal_layer(image: np.ndarray, missing: np.ndarray, method: str) -> np.ndarray:

@@ -601,10 +601,15 @@ class ClientSession:
             return None
         if self.state is ClientState.CLOSING:
             return self._retransmit_at
-        times = [self._retransmit_at, self.deadline_at]
-        if self.state in (ClientState.MANIFEST, ClientState.STREAMING):
-            if self._resume_phase is None:
-                times += [self._next_report, self._last_heard + self.silence_timeout]
+        times = [self.deadline_at]
+        if self.state in (ClientState.MANIFEST, ClientState.STREAMING) and (
+            self._resume_phase is None
+        ):
+            # Nothing retransmits here: the request's (or echo's) retry time is
+            # stale, and handle_timer would never clear it (the loop would spin).
+            times += [self._next_report, self._last_heard + self.silence_timeout]
+        else:
+            times.append(self._retransmit_at)
         return min(times)
 
     def handle_timer(self, now: float) -> None:
@@ -658,7 +663,9 @@ class ClientSession:
                     self._send_echo()
                 self._arm(now)
             return
-        if now - self._last_heard >= self.silence_timeout:
+        # The same sum get_timer returns: now - heard >= timeout can be false
+        # at now == heard + timeout in floats, and the due timer would stay due.
+        if now >= self._last_heard + self.silence_timeout:
             self._start_resume(now)
             return
         if now >= self._next_report:
