@@ -2,8 +2,10 @@
 
 One entry point, :func:`render_mesh`, used for the checkerboard figures of
 ``sgi param`` (the paper's Fig. 3e-f), ``sgi render`` and the client's
-refinements.  No window, no display: ``PYOPENGL_PLATFORM`` is set to
-``osmesa`` before pyrender is imported.
+refinements; :func:`render_views` renders one scene from several directions
+and :func:`render_turntable` the frames of a turntable around the up axis.
+No window, no display: ``PYOPENGL_PLATFORM`` is set to ``osmesa`` before
+pyrender is imported.
 
 The camera looks at the model from a direction (:func:`view_direction` turns
 an azimuth and an elevation into one; :data:`DEFAULT_VIEW` is a three-quarter
@@ -148,7 +150,69 @@ def render_mesh(
         ``vertices`` (the same camera and lights for two meshes: frame both
         on one of them).
     """
+    (pixels,) = render_views(
+        vertices,
+        faces,
+        [view_direction],
+        size=size,
+        corner_uv=corner_uv,
+        texture=texture,
+        vertex_colors=vertex_colors,
+        extra=extra,
+        up=up,
+        frame=frame,
+    )
+    return pixels
+
+
+def render_views(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    directions,
+    size: tuple[int, int] = (800, 800),
+    corner_uv: np.ndarray | None = None,
+    texture: np.ndarray | None = None,
+    vertex_colors: np.ndarray | None = None,
+    extra: list[tuple[np.ndarray, np.ndarray, tuple]] | None = None,
+    up: tuple[float, float, float] = (0.0, 1.0, 0.0),
+    frame: np.ndarray | None = None,
+) -> list[np.ndarray]:
+    """One scene seen from several directions: a ``(height, width, 3) uint8`` picture each.
+
+    ``directions`` : (k, 3), each as :func:`render_mesh`'s ``view_direction``;
+    the other parameters as there.  The scene and the renderer are built
+    once; for each direction the camera is framed by :func:`fit_camera` and
+    the lights follow it, so picture i is what :func:`render_mesh` gives for
+    ``directions[i]``.
+    """
     pyrender = _pyrender()
+    scene = _scene(pyrender, vertices, faces, corner_uv, texture, vertex_colors, extra)
+    width, height = size
+    framed = np.asarray(vertices if frame is None else frame, float)
+    camera = scene.add(pyrender.PerspectiveCamera(yfov=YFOV, aspectRatio=width / height))
+    key = scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=2.6))
+    fill = scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=1.0))
+    renderer = pyrender.OffscreenRenderer(width, height)
+    pictures = []
+    try:
+        for direction in directions:
+            pose = fit_camera(
+                framed, np.asarray(direction, float), np.asarray(up, float), width / height
+            )
+            # Key light from above and to the side of the camera, fill from the camera.
+            x, y, z = pose[:3, 0], pose[:3, 1], pose[:3, 2]
+            scene.set_pose(camera, pose)
+            scene.set_pose(key, _look_at(z + 0.8 * y - 0.6 * x, np.zeros(3), y))
+            scene.set_pose(fill, pose)
+            color, _ = renderer.render(scene)
+            pictures.append(np.array(color[..., :3], np.uint8))
+    finally:
+        renderer.delete()
+    return pictures
+
+
+def _scene(pyrender, vertices, faces, corner_uv, texture, vertex_colors, extra):
+    """The pyrender scene of the mesh (and ``extra``) on white, with ambient light only."""
     import trimesh
 
     V = np.asarray(vertices, float)
@@ -184,24 +248,69 @@ def render_mesh(
                 trimesh.Trimesh(ev, ef, process=False), material=material, smooth=False
             )
         )
+    return scene
 
-    width, height = size
-    framed = V if frame is None else np.asarray(frame, float)
-    pose = fit_camera(
-        framed, np.asarray(view_direction, float), np.asarray(up, float), width / height
-    )
-    scene.add(pyrender.PerspectiveCamera(yfov=YFOV, aspectRatio=width / height), pose=pose)
-    # Key light from above and to the side of the camera, fill from the camera.
-    x, y, z = pose[:3, 0], pose[:3, 1], pose[:3, 2]
-    key = _look_at(z + 0.8 * y - 0.6 * x, np.zeros(3), y)
-    scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=2.6), pose=key)
-    scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=1.0), pose=pose)
-    renderer = pyrender.OffscreenRenderer(width, height)
+
+def turntable_azimuths(count: int, start: float = DEFAULT_VIEW[0]) -> np.ndarray:
+    """``(count,) float64`` degrees: ``start + 360 k / count`` for k = 0..count-1."""
+    return start + 360.0 * np.arange(count) / count
+
+
+def turntable_frame(
+    vertices: np.ndarray, count: int, up: tuple[float, float, float] = (0.0, 1.0, 0.0)
+) -> np.ndarray:
+    """``(count h, 3) float64``: what a turntable's camera frames, the same from each of its views.
+
+    The model's convex hull (its h vertices; all of ``vertices`` (n, 3) if it
+    has none) turned about the axis along ``up`` through the centre of the
+    bounding box by 360 k / count degrees, for every k.  The set is the same
+    after a turn of one step, so framed on it (:func:`fit_camera`) the camera
+    keeps its distance and aim as it goes round and the model turns in place
+    without zooming; and since a frustum is convex, the hull's vertices in
+    it put the whole model in it in every view, the widest view filling
+    :data:`FILL` of the frame.
+    """
+    from scipy.spatial import ConvexHull, QhullError
+
+    V = np.asarray(vertices, float)
     try:
-        color, _ = renderer.render(scene)
-    finally:
-        renderer.delete()
-    return np.asarray(color[..., :3], np.uint8)
+        V = V[ConvexHull(V).vertices]
+    except (QhullError, ValueError):
+        pass  # flat or too few points: frame them all
+    axis = np.asarray(up, float) / np.linalg.norm(up)
+    centre = (V.min(axis=0) + V.max(axis=0)) / 2
+    local = V - centre
+    along = np.outer(local @ axis, axis)
+    across = local - along
+    turned = []
+    for angle in 2 * np.pi * np.arange(count) / count:
+        # Rodrigues' rotation about the axis: the part along it stays.
+        turned.append(
+            centre + along + np.cos(angle) * across + np.sin(angle) * np.cross(axis, across)
+        )
+    return np.concatenate(turned)
+
+
+def render_turntable(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    count: int,
+    size: tuple[int, int] = (800, 800),
+    start: float = DEFAULT_VIEW[0],
+    elevation: float = DEFAULT_VIEW[1],
+) -> list[np.ndarray]:
+    """``count`` pictures ``(height, width, 3) uint8`` of the model turning about the y axis (up).
+
+    Picture k looks from azimuth ``start + 360 k / count`` and ``elevation``
+    (degrees, as :func:`view_direction`), framed on :func:`turntable_frame`:
+    it is ``render_mesh(vertices, faces, size, view_direction=view_direction(
+    azimuth_k, elevation), frame=turntable_frame(vertices, count))``.
+    """
+    if count < 1:
+        raise ValueError(f"a turntable has at least 1 frame, not {count}")
+    directions = [view_direction(a, elevation) for a in turntable_azimuths(count, start)]
+    frame = turntable_frame(vertices, count)
+    return render_views(vertices, faces, directions, size=size, frame=frame)
 
 
 def _look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:

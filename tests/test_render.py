@@ -6,7 +6,17 @@ import numpy as np
 import pytest
 import trimesh
 
-from sgi.render import DEFAULT_VIEW, FILL, fit_camera, parse_view, render_mesh, view_direction
+from sgi.render import (
+    DEFAULT_VIEW,
+    FILL,
+    fit_camera,
+    parse_view,
+    render_mesh,
+    render_turntable,
+    turntable_azimuths,
+    turntable_frame,
+    view_direction,
+)
 
 
 def silhouette(pixels: np.ndarray) -> tuple[int, int, int, int]:
@@ -83,3 +93,126 @@ def test_sgi_render_takes_a_view_and_refuses_a_bad_one(tmp_path):
     with pytest.raises(SystemExit) as exit_:
         main(["render", "--view", "0,100", "-o", str(tmp_path / "no.png")])
     assert exit_.value.code == 2 and not (tmp_path / "no.png").exists()
+
+
+def drawn(pixels: np.ndarray) -> np.ndarray:
+    """``(h, w) bool``: the pixels that are not background white."""
+    return (pixels < 250).any(axis=2)
+
+
+def turned_about_y(V: np.ndarray, degrees: float, centre: np.ndarray) -> np.ndarray:
+    """``V`` turned about the y axis through ``centre``, the way a camera's azimuth goes back."""
+    a = np.radians(degrees)
+    rotation = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    return (V - centre) @ rotation.T + centre
+
+
+def test_turntable_azimuths_go_once_round_from_the_start():
+    assert np.allclose(turntable_azimuths(4, 30.0), [30, 120, 210, 300])
+    assert np.allclose(np.diff(turntable_azimuths(36, -10.0)), 10.0)
+
+
+def test_turntable_frame_k_is_the_view_from_start_plus_360k_over_n_and_the_model_turned_back(
+    load_shared,
+):
+    spot = load_shared("spot")
+    V, F = spot.vertices, spot.faces
+    n, start, elevation, size = 4, 30.0, 20.0, (96, 72)
+    frames = render_turntable(V, F, n, size, start, elevation)
+    assert len(frames) == n and all(f.shape == (72, 96, 3) for f in frames)
+    frame = turntable_frame(V, n)
+    centre = (V.min(axis=0) + V.max(axis=0)) / 2
+    for k, picture in enumerate(frames):
+        azimuth = start + 360.0 * k / n
+        # Exactly the render from that azimuth, on the turntable's framing.
+        alone = render_mesh(
+            V, F, size=size, view_direction=view_direction(azimuth, elevation), frame=frame
+        )
+        assert np.array_equal(picture, alone)
+        # And, as a camera turned by t sees what the start's camera sees of the model
+        # turned by -t: the start's view of the turned model (the framing is the same
+        # set of points after a turn of whole steps).
+        turned = turned_about_y(V, 360.0 * k / n, centre)
+        back = render_mesh(
+            turned, F, size=size, view_direction=view_direction(start, elevation), frame=frame
+        )
+        a, b = drawn(picture), drawn(back)
+        assert (a & b).sum() / (a | b).sum() > 0.99
+        # The frames differ from each other: they are not one view n times.
+        if k:
+            other = drawn(frames[0])
+            assert (a & other).sum() / (a | other).sum() < 0.95
+
+
+def test_a_turntable_keeps_its_camera_and_fits_the_model_in_every_view(load_shared):
+    spot = load_shared("spot")
+    V = spot.unit_vertices
+    n, aspect = 12, 4 / 3
+    frame = turntable_frame(V, n)
+    up = np.array([0.0, 1.0, 0.0])
+    poses = [fit_camera(frame, view_direction(a, 20.0), up, aspect) for a in turntable_azimuths(n)]
+    centre = (V.min(axis=0) + V.max(axis=0)) / 2
+    # The camera goes round the up axis at one height and one distance: no zoom.
+    radii = [np.linalg.norm((p[:3, 3] - centre)[[0, 2]]) for p in poses]
+    heights = [p[1, 3] for p in poses]
+    assert np.ptp(radii) < 1e-9 * max(radii) and np.ptp(heights) < 1e-9
+    widest = 0.0
+    for pose in poses:
+        local = (V - pose[:3, 3]) @ pose[:3, :3]
+        depth = -local[:, 2]
+        tan_y = np.tan(np.pi / 12)
+        reach = max(
+            (np.abs(local[:, 0]) / depth).max() / (tan_y * aspect),
+            (np.abs(local[:, 1]) / depth).max() / tan_y,
+        )
+        assert reach <= FILL + 1e-9  # every vertex in the frame, in every view
+        widest = max(widest, reach)
+    assert widest > 0.8 * FILL  # and the model is not lost in it
+
+
+def test_sgi_render_turntable_writes_frames_in_order_and_the_animation(tmp_path, capsys):
+    from PIL import Image
+
+    from sgi.codec.png import decode_png
+    from sgi.tools.cli import main
+
+    out = tmp_path / "spin.png"
+    assert main(["render", "--turntable", "3", "--size", "48", "40", "--json", "-o", str(out)]) == 0
+    import json
+
+    result = json.loads(capsys.readouterr().out)
+    assert result["animation"] == str(out)
+    assert result["frames"] == [str(tmp_path / f"spin-0{k}.png") for k in range(3)]
+    from sgi.codec.mesh import DEFAULT_MESH, load_mesh
+
+    spot = load_mesh(DEFAULT_MESH)
+    expected = render_turntable(spot.vertices, spot.faces, 3, (48, 40), *DEFAULT_VIEW)
+    for path, picture in zip(result["frames"], expected, strict=True):
+        pixels, _ = decode_png(open(path, "rb").read())
+        assert np.array_equal(pixels, picture)
+    with Image.open(out) as animation:
+        assert animation.n_frames == 3
+        for k in range(3):
+            animation.seek(k)
+            assert np.array_equal(np.asarray(animation.convert("RGB")), expected[k])
+    for bad in (["--turntable", "0"], ["--turntable", "361"], ["--turntable", "3", "-o", "-"]):
+        argv = ["render", "--size", "32", "32", *bad]
+        if "-o" not in bad:
+            argv += ["-o", str(tmp_path / "no.png")]
+        assert main(argv) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "spin-00.png",
+        "spin-01.png",
+        "spin-02.png",
+        "spin.png",
+    ]
+
+
+def test_sgi_render_o_dash_writes_the_png_to_stdout(tmp_path, capsysbinary):
+    from sgi.tools.cli import main
+
+    assert main(["render", "--size", "40", "32", "-o", str(tmp_path / "a.png")]) == 0
+    capsysbinary.readouterr()
+    assert main(["render", "--size", "40", "32", "-o", "-"]) == 0
+    assert capsysbinary.readouterr().out == (tmp_path / "a.png").read_bytes()
+    assert list(tmp_path.iterdir()) == [tmp_path / "a.png"]

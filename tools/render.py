@@ -1,7 +1,15 @@
-"""``sgi render MESH_OR_SGI -o OUT.png``: an offscreen picture of a mesh or a decoded model."""
+"""``sgi render MESH_OR_SGI -o OUT.png``: an offscreen picture of a mesh or a decoded model.
+
+With ``--turntable N``, N pictures of the model turning once about its up
+axis (:func:`sgi.render.render_turntable`), written as ``OUT-00.png`` ... and
+as one animation, ``OUT.png`` itself (an animated PNG, whose first frame is
+what a viewer without APNG shows) or ``OUT.gif``.  With ``-o -`` the one
+picture goes to stdout.
+"""
 
 from __future__ import annotations
 
+import io
 import sys
 from pathlib import Path
 
@@ -16,6 +24,11 @@ from sgi.tools.arguments import add_mesh_arguments
 from sgi.tools.decode import decode_file, output_mesh
 from sgi.tools.encode import check_output_file
 
+#: Most frames ``--turntable`` takes (one a degree).
+MAX_TURNTABLE_FRAMES = 360
+#: Seconds one turn of a turntable's animation takes.
+TURNTABLE_SECONDS = 6.0
+
 
 def register(sub) -> None:
     p = sub.add_parser(
@@ -27,7 +40,14 @@ def register(sub) -> None:
         ),
     )
     add_mesh_arguments(p)
-    p.add_argument("-o", "--output", required=True, metavar="OUT.png", help="PNG to write")
+    p.add_argument(
+        "-o",
+        "--output",
+        required=True,
+        metavar="OUT.png",
+        help="PNG to write, or - for stdout; with --turntable the animation (OUT.png an "
+        "animated PNG, or OUT.gif) and its frames beside it, OUT-00.png ...",
+    )
     p.add_argument(
         "--size",
         type=int,
@@ -47,6 +67,14 @@ def register(sub) -> None:
         f"(Spot's face), 90 its +x side (default {DEFAULT_VIEW[0]:g},{DEFAULT_VIEW[1]:g}: "
         "a three-quarter front view)",
     )
+    p.add_argument(
+        "--turntable",
+        type=int,
+        metavar="N",
+        help=f"N frames (1..{MAX_TURNTABLE_FRAMES}) of one turn about the up axis from the "
+        "--view azimuth at its elevation, framed alike (the model turns in place), "
+        f"{TURNTABLE_SECONDS:g} s a turn in the animation",
+    )
     p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
     p.set_defaults(func=run)
 
@@ -59,8 +87,66 @@ def is_sgi_file(path: str) -> bool:
         return False
 
 
+def turntable_names(out: Path, count: int) -> list[Path]:
+    """The frames' files beside ``out``: ``STEM-00.png`` ... (at least two digits)."""
+    digits = max(2, len(str(count - 1)))
+    return [out.with_name(f"{out.stem}-{k:0{digits}d}.png") for k in range(count)]
+
+
+def animation_bytes(frames, suffix: str) -> bytes:
+    """``frames`` (each ``(h, w, 3) uint8``) as one looping animation, APNG or GIF by ``suffix``."""
+    from PIL import Image
+
+    images = [Image.fromarray(frame) for frame in frames]
+    buffer = io.BytesIO()
+    images[0].save(
+        buffer,
+        format="GIF" if suffix == ".gif" else "PNG",
+        save_all=True,
+        append_images=images[1:],
+        duration=max(20, round(1000 * TURNTABLE_SECONDS / len(images))),
+        loop=0,
+    )
+    return buffer.getvalue()
+
+
+def write_turntable(frames, out: Path) -> dict:
+    """Write the frames beside ``out`` and their animation as ``out``; the files' names.
+
+    ``{"animation": str, "frames": [str, ...]}`` in turntable order.  All or
+    nothing: if a write fails, the files already written are removed.
+    """
+    files = [
+        (path, encode_png(frame))
+        for path, frame in zip(turntable_names(out, len(frames)), frames, strict=True)
+    ]
+    files.append((out, animation_bytes(frames, out.suffix.lower())))
+    written = []
+    try:
+        for path, data in files:
+            write_atomic(path, data)
+            written.append(path)
+    except BaseException:
+        for path in written:
+            path.unlink(missing_ok=True)
+        raise
+    return {"animation": str(out), "frames": [str(path) for path, _ in files[:-1]]}
+
+
 def run(args):
-    out = check_output_file(args.output, ".png")
+    to_stdout = args.output == "-"
+    if to_stdout and (args.json or args.turntable is not None):
+        raise SGIError("-o - writes the one PNG to stdout: not with --json or --turntable")
+    if args.turntable is not None:
+        if not 1 <= args.turntable <= MAX_TURNTABLE_FRAMES:
+            raise SGIError(
+                f"--turntable must be 1..{MAX_TURNTABLE_FRAMES} frames, not {args.turntable}"
+            )
+        if Path(args.output).suffix.lower() not in (".png", ".gif"):
+            raise SGIError(f"{args.output}: a turntable is written as a .png or .gif animation")
+        out = check_output_file(args.output)
+    elif not to_stdout:
+        out = check_output_file(args.output, ".png")
     w, h = args.size
     if not (16 <= w <= 4096 and 16 <= h <= 4096):
         raise SGIError(f"--size must be 16..4096 pixels a side, not {w} x {h}")
@@ -73,14 +159,28 @@ def run(args):
             raise SGIError("--upto-layer and --grid apply to .sgi files only")
         mesh = load_mesh(args.mesh, repair_mesh=args.repair)
         V, F, kind = mesh.vertices, mesh.faces, "mesh"
-    from sgi.render import render_mesh, view_direction
+    from sgi.render import render_mesh, render_turntable, view_direction
 
     try:
-        pixels = render_mesh(V, F, size=(w, h), view_direction=view_direction(*args.view))
+        if args.turntable is not None:
+            frames = render_turntable(V, F, args.turntable, (w, h), *args.view)
+        else:
+            pixels = render_mesh(V, F, size=(w, h), view_direction=view_direction(*args.view))
     except ImportError as exc:
         raise SGIError(f"offscreen rendering is not available: {exc}") from None
-    write_atomic(out, encode_png(pixels))
+    if to_stdout:
+        sys.stdout.buffer.write(encode_png(pixels))
+        sys.stdout.flush()
+        print(f"-: {w} x {h} render of {args.mesh} on stdout", file=sys.stderr)
+        return None
     result = {"input": args.mesh, "kind": kind, "output": str(out), "size": [w, h]}
+    if args.turntable is not None:
+        result |= {"view": list(args.view), **write_turntable(frames, out)}
+        shown = f"{out}: {args.turntable}-frame turntable of {args.mesh}, {w} x {h}, frames "
+        shown += f"{result['frames'][0]} ... {Path(result['frames'][-1]).name}"
+    else:
+        write_atomic(out, encode_png(pixels))
+        shown = f"{out}: {w} x {h} render of {args.mesh}"
     if not args.json:
-        print(f"{out}: {w} x {h} render of {args.mesh}", file=sys.stderr)
+        print(shown, file=sys.stderr)
     return result
