@@ -10,6 +10,7 @@ import trimesh
 from sgi.codec.metrics import (
     DH_FORMS,
     closest_points_on_triangles,
+    corresponding_normal_rms,
     laplacian_coordinates,
     mean_curvature_error,
     nearest_faces,
@@ -298,6 +299,46 @@ def test_a_zero_area_nearest_face_counts_a_right_angle():
     from sgi.codec.metrics import _angles
 
     assert np.allclose(_angles(np.array([[0.0, 0, 1]]), np.zeros((1, 3))), np.pi / 2)
+
+
+def test_corresponding_faces_give_the_tilt_and_the_sampled_measure_in_the_limit():
+    # The square tilted by theta about x: every face pair differs by theta exactly.
+    V = np.array([[0.0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]])
+    F = np.array([[0, 1, 2], [0, 2, 3]])
+    theta = 0.1
+    tilt = np.array(
+        [[1, 0, 0], [0, np.cos(theta), -np.sin(theta)], [0, np.sin(theta), np.cos(theta)]]
+    )
+    assert corresponding_normal_rms(V, V @ tilt.T, F) == pytest.approx(theta, rel=1e-12)
+    assert corresponding_normal_rms(V, V, F) == 0.0
+    # Face (0, 2, 3) folded over the diagonal: turned by pi, its area 1/2 -> 1.  Each
+    # side weights by its own areas: (pi^2 / 2 + pi^2 * 2 / 3) / 2 = 7 pi^2 / 12.
+    W = V.copy()
+    W[3] = [1.0, -1.0, 0.0]
+    assert corresponding_normal_rms(V, W, F) == pytest.approx(np.pi * np.sqrt(7 / 12), rel=1e-12)
+    # A flat grid and a gentle bump of it: a sample's closest point lies over it, on
+    # its own face or next to it, where the flat side's normal is the same; the
+    # sampled measure (40,000 samples a side) is this within its sampling error.
+    # (Over a curved reference it is not: a sample near an edge snaps to the
+    # neighbouring face and adds its dihedral angle, see bench.objective.)
+    n = 25
+    x, y = (a.ravel() for a in np.meshgrid(np.linspace(0, 1, n), np.linspace(0, 1, n)))
+    flat = np.column_stack([x, y, np.zeros_like(x)])
+    k = np.arange(n - 1)
+    corner = (k[:, None] * n + k[None, :]).ravel()
+    G = np.concatenate(
+        [
+            np.column_stack([corner, corner + 1, corner + n + 1]),
+            np.column_stack([corner, corner + n + 1, corner + n]),
+        ]
+    )
+    bump = flat + np.column_stack([0 * x, 0 * y, 0.01 * np.sin(2 * np.pi * x) * np.cos(np.pi * y)])
+    exact = corresponding_normal_rms(flat, bump, G)
+    sampled = surface_distance(flat, G, bump, G, np.random.default_rng(0), 40000)["normal_rms"]
+    assert exact > 0.02
+    assert sampled == pytest.approx(exact, rel=0.02)
+    with pytest.raises(ValueError, match="shapes differ"):
+        corresponding_normal_rms(V, V[:3], F)
 
 
 # --------------------------------------------------------------------------- #

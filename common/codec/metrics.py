@@ -364,6 +364,38 @@ def _angles(n1: np.ndarray, n2: np.ndarray) -> np.ndarray:
     return np.where(zero, np.pi / 2, angle)
 
 
+def corresponding_normal_rms(reference: np.ndarray, other: np.ndarray, faces: np.ndarray) -> float:
+    """RMS angle in radians between the normals of corresponding faces: the normal
+    measure of two meshes on the same ``faces``, without any closest-point search.
+
+    ``reference, other : (n, 3) float64`` in the same units, ``faces : (m, 3)
+    int64`` shared.  Face ``f`` of one mesh is compared with face ``f`` of the
+    other (:func:`face_normals`, the angle by :func:`_angles`: a zero-area face
+    counts pi/2), each side weighted by its own face areas, the mean of the two
+    sides' mean squares as in :func:`surface_distance`:
+    ``sqrt((sum_f A_f theta_f^2 / sum A + sum_f A'_f theta_f^2 / sum A') / 2)``.
+    It is the limit of ``surface_distance(...)["normal_rms"]`` when the closest
+    point of every sample lies on its own face, i.e. when the two surfaces are
+    near each other compared to their faces' size; O(m), where the sampled
+    measure costs a KD-tree search per sample (the split search's candidates,
+    ``python -m bench.objective``).
+    """
+    V = np.asarray(reference, dtype=np.float64)
+    W = np.asarray(other, dtype=np.float64)
+    F = np.asarray(faces, dtype=np.int64)
+    if V.shape != W.shape:
+        raise ValueError(f"shapes differ: {V.shape} vs {W.shape}")
+    angles = _angles(face_normals(V, F), face_normals(W, F)) ** 2
+    sides = []
+    for X in (V, W):
+        area = 0.5 * np.linalg.norm(
+            np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]]), axis=1
+        )
+        total = area.sum()
+        sides.append(float(area @ angles / total) if total > 0 else float(np.pi**2 / 4))
+    return float(np.sqrt(0.5 * (sides[0] + sides[1])))
+
+
 def normal_db(normal_rms: float) -> float:
     """``20 log10(pi / normal_rms)`` in dB, ``normal_rms`` in radians: 0 dB is every
     normal reversed, +6 dB each halving of the angle (inf when exact)."""
