@@ -22,6 +22,21 @@ What it is set up to show (measured on Spot):
   2026-12-21, seeds 1-8: seed 1 lost none, seeds 4, 7 and 8 gave 1-2 refinements
   because a lost packet of layer 2 waited for the repair round).
 
+A cold first run need not solve Spot's eigenpairs (7 s on an idle 2-core
+machine, 75-100 s on a loaded one): the package ships Spot encoded as the
+demo's server would encode it (``sgi/data/spot.sgi``) with a fingerprint
+beside it (``spot.sgi.json``: the mesh's hash, the server's encode options
+and cache version, the format version the encoder writes, the package
+version).  The demo serves that file only when the fingerprint equals what the
+server would use now (:func:`shipped_model`); otherwise it says why in one
+line and the server encodes as before.  A test compares the shipped file with
+a fresh encode, byte for byte; ``python -m sgi.tools.studies.demo --refresh``
+(or ``scripts/refresh_demo_model.sh``) rewrites both.
+
+With ``--turntable N`` the final refinement's mesh is also rendered turning
+once about its up axis (``turntable-00.png`` ... and the animated
+``turntable.png``, as ``sgi render --turntable``).
+
 Its children are its own: SIGINT or SIGTERM stops every process it started
 (the server's encode child with it), and a run first removes what an earlier
 run left in --out.
@@ -29,7 +44,9 @@ run left in --out.
 
 from __future__ import annotations
 
+import argparse
 import contextlib
+import hashlib
 import json
 import signal
 import socket
@@ -61,6 +78,12 @@ DEMO_DATAGRAM = 400
 CAPTION_FONT_SIZE = 18
 #: Seconds a child gets for each of SIGINT and SIGTERM when the demo is stopped.
 STOP_GRACE_ON_SIGNAL = 2.0
+#: The bundled mesh encoded as the demo's server encodes it, shipped as package data.
+SHIPPED_MODEL = DEFAULT_MESH.with_suffix(".sgi")
+#: What :data:`SHIPPED_MODEL` was encoded from and with (:func:`encode_fingerprint`).
+SHIPPED_FINGERPRINT = DEFAULT_MESH.with_name(DEFAULT_MESH.stem + ".sgi.json")
+#: Most turntable frames ``--turntable`` takes.
+MAX_TURNTABLE_FRAMES = 360
 #: What a run of the demo writes in --out, removed before the next run writes.
 RUN_FILES = (
     "refine-*.png",
@@ -71,6 +94,7 @@ RUN_FILES = (
     "summary.json",
     "netem.json",
     "contact.png",
+    "turntable*.png",
     "logs/*.log",
     "logs/*.stdout",
 )
@@ -143,8 +167,105 @@ def register(sub) -> None:
         help="keep the preview up this long after the stream, or until a page has shown the "
         "final frame (default 5s)",
     )
+    p.add_argument(
+        "--turntable",
+        type=int,
+        metavar="N",
+        help="also render the final refinement turning once about its up axis: N frames "
+        "(turntable-00.png ...) and their animation (turntable.png, an animated PNG)",
+    )
+    p.add_argument(
+        "--no-shipped",
+        action="store_true",
+        help="encode the bundled Spot as the server does even when the shipped spot.sgi "
+        "matches (a cold run as without it)",
+    )
     p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
     p.set_defaults(func=run)
+
+
+def server_encode_arguments(bpp: float, split, search_split: bool) -> list[str]:
+    """The demo's ``sgi-server`` arguments that set how it encodes a mesh."""
+    argv = ["--bpp", str(bpp)]
+    if not search_split:
+        argv += ["--split", *(repr(float(x)) for x in split)]
+    return argv
+
+
+def encode_fingerprint(mesh: Path, server_arguments: list[str]) -> dict:
+    """What an encode of ``mesh`` by ``sgi-server`` with ``server_arguments`` depends on.
+
+    The mesh file's SHA-256, the ``sgi encode`` options the server derives
+    from those arguments and its encode-cache version (the server's own
+    functions, so a change there shows here), the .sgi format version the
+    encoder writes for a grid-only model, and the package version.
+    """
+    from sgi import __version__
+    from sgi.codec.container import COMPACT_VERSION
+    from sgi.server import cli as server_cli
+
+    parsed = server_cli.build_parser().parse_args(["--models", ".", *server_arguments])
+    return {
+        "mesh_sha256": hashlib.sha256(mesh.read_bytes()).hexdigest(),
+        "encode_options": server_cli._encode_options(parsed),
+        "cache_version": server_cli.CACHE_VERSION,
+        "format_version": COMPACT_VERSION,
+        "sgi_version": __version__,
+    }
+
+
+def shipped_model(mesh: Path, server_arguments: list[str]) -> tuple[Path | None, str]:
+    """The shipped .sgi of ``mesh`` if it is what the server would encode now, and why not.
+
+    ``(path, "")`` when :data:`SHIPPED_FINGERPRINT` equals
+    :func:`encode_fingerprint` of ``mesh`` and the file's hash is the one
+    recorded; ``(None, reason)`` otherwise, the reason one line (empty for a
+    mesh other than the bundled one: nothing is shipped for it).
+    """
+    if not mesh.is_file() or not DEFAULT_MESH.is_file():
+        return None, ""
+    if mesh.read_bytes() != DEFAULT_MESH.read_bytes():
+        return None, ""
+    try:
+        recorded = json.loads(SHIPPED_FINGERPRINT.read_text())
+        data = SHIPPED_MODEL.read_bytes()
+    except (OSError, ValueError) as exc:
+        return None, f"no usable shipped {SHIPPED_MODEL.name} ({exc})"
+    now = encode_fingerprint(mesh, server_arguments)
+    differ = [key for key in now if recorded.get(key) != now[key]]
+    if differ:
+        key = differ[0]
+        return None, (
+            f"the shipped {SHIPPED_MODEL.name} is stale: its {key} is {recorded.get(key)!r}, "
+            f"the server's now {now[key]!r}"
+        )
+    if hashlib.sha256(data).hexdigest() != recorded.get("sgi_sha256"):
+        return None, f"the shipped {SHIPPED_MODEL.name} does not match its recorded SHA-256"
+    return SHIPPED_MODEL, ""
+
+
+def refresh_shipped_model() -> dict:
+    """Encode the bundled mesh as the demo's server would; rewrite the shipped .sgi and fingerprint.
+
+    The encode runs in this process, as ``sgi encode`` with the server's
+    options (it reuses the eigenpair cache).  Returns the new fingerprint.
+    """
+    import tempfile
+
+    from sgi.tools.cli import main as sgi_main
+
+    arguments = server_encode_arguments(DEMO_BPP, DEMO_SPLIT, search_split=False)
+    fingerprint = encode_fingerprint(DEFAULT_MESH, arguments)
+    with tempfile.TemporaryDirectory() as scratch:
+        encoded = Path(scratch) / SHIPPED_MODEL.name
+        argv = ["encode", str(DEFAULT_MESH), "-o", str(encoded), *fingerprint["encode_options"]]
+        if sgi_main(argv) != 0:
+            raise SGIError(f"sgi {' '.join(argv)} failed")
+        data = encoded.read_bytes()
+    fingerprint["sgi_sha256"] = hashlib.sha256(data).hexdigest()
+    write_atomic(SHIPPED_MODEL, data)
+    write_atomic(SHIPPED_FINGERPRINT, (json.dumps(fingerprint, indent=1) + "\n").encode())
+    return fingerprint
 
 
 def _free_preview_port(port: int) -> int:
@@ -188,6 +309,10 @@ def run(args):
             f"--split needs 3 shares >= 0 adding up to 1, the first > 0; got "
             f"{' '.join(f'{x:g}' for x in args.split)}"
         )
+    if args.turntable is not None and not 1 <= args.turntable <= MAX_TURNTABLE_FRAMES:
+        raise SGIError(
+            f"--turntable must be 1..{MAX_TURNTABLE_FRAMES} frames, not {args.turntable}"
+        )
     deadline = parse_duration(args.deadline)
     linger = parse_duration(args.preview_linger)
     parse_rate(args.rate)  # the server would refuse it only after its encode
@@ -219,21 +344,31 @@ def _run(args, mesh, out, logs, models, port, deadline, linger):
 
     shutil.rmtree(models, ignore_errors=True)
     models.mkdir()
-    shutil.copy(mesh, models / mesh.name)
+    encode_arguments = server_encode_arguments(args.bpp, args.split, args.search_split)
+    shipped, why_not = (None, "") if args.no_shipped else shipped_model(mesh, encode_arguments)
+    if shipped is not None:
+        # The file's stem is the model's name: the client asks for the mesh's.
+        shutil.copy(shipped, models / f"{mesh.stem}.sgi")
+        served = (
+            f"the shipped {shipped.name} (encoded as the server would encode {mesh.name} now, "
+            f"at {args.bpp:g} bpp: no eigen-solve)"
+        )
+    else:
+        shutil.copy(mesh, models / mesh.name)
+        if why_not:
+            print(f"demo: {why_not}; the server encodes {mesh.name}", file=sys.stderr)
+        served = f"{mesh.name} (encodes it first, at {args.bpp:g} bpp)"
     services: list[launch.Service] = []
     grace = None
     try:
         print(
-            f"demo: starting sgi-server on {mesh.name} (encodes it first, at {args.bpp:g} bpp "
-            f"in FEC blocks of {DEMO_BLOCK_PACKETS} packets, so its layers arrive and refine "
-            "the model one by one)",
+            f"demo: starting sgi-server on {served}, in FEC blocks of {DEMO_BLOCK_PACKETS} "
+            "packets, so its layers arrive and refine the model one by one",
             file=sys.stderr,
         )
         server_argv = launch.python_module("sgi.server.cli") + ["--models", str(models)]
-        server_argv += ["--port", "0", "--rate", args.rate, "--bpp", str(args.bpp)]
+        server_argv += ["--port", "0", "--rate", args.rate, *encode_arguments]
         server_argv += ["--block-packets", str(DEMO_BLOCK_PACKETS)]
-        if not args.search_split:
-            server_argv += ["--split", *(repr(float(x)) for x in args.split)]
         server = launch.Service("server", server_argv, logs, launch.SERVER_START_TIMEOUT)
         services.append(server)
         netem_argv = launch.python_module("sgi.netem.cli") + ["--listen", "127.0.0.1:0"]
@@ -281,12 +416,17 @@ def _run(args, mesh, out, logs, models, port, deadline, linger):
         )
         record["bytes"] = _bytes_received(record, datagram)
     contact = write_contact_sheet(out, records)
+    turntable = None
+    if args.turntable is not None and records and records[-1].get("ply"):
+        turntable = write_final_turntable(out, out / records[-1]["ply"], args.turntable)
     if not args.json:
-        _print_summary(summary, records, final, out, contact, args)
+        _print_summary(summary, records, final, out, contact, args, turntable)
     return {
         "out": str(out.resolve()),
         "renders": renders,
         "contact_sheet": contact,
+        "turntable": turntable,
+        "shipped_model": shipped is not None,
         "preview": None if port is None else f"http://127.0.0.1:{port}/",
         "refinements": [
             {
@@ -302,6 +442,30 @@ def _run(args, mesh, out, logs, models, port, deadline, linger):
         ],
         "summary": summary,
         "netem": final,
+    }
+
+
+def write_final_turntable(out: Path, mesh_file: Path, count: int) -> dict:
+    """The final refinement's mesh turning: ``turntable-NN.png`` and ``turntable.png``.
+
+    As ``sgi render --turntable`` (the client's picture size and default
+    view); ``{"animation": name, "frames": [name, ...]}``, names in ``out``.
+    """
+    from PIL import Image
+
+    from sgi.codec.mesh import read_mesh_arrays
+    from sgi.render import DEFAULT_VIEW, render_turntable
+    from sgi.tools.render import write_turntable
+
+    vertices, faces = read_mesh_arrays(mesh_file)
+    size = (640, 480)
+    with contextlib.suppress(OSError), Image.open(mesh_file.with_suffix(".png")) as shot:
+        size = shot.size
+    frames = render_turntable(vertices, faces, count, size, *DEFAULT_VIEW)
+    written = write_turntable(frames, out / "turntable.png")
+    return {
+        "animation": Path(written["animation"]).name,
+        "frames": [Path(f).name for f in written["frames"]],
     }
 
 
@@ -381,7 +545,7 @@ def _last_error(log: Path) -> str:
     return f"see {log}"
 
 
-def _print_summary(summary, records, netem, out, contact, args) -> None:
+def _print_summary(summary, records, netem, out, contact, args, turntable=None) -> None:
     down = netem.get("to_client", {})
     sent = summary["packets_received"] + summary["packets_lost"]
     _say(
@@ -408,9 +572,10 @@ def _print_summary(summary, records, netem, out, contact, args) -> None:
             f"  {r['png']}",
             args,
         )
+    spin = f"{turntable['animation']} ({len(turntable['frames'])} frames), " if turntable else ""
     _say(
-        f"  files     {out.resolve()}: {contact or 'no contact sheet'}, refine-NN.png/.ply/.glb, "
-        "progress.jsonl, summary.json, netem.json, logs/",
+        f"  files     {out.resolve()}: {contact or 'no contact sheet'}, {spin}"
+        "refine-NN.png/.ply/.glb, progress.jsonl, summary.json, netem.json, logs/",
         args,
     )
 
@@ -470,3 +635,42 @@ def write_contact_sheet(out: Path, records: list[dict]) -> str | None:
 
     write_atomic(out / "contact.png", encode_png(np.asarray(sheet)))
     return "contact.png"
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m sgi.tools.studies.demo --refresh``: rewrite the shipped model and fingerprint."""
+    parser = argparse.ArgumentParser(
+        prog="python -m sgi.tools.studies.demo",
+        description=f"Maintenance of the demo's shipped {SHIPPED_MODEL.name}.",
+    )
+    parser.add_argument(
+        "--refresh",
+        action="store_true",
+        help=f"encode {DEFAULT_MESH.name} as the demo's server would and rewrite "
+        f"{SHIPPED_MODEL} and {SHIPPED_FINGERPRINT.name}",
+    )
+    parser.add_argument(
+        "--check",
+        action="store_true",
+        help="say whether the shipped model matches what the server would use now (exit 1 if not)",
+    )
+    args = parser.parse_args(argv)
+    if args.refresh:
+        try:
+            fingerprint = refresh_shipped_model()
+        except SGIError as exc:
+            print(f"demo --refresh: error: {exc}", file=sys.stderr)
+            return 2
+        print(json.dumps(fingerprint, indent=1))
+        return 0
+    if args.check:
+        arguments = server_encode_arguments(DEMO_BPP, DEMO_SPLIT, search_split=False)
+        path, why_not = shipped_model(DEFAULT_MESH, arguments)
+        print(f"{SHIPPED_MODEL}: {'current' if path else why_not}")
+        return 0 if path else 1
+    parser.error("give --refresh or --check")
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
