@@ -5,12 +5,24 @@ from __future__ import annotations
 import sys
 import time
 
+#: Seconds of work before a line carries an estimate of the time left.
+ETA_AFTER = 1.0
+
+
+def time_left(elapsed: float, done: float, total: float) -> float | None:
+    """Seconds left at the rate so far, ``elapsed (total - done) / done``; None before any."""
+    if not 0 < done < total:
+        return None
+    return elapsed * (total - done) / done
+
 
 class Progress:
     """Report ``done / total`` of a named task at most every ``interval`` seconds.
 
     Call it as ``progress(done, total, detail)``.  ``Progress.quiet()`` gives
-    one that prints nothing, for library use and tests.
+    one that prints nothing, for library use and tests.  A line of unfinished
+    work with a total, after :data:`ETA_AFTER` seconds, also says about how
+    long is left at the rate so far (:func:`time_left`).
     """
 
     def __init__(self, label: str, stream=None, interval: float = 0.5, enabled: bool = True):
@@ -36,7 +48,10 @@ class Progress:
             return
         self._last = now
         pct = f" {100.0 * done / total:5.1f}%" if total else ""
-        text = f"{self.label}:{pct} {detail} ({now - self.start:.1f} s)".rstrip()
+        elapsed = now - self.start
+        left = time_left(elapsed, done, total) if total and elapsed >= ETA_AFTER else None
+        eta = f", about {left:.0f} s left" if left is not None else ""
+        text = f"{self.label}:{pct} {detail} ({elapsed:.1f} s{eta})".rstrip()
         if self._tty:
             self.stream.write("\r\x1b[K" + text)
             self._open_line = not final
