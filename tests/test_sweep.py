@@ -68,6 +68,9 @@ def test_sweep_bad_arguments_exit_2_with_no_output(tmp_path):
         ["--model", "no-such-mesh"],
         ["--burst", "0.5"],
         ["--assume-loss", "0.9"],
+        ["--assume-loss", "every"],
+        ["--assume-loss", "each", "--receivers", "0,0.2"],
+        ["--assume-loss", "each", "--loss", "0.6"],
     ):
         proc = _sgi("sweep", "--out", str(tmp_path / "x"), *bad, timeout=120)
         assert proc.returncode == 2, (bad, proc.stderr)
@@ -314,3 +317,52 @@ def test_sweep_one_stream_to_receivers_at_their_own_loss(tmp_path):
         ("1", "1"),
     ]
     assert "kB sent per run" in (out / "sweep.md").read_text()
+
+
+@pytest.mark.slow
+def test_grid_only_sweep_protects_each_loss_rate_and_measures_at_the_input_vertices(tmp_path):
+    # Issue 18 at the server's own stream: grid-only SGI files, a server per loss
+    # rate protecting for it (--assume-loss each), each client's grid mesh measured
+    # at the input's vertices rebuilt from it (GridMeasure), as the simulation
+    # measures its decodes.
+    import numpy as np
+
+    from sgi.tools.studies import sweep
+
+    out = tmp_path / "sweep"
+    settings = ["--loss", "0", "0.2", "--runs", "2", "--codecs", "sgi", "--protection", "uep"]
+    settings += ["--no-repair", "--no-adapt", "--assume-loss", "each", "--simulate", "20"]
+    settings += ["--grid-only", "--bpp", "8"]
+    proc = _sgi("sweep", *settings, "--no-render", "--out", str(out), "--json")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = {s["loss"]: s for s in json.loads(proc.stdout)["settings"]}
+    assert {p.name for p in (out / "logs").glob("server-*.log")} == {
+        "server-uep-0.log",
+        "server-uep-0.2.log",
+    }
+    streamed = read_container(out / "models" / "spot-sgi.sgi")
+    twin = read_container(out / "twins" / "spot-sgi.sgi")
+    assert codec.is_grid_only(streamed) and not codec.is_grid_only(twin)
+    # The twin holds the same layers: its own decode is the grid decode's image
+    # sampled at the input's image coordinates, exactly.
+    grid = sweep.GridMeasure(out / "twins" / "spot-sgi.sgi")
+    image = codec.decode_container(streamed).image
+    np.testing.assert_allclose(
+        grid.vertices(image, 3), codec.decode_container(twin).vertices, rtol=0, atol=1e-12
+    )
+    # A lossless client's grid mesh measures as the offline decode of the twin
+    # (the float32 PLY moves d_H by far less than 1e-4 dB).
+    mesh = load_mesh(DEFAULT_MESH)
+    offline = codec.evaluate(mesh, codec.decode_container(twin))
+    clean = result[0.0]
+    assert clean["failed"] == 0 and clean["base_lost_share"] == 0
+    assert clean["quality_db"] == pytest.approx(offline["curvature_db"], abs=1e-4)
+    assert clean["simulated_quality_db"] == pytest.approx(clean["quality_db"], abs=1e-4)
+    # Protected for 20 %, the stream sends more parity than protected for none.
+    assert result[0.2]["bytes_per_run"] > 1.2 * clean["bytes_per_run"]
+    # The simulation's decodes of a grid-only model go through the same measure.
+    from sgi.codec.metrics import curvature_db
+
+    src, _ = sweep._source(out / "models" / "spot-sgi.sgi", mesh, grid)
+    d_h = src.decode(frozenset(range(src.manifest.n_units)))[0]
+    assert curvature_db(d_h) == pytest.approx(offline["curvature_db"], abs=1e-9)

@@ -48,7 +48,7 @@ from sgi.codec.mesh import DEFAULT_MESH, load_mesh
 from sgi.codec.metrics import compare
 from sgi.errors import SGIError
 from sgi.files import staged_output
-from sgi.quantities import parse_duration, parse_rate
+from sgi.quantities import argument_type, parse_duration, parse_rate
 from sgi.tools import launch
 
 CODECS = ("sgi", "gi")
@@ -150,8 +150,9 @@ def register(sub) -> None:
     )
     p.add_argument(
         "--assume-loss",
-        type=float,
-        help="loss rate the servers protect for until a client reports (default the server's)",
+        type=argument_type(_assumed_loss, "loss rate"),
+        help="loss rate the servers protect for until a client reports (default the server's); "
+        "'each': one server per loss rate (and protection), protecting for that rate",
     )
     p.add_argument(
         "--simulate",
@@ -162,9 +163,31 @@ def register(sub) -> None:
         "seeded loss patterns and print the end-to-end means beside the simulated ones "
         "(comparison.md)",
     )
+    p.add_argument(
+        "--grid-only",
+        action="store_true",
+        help="stream the models as sgi-server encodes its own: the layers alone (grid-only), "
+        "the split of least normal-angle error that refines in every layer; measured at the "
+        "input's vertices, sampled in the client's grid mesh at their image coordinates",
+    )
     p.add_argument("--no-render", action="store_true", help="clients write no renders")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     p.set_defaults(func=run)
+
+
+def _assumed_loss(text: str) -> float | str:
+    """``--assume-loss``: a rate, or ``each`` (every setting protected for its own loss)."""
+    if text == "each":
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise ValueError(f"a loss rate or 'each', not {text!r}") from None
+
+
+def _assumed(args, loss: float) -> float | None:
+    """The loss rate the servers of a setting at ``loss`` protect for (None: the server's)."""
+    return loss if args.assume_loss == "each" else args.assume_loss
 
 
 def resolve_model(text: str) -> Path:
@@ -206,7 +229,12 @@ def _check(args) -> None:
         raise SGIError(f"--runs must be 1..10000, not {args.runs}")
     if not 1 <= args.parallel <= 64:
         raise SGIError(f"--parallel must be 1..64, not {args.parallel}")
-    if args.assume_loss is not None and not 0.0 <= args.assume_loss <= 0.5:
+    if args.assume_loss == "each":
+        if args.fanout:
+            raise SGIError("--assume-loss each: the receivers share one stream, so one rate")
+        if any(x > 0.5 for x in args.loss):
+            raise SGIError(f"--assume-loss each: the servers protect up to 0.5, not {args.loss}")
+    elif args.assume_loss is not None and not 0.0 <= args.assume_loss <= 0.5:
         raise SGIError(f"--assume-loss must be in [0, 0.5], got {args.assume_loss}")
     if args.simulate and not (args.no_repair and args.no_adapt):
         raise SGIError("--simulate needs --no-repair and --no-adapt (the simulation's stream)")
@@ -221,10 +249,16 @@ def _check(args) -> None:
 # --------------------------------------------------------------------------- processes
 
 
-def _encode(mesh_path: Path, out: Path, args, gi: bool, log_dir: Path) -> None:
-    argv = launch.python_module("sgi.tools.cli") + ["encode", str(mesh_path), "-o", str(out)]
+def _encode(mesh_path: Path, out: Path, args, gi: bool, log_dir: Path, twin: Path | None = None):
+    """Encode the streamed file ``out``; with ``--grid-only`` also its measuring ``twin``.
+
+    The twin is the same layers (the grid-only encode's split, so the same
+    codestreams) with the input's connectivity (raw side sections): what the
+    sweep needs to rebuild the input's vertices from a client's grid mesh.
+    """
+    argv = launch.python_module("sgi.tools.cli") + ["encode", str(mesh_path)]
     argv += ["--quiet", "--bpp", str(args.bpp), "--tile-size", str(args.tile_size)]
-    argv += ["--connectivity", "raw", "--budget-scope", "layers"]  # the streamed file
+    argv += ["--budget-scope", "layers"]
     if gi:
         argv += ["--gi", "--res", args.res[-1]]
     else:
@@ -232,30 +266,88 @@ def _encode(mesh_path: Path, out: Path, args, gi: bool, log_dir: Path) -> None:
         if args.eps:
             argv += ["--eps", *map(str, args.eps)]
     log = log_dir / f"encode-{out.stem}.log"
-    if launch.run(launch.Command(argv, log)).returncode != 0:
-        raise SGIError(f"encoding {out.name} failed; see {log_dir}/encode-{out.stem}.log")
+    streamed = argv + ["-o", str(out)]
+    if not args.grid_only:
+        streamed += ["--connectivity", "raw"]  # the streamed file keeps the input's mesh
+    elif not gi:
+        # sgi-server's own encode (server.cli._encode_options): three refinements.
+        streamed += ["--objective", "normal", "--progressive"]
+    if launch.run(launch.Command(streamed + ["--json"], log)).returncode != 0:
+        raise SGIError(f"encoding {out.name} failed; see {log}")
+    if twin is None:
+        return
+    text = log.read_text()  # the encode's --json result (stderr, quiet, may precede it)
+    start = 0 if text.startswith("{") else text.index("\n{") + 1
+    split = json.JSONDecoder().raw_decode(text[start:])[0]["split"]
+    twin_log = log_dir / f"encode-{out.stem}-twin.log"
+    twin_argv = argv + ["-o", str(twin), "--connectivity", "raw"]
+    if not gi:
+        twin_argv += ["--split", *map(repr, split)]
+    if launch.run(launch.Command(twin_argv, twin_log)).returncode != 0:
+        raise SGIError(f"encoding the twin of {out.name} failed; see {twin_log}")
 
 
-def _final_quality(original, client_dir: Path, summary: dict) -> dict:
-    """The client's final mesh against the original: 10 log10(1/d_H), the normal angle, d_r.
+class GridMeasure:
+    """The input's vertices back from a grid-only decode, as the encoder measures its splits.
 
-    ``normal_db`` is the Table 1 study's default measure, computed as it
-    computes it (:func:`sgi.codec.metrics.surface_distance` at its sample
-    count and seed).
+    A grid-only stream decodes to the grid mesh of the composed image
+    (:func:`sgi.codec.geometry_image.grid_mesh`: pixel ``(i, j)`` is vertex
+    ``i w + j``).  The measures of the input's connectivity (d_H, and the
+    normal angle as Table 1 and the split search take it) need the input's
+    vertices: each cylinder vertex is sampled bilinearly in that image at its
+    image coordinates and each cut-disk vertex is the sum of the decoded
+    layers' values, both read from the ``twin`` file (the same layers with
+    the raw side sections) -- exactly what a client of the twin decodes from
+    the same units (``codec.model.reconstruct_vertices``).
+    """
+
+    def __init__(self, twin: Path):
+        from sgi.codec.container import read_container
+        from sgi.codec.model import decode_container, read_layout
+
+        container = read_container(twin)
+        self.layout, _ = read_layout(container)
+        n_layers = len(container.header["layers"])
+        # Cut-disk vertices of the decode of layers 1..k, k = 1..n (index k - 1).
+        self.removed = [
+            decode_container(container, upto_layer=k).vertices[self.layout.removed]
+            for k in range(1, n_layers + 1)
+        ]
+
+    def vertices(self, image: np.ndarray, layers_used: int) -> np.ndarray:
+        """``(n, 3)`` input vertices from the composed ``image : (h, w, 3)`` (unit cube)."""
+        from sgi.codec.geometry_image import sample_bilinear
+
+        out = np.empty((self.layout.n_vertices, 3))
+        out[self.layout.kept] = sample_bilinear(image, self.layout.vertex_uv)
+        out[self.layout.removed] = self.removed[layers_used - 1]
+        return out
+
+    def from_grid_mesh(self, unit_vertices: np.ndarray, layers_used: int, res) -> np.ndarray:
+        """The input vertices from a client's grid mesh (unit cube) of ``layers_used`` layers.
+
+        ``res`` are the layers' sides (square layers): the grid of layer k has
+        ``res[k-1]**2 + 2`` vertices (the two cap centres last).
+        """
+        side = int(res[layers_used - 1])
+        if len(unit_vertices) != side * side + 2:
+            raise SGIError(
+                f"a grid mesh of {len(unit_vertices)} vertices is not layer {layers_used}'s "
+                f"{side} x {side} grid"
+            )
+        return self.vertices(unit_vertices[: side * side].reshape(side, side, 3), layers_used)
+
+
+def _measures(original, unit: np.ndarray) -> dict:
+    """d_H, 10 log10(1/d_H), the normal angle (Table 1's default measure) and d_r of ``unit``.
+
+    ``unit : (n, 3)`` the input's vertices in the unit cube, on its faces;
+    ``normal_db`` is computed as Table 1 computes it
+    (:func:`sgi.codec.metrics.surface_distance` at its sample count and seed).
     """
     from sgi.codec.metrics import surface_distance
     from sgi.tools.studies.table1 import NORMAL_SAMPLES, normal_db
 
-    name = summary.get("final_mesh")
-    if not name or not (client_dir / name).is_file():
-        nan = float("nan")
-        return {"quality_db": nan, "normal_db": nan, "d_H": nan, "d_r": nan}
-    import trimesh
-
-    mesh = trimesh.load(client_dir / name, process=False)
-    if len(mesh.vertices) != original.n_vertices or not np.array_equal(mesh.faces, original.faces):
-        raise SGIError(f"{client_dir / name}: not the connectivity of the original mesh")
-    unit = original.normalization.to_unit(np.asarray(mesh.vertices, float))
     c = compare(original.unit_vertices, unit, original.faces)
     angle = surface_distance(
         original.unit_vertices,
@@ -268,9 +360,36 @@ def _final_quality(original, client_dir: Path, summary: dict) -> dict:
     return {
         "quality_db": c["curvature_db"],
         "normal_db": normal_db(angle),
+        "normal_rms": angle,
         "d_H": c["d_H"],
         "d_r": c["d_r"],
     }
+
+
+def _final_quality(original, client_dir: Path, summary: dict, grid=None, res=()) -> dict:
+    """The client's final mesh against the original: 10 log10(1/d_H), the normal angle, d_r.
+
+    The mesh is the input's connectivity, or with ``grid`` (a
+    :class:`GridMeasure`) a grid mesh whose input vertices ``grid`` rebuilds.
+    """
+    name = summary.get("final_mesh")
+    if not name or not (client_dir / name).is_file():
+        nan = float("nan")
+        return {"quality_db": nan, "normal_db": nan, "d_H": nan, "d_r": nan}
+    import trimesh
+
+    mesh = trimesh.load(client_dir / name, process=False)
+    unit = original.normalization.to_unit(np.asarray(mesh.vertices, float))
+    if grid is not None:
+        layers = summary.get("final_layers_used") or summary.get("layers_used")
+        if not layers:
+            raise SGIError(f"{client_dir}: a final mesh but no layers used in its summary")
+        unit = grid.from_grid_mesh(unit, int(layers), res)
+    elif len(mesh.vertices) != original.n_vertices or not np.array_equal(
+        mesh.faces, original.faces
+    ):
+        raise SGIError(f"{client_dir / name}: not the connectivity of the original mesh")
+    return _measures(original, unit)
 
 
 # --------------------------------------------------------------------------- the sweep
@@ -289,34 +408,45 @@ def run(args):
         logs.mkdir()
         models.mkdir()
         names = {codec: f"{stem}-{codec}" for codec in args.codecs}
+        args.grids = {}
         for codec in args.codecs:
             print(f"sweep: encoding {names[codec]}", file=sys.stderr)
-            _encode(mesh_path, models / f"{names[codec]}.sgi", args, codec == "gi", logs)
+            twin = scratch / "twins" / f"{names[codec]}.sgi" if args.grid_only else None
+            if twin is not None:
+                twin.parent.mkdir(exist_ok=True)
+            _encode(mesh_path, models / f"{names[codec]}.sgi", args, codec == "gi", logs, twin)
+            if twin is not None:
+                args.grids[codec] = GridMeasure(twin)
         services: list[launch.Service] = []
+        # The simulation rebuilds the servers' blocks: load the code that builds them now,
+        # as the servers load it, not after the clients (a tree that changes meanwhile
+        # would simulate another stream).
+        import sgi.transport.session.server  # noqa: F401
+        import sgi.transport.streaming  # noqa: F401
+        import sgi.transport.uep  # noqa: F401
+
         try:
-            servers = {}
-            for protection in args.protection:
-                argv = launch.python_module("sgi.server.cli") + ["--models", str(models)]
-                argv += ["--port", "0", "--rate", args.rate, "--quiet"]
-                if args.no_repair:
-                    argv.append("--no-repair")
-                if args.no_adapt:
-                    argv.append("--no-adapt")
-                if args.assume_loss is not None:
-                    argv += [
-                        "--assume-loss",
-                        str(args.assume_loss),
-                        "--assume-burst",
-                        str(args.burst),
-                    ]
-                argv += ["--max-sessions-per-host", str(4 + args.parallel)]  # one host: loopback
-                if protection == "eep":
-                    argv.append("--eep")
-                name = f"server-{protection}"
-                server = launch.Service(name, argv, logs, launch.SERVER_START_TIMEOUT)
-                services.append(server)
-                servers[protection] = server.first["listening"]
-            for protection, upstream in servers.items() if args.fanout else ():
+            servers = {}  # (protection, assumed loss) -> its address
+            for assumed in dict.fromkeys(_assumed(args, loss) for loss in args.loss):
+                for protection in args.protection:
+                    argv = launch.python_module("sgi.server.cli") + ["--models", str(models)]
+                    argv += ["--port", "0", "--rate", args.rate, "--quiet"]
+                    if args.no_repair:
+                        argv.append("--no-repair")
+                    if args.no_adapt:
+                        argv.append("--no-adapt")
+                    if assumed is not None:
+                        argv += ["--assume-loss", str(assumed), "--assume-burst", str(args.burst)]
+                    # One host (loopback): room for every client at once.
+                    argv += ["--max-sessions-per-host", str(4 + args.parallel)]
+                    if protection == "eep":
+                        argv.append("--eep")
+                    each = args.assume_loss == "each"
+                    name = f"server-{protection}" + (f"-{assumed:g}" if each else "")
+                    server = launch.Service(name, argv, logs, launch.SERVER_START_TIMEOUT)
+                    services.append(server)
+                    servers[(protection, assumed)] = server.first["listening"]
+            for (protection, _), upstream in servers.items() if args.fanout else ():
                 for codec in args.codecs:
                     rows += _fanout_setting(
                         args,
@@ -330,7 +460,8 @@ def run(args):
                         {"codec": codec, "protection": protection},
                     )
             for loss in () if args.fanout else args.loss:
-                for protection, upstream in servers.items():
+                for protection in args.protection:
+                    upstream = servers[(protection, _assumed(args, loss))]
                     for codec in args.codecs:
                         rows += _setting(
                             args,
@@ -353,15 +484,16 @@ def run(args):
         _plot(scratch / "sweep.png", rows, proxy_stats, stem)
     summary = _summary(rows, proxy_stats)
     if args.simulate:
-        prior = (0.05 if args.assume_loss is None else args.assume_loss, args.burst)
         sources = {}
         groups = _groups(rows)
         for s in summary:
             if s["codec"] not in sources:
                 path = Path(args.out) / "models" / f"{stem}-{s['codec']}.sgi"
-                sources[s["codec"]] = _source(path, original)
+                sources[s["codec"]] = _source(path, original, args.grids.get(s["codec"]))
             src, model = sources[s["codec"]]
             equal = s["protection"] == "eep"
+            assumed = _assumed(args, s["loss"])
+            prior = (0.05 if assumed is None else assumed, args.burst)
             simulated = simulate_forward_only(
                 src, model, s["loss"], args.burst, args.simulate, args.seed, equal, prior
             )
@@ -398,11 +530,19 @@ def _setting(args, original, name, upstream, logs, scratch, services, proxy_stat
     for (row_key, _, out), outcome in zip(jobs, outcomes, strict=True):
         # A client stopped at its timeout is reported as exit status -1.
         code = -1 if outcome.timed_out else outcome.returncode
-        rows.append(_row(original, row_key, out, code))
+        rows.append(_row(original, row_key, out, code, *_grid_of(args, codec)))
     proxy.stop()
     final = next((x for x in reversed(proxy.lines) if isinstance(x, dict)), {})
     proxy_stats.append({"loss": loss, "protection": protection, "codec": codec, "final": final})
     return rows
+
+
+def _grid_of(args, codec: str) -> tuple:
+    """``(GridMeasure, layer sides)`` of a grid-only sweep's codec, else ``()``."""
+    grids = getattr(args, "grids", None)
+    if not grids:
+        return ()
+    return grids[codec], args.res if codec == "sgi" else args.res[-1:]
 
 
 def _client_command(args, server: str, name: str, out: Path, logs: Path) -> launch.Command:
@@ -440,7 +580,7 @@ def _fanout_setting(args, original, name, upstream, logs, scratch, services, pro
         outcomes = launch.run_all([command for _, command, _ in jobs], len(jobs))
         for (row_key, _, out), outcome in zip(jobs, outcomes, strict=True):
             code = -1 if outcome.timed_out else outcome.returncode
-            rows.append(_row(original, row_key, out, code))
+            rows.append(_row(original, row_key, out, code, *_grid_of(args, codec)))
     relay.stop()
     final = next((x for x in reversed(relay.lines) if isinstance(x, dict)), {})
     sent = final.get("upstream", {}).get("to_client", {})
@@ -460,11 +600,13 @@ def _fanout_setting(args, original, name, upstream, logs, scratch, services, pro
     return rows
 
 
-def _source(path: Path, original):
+def _source(path: Path, original, grid: GridMeasure | None = None):
     """``(Source, StreamableModel)``: the Table 1 study's source of a streamed ``.sgi``.
 
     Its units are the server's (the model as ``sgi-server`` loads it), its
-    decodes and measures the study's own; groups are the SGI layers.
+    decodes and measures the study's own; groups are the SGI layers.  A
+    grid-only model (``grid`` given) is measured at the input's vertices
+    rebuilt by ``grid``, as the sweep measures its clients' grid meshes.
     """
     from sgi.codec.container import read_container
     from sgi.codec.metrics import cotangent_laplacian_vectors, rms_error
@@ -475,7 +617,36 @@ def _source(path: Path, original):
     model = StreamableModel.from_container(path.stem, container)
     V, F = original.unit_vertices, original.faces
     d_nothing = rms_error(cotangent_laplacian_vectors(V, F), np.zeros_like(V))
-    return table1.Source(original, container, False, d_nothing, None, model=model), model
+    if grid is None:
+        return table1.Source(original, container, False, d_nothing, None, model=model), model
+    return _grid_source(table1.Source, grid)(
+        original, container, False, d_nothing, None, model=model
+    ), model
+
+
+def _grid_source(base, grid: GridMeasure):
+    """A Table 1 ``Source`` class whose decodes of a grid-only model go through ``grid``."""
+    from sgi.codec.metrics import rms_error
+    from sgi.tools.studies.table1 import NOTHING_NORMAL_RMS
+    from sgi.transport import streaming
+
+    class GridSource(base):
+        def decode(self, key: frozenset):
+            if key not in self.memo:
+                units = {u: self.payloads[u] for u in key}
+                partial = streaming.decode_units(self.manifest, units, self.conceal)
+                V = self.mesh.unit_vertices
+                if partial.decoded is None:
+                    radius = rms_error(V, np.broadcast_to(V.mean(axis=0), V.shape))
+                    self.memo[key] = (self.d_nothing, radius, NOTHING_NORMAL_RMS, True, False)
+                else:
+                    unit = grid.vertices(partial.decoded.image, partial.layers_used)
+                    m = _measures(self.mesh, unit)
+                    hidden = partial.pixels_concealed > 0
+                    self.memo[key] = (m["d_H"], m["d_r"], m["normal_rms"], False, hidden)
+            return self.memo[key]
+
+    return GridSource
 
 
 def simulate_forward_only(src, model, loss, burst, runs, seed, equal, prior) -> dict:
@@ -510,7 +681,10 @@ def simulate_forward_only(src, model, loss, burst, runs, seed, equal, prior) -> 
         lost = channel.sample_losses(np.random.default_rng(seed), total, blocks=runs)
     else:
         lost = np.zeros((runs, total), bool)
-    return table1.simulate(src, blocks, lost)
+    out = table1.simulate(src, blocks, lost)
+    out["packets"] = total
+    out["blocks"] = [layout.n_packets for _, layout in blocks]
+    return out
 
 
 #: The measures compared: (summary key, the simulation's per-run array, the row's field).
@@ -537,6 +711,15 @@ def _agreement(simulated: dict, rows: list[dict], src) -> dict:
     nothing = src.decode(frozenset())
     nothing_figures = {"quality_db": curvature_db(nothing[0]), "normal_db": normal_db(nothing[2])}
     out = {"simulated_runs": int(simulated["dh_db"].size)}
+    # The simulated stream's data packets per block; the runs' packets (received and
+    # lost) beside them say whether it is the stream the server sent.
+    out["simulated_block_packets"] = simulated.get("blocks")
+    seen = [
+        r["packets_received"] + r["packets_lost"]
+        for r in rows
+        if r.get("packets_received") is not None and r.get("packets_lost") is not None
+    ]
+    out["e2e_packets_median"] = float(np.median(seen)) if seen else None
     out["simulated_base_lost_share"] = float(simulated["layer1_lost"].mean())
     for key, sim_key, field in MEASURES:
         e2e = []
@@ -604,13 +787,13 @@ def _comparison(summary: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _row(original, key: dict, out: Path, code: int) -> dict:
+def _row(original, key: dict, out: Path, code: int, grid=None, res=()) -> dict:
     row = dict(key)
     try:
         summary = json.loads((out / "summary.json").read_text())
     except (OSError, ValueError):
         summary = {"error": f"client exited {code} without a summary"}
-    row.update(_final_quality(original, out, summary))
+    row.update(_final_quality(original, out, summary, grid, res))
     for field in CSV_FIELDS:
         if field not in row:
             row[field] = summary.get(field, "" if field in ("end", "error") else None)
