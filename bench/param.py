@@ -17,13 +17,15 @@ the lossless 16-bit GI error at 256 x 256, from which
 ``constants.DEFAULT_CUT_AREA`` was chosen.
 
 Maps (issue 12): for every shared mesh, the paper's conformal map (principal
-axis) and the stretch-minimizing map (``--cut-axis auto``): log area ratio
+axis), the stretch-minimizing map and the isometric map (the stretch map, then
+the isometric phase where its stretch is high; both ``--cut-axis auto``): log area ratio
 (parameter share / surface share, weighted by surface area) p5 / p95 / min,
 flipped triangles, the stretch the map minimizes, lossless 16-bit GI d_r at 256 and 512
 (unit-cube units, at the input's vertices), the point-to-surface RMS of the
 GI-512 grid mesh (the decode without connectivity: the image's own mesh,
 its ends closed by fans to the cut rows' means; 20,000 samples, seed 0), and
-the time of each (median of ``--runs``, in this process) with their ratio.
+the time of each (median of ``--runs``, in this process) with their ratios to
+the conformal map's (``time_ratio`` the stretch map's, ``isometric_time_ratio``).
 
 Prints one JSON object on stdout; progress on stderr.
 """
@@ -205,6 +207,8 @@ def _map_row(param, V, F) -> dict:
 
     area = area_distortion(param, V)
     row = {
+        "map": param.map,
+        "energy": param.energy,
         "axis": param.axis,
         "cut_ends": [int(e) for e in param.cut.ends],
         "stretch": param.stretch,
@@ -237,6 +241,7 @@ def maps(runs: int) -> dict:
         for name, kwargs in (
             ("conformal", {"map": "conformal", "axis": "pca"}),
             ("stretch", {"map": "stretch", "axis": "auto"}),
+            ("isometric", {"map": "isometric", "axis": "auto"}),
         ):
             seconds = []
             for _ in range(runs):
@@ -245,6 +250,7 @@ def maps(runs: int) -> dict:
                 seconds.append(time.perf_counter() - start)
             row[name] = {**_map_row(param, V, F), "seconds": statistics.median(seconds)}
         row["time_ratio"] = row["stretch"]["seconds"] / row["conformal"]["seconds"]
+        row["isometric_time_ratio"] = row["isometric"]["seconds"] / row["conformal"]["seconds"]
         rows.append(row)
     return {"runs": runs, "rows": rows}
 
@@ -266,7 +272,9 @@ def main(argv=None) -> int:
         "--cut-areas", type=float, nargs="+", default=[0.0, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05]
     )
     parser.add_argument(
-        "--maps", action="store_true", help="conformal against stretch on the shared meshes"
+        "--maps",
+        action="store_true",
+        help="conformal, stretch and isometric maps on the shared meshes",
     )
     parser.add_argument("--runs", type=int, default=3, help="timed runs per map (--maps)")
     args = parser.parse_args(argv)

@@ -34,10 +34,12 @@ DEFAULT_CUT_AREA = 0.01
 #: grid mesh's flat caps cover almost nothing (lossless GI-512 grid-mesh
 #: point-to-surface RMS, cut area 0.01 -> 0.0005: spot 3.5e-3 -> 1.7e-4,
 #: nefertiti 1.6e-3 -> 8.7e-5, koala 2.6e-3 -> 1.1e-4, at the same d_r).
-CUT_AREA_BY_MAP = {"conformal": DEFAULT_CUT_AREA, "stretch": 0.0005}
+CUT_AREA_BY_MAP = {"conformal": DEFAULT_CUT_AREA, "stretch": 0.0005, "isometric": 0.0005}
 #: The map of the strip by default (``--param``): the conformal map spreads limbs
 #: over almost no pixels; see :mod:`sgi.codec.param.stretch` and bench.param.
-DEFAULT_MAP = "stretch"
+#: ``"isometric"`` is the stretch map, with the isometric phase where its
+#: stretch is high (:data:`sgi.codec.param.rectangle.ISOMETRIC_ABOVE_STRETCH`).
+DEFAULT_MAP = "isometric"
 #: The cut axis by default (``--cut-axis``; ``"auto"``: chosen by measured stretch).
 DEFAULT_CUT_AXIS = "auto"
 

@@ -17,17 +17,31 @@ import numpy as np
 from sgi.codec import constants
 from sgi.codec.param.cut import CUT_AXES, CutMesh, cut_disks
 from sgi.codec.param.flow import FlowResult, IntrinsicTriangulation, ricci_flow
+from sgi.codec.param.isometric import minimize_isometric
 from sgi.codec.param.layout import layout_faces
 from sgi.codec.param.stretch import balanced_stretch, minimize_stretch
 from sgi.errors import ParameterizationError
 from sgi.progress import Progress
 
 #: The maps of the strip :func:`parameterize` makes.
-MAPS = ("conformal", "stretch")
+MAPS = ("conformal", "stretch", "isometric")
 #: ``axis="auto"`` stops at the first map whose balanced stretch is at most this
 #: (stretch maps on the principal axis: spot 1.13, koala 1.20, hand 1.28; the
 #: scorpion's is 3.3 along its geodesic axis, against far more along the others).
 AUTO_ACCEPT_STRETCH = 1.6
+
+
+#: ``map="isometric"`` runs the isometric phase only on stretch maps whose
+#: balanced stretch is above this; below it the map is the stretch map (and
+#: says so, ``map == "stretch"``).  Measured (lossless GI-512 d_r and log
+#: area ratio p5, stretch map -> with 20 rounds of the phase): scorpion
+#: (stretch 3.26) 2.77e-3 -> 1.37e-3, p5 -2.36 -> -2.01; armadillo (1.37)
+#: 4.46e-4 -> 4.56e-4, p5 -0.60 -> -1.44; hand (1.28) 2.27e-4 -> 2.04e-4,
+#: p5 -0.43 -> -1.30; koala (1.19) 3.80e-4 -> 3.70e-4, p5 -0.35 -> -1.10;
+#: spot (1.13) 3.20e-4 -> 2.70e-4, p5 -0.31 -> -0.91.  Where the
+#: reweighted map already meets issue 12's targets the phase trades area
+#: uniformity for little or no gain in d_r (and nefertiti's time).
+ISOMETRIC_ABOVE_STRETCH = AUTO_ACCEPT_STRETCH
 
 
 def canonical_annulus(uv: np.ndarray, modulus: float) -> np.ndarray:
@@ -58,11 +72,15 @@ class Parameterization:
     flow : the Ricci flow's record.
     seconds : wall time of cutting, flow, layout and (``map="stretch"``) the
         stretch minimization.
-    map : ``"conformal"`` (the paper's map, section 3.2) or ``"stretch"``
-        (the conformal map re-spread by :mod:`~sgi.codec.param.stretch`).
+    map : ``"conformal"`` (the paper's map, section 3.2), ``"stretch"``
+        (the conformal map re-spread by :mod:`~sgi.codec.param.stretch`) or
+        ``"isometric"`` (the stretch map, then :mod:`~sgi.codec.param.isometric`).
     stretch : the map's balanced stretch (1 at best; inf if a face is
         flipped), see :func:`~sgi.codec.param.stretch.balanced_stretch`.
     axis : the cut axis the ends came from (``"given"`` for explicit ends).
+    energy : the isometric phase's symmetric Dirichlet energy (4 at best;
+        nan for the maps without the phase), see
+        :func:`~sgi.codec.param.isometric.isometric_energy`.
     """
 
     cut: CutMesh
@@ -75,6 +93,7 @@ class Parameterization:
     map: str = "conformal"
     stretch: float = float("nan")
     axis: str = "pca"
+    energy: float = float("nan")
 
     @property
     def conformal_uv(self) -> np.ndarray:
@@ -97,8 +116,10 @@ def parameterize(
     """Cut, flatten and map a closed genus-0 mesh to the periodic rectangle.
 
     ``vertices : (n, 3) float64`` (unit-cube units recommended),
-    ``faces : (m, 3) int64``.  ``map``: ``"conformal"`` (the paper's) or
-    ``"stretch"`` (:mod:`~sgi.codec.param.stretch`, from the conformal one).
+    ``faces : (m, 3) int64``.  ``map``: ``"conformal"`` (the paper's),
+    ``"stretch"`` (:mod:`~sgi.codec.param.stretch`, from the conformal one) or
+    ``"isometric"`` (the stretch map with the cut axis it chooses, then
+    :func:`~sgi.codec.param.isometric.minimize_isometric`).
     ``axis="auto"`` chooses the cut ends by measured distortion: the principal
     axis, and when its map's stretch is above :data:`AUTO_ACCEPT_STRETCH`
     every other axis of :data:`~sgi.codec.param.cut.CUT_AXES` too, keeping
@@ -110,6 +131,12 @@ def parameterize(
     """
     if map not in MAPS:
         raise ParameterizationError(f"map must be one of {', '.join(MAPS)}, not {map!r}")
+    if map == "isometric":
+        start = time.perf_counter()
+        param = parameterize(vertices, faces, ends, cut_area, axis, tol, progress, "stretch")
+        if param.stretch <= ISOMETRIC_ABOVE_STRETCH:
+            return replace(param, seconds=time.perf_counter() - start)
+        return _isometric(param, vertices, start, progress)
     if axis == "auto" and ends is None:
         return _least_stretch(vertices, faces, cut_area, tol, progress, map)
     if cut_area is None:
@@ -167,6 +194,24 @@ def parameterize(
         map=map,
         stretch=figure,
         axis=axis if ends is None else "given",
+    )
+
+
+def _isometric(param: Parameterization, vertices, start: float, progress) -> Parameterization:
+    """``param`` (a stretch map) moved on by the isometric phase, timed from ``start``."""
+    V, F = vertices[param.cut.kept], param.cut.faces
+    vertex_uv, energy = minimize_isometric(
+        V, F, param.cut.loops, param.vertex_uv, param.face_uv, progress=progress
+    )
+    face_uv = unwrap_faces(vertex_uv, F)
+    return replace(
+        param,
+        vertex_uv=vertex_uv,
+        face_uv=face_uv,
+        map="isometric",
+        stretch=balanced_stretch(V, F, face_uv),
+        energy=energy,
+        seconds=time.perf_counter() - start,
     )
 
 
