@@ -39,6 +39,7 @@ import signal
 import sys
 from typing import Any
 
+from sgi import __version__
 from sgi.errors import SGIError
 from sgi.netem.fanout import FanoutProxy
 from sgi.netem.proxy import LossyProxy
@@ -59,11 +60,20 @@ def build_parser() -> argparse.ArgumentParser:
             "jitter and rate limit. Prints JSON statistics on exit and every --stats-every."
         ),
     )
+    parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
     parser.add_argument(
-        "--listen", required=True, type=argument_type(parse_host_port, "HOST:PORT"), metavar="H:P"
+        "--listen",
+        required=True,
+        type=argument_type(parse_host_port, "HOST:PORT"),
+        metavar="H:P",
+        help="address the clients send to (port 0: a free one, printed in the first JSON line)",
     )
     parser.add_argument(
-        "--upstream", required=True, type=argument_type(parse_host_port, "HOST:PORT"), metavar="H:P"
+        "--upstream",
+        required=True,
+        type=argument_type(parse_host_port, "HOST:PORT"),
+        metavar="H:P",
+        help="the server's address, where every client's datagrams are forwarded",
     )
     loss = parser.add_mutually_exclusive_group()
     loss.add_argument(

@@ -52,3 +52,47 @@ def test_unknown_option_exits_2(name):
     proc = sgi(*name, "--no-such-option")
     assert proc.returncode == 2
     assert "unrecognized arguments" in proc.stderr or "error" in proc.stderr
+
+
+#: Options without help, in files other helpers own (issue 16's list): each must
+#: still lack it (the test fails once it is fixed: then delete the entry).
+KNOWN_WITHOUT_HELP = {("sweep", "--codecs"), ("sweep", "--protection")}
+#: Console scripts without --version (issue 16), likewise.
+KNOWN_WITHOUT_VERSION = {"sgi-server", "sgi-client"}
+
+
+def _parsers():
+    """``(words, parser)`` of every leaf command and of the ``study`` group itself."""
+    found = []
+    for name, sub in sorted(_choices(build_parser(), "command").items()):
+        group = [a for a in sub._actions if a.dest == name]
+        found.append(((name,), sub))
+        for study, leaf in sorted(group[0].choices.items()) if group else []:
+            found.append(((name, study), leaf))
+    return found
+
+
+def test_every_option_of_every_command_has_help():
+    import argparse
+
+    missing = set()
+    for words, parser in _parsers():
+        for action in parser._actions:
+            if action.help is None and not isinstance(action, argparse._SubParsersAction):
+                missing.add((" ".join(words), (action.option_strings or [action.dest])[0]))
+    assert missing == KNOWN_WITHOUT_HELP
+
+
+@pytest.mark.parametrize("script", ["sgi", "sgi-server", "sgi-client", "sgi-netem"])
+def test_every_console_script_says_its_version(script):
+    from sgi import __version__
+
+    module = {"sgi": "sgi.tools.cli"}.get(script, f"sgi.{script.removeprefix('sgi-')}.cli")
+    proc = subprocess.run(
+        [sys.executable, "-m", module, "--version"], capture_output=True, text=True, timeout=120
+    )
+    if script in KNOWN_WITHOUT_VERSION:
+        assert proc.returncode == 2 and "--version" not in proc.stdout
+    else:
+        assert proc.returncode == 0, proc.stderr
+        assert proc.stdout.strip() == f"{script} {__version__}"

@@ -27,7 +27,7 @@ def register(sub) -> None:
         ),
     )
     p.add_argument("original", metavar="ORIGINAL", help="the mesh the model was encoded from")
-    p.add_argument("model", metavar="MODEL.sgi")
+    p.add_argument("model", metavar="MODEL.sgi", help="the coded model to measure against ORIGINAL")
     p.add_argument("--upto-layer", type=int, metavar="I", help="decode layers 1..I only")
     p.add_argument("--repair", action="store_true", help="repair ORIGINAL as `sgi encode --repair`")
     p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
