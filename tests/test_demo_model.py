@@ -126,13 +126,13 @@ def test_the_shipped_model_is_byte_for_byte_a_fresh_encode(cache_dir, tmp_path):
 def test_a_cold_demo_serves_the_shipped_model_and_writes_the_final_turntable(tmp_path):
     from sgi.codec.mesh import read_mesh_arrays
     from sgi.codec.png import decode_png
-    from sgi.render import DEFAULT_VIEW, render_turntable
+    from sgi.render import render_turntable
 
     out = tmp_path / "demo"
     env_cache = tmp_path / "cache"
     proc = subprocess.run(
         [sys.executable, "-m", "sgi.tools.cli", "demo", "--out", str(out)]
-        + ["--preview-linger", "0s", "--turntable", "4", "--json"],
+        + ["--preview-linger", "0s", "--turntable", "4", "--view=-40,25", "--json"],
         capture_output=True,
         text=True,
         timeout=600,
@@ -152,5 +152,5 @@ def test_a_cold_demo_serves_the_shipped_model_and_writes_the_final_turntable(tmp
     final = out / records[-1]["ply"]
     vertices, faces = read_mesh_arrays(final)
     first, _ = decode_png((out / "turntable-00.png").read_bytes())
-    expected = render_turntable(vertices, faces, 4, first.shape[1::-1], *DEFAULT_VIEW)[0]
+    expected = render_turntable(vertices, faces, 4, first.shape[1::-1], -40.0, 25.0)[0]
     assert np.array_equal(first, expected)

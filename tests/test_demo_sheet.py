@@ -120,3 +120,23 @@ def test_the_demo_checks_its_split_before_anything_starts(tmp_path):
             f"got {' '.join(f'{float(x):g}' for x in shares)}"
         ]
         assert not out.exists()
+
+
+def test_the_demo_checks_its_view_and_turntable_before_anything_starts(tmp_path):
+    import subprocess
+    import sys
+
+    out = tmp_path / "demo"
+    for bad, message in (
+        (["--view", "0,100"], "argument --view: the elevation of a view is within -90..90"),
+        (["--turntable", "0"], "--turntable must be 1..360 frames, not 0"),
+    ):
+        proc = subprocess.run(
+            [sys.executable, "-m", "sgi.tools.cli", "demo", "--out", str(out), *bad],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert proc.returncode == 2, proc.stderr
+        assert message in proc.stderr.strip().splitlines()[-1]
+        assert not out.exists()

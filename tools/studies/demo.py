@@ -56,7 +56,8 @@ from pathlib import Path
 from sgi.codec.mesh import DEFAULT_MESH, load_mesh
 from sgi.errors import SGIError
 from sgi.files import check_output_dir, write_atomic
-from sgi.quantities import parse_duration, parse_rate
+from sgi.quantities import argument_type, parse_duration, parse_rate
+from sgi.render import DEFAULT_VIEW, parse_view
 from sgi.tools import launch
 from sgi.tools.studies.sweep import resolve_model
 
@@ -166,6 +167,14 @@ def register(sub) -> None:
         default="5s",
         help="keep the preview up this long after the stream, or until a page has shown the "
         "final frame (default 5s)",
+    )
+    p.add_argument(
+        "--view",
+        type=argument_type(parse_view, "view"),
+        default=DEFAULT_VIEW,
+        metavar="AZ,EL",
+        help="the renders' camera azimuth and elevation in degrees, as sgi render's (default "
+        f"{DEFAULT_VIEW[0]:g},{DEFAULT_VIEW[1]:g}: a three-quarter view of Spot's face)",
     )
     p.add_argument(
         "--turntable",
@@ -385,6 +394,7 @@ def _run(args, mesh, out, logs, models, port, deadline, linger):
         client_argv = launch.python_module("sgi.client.cli") + ["--server", netem.first["listen"]]
         client_argv += ["--model", mesh.stem, "--out", str(out), "--deadline", args.deadline]
         client_argv += ["--datagram", str(DEMO_DATAGRAM)]
+        client_argv += [f"--view={args.view[0]!r},{args.view[1]!r}"]  # = : an azimuth may be < 0
         if port is not None:
             client_argv += ["--preview-port", str(port), "--preview-linger", args.preview_linger]
             _say(f"preview: http://127.0.0.1:{port}/ (open it now: the stream starts)", args)
@@ -418,7 +428,7 @@ def _run(args, mesh, out, logs, models, port, deadline, linger):
     contact = write_contact_sheet(out, records)
     turntable = None
     if args.turntable is not None and records and records[-1].get("ply"):
-        turntable = write_final_turntable(out, out / records[-1]["ply"], args.turntable)
+        turntable = write_final_turntable(out, out / records[-1]["ply"], args.turntable, args.view)
     if not args.json:
         _print_summary(summary, records, final, out, contact, args, turntable)
     return {
@@ -445,23 +455,26 @@ def _run(args, mesh, out, logs, models, port, deadline, linger):
     }
 
 
-def write_final_turntable(out: Path, mesh_file: Path, count: int) -> dict:
+def write_final_turntable(
+    out: Path, mesh_file: Path, count: int, view: tuple[float, float] = DEFAULT_VIEW
+) -> dict:
     """The final refinement's mesh turning: ``turntable-NN.png`` and ``turntable.png``.
 
-    As ``sgi render --turntable`` (the client's picture size and default
-    view); ``{"animation": name, "frames": [name, ...]}``, names in ``out``.
+    As ``sgi render --turntable`` (the client's picture size; from ``view``'s
+    azimuth round, at its elevation); ``{"animation": name, "frames": [name,
+    ...]}``, names in ``out``.
     """
     from PIL import Image
 
     from sgi.codec.mesh import read_mesh_arrays
-    from sgi.render import DEFAULT_VIEW, render_turntable
+    from sgi.render import render_turntable
     from sgi.tools.render import write_turntable
 
     vertices, faces = read_mesh_arrays(mesh_file)
     size = (640, 480)
     with contextlib.suppress(OSError), Image.open(mesh_file.with_suffix(".png")) as shot:
         size = shot.size
-    frames = render_turntable(vertices, faces, count, size, *DEFAULT_VIEW)
+    frames = render_turntable(vertices, faces, count, size, *view)
     written = write_turntable(frames, out / "turntable.png")
     return {
         "animation": Path(written["animation"]).name,
