@@ -6,11 +6,11 @@ vertex gets but cannot undo anisotropy (a limb tip of the scorpion keeps
 pixels 0.16 surface units long one way and 3e-4 the other).  This phase
 starts from that map and lowers the symmetric Dirichlet energy
 
-    E = sum_f A_f (|J_f|_F^2 + |J_f^-1|_F^2) / sum_f A_f        (4 at best)
+    E = sum_f A_f (|J_f|_F^2 + |J_f^-1|_F^2) / sum_f A_f        (>= 4)
 
 over the interior vertices, ``J_f`` the 2 x 2 Jacobian of face ``f``'s
-affine map from the surface (scaled so its area equals the rectangle's, 1)
-to the strip and ``A_f`` its scaled area.  The energy is infinite on a
+affine map from the surface (scaled so its area is :data:`SURFACE_AREA`
+times the rectangle's, 1) to the strip and ``A_f`` its scaled area.  The energy is infinite on a
 collapsed face, so a descent that never crosses det J = 0 stays bijective.
 
 The descent is Rabinovich, Poranne, Panozzo and Sorkine-Hornung's scaled
@@ -44,6 +44,14 @@ from sgi.codec.param.layout import signed_areas_2d
 from sgi.codec.param.stretch import MAX_FACE_SPAN, _period_shifts
 from sgi.errors import ParameterizationError
 
+#: The surface is scaled to this times the rectangle's area.  Above 1 the
+#: energy leans from the symmetric Dirichlet towards ``|J^-1|^2`` (Sander's
+#: L2 stretch of the inverse map), which penalizes under-sampled faces more.
+#: Scorpion, 20 rounds, lossless GI-512 d_r / log area ratio p5, for 0.25, 1,
+#: 2, 4, 16, 64: 2.14e-3 / -3.00, 1.37e-3 / -2.01, 1.32e-3 / -1.83,
+#: 1.24e-3 / -1.76, 1.46e-3 / -1.74, 1.58e-3 / -1.67 (40 rounds at 4:
+#: 1.17e-3 / -1.68; at 1: 1.27e-3 / -2.03).
+SURFACE_AREA = 4.0
 #: Rounds of the local-global iteration at most.
 DEFAULT_ITERATIONS = 40
 #: Stop when a round lowers the energy by less than this fraction.
@@ -95,14 +103,22 @@ def symmetric_dirichlet(J: np.ndarray) -> np.ndarray:
     return np.where(det > 0, energy, np.inf)
 
 
-def isometric_energy(vertices: np.ndarray, faces: np.ndarray, corners: np.ndarray) -> float:
-    """The energy the phase minimizes, 4 at best, inf if a face is flipped or collapsed.
+def isometric_energy(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    corners: np.ndarray,
+    surface_area: float = SURFACE_AREA,
+) -> float:
+    """The energy the phase minimizes, at least 4, inf if a face is flipped or collapsed.
 
     ``vertices : (n, 3)``, ``faces : (m, 3)``, ``corners : (m, 3, 2)`` the
-    faces' images; the surface is scaled to the images' total area, and each
-    face's :func:`symmetric_dirichlet` weighted by its share of the surface.
+    faces' images; the surface is scaled to ``surface_area`` times the
+    images' total area, and each face's :func:`symmetric_dirichlet` weighted
+    by its share of the surface.
     """
-    scale = np.sqrt(signed_areas_2d(corners).sum() / face_areas(vertices, faces).sum())
+    scale = np.sqrt(
+        surface_area * signed_areas_2d(corners).sum() / face_areas(vertices, faces).sum()
+    )
     dx, dy, area = surface_frames(vertices, faces, scale)
     return float(area @ symmetric_dirichlet(jacobians(corners, dx, dy)) / area.sum())
 
@@ -191,6 +207,7 @@ def minimize_isometric(
     face_uv: np.ndarray,
     iterations: int = DEFAULT_ITERATIONS,
     slide: bool = False,
+    surface_area: float = SURFACE_AREA,
     progress=None,
 ) -> tuple[np.ndarray, float]:
     """The map of least symmetric Dirichlet energy reached from a bijective one.
@@ -199,19 +216,23 @@ def minimize_isometric(
     ``loops`` its two boundary loops (held on v = 0 and v = 1; held fixed, or
     with ``slide`` free to move in u, their order kept), ``vertex_uv : (n, 2)``
     (u in [0, 1)) and ``face_uv : (m, 3, 2)`` a bijective map of the strip
-    (corners unwrapped).  Returns ``(vertex_uv (n, 2), energy)``, u in [0,
-    1), the energy as in the module's docstring (4 at best).  Raises
+    (corners unwrapped).  The surface is scaled so its area is
+    ``surface_area`` times the rectangle's (above 1 the energy leans towards
+    ``|J^-1|^2``, Sander's L2 stretch).  Returns ``(vertex_uv (n, 2), energy)``, u in [0,
+    1), the energy as in the module's docstring.  Raises
     :class:`ParameterizationError` if the start map has a collapsed face or
     the result is not bijective.
     """
-    if iterations < 0:
-        raise ParameterizationError(f"iterations must be >= 0, not {iterations}")
+    if iterations < 0 or not surface_area > 0:
+        raise ParameterizationError(
+            f"iterations must be >= 0 and surface_area > 0, not {iterations}, {surface_area}"
+        )
     V, F = vertices, faces
     n, m = len(V), len(F)
     _, shift = _period_shifts(F, vertex_uv, face_uv)
     if np.any(signed_areas_2d(face_uv) <= 0):
         raise ParameterizationError("the isometric phase needs a bijective start map")
-    scale = np.sqrt(signed_areas_2d(face_uv).sum() / face_areas(V, F).sum())
+    scale = np.sqrt(surface_area * signed_areas_2d(face_uv).sum() / face_areas(V, F).sum())
     dx, dy, area = surface_frames(V, F, scale)
     weight = area / area.sum()
     boundary = np.zeros(n, bool)

@@ -78,7 +78,7 @@ class Parameterization:
     stretch : the map's balanced stretch (1 at best; inf if a face is
         flipped), see :func:`~sgi.codec.param.stretch.balanced_stretch`.
     axis : the cut axis the ends came from (``"given"`` for explicit ends).
-    energy : the isometric phase's symmetric Dirichlet energy (4 at best;
+    energy : the isometric phase's symmetric Dirichlet energy (at least 4;
         nan for the maps without the phase), see
         :func:`~sgi.codec.param.isometric.isometric_energy`.
     """
