@@ -96,3 +96,17 @@ def test_every_console_script_says_its_version(script):
     else:
         assert proc.returncode == 0, proc.stderr
         assert proc.stdout.strip() == f"{script} {__version__}"
+
+
+def test_sgi_info_reports_on_stdout_so_it_can_be_redirected():
+    # Issue 16: `sgi info > report.txt` was empty, the report went to stderr.
+    from sgi.codec.mesh import DEFAULT_MESH
+
+    proc = sgi("info")
+    assert proc.returncode == 0 and proc.stderr == ""
+    assert proc.stdout.splitlines()[0] == f"{DEFAULT_MESH}: 2930 vertices, 5856 faces, 8784 edges"
+    assert proc.stdout.splitlines()[-1] == "  valid for SGI"
+    model = DEFAULT_MESH.with_suffix(".sgi")
+    proc = sgi("info", str(model))
+    assert proc.returncode == 0 and proc.stderr == ""
+    assert proc.stdout.startswith(f"{model}: format 3, sgi, grid-only, 2930 input vertices")

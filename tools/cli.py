@@ -5,8 +5,10 @@ function adds a parser whose ``func`` takes the parsed arguments and returns
 a JSON-ready dict (printed with ``--json``) or raises :class:`SGIError`.
 
 Conventions every subcommand follows: ``--help``; ``--json`` prints one JSON
-object on stdout; progress and human-readable reports go to stderr; bad input
-is one line on stderr and exit status 2, with no output files left behind.
+object on stdout; progress and logs go to stderr (and the human-readable
+result of most commands; ``sgi info``'s report, which is the result itself,
+goes to stdout); bad input is one line on stderr and exit status 2, with no
+output files left behind.
 """
 
 from __future__ import annotations

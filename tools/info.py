@@ -88,7 +88,6 @@ def run(args):
                     if result["bpp"] is not None
                     else ""
                 ),
-                file=sys.stderr,
             )
         return result
     vertices, faces = read_mesh_arrays(args.mesh)
@@ -107,7 +106,7 @@ def run(args):
         lines += [f"  repaired: {a}" for a in actions]
         lines.append("  valid for SGI" if report.ok else "  NOT valid for SGI:")
         lines += [f"    - {p}" for p in report.problems]
-        print("\n".join(lines), file=sys.stderr)
+        print("\n".join(lines))  # the report: stdout (issue 16: `sgi info > report.txt`)
     if not report.ok:
         print(f"sgi info: error: {args.mesh}: {report.problems[0]}", file=sys.stderr)
     return result, (0 if report.ok else 2)
