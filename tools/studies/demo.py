@@ -75,6 +75,10 @@ DEMO_BLOCK_PACKETS = 8
 #: issue 14) is about 25 kB of layers, 22 datagrams of 1200 bytes, too few for 5 %
 #: loss to show; at 400 bytes it is about 90 packets, as the demo's stream was.
 DEMO_DATAGRAM = 400
+#: Points a side for a refinement's surface distance to the original: at 5000 the
+#: p2s RMS is within 3 % of 20000's on Spot's refinements, in a quarter of the time
+#: (3.5 s against 12.5 s each on a 2-core machine at a load average of 33).
+QUALITY_SAMPLES = 5000
 #: Pixel size of the contact sheet's captions.
 CAPTION_FONT_SIZE = 18
 #: Seconds a child gets for each of SIGINT and SIGTERM when the demo is stopped.
@@ -489,7 +493,8 @@ def refinement_quality(original, path: Path) -> dict:
     decode that rebuilt every input vertex): ``d_r``, ``d_H`` and
     ``curvature_db`` = 10 log10(1/d_H), the paper's figure; with any other (a
     grid mesh) the surface distance both ways, ``p2s_rms`` and ``hausdorff``
-    (20000 points a side, seed 0).  Empty if the file cannot be read.
+    (:data:`QUALITY_SAMPLES` points a side, seed 0; the Hausdorff distance
+    a sampled lower bound).  Empty if the file cannot be read.
     """
     import numpy as np
 
@@ -505,7 +510,12 @@ def refinement_quality(original, path: Path) -> dict:
         figures = compare(original.unit_vertices, unit, faces)
         return {k: figures[k] for k in ("d_r", "d_H", "curvature_db")}
     d = surface_distance(
-        original.unit_vertices, original.faces, unit, faces, np.random.default_rng(0), 20000
+        original.unit_vertices,
+        original.faces,
+        unit,
+        faces,
+        np.random.default_rng(0),
+        QUALITY_SAMPLES,
     )
     return {"p2s_rms": d["p2s_rms"], "hausdorff": d["hausdorff"]}
 
