@@ -170,3 +170,47 @@ def test_sparse_inputs_of_any_format_give_the_same_filter():
     a = lowpass.low_pass_to_tolerances(K, mass, V, [0.05], count=False)
     b = lowpass.low_pass_to_tolerances(sp.coo_matrix(K), mass, V, [0.05], count=False)
     np.testing.assert_array_equal(a.reconstructions, b.reconstructions)
+
+
+# --------------------------------------------------------------------------- two levels
+
+
+def test_the_coarse_space_is_a_partition_of_unity_with_galerkins_operator():
+    V, F = bumpy_sphere(4)  # 2,562 vertices
+    K, mass = stiffness_matrix(V, F), vertex_areas(V, F)
+    P, Kc, mc = lowpass.coarse_space(V, K, mass, 400)
+    assert P.shape[0] == len(V) and 300 <= P.shape[1] <= 500
+    np.testing.assert_allclose(P.sum(axis=1).A1, 1.0, atol=1e-12)  # every row: weights sum to 1
+    assert P.min() >= 0
+    # Galerkin: the energy of a prolonged coarse function is the coarse energy.
+    f = np.random.default_rng(0).standard_normal(P.shape[1])
+    assert f @ (Kc @ f) == pytest.approx((P @ f) @ (K @ (P @ f)), rel=1e-10)
+    assert mc.sum() == pytest.approx(mass.sum(), rel=1e-12)  # the lumped mass keeps the area
+    np.testing.assert_allclose(Kc @ np.ones(P.shape[1]), 0.0, atol=1e-9)  # constants: no energy
+    # Smooth functions: the spectrum's bound falls with the square of the sampling.
+    assert lowpass.spectrum_bound(Kc, mc) < 0.2 * lowpass.spectrum_bound(K, mass)
+
+
+@pytest.mark.slow
+def test_two_level_layers_meet_each_eps_on_every_vertex_and_stay_near_the_one_level_ones():
+    V, F = bumpy_sphere(5)  # 10,242 vertices
+    mesh = mesh_from_arrays(V, F)
+    X = mesh.unit_vertices
+    eps = [0.04, 0.02]
+    fine = lowpass.low_pass_layers(mesh, eps, coarse=0)
+    two = lowpass.low_pass_layers(mesh, eps, coarse=5000)
+    assert fine.coarse_vertices is None and 4000 <= two.coarse_vertices <= 6000
+    assert two.lambda_max < 0.2 * fine.lambda_max
+    for i, e in enumerate(eps):
+        # The tolerance rule holds on the mesh's own vertices, measured afresh.
+        worst = np.linalg.norm(X - two.reconstructions[i], axis=1).max()
+        assert worst <= e and worst == pytest.approx(two.max_residuals[i], rel=1e-12)
+        # Near the same layer (measured: 0.10 eps at eps 0.02), its count (Weyl) within 15 %.
+        assert rms_error(two.reconstructions[i], fine.reconstructions[i]) <= 0.15 * e
+        assert abs(two.counts[i] - fine.counts[i]) <= 0.15 * fine.counts[i]
+
+    # An eps below what 5,000 functions reach (within 0.008 of the vertices): no
+    # finer space within half the vertices, so the mesh itself.
+    tight = lowpass.low_pass_layers(mesh, [0.004], coarse=5000)
+    assert tight.coarse_vertices is None
+    assert np.linalg.norm(X - tight.reconstructions[0], axis=1).max() <= 0.004

@@ -45,6 +45,7 @@ by ``tests/test_lowpass.py`` and ``python -m bench.lowpass``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Sequence
@@ -83,6 +84,30 @@ MIN_TRANSITION_EIGENVALUES = 4.0
 MIN_DEGREE, MAX_DEGREE = 16, 40000
 #: Chebyshev vectors combined per matrix product when accumulating.
 BLOCK = 32
+#: Above this many vertices :func:`low_pass_layers` filters on a coarse space
+#: of about :data:`COARSE_VERTICES` smooth functions (:func:`coarse_space`)
+#: and measures each M_i, prolonged to the mesh, against eps on every vertex.
+#: The filter's degree grows as sqrt(lambda_max / lambda_c), and lambda_max as
+#: the inverse square of the edge length, so its work on the mesh itself
+#: grows as n^1.5: nefertiti subdivided once (140k vertices, lambda_max
+#: 3.4e7) at eps 0.04 / 0.01 needed degrees 8533 / 3414.  The layers' cutoffs
+#: lie far below what the coarse space resolves (m = 29 / 1384 of its 40k).
+COARSE_ABOVE = 80_000
+COARSE_VERTICES = 40_000
+#: The coarse functions' support radius over the sampling grid's side, and the
+#: most samples one vertex sees.  Measured on nefertiti subdivided once with
+#: 40k samples: radius 2.0: the coordinates' projection within 4.5e-3 of
+#: every vertex (RMS 1.1e-3), spectrum bound 2.1e5; 1.8: 4.1e-3 (1.1e-3),
+#: 3.8e5; 60k samples at 1.8: 3.3e-3 (7.7e-4), 6.2e5.  That distance is the
+#: floor below which no eps is met on the coarse space.
+COARSE_RADIUS = 1.8
+COARSE_NEIGHBOURS = 24
+#: The coarse space is used when the coordinates' projection on it lies
+#: within this share of the smallest eps of every vertex; else one twice as
+#: large is tried, up to :data:`COARSE_SHARE` of the vertices, and then the
+#: mesh itself.
+COARSE_FLOOR = 0.6
+COARSE_SHARE = 0.5
 
 
 @dataclass(frozen=True)
@@ -99,6 +124,10 @@ class LowPassReconstruction:
     degrees : the polynomial degree of each final filter.
     lambda_max : the bound on the spectrum the polynomials are mapped to.
     seconds : wall time of the search and the counts.
+    coarse_vertices : functions of the coarse space the filter ran on (the
+        two-level form; cutoffs and lambda_max are its operator's, counts
+        Weyl's estimate ``area lambda_c / (4 pi)``), or None when it ran on
+        the mesh itself.
     """
 
     tolerances: list[float]
@@ -109,6 +138,7 @@ class LowPassReconstruction:
     degrees: list[int]
     lambda_max: float
     seconds: float = 0.0
+    coarse_vertices: int | None = None
 
 
 # --------------------------------------------------------------------------- #
@@ -296,6 +326,8 @@ def low_pass_to_tolerances(
     sharpness: float = DEFAULT_SHARPNESS,
     count: bool = True,
     progress=None,
+    prolongation: sp.spmatrix | None = None,
+    target: np.ndarray | None = None,
 ) -> LowPassReconstruction:
     """The filtered M_i of ``signal`` at the tolerance rule, one per eps.
 
@@ -308,14 +340,33 @@ def low_pass_to_tolerances(
     count : whether to count the eigenvalues below each cutoff (Sylvester);
         otherwise ``counts`` holds Weyl's estimate ``area lambda_c / (4 pi)``.
     progress : optional ``progress(done, total, detail)``.
+    prolongation, target : the two-level form (:func:`low_pass_layers` above
+        :data:`COARSE_ABOVE` vertices): K, mass and signal are a coarse
+        mesh's, ``prolongation`` (N, n) interpolates its vertex values at
+        the N vertices of the fine mesh ``target`` (N, 3), and every residual
+        and every returned M_i is ``target - prolongation @ filtered``, on
+        the fine vertices.
 
     For each eps the least cutoff, to the final round's resolution, whose
-    filtered reconstruction is within eps of every vertex.  Raises
+    filtered reconstruction is within eps of every (fine) vertex.  Raises
     :class:`SpectrumError` if the tolerances are malformed.
     """
     start_time = time.perf_counter()
     eps = check_tolerances(tolerances)
     signal = np.asarray(signal, dtype=np.float64)
+    if prolongation is None:
+        target, lift = signal, None
+    else:
+        P = sp.csr_matrix(prolongation)
+        target = np.asarray(target, dtype=np.float64)
+        if P.shape != (len(target), len(signal)):
+            raise SpectrumError(
+                f"prolongation {P.shape} does not map {len(signal)} to {len(target)} vertices"
+            )
+
+        def lift(filtered: np.ndarray) -> np.ndarray:
+            return np.stack([P @ y for y in filtered])
+
     K = sp.csr_matrix(K)
     lam_max = spectrum_bound(K, mass)
     area = float(mass.sum())
@@ -349,7 +400,9 @@ def low_pass_to_tolerances(
             low_pass_coefficients(c, lam_max, d) for c, d in zip(cutoffs, degrees, strict=True)
         ]
         filtered = chebyshev_filter(K, mass, signal, coefficients, lam_max)
-        errors = _max_residuals(signal, filtered)
+        if lift is not None:
+            filtered = lift(filtered)
+        errors = _max_residuals(target, filtered)
         final_round = r == len(schedule) - 1
         unsettled = False
         for i, e in enumerate(eps):
@@ -404,18 +457,137 @@ def low_pass_to_tolerances(
     )
 
 
+# --------------------------------------------------------------------------- #
+# Two levels: the search on a coarse space, the residuals on the mesh
+
+
+def coarse_space(
+    vertices: np.ndarray, K: sp.spmatrix, mass: np.ndarray, target: int
+) -> tuple[sp.csr_matrix, sp.csr_matrix, np.ndarray]:
+    """A smooth coarse space of about ``target`` functions and the Laplacian on it.
+
+    The construction of Nasikun & Hildebrandt's hierarchical subspace method:
+    sample points, one fine vertex per cell of a cubic grid whose side h is
+    set (a few passes) so that about ``target`` cells are occupied; to each a
+    compactly supported radial function, Wendland's ``(1 - d/r)^4 (4 d/r + 1)``
+    of radius ``r = COARSE_RADIUS * h`` (every vertex lies within ``sqrt(3) h``
+    of its own cell's sample, so each row has a weight), normalized over the
+    samples to a partition of unity at every vertex: the prolongation P.  The
+    operator is Galerkin's, ``K_c = P^T K P``, with the lumped mass
+    ``m_c = P^T m``.  Unlike a decimated mesh (quadric collapses leave
+    slivers: nefertiti subdivided once and decimated to 40k vertices had a
+    spectrum bound of 1.8e14 against 6.4e7 on the mesh), the functions are
+    as smooth as r allows, so the bound is about ``1 / r^2`` (3.8e5 there).
+
+    Parameters: vertices (N, 3) unit cube; K (N, N) stiffness; mass (N,).
+    Returns ``(P (N, n) csr, K_c (n, n) csr, m_c (n,))``.
+    """
+    from scipy.spatial import cKDTree
+
+    V = np.asarray(vertices, dtype=np.float64)
+    area = float(mass.sum())
+    h = math.sqrt(area / target)
+    for _ in range(4):
+        _, picked = np.unique(np.floor(V / h).astype(np.int64), axis=0, return_index=True)
+        h *= math.sqrt(len(picked) / target)
+    _, picked = np.unique(np.floor(V / h).astype(np.int64), axis=0, return_index=True)
+    samples = V[np.sort(picked)]
+    r = COARSE_RADIUS * h
+    distance, nearest = cKDTree(samples).query(V, k=COARSE_NEIGHBOURS, distance_upper_bound=r)
+    inside = np.isfinite(distance)
+    q = np.where(inside, distance / r, 1.0)
+    weight = np.where(inside, (1.0 - q) ** 4 * (4.0 * q + 1.0), 0.0)
+    weight /= weight.sum(axis=1, keepdims=True)
+    rows = np.broadcast_to(np.arange(len(V))[:, None], inside.shape)
+    P = sp.csr_matrix(
+        (weight[inside], (rows[inside], nearest[inside])), shape=(len(V), len(samples))
+    )
+    Kc = sp.csr_matrix(P.T @ sp.csr_matrix(K) @ P)
+    return P, Kc, np.asarray(P.T @ mass, dtype=np.float64)
+
+
+def coarse_projection(
+    P: sp.csr_matrix, mass: np.ndarray, signal: np.ndarray, coarse_mass: np.ndarray
+) -> np.ndarray:
+    """``(n, c)``: the L2 (mass) projection of a fine signal ``(N, c)`` on the coarse space.
+
+    ``(P^T M P) y = P^T M x`` by conjugate gradients from the lumped answer
+    ``P^T M x / m_c``.  Measured on the bumpy sphere (10,242 vertices) on
+    2,500 functions: within 0.0115 of every vertex (RMS 0.0027) against
+    0.0150 (0.0049) for the lumped one.
+    """
+    import scipy.sparse.linalg as spla
+
+    G = sp.csr_matrix(P.T @ sp.diags(mass) @ P)
+    rhs = P.T @ (mass[:, None] * signal)
+    start = rhs / coarse_mass[:, None]
+    return np.stack(
+        [
+            spla.cg(G, rhs[:, k], x0=start[:, k], rtol=1e-10, maxiter=1000)[0]
+            for k in range(rhs.shape[1])
+        ],
+        axis=1,
+    )
+
+
 def low_pass_layers(
     mesh: Mesh,
     tolerances: Sequence[float],
     *,
     mass: str = "barycentric",
     sharpness: float = DEFAULT_SHARPNESS,
+    coarse: int | None = None,
     progress=None,
 ) -> LowPassReconstruction:
-    """:func:`low_pass_to_tolerances` of ``mesh``'s unit-cube vertices."""
+    """:func:`low_pass_to_tolerances` of ``mesh``'s unit-cube vertices.
+
+    ``coarse``: functions of the coarse space the filter runs on (the
+    two-level form; see :data:`COARSE_ABOVE`); None: :data:`COARSE_VERTICES`
+    above :data:`COARSE_ABOVE` vertices, else the mesh itself; 0: always the
+    mesh itself.  Either way each M_i is measured against eps on every vertex
+    of ``mesh``.  A coarse space too coarse for the smallest eps (see
+    :data:`COARSE_FLOOR`) is refined, and at :data:`COARSE_SHARE` given up.
+    """
     if mass not in MASS_KINDS:
         raise SpectrumError(f"mass must be one of {', '.join(MASS_KINDS)}, not {mass!r}")
     V = mesh.unit_vertices
+    if coarse is None:
+        coarse = COARSE_VERTICES if mesh.n_vertices > COARSE_ABOVE else 0
     K = stiffness_matrix(V, mesh.faces)
     areas = vertex_areas(V, mesh.faces, mass)
+    eps = check_tolerances(tolerances)
+    start = time.perf_counter()
+    while coarse and coarse <= COARSE_SHARE * mesh.n_vertices:
+        P, Kc, mc = coarse_space(V, K, areas, coarse)
+        Xc = coarse_projection(P, areas, V, mc)
+        # How far the projection is from the vertices: no M_i on the space is nearer.
+        floor = float(np.linalg.norm(V - P @ Xc, axis=1).max())
+        if floor <= COARSE_FLOOR * eps[-1]:
+            break
+        if progress is not None:
+            progress(0, len(ROUNDS), f"a coarse space of {len(mc)} is {floor:.3g} away: finer")
+        coarse *= 2
+    else:
+        coarse = 0
+    if coarse:
+        if progress is not None:
+            progress(0, len(ROUNDS), f"coarse space: {len(mc)} functions")
+        found = low_pass_to_tolerances(
+            Kc,
+            mc,
+            Xc,
+            tolerances,
+            sharpness=sharpness,
+            # Sylvester's count on the coarse operator counts spurious modes too
+            # (nearly equal neighbouring functions, a lumped mass: 11,493 below
+            # the eps 0.01 cutoff of nefertiti subdivided once, where Weyl's law
+            # says 1,336 and the mesh's own filter counted 1,384).
+            count=False,
+            progress=progress,
+            prolongation=P,
+            target=V,
+        )
+        return dataclasses.replace(
+            found, coarse_vertices=len(mc), seconds=time.perf_counter() - start
+        )
     return low_pass_to_tolerances(K, areas, V, tolerances, sharpness=sharpness, progress=progress)
