@@ -54,6 +54,23 @@ def parse_duration(text: str) -> float:
     return value
 
 
+def parse_link_duration(text: str) -> float:
+    """Seconds in a link's delay or jitter, which needs its unit: ``"20ms"``, ``"250us"``.
+
+    A bare number other than 0 is refused: tc reads ``delay 20`` as 20
+    microseconds, and :func:`parse_duration` as 20 seconds, so either reading
+    would surprise.
+    """
+    match = _DURATION_RE.match(str(text).lower())
+    if match is not None and match.group(2) == "" and float(match.group(1)) != 0.0:
+        number = match.group(1)
+        raise ConfigError(
+            f"a link delay needs its unit: {text!r} is {number}us to tc, {number}s elsewhere "
+            "(examples: 20ms, 250us, 0.1s)"
+        )
+    return parse_duration(text)
+
+
 def parse_rate(text: str) -> float:
     """Bits per second in ``"2Mbit"``, ``"500kbit"``, ``"1Mbps"`` (bytes) or a bare number."""
     match = _RATE_RE.match(str(text))

@@ -43,7 +43,14 @@ from sgi import __version__
 from sgi.errors import SGIError
 from sgi.netem.fanout import FanoutProxy
 from sgi.netem.proxy import LossyProxy
-from sgi.quantities import argument_type, number_in, parse_duration, parse_host_port, parse_rate
+from sgi.quantities import (
+    argument_type,
+    number_in,
+    parse_duration,
+    parse_host_port,
+    parse_link_duration,
+    parse_rate,
+)
 from sgi.transport.channel import GilbertElliott
 from sgi.transport.fanout import FanoutConfig
 from sgi.transport.forwarding import ForwardingConfig, LinkModel
@@ -101,11 +108,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="which directions lose packets (default both, each with its own channel)",
     )
     parser.add_argument(
-        "--delay", type=argument_type(parse_duration, "duration"), default=0.0, help="e.g. 20ms"
+        "--delay",
+        type=argument_type(parse_link_duration, "duration"),
+        default=0.0,
+        help="one-way delay with its unit, e.g. 20ms (a bare number, which tc reads as "
+        "microseconds, is refused)",
     )
     parser.add_argument(
         "--jitter",
-        type=argument_type(parse_duration, "duration"),
+        type=argument_type(parse_link_duration, "duration"),
         default=0.0,
         help="uniform +-jitter on the delay; reorders datagrams (e.g. 5ms)",
     )

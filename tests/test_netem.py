@@ -322,6 +322,9 @@ def test_cli_forwards_prints_stats_and_final_json_on_signal(signum):
         (["--gemodel", "150"], "must be in [0, 1]"),
         (["--loss", "0.05", "--gemodel", "1"], "not allowed with"),
         (["--delay", "fast"], "not a duration"),
+        # tc reads a bare delay as microseconds (issue 16): refused, not read as seconds.
+        (["--delay", "20"], "'20' is 20us to tc, 20s elsewhere"),
+        (["--jitter", "5"], "a link delay needs its unit"),
         (["--rate", "2Mbitz"], "not a bit rate"),
         (["--limit", "0"], "at least 1 datagram"),
     ],
