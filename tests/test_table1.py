@@ -49,6 +49,18 @@ def test_writes_its_files_and_one_row_per_cell(study):
     assert "| 0.40 (SGI) |" in table and "| UEP bpp |" in table
     assert (out / "table1.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert set(result["findings"]) >= {"sgi_above_gi_cells", "uep_at_least_eep_cells"}
+    # The counts in both measures from the same cells: the table's own measure
+    # gives the findings above; d_H's count SGI above GI by the cells' d_H means.
+    by_measure = result["findings_by_measure"]
+    assert by_measure[result["measure"]] == result["findings"]
+    cells = {(c["codec"], c["scheme"], c["bpp"], c["loss"]): c for c in result["cells"]}
+    above = total = 0
+    for (name, scheme, bpp, loss), cell in cells.items():
+        other = cells.get(("GI", scheme, bpp, loss))
+        if name == "SGI" and cell.get("runs") and other and other.get("runs"):
+            total += 1
+            above += cell["mean_dh_db"] > other["mean_dh_db"]
+    assert by_measure["d_H"]["sgi_above_gi_cells"] == f"{above}/{total}"
 
 
 def test_allocations_respect_the_order_and_the_budget(study):

@@ -535,6 +535,7 @@ def run(args):
         (scratch / "table1.md").write_text(table)
         _plot(scratch / "table1.png", rows, budgets, losses, str(args.mesh), args.measure)
     findings = _findings(rows, budgets, losses)
+    by_measure = {m: _findings(in_measure(rows, m), budgets, losses) for m in MEASURES}
     print(table, file=sys.stderr)
     return {
         "mesh": args.mesh,
@@ -565,6 +566,9 @@ def run(args):
         "encode_failures": failures,
         "seconds": time.perf_counter() - started,
         "findings": findings,
+        # The same counts read in each measure from the same cells (the split and
+        # the allocation were chosen in --measure / --objective).
+        "findings_by_measure": by_measure,
         "cells": rows,
     }
 
@@ -771,6 +775,15 @@ def _plot(path, rows, budgets, losses, mesh_name, measure: str = DEFAULT_MEASURE
     fig.suptitle(mesh_name, fontsize=9)
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def in_measure(rows, measure: str) -> list[dict]:
+    """The cells with ``mean_db`` / ``std_db`` those of ``measure`` (one of :data:`MEASURES`)."""
+    key = "normal" if measure == "normal" else "dh"
+    return [
+        {**r, "mean_db": r[f"mean_{key}_db"], "std_db": r[f"std_{key}_db"]} if r.get("runs") else r
+        for r in rows
+    ]
 
 
 def _findings(rows, budgets, losses) -> dict:
