@@ -10,8 +10,11 @@ Checks, each against a real component:
   ``--inputs N`` runs N on every target.  Targets: 0 crashes, 0 hangs, no
   input of <= 64 KB above 256 MB.
 * ``declared_size`` -- a Spot ``.sgi`` (< 64 KB) whose layer 1 header and
-  SIZ marker both declare an S x S image (S = 1024 .. 8192), decoded by
-  ``sgi decode`` in a fresh process: exit status, its one line, peak RSS.
+  SIZ marker both declare an S x S image (S = 1024 .. 8192), and the
+  grid-only file ``sgi encode`` writes by default with its top layer so
+  (S = 1024, 2048: the grid mesh written), decoded by ``sgi decode`` in a
+  fresh process: exit status, its one line, peak RSS.  Target: <= 256 MB;
+  a layer above 1024 x 1024 pixels (``sgi encode --res``'s limit) refused.
 * ``amplification`` -- a real ``sgi-server`` over UDP on loopback.  Spoofed
   sources: 64 sockets each send one REQUEST (padded as the client pads it)
   and never echo; bytes the server sent each of them over bytes each sent.
@@ -28,6 +31,17 @@ Checks, each against a real component:
   on UDP sockets) at a nominal 10 % with mean bursts of 2, against the
   Gilbert-Elliott model's exact mean and variance of the loss fraction of
   400 packets from the stationary start.
+* ``loss_sweep`` -- ``sgi-server`` -> ``sgi-netem`` at 0, 10, ..., 90 %
+  (independent losses both ways) -> ``sgi-client`` as a process, 10 s
+  deadline: exit status, summary, and the ways the run fails to tell the
+  truth (:func:`client_run_problems`).  Target: none, and no crash.
+* ``flood`` -- a real client's time to the first preview (median of 3)
+  without and during a flood from one process (64 sockets, padded
+  REQUESTs, forged ECHOs, junk, as fast as it sends).  Target: <= 2x.
+* ``orphans`` -- kill -9 of a parent that has children (a child the tool
+  starts through ``sgi.tools.launch``, ``sgi-server``'s start-up encode,
+  ``sgi-server --workers 2``, ``sgi demo``'s server, proxy and client):
+  seconds until every child has ended.  Target: a few (5).
 * ``soak`` -- ``sgi-server`` behind ``sgi-netem`` at 5 % loss (mean bursts
   of 2): sessions one after another in 50 lanes at once, until at least 200
   have run and ``--soak-minutes`` have passed; sessions completed with every
@@ -43,6 +57,7 @@ import argparse
 import asyncio
 import contextlib
 import json
+import os
 import socket
 import subprocess
 import sys
@@ -57,7 +72,17 @@ TESTS = REPO / "tests"
 if str(TESTS) not in sys.path:
     sys.path.insert(0, str(TESTS))
 
-CHECKS = ("fuzz", "declared_size", "amplification", "sessions_per_address", "loss", "soak")
+CHECKS = (
+    "fuzz",
+    "declared_size",
+    "amplification",
+    "sessions_per_address",
+    "loss",
+    "loss_sweep",
+    "flood",
+    "orphans",
+    "soak",
+)
 SHORT_FAST_INPUTS = 2000
 SHORT_DECODE_INPUTS = 30
 QUANTILES = (0.05, 0.5, 0.95)
@@ -88,44 +113,67 @@ def check_fuzz(inputs: int | None, nice: int) -> None:
 # --------------------------------------------------------------------------- declared sizes
 
 
-def declared_size_file(sgi: bytes, side: int, tile: int | None = None) -> bytes:
-    """``sgi`` (a real file) with layer 1 declaring ``side x side`` in its header and its SIZ.
+def declared_size_file(sgi: bytes, side: int, tile: int | None = None, layer: int = 0) -> bytes:
+    """``sgi`` (a real file) with layer ``layer`` (0-based) declaring ``side x side``.
 
-    ``tile`` also changes the SIZ's tile size (the tile-parts keep their indices).
+    The header and the codestream's SIZ marker both say it (in a compact file
+    the SIZ is in the shared main headers, recompressed).  ``tile`` also
+    changes the SIZ's tile size (the tile-parts keep their indices).
     """
     import struct
+    import zlib
 
+    from sgi.codec import model
     from sgi.codec.container import Container
 
     c = Container.parse(sgi)
     header = dict(c.header)
     layers = [dict(e) for e in header["layers"]]
-    layers[0]["width"] = layers[0]["height"] = side
+    layers[layer]["width"] = layers[layer]["height"] = side
     header["layers"] = layers
     sections = dict(c.sections)
-    cs = bytearray(sections["layer1"])
-    at = cs.index(b"\xff\x51")  # SIZ: marker, Lsiz, Rsiz, Xsiz, Ysiz, ...
-    struct.pack_into(">II", cs, at + 6, side, side)
-    if tile is not None:
-        struct.pack_into(">II", cs, at + 22, tile, tile)  # after Xsiz, Ysiz, XOsiz, YOsiz
-    sections["layer1"] = bytes(cs)
+
+    def patch(cs: bytearray) -> bytes:
+        at = cs.index(b"\xff\x51")  # SIZ: marker, Lsiz, Rsiz, Xsiz, Ysiz, ...
+        struct.pack_into(">II", cs, at + 6, side, side)
+        if tile is not None:
+            struct.pack_into(">II", cs, at + 22, tile, tile)  # after Xsiz, Ysiz, XOsiz, YOsiz
+        return bytes(cs)
+
+    if model.is_compact(c):
+        heads = model._main_headers(c, c.header["layers"])
+        heads[layer] = patch(bytearray(heads[layer]))
+        sections["main_headers"] = zlib.compress(b"".join(h for h in heads if h), 9)
+    else:
+        sections[f"layer{layer + 1}"] = patch(bytearray(sections[f"layer{layer + 1}"]))
     return bytes(Container(header, sections, c.version))
 
 
-def check_declared_size(sgi_path: Path) -> None:
+#: (file, layer declared large, side, tile): the SGI file's first layer (its
+#: composed image stays the top layer's 128 x 128), and the grid-only file's
+#: top layer, whose image is the grid mesh written.
+DECLARED_CASES = (
+    [("sgi", 0, side, None) for side in (1024, 2048, 4096, 8192)]
+    + [("sgi", 0, 8192, 128)]
+    + [("grid_only", 2, side, None) for side in (1024, 2048)]
+)
+
+
+def check_declared_size(files: dict[str, Path]) -> None:
     from peak_rss import run_measured, sgi_command
 
-    sgi = sgi_path.read_bytes()
     with tempfile.TemporaryDirectory() as scratch:
-        for side, tile in ((1024, None), (2048, None), (4096, None), (8192, None), (8192, 128)):
-            path = Path(scratch) / f"declared-{side}-{tile}.sgi"
-            path.write_bytes(declared_size_file(sgi, side, tile))
+        for kind, layer, side, tile in DECLARED_CASES:
+            path = Path(scratch) / f"declared-{kind}-{side}-{tile}.sgi"
+            path.write_bytes(declared_size_file(files[kind].read_bytes(), side, tile, layer))
             rc, _, err, peak = run_measured(
                 sgi_command("decode", path, "-o", Path(scratch) / f"out-{side}.ply")
             )
             emit(
                 {
                     "check": "declared_size",
+                    "file": kind,
+                    "layer": layer + 1,
                     "side": side,
                     "tile": tile or "as encoded (32)",
                     "file_bytes": path.stat().st_size,
@@ -468,12 +516,15 @@ def check_soak(models: Path, cache: Path, sgi_path: Path, minutes: float) -> Non
         counts = {"started": 0, "complete": 0, "right_model": 0, "failed": 0}
         reasons: dict[str, int] = {}
         samples: list[tuple[float, float]] = []
+        failed: list[dict] = []
         t0 = time.monotonic()
+        loop_t0 = 0.0
 
         async def one():
             loop = asyncio.get_running_loop()
             counts["started"] += 1
-            s = await _drive(ClientSession("spot", loop.time(), deadline=60.0), via)
+            begun = loop.time()
+            s = await _drive(ClientSession("spot", begun, deadline=60.0), via)
             if s.complete:
                 counts["complete"] += 1
                 counts["right_model"] += all(s.units.get(i) == data for i, data in enumerate(truth))
@@ -481,8 +532,26 @@ def check_soak(models: Path, cache: Path, sgi_path: Path, minutes: float) -> Non
                 counts["failed"] += 1
                 reason = str(s.close_reason)[:60]
                 reasons[reason] = reasons.get(reason, 0) + 1
+                if len(failed) < 20:
+                    # What the failed session saw, to tell overload from a protocol fault.
+                    failed.append(
+                        {
+                            "reason": reason,
+                            "at_s": round(begun - loop_t0, 1),
+                            "seconds": round(loop.time() - begun, 2),
+                            "rtt": None if s.rtt is None else round(s.rtt, 3),
+                            "manifest": s.manifest is not None,
+                            "units": len(s.units),
+                            "resumes": s.resumes,
+                            "unreachable": s.unreachable,
+                            "dropped": s.dropped,
+                            **s.counters(),
+                        }
+                    )
 
         async def run():
+            nonlocal loop_t0
+            loop_t0 = asyncio.get_running_loop().time()
             end = t0 + minutes * 60.0
 
             async def lane():
@@ -499,6 +568,7 @@ def check_soak(models: Path, cache: Path, sgi_path: Path, minutes: float) -> Non
 
         asyncio.run(run())
         end_rss = rss_mb(proc.pid)
+        netem_stats = _final_stats(netem)
         elapsed = time.monotonic() - t0
         # The first minute's figure; in a shorter soak, half-way.
         mark = min(60.0, elapsed / 2)
@@ -512,6 +582,8 @@ def check_soak(models: Path, cache: Path, sgi_path: Path, minutes: float) -> Non
                 "loss": 0.05,
                 **counts,
                 "failure_reasons": reasons,
+                "failed_sessions": failed,
+                "netem": netem_stats,
                 "rss_reference_at_s": round(reference[0], 1),
                 "rss_reference_mb": round(reference[1], 1),
                 "rss_end_mb": round(end_rss, 1),
@@ -524,6 +596,382 @@ def check_soak(models: Path, cache: Path, sgi_path: Path, minutes: float) -> Non
         stop(proc)
 
 
+# --------------------------------------------------------------------------- the 0-90 % loss sweep
+
+#: Nominal loss rates of the client sweep (independent losses, both directions).
+SWEEP_LOSSES = tuple(round(0.1 * i, 1) for i in range(10))
+
+
+def start_netem(upstream: tuple, loss: float, seed: int = 1, *extra: str):
+    """A real ``sgi-netem`` in front of ``upstream``; ``(process, (host, port))``."""
+    argv = [sys.executable, "-m", "sgi.netem.cli", "--listen", "127.0.0.1:0"]
+    argv += ["--upstream", f"{upstream[0]}:{upstream[1]}", "--loss", str(loss)]
+    argv += ["--seed", str(seed), *extra]
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    first = json.loads(proc.stdout.readline())
+    host, port = first["listen"].rsplit(":", 1)
+    return proc, (host, int(port))
+
+
+def client_argv(server: tuple, out: Path, deadline: float, model: str = "spot") -> list[str]:
+    """``sgi-client`` as a user runs it, without renders."""
+    return [sys.executable, "-m", "sgi.client.cli", "--server", f"{server[0]}:{server[1]}"] + [
+        "--model",
+        model,
+        "--out",
+        str(out),
+        "--deadline",
+        f"{deadline}s",
+        "--no-render",
+        "--quiet",
+    ]
+
+
+def client_run_problems(rc: int, stdout: str, stderr: str, out: Path) -> tuple[dict | None, list]:
+    """The summary of one ``sgi-client`` run and every way it fails to tell the truth.
+
+    A run must not crash (no traceback, exit 0 or 1), must print its summary,
+    and the summary, the exit status and the files must agree: a final mesh
+    and exit 0 exactly when something decoded, ``complete`` exactly when
+    every unit came, unit fates that add up, and a final refinement made of
+    every unit received (the best decode the client could make).
+    """
+    problems = []
+    if "Traceback" in stderr:
+        problems.append("traceback: " + stderr.strip().splitlines()[-1][:120])
+    if rc not in (0, 1):
+        problems.append(f"exit {rc}")
+    lines = stdout.strip().splitlines()
+    try:
+        summary = json.loads(lines[-1]) if lines else None
+    except json.JSONDecodeError:
+        summary = None
+    if not isinstance(summary, dict):
+        return None, [*problems, "no summary on stdout"]
+    decoded = summary.get("final_mesh") is not None
+    if decoded != (rc == 0):
+        problems.append(f"exit {rc} with final_mesh {summary.get('final_mesh')}")
+    status = summary.get("status")
+    if status != ("error" if not decoded else "complete" if summary["complete"] else "partial"):
+        problems.append(f"status {status} (complete {summary['complete']}, decoded {decoded})")
+    total, got = summary["units_total"], summary["units_received"]
+    if summary["complete"] != (total > 0 and got == total):
+        problems.append(f"complete {summary['complete']} with {got} of {total} units")
+    fates = [summary.get(k, 0) for k in ("units_direct", "units_by_fec")]
+    rest = [summary.get(k, 0) for k in ("units_concealed", "units_missing")]
+    if sum(fates) != got or sum(fates) + sum(rest) != total:
+        problems.append(f"unit fates {fates + rest} do not add up to {got} of {total}")
+    if rc == 1:
+        last = stderr.strip().splitlines()[-1] if stderr.strip() else ""
+        if not last.startswith("sgi-client: error: "):
+            problems.append(f"exit 1 without a one-line reason: {last[:80]!r}")
+    if decoded:
+        on_disk = out / "summary.json"
+        if not on_disk.exists() or json.loads(on_disk.read_text()) != summary:
+            problems.append("summary.json differs from the printed summary")
+        if not (out / summary["final_mesh"]).exists():
+            problems.append("the final mesh is not on disk")
+        records = [json.loads(x) for x in (out / "progress.jsonl").read_text().splitlines()]
+        final = records[-1] if records else {}
+        if not final.get("final") or final.get("units_received") != got:
+            problems.append(
+                f"the last refinement (final {final.get('final')}, "
+                f"{final.get('units_received')} units) is not made of all {got} units"
+            )
+        if final.get("layers_complete") != summary["layers_complete"]:
+            problems.append("the last refinement's layers differ from the summary's")
+    return summary, problems
+
+
+def check_loss_sweep(models: Path, cache: Path, deadline: float = 10.0) -> None:
+    """``sgi-server`` -> ``sgi-netem`` at 0 .. 90 % -> ``sgi-client``: one line per loss rate."""
+    proc, server = start_server(models, cache)
+    try:
+        for loss in SWEEP_LOSSES:
+            netem, via = start_netem(server, loss, seed=int(loss * 100) + 1)
+            try:
+                with tempfile.TemporaryDirectory() as scratch:
+                    out = Path(scratch) / "out"
+                    t0 = time.monotonic()
+                    run = subprocess.run(
+                        client_argv(via, out, deadline),
+                        capture_output=True,
+                        text=True,
+                        timeout=deadline + 120,
+                    )
+                    seconds = time.monotonic() - t0
+                    summary, problems = client_run_problems(
+                        run.returncode, run.stdout, run.stderr, out
+                    )
+            finally:
+                stop(netem)
+            s = summary or {}
+            emit(
+                {
+                    "check": "loss_sweep",
+                    "loss": loss,
+                    "exit": run.returncode,
+                    "status": s.get("status"),
+                    "end": s.get("end"),
+                    "layers_complete": s.get("layers_complete"),
+                    "layers_total": s.get("layers_total"),
+                    "units_received": s.get("units_received"),
+                    "units_total": s.get("units_total"),
+                    **{k: s.get(k) for k in ("units_by_fec", "units_concealed", "units_missing")},
+                    "packets_received": s.get("packets_received"),
+                    "packets_lost": s.get("packets_lost"),
+                    "seconds": round(seconds, 2),
+                    "message": run.stderr.strip().splitlines()[-1][:160]
+                    if run.stderr.strip()
+                    else "",
+                    "truthful": not problems,
+                    "problems": problems,
+                }
+            )
+    finally:
+        stop(proc)
+
+
+# ------------------------------------------------------------------ first preview under a flood
+
+#: The flood: one process, 64 sockets, as fast as it can, a mix of padded
+#: REQUESTs under fresh connection ids, ECHOs with forged cookies and junk.
+FLOOD_SCRIPT = """
+import os, socket, sys, time
+from sgi.transport import wire
+host, port = sys.argv[1], int(sys.argv[2])
+socks = []
+for _ in range(64):
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.connect((host, port)); s.setblocking(False); socks.append(s)
+request = bytes(wire.Request.padded(1, "spot", 1200, 1200))
+echo = bytes(wire.Echo(2, bytes(16), "spot", 1200))
+junk = os.urandom(1200)
+sent, i, t0 = 0, 0, time.monotonic()
+while True:
+    s = socks[i % 64]
+    data = (request, echo, junk)[i % 3]
+    if i % 3 == 0:
+        data = bytes(wire.Request.padded(i, "spot", 1200, 1200))
+    try:
+        s.send(data); sent += 1
+    except OSError:
+        pass
+    i += 1
+    if i % 20000 == 0:
+        print(sent / (time.monotonic() - t0), flush=True)
+"""
+
+
+def _first_preview(server: tuple, runs: int, deadline: float = 30.0) -> list[float | None]:
+    times = []
+    for _ in range(runs):
+        with tempfile.TemporaryDirectory() as scratch:
+            out = Path(scratch) / "out"
+            run = subprocess.run(
+                client_argv(server, out, deadline), capture_output=True, text=True, timeout=300
+            )
+            lines = run.stdout.strip().splitlines()
+            summary = json.loads(lines[-1]) if lines else {}
+            times.append(summary.get("time_to_first_preview"))
+    return times
+
+
+def check_flood(models: Path, cache: Path, runs: int = 3) -> None:
+    """Time to the first preview of a real client, without and then during a flood."""
+    proc, server = start_server(models, cache)
+    flood = None
+    try:
+        quiet = _first_preview(server, runs)
+        flood = subprocess.Popen(
+            [sys.executable, "-c", FLOOD_SCRIPT, server[0], str(server[1])],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+            text=True,
+        )
+        rate = float(flood.stdout.readline() or "nan")
+        flooded = _first_preview(server, runs)
+        alive = proc.poll() is None
+    finally:
+        if flood is not None:
+            flood.kill()
+            flood.wait()
+        stop(proc)
+
+    def median(xs):
+        xs = [x for x in xs if x is not None]
+        return float(np.median(xs)) if xs else None
+
+    q, f = median(quiet), median(flooded)
+    emit(
+        {
+            "check": "flood_first_preview",
+            "runs": runs,
+            "without_s": quiet,
+            "with_s": flooded,
+            "median_without_s": q,
+            "median_with_s": f,
+            "ratio": None if q is None or f is None else round(f / q, 2),
+            "flood_datagrams_per_s": round(rate),
+            "server_alive": alive,
+            "target_ratio": 2.0,
+        }
+    )
+
+
+# --------------------------------------------------------------------------- kill -9 orphans
+
+#: Seconds a child may outlive its parent's SIGKILL (the target: a few).
+ORPHAN_GRACE = 5.0
+
+
+def descendants(pid: int) -> dict[int, str]:
+    """Every live descendant of ``pid``: ``{pid: command line}`` (from /proc)."""
+    found: dict[int, str] = {}
+    todo = [pid]
+    while todo:
+        parent = todo.pop()
+        for task in Path(f"/proc/{parent}/task").glob("*"):
+            try:
+                children = (task / "children").read_text().split()
+            except OSError:
+                continue
+            for child in map(int, children):
+                if child not in found:
+                    found[child] = _cmdline(child)
+                    todo.append(child)
+    return found
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode().strip()
+    except OSError:
+        return ""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state != "Z"  # a zombie has ended (its new parent reaps it)
+
+
+def orphans_after_kill(
+    parent: subprocess.Popen, wait_for, timeout: float = 120.0, grace: float = ORPHAN_GRACE
+) -> dict:
+    """Wait until ``wait_for(descendants)`` holds, SIGKILL ``parent``, watch its children.
+
+    Returns ``{"children": n, "alive_after_s": seconds until the last child
+    ended (None if one outlived the grace), "survivors": [command lines]}``;
+    the survivors are then killed, so nothing is left behind.
+    """
+    end = time.monotonic() + timeout
+    children: dict[int, str] = {}
+    while time.monotonic() < end and parent.poll() is None:
+        children = descendants(parent.pid)
+        if wait_for(children):
+            break
+        time.sleep(0.1)
+    else:
+        parent.kill()
+        parent.wait()
+        for pid in descendants(parent.pid):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, 9)
+        raise RuntimeError(f"the children never came: {sorted(children.values())}")
+    parent.kill()
+    killed = time.monotonic()
+    parent.wait()
+    gone_at = None
+    while time.monotonic() - killed < grace:
+        if not any(_alive(pid) for pid in children):
+            gone_at = time.monotonic() - killed
+            break
+        time.sleep(0.05)
+    survivors = [cmd for pid, cmd in children.items() if _alive(pid)]
+    for pid in children:
+        with contextlib.suppress(ProcessLookupError):
+            if _alive(pid):
+                os.kill(pid, 9)
+    return {
+        "children": len(children),
+        "alive_after_s": None if gone_at is None else round(gone_at, 2),
+        "survivors": survivors,
+    }
+
+
+def _has(*modules: str):
+    return lambda children: all(any(m in cmd for cmd in children.values()) for m in modules)
+
+
+def check_orphans(models: Path, cache: Path) -> None:
+    """kill -9 of each parent that starts children; one line each."""
+    import shutil
+
+    py = sys.executable
+    cases = {
+        # The tool's children (sgi demo, sgi sweep) start through sgi.tools.launch.
+        "launch_child": (
+            [
+                py,
+                "-c",
+                "import sys, time; from sgi.tools import launch; launch._spawn("
+                "[sys.executable, '-c', 'import time; time.sleep(120)'], None, None); "
+                "time.sleep(120)",
+            ],
+            _has("time.sleep(120)"),
+        ),
+    }
+    meshes = Path(tempfile.mkdtemp(prefix="orphans-"))
+    shutil.copy(REPO / "common" / "data" / "spot.ply", meshes / "spot.ply")
+    empty = Path(tempfile.mkdtemp(prefix="orphans-cache-"))
+    cases["server_encode"] = (
+        [py, "-m", "sgi.server.cli", "--models", str(meshes), "--port", "0"]
+        + ["--cache-dir", str(empty), "--quiet"],
+        _has("sgi.tools.cli encode"),
+    )
+    cases["server_workers"] = (
+        [py, "-m", "sgi.server.cli", "--models", str(models), "--port", "0"]
+        + ["--cache-dir", str(cache), "--quiet", "--workers", "2"],
+        lambda c: sum("sgi.server.cli" in cmd for cmd in c.values()) >= 2,
+    )
+    demo_out = Path(tempfile.mkdtemp(prefix="orphans-demo-"))
+    cases["demo"] = (
+        [py, "-m", "sgi.tools.cli", "demo", "--out", str(demo_out / "run"), "--no-preview"],
+        _has("sgi.server.cli", "sgi.netem.cli", "sgi.client.cli"),
+    )
+    try:
+        for name, (argv, ready) in cases.items():
+            parent = subprocess.Popen(
+                argv,
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+                start_new_session=True,
+            )
+            try:
+                result = orphans_after_kill(parent, ready, timeout=600.0)
+            except RuntimeError as exc:
+                result = {"children": 0, "alive_after_s": None, "survivors": [], "error": str(exc)}
+            emit({"check": "orphans", "parent": name, **result, "target_s": ORPHAN_GRACE})
+    finally:
+        for folder in (meshes, empty, demo_out):
+            shutil.rmtree(folder, ignore_errors=True)
+
+
+def _final_stats(netem: subprocess.Popen) -> dict | None:
+    """The proxy's statistics line on exit (SIGINT), its overflow and refused counts among them."""
+    netem.send_signal(2)
+    try:
+        out, _ = netem.communicate(timeout=20)
+    except subprocess.TimeoutExpired:
+        return None
+    lines = [json.loads(x) for x in out.splitlines() if x.startswith("{")]
+    return lines[-1] if lines else None
+
+
 # --------------------------------------------------------------------------- main
 
 
@@ -531,6 +979,24 @@ def encode_spot(folder: Path) -> Path:
     from stream_helpers import encode_spot as encode
 
     return encode(folder)
+
+
+def encode_spot_grid_only(folder: Path) -> Path:
+    """The same layers as :func:`encode_spot`, written as ``sgi encode`` does by default.
+
+    A grid-only compact file (it decodes to its top layer's grid mesh).
+    """
+    from stream_helpers import SPOT, SPOT_ENCODE
+
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "spot-grid.sgi"
+    argv = [a for a in SPOT_ENCODE if a not in ("--connectivity", "raw")]
+    subprocess.run(
+        [sys.executable, "-m", "sgi.tools.cli", "encode", str(SPOT), "-o", str(path), *argv],
+        check=True,
+        timeout=600,
+    )
+    return path
 
 
 def main(argv=None) -> int:
@@ -552,13 +1018,20 @@ def main(argv=None) -> int:
         if "fuzz" in checks:
             check_fuzz(args.inputs, args.nice)
         if "declared_size" in checks:
-            check_declared_size(sgi_path)
+            grid = encode_spot_grid_only(scratch / "grid-only")
+            check_declared_size({"sgi": sgi_path, "grid_only": grid})
         if "amplification" in checks:
             check_amplification(models, cache)
         if "sessions_per_address" in checks:
             check_sessions_per_address(models, cache)
         if "loss" in checks:
             check_loss()
+        if "loss_sweep" in checks:
+            check_loss_sweep(models, cache)
+        if "flood" in checks:
+            check_flood(models, cache)
+        if "orphans" in checks:
+            check_orphans(models, cache)
         if "soak" in checks:
             check_soak(models, cache, sgi_path, args.soak_minutes)
     return 0

@@ -240,8 +240,11 @@ def parse_resolutions(tokens: list[str] | None, layers: int, gi: bool) -> list[t
             w, h = (int(parts[0]), int(parts[0])) if len(parts) == 1 else map(int, parts)
         except ValueError:
             raise SGIError(f"--res: {token!r} is not N or WxH") from None
-        if not (8 <= w <= 8192 and 8 <= h <= 8192):
+        if not (8 <= w <= codec.MAX_LAYER_SIDE and 8 <= h <= codec.MAX_LAYER_SIDE):
             raise SGIError(f"--res: {token} must be between 8 and 8192 pixels a side")
+        if w * h > codec.MAX_LAYER_PIXELS:
+            # What a decode holds in 256 MB (sgi.codec.model.MAX_LAYER_PIXELS).
+            raise SGIError(f"--res: {token} is more than the 1024 x 1024 pixels a layer may have")
         out.append((w, h))
     want = 1 if gi else layers
     if len(out) != want:

@@ -213,21 +213,31 @@ def grid_faces(width: int, height: int) -> np.ndarray:
     joins column 0), and each cut end is capped by a fan around one extra
     vertex: ``h * w`` for row 0, ``h * w + 1`` for row h-1.  Counter-clockwise
     in (u, v), so outward when the parameterization preserves orientation.
+
+    Filled in place, one image row at a time: 48 bytes a pixel (the faces
+    themselves, int64) and a few rows of temporaries, where stacking whole
+    index planes took about 190 (a 1024 x 1024 decode peaked at 383 MB).
     """
     w, h = int(width), int(height)
-    i, j = np.meshgrid(np.arange(h - 1), np.arange(w), indexing="ij")
-    p00 = i * w + j
-    p01 = i * w + (j + 1) % w
-    p10 = (i + 1) * w + j
-    p11 = (i + 1) * w + (j + 1) % w
-    quads = np.concatenate(
-        [np.stack([p00, p01, p11], -1).reshape(-1, 3), np.stack([p00, p11, p10], -1).reshape(-1, 3)]
-    )
-    jj = np.arange(w)
-    bottom = np.stack([np.full(w, h * w), (jj + 1) % w, jj], axis=1)
+    quads = 2 * w * (h - 1)
+    out = np.empty((quads + 2 * w, 3), dtype=np.int64)
+    j = np.arange(w, dtype=np.int64)
+    right = (j + 1) % w
+    lower = out[: w * (h - 1)].reshape(h - 1, w, 3)  # (p00, p01, p11) of each quad
+    upper = out[w * (h - 1) : quads].reshape(h - 1, w, 3)  # (p00, p11, p10)
+    for i in range(h - 1):
+        row, below = i * w, (i + 1) * w
+        lower[i, :, 0] = row + j
+        lower[i, :, 1] = row + right
+        lower[i, :, 2] = below + right
+        upper[i, :, 0] = row + j
+        upper[i, :, 1] = below + right
+        upper[i, :, 2] = below + j
+    bottom, top = out[quads : quads + w], out[quads + w :]
+    bottom[:, 0], bottom[:, 1], bottom[:, 2] = h * w, right, j
     top_row = (h - 1) * w
-    top = np.stack([np.full(w, h * w + 1), top_row + jj, top_row + (jj + 1) % w], axis=1)
-    return np.concatenate([quads, bottom, top]).astype(np.int64)
+    top[:, 0], top[:, 1], top[:, 2] = h * w + 1, top_row + j, top_row + right
+    return out
 
 
 def grid_mesh(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -236,9 +246,13 @@ def grid_mesh(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     The two cap centres are the means of the first and last rows.
     """
     h, w = image.shape[:2]
-    pts = image.reshape(h * w, -1)
-    caps = np.stack([image[0].mean(axis=0), image[-1].mean(axis=0)])
-    return np.concatenate([pts, caps]), grid_faces(w, h)
+    c = image.shape[2] if image.ndim == 3 else 1
+    floating = np.issubdtype(image.dtype, np.floating)
+    vertices = np.empty((h * w + 2, c), dtype=image.dtype if floating else np.float64)
+    vertices[: h * w] = image.reshape(h * w, c)
+    vertices[h * w] = image[0].reshape(w, c).mean(axis=0)
+    vertices[h * w + 1] = image[-1].reshape(w, c).mean(axis=0)
+    return vertices, grid_faces(w, h)
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

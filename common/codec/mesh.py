@@ -504,10 +504,45 @@ def load_mesh(path: str | os.PathLike | None = None, *, repair_mesh: bool = Fals
 
 
 def save_mesh(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray) -> None:
-    """Write a mesh (format from the suffix) atomically: all of it or nothing."""
-    import trimesh
+    """Write a mesh (format from the suffix) atomically: all of it or nothing.
 
+    PLY is written here (:func:`ply_bytes`); other formats by trimesh.
+    """
     path = Path(path)
     kind = path.suffix.lower().lstrip(".")
+    if kind == "ply":
+        write_atomic(path, ply_bytes(vertices, faces))
+        return
+    import trimesh
+
     data = trimesh.Trimesh(vertices, faces, process=False).export(file_type=kind)
     write_atomic(path, data.encode() if isinstance(data, str) else data)
+
+
+def ply_bytes(vertices: np.ndarray, faces: np.ndarray, chunk: int = 1 << 16) -> bytearray:
+    """A binary little-endian PLY of ``vertices (n, 3)`` (as float32) and ``faces (m, 3)`` (int32).
+
+    The layout trimesh writes, filled in one buffer a chunk at a time: 12
+    bytes a vertex and 13 a face, where trimesh's export (and its import,
+    about 40 MB) took some 110 MB more for a 1024 x 1024 grid mesh (issue 15).
+    """
+    vertices, faces = np.asarray(vertices), np.asarray(faces)
+    n, m = len(vertices), len(faces)
+    header = (
+        "ply\nformat binary_little_endian 1.0\ncomment sgi\n"
+        f"element vertex {n}\nproperty float x\nproperty float y\nproperty float z\n"
+        f"element face {m}\nproperty list uchar int vertex_indices\nend_header\n"
+    ).encode()
+    out = bytearray(len(header) + 12 * n + 13 * m)
+    out[: len(header)] = header
+    at = len(header)
+    v = np.frombuffer(out, dtype="<f4", count=3 * n, offset=at).reshape(n, 3)
+    f = np.frombuffer(
+        out, dtype=np.dtype([("count", "u1"), ("index", "<i4", (3,))]), count=m, offset=at + 12 * n
+    )
+    for a in range(0, n, chunk):
+        v[a : a + chunk] = vertices[a : a + chunk]
+    f["count"] = 3
+    for a in range(0, m, chunk):
+        f["index"][a : a + chunk] = faces[a : a + chunk]
+    return out

@@ -62,7 +62,7 @@ from sgi.codec.container import (
     unpack_array,
 )
 from sgi.codec.container import FORMAT_VERSION as FORMAT_VERSION_RAW
-from sgi.codec.geometry_image import grid_mesh, sample_bilinear
+from sgi.codec.geometry_image import grid_faces, sample_bilinear
 from sgi.codec.layers import (
     QuantizedLayer,
     closed_loop_layer_images,
@@ -72,9 +72,15 @@ from sgi.codec.layers import (
     quantize_layers,
 )
 from sgi.codec.mesh import Mesh, Normalization
-from sgi.codec.metrics import compare, mean_curvature_error, rms_error, surface_distance
+from sgi.codec.metrics import (
+    compare,
+    corresponding_normal_rms,
+    mean_curvature_error,
+    rms_error,
+    surface_distance,
+)
 from sgi.codec.param import Parameterization
-from sgi.codec.quantize import dequantize
+from sgi.codec.quantize import dequantize, dequantize_values
 from sgi.codec.spectrum import HarmonicBasis
 from sgi.errors import CodecError, ContainerError
 
@@ -82,12 +88,12 @@ KINDS = ("sgi", "gi")
 #: Default number of budget shares the split search tries per layer.
 DEFAULT_SPLIT_STEPS = 8
 #: What the split search minimizes (:func:`split_objective`).  "d_H": the
-#: integrated mean-curvature error (the default, as in the paper's section 5);
-#: "d_r": RMS vertex error; "p2s": connectivity-free point-to-surface RMS;
-#: "normal": RMS normal angle at closest points.  The default stays d_H until a
-#: validation supports another (``python -m bench.quality``, issue 13).
+#: integrated mean-curvature error (the paper's section 5); "d_r": RMS vertex
+#: error; "p2s": connectivity-free point-to-surface RMS; "normal" (the
+#: default): the RMS normal angle, the measure ``python -m bench.quality``
+#: validated (issue 13), estimated on corresponding faces.
 OBJECTIVES = ("d_H", "d_r", "p2s", "normal")
-DEFAULT_OBJECTIVE = "d_H"
+DEFAULT_OBJECTIVE = "normal"
 #: Samples a side for the sampled objectives in the split search (seeded 0, so
 #: every candidate is measured at the same points of the original).
 OBJECTIVE_SAMPLES = 5000
@@ -98,8 +104,19 @@ _U_SCALE, _V_SCALE = 1 << 32, (1 << 32) - 1
 #: Decoding refuses a header that declares more vertices than this (the shared
 #: meshes have at most 35k; the decode holds about 150 bytes a vertex).
 MAX_MESH_VERTICES = 1 << 21
-#: A layer's width and height at most: what ``sgi encode --res`` accepts.
+#: A layer's width and height at most, and its pixels at most: what ``sgi
+#: encode --res`` accepts, and what a decode refuses beyond before it
+#: allocates anything.  The pixel cap keeps every decode of a file under
+#: 256 MB of RSS (issue 15): a grid-only 1024 x 1024 decode written as PLY
+#: peaks at about 200 MB (``python -m bench.reliability --only
+#: declared_size``), of which about 110 MB is the imports.  The largest layer
+#: the paper codes is 512 x 512.
 MAX_LAYER_SIDE = 8192
+MAX_LAYER_PIXELS = jp2k.openjpeg.MAX_DECODE_PIXELS
+#: Pixels (or vertices) of the top image a decode composes at once: the
+#: whole-image temporaries of dequantizing and upsampling were about 150
+#: bytes a pixel.
+COMPOSE_CHUNK_PIXELS = 1 << 16
 #: How the original connectivity travels: "raw" (format version 1: zlib'd int32
 #: faces, 32-bit uv, in the input's vertex order) or "draco" (version 3, one
 #: Draco mesh, :mod:`sgi.codec.connectivity`; decodes in Draco's vertex order).
@@ -471,19 +488,30 @@ def split_objective(
     """The figure the split search minimizes (unit-cube units; lower is better).
 
     ``reference, vertices : (n, 3) float64`` on the shared ``faces``; ``objective``
-    one of :data:`OBJECTIVES`: d_H (integrated), d_r, the point-to-surface RMS or
-    the RMS normal angle in radians of :func:`sgi.codec.metrics.surface_distance`
-    (``OBJECTIVE_SAMPLES`` a side, seed 0).
+    one of :data:`OBJECTIVES`: d_H (integrated), d_r, the point-to-surface RMS of
+    :func:`sgi.codec.metrics.surface_distance` (``OBJECTIVE_SAMPLES`` a side,
+    seed 0), or the RMS normal angle in radians between corresponding faces
+    (:func:`sgi.codec.metrics.corresponding_normal_rms`).
+
+    The normal angle at closest points (``surface_distance``'s, 5,000 samples)
+    ranks the candidates as the corresponding faces do at a 100th of the cost
+    (``python -m bench.objective``, ``sgi encode``'s defaults, 8 splits,
+    2026-12-21 on 2 busy cores): the same split on spot, koala and hand, plain and
+    progressive, Kendall's tau 1.0 / 1.0 / 0.93; 0.04-0.26 s an evaluation
+    against 4.4-9.6 s sampled and 0.15-0.72 s for d_H, so an encode with
+    "normal" takes 0.95-0.99x the time of one with d_H (the sampled one 1.6-2.3x).
     """
     if objective == "d_H":
         return mean_curvature_error(reference, vertices, faces)
     if objective == "d_r":
         return rms_error(reference, vertices)
-    if objective in ("p2s", "normal"):
+    if objective == "normal":
+        return corresponding_normal_rms(reference, vertices, faces)
+    if objective == "p2s":
         distance = surface_distance(
             reference, faces, vertices, faces, np.random.default_rng(0), OBJECTIVE_SAMPLES
         )
-        return distance["p2s_rms" if objective == "p2s" else "normal_rms"]
+        return distance["p2s_rms"]
     raise CodecError(f"objective must be one of {OBJECTIVES}, not {objective!r}")
 
 
@@ -1006,6 +1034,20 @@ def read_layout(container: Container) -> tuple[Layout, Normalization]:
     return Layout(n, faces, removed, kept, dequantize_uv(uv)), norm
 
 
+def check_layer_resolution(width: int, height: int, where: str) -> None:
+    """Refuse a layer of more than :data:`MAX_LAYER_SIDE` a side or :data:`MAX_LAYER_PIXELS`.
+
+    Raises :class:`ContainerError`, before anything of that size is allocated.
+    """
+    if not (2 <= width <= MAX_LAYER_SIDE and 2 <= height <= MAX_LAYER_SIDE):
+        raise ContainerError(f"{where}: resolution {width} x {height} out of range")
+    if width * height > MAX_LAYER_PIXELS:
+        raise ContainerError(
+            f"{where}: {width} x {height} is {width * height} pixels, more than the "
+            f"{MAX_LAYER_PIXELS} a layer may have (sgi encode --res writes at most 1024 x 1024)"
+        )
+
+
 def _layer_entry(
     container: Container, k: int, entry, main_header: bytes | None = None
 ) -> tuple[int, int, dict, bytes]:
@@ -1020,8 +1062,7 @@ def _layer_entry(
     w = header_get(entry, "width", int, where)
     hh = header_get(entry, "height", int, where)
     nbytes = header_get(entry, "bytes", int, where)
-    if not (2 <= w <= MAX_LAYER_SIDE and 2 <= hh <= MAX_LAYER_SIDE):
-        raise ContainerError(f"{where}: resolution {w} x {hh} out of range")
+    check_layer_resolution(w, hh, where)
     ranges = {
         "min": _float_list(header_get(entry, "min", list, where), 3, f"{where}.min"),
         "max": _float_list(header_get(entry, "max", list, where), 3, f"{where}.max"),
@@ -1078,23 +1119,74 @@ def decode_container(container: Container, upto_layer: int | None = None) -> Dec
         removed_q = unpack_array(
             container.section("removed_values"), "<u2", (n_layers, r, 3), "removed_values"
         )
-    images: list[np.ndarray | None] = []
-    removed_values = []
-    for k, (w, hh, ranges, codestream) in enumerate(layers):
-        if layout is not None:
-            removed_values.append(dequantize(removed_q[k][None], ranges)[0])
-        if k >= upto_layer or not codestream:
-            images.append(None)
-            continue
-        images.append(dequantize(jp2k.decode(codestream, shape=(hh, w)), ranges))
-    if images[0] is None:
+    present = [k for k, layer in enumerate(layers[:upto_layer]) if layer[3]]
+    if not present or present[0] != 0:
         raise ContainerError("the first layer is empty")
+    top_w, top_h = layers[present[-1]][:2]
+    # One layer decoded at a time, summed into the top image (Fig. 8) in row
+    # chunks, as layers.compose sums them (the same values, bit for bit).
     if layout is None:
-        image = compose(images)
-        vertices, faces = grid_mesh(image)
-        return DecodedModel(kind, vertices, faces, image, norm, upto_layer, h)
-    vertices, image = reconstruct_vertices(layout, images, removed_values)
+        # Composed straight into the grid mesh's vertex array: no copy of it.
+        vertices = np.zeros((top_h * top_w + 2, 3))
+        image = vertices[: top_h * top_w].reshape(top_h, top_w, 3)
+    else:
+        image = np.zeros((top_h, top_w, 3))
+    for k in present:
+        w, hh, ranges, codestream = layers[k]
+        add_layer(image, jp2k.decode(codestream, shape=(hh, w)), ranges)
+    if layout is None:
+        vertices[top_h * top_w] = image[0].mean(axis=0)
+        vertices[top_h * top_w + 1] = image[-1].mean(axis=0)
+        return DecodedModel(kind, vertices, grid_faces(top_w, top_h), image, norm, upto_layer, h)
+    removed = sum(
+        dequantize(removed_q[k][None], layers[k][2])[0] for k in range(n_layers) if k in present
+    )
+    vertices = vertices_from_image(layout, image, removed)
     return DecodedModel(kind, vertices, layout.faces, image, norm, upto_layer, h)
+
+
+def add_layer(total: np.ndarray, quantized: np.ndarray, ranges: Mapping) -> None:
+    """``total += upsample(dequantize(quantized, ranges))``, a few rows at a time.
+
+    ``total : (H, W, 3) float64`` is the composed image so far, ``quantized :
+    (h, w, 3) uint16`` one layer as decoded, ``ranges`` its checked
+    ``{"min", "max"}``.  The same sums as :func:`sgi.codec.layers.compose`
+    (each pixel's value is computed the same way), without its whole-image
+    temporaries: dequantizing and upsampling a layer took about 150 bytes a
+    pixel of the top image.
+    """
+    H, W = total.shape[:2]
+    h, w = quantized.shape[:2]
+    low = np.asarray(ranges["min"], dtype=np.float64)
+    high = np.asarray(ranges["max"], dtype=np.float64)
+    rows = max(1, COMPOSE_CHUNK_PIXELS // W)
+    if (h, w) == (H, W):
+        for r0 in range(0, H, rows):
+            total[r0 : r0 + rows] += dequantize_values(quantized[r0 : r0 + rows], low, high)
+        return
+    layer = dequantize_values(quantized, low, high)
+    j = np.arange(W)
+    for r0 in range(0, H, rows):
+        # layers.grid_uv's (u, v) of these rows: u = j / W, v = i / (H - 1).
+        i, jj = np.meshgrid(np.arange(r0, min(r0 + rows, H)), j, indexing="ij")
+        uv = np.stack([jj.ravel() / W, i.ravel() / (H - 1)], axis=1)
+        total[r0 : r0 + rows] += sample_bilinear(layer, uv).reshape(-1, W, 3)
+
+
+def vertices_from_image(layout: Layout, image: np.ndarray, removed: np.ndarray) -> np.ndarray:
+    """Every input vertex ``(n, 3)`` from the composed ``image`` and the cut-disk ``removed``.
+
+    The cylinder's vertices are sampled bilinearly at their (u, v), a chunk
+    of vertices at a time (the samples' temporaries are about 150 bytes a
+    vertex); as :func:`reconstruct_vertices` does, value for value.
+    """
+    out = np.empty((layout.n_vertices, 3))
+    kept, uv = layout.kept, layout.vertex_uv
+    for a in range(0, len(kept), COMPOSE_CHUNK_PIXELS):
+        b = a + COMPOSE_CHUNK_PIXELS
+        out[kept[a:b]] = sample_bilinear(image, uv[a:b])
+    out[layout.removed] = removed
+    return out
 
 
 def evaluate(original: Mesh, decoded: DecodedModel) -> dict:

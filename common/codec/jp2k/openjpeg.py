@@ -31,8 +31,9 @@ from sgi.codec.jp2k.codestream import Codestream
 from sgi.errors import CodecError
 
 #: The largest image :func:`decode` hands to OpenJPEG: ``sgi encode``'s largest
-#: layer, 8192 x 8192 (OpenJPEG holds 4 bytes a sample while it decodes).
-MAX_DECODE_PIXELS = 8192 * 8192
+#: layer, 1024 x 1024 pixels (``sgi.codec.model.MAX_LAYER_PIXELS``, the cap that
+#: keeps a decode under 256 MB; OpenJPEG holds 4 bytes a sample while it decodes).
+MAX_DECODE_PIXELS = 1 << 20
 
 
 def check_uint16_image(image: np.ndarray) -> np.ndarray:
@@ -169,7 +170,7 @@ def decode(
     if grid.width * grid.height > MAX_DECODE_PIXELS:
         raise CodecError(
             f"the codestream says {grid.width} x {grid.height}, more than the "
-            f"{MAX_DECODE_PIXELS} pixels of the largest layer `sgi encode` writes"
+            f"{MAX_DECODE_PIXELS} pixels of the largest layer sgi encode writes"
         )
     if grid.components != 3 or any(d != 16 or s for d, s in grid.depths):
         raise CodecError(f"expected 3 unsigned 16-bit components, got {grid.depths}")
