@@ -15,6 +15,7 @@ from pathlib import Path
 
 from sgi.errors import SGIError
 from sgi.files import MESH_SUFFIXES, cache_dir
+from sgi.parent_death import die_with_parent
 from sgi.quantities import argument_type, number_in, parse_rate
 from sgi.transport.wire import DEFAULT_MAX_DATAGRAM, MAX_MODEL_NAME, MAX_UDP_PAYLOAD
 
@@ -274,6 +275,7 @@ async def encode_mesh(path: Path, args, log) -> Path:
             stdin=asyncio.subprocess.DEVNULL,
             stdout=asyncio.subprocess.DEVNULL,
             stderr=asyncio.subprocess.PIPE,
+            preexec_fn=die_with_parent(),  # no encode left running after a kill -9
             start_new_session=True,
         )
         try:
@@ -488,6 +490,7 @@ async def run_workers(args, argv: list[str]) -> int:
                     stdout=asyncio.subprocess.PIPE,
                     env=env,
                     start_new_session=True,
+                    preexec_fn=die_with_parent(),  # no worker outlives a kill -9
                 )
             )
         for proc in workers:

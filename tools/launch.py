@@ -22,6 +22,11 @@ becomes of a child when something goes wrong?":
   group of its own and the signals go to the whole group, whose stragglers get
   a last SIGKILL, so nothing a child started outlives it (no orphan).
 
+A child also dies with the tool: it asks the kernel (Linux ``prctl``,
+``PR_SET_PDEATHSIG``) for SIGKILL when its parent ends, so even a tool
+killed with SIGKILL, which unwinds nothing, leaves no child running (issue
+15); a server's own children do the same, so the whole tree goes.
+
 Children never read the terminal (their stdin is ``/dev/null``: a process
 group in the background that reads the terminal would be stopped by it), and
 Ctrl-C reaches them only through :func:`stop`, called by the tool as it
@@ -58,6 +63,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from sgi.errors import SGIError
+from sgi.parent_death import die_with_parent
 
 #: Seconds between two looks at a child that is being waited for.
 POLL_INTERVAL = 0.02
@@ -76,10 +82,18 @@ def python_module(module: str) -> list[str]:
 
 
 def _spawn(argv: Sequence[str], stdout, stderr) -> subprocess.Popen:
-    """Start ``argv`` as the leader of a new process group, stdin from /dev/null."""
+    """Start ``argv`` as the leader of a new process group, stdin from /dev/null.
+
+    The child gets SIGKILL if this process dies (:func:`sgi.parent_death.die_with_parent`).
+    """
     try:
         return subprocess.Popen(
-            list(argv), stdin=subprocess.DEVNULL, stdout=stdout, stderr=stderr, process_group=0
+            list(argv),
+            stdin=subprocess.DEVNULL,
+            stdout=stdout,
+            stderr=stderr,
+            process_group=0,
+            preexec_fn=die_with_parent(),
         )
     except OSError as exc:
         raise SGIError(f"cannot start {argv[0]}: {exc.strerror or exc}") from None
