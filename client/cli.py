@@ -370,7 +370,8 @@ def exit_status(summary: dict, session) -> tuple[int, str | None]:
     if summary.get("disk_error"):
         return EXIT_FAILED, summary["disk_error"]
     if session.manifest is None:
-        return EXIT_FAILED, session.close_reason or "no manifest"
+        why = session.close_reason or "the stream ended"
+        return EXIT_FAILED, f"nothing decoded: no manifest arrived ({why})"
     if summary.get("final_mesh") is None:
         why = session.close_reason or "the stream ended"
         return EXIT_FAILED, f"nothing decoded: the stream stopped after the manifest ({why})"
