@@ -23,6 +23,19 @@ half of the eigen-solve's time; ``ratio`` is that sum over ``mht`` and
 ``meets_target`` whether it is <= 0.5.  Tolerances a mesh cannot reach with
 ``m`` eigenfunctions fall back to the largest ones it can (reported).
 Prints one JSON object on stdout; progress on stderr.
+
+    python -m bench.encode --subdivide 1 2 [--mesh ../shared/meshes/nefertiti-35k.ply]
+        [--eps 0.04 0.01] [--lowpass filter exact] [--repeat 1]
+
+With ``--subdivide K ...``: the whole ``sgi encode`` (its defaults but
+``--eps`` and ``--lowpass``) of the mesh midpoint-subdivided K times (about
+4^K times the vertices: nefertiti 35k, 140k, 560k), each run a child process
+of its own with a fresh eigenpair cache and one BLAS thread: its wall time,
+CPU time (user + system, from ``wait4``: on a loaded machine the honest
+figure), peak RSS, the encode's own stage times, the low-pass summary (m_i,
+the tolerances reached, the filter's degrees or the eigenfunctions) and the
+load average before and after.  The issue-17 target: at 560k vertices, eps
+0.04 / 0.01, at most 120 s and 4 GiB.
 """
 
 from __future__ import annotations
@@ -138,12 +151,103 @@ def bench_mesh(path: str, m_banded: int, bpp: float) -> dict:
     }
 
 
+#: The issue-17 target of the whole encode at 560k vertices.
+WHOLE_TARGET_SECONDS, WHOLE_TARGET_BYTES = 120.0, 4 << 30
+
+
+def whole_encode(mesh: Path, eps, method: str, scratch: Path) -> dict:
+    """One ``sgi encode`` child: wall, CPU and peak RSS (wait4), and its JSON report."""
+    import os
+    import subprocess
+
+    out = scratch / f"{mesh.stem}-{method}.sgi"
+    argv = [sys.executable, "-m", "sgi.tools.cli", "encode", str(mesh), "-o", str(out)]
+    argv += ["--eps", *map(str, eps), "--lowpass", method, "--json"]
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
+    env["SGI_CACHE_DIR"] = str(scratch / f"cache-{method}-{time.monotonic_ns()}")
+    load = os.getloadavg()
+    start = time.perf_counter()
+    with tempfile.TemporaryFile() as out_file, tempfile.TemporaryFile() as err_file:
+        proc = subprocess.Popen(argv, stdout=out_file, stderr=err_file, env=env)
+        _, status, usage = os.wait4(proc.pid, 0)  # this child's own rusage
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        wall = time.perf_counter() - start
+        out_file.seek(0)
+        err_file.seek(0)
+        stdout, stderr = out_file.read(), err_file.read()
+    if proc.returncode != 0:
+        return {"method": method, "status": proc.returncode, "error": stderr.decode()[-500:]}
+    report = json.loads(stdout)
+    return {
+        "method": method,
+        "vertices": report["vertices"],
+        "wall_seconds": round(wall, 2),
+        "cpu_seconds": round(usage.ru_utime + usage.ru_stime, 2),
+        "peak_rss_gib": usage.ru_maxrss / 2**20,
+        "stages": {k: round(v, 2) for k, v in report["seconds"].items()},
+        "eigenfunctions": report["eigenfunctions"],
+        "lowpass": report["lowpass"],
+        "d_r": report["d_r"],
+        "file_bytes": report["file_bytes"],
+        "load_before": load,
+        "load_after": os.getloadavg(),
+    }
+
+
+def main_subdivided(args) -> None:
+    import statistics
+
+    from bench.lowpass import load_subdivided
+
+    results = []
+    with tempfile.TemporaryDirectory(prefix="bench-encode-") as tmp:
+        scratch = Path(tmp)
+        for k in args.subdivide:
+            import trimesh
+
+            mesh = load_subdivided(args.mesh, k)
+            path = scratch / f"{Path(args.mesh).stem}-x{k}.ply"
+            trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).export(path)
+            for method in args.lowpass:
+                runs = []
+                for _ in range(args.repeat):
+                    run = whole_encode(path, args.eps, method, scratch)
+                    print(f"bench.encode: x{k} {method}: {run}", file=sys.stderr, flush=True)
+                    runs.append(run)
+                ok = [r for r in runs if "wall_seconds" in r]
+                entry = {"subdivide": k, "vertices": mesh.n_vertices, "method": method}
+                entry["runs"] = runs
+                if ok:
+                    entry["wall_median"] = statistics.median(r["wall_seconds"] for r in ok)
+                    entry["cpu_median"] = statistics.median(r["cpu_seconds"] for r in ok)
+                    entry["peak_rss_gib_max"] = max(r["peak_rss_gib"] for r in ok)
+                    entry["meets_560k_target"] = (
+                        entry["wall_median"] <= WHOLE_TARGET_SECONDS
+                        and entry["peak_rss_gib_max"] * 2**30 <= WHOLE_TARGET_BYTES
+                    )
+                results.append(entry)
+    print(json.dumps({"mesh": args.mesh, "eps": args.eps, "results": results}, indent=1))
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--meshes", nargs="+", default=list(DEFAULT_MESHES))
     parser.add_argument("--m", type=int, default=1000, help="eigenfunctions above DENSE_LIMIT")
     parser.add_argument("--bpp", type=float, default=0.4)
+    parser.add_argument(
+        "--subdivide",
+        type=int,
+        nargs="+",
+        help="the whole sgi encode of --mesh subdivided K times, per K (see the docstring)",
+    )
+    parser.add_argument("--mesh", default="../shared/meshes/nefertiti-35k.ply")
+    parser.add_argument("--eps", type=float, nargs="+", default=[0.04, 0.01])
+    parser.add_argument("--lowpass", nargs="+", choices=("filter", "exact"), default=["filter"])
+    parser.add_argument("--repeat", type=int, default=1, help="runs per mesh and method")
     args = parser.parse_args(argv)
+    if args.subdivide:
+        main_subdivided(args)
+        return
     # Imports (trimesh alone takes ~2 s) are the process's start-up, not a stage's work.
     start = time.perf_counter()
     import glymur  # noqa: F401
