@@ -148,6 +148,22 @@ def build_parser() -> argparse.ArgumentParser:
         "address validated by one is valid at all; the kernel keeps each client on one; "
         "the session limits are shared out between them (default 1)",
     )
+    catalog = p.add_mutually_exclusive_group()
+    catalog.add_argument(
+        "--encode-workers",
+        type=argument_type(number_in(int, 1, 256), "encode workers"),
+        metavar="N",
+        help="encode the meshes not cached yet as tasks on a local Dask cluster of N worker "
+        "processes (one thread each), serving each model as soon as its encode is done "
+        "(listening once the first is servable) instead of one child after another before "
+        "serving; needs the catalog extra (pip install 'sgi-stream[catalog]')",
+    )
+    catalog.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="as --encode-workers, on the Dask cluster of this scheduler (tcp://HOST:PORT); "
+        "its workers need sgi-stream installed",
+    )
     # A worker of --workers: bind with SO_REUSEPORT, the cookie key from the environment.
     p.add_argument("--reuse-port", action="store_true", help=argparse.SUPPRESS)
     p.add_argument(
@@ -181,6 +197,8 @@ def _check(args) -> None:
         raise SGIError(f"--models {args.models}: {exc.strerror or exc}") from None
     if not files:
         raise SGIError(f"--models {args.models}: no .sgi or mesh files")
+    if args.scheduler is not None:
+        check_scheduler(args.scheduler)
 
 
 def printable(text: str) -> str:
@@ -220,6 +238,15 @@ def _cache_name(stem: str) -> str:
     return kept or "model"
 
 
+def encode_cache_path(path: Path, args) -> tuple[Path, str]:
+    """``(file, key)``: where the encode of the mesh at ``path`` with this server's options is
+    cached, keyed by the mesh's content and the options."""
+    digest = hashlib.sha256(path.read_bytes())
+    digest.update(json.dumps([CACHE_VERSION, _encode_options(args)]).encode())
+    key = digest.hexdigest()[:16]
+    return args.cache_dir / f"{_cache_name(path.stem)}-{key}.sgi", key
+
+
 async def end_process_group(proc: asyncio.subprocess.Process) -> None:
     """End a child started in its own session, with everything it started: SIGTERM, then SIGKILL.
 
@@ -249,10 +276,7 @@ async def encode_mesh(path: Path, args, log) -> Path:
     on escaped; a failure raises :class:`SGIError` with its last line.
     """
     options = _encode_options(args)
-    digest = hashlib.sha256(path.read_bytes())
-    digest.update(json.dumps([CACHE_VERSION, options]).encode())
-    key = digest.hexdigest()[:16]
-    out = args.cache_dir / f"{_cache_name(path.stem)}-{key}.sgi"
+    out, key = encode_cache_path(path, args)
     shown = printable(path.name)
     if out.exists():
         log(f"{shown}: cached encode {printable(str(out))}")
@@ -308,13 +332,20 @@ def _model_name(path: Path) -> str:
     return name
 
 
-async def load_models(args, config, log, warn=None) -> dict:
+def _skip_reason(exc: BaseException) -> str:
+    return printable(str(exc) if isinstance(exc, SGIError) else f"{type(exc).__name__}: {exc}")
+
+
+async def load_models(args, config, log, warn=None, deferred: list | None = None) -> dict:
     """Every servable model in ``--models``, cut into units; first-pass blocks precomputed.
 
     A model that cannot be served (a mesh the encoder refuses, a damaged
     .sgi, a file that cannot be read, a name the protocol cannot carry or one
     already taken) is reported to ``warn`` in one line and skipped.  Raises
-    :class:`SGIError` when none is left.
+    :class:`SGIError` when none is left.  With a ``deferred`` list, a mesh
+    whose encode is not cached is not encoded here: its ``(path, name)`` is
+    appended there (for :func:`encode_on_dask`), and no model at all is not
+    an error while some are deferred.
     """
     warn = warn or log
     files = model_files(Path(args.models))
@@ -324,15 +355,217 @@ async def load_models(args, config, log, warn=None) -> dict:
         log(f"model {i}/{len(files)}: {shown}")
         try:
             name = _model_name(path)
-            if name in models:
+            if name in models or any(name == n for _, n in deferred or ()):
                 raise SGIError(f"another model is named {printable(name)!r}")
+            if (
+                deferred is not None
+                and path.suffix.lower() != ".sgi"
+                and not encode_cache_path(path, args)[0].exists()
+            ):
+                deferred.append((path, name))
+                continue
             models[name] = await load_model(path, name, args, config, log)
         except (SGIError, OSError, ValueError) as exc:
-            reason = str(exc) if isinstance(exc, SGIError) else f"{type(exc).__name__}: {exc}"
-            warn(f"sgi-server: skipped {shown}: {printable(reason)}")
-    if not models:
+            warn(f"sgi-server: skipped {shown}: {_skip_reason(exc)}")
+    if not models and not deferred:
         raise SGIError(f"--models {printable(str(args.models))}: no model could be served")
     return models
+
+
+# --------------------------------------------------------------------------- the encodes on Dask
+
+#: Seconds to connect to a --scheduler, and to close the Dask client and cluster.
+DASK_TIMEOUT = 30.0
+#: Schemes a --scheduler address may use (distributed's comm protocols over TCP).
+SCHEDULER_SCHEMES = ("tcp", "tls")
+
+
+def dask_mode(args) -> bool:
+    """Whether the meshes not cached are encoded on Dask (--encode-workers or --scheduler)."""
+    return args.encode_workers is not None or args.scheduler is not None
+
+
+def check_scheduler(address: str) -> str:
+    """``tcp://HOST:PORT`` as given; :class:`SGIError` for anything else."""
+    from sgi.quantities import parse_host_port
+
+    scheme, sep, rest = address.partition("://")
+    if not sep or scheme not in SCHEDULER_SCHEMES:
+        raise SGIError(f"--scheduler {printable(address)!r}: expected tcp://HOST:PORT")
+    try:
+        parse_host_port(rest)
+    except SGIError:
+        raise SGIError(f"--scheduler {printable(address)!r}: expected tcp://HOST:PORT") from None
+    return address
+
+
+def _die_with_parent() -> None:
+    """In an encode child on a Dask worker: SIGKILL when the worker dies (Linux prctl)."""
+    import ctypes
+
+    PR_SET_PDEATHSIG = 1
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+
+
+def encode_task(suffix: str, data: bytes, options: list[str]) -> dict:
+    """On a Dask worker: ``sgi encode`` of one mesh, given as its bytes, in a child process.
+
+    The same child, options and file as this server's own encode (the mesh
+    under a plain name, so no message carries its file's name), in the
+    worker's scratch folder; the child dies with the worker (a closed cluster
+    leaves no encode behind).  Returns ``{"status": "ok", "data": bytes,
+    "seconds": float}`` or ``{"status": "error", "message": str}``.
+    """
+    import subprocess
+    import tempfile
+    import time
+
+    try:
+        from distributed import get_worker
+
+        scratch = get_worker().local_directory
+    except (ImportError, ValueError):  # outside a worker (the tests)
+        scratch = None
+    start = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="sgi-server-encode-", dir=scratch) as tmp:
+        mesh = Path(tmp) / f"input{suffix}"
+        mesh.write_bytes(data)
+        out = Path(tmp) / "model.sgi"
+        argv = [sys.executable, "-m", "sgi.tools.cli", "encode", str(mesh), "-o", str(out)]
+        proc = subprocess.run(
+            [*argv, *options, "--quiet"],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            preexec_fn=_die_with_parent,
+            check=False,
+        )
+        if proc.returncode != 0:
+            lines = [ln for ln in proc.stderr.decode("utf-8", "replace").splitlines() if ln.strip()]
+            last = lines[-1] if lines else ""
+            reason = last.removeprefix("sgi: error: ").removeprefix("sgi encode: error: ")
+            return {
+                "status": "error",
+                "message": f"sgi encode failed (status {proc.returncode}): "
+                f"{reason or 'no message'}",
+            }
+        return {"status": "ok", "data": out.read_bytes(), "seconds": time.perf_counter() - start}
+
+
+async def _dask_client(args, count: int, log):
+    """``(cluster or None, client)``, asynchronous: a LocalCluster of --encode-workers
+    processes, or the cluster of --scheduler."""
+    import logging
+
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError:
+        raise SGIError(
+            "--encode-workers / --scheduler need Dask (pip install 'sgi-stream[catalog]')"
+        ) from None
+    if args.scheduler is not None:
+        try:
+            client = await Client(args.scheduler, asynchronous=True, timeout=DASK_TIMEOUT)
+        except (OSError, TimeoutError) as exc:
+            raise SGIError(f"--scheduler {printable(args.scheduler)}: {exc}") from None
+        log(f"dask: {count} meshes to encode on {printable(args.scheduler)}")
+        return None, client
+    cluster = await LocalCluster(
+        n_workers=args.encode_workers,
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        scheduler_port=0,
+        dashboard_address=None,
+        silence_logs=logging.ERROR,
+        asynchronous=True,
+    )
+    try:
+        client = await Client(cluster, asynchronous=True)
+    except BaseException:
+        await cluster.close()
+        raise
+    log(
+        f"dask: {count} meshes to encode on a local cluster of {args.encode_workers} "
+        f"worker processes ({cluster.scheduler_address})"
+    )
+    return cluster, client
+
+
+async def encode_on_dask(deferred: list, args, config, log, warn, serve) -> int:
+    """Encode the ``deferred`` ``(path, name)`` meshes as Dask tasks; ``serve(name, model)``
+    each as soon as it is encoded and loaded.
+
+    Largest mesh first.  Each result is written to the encode cache
+    atomically, then loaded as any cached encode (:func:`load_model`).  A
+    mesh whose encode or load fails is reported to ``warn`` and skipped.  One
+    progress line per model.  Cancelled (the server stops), the client and
+    the local cluster are closed with their workers, and the encodes running
+    there with them.  Returns the number of models served.
+    """
+    import time
+
+    from sgi.files import write_atomic
+
+    if not deferred:
+        return 0
+    order = sorted(deferred, key=lambda item: (-item[0].stat().st_size, item[1]))
+    start = time.perf_counter()
+    cluster, client = await _dask_client(args, len(order), log)
+    served = failed = 0
+    try:
+        from distributed import as_completed
+
+        futures = {}
+        for path, name in order:
+            try:
+                data = path.read_bytes()
+            except OSError as exc:
+                failed += 1
+                warn(f"sgi-server: skipped {printable(path.name)}: {_skip_reason(exc)}")
+                continue
+            future = client.submit(
+                encode_task,
+                path.suffix.lower(),
+                data,
+                _encode_options(args),
+                key=f"sgi-server-encode-{_cache_name(name)}-{os.urandom(4).hex()}",
+                pure=False,
+                retries=0,
+            )
+            futures[future] = (path, name)
+        async for future in as_completed(list(futures)):
+            path, name = futures.pop(future)
+            shown = printable(path.name)
+            done = f"[{served + failed + 1}/{len(order)}]"
+            try:
+                outcome = await future
+            except Exception as exc:  # the task raised, or its worker died
+                outcome = {"status": "error", "message": f"{type(exc).__name__}: {exc}"}
+            try:
+                if outcome["status"] != "ok":
+                    raise SGIError(outcome["message"])
+                out, _ = encode_cache_path(path, args)
+                args.cache_dir.mkdir(parents=True, exist_ok=True)
+                write_atomic(out, outcome["data"])
+                model = await load_model(path, name, args, config, lambda line: None)
+            except (SGIError, OSError, ValueError) as exc:
+                failed += 1
+                warn(f"sgi-server: {done} skipped {shown}: {_skip_reason(exc)}")
+                continue
+            served += 1
+            serve(name, model)
+            log(
+                f"dask: {done} {shown}: encoded in {outcome['seconds']:.1f} s on its worker, "
+                f"served ({time.perf_counter() - start:.1f} s in)"
+            )
+    finally:
+        for thing in (client, cluster):
+            if thing is not None:
+                with contextlib.suppress(Exception):
+                    await asyncio.wait_for(thing.close(), DASK_TIMEOUT)
+    return served
 
 
 async def load_model(path: Path, name: str, args, config, log):
@@ -385,6 +618,18 @@ def precompute_first_pass(served, config) -> int:
     return count
 
 
+async def _load_everything(args, config, log, warn) -> dict:
+    """Every servable model, those encoded on Dask included (``--workers N`` starts its
+    workers once all are cached); :class:`SGIError` when none is."""
+    deferred = [] if dask_mode(args) else None
+    models = await load_models(args, config, log, warn, deferred)
+    if deferred:
+        await encode_on_dask(deferred, args, config, log, warn, models.__setitem__)
+    if not models:
+        raise SGIError(f"--models {printable(str(args.models))}: no model could be served")
+    return models
+
+
 #: The environment variable that hands the workers of ``--workers`` their cookie key (hex).
 SECRET_ENV = "SGI_SERVER_SECRET"
 #: Seconds a worker has to say it listens.
@@ -412,7 +657,15 @@ def _worker_argv(argv: list[str], args) -> list[str]:
     and one address at most ``--max-sessions-per-host`` (when N is at most
     that), wherever the kernel sends its datagrams.
     """
-    replaced = ("--workers", "--port", "--max-sessions", "--max-sessions-per-host")
+    # The parent encoded the catalog (on Dask too): the workers load the caches.
+    replaced = (
+        "--workers",
+        "--port",
+        "--max-sessions",
+        "--max-sessions-per-host",
+        "--encode-workers",
+        "--scheduler",
+    )
     out, skip = [], False
     for token in argv:
         if skip:
@@ -462,7 +715,7 @@ async def run_workers(args, argv: list[str]) -> int:
         check_bind(args.host, args.port)
         config = _server_config(args)
         stopper = asyncio.create_task(stop_requested.wait())
-        loading = asyncio.create_task(load_models(args, config, log, warn))
+        loading = asyncio.create_task(_load_everything(args, config, log, warn))
         await asyncio.wait({loading, stopper}, return_when=asyncio.FIRST_COMPLETED)
         if not loading.done():
             loading.cancel()
@@ -580,10 +833,12 @@ async def run(args) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, request_stop)
     stopper = asyncio.create_task(stop_requested.wait())
+    encoding = endpoint = None
     try:
         # Before the (long) loading: an address that cannot be bound fails at once.
         check_bind(args.host, args.port, args.reuse_port)
-        loading = asyncio.create_task(load_models(args, config, log, warn))
+        deferred = [] if dask_mode(args) else None
+        loading = asyncio.create_task(load_models(args, config, log, warn, deferred))
         await asyncio.wait({loading, stopper}, return_when=asyncio.FIRST_COMPLETED)
         if not loading.done():
             loading.cancel()  # ends an encode child, and waits for it
@@ -591,6 +846,29 @@ async def run(args) -> int:
             print(json.dumps({"stopped": True, "sessions": 0}), flush=True)
             return 0
         models = loading.result()
+        if deferred:
+            # The rest encode on Dask while we serve: each model is served when it is done.
+            first_served = asyncio.Event()
+
+            def serve(name, model) -> None:
+                (models if endpoint is None else endpoint.models)[name] = model
+                first_served.set()
+
+            encoding = asyncio.create_task(encode_on_dask(deferred, args, config, log, warn, serve))
+            encoding.add_done_callback(_report_encoding(warn))
+            if not models:
+                waiter = asyncio.create_task(first_served.wait())
+                await asyncio.wait({waiter, encoding, stopper}, return_when=asyncio.FIRST_COMPLETED)
+                waiter.cancel()
+                if not models:
+                    if encoding.done() and not encoding.cancelled() and encoding.exception():
+                        raise encoding.exception()
+                    if not stop_requested.is_set():
+                        raise SGIError(
+                            f"--models {printable(str(args.models))}: no model could be served"
+                        )
+                    print(json.dumps({"stopped": True, "sessions": 0}), flush=True)
+                    return 0
         endpoint = ServerEndpoint(models, config, worker_secret() if args.reuse_port else None)
         from sgi.server.service import StreamServer
 
@@ -611,10 +889,23 @@ async def run(args) -> int:
         await task
     finally:
         stopper.cancel()
+        if encoding is not None and not encoding.done():
+            encoding.cancel()  # closes the Dask client and cluster, and the encodes there
+            await asyncio.gather(encoding, return_exceptions=True)
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.remove_signal_handler(sig)
     print(json.dumps({"stopped": True, "sessions": server.closed.count}), flush=True)
     return 0
+
+
+def _report_encoding(warn):
+    """A done callback: the catalog's encodes stopped by an error (served models stay)."""
+
+    def report(task: asyncio.Task) -> None:
+        if not task.cancelled() and task.exception() is not None:
+            warn(f"sgi-server: the encodes on Dask stopped: {_skip_reason(task.exception())}")
+
+    return report
 
 
 def check_bind(host: str, port: int, reuse_port: bool = False) -> None:
