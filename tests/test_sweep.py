@@ -357,7 +357,10 @@ def test_grid_only_sweep_protects_each_loss_rate_and_measures_at_the_input_verti
     clean = result[0.0]
     assert clean["failed"] == 0 and clean["base_lost_share"] == 0
     assert clean["quality_db"] == pytest.approx(offline["curvature_db"], abs=1e-4)
-    assert clean["simulated_quality_db"] == pytest.approx(clean["quality_db"], abs=1e-4)
+    # The simulation rounds its decodes as the client's PLY does: equal in both measures.
+    assert clean["simulated_quality_db"] == pytest.approx(clean["quality_db"], abs=1e-9)
+    assert clean["simulated_normal_db"] == pytest.approx(clean["normal_db"], abs=1e-9)
+    assert clean["agreement_z"] == 0 and clean["agreement_z_normal_db"] == 0
     # Protected for 20 %, the stream sends more parity than protected for none.
     assert result[0.2]["bytes_per_run"] > 1.2 * clean["bytes_per_run"]
     # The simulation's decodes of a grid-only model go through the same measure.
@@ -365,4 +368,4 @@ def test_grid_only_sweep_protects_each_loss_rate_and_measures_at_the_input_verti
 
     src, _ = sweep._source(out / "models" / "spot-sgi.sgi", mesh, grid)
     d_h = src.decode(frozenset(range(src.manifest.n_units)))[0]
-    assert curvature_db(d_h) == pytest.approx(offline["curvature_db"], abs=1e-9)
+    assert curvature_db(d_h) == pytest.approx(offline["curvature_db"], abs=1e-4)

@@ -640,7 +640,14 @@ def _grid_source(base, grid: GridMeasure):
                     radius = rms_error(V, np.broadcast_to(V.mean(axis=0), V.shape))
                     self.memo[key] = (self.d_nothing, radius, NOTHING_NORMAL_RMS, True, False)
                 else:
-                    unit = grid.vertices(partial.decoded.image, partial.layers_used)
+                    # The image as a client's grid mesh carries it: in the input's units,
+                    # float32 (its PLY), back in the unit cube -- so a lossless run and
+                    # its simulation agree exactly in every measure (the normal angle
+                    # moves 0.01 dB with that rounding on armadillo-15k).
+                    image = partial.decoded.image
+                    shown = partial.decoded.normalization.from_unit(image.reshape(-1, 3))
+                    unit = self.mesh.normalization.to_unit(shown.astype(np.float32).astype(float))
+                    unit = grid.vertices(unit.reshape(image.shape), partial.layers_used)
                     m = _measures(self.mesh, unit)
                     hidden = partial.pixels_concealed > 0
                     self.memo[key] = (m["d_H"], m["d_r"], m["normal_rms"], False, hidden)
