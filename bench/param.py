@@ -226,7 +226,7 @@ def _map_row(param, V, F) -> dict:
     return row
 
 
-def maps(runs: int) -> dict:
+def maps(runs: int, names: list[str] | None = None) -> dict:
     import statistics
 
     from sgi.codec.mesh import load_mesh
@@ -234,6 +234,8 @@ def maps(runs: int) -> dict:
 
     rows = []
     for path in sorted(SHARED.glob("*.ply")):
+        if names and not any(path.name.startswith(name) for name in names):
+            continue
         print(f"bench.param: {path.name}", file=sys.stderr, flush=True)
         mesh = load_mesh(path)
         V, F = mesh.unit_vertices, mesh.faces
@@ -277,9 +279,12 @@ def main(argv=None) -> int:
         help="conformal, stretch and isometric maps on the shared meshes",
     )
     parser.add_argument("--runs", type=int, default=3, help="timed runs per map (--maps)")
+    parser.add_argument(
+        "--only", nargs="+", metavar="NAME", help="--maps on the meshes whose names start so"
+    )
     args = parser.parse_args(argv)
     if args.maps:
-        result = maps(args.runs)
+        result = maps(args.runs, args.only)
     elif args.cut_study:
         result = cut_study(args.cut_areas, 256)
     else:
