@@ -74,7 +74,8 @@ def test_round_trip_decodes_what_the_encoder_measured(spot, encoded):
     assert decoded.kind == "sgi" and decoded.layers_used == 3
     assert decoded.layer_bytes == encoded.layer_bytes
     figures = codec.evaluate(mesh, decoded)
-    best = min(encoded.search.tried, key=lambda t: (t["d_H"], t["d_r"]))
+    objective = encoded.search.objective  # the default objective's least split
+    best = min(encoded.search.tried, key=lambda t: (t[objective], t["d_r"]))
     assert figures["d_H"] == pytest.approx(best["d_H"], rel=1e-12)
     assert best["split"] == encoded.split
     # The budget: every layer within 5 % of its share, so the total too.

@@ -386,13 +386,29 @@ def test_the_split_search_minimizes_the_objective_it_is_given(bumpy_prepared):
         codec.encode_model(p, target, None, split_steps=4, objective="ssim")
 
 
+@pytest.mark.slow
+def test_the_cheap_normal_objective_picks_the_split_the_sampled_one_picks_on_spot():
+    # sgi encode's defaults on spot, every split of the search coded once: the
+    # corresponding-face angle (the "normal" objective) and the 5,000-sample angle
+    # at closest points choose the same split, plain and progressive, and rank the
+    # eight candidates alike; the objective is the metric.
+    from bench.objective import mesh_row
+    from tests.conftest import shared_mesh_path
+
+    row = mesh_row(shared_mesh_path("spot"))
+    assert len(row["splits"]) == 8
+    assert row["chosen"]["normal_faces"] == row["chosen"]["normal_full"]
+    assert row["chosen_progressive"]["normal_faces"] == row["chosen_progressive"]["normal_full"]
+    assert row["kendall_tau_vs_full"]["normal_faces"] >= 0.9
+
+
 def test_sgi_encode_takes_the_objective_and_refuses_others(capsys):
     from sgi.codec import model as codec
     from sgi.tools.cli import build_parser
 
     parser = build_parser()
     args = parser.parse_args(["encode", "m.ply", "-o", "m.sgi"])
-    assert args.objective == codec.DEFAULT_OBJECTIVE == "d_H"
+    assert args.objective == codec.DEFAULT_OBJECTIVE == "normal"
     assert (
         parser.parse_args(["encode", "m.ply", "-o", "m.sgi", "--objective", "p2s"]).objective
         == "p2s"

@@ -57,8 +57,8 @@ def register(sub) -> None:
             "pixel of the highest-resolution layer, or --bytes) counts every byte of the file "
             "(--budget-scope total, the default) or the layers alone (layers, the paper's bpp); "
             "the layers' share is split between them by searching the split of least "
-            "--objective (d_H by default). The file holds the layers alone and decodes to the "
-            "grid mesh unless --connectivity keeps the input's mesh. "
+            f"--objective ({codec.DEFAULT_OBJECTIVE} by default). The file holds the layers "
+            "alone and decodes to the grid mesh unless --connectivity keeps the input's mesh. "
             "With --gi, the conventional geometry image instead (one layer, no eigen-solve). "
             "Every encode is checked to be within 5% of its byte target and to decode at a "
             "plausible PSNR."
@@ -139,9 +139,9 @@ def register(sub) -> None:
         "--objective",
         choices=codec.OBJECTIVES,
         default=codec.DEFAULT_OBJECTIVE,
-        help="what the split search minimizes: d_H (integrated mean-curvature error), d_r "
-        "(RMS vertex error), p2s (point-to-surface RMS) or normal (RMS normal angle at "
-        f"closest points); default {codec.DEFAULT_OBJECTIVE}",
+        help="what the split search minimizes: d_H (integrated mean-curvature error, the "
+        "paper's), d_r (RMS vertex error), p2s (point-to-surface RMS) or normal (RMS angle "
+        f"between corresponding face normals); default {codec.DEFAULT_OBJECTIVE}",
     )
     p.add_argument(
         "--progressive",

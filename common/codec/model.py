@@ -493,13 +493,17 @@ def split_objective(
     seed 0), or the RMS normal angle in radians between corresponding faces
     (:func:`sgi.codec.metrics.corresponding_normal_rms`).
 
-    The normal angle at closest points (``surface_distance``'s, 5,000 samples)
-    ranks the candidates as the corresponding faces do at a 100th of the cost
-    (``python -m bench.objective``, ``sgi encode``'s defaults, 8 splits,
-    2026-12-21 on 2 busy cores): the same split on spot, koala and hand, plain and
-    progressive, Kendall's tau 1.0 / 1.0 / 0.93; 0.04-0.26 s an evaluation
-    against 4.4-9.6 s sampled and 0.15-0.72 s for d_H, so an encode with
-    "normal" takes 0.95-0.99x the time of one with d_H (the sampled one 1.6-2.3x).
+    Corresponding faces rank the candidates as the angle at closest points
+    (``surface_distance``'s, 5,000 samples, the "normal" of before) does, at
+    1/16 to 1/180 of its cost (``python -m bench.objective``: ``sgi encode``'s
+    defaults, 8 splits, the six shared meshes, 2026-12-21 on 2 cores at a load
+    average of 15-37): the same plain split on 6 of 6, the same progressive one
+    on 5 (scorpion: 0.875 / 0.125 against 0.75 / 0.25, where the sampled
+    measure has layer 2 worsen layer 1 by 1.8 %, near its own sampling
+    error), Kendall's tau 0.93-1.0; 0.04-0.79 s an evaluation against 4.4-18.9 s
+    sampled and 0.15-1.52 s for d_H.  An encode with "normal" takes 0.95-0.99x
+    the time of one with d_H; with the sampled angle it took 1.34-2.33x, with
+    1,000 samples 1.15-1.49x (and another split on koala).
     """
     if objective == "d_H":
         return mean_curvature_error(reference, vertices, faces)
