@@ -437,6 +437,8 @@ def _first_preview(mesh: Path, container_path: Path, args, rate: float, work: Pa
         **figures,
         "client_exit": proc.returncode,
         "time_to_first_preview": ttfp,
+        # Refinements the client wrote (issue 16: one per layer for a lossless client).
+        "refinements": summary.get("refinements"),
         "transmission_seconds": transmission,
         "rtt_seconds": rtt,
         "warm_render_seconds": render,

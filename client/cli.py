@@ -249,6 +249,11 @@ class StreamClient:
             self._refine_again = False
             s = self.session
             units = dict(s.units)
+            if not final:  # one layer more per refinement (issue 16)
+                from sgi.client.refine import one_layer_more
+
+                units, more = one_layer_more(s.manifest, units, self._refined_layers)
+                self._refine_again = more
             t0 = time.perf_counter()
             from sgi.transport.streaming import decode_units
 
@@ -379,7 +384,9 @@ def exit_status(summary: dict, session) -> tuple[int, str | None]:
 
 
 def _import_decoder() -> None:
-    import sgi.transport.streaming  # noqa: F401  (the codec, glymur and OpenJPEG: ~0.5 s cold)
+    import glymur  # noqa: F401  (imported by the first JPEG 2000 decode: 0.2-1.2 s cold)
+
+    import sgi.transport.streaming  # noqa: F401  (the codec: ~0.5 s cold)
 
 
 async def run(args) -> int:

@@ -43,6 +43,35 @@ COUNTERS = (
     "slices_concealed",
 )
 DEFAULT_RENDER_SIZE = (640, 480)
+#: zlib level of the renders' PNGs: the first preview is on disk after its PNG,
+#: and level 6 took 0.52 s of a 640 x 480 render where level 1 took 0.18 s
+#: (measured on the loaded 2-core machine, for a third more bytes).
+PNG_LEVEL = 1
+
+
+def one_layer_more(manifest, units: Mapping[int, bytes], refined_layers: int) -> tuple[dict, bool]:
+    """The units of the next refinement: one layer more than ``refined_layers``.
+
+    Layers can arrive faster than a refinement is rendered (a 4 kB model is
+    16 ms at 2 Mbit/s, a render about 0.4 s), and a refinement of everything
+    that is there would show the first layer and then the model (issue 16:
+    one refinement per layer).  When more than ``refined_layers + 1`` layers
+    are complete, returns the side units and those layers' alone, and True
+    (refine again after it); otherwise ``units`` as given, and False.
+    ``manifest`` is a :class:`sgi.transport.streaming.Manifest`; ``units``
+    maps unit ids to bytes.
+    """
+    from sgi.transport.streaming import layers_complete
+
+    have = np.zeros(manifest.n_units, dtype=bool)
+    have[[u for u in units if 0 <= u < manifest.n_units]] = True
+    complete = layers_complete(manifest, have)
+    if complete <= refined_layers + 1:
+        return dict(units), False
+    kept = set(manifest.side_units.tolist())
+    for k in manifest.sent_layers[: refined_layers + 1]:
+        kept.update(manifest.layer_units(k).tolist())
+    return {u: d for u, d in units.items() if u in kept}, True
 
 
 @dataclass(frozen=True)
@@ -195,7 +224,7 @@ class RefinementWriter:
                     size=self.render_size,
                     view_direction=self.view_direction,
                 )
-                png = encode_png(np.asarray(rgb, np.uint8))
+                png = encode_png(np.asarray(rgb, np.uint8), level=PNG_LEVEL)
                 render_seconds = time.perf_counter() - t0
                 names["png"] = f"{stem}.png"
                 write_atomic(self.out_dir / names["png"], png)

@@ -157,6 +157,7 @@ def session_log_line(event: SessionClosed, model: StreamableModel | None = None)
         "reported_loss": round(event.reported_loss, 5),
         "reported_burst": round(event.reported_burst, 3),
         "repair_rounds": event.rounds,
+        "early_repairs": event.early_repairs,
         "end": event.reason,
     }
     if model is not None:

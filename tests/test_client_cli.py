@@ -138,10 +138,12 @@ def test_a_stream_that_stops_after_the_manifest_is_an_error_not_a_success(coded,
 
 def test_a_dead_server_ends_the_stream_with_a_truthful_summary(coded, tmp_path):
     _, model = coded
-    endpoint = _endpoint(model, limit=6)
+    # 5 data packets: the first block's source rows are 6 (blocks follow layers,
+    # their parity after), so the server dies inside a block.
+    endpoint = _endpoint(model, limit=5)
     server = ServerThread(endpoint)
     proc = _client(server.address[1], tmp_path / "out", deadline="60s")
-    assert endpoint.reached.wait(30)  # 6 data packets out: the server dies mid-stream
+    assert endpoint.reached.wait(30)  # 5 data packets out: the server dies mid-stream
     server.kill()
     rc, summary, err = _finish(proc)
     # The reports and the re-requests met ICMP port-unreachable; the client gave

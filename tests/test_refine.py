@@ -77,3 +77,28 @@ def test_unknown_counter_is_refused_and_nothing_written(decodes, tmp_path):
         writer.write(decodes[0], 1, {"packets_dropped": 3})
     assert (tmp_path / "progress.jsonl").read_text() == ""
     assert writer.finish({})["time_to_first_preview"] is None
+
+
+@pytest.mark.slow  # the synthetic model's eigen-solve
+def test_one_layer_more_per_refinement(tmp_path_factory):
+    # Issue 16: layers that arrive while a refinement renders are shown one at a time.
+    from stream_helpers import synthetic_container
+
+    from sgi.client.refine import one_layer_more
+    from sgi.transport.streaming import Manifest, StreamableModel
+
+    container = synthetic_container(tmp_path_factory.mktemp("one-layer"), grid_only=True)
+    model = StreamableModel.from_container("m", container)
+    manifest = Manifest.parse(model.manifest)
+    units = {i: u.data for i, u in enumerate(model.units)}
+    layer_of = manifest.unit_layers
+    steps = [(0, {0}, True), (1, {0, 1}, True), (2, {0, 1, 2}, False)]
+    for refined, expected_layers, more in steps:
+        kept, again = one_layer_more(manifest, units, refined)
+        assert again is more
+        assert {int(layer_of[u]) for u in kept} == expected_layers
+        assert all(kept[u] == units[u] for u in kept)
+    # Only what is complete counts: the third layer half there leaves two layers whole.
+    partial = {u: d for u, d in units.items() if layer_of[u] < 2 or u % 2}
+    kept, again = one_layer_more(manifest, partial, 1)
+    assert not again and kept == partial

@@ -838,10 +838,14 @@ def test_forward_only_sends_each_block_once(coded_model, where):
         net, client, sent = _forward_only_run(model, client_repair=False)
     (ended,) = _closed_events(net)
     assert ended.rounds == 0 and client.state is ClientState.CLOSED and client.complete
-    # Every packet of every block went out exactly once.
+    # Every packet of every block went out at most once, in order, the source rows
+    # (below the block's largest w) all of them; the client, complete after them,
+    # closed before the parity rows it did not need (issue 14).
     blocks = _data_blocks(sent)
     for packets in blocks.values():
-        assert [p.index for _, p in packets] == list(range(packets[0][1].n_packets))
+        indices = [p.index for _, p in packets]
+        source = max(w for _, w in packets[0][1].runs)
+        assert indices == list(range(len(indices))) and len(indices) >= source
     fates = client.unit_fates(decode_units(client.manifest, client.units).layers_used)
     assert fates == {
         "units_direct": client.manifest.n_units,
@@ -1023,3 +1027,89 @@ def test_streams_as_the_server_cuts_them_decode_exactly_through_loss(which, side
     manifest = client.manifest
     assert set(manifest.side_units.tolist()) <= got
     assert set(manifest.layer_units(0).tolist()) <= got
+
+
+def _layer_steps(net, client) -> list[tuple[float, int]]:
+    """``(time, layers complete)`` each time the client's complete layers grew."""
+    steps, last = [], 0
+    for t, e in net.client_events[id(client)]:
+        if isinstance(e, UnitsRecovered) and e.layers_complete > last:
+            steps.append((t, e.layers_complete))
+            last = e.layers_complete
+    return steps
+
+
+def test_blocks_follow_layers_and_a_lossless_client_gets_source_rows_first(grid_model):
+    # Issue 16: the server's default blocks (32 packets) carry a 4 kB model in one
+    # block, so a client saw 1-2 refinements; issue 14: parity a lossless client
+    # never needed went out before its CLOSE could stop it.
+    container, model = grid_model
+    endpoint, sent = _logged_endpoint(model, n_packets=32, prior=(0.05, 2.0))
+    client = ClientSession("spot", 0.0, connection_id=77, max_datagram=400, deadline=30.0)
+    net = Network(endpoint, [client])
+    net.run(until=60.0)
+    assert client.complete and client.meter.lost == 0
+    assert client.counters()["packets_recovered"] == 0
+    data = [wire.parse_datagram(d) for d in sent]
+    data = [p for p in data if isinstance(p, wire.Data)]
+    layers = client.manifest.unit_layers
+    for p in data:  # no block spans a layer boundary
+        assert len({int(layers[u]) for u in range(p.first_unit, p.first_unit + p.unit_count)}) == 1
+        assert p.first_layer == p.last_layer
+    # Rows at or past a block's largest w are parity alone: every source row of
+    # every block goes before any of them.
+    parity = [i for i, p in enumerate(data) if p.index >= max(w for _, w in p.runs)]
+    source = [i for i, p in enumerate(data) if p.index < max(w for _, w in p.runs)]
+    assert parity and source and max(source) < min(parity)
+    # And a layer completes as its own block's rows arrive, one after another.
+    steps = _layer_steps(net, client)
+    assert [k for _, k in steps] == [1, 2, 3]
+    assert steps[0][0] < steps[1][0] < steps[2][0]
+    partial = decode_units(client.manifest, client.units)
+    np.testing.assert_array_equal(
+        partial.decoded.vertices, codec.decode_container(container).vertices
+    )
+
+
+def test_a_lost_packet_of_the_base_layer_is_repaired_before_the_pass_ends(grid_model):
+    # Issue 16: repairs waited for the end of the pass, so a layer whose block lost
+    # a packet completed only with the last layer.  At 2 kB/s the 4 kB pass takes
+    # about two seconds, eight report periods: the client's report names the
+    # lost unit (its block had no parity: a lossless prior) and it goes again at once.
+    container, model = grid_model
+    endpoint, sent = _logged_endpoint(model, rate=2000, prior=(0.0, 1.0), adaptive=False)
+    client = ClientSession("spot", 0.0, connection_id=77, max_datagram=400, deadline=30.0)
+    first_data = {}
+
+    def lose(i):
+        packet = wire.parse_datagram(sent[i])
+        if isinstance(packet, wire.Data) and not first_data:
+            first_data[i] = packet
+            return True
+        return False
+
+    net = Network(endpoint, [client], lose_down=lose)
+    net.run(until=60.0)
+    assert client.complete and client.meter.lost == 1
+    (lost,) = first_data.values()
+    assert lost.first_layer == 1
+    (ended,) = _closed_events(net)
+    assert ended.rounds == 0 and ended.early_repairs >= 1  # repaired during the pass
+    # The repair goes after the block being sent when the report came (layer 2's,
+    # here), so layers 1 and 2 may complete together; but before layer 3.
+    steps = _layer_steps(net, client)
+    assert len(steps) >= 2 and steps[-1][1] == 3 and steps[0][1] < 3
+    packets = [wire.parse_datagram(d) for d in sent]
+    last_layer = max(
+        i for i, p in enumerate(packets) if isinstance(p, wire.Data) and p.last_layer == 3
+    )
+    first_repair = next(
+        i
+        for i, p in enumerate(packets)
+        if isinstance(p, wire.Data) and p.block > 0 and p.first_unit == lost.first_unit
+    )
+    assert first_repair < last_layer
+    partial = decode_units(client.manifest, client.units)
+    np.testing.assert_array_equal(
+        partial.decoded.vertices, codec.decode_container(container).vertices
+    )

@@ -364,8 +364,9 @@ def test_the_study_and_the_stream_cut_and_lay_out_identically(spot, sgi_containe
     # is the study's layout, and its packets are the study's packets.
     n, m = 24, 64
     block = streaming.build_block(model, range(len(model.units)), n, m, (0.1, 2.0))
-    assert block.packets.shape[0] == n and block.packets.shape[1] <= m
-    m = block.packets.shape[1]  # as long as the columns used
+    assert block.packets.shape[0] <= n and block.packets.shape[1] <= m
+    # As short as the channel allows (block_packets), as long as the columns used.
+    n, m = block.packets.shape
     receiver = streaming.block_plan(manifest.unit_sizes, block.unit_ids, block.runs, n, m)
     study = streaming.block_layout(
         manifest.unit_sizes[list(block.unit_ids)], block.source_rows, n, m
@@ -524,3 +525,50 @@ def test_a_grid_only_layer_not_sent_costs_the_manifest_nothing(spot):
     np.testing.assert_array_equal(
         partial.decoded.vertices, codec.decode_container(container).vertices
     )
+
+
+def test_blocks_never_span_a_layer_and_carry_the_whole_model(grid_container):
+    # Issue 16: blocks follow layers, so each layer decodes from its own packets.
+    model = streaming.StreamableModel.from_container("spot", grid_container)
+    cache = streaming.BlockCache(model, 32, 1141)
+    pending, blocks = list(range(len(model.units))), []
+    for key in [(0.0, 1.0), (0.05, 2.0), (0.2, 2.0)]:
+        pending, blocks = list(range(len(model.units))), []
+        while pending:
+            block = cache.compute(cache.key(pending, key, False))
+            blocks.append(block)
+            pending = [u for u in pending if u not in block.unit_ids]
+        layers = [{model.units[u].layer for u in b.unit_ids} for b in blocks]
+        assert all(len(x) == 1 for x in layers)
+        assert [min(x) for x in layers] == sorted(min(x) for x in layers)
+        assert sorted(u for b in blocks for u in b.unit_ids) == list(range(len(model.units)))
+    assert len(blocks) >= model.n_layers
+
+
+def test_level_protection_raises_w_only_where_decodability_ties():
+    channel = GilbertElliott.from_loss_and_burst(0.05, 2.0)
+    n = 32
+    pmf = channel.loss_pmf(n)
+    cdf = np.cumsum(pmf)
+    # At w = 1 and 2 of 32 packets a unit is decodable but for ~1e-30: a tie.
+    assert streaming.level_protection([1, 2, 2], pmf) == [2, 2, 2]
+    assert cdf[n - 1] - cdf[n - 2] <= streaming.PROTECTION_TIE
+    # At w = 20 against 28 the difference is real: kept (UEP's choice stands).
+    assert cdf[n - 20] - cdf[n - 28] > streaming.PROTECTION_TIE
+    assert streaming.level_protection([20, 28], pmf) == [20, 28]
+    assert streaming.level_protection([0, 1, 3], pmf) == [0, 3, 3]  # 0 (not sent) stays
+
+
+def test_a_block_is_as_short_as_the_channel_allows():
+    m = 1141
+    lossless = GilbertElliott.from_loss_and_burst(0.0, 1.0)
+    assert streaming.block_packets(2057, 32, m, lossless) == 2  # no parity at all
+    for loss in (0.02, 0.05, 0.2):
+        channel = GilbertElliott.from_loss_and_burst(loss, 2.0)
+        n = streaming.block_packets(2057, 32, m, channel)
+        # The fewest packets of which two arrive but with probability <= 0.5 %.
+        two_of = [np.cumsum(channel.loss_pmf(k))[k - 2] for k in (n - 1, n)]
+        assert two_of[1] >= 1 - streaming.BLOCK_LOSS_TARGET > two_of[0]
+        assert 2 < n < 32
+    # A channel no block of 32 is enough for: 32.
+    assert streaming.block_packets(30 * m, 32, m, GilbertElliott.from_loss_and_burst(0.2, 2)) == 32

@@ -92,6 +92,11 @@ SIDE_GAIN_SHARE = 0.01
 DESCRIPTIVE_KEYS = ("budget", "split", "spectrum", "tile_size")
 DESCRIPTIVE_MESH_KEYS = ("hash",)
 DESCRIPTIVE_LAYER_KEYS = ("bytes", "target_bytes", "psnr_db")
+#: A grid-only decode reads no face count (the grid mesh has its own faces).
+GRID_ONLY_MESH_KEYS = ("faces",)
+#: A compact file's layer entries say their main header's bytes: the unit table
+#: does too (each layer's first unit), and the client rebuilds it from that.
+COMPACT_LAYER_KEYS = ("main_header_bytes",)
 #: The sections of the layer codestreams (a compact file's shared main headers too);
 #: every other section is side information.
 _LAYER_SECTION = re.compile(r"(layer[1-9][0-9]*|main_headers)\Z")
@@ -315,15 +320,18 @@ def decoding_header(header: Mapping) -> dict:
     counts of the cut); the layer table keeps every layer's size and range.
     """
     out = {k: v for k, v in header.items() if k not in DESCRIPTIVE_KEYS and k != "sections"}
-    if out.get("grid_only") is True:
+    grid_only = out.get("grid_only") is True
+    mesh_keys, layer_keys = DESCRIPTIVE_MESH_KEYS, DESCRIPTIVE_LAYER_KEYS
+    if grid_only:
         out.pop("param", None)
+        mesh_keys += GRID_ONLY_MESH_KEYS
+    if out.get("compact") is True:
+        layer_keys += COMPACT_LAYER_KEYS
     if isinstance(out.get("mesh"), dict):
-        out["mesh"] = {k: v for k, v in out["mesh"].items() if k not in DESCRIPTIVE_MESH_KEYS}
+        out["mesh"] = {k: v for k, v in out["mesh"].items() if k not in mesh_keys}
     if isinstance(out.get("layers"), list):
         out["layers"] = [
-            {k: v for k, v in e.items() if k not in DESCRIPTIVE_LAYER_KEYS}
-            if isinstance(e, dict)
-            else e
+            {k: v for k, v in e.items() if k not in layer_keys} if isinstance(e, dict) else e
             for e in out["layers"]
         ]
     return out
@@ -822,6 +830,55 @@ def least_protection(source_rows: Sequence[int], loss_pmf: np.ndarray) -> list[i
     return w
 
 
+#: A block is as short as keeps its units decodable but for this probability
+#: (UEP's target for the base layer, Table 1's 0.5 %): :func:`block_packets`.
+BLOCK_LOSS_TARGET = 0.005
+
+
+def block_packets(total: int, n_packets: int, packet_size: int, channel: GilbertElliott) -> int:
+    """Packets of a block of ``total`` bytes: at most ``n_packets``, as few as the channel allows.
+
+    With blocks following layers, a 2 kB layer alone in a block of 32
+    packets of 1,141 bytes leaves the allocation 34 kB to fill: it protects
+    the layer with 30 rows of parity (about 31 kB), which a client whose
+    CLOSE is late receives.  The block instead has the fewest packets ``N``
+    (from the ``k = ceil(total / M)`` its bytes need up) for which ``k`` of
+    them arrive with probability at least ``1 - BLOCK_LOSS_TARGET`` on
+    ``channel``; the allocation then protects within those.  ``k`` on a
+    lossless channel, ``n_packets`` if none is enough.
+    """
+    k = max(1, -(-int(total) // int(packet_size)))
+    for n in range(k, n_packets):
+        if np.cumsum(channel.loss_pmf(n))[n - k] >= 1.0 - BLOCK_LOSS_TARGET:
+            return n
+    return n_packets
+
+
+#: Decodability (a probability) a unit may lose to :func:`level_protection`: a tie
+#: (fifty times below the block's :data:`BLOCK_LOSS_TARGET`).
+PROTECTION_TIE = 1e-4
+
+
+def level_protection(source_rows: Sequence[int], loss_pmf: np.ndarray) -> list[int]:
+    """``source_rows`` with each ``w`` raised to the block's largest where that is a tie.
+
+    Rows below the largest ``w`` are source rows of some unit, so a lossless
+    client takes all of them, and the parity of a unit at a smaller ``w``
+    rides in them: nefertiti's base layer, its main header at w = 1 beside
+    its tiles at w = 2, sent 2,016 bytes of rows for 1,551 to stay decodable
+    with 31 of 32 packets lost rather than 30 (about 1e-30 apart at 5 %
+    loss).  A ``w`` is raised when its probability of being decodable,
+    ``F(N - w)``, falls by at most :data:`PROTECTION_TIE`; 0 (not sent) stays.
+    """
+    n = loss_pmf.shape[0] - 1
+    cdf = np.cumsum(loss_pmf)
+    top = max(source_rows, default=0)
+    return [
+        top if 0 < w < top and cdf[n - w] - cdf[n - top] <= PROTECTION_TIE else int(w)
+        for w in source_rows
+    ]
+
+
 def build_block(
     model: StreamableModel,
     candidates: Sequence[int],
@@ -833,7 +890,8 @@ def build_block(
     """Protect a prefix of ``candidates`` (unit ids, priority order) in one block.
 
     The prefix is of consecutive unit ids (the wire names a block's units by
-    the first and a count), as many as fit.  The packets are at most
+    the first and a count) of one layer (side units count as the base layer's),
+    as many as fit.  The packets are at most
     ``packet_size`` bytes: as many as the allocation's columns; a block without
     parity has as few packets as its bytes need.
 
@@ -842,7 +900,7 @@ def build_block(
     all; it sends a prefix of them.  Raises :class:`AllocationError` if not
     even the first fits (cannot happen for units up to ``N * M`` bytes).
     """
-    sizes_all = model.sizes
+    sizes_all, units = model.sizes, model.units
     ids: list[int] = []
     total = 0
     for u in candidates[:MAX_UNITS_PER_BLOCK]:
@@ -854,6 +912,11 @@ def build_block(
             # must be consecutive (a repair of units 1-4 and 6 labelled 1-5 had the
             # client take unit 5's place for 6, and lay out 1-4 wrongly).
             break
+        if ids and units[int(u)].layer != units[ids[0]].layer:
+            # Blocks follow layers (issue 16): a block never spans a layer boundary,
+            # so a layer decodes as soon as its own packets are in, and a block's
+            # rows past its largest w are parity alone (the session sends them last).
+            break
         ids.append(int(u))
         total += size
     if not ids:
@@ -861,6 +924,7 @@ def build_block(
     sizes = sizes_all[ids]
     gains = model.gains[ids]
     channel = channel_of(key)
+    n_packets = block_packets(int(sizes.sum()), n_packets, packet_size, channel)
     if equal:
         # EEP: one w for the whole block.  Over every prefix of the candidates the
         # smallest w that fits is the best for that prefix; keep the prefix whose
@@ -882,7 +946,8 @@ def build_block(
         alloc = allocate_unequal_protection(
             sizes, gains, n_packets, packet_size=packet_size, channel=channel
         )
-        w = least_protection(alloc.source_rows, channel.loss_pmf(n_packets))
+        pmf = channel.loss_pmf(n_packets)
+        w = level_protection(least_protection(alloc.source_rows, pmf), pmf)
     sent = [i for i, x in enumerate(w) if x > 0]
     if not sent:
         # Even the base unit's best protection fits nowhere: send it bare.

@@ -196,6 +196,7 @@ class ClientSession:
         self._resume_phase: str | None = None  # None, "request" or "echo"
         self._manifest_pending = False  # a resumed stream's manifest is being gathered
         self._manifest_blob: bytes | None = None
+        self._reported_layers = 0  # layers complete when a report last said so
         self._received_before = 0  # packets of streams before a resume
         self._lost_before = 0
         self._send_request()
@@ -402,9 +403,11 @@ class ClientSession:
         count = int(block.received.sum())
         thresholds = [w for _, w in block.runs]
         if count in thresholds or count >= max(thresholds):
-            self._decode_block(packet.block, block)
+            self._decode_block(packet.block, block, now=now)
 
-    def _decode_block(self, number: int, block: _OpenBlock, salvage: bool = False) -> None:
+    def _decode_block(
+        self, number: int, block: _OpenBlock, salvage: bool = False, now: float | None = None
+    ) -> None:
         units = recover_units(block.plan, block.rows, block.received)
         # A packet missing below the last one arrived: its rows came from the FEC.
         # Salvaged (below every threshold), only units whose own rows all arrived.
@@ -427,7 +430,14 @@ class ClientSession:
         if new:
             have = np.zeros(self.manifest.n_units, dtype=bool)
             have[list(self.units)] = True
-            self._events.append(UnitsRecovered(tuple(new), layers_complete(self.manifest, have)))
+            complete = layers_complete(self.manifest, have)
+            self._events.append(UnitsRecovered(tuple(new), complete))
+            if now is not None and self.repair and complete > self._reported_layers:
+                # A report as each layer completes: the server drops the parity of
+                # the blocks it no longer needs, and sends again at once what a
+                # block without enough packets lost (instead of a report period on).
+                self._reported_layers = complete
+                self._out.append(self._report(now))
 
     # ------------------------------------------------------------ status
 
@@ -442,11 +452,17 @@ class ClientSession:
 
     @property
     def packets_recovered(self) -> int:
-        """Lost packets of blocks whose every unit the FEC recovered anyway."""
+        """Lost packets of blocks whose every unit the FEC recovered anyway.
+
+        A block's rows leave in index order, but its parity rows may leave
+        after later blocks' source rows (the server defers them): the rows
+        lost are those missing below the block's last row that arrived.
+        """
         total = 0
-        for _, base, received in self._finished_blocks.values():
-            seqs = base + np.arange(received.size)
-            total += int(np.sum(~received & (seqs < self.meter.expected)))
+        for _, _, received in self._finished_blocks.values():
+            got = np.flatnonzero(received)
+            if got.size:
+                total += int(got[-1] + 1 - got.size)
         return total
 
     def unit_fates(self, layers_used: int) -> dict[str, int]:

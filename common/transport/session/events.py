@@ -31,7 +31,8 @@ class SessionClosed(Event):
     ``bytes_sent``/``packets_sent`` count every datagram of the session,
     ``duration`` is in seconds, ``reported_loss``/``reported_burst`` are the
     client's last report, ``reason`` why it closed, ``rounds`` the repair
-    rounds after the first pass.
+    rounds after the first pass, ``early_repairs`` units sent again during a
+    pass on the client's report that it lost them.
     """
 
     connection_id: int
@@ -44,6 +45,7 @@ class SessionClosed(Event):
     reported_burst: float
     reason: str
     rounds: int
+    early_repairs: int = 0
 
 
 @dataclass(frozen=True)

@@ -63,6 +63,17 @@ CLOSE_TRIES = 3
 #: Datagram sizes below the server's largest are served rounded down to a multiple
 #: of this: clients asking for every size between share a few block caches.
 DATAGRAM_SIZE_STEP = 64
+#: Packets a report must have seen before its loss replaces the prior: the report
+#: a client sends when the manifest is whole saw one or two, and "no loss" from
+#: them left the next blocks with no parity at all (at 5 % loss, layers whose
+#: one packet was lost waited a report period for their repair).
+MIN_ADAPT_PACKETS = 16
+#: Blocks whose parity rows may wait behind later blocks' source rows (issue 14):
+#: a block's source rows go at once, its parity after the source of up to this
+#: many blocks more (or when there is no source left to send), so a lossless
+#: client has every unit before any parity and its CLOSE cuts the parity off.
+#: Well below the client's open blocks (64), so none is given up for waiting.
+PARITY_WINDOW = 8
 
 
 @dataclass
@@ -210,8 +221,19 @@ class ServerSession:
         # Control datagrams (bytes), and manifest chunks by index, stamped when sent.
         self._control: deque[bytes | int] = deque()
         self._queued_chunks: set[int] = set()
-        # Blocks to send: [packet templates, block number, next index], stamped when sent.
+        # Rows to send: [packet templates, block number, next index, end, units or None],
+        # stamped when sent; ``units`` on a block's last entry (its last row's
+        # sequence is then recorded for them).  A block's parity rows (past its
+        # largest w) wait in ``_parity`` (at most PARITY_WINDOW blocks'), its
+        # source rows go first.
         self._data: deque[list] = deque()
+        self._parity: deque[list] = deque()
+        # Unit -> the sequence after the last row of the block that last carried it:
+        # a report that saw that far and still lacks the unit lost it (NACK).
+        self._sent_end: dict[int, int] = {}
+        # Unit -> times sent again; units sent again on a NACK, before the pass ended.
+        self._repairs: dict[int, int] = {}
+        self.early_repairs = 0
         self._chunks = served.manifest_templates(self.max_datagram)
         self._queue_manifest(range(len(self._chunks)))
         # A pass: units in priority order first, then the ones reports say are missing.
@@ -247,6 +269,7 @@ class ServerSession:
         elif isinstance(packet, wire.Close):
             self._control.clear()
             self._data.clear()
+            self._parity.clear()
             self._control.append(bytes(wire.CloseAck(self.connection_id)))
             self._set_closed(wire.close_reason_name(packet.reason))
         elif isinstance(packet, wire.CloseAck):
@@ -259,7 +282,7 @@ class ServerSession:
             self._most_received = report.received
             self.last_progress = now
         self.reported_loss, self.reported_burst = report.loss_rate, report.mean_burst
-        if self.config.adaptive and report.expected > 0:
+        if self.config.adaptive and report.expected >= MIN_ADAPT_PACKETS:
             channel = channel_key(report.loss_rate, max(report.mean_burst, 1.0))
             if channel != self.channel:
                 self.channel = channel
@@ -271,6 +294,45 @@ class ServerSession:
             self._manifest_waits += 1
         self._last_missing = tuple(u for u in report.missing_units if u < len(self.model.units))
         self._last_report_expected = max(self._last_report_expected, report.expected)
+        if self.repair and self._last_missing:
+            self._on_nack(self._last_missing, report.expected)
+
+    def _on_nack(self, missing: tuple[int, ...], expected: int) -> None:
+        """A report's missing units (it lists them only once it has the manifest).
+
+        Parity still queued for blocks the client has whole is dropped.  While
+        the pass goes on, a unit the client lacks although the report saw
+        past the last row of its block (source and parity: the FEC could not
+        recover it) is sent again at once, ahead of the units not sent yet
+        that come after it, instead of after the pass (issue 16: a layer whose
+        block lost a packet completed only with the last layer).  At most
+        ``max_rounds`` times a unit; what is left is the pass's repair rounds'.
+        """
+        lacking, top = set(missing), max(missing)
+        # The report lists the lowest ids first, and may stop short: above its
+        # last, nothing is known.
+        self._parity = deque(
+            e for e in self._parity if not all(u < top and u not in lacking for u in e[4])
+        )
+        if self.state is not ServerState.SENDING:
+            return
+        ends, repairs, limit = self._sent_end, self._repairs, self.config.max_rounds
+        lost = [
+            u for u in missing if u in ends and ends[u] <= expected and repairs.get(u, 0) < limit
+        ]
+        if lost:
+            for u in lost:
+                repairs[u] = repairs.get(u, 0) + 1
+            self.early_repairs += len(lost)
+            self._queue_units(lost)
+
+    def _queue_units(self, units: Iterable[int]) -> None:
+        """Units to send (again), merged into the pending ones in priority (id) order."""
+        units = set(units)
+        for u in units:
+            self._sent_end.pop(u, None)  # the earlier send says nothing of the next one
+        self._pending_units = sorted(units.union(self._pending_units))
+        self._wanted = None
 
     def _queue_manifest(self, chunks: Iterable[int]) -> None:
         queued, control = self._queued_chunks, self._control
@@ -293,7 +355,16 @@ class ServerSession:
         unit_layers = [self.model.units[u].layer for u in block.unit_ids]
         templates = block.data_templates(min(unit_layers) + 1, max(unit_layers) + 1)
         number = self.block_number & 0xFFFF
-        self._data.append([templates, number, 0])  # the next packet to send is [2]
+        n, source = len(templates), max(block.source_rows)
+        # Rows past the largest w are parity alone: they wait (the next row to
+        # send is [2], the entry ends before [3]).
+        if source < n:
+            if len(self._parity) >= PARITY_WINDOW:
+                self._data.append(self._parity.popleft())
+            self._data.append([templates, number, 0, source, None])
+            self._parity.append([templates, number, source, n, block.unit_ids])
+        else:
+            self._data.append([templates, number, 0, n, block.unit_ids])
         self.block_number += 1
         sent = set(block.unit_ids)
         self._pending_units = [u for u in self._pending_units if u not in sent]
@@ -331,7 +402,7 @@ class ServerSession:
         missing = self._last_missing if self._last_missing is not None else ()
         if missing and self.rounds < self.config.max_rounds:
             self.rounds += 1
-            self._pending_units = sorted(missing)
+            self._queue_units(missing)
             self._last_missing = None
             self._enter(ServerState.SENDING)
         elif not missing and self._last_missing is not None:
@@ -347,6 +418,7 @@ class ServerSession:
     def _send_close(self, reason: int, message: str, now: float) -> None:
         """Queue a CLOSE (the first, or a retry) in place of anything still to send."""
         self._data.clear()
+        self._parity.clear()
         self._control.clear()  # the manifest is of no use to a stream that closes
         self._queued_chunks.clear()
         self._close_sent_at = now
@@ -382,20 +454,45 @@ class ServerSession:
         if self._queued_chunks:
             return
         key = self.wanted_block()
-        if key is not None:
-            block = self.cache.get(key)
-            if block is not None:
-                self._load_block(block)
+        block = None if key is None else self.cache.get(key)
+        if block is not None:
+            self._load_block(block)
+        elif not self._data and self._parity_due:
+            self._data.append(self._next_parity_row())
         between_passes = self.state in (
             ServerState.SENDING,
             ServerState.AWAITING_REPORT,
             ServerState.DELIVERED,
         )
-        if between_passes and not self._data and not self._pending_units:
+        if between_passes and not self._data and not self._pending_units and not self._parity:
             self._next_round(now)
             key = self.wanted_block()
             if key is not None and self.cache.get(key) is not None:
                 self._load_block(self.cache.get(key))
+
+    def _next_parity_row(self) -> list:
+        """One row of deferred parity, the blocks' in turn (the oldest block first).
+
+        A client that lost a row of the third block needs one of that block's
+        parity rows, not thirty of the first's: round robin gives every block
+        its first parity rows soon.  The row is the block's last entry when it
+        is the block's last row.
+        """
+        templates, number, start, end, units = self._parity.popleft()
+        if start + 1 < end:
+            self._parity.append([templates, number, start + 1, end, units])
+            units = None
+        return [templates, number, start, start + 1, units]
+
+    @property
+    def _parity_due(self) -> bool:
+        """Deferred parity may go: no source is left to send in this pass.
+
+        Not while a block of source is being computed: its rows come first.
+        """
+        return bool(self._parity) and (
+            self.state is not ServerState.SENDING or not self._pending_units
+        )
 
     def datagrams_to_send(self, now: float) -> list[bytes]:
         """The datagrams the token bucket lets leave at ``now`` (seconds), in order.
@@ -464,8 +561,7 @@ class ServerSession:
         sent = 0
         while queue:
             entry = queue[0]
-            templates, number, index = entry
-            end = len(templates)
+            templates, number, index, end, units = entry
             while index < end:
                 size = len(templates[index]) + trailer  # never above the bucket's depth
                 if tokens + SLACK < size:  # TokenBucket.ready
@@ -478,6 +574,10 @@ class ServerSession:
             if index < end:
                 break
             queue.popleft()
+            if units is not None:  # the block's last row has left
+                ends = self._sent_end
+                for u in units:
+                    ends[u] = base + sent
         bucket.tokens = tokens
         self.sequence += sent
         if not queue:
@@ -504,7 +604,7 @@ class ServerSession:
             times.append(self.last_progress + self.config.progress_timeout)
         if self._control:
             times.append(self.bucket.when(self.max_datagram))
-        elif self._data:
+        elif self._data or self._parity_due:
             times.append(self.bucket.when(self.max_datagram))
         elif self.state is ServerState.CLOSING:
             times.append(self._close_sent_at + CLOSE_RETRY)
@@ -535,6 +635,7 @@ class ServerSession:
             # Heard from, but nothing more received: a held slot, not a stream.  One
             # CLOSE tells a real peer; none is waited for (the peer's timers end it).
             self._data.clear()
+            self._parity.clear()
             self._control.clear()
             self._queued_chunks.clear()
             close = wire.Close(self.connection_id, wire.CloseReason.IDLE, "no progress")
@@ -561,6 +662,7 @@ class ServerSession:
             self.reported_burst,
             self.close_reason,
             self.rounds,
+            self.early_repairs,
         )
 
 
