@@ -110,3 +110,22 @@ def test_sgi_info_reports_on_stdout_so_it_can_be_redirected():
     proc = sgi("info", str(model))
     assert proc.returncode == 0 and proc.stderr == ""
     assert proc.stdout.startswith(f"{model}: format 3, sgi, grid-only, 2930 input vertices")
+
+
+def test_sgi_decode_o_dash_writes_the_ply_to_stdout(tmp_path):
+    # Issue 16: `-o -` for stdout where a single file is written.
+    from sgi.codec.mesh import DEFAULT_MESH
+
+    model = DEFAULT_MESH.with_suffix(".sgi")
+    assert sgi("decode", str(model), "-o", str(tmp_path / "a.ply")).returncode == 0
+    proc = subprocess.run(
+        [sys.executable, "-m", "sgi.tools.cli", "decode", str(model), "-o", "-"],
+        capture_output=True,
+        timeout=120,
+        cwd=tmp_path,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout == (tmp_path / "a.ply").read_bytes()
+    assert not (tmp_path / "-").exists() and list(tmp_path.iterdir()) == [tmp_path / "a.ply"]
+    refused = sgi("decode", str(model), "-o", "-", "--json")
+    assert refused.returncode == 2 and refused.stdout == ""

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 from sgi.codec import model as codec
 from sgi.codec.container import read_container
 from sgi.codec.geometry_image import grid_mesh
-from sgi.codec.mesh import save_mesh
+from sgi.codec.mesh import ply_bytes, save_mesh
 from sgi.errors import SGIError
 from sgi.files import MESH_SUFFIXES
 from sgi.tools.encode import check_output_file
@@ -29,7 +30,11 @@ def register(sub) -> None:
     )
     p.add_argument("model", metavar="MODEL.sgi", help="file written by `sgi encode`")
     p.add_argument(
-        "-o", "--output", required=True, metavar="OUT.ply", help="mesh to write (PLY, OBJ, OFF...)"
+        "-o",
+        "--output",
+        required=True,
+        metavar="OUT.ply",
+        help="mesh to write (PLY, OBJ, OFF...), or - for a binary PLY on stdout",
     )
     p.add_argument(
         "--upto-layer", type=int, metavar="I", help="decode layers 1..I only (default: all)"
@@ -60,12 +65,19 @@ def output_mesh(decoded: codec.DecodedModel, grid: bool):
 
 
 def run(args):
-    out = check_output_file(args.output)
-    if out.suffix.lower() not in MESH_SUFFIXES:
+    to_stdout = args.output == "-"
+    if to_stdout and args.json:
+        raise SGIError("-o - writes the mesh to stdout: not with --json")
+    out = Path("-") if to_stdout else check_output_file(args.output)
+    if not to_stdout and out.suffix.lower() not in MESH_SUFFIXES:
         raise SGIError(f"{args.output}: mesh suffix must be one of {', '.join(MESH_SUFFIXES)}")
     decoded = decode_file(args.model, args.upto_layer)
     V, F = output_mesh(decoded, args.grid)
-    save_mesh(out, V, F)
+    if to_stdout:
+        sys.stdout.buffer.write(ply_bytes(V, F))
+        sys.stdout.flush()
+    else:
+        save_mesh(out, V, F)
     h, w = decoded.image.shape[:2]
     result = {
         "model": args.model,
