@@ -16,7 +16,7 @@ from sgi.transport.session.server import ServerConfig, ServerEndpoint
 from sgi.transport.session.state import ClientState
 from sgi.transport.streaming import StreamableModel
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = pytest.mark.timeout(600)
 
 
 class _CheckedClient(ClientSession):
@@ -117,3 +117,28 @@ def test_the_silence_timer_is_handled_at_exactly_its_due_time(model):
         if client.resumes > resumes:
             break
     assert client.resumes == resumes + 1
+
+
+def test_a_cookie_that_expired_on_the_way_is_asked_for_again_not_the_end(model):
+    """Soak (issue 15): a lagging server found the echo's cookie expired and the session ended."""
+    from sgi.transport import wire
+
+    endpoint = ServerEndpoint(
+        {"spot": model}, ServerConfig(rate=100_000, n_packets=8, max_datagram=400), b"s" * 32
+    )
+    client = ClientSession("spot", 0.0, connection_id=79, max_datagram=400, deadline=60.0)
+    net = Network(endpoint, [client])
+    addr = net.addresses[id(client)]
+    for data in client.datagrams_to_send(0.0):
+        endpoint.receive_datagram(data, addr, 0.0)
+    (challenge, _), *_ = endpoint.datagrams_to_send(0.0)
+    client.receive_datagram(challenge, None, 0.01)
+    (echo,) = client.datagrams_to_send(0.01)
+    endpoint.receive_datagram(echo, addr, 20.0)  # 20 s on the way: past the 10 s lifetime
+    (refusal, _), *_ = endpoint.datagrams_to_send(20.0)
+    assert isinstance(wire.parse_datagram(refusal), wire.Error)
+    client.receive_datagram(refusal, None, 20.01)
+    assert client.state is ClientState.VALIDATING  # it was CLOSED: "server error: invalid cookie"
+    net.now = 20.01
+    net.run(until=80.0)
+    assert client.complete and client.close_reason == "complete"

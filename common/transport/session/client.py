@@ -55,6 +55,10 @@ SILENCE_RTTS = 8
 MIN_SILENCE = 10.0
 #: Requests (with the RTO's backoff) a client sends to a dead server before it gives up.
 RESUME_TRIES = 5
+#: Fresh challenges a client asks for when the server refuses its cookie (one
+#: that expired while the echo was on its way: a lagging server, or the echoes
+#: lost for the cookie's lifetime), before the refusal ends the session.
+COOKIE_RETRIES = 3
 
 
 @dataclass
@@ -197,6 +201,8 @@ class ClientSession:
         self._manifest_pending = False  # a resumed stream's manifest is being gathered
         self._manifest_blob: bytes | None = None
         self._reported_layers = 0  # layers complete when a report last said so
+        self._cookie_retries = 0  # fresh challenges asked for after a refused cookie
+        self._rechallenge = False  # a REQUEST went out again while VALIDATING
         self._received_before = 0  # packets of streams before a resume
         self._lost_before = 0
         self._send_request()
@@ -271,13 +277,31 @@ class ClientSession:
                 self._enter(ClientState.VALIDATING)
                 self._send_echo()
                 self._arm(now, reset=True)
-            elif self._resume_phase == "request":
+            elif self._resume_phase == "request" or (
+                self._rechallenge and self.state is ClientState.VALIDATING
+            ):
                 self.cookie = packet.cookie
-                self._resume_phase = "echo"
+                self._rechallenge = False
+                if self._resume_phase == "request":
+                    self._resume_phase = "echo"
                 self._send_echo()
                 self._arm(now, reset=True)
         elif isinstance(packet, wire.Error):
-            if self.state in (ClientState.REQUESTING, ClientState.VALIDATING):
+            validating = self.state is ClientState.VALIDATING or self._resume_phase == "echo"
+            if (
+                packet.code == wire.ErrorCode.BAD_COOKIE
+                and validating
+                and self._cookie_retries < COOKIE_RETRIES
+            ):
+                # The cookie expired on the way: ask for a fresh one, not the end.
+                self._cookie_retries += 1
+                if self._resume_phase == "echo":
+                    self._resume_phase = "request"
+                else:
+                    self._rechallenge = True
+                self._send_request()
+                self._arm(now, reset=True)
+            elif self.state in (ClientState.REQUESTING, ClientState.VALIDATING):
                 self._events.append(ServerError(packet.code, packet.message))
                 self._set_closed(f"server error: {packet.message}", acknowledged=True)
         elif isinstance(packet, wire.ManifestChunk):
@@ -656,7 +680,7 @@ class ClientSession:
                     refused = " (ICMP: port unreachable)" if self.unreachable else ""
                     self._set_closed(f"no answer from the server{refused}", False)
                     return
-                if state is ClientState.REQUESTING:
+                if state is ClientState.REQUESTING or self._rechallenge:
                     self._send_request()
                 else:
                     self._send_echo()
