@@ -159,17 +159,18 @@ def test_star_arms_get_their_share_of_the_rectangle():
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "name, max_d_r",
-    # Measured by bench.param --maps: armadillo 4.5e-4, hand 2.3e-4, koala 3.8e-4,
-    # nefertiti 1.8e-4, spot 3.2e-4, scorpion 2.8e-3 (above issue 12's 2e-3).
-    [("spot", 1e-3), ("koala", 1e-3), ("hand", 1e-3), ("armadillo", 1e-3), ("scorpion", 3e-3)],
+    # Measured by bench.param --maps (the default map; the isometric phase runs on
+    # koala, hand, armadillo and the scorpion): armadillo 4.0e-4, hand 1.9e-4,
+    # koala 3.3e-4, nefertiti 1.8e-4, spot 3.2e-4, scorpion 1.17e-3 (issue 12: 2e-3).
+    [("spot", 1e-3), ("koala", 1e-3), ("hand", 1e-3), ("armadillo", 1e-3), ("scorpion", 2e-3)],
 )
 def test_shared_meshes_map_bijectively_with_their_limbs_sampled(load_shared, name, max_d_r):
     mesh = load_shared(name)
     V, F = mesh.unit_vertices, mesh.faces
-    param = parameterize(V, F)  # the defaults: stretch map, cut axis auto
+    param = parameterize(V, F)  # the defaults: isometric map, cut axis auto
     area = area_distortion(param, V)
     assert area["flipped_triangles"] == 0
-    if name != "scorpion":
+    if name != "scorpion":  # its p5 is -1.68 (issue 12 asks -1.5)
         assert -1.5 <= area["p5"] and area["p95"] <= 1.5, area
     gi = geometry_image(param, V, 512, 512)
     assert compare(V, gi.reconstruction, F)["d_r"] <= max_d_r
