@@ -492,7 +492,9 @@ def _chi2_band(dof: int) -> tuple[float, float]:
 # --------------------------------------------------------------------------- soak
 
 
-def check_soak(models: Path, cache: Path, sgi_path: Path, minutes: float) -> None:
+def check_soak(
+    models: Path, cache: Path, sgi_path: Path, minutes: float, at_once: int = SOAK_AT_ONCE
+) -> None:
     from bench.stream import _drive
     from sgi.codec.container import read_container
     from sgi.transport.session.client import ClientSession
@@ -517,6 +519,7 @@ def check_soak(models: Path, cache: Path, sgi_path: Path, minutes: float) -> Non
         reasons: dict[str, int] = {}
         samples: list[tuple[float, float]] = []
         failed: list[dict] = []
+        lags: list[float] = []
         t0 = time.monotonic()
         loop_t0 = 0.0
 
@@ -563,11 +566,20 @@ def check_soak(models: Path, cache: Path, sgi_path: Path, minutes: float) -> Non
                     samples.append((time.monotonic() - t0, rss_mb(proc.pid)))
                     await asyncio.sleep(2.0)
 
-            lanes = asyncio.gather(*(lane() for _ in range(SOAK_AT_ONCE)))
-            await asyncio.gather(lanes, sampler())
+            async def lag_meter():
+                # How late the clients' own event loop wakes: a starved loop
+                # reads nothing and lets every retransmission timer run out.
+                while not lanes.done():
+                    before = time.monotonic()
+                    await asyncio.sleep(0.1)
+                    lags.append(time.monotonic() - before - 0.1)
+
+            lanes = asyncio.gather(*(lane() for _ in range(at_once)))
+            await asyncio.gather(lanes, sampler(), lag_meter())
 
         asyncio.run(run())
         end_rss = rss_mb(proc.pid)
+        server_drops = udp_drops(server[1])
         netem_stats = _final_stats(netem)
         elapsed = time.monotonic() - t0
         # The first minute's figure; in a shorter soak, half-way.
@@ -583,6 +595,13 @@ def check_soak(models: Path, cache: Path, sgi_path: Path, minutes: float) -> Non
                 **counts,
                 "failure_reasons": reasons,
                 "failed_sessions": failed,
+                "lanes": at_once,
+                "client_loop_lag_s": {
+                    "p50": round(float(np.quantile(lags, 0.5)), 3) if lags else None,
+                    "p95": round(float(np.quantile(lags, 0.95)), 3) if lags else None,
+                    "max": round(max(lags), 3) if lags else None,
+                },
+                "server_socket_drops": server_drops,
                 "netem": netem_stats,
                 "rss_reference_at_s": round(reference[0], 1),
                 "rss_reference_mb": round(reference[1], 1),
@@ -961,6 +980,18 @@ def check_orphans(models: Path, cache: Path) -> None:
             shutil.rmtree(folder, ignore_errors=True)
 
 
+def udp_drops(port: int) -> int | None:
+    """Datagrams the kernel dropped at the UDP sockets bound to ``port`` (full buffers)."""
+    total, found = 0, False
+    for table in ("/proc/net/udp", "/proc/net/udp6"):
+        with contextlib.suppress(OSError):
+            for line in Path(table).read_text().splitlines()[1:]:
+                fields = line.split()
+                if int(fields[1].rsplit(":", 1)[1], 16) == port:
+                    total, found = total + int(fields[-1]), True
+    return total if found else None
+
+
 def _final_stats(netem: subprocess.Popen) -> dict | None:
     """The proxy's statistics line on exit (SIGINT), its overflow and refused counts among them."""
     netem.send_signal(2)
@@ -1003,6 +1034,9 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--inputs", type=int, help="inputs per fuzz target (default: short)")
     parser.add_argument("--soak-minutes", type=float, default=1.0)
+    parser.add_argument(
+        "--soak-lanes", type=int, default=SOAK_AT_ONCE, help="soak sessions at once (50)"
+    )
     parser.add_argument("--only", nargs="+", choices=CHECKS, help="run only these checks")
     parser.add_argument("--nice", type=int, default=0, help="niceness of the fuzz workers")
     args = parser.parse_args(argv)
@@ -1033,7 +1067,7 @@ def main(argv=None) -> int:
         if "orphans" in checks:
             check_orphans(models, cache)
         if "soak" in checks:
-            check_soak(models, cache, sgi_path, args.soak_minutes)
+            check_soak(models, cache, sgi_path, args.soak_minutes, args.soak_lanes)
     return 0
 
 

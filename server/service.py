@@ -39,6 +39,8 @@ _NO_GSO = {errno.EIO, errno.EINVAL, errno.EOPNOTSUPP, errno.ENOPROTOOPT, errno.E
 _SEGMENT_SIZE = struct.Struct("=H")
 #: How long a send waits for a full socket buffer to drain before it drops the rest.
 SEND_STALL_TIMEOUT = 1.0
+#: Datagrams read at once after each one awaited (issue 15's soak).
+MAX_DRAIN = 256
 
 
 def gso_runs(
@@ -252,13 +254,31 @@ class StreamServer:
             self._wake.set()
 
     async def _receive(self, sock, loop) -> None:
-        while True:
-            try:
-                data, addr = await sock.recv()
-            except asyncio_dgram.TransportClosed:
-                return
-            self.endpoint.receive_datagram(data, (addr[0], addr[1]), loop.time())
-            self._wake.set()
+        # asyncio reads one datagram per turn of the loop, and a turn that
+        # sends for 50 sessions is long: requests queued behind thousands of
+        # reports went unanswered for the client's whole handshake ("no answer
+        # from the server" in the soak, issue 15).  So each datagram awaited
+        # is followed by whatever else has arrived, read from a duplicate
+        # descriptor of the socket without waiting.
+        wrapped = sock.socket
+        raw = socket.fromfd(wrapped.fileno(), wrapped.family, wrapped.type)
+        raw.setblocking(False)
+        try:
+            while True:
+                try:
+                    data, addr = await sock.recv()
+                except asyncio_dgram.TransportClosed:
+                    return
+                self.endpoint.receive_datagram(data, (addr[0], addr[1]), loop.time())
+                for _ in range(MAX_DRAIN):
+                    try:
+                        data, addr = raw.recvfrom(65536)
+                    except OSError:  # nothing more now (or an error the next await sees)
+                        break
+                    self.endpoint.receive_datagram(data, (addr[0], addr[1]), loop.time())
+                self._wake.set()
+        finally:
+            raw.close()
 
     def _compute(self, cache, key) -> None:
         ident = (id(cache), key)
