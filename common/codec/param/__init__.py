@@ -56,6 +56,7 @@ The package, one step per module: :mod:`~sgi.codec.param.cut` (the cuts),
 :mod:`~sgi.codec.param.flow` (intrinsic triangulation and Ricci flow),
 :mod:`~sgi.codec.param.layout` (faces in the plane),
 :mod:`~sgi.codec.param.stretch` (the stretch-minimizing map of the strip),
+:mod:`~sgi.codec.param.isometric` (its direction-aware, flip-free last phase),
 :mod:`~sgi.codec.param.rectangle` (the strip, the annulus and
 :func:`parameterize`, the whole pipeline) and
 :mod:`~sgi.codec.param.quality` (the measures).  The names below are its
