@@ -47,8 +47,10 @@ def add_cut_arguments(p) -> None:
         choices=MAPS,
         default=constants.DEFAULT_MAP,
         help="the map of the strip: conformal (the paper's, section 3.2; limbs get almost no "
-        "pixels) or stretch (the conformal map re-spread to minimize stretch, so every part "
-        f"of the surface is sampled; default {constants.DEFAULT_MAP})",
+        "pixels), stretch (the conformal map re-spread to minimize stretch, so every part "
+        "of the surface is sampled) or isometric (the stretch map, then a flip-free phase "
+        "that also evens out anisotropy where its stretch is high; "
+        f"default {constants.DEFAULT_MAP})",
     )
     p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
 
