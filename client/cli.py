@@ -29,6 +29,7 @@ import time
 
 import asyncio_dgram
 
+from sgi import __version__
 from sgi.errors import SGIError
 from sgi.files import check_output_dir
 from sgi.quantities import argument_type, number_in, parse_duration, parse_host_port
@@ -55,6 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
             "totals, the time to the first preview and to the final quality."
         ),
     )
+    p.add_argument("--version", action="version", version=f"sgi-client {__version__}")
     p.add_argument(
         "--server",
         required=True,

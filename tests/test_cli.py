@@ -58,7 +58,7 @@ def test_unknown_option_exits_2(name):
 #: still lack it (the test fails once it is fixed: then delete the entry).
 KNOWN_WITHOUT_HELP = {("sweep", "--codecs"), ("sweep", "--protection")}
 #: Console scripts without --version (issue 16), likewise.
-KNOWN_WITHOUT_VERSION = {"sgi-server", "sgi-client"}
+KNOWN_WITHOUT_VERSION = {"sgi-server"}
 
 
 def _parsers():
