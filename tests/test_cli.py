@@ -129,3 +129,22 @@ def test_sgi_decode_o_dash_writes_the_ply_to_stdout(tmp_path):
     assert not (tmp_path / "-").exists() and list(tmp_path.iterdir()) == [tmp_path / "a.ply"]
     refused = sgi("decode", str(model), "-o", "-", "--json")
     assert refused.returncode == 2 and refused.stdout == ""
+
+
+def test_sgi_encode_o_dash_writes_the_model_to_stdout(tmp_path):
+    # Issue 16: `sgi encode -o -` wrote a file named "-".
+    from sgi.codec.mesh import DEFAULT_MESH
+
+    args = ["encode", str(DEFAULT_MESH), "--gi", "--res", "128", "--quiet"]
+    assert sgi(*args, "-o", str(tmp_path / "a.sgi")).returncode == 0
+    proc = subprocess.run(
+        [sys.executable, "-m", "sgi.tools.cli", *args, "-o", "-"],
+        capture_output=True,
+        timeout=300,
+        cwd=tmp_path,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout == (tmp_path / "a.sgi").read_bytes()
+    assert list(tmp_path.iterdir()) == [tmp_path / "a.sgi"]
+    refused = sgi(*args, "-o", "-", "--json")
+    assert refused.returncode == 2 and refused.stdout == ""

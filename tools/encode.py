@@ -70,7 +70,8 @@ def register(sub) -> None:
         "--output",
         required=True,
         metavar="MODEL.sgi",
-        help="file to write (MESH a directory: the directory of one <stem>.sgi per mesh)",
+        help="file to write, - for stdout (MESH a directory: the directory of one <stem>.sgi "
+        "per mesh)",
     )
     p.add_argument("--gi", action="store_true", help="the conventional geometry image baseline")
     p.add_argument(
@@ -319,7 +320,10 @@ def run(args):
         return catalog.run(args, check=_check_catalog_args, encode=run)
     catalog.refuse_catalog_options(args)
     _check_args(args)
-    out = check_output_file(args.output)
+    to_stdout = args.output == "-"
+    if to_stdout and getattr(args, "json", False):
+        raise SGIError("-o - writes the model to stdout: not with --json")
+    out = Path("-") if to_stdout else check_output_file(args.output)
     resolutions = parse_resolutions(args.res, args.layers, args.gi)
     quiet = args.quiet
     stages = {}
@@ -382,12 +386,14 @@ def run(args):
     else:
         encoded = codec.encode_model(prepared, target, **options)
         encoded.budget = {"scope": "layers"}
-    progress.done(f"{encoded.search.encodes} layer encodes, split {encoded.split}")
+    split = [round(float(x), 3) for x in encoded.split]
+    progress.done(f"{encoded.search.encodes} layer encodes, split {split}")
     stages["jpeg2000"] = time.perf_counter() - t
     t = time.perf_counter()
     container = codec.to_container(encoded, grid_only=grid_only, compact=compact)
     data = bytes(container)
-    write_atomic(out, data)
+    if not to_stdout:
+        write_atomic(out, data)
     stages["container"] = time.perf_counter() - t
     # What the decoder will produce is what the encoder measured: check it.
     decoded = codec.decode_container(Container.parse(data))
@@ -413,6 +419,9 @@ def run(args):
     result["seconds"] = stages
     if not quiet:
         print(describe(result), file=sys.stderr)
+    if to_stdout:  # only once the file has decoded and been measured
+        sys.stdout.buffer.write(data)
+        sys.stdout.flush()
     return result
 
 
@@ -523,7 +532,7 @@ def describe(result: dict) -> str:
     return (
         f"{result['output']}: {result['kind'].upper()} [{layers}], {result['layer_bytes']} layer "
         f"bytes of {result['target_bytes']} ({result['bpp']:.3f} bpp, split "
-        f"{[round(s, 3) for s in result['split']]}), file {result['file_bytes']} bytes "
+        f"{[round(float(s), 3) for s in result['split']]}), file {result['file_bytes']} bytes "
         f"({result['total_bpp']:.3f} bpp, {result['bits_per_vertex']:.2f} bits per vertex; "
         f"budget scope {result['budget_scope']}); "
         f"d_r {result['d_r']:.3e} ({result['psnr_db']:.2f} dB), d_H {result['d_H']:.3e} "
