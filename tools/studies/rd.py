@@ -36,13 +36,15 @@ import numpy as np
 from sgi.codec import model as codec
 from sgi.codec.constants import FILE_TILE_SIZE
 from sgi.codec.geometry_image import grid_mesh
+from sgi.codec.lowpass import low_pass_layers
 from sgi.codec.metrics import compare, normal_db, surface_distance
 from sgi.codec.png import encode_png
-from sgi.codec.spectrum import DENSE_LIMIT, manifold_harmonics
+from sgi.codec.spectrum import manifold_harmonics
 from sgi.errors import SGIError
 from sgi.files import staged_output
 from sgi.progress import Progress
 from sgi.tools.arguments import add_cache_argument
+from sgi.tools.encode import lowpass_method
 from sgi.tools.param import add_cut_arguments, parameterize_from_args
 from sgi.tools.studies import draco
 from sgi.tools.studies import table1 as study_table1
@@ -220,8 +222,13 @@ def run(args):
     with staged_output(args.out) as scratch:
         mesh, param = parameterize_from_args(args)
         basis = None
-        if any(c["kind"] == "sgi" for c in configs):
-            m = args.m_max or (mesh.n_vertices if mesh.n_vertices <= DENSE_LIMIT else 1000)
+        # The layers' low-pass reconstructions as `sgi encode` computes them: the
+        # exact basis up to DENSE_LIMIT vertices or with --m-max, else the filter
+        # (one per set of tolerances; 1000 eigenpairs miss eps 0.0075 on armadillo).
+        method = lowpass_method("auto", mesh.n_vertices, args.m_max)
+        filtered = {}
+        if method == "exact" and any(c["kind"] == "sgi" for c in configs):
+            m = args.m_max or mesh.n_vertices
             progress = Progress("eigen-solve")
             basis = manifold_harmonics(
                 mesh, min(m, mesh.n_vertices), cache_dir=args.cache_dir, progress=progress
@@ -233,11 +240,19 @@ def run(args):
         progress = Progress("rd study")
         total = len(configs) * len(budgets)
         for ci, config in enumerate(configs):
+            layers = basis
+            if config["kind"] == "sgi" and method == "filter":
+                key = tuple(config["eps"])
+                if key not in filtered:
+                    progress_lp = Progress("low-pass filter")
+                    filtered[key] = low_pass_layers(mesh, key, progress=progress_lp)
+                    progress_lp.done(f"m {filtered[key].counts}")
+                layers = filtered[key]
             prepared = codec.prepare_model(
                 mesh,
                 param,
                 config["res"],
-                basis if config["kind"] == "sgi" else None,
+                layers if config["kind"] == "sgi" else None,
                 config["eps"],
             )
             for bi, bpp in enumerate(budgets):
