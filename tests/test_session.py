@@ -18,6 +18,7 @@ from sgi.transport.session.server import (
     MAX_UNVALIDATED_ADDRESSES,
     ServerConfig,
     ServerEndpoint,
+    first_pass_order,
 )
 from sgi.transport.session.state import ClientState, ServerState
 from sgi.transport.streaming import (
@@ -1112,4 +1113,41 @@ def test_a_lost_packet_of_the_base_layer_is_repaired_before_the_pass_ends(grid_m
     partial = decode_units(client.manifest, client.units)
     np.testing.assert_array_equal(
         partial.decoded.vertices, codec.decode_container(container).vertices
+    )
+
+
+@pytest.mark.parametrize("window", [2, None])
+def test_first_pass_order_is_the_order_a_forward_only_session_sends(
+    coded_model, window, monkeypatch
+):
+    # Issue 18: the sweep's simulation lays its loss pattern over the rows in the
+    # wire's order (source first, parity deferred and round robin since issue 14),
+    # so first_pass_order must be what a session sends.  Every data packet is lost
+    # on the way down: the client never completes, so nothing cuts the pass short.
+    from sgi.transport.session import server as server_module
+
+    if window is not None:
+        monkeypatch.setattr(server_module, "PARITY_WINDOW", window)
+    container, model = coded_model
+    endpoint, sent = _logged_endpoint(model, n_packets=4, prior=(0.2, 2.0), adaptive=False)
+    client = ClientSession(
+        "spot", 0.0, connection_id=77, max_datagram=400, deadline=20.0, repair=False
+    )
+
+    def lose(i):
+        return isinstance(wire.parse_datagram(sent[i]), wire.Data)
+
+    Network(endpoint, [client], lose_down=lose).run(until=60.0)
+    data = [wire.parse_datagram(d) for d in sent]
+    data = [p for p in data if isinstance(p, wire.Data)]
+    blocks = _data_blocks(sent)
+    numbers = sorted(blocks)
+    assert numbers == list(range(len(numbers))) and len(numbers) > 2 * (window or 1)
+    shapes = []
+    for b in numbers:
+        first = blocks[b][0][1]
+        shapes.append((first.n_packets, max(w for _, w in first.runs)))
+    assert any(source < n for n, source in shapes)  # parity to defer
+    assert [(p.block, p.index) for p in data] == first_pass_order(
+        shapes, window or server_module.PARITY_WINDOW
     )

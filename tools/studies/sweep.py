@@ -662,7 +662,8 @@ def simulate_forward_only(src, model, loss, burst, runs, seed, equal, prior) -> 
     The server's first pass is rebuilt as the server builds it (the blocks
     of ``ServerConfig``'s packets and datagram size, protected for ``prior =
     (loss, burst)``, ``equal`` for EEP); ``runs`` Gilbert-Elliott loss
-    patterns of ``(loss, burst)`` over its data packets in send order (seeded
+    patterns of ``(loss, burst)`` over its data packets in the order the server
+    sends them (:func:`~sgi.transport.session.server.first_pass_order`; seeded
     by ``seed``; the manifest taken as delivered, since it is repaired) go
     through :func:`sgi.tools.studies.table1.simulate`, the study's own
     simulation of a cell, with ``src`` and the served ``model``
@@ -670,22 +671,30 @@ def simulate_forward_only(src, model, loss, burst, runs, seed, equal, prior) -> 
     """
     from sgi.tools.studies import table1
     from sgi.transport.channel import GilbertElliott
-    from sgi.transport.session.server import ServedModel, ServerConfig
+    from sgi.transport.session.server import ServedModel, ServerConfig, first_pass_order
     from sgi.transport.streaming import block_plan, channel_key
 
     config = ServerConfig(prior=prior, equal=equal, adaptive=False)
     cache = ServedModel(model, config).cache(config.max_datagram)
-    blocks, pending = [], list(range(len(model.units)))
+    blocks, built, pending = [], [], list(range(len(model.units)))
     while pending:
         block = cache.compute(cache.key(pending, channel_key(*prior), equal))
         layout = block_plan(model.sizes, block.unit_ids, block.runs, *block.packets.shape)
         blocks.append((np.array(block.unit_ids), layout))
+        built.append(block)
         sent = set(block.unit_ids)
         pending = [u for u in pending if u not in sent]
     total = sum(layout.n_packets for _, layout in blocks)
     if loss > 0:
         channel = GilbertElliott.from_loss_and_burst(loss, burst)
-        lost = channel.sample_losses(np.random.default_rng(seed), total, blocks=runs)
+        on_wire = channel.sample_losses(np.random.default_rng(seed), total, blocks=runs)
+        # The pattern falls on the rows in the order the server sends them
+        # (source first, parity deferred); table1.simulate takes them block by block.
+        shapes = [(len(block.packets), max(block.source_rows)) for block in built]
+        starts = np.cumsum([0] + [n for n, _ in shapes])
+        column = [starts[b] + r for b, r in first_pass_order(shapes)]
+        lost = np.empty_like(on_wire)
+        lost[:, column] = on_wire
     else:
         lost = np.zeros((runs, total), bool)
     out = table1.simulate(src, blocks, lost)

@@ -76,6 +76,39 @@ MIN_ADAPT_PACKETS = 16
 PARITY_WINDOW = 8
 
 
+def first_pass_order(blocks, window: int = PARITY_WINDOW) -> list[tuple[int, int]]:
+    """``[(block, row), ...]``: the order a forward-only first pass sends its rows in.
+
+    ``blocks``: ``(n_packets, source_rows)`` per block in the order the pass
+    builds them (``source_rows`` the block's largest w).  Each block's source
+    rows go when it is built; its parity rows wait, behind the source of up to
+    ``window`` later blocks (the oldest block's are then sent whole, before the
+    next block's source), and once no source is left they go round robin, one
+    row of each waiting block in turn.  This is the order
+    :class:`ServerSession` sends (a test checks it on a real session), for the
+    studies that lay a loss pattern over the wire's order (no repairs, no
+    adaptation: nothing a report can change).
+    """
+    order: list[tuple[int, int]] = []
+    waiting: deque[list[int]] = deque()
+    for b, (n, source) in enumerate(blocks):
+        if source < n:
+            if len(waiting) >= window:
+                old, start, end = waiting.popleft()
+                order.extend((old, r) for r in range(start, end))
+            order.extend((b, r) for r in range(source))
+            waiting.append([b, source, n])
+        else:
+            order.extend((b, r) for r in range(n))
+    while waiting:
+        entry = waiting.popleft()
+        order.append((entry[0], entry[1]))
+        entry[1] += 1
+        if entry[1] < entry[2]:
+            waiting.append(entry)
+    return order
+
+
 @dataclass
 class ServerConfig:
     """What every server session shares.
