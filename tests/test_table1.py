@@ -139,3 +139,13 @@ def test_unequal_protection_keeps_the_base_layer(study):
         assert row["layer1_loss_probability"] == pytest.approx(1 - cdf[n - w1], abs=1e-12)
         if feasible:
             assert 1 - cdf[n - w1] <= DEFAULT_MAX_BASE_LOSS + 1e-12
+    # And the source rate: when any rate's base group could be kept within the cap,
+    # the cell's is (a rate whose allocation drops the cap never wins on cost).
+    for row in result["cells"]:
+        if row["scheme"] != "UEP" or not row.get("runs"):
+            continue
+        n, m = row["n_packets"], row["packet_size"]
+        cdf = np.cumsum(GilbertElliott.from_loss_and_burst(row["loss"], row["burst"]).loss_pmf(n))
+        bases = [lv["bytes"][0] for lv in result["group_levels_db"][row["codec"]].values()]
+        if any(-(-b // w) <= m and 1 - cdf[n - w] <= 0.005 for b in bases for w in range(1, n)):
+            assert row["layer1_loss_probability"] <= DEFAULT_MAX_BASE_LOSS + 1e-12

@@ -594,11 +594,15 @@ def _cell(sources, scheme, n, size, pmf, patterns, measure: str = DEFAULT_MEASUR
         if not any(alloc.source_rows):
             continue
         cost = src.expected_cost(alloc.decodable)
-        if best is None or cost < best[0]:
-            best = (cost, rate, src, alloc)
+        # UEP keeps the base layer: a source rate whose allocation meets the cap
+        # beats any that cannot (uep drops the cap for a source where no safe w_1
+        # fits; scorpion's one-group SGI then lost its base in 4.5 % of blocks).
+        meets = scheme != "UEP" or 1.0 - alloc.decodable[0] <= uep.DEFAULT_MAX_BASE_LOSS + 1e-12
+        if best is None or (not meets, cost) < best[0]:
+            best = ((not meets, cost), rate, src, alloc)
     if best is None:
         return {"scheme": scheme, "n_packets": n, "packet_size": size, "runs": 0}
-    cost, rate, src, alloc = best
+    (_, cost), rate, src, alloc = best
     sim = simulate(src, [src.block(alloc.source_rows, n, size)], patterns)
     dh_db, normal, psnr_db = sim["dh_db"], sim["normal_db"], sim["psnr_db"]
     lost, concealed = int(sim["layer1_lost"].sum()), int(sim["concealed"].sum())
