@@ -22,8 +22,10 @@ from sgi.transport.wire import DEFAULT_MAX_DATAGRAM, MAX_MODEL_NAME, MAX_UDP_PAY
 # The codec and the sessions (numpy, scipy, OpenJPEG) are imported when serving
 # starts, so --help and argument errors answer at once.
 
-#: Version of the on-disk encode cache; bump when the encode options change meaning.
-CACHE_VERSION = 1
+#: Version of the on-disk encode and block caches; bump when the encode options change
+#: meaning or the blocks' layout changes.  2: the normal objective is the corresponding-
+#: face estimate (eee9399), and blocks follow layers with their parity deferred (ee6e6b5).
+CACHE_VERSION = 2
 #: Characters of a model's name kept in its cache files' names (the digest keeps them apart).
 CACHE_NAME_CHARS = 64
 #: Seconds an encode child has to end after SIGTERM before it is killed.
