@@ -13,6 +13,7 @@ import socket
 import sys
 from pathlib import Path
 
+from sgi import __version__
 from sgi.errors import SGIError
 from sgi.files import MESH_SUFFIXES, cache_dir
 from sgi.parent_death import die_with_parent
@@ -50,6 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
             "server exits with status 2."
         ),
     )
+    p.add_argument("--version", action="version", version=f"sgi-server {__version__}")
     p.add_argument("--models", required=True, metavar="DIR", help="directory of meshes / .sgi")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     p.add_argument(

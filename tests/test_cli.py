@@ -58,7 +58,6 @@ def test_unknown_option_exits_2(name):
 #: still lack it (the test fails once it is fixed: then delete the entry).
 KNOWN_WITHOUT_HELP = {("sweep", "--codecs"), ("sweep", "--protection")}
 #: Console scripts without --version (issue 16), likewise.
-KNOWN_WITHOUT_VERSION = {"sgi-server"}
 
 
 def _parsers():
@@ -91,11 +90,8 @@ def test_every_console_script_says_its_version(script):
     proc = subprocess.run(
         [sys.executable, "-m", module, "--version"], capture_output=True, text=True, timeout=120
     )
-    if script in KNOWN_WITHOUT_VERSION:
-        assert proc.returncode == 2 and "--version" not in proc.stdout
-    else:
-        assert proc.returncode == 0, proc.stderr
-        assert proc.stdout.strip() == f"{script} {__version__}"
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == f"{script} {__version__}"
 
 
 def test_sgi_info_reports_on_stdout_so_it_can_be_redirected():
