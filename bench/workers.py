@@ -28,7 +28,13 @@ Measured 2026-12-21 (load average 2.1-2.7, ``--seconds 15 --concurrency 32``):
 1 worker 69.4 datagrams/s (11.6 sessions/s), 2 workers 83.0 (13.8): 1.19x.
 The clients bound it: each session decodes and writes its meshes in this
 process (Spot grid-only is 6 datagrams a session), so the server is far
-from busy; a load generator without decodes would measure the server.
+from busy.  Without decodes (``--clients protocol``, load average 4-5,
+``--seconds 15 --concurrency 32``): 1 worker 1846 datagrams/s (301
+sessions/s), 2 workers 1958 (324): 1.06x; with ``--processes 2`` 2049 (325)
+against 1826 (301): 0.89x.  So one worker serves about 27x what the decoding
+clients asked of it, and on 2 cores that the generators share a second
+worker has no core of its own to add: the speed-up needs a host where the
+load comes from elsewhere.
 """
 
 from __future__ import annotations
