@@ -54,12 +54,6 @@ def test_unknown_option_exits_2(name):
     assert "unrecognized arguments" in proc.stderr or "error" in proc.stderr
 
 
-#: Options without help, in files other helpers own (issue 16's list): each must
-#: still lack it (the test fails once it is fixed: then delete the entry).
-KNOWN_WITHOUT_HELP = {("sweep", "--codecs"), ("sweep", "--protection")}
-#: Console scripts without --version (issue 16), likewise.
-
-
 def _parsers():
     """``(words, parser)`` of every leaf command and of the ``study`` group itself."""
     found = []
@@ -79,7 +73,7 @@ def test_every_option_of_every_command_has_help():
         for action in parser._actions:
             if action.help is None and not isinstance(action, argparse._SubParsersAction):
                 missing.add((" ".join(words), (action.option_strings or [action.dest])[0]))
-    assert missing == KNOWN_WITHOUT_HELP
+    assert missing == set()
 
 
 @pytest.mark.parametrize("script", ["sgi", "sgi-server", "sgi-client", "sgi-netem"])

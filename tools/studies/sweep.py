@@ -118,8 +118,20 @@ def register(sub) -> None:
     )
     p.add_argument("--burst", type=float, default=2.0, help="mean loss-burst length (default 2)")
     p.add_argument("--runs", type=int, default=20, help="clients per setting (default 20)")
-    p.add_argument("--codecs", nargs="+", choices=CODECS, default=list(CODECS))
-    p.add_argument("--protection", nargs="+", choices=PROTECTIONS, default=list(PROTECTIONS))
+    p.add_argument(
+        "--codecs",
+        nargs="+",
+        choices=CODECS,
+        default=list(CODECS),
+        help="codecs to stream, each at the same bytes (default: all)",
+    )
+    p.add_argument(
+        "--protection",
+        nargs="+",
+        choices=PROTECTIONS,
+        default=list(PROTECTIONS),
+        help="unequal (uep) and/or equal (eep) error protection, a server each (default: both)",
+    )
     p.add_argument(
         "--bpp",
         type=float,
