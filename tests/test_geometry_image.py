@@ -222,3 +222,19 @@ def test_a_filtered_geometry_image_png_written_by_another_library_reads_back():
     np.testing.assert_array_equal(back.lo, gi.lo)
     with pytest.raises(GeometryImageError, match="header chunk"):
         GeometryImage.from_png(theirs)
+
+
+def test_sgi_gi_takes_the_one_res_form_of_every_command():
+    # Issue 16: --res took four forms; N or WxH everywhere (W H still read here).
+    def size(*res):
+        r = subprocess.run(
+            [sys.executable, "-m", "sgi.tools.cli", "gi", "--res", *res, "--json"],
+            capture_output=True,
+            text=True,
+        )
+        assert r.returncode == 0, r.stderr
+        d = json.loads(r.stdout)
+        return d["width"], d["height"]
+
+    assert size("40x24") == size("40", "24") == (40, 24)
+    assert size("32") == (32, 32)

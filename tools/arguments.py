@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from sgi.codec.mesh import DEFAULT_MESH
+from sgi.errors import SGIError
 
 
 def add_mesh_arguments(parser) -> None:
@@ -30,3 +31,26 @@ def add_cache_argument(parser) -> None:
         metavar="DIR",
         help=f"eigenpair cache (default $SGI_CACHE_DIR/harmonics or {default_cache_dir()})",
     )
+
+
+def parse_size(token: str, low: int, high: int) -> tuple[int, int]:
+    """One ``--res`` token, ``N`` (square) or ``WxH``, to ``(width, height)`` in pixels.
+
+    The one form every command takes.  :class:`SGIError` if malformed or a
+    side is outside ``[low, high]``.
+    """
+    parts = token.lower().split("x")
+    try:
+        w, h = (int(parts[0]), int(parts[0])) if len(parts) == 1 else map(int, parts)
+    except ValueError:
+        raise SGIError(f"--res: {token!r} is not N or WxH") from None
+    if not (low <= w <= high and low <= h <= high):
+        raise SGIError(f"--res: {token} must be between {low} and {high} pixels a side")
+    return w, h
+
+
+def size_tokens(tokens: list[str]) -> list[str]:
+    """``--res`` tokens with the older ``W H`` pair of a one-image command read as ``WxH``."""
+    if len(tokens) == 2 and all("x" not in t.lower() for t in tokens):
+        return [f"{tokens[0]}x{tokens[1]}"]
+    return tokens

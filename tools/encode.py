@@ -19,7 +19,7 @@ from sgi.errors import SGIError, SpectrumError
 from sgi.files import write_atomic
 from sgi.progress import Progress
 from sgi.tools import catalog
-from sgi.tools.arguments import add_cache_argument
+from sgi.tools.arguments import add_cache_argument, parse_size, size_tokens
 from sgi.tools.param import add_cut_arguments, parameterize_from_args
 
 #: How the layers' low-pass reconstructions M_i are computed.  "exact": the
@@ -232,17 +232,11 @@ def parse_resolutions(tokens: list[str] | None, layers: int, gi: bool) -> list[t
         tokens = ["256", "256"] if gi else ["128", "128", "256"][-layers:] if layers <= 3 else None
         if tokens is None:
             raise SGIError(f"give --res for {layers} layers")
-    if gi and len(tokens) == 2 and all("x" not in t for t in tokens):
-        tokens = [f"{tokens[0]}x{tokens[1]}"]
+    if gi:
+        tokens = size_tokens(tokens)
     out = []
     for token in tokens:
-        parts = token.lower().split("x")
-        try:
-            w, h = (int(parts[0]), int(parts[0])) if len(parts) == 1 else map(int, parts)
-        except ValueError:
-            raise SGIError(f"--res: {token!r} is not N or WxH") from None
-        if not (8 <= w <= codec.MAX_LAYER_SIDE and 8 <= h <= codec.MAX_LAYER_SIDE):
-            raise SGIError(f"--res: {token} must be between 8 and 8192 pixels a side")
+        w, h = parse_size(token, 8, codec.MAX_LAYER_SIDE)
         if w * h > codec.MAX_LAYER_PIXELS:
             # What a decode holds in 256 MB (sgi.codec.model.MAX_LAYER_PIXELS).
             raise SGIError(f"--res: {token} is more than the 1024 x 1024 pixels a layer may have")

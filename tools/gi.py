@@ -13,6 +13,7 @@ from sgi.codec.metrics import compare
 from sgi.codec.png import encode_png
 from sgi.errors import SGIError
 from sgi.files import write_atomic
+from sgi.tools.arguments import parse_size, size_tokens
 from sgi.tools.param import add_cut_arguments, parameterize_from_args, prepare_out_dir
 
 
@@ -33,21 +34,21 @@ def register(sub) -> None:
     add_cut_arguments(p)
     p.add_argument(
         "--res",
-        type=int,
-        nargs=2,
-        default=(512, 512),
-        metavar=("W", "H"),
-        help="image width (around the model) and height (along it); default 512 512",
+        nargs="+",
+        default=["512"],
+        metavar="N|WxH",
+        help="image width (around the model) x height (along it), or N for N x N; default 512",
     )
     p.add_argument("--out", metavar="DIR", help="write gi.png, normals.png and grid.ply here")
     p.set_defaults(func=run)
 
 
 def run(args):
+    tokens = size_tokens(args.res)
+    if len(tokens) != 1:
+        raise SGIError(f"--res: one image, one N or WxH, not {' '.join(args.res)}")
+    width, height = parse_size(tokens[0], 2, 16384)
     out = prepare_out_dir(args.out)
-    width, height = args.res
-    if not (2 <= width <= 16384 and 2 <= height <= 16384):
-        raise SGIError(f"--res must be between 2 and 16384 pixels each, not {width} x {height}")
     mesh, param = parameterize_from_args(args)
     V = mesh.unit_vertices
     gi = geometry_image(param, V, width, height)
