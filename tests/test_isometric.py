@@ -117,15 +117,22 @@ def _small_star():
     return V * (1 + 2.5 * t**0.5)[:, None], F
 
 
-def _phase_against_start(V, F, param, iterations):
+def _phase_against_start(V, F, param, iterations, area_weight=0.0):
+    """The phase from ``param``; by default the symmetric Dirichlet alone (no area term)."""
     cut = param.cut
     Vc = V[cut.kept]
     uv, energy = minimize_isometric(
-        Vc, cut.faces, cut.loops, param.vertex_uv, param.face_uv, iterations=iterations
+        Vc,
+        cut.faces,
+        cut.loops,
+        param.vertex_uv,
+        param.face_uv,
+        iterations=iterations,
+        area_weight=area_weight,
     )
     after = unwrap_faces(uv, cut.faces)
-    assert energy == pytest.approx(isometric_energy(Vc, cut.faces, after))
-    before = isometric_energy(Vc, cut.faces, param.face_uv)
+    assert energy == pytest.approx(isometric_energy(Vc, cut.faces, after, area_weight=area_weight))
+    before = isometric_energy(Vc, cut.faces, param.face_uv, area_weight=area_weight)
     return cut, Vc, after, before, energy, uv
 
 
@@ -193,3 +200,22 @@ def test_sliding_boundary_stays_on_its_rows_in_order(small_star):
     for loop, row in zip(cut.loops, (0.0, 1.0), strict=True):
         assert np.all(uv[loop, 1] == row)
     assert uv[cut.loops[0][0], 0] == start.vertex_uv[cut.loops[0][0], 0]  # the gauge
+
+
+def test_the_area_term_narrows_the_area_distortion_on_a_star(small_star):
+    # Issue 12: the symmetric Dirichlet alone left the scorpion's log area ratio
+    # p5 at -1.68; the area term (AREA_WEIGHT) pulls the small faces up.
+    import dataclasses
+
+    from sgi.codec.area import area_distortion
+    from sgi.codec.param.isometric import AREA_WEIGHT
+
+    V, F, start = small_star
+    runs = {}
+    for weight in (0.0, AREA_WEIGHT):
+        cut, Vc, after, before, energy, uv = _phase_against_start(V, F, start, 8, weight)
+        assert energy < before and np.all(signed_areas_2d(after) > 0)
+        runs[weight] = area_distortion(dataclasses.replace(start, vertex_uv=uv, face_uv=after), V)
+    plain, weighted = runs[0.0], runs[AREA_WEIGHT]
+    assert weighted["p5"] > plain["p5"]
+    assert weighted["p95"] - weighted["p5"] < plain["p95"] - plain["p5"]

@@ -6,11 +6,13 @@ vertex gets but cannot undo anisotropy (a limb tip of the scorpion keeps
 pixels 0.16 surface units long one way and 3e-4 the other).  This phase
 starts from that map and lowers the symmetric Dirichlet energy
 
-    E = sum_f A_f (|J_f|_F^2 + |J_f^-1|_F^2) / sum_f A_f        (>= 4)
+    E = sum_f A_f (|J_f|_F^2 + |J_f^-1|_F^2 + a (log det J_f)^2) / sum_f A_f   (>= 4)
 
 over the interior vertices, ``J_f`` the 2 x 2 Jacobian of face ``f``'s
 affine map from the surface (scaled so its area is :data:`SURFACE_AREA`
-times the rectangle's, 1) to the strip and ``A_f`` its scaled area.  The energy is infinite on a
+times the rectangle's, 1) to the strip, ``A_f`` its scaled area and ``a``
+:data:`AREA_WEIGHT` (an area term: the symmetric Dirichlet alone trades
+area for shape where limbs join).  The energy is infinite on a
 collapsed face, so a descent that never crosses det J = 0 stays bijective.
 
 The descent is Rabinovich, Poranne, Panozzo and Sorkine-Hornung's scaled
@@ -52,6 +54,13 @@ from sgi.errors import ParameterizationError
 #: 1.24e-3 / -1.76, 1.46e-3 / -1.74, 1.58e-3 / -1.67 (40 rounds at 4:
 #: 1.17e-3 / -1.68; at 1: 1.27e-3 / -2.03).
 SURFACE_AREA = 4.0
+#: Weight of the area term ``(log det J)^2`` added to each face's symmetric
+#: Dirichlet energy: the symmetric Dirichlet alone lets the faces where the
+#: scorpion's legs join stay anisotropic and small (log area ratio p5 -1.68).
+#: Scorpion, 40 rounds, GI-512 d_r / log area p5 / min, weight 0, 1, 4:
+#: 1.171e-3 / -1.68 / -4.59, 1.177e-3 / -1.60 / -3.70, 1.203e-3 / -1.36 / -3.33;
+#: koala at 0 and 4: 3.34e-4 / -0.76 / -3.39 and 3.30e-4 / -0.58 / -1.54.
+AREA_WEIGHT = 4.0
 #: Rounds of the local-global iteration at most.
 DEFAULT_ITERATIONS = 40
 #: Stop when a round lowers the energy by less than this fraction.
@@ -103,11 +112,23 @@ def symmetric_dirichlet(J: np.ndarray) -> np.ndarray:
     return np.where(det > 0, energy, np.inf)
 
 
+def face_energy(J: np.ndarray, area_weight: float = AREA_WEIGHT) -> np.ndarray:
+    """``(m,)``: :func:`symmetric_dirichlet` plus ``area_weight (log det J)^2``.
+
+    Infinite where det J <= 0, as the symmetric Dirichlet is.
+    """
+    det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        area_term = area_weight * np.log(np.where(det > 0, det, 1.0)) ** 2
+    return symmetric_dirichlet(J) + area_term
+
+
 def isometric_energy(
     vertices: np.ndarray,
     faces: np.ndarray,
     corners: np.ndarray,
     surface_area: float = SURFACE_AREA,
+    area_weight: float = AREA_WEIGHT,
 ) -> float:
     """The energy the phase minimizes, at least 4, inf if a face is flipped or collapsed.
 
@@ -120,7 +141,7 @@ def isometric_energy(
         surface_area * signed_areas_2d(corners).sum() / face_areas(vertices, faces).sum()
     )
     dx, dy, area = surface_frames(vertices, faces, scale)
-    return float(area @ symmetric_dirichlet(jacobians(corners, dx, dy)) / area.sum())
+    return float(area @ face_energy(jacobians(corners, dx, dy), area_weight) / area.sum())
 
 
 def max_steps(corners: np.ndarray, direction: np.ndarray) -> np.ndarray:
@@ -167,16 +188,27 @@ def svd_2x2(J: np.ndarray):
     return 0.5 * (a2 + a1), q + r, q - r, 0.5 * (a2 - a1)
 
 
-def slim_weights(J: np.ndarray):
-    """SLIM's proxy for the symmetric Dirichlet energy at ``J : (m, 2, 2)`` (det J > 0).
+def slim_weights(J: np.ndarray, area_weight: float = AREA_WEIGHT):
+    """SLIM's proxy for :func:`face_energy` at ``J : (m, 2, 2)`` (det J > 0).
 
     Returns ``(W, target)``, each ``(m, 2, 2)``: the symmetric weight
-    ``U diag(w) U^T`` with ``w_i = sqrt((s_i + 1)(s_i^2 + 1) / s_i^3)``
-    (``sqrt(D'(s) / (2 (s - 1)))`` for ``D(s) = s^2 + s^-2``), and ``W R``
-    with ``R = U V^T`` the closest rotation.
+    ``U diag(w) U^T`` with ``w_i^2 = (df/ds_i) / (2 (s_i - 1))`` for ``f =
+    D(s_1) + D(s_2) + a (log s_1 s_2)^2``, ``D(s) = s^2 + s^-2``: that is
+    ``(s_i + 1)(s_i^2 + 1) / s_i^3 + a log(s_1 s_2) / (s_i (s_i - 1))``,
+    kept at least a tenth of its first part (the area part can make it
+    negative; the line search, not the proxy, guarantees descent), and
+    ``W R`` with ``R = U V^T`` the closest rotation.
     """
     phi, s1, s2, theta = svd_2x2(J)
-    w1, w2 = (np.sqrt((s + 1) * (s * s + 1) / s**3) for s in (s1, s2))
+    log_det = np.log(s1 * s2)
+    weights = []
+    for s in (s1, s2):
+        base = (s + 1) * (s * s + 1) / s**3
+        gap = s - 1
+        with np.errstate(divide="ignore", invalid="ignore"):
+            area = np.where(np.abs(gap) > 1e-9, area_weight * log_det / (s * gap), 0.0)
+        weights.append(np.sqrt(np.maximum(base + area, 0.1 * base)))
+    w1, w2 = weights
     c, s = np.cos(phi), np.sin(phi)
     W = np.empty_like(J)
     W[:, 0, 0] = w1 * c * c + w2 * s * s
@@ -209,8 +241,9 @@ def minimize_isometric(
     slide: bool = False,
     surface_area: float = SURFACE_AREA,
     progress=None,
+    area_weight: float = AREA_WEIGHT,
 ) -> tuple[np.ndarray, float]:
-    """The map of least symmetric Dirichlet energy reached from a bijective one.
+    """The map of least :func:`face_energy` reached from a bijective one.
 
     ``vertices : (n, 3)`` and ``faces : (m, 3)`` the cut cylinder,
     ``loops`` its two boundary loops (held on v = 0 and v = 1; held fixed, or
@@ -218,7 +251,8 @@ def minimize_isometric(
     (u in [0, 1)) and ``face_uv : (m, 3, 2)`` a bijective map of the strip
     (corners unwrapped).  The surface is scaled so its area is
     ``surface_area`` times the rectangle's (above 1 the energy leans towards
-    ``|J^-1|^2``, Sander's L2 stretch).  Returns ``(vertex_uv (n, 2), energy)``, u in [0,
+    ``|J^-1|^2``, Sander's L2 stretch); ``area_weight`` weighs the area
+    term.  Returns ``(vertex_uv (n, 2), energy)``, u in [0,
     1), the energy as in the module's docstring.  Raises
     :class:`ParameterizationError` if the start map has a collapsed face or
     the result is not bijective.
@@ -254,7 +288,7 @@ def minimize_isometric(
     def energy_of(corners: np.ndarray) -> float:
         if np.abs(corners[:, 1:, 0] - corners[:, :1, 0]).max() >= MAX_FACE_SPAN:
             return float("inf")
-        return float(weight @ symmetric_dirichlet(jacobians(corners, dx, dy)))
+        return float(weight @ face_energy(jacobians(corners, dx, dy), area_weight))
 
     # The least-squares rows: for face f and entry (a, b) of W J, the
     # coefficient of u at corner c is W[a, 0] D_b[c], of v W[a, 1] D_b[c].
@@ -279,7 +313,7 @@ def minimize_isometric(
     if not np.isfinite(energy):
         raise ParameterizationError("the isometric phase's start map has a face too wide in u")
     for step in range(iterations):
-        W, target = slim_weights(jacobians(corners, dx, dy))
+        W, target = slim_weights(jacobians(corners, dx, dy), area_weight)
         # Coefficients (m, a, b, c) on u and on v, scaled by sqrt(area).
         coef_u = W[:, :, 0, None, None] * grads[:, None, :, :] * root_area[:, None, None, None]
         coef_v = W[:, :, 1, None, None] * grads[:, None, :, :] * root_area[:, None, None, None]
