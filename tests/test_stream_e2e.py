@@ -30,6 +30,7 @@ from sgi.transport.forwarding import TO_CLIENT, TO_SERVER, ForwardingConfig, Lin
 from sgi.transport.session.client import ClientSession
 from sgi.transport.session.server import ServedModel, ServerConfig, ServerEndpoint
 from sgi.transport.streaming import (
+    Manifest,
     StreamableModel,
     block_plan,
     channel_key,
@@ -347,11 +348,17 @@ def test_deadline_conceals_what_did_not_arrive(spot_sgi, tmp_path):
     lines = [json.loads(x) for x in (tmp_path / "out" / "progress.jsonl").read_text().splitlines()]
     assert lines[-1]["final"] and not lines[-1]["exact"]
     vertices = _final_mesh(tmp_path / "out", summary)
-    offline = _offline_vertices(container)
+    # Blocks follow layers (issue 14): the first block is layer 1's alone, so what
+    # is concealed is part of the base layer.  The client's final mesh is the
+    # offline concealing decode of exactly the units that survived the cut.
+    survived = surviving_units(layout, rows)
+    units = {u: model.units[u].data for u, ok in zip(first.unit_ids, survived, strict=True) if ok}
+    partial = decode_units(Manifest.parse(model.manifest), units)
+    assert partial.layers_used == summary["final_layers_used"] >= 1
+    offline = partial.decoded.normalization.from_unit(partial.decoded.vertices)
     assert vertices.shape == offline.shape and np.all(np.isfinite(vertices))
-    # Concealed, not garbage: within a tenth of the model's size of the full decode.
     size = np.ptp(offline, axis=0).max()
-    assert np.sqrt(np.mean(np.sum((vertices - offline) ** 2, axis=1))) < 0.1 * size
+    np.testing.assert_allclose(vertices, offline, atol=1e-6 * size)  # the PLY's float32
 
 
 # --------------------------------------------------------------------------- many clients
