@@ -95,6 +95,23 @@ def parse_host_port(text: str) -> tuple[str, int]:
     return host, int(port)
 
 
+#: URL schemes of a Dask scheduler's address.
+SCHEDULER_SCHEMES = ("tcp", "tls")
+
+
+def parse_scheduler(text: str) -> str:
+    """A Dask scheduler's ``tcp://HOST:PORT`` (or ``tls://``), as given; :class:`ConfigError`
+    for anything else (the text shown escaped, so it cannot act on a terminal)."""
+    scheme, sep, rest = str(text).partition("://")
+    try:
+        if not sep or scheme not in SCHEDULER_SCHEMES:
+            raise ConfigError(scheme)
+        parse_host_port(rest)
+    except ConfigError:
+        raise ConfigError(f"--scheduler {text!r}: expected tcp://HOST:PORT") from None
+    return text
+
+
 # --------------------------------------------------------------------------- argparse
 
 

@@ -17,7 +17,7 @@ from sgi import __version__
 from sgi.errors import SGIError
 from sgi.files import MESH_SUFFIXES, cache_dir
 from sgi.parent_death import die_with_parent
-from sgi.quantities import argument_type, number_in, parse_rate
+from sgi.quantities import argument_type, number_in, parse_rate, parse_scheduler
 from sgi.transport.wire import DEFAULT_MAX_DATAGRAM, MAX_MODEL_NAME, MAX_UDP_PAYLOAD
 
 # The codec and the sessions (numpy, scipy, OpenJPEG) are imported when serving
@@ -202,7 +202,7 @@ def _check(args) -> None:
     if not files:
         raise SGIError(f"--models {args.models}: no .sgi or mesh files")
     if args.scheduler is not None:
-        check_scheduler(args.scheduler)
+        parse_scheduler(args.scheduler)
 
 
 def printable(text: str) -> str:
@@ -380,27 +380,11 @@ async def load_models(args, config, log, warn=None, deferred: list | None = None
 
 #: Seconds to connect to a --scheduler, and to close the Dask client and cluster.
 DASK_TIMEOUT = 30.0
-#: Schemes a --scheduler address may use (distributed's comm protocols over TCP).
-SCHEDULER_SCHEMES = ("tcp", "tls")
 
 
 def dask_mode(args) -> bool:
     """Whether the meshes not cached are encoded on Dask (--encode-workers or --scheduler)."""
     return args.encode_workers is not None or args.scheduler is not None
-
-
-def check_scheduler(address: str) -> str:
-    """``tcp://HOST:PORT`` as given; :class:`SGIError` for anything else."""
-    from sgi.quantities import parse_host_port
-
-    scheme, sep, rest = address.partition("://")
-    if not sep or scheme not in SCHEDULER_SCHEMES:
-        raise SGIError(f"--scheduler {printable(address)!r}: expected tcp://HOST:PORT")
-    try:
-        parse_host_port(rest)
-    except SGIError:
-        raise SGIError(f"--scheduler {printable(address)!r}: expected tcp://HOST:PORT") from None
-    return address
 
 
 def _die_with_parent() -> None:

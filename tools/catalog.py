@@ -46,7 +46,7 @@ from pathlib import Path
 from sgi.errors import SGIError
 from sgi.files import MESH_SUFFIXES, check_output_dir, write_atomic
 from sgi.progress import Progress
-from sgi.quantities import parse_host_port
+from sgi.quantities import parse_scheduler
 
 #: Tasks handed to the cluster per worker before the first comes back: two
 #: keep a worker busy while its next mesh travels, and bound the meshes held.
@@ -54,8 +54,6 @@ IN_FLIGHT_PER_WORKER = 2
 #: Seconds to connect to a --scheduler, and to close the cluster at the end.
 CONNECT_TIMEOUT = 30.0
 CLOSE_TIMEOUT = 30.0
-#: Schemes a --scheduler address may use (distributed's comm protocols over TCP).
-SCHEDULER_SCHEMES = ("tcp", "tls")
 #: Options of the catalog itself, not passed to the single-file encode.
 CATALOG_OPTIONS = ("scheduler", "workers")
 
@@ -121,18 +119,6 @@ def catalog_entries(directory: str | os.PathLike, out_dir: Path) -> list[Catalog
             )
     entries = [CatalogEntry(p, out_dir / f"{p.stem}.sgi", p.stat().st_size) for p in files]
     return sorted(entries, key=lambda e: (-e.size, e.name))
-
-
-def check_scheduler(address: str) -> str:
-    """``tcp://HOST:PORT`` as given; :class:`SGIError` for anything else."""
-    scheme, sep, rest = address.partition("://")
-    if not sep or scheme not in SCHEDULER_SCHEMES:
-        raise SGIError(f"--scheduler {address!r}: expected tcp://HOST:PORT")
-    try:
-        parse_host_port(rest)
-    except SGIError:
-        raise SGIError(f"--scheduler {address!r}: expected tcp://HOST:PORT") from None
-    return address
 
 
 def default_workers(meshes: int) -> int:
@@ -207,7 +193,7 @@ def run(args, check: Callable, encode: Callable):
     out_dir = check_output_dir(args.output)
     entries = catalog_entries(args.mesh, out_dir)
     if args.scheduler is not None:
-        check_scheduler(args.scheduler)
+        parse_scheduler(args.scheduler)
         if args.workers is not None:
             raise SGIError("--workers: the cluster of --scheduler has its own workers")
     elif args.workers is not None and not 1 <= args.workers <= 256:
