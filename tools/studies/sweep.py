@@ -637,33 +637,21 @@ def _source(path: Path, original, grid: GridMeasure | None = None):
 
 
 def _grid_source(base, grid: GridMeasure):
-    """A Table 1 ``Source`` class whose decodes of a grid-only model go through ``grid``."""
-    from sgi.codec.metrics import rms_error
-    from sgi.tools.studies.table1 import NOTHING_NORMAL_RMS
-    from sgi.transport import streaming
+    """A Table 1 ``Source`` class whose decodes of a grid-only model are measured through
+    ``grid``."""
 
     class GridSource(base):
-        def decode(self, key: frozenset):
-            if key not in self.memo:
-                units = {u: self.payloads[u] for u in key}
-                partial = streaming.decode_units(self.manifest, units, self.conceal)
-                V = self.mesh.unit_vertices
-                if partial.decoded is None:
-                    radius = rms_error(V, np.broadcast_to(V.mean(axis=0), V.shape))
-                    self.memo[key] = (self.d_nothing, radius, NOTHING_NORMAL_RMS, True, False)
-                else:
-                    # The image as a client's grid mesh carries it: in the input's units,
-                    # float32 (its PLY), back in the unit cube -- so a lossless run and
-                    # its simulation agree exactly in every measure (the normal angle
-                    # moves 0.01 dB with that rounding on armadillo-15k).
-                    image = partial.decoded.image
-                    shown = partial.decoded.normalization.from_unit(image.reshape(-1, 3))
-                    unit = self.mesh.normalization.to_unit(shown.astype(np.float32).astype(float))
-                    unit = grid.vertices(unit.reshape(image.shape), partial.layers_used)
-                    m = _measures(self.mesh, unit)
-                    hidden = partial.pixels_concealed > 0
-                    self.memo[key] = (m["d_H"], m["d_r"], m["normal_rms"], False, hidden)
-            return self.memo[key]
+        def measure(self, partial):
+            # The image as a client's grid mesh carries it: in the input's units,
+            # float32 (its PLY), back in the unit cube -- so a lossless run and
+            # its simulation agree exactly in every measure (the normal angle
+            # moves 0.01 dB with that rounding on armadillo-15k).
+            image = partial.decoded.image
+            shown = partial.decoded.normalization.from_unit(image.reshape(-1, 3))
+            unit = self.mesh.normalization.to_unit(shown.astype(np.float32).astype(float))
+            unit = grid.vertices(unit.reshape(image.shape), partial.layers_used)
+            m = _measures(self.mesh, unit)
+            return m["d_H"], m["d_r"], m["normal_rms"]
 
     return GridSource
 

@@ -414,19 +414,24 @@ class Source:
                 radius = rms_error(V, np.broadcast_to(V.mean(axis=0), V.shape))
                 self.memo[key] = (self.d_nothing, radius, NOTHING_NORMAL_RMS, True, False)
             else:
-                decoded = partial.decoded
-                d_h = mean_curvature_error(V, decoded.vertices, self.mesh.faces)
-                d_r = rms_error(V, decoded.vertices)
-                normal = surface_distance(
-                    V,
-                    self.mesh.faces,
-                    decoded.vertices,
-                    decoded.faces,
-                    np.random.default_rng(0),
-                    samples=NORMAL_SAMPLES,
-                )["normal_rms"]
+                d_h, d_r, normal = self.measure(partial)
                 self.memo[key] = (d_h, d_r, normal, False, partial.pixels_concealed > 0)
         return self.memo[key]
+
+    def measure(self, partial: streaming.PartialDecode) -> tuple[float, float, float]:
+        """``(d_H, d_r, normal RMS angle)`` of a decode that has layer 1 (unit-cube units)."""
+        decoded, V = partial.decoded, self.mesh.unit_vertices
+        d_h = mean_curvature_error(V, decoded.vertices, self.mesh.faces)
+        d_r = rms_error(V, decoded.vertices)
+        normal = surface_distance(
+            V,
+            self.mesh.faces,
+            decoded.vertices,
+            decoded.faces,
+            np.random.default_rng(0),
+            samples=NORMAL_SAMPLES,
+        )["normal_rms"]
+        return d_h, d_r, normal
 
 
 def _fractions(quality_layers: int) -> list[float]:
