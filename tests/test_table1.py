@@ -102,6 +102,33 @@ def test_numbers_are_in_range_and_agree_with_the_channel(study):
             assert abs(row["layer1_lost"] - p) <= 4 * np.sqrt(p * (1 - p) / RUNS) + 0.02
 
 
+def test_the_drop_bounds_and_the_paired_comparison(study):
+    _, result = study
+    bounds = result["drop_bounds"]
+    # Per measure, codec and budget: 2 x 2 x 2 here.
+    assert len(bounds) == 8
+    cells = {(c["codec"], c["scheme"], c["bpp"], c["loss"]): c for c in result["cells"]}
+    for b in bounds:
+        assert b["block_bound_last_db"] <= b["capacity_bound_last_db"] + 1e-12
+        assert b["capacity_bound_last_db"] <= b["capacity_bound_first_db"] + 1e-12
+        key = "normal" if b["measure"] == "normal" else "dh"
+        first = cells[(b["codec"], "UEP", b["bpp"], b["loss_first"])]
+        assert b["measured_first_db"] == pytest.approx(first[f"mean_{key}_db"])
+        assert b["bound_drop_db"] == pytest.approx(
+            b["measured_first_db"] - b["capacity_bound_last_db"]
+        )
+        assert b["target_feasible"] == (b["bound_drop_db"] < 0.2)
+        assert b["capacity_bytes_last"] == pytest.approx(0.8 * b["budget_bytes"])
+    for c in result["cells"]:
+        assert len(c["run_normal_db"]) == len(c["run_dh_db"]) == RUNS
+        assert np.mean(c["run_dh_db"]) == pytest.approx(c["mean_dh_db"])
+    for found in result["findings_by_measure"].values():
+        for v in found["uep_below_eep"]:
+            e = cells[(v["codec"], "EEP", v["bpp"], v["loss"])]
+            assert v["eep_layer1_loss_probability"] == e["layer1_loss_probability"]
+            assert v["within_2se"] == (v["uep_minus_eep_db"] >= -2 * v["paired_se_db"])
+
+
 def test_bad_arguments_exit_2_and_write_nothing(tmp_path, capsys):
     out = tmp_path / "never"
     for bad in (["--packet-size", "1"], ["--loss", "1.5"], ["--runs", "0"], ["--burst", "0.5"]):
@@ -149,3 +176,80 @@ def test_unequal_protection_keeps_the_base_layer(study):
         bases = [lv["bytes"][0] for lv in result["group_levels_db"][row["codec"]].values()]
         if any(-(-b // w) <= m and 1 - cdf[n - w] <= 0.005 for b in bases for w in range(1, n)):
             assert row["layer1_loss_probability"] <= DEFAULT_MAX_BASE_LOSS + 1e-12
+
+
+# --------------------------------------------------------------------------- #
+# The drop target's bound, the paired comparison, UEP's candidates (no study run)
+
+
+def test_the_rate_distortion_hull_and_the_loss_bounds_by_hand():
+    from sgi.tools.studies.table1 import loss_bound, rd_upper_hull
+
+    # (250, 18) lies below the chord (200, 20)-(300, 21); (300, 21) is the best.
+    points = [(0, 5), (100, 15), (200, 20), (300, 21), (250, 18), (350, 19)]
+    assert rd_upper_hull(points).tolist() == [[0, 5], [100, 15], [200, 20], [300, 21]]
+    # Capacity (1 - 0.2) x 250 = 200 bytes: 20 dB; (1 - 0.4) x 250 = 150: half way, 17.5.
+    assert loss_bound(points, 250, 0.2) == {"capacity_bytes": 200.0, "capacity_db": 20.0}
+    # Two packets of 100 bytes, P(0, 1, 2 lost) = 0.5, 0.3, 0.2: 0.5 x 20 + 0.3 x 15 + 0.2 x 5.
+    got = loss_bound(points, 250, 0.4, loss_pmf=[0.5, 0.3, 0.2], packet_size=100)
+    assert got["capacity_db"] == pytest.approx(17.5)
+    assert got["block_db"] == pytest.approx(15.5)
+    # Beyond the best point the bound is flat: more bytes never score less, nor more.
+    assert loss_bound(points, 1000, 0.1)["capacity_db"] == 21.0
+    # A best point before a worse one: the hull ends there (free disposal).
+    assert rd_upper_hull([(0, 0), (150, 25), (300, 21)]).tolist() == [[0, 0], [150, 25]]
+
+
+def test_the_block_bound_is_below_the_capacity_bound_on_a_real_channel():
+    from sgi.tools.studies.table1 import loss_bound
+
+    points = [(0, 5.3), (1600, 14.0), (2422, 15.7), (3221, 16.6), (4019, 17.1)]
+    pmf = GilbertElliott.from_loss_and_burst(0.2, 2.0).loss_pmf(70)
+    got = loss_bound(points, 70 * 64, 0.2, loss_pmf=pmf, packet_size=64)
+    # Jensen: the hull is concave and E[received] = 0.8 x 70 packets.
+    assert got["block_db"] <= got["capacity_db"] + 1e-12
+    assert got["capacity_bytes"] == pytest.approx(0.8 * 70 * 64)
+
+
+def test_paired_difference_uses_the_runs_when_both_cells_have_them():
+    from sgi.tools.studies.table1 import paired_difference
+
+    base = np.linspace(10, 20, 30)
+    a = {"run_db": (base + 0.1).tolist(), "mean_db": base.mean() + 0.1, "std_db": base.std(ddof=1)}
+    b = {"run_db": base.tolist(), "mean_db": base.mean(), "std_db": base.std(ddof=1)}
+    a["runs"] = b["runs"] = 30
+    diff, se = paired_difference(a, b)
+    assert diff == pytest.approx(0.1) and se == pytest.approx(0.0, abs=1e-12)
+    # Without the runs, independent standard errors: hypot of the two.
+    del a["run_db"]
+    diff, se = paired_difference(a, b)
+    assert se == pytest.approx(np.hypot(1, 1) * base.std(ddof=1) / np.sqrt(30))
+
+
+class _FakeSource:
+    """Two groups, the first alone worse than nothing (as in d_H): its clipped R_1 is 0."""
+
+    sizes = (768, 457)
+    costs = np.array([10.0, 12.074, 1.103])
+    gains = np.clip(-np.diff(costs), 0, None)
+
+    def expected_cost(self, decodable):
+        p = np.concatenate([[1.0], decodable, [0.0]])
+        return float(np.dot(p[:-1] - p[1:], self.costs))
+
+
+def test_uep_candidates_hold_eep_whenever_it_meets_the_cap():
+    from sgi.tools.studies.table1 import _candidates, _meets_cap
+    from sgi.transport import uep
+
+    src = _FakeSource()
+    pmf = GilbertElliott.from_loss_and_burst(0.2, 2.0).loss_pmf(51)
+    (eep,) = _candidates(src, "EEP", 51, 51, pmf)
+    assert eep.source_rows == (25, 25) and _meets_cap(eep)
+    # The section 6.1 optimum alone, blind to the first group's harm, costs more than EEP.
+    alone = uep.allocate_unequal_protection(src.sizes, src.gains, 51, packet_size=51, loss_pmf=pmf)
+    assert src.expected_cost(alone.decodable) > src.expected_cost(eep.decodable) + 1e-4
+    got = _candidates(src, "UEP", 51, 51, pmf)
+    assert eep in got and alone in got
+    best = min(got, key=lambda a: src.expected_cost(a.decodable))
+    assert src.expected_cost(best.decodable) <= src.expected_cost(eep.decodable)

@@ -541,6 +541,19 @@ def run(args):
         _plot(scratch / "table1.png", rows, budgets, losses, str(args.mesh), args.measure)
     findings = _findings(rows, budgets, losses)
     by_measure = {m: _findings(in_measure(rows, m), budgets, losses) for m in MEASURES}
+    # Per codec and source rate: 10 log10(1/D_i) of the decodes of groups 1..i, i = 0..l.
+    group_levels = {
+        name: {
+            f"{r:g}": {
+                "bytes": list(s.sizes),
+                "db": [curvature_db(d) for d in s.levels],
+                "normal_db": [normal_db(a) for a in s.levels_normal],
+            }
+            for r, s in sources[name]
+        }
+        for name in sources
+    }
+    bounds = drop_bounds(rows, group_levels, budgets, losses, args.burst, pixels, args.packet_size)
     print(table, file=sys.stderr)
     return {
         "mesh": args.mesh,
@@ -556,24 +569,15 @@ def run(args):
         "quality_layers": {"GI": args.gi_quality_layers, "SGI": args.sgi_quality_layers},
         "d_H_nothing": d_nothing,
         "normal_nothing_rad": NOTHING_NORMAL_RMS,
-        # Per codec and source rate: 10 log10(1/D_i) of the decodes of groups 1..i, i = 0..l.
-        "group_levels_db": {
-            name: {
-                f"{r:g}": {
-                    "bytes": list(s.sizes),
-                    "db": [curvature_db(d) for d in s.levels],
-                    "normal_db": [normal_db(a) for a in s.levels_normal],
-                }
-                for r, s in sources[name]
-            }
-            for name in sources
-        },
+        "group_levels_db": group_levels,
         "encode_failures": failures,
         "seconds": time.perf_counter() - started,
         "findings": findings,
         # The same counts read in each measure from the same cells (the split and
         # the allocation were chosen in --measure / --objective).
         "findings_by_measure": by_measure,
+        # The drop target against what any protection of the same sources allows.
+        "drop_bounds": bounds,
         "cells": rows,
     }
 
@@ -583,28 +587,51 @@ def normal_db(angle: float) -> float:
     return 20.0 * math.log10(math.pi / angle)
 
 
-def _cell(sources, scheme, n, size, pmf, patterns, measure: str = DEFAULT_MEASURE) -> dict:
-    """Choose the source rate and protection of a cell, then simulate its runs."""
-    best = None
-    for rate, src in sources:
+def _meets_cap(alloc: uep.Allocation) -> bool:
+    """Whether the base layer is lost with probability at most the UEP cap."""
+    return 1.0 - alloc.decodable[0] <= uep.DEFAULT_MAX_BASE_LOSS + 1e-12
+
+
+def _candidates(src: Source, scheme: str, n: int, size: int, pmf) -> list[uep.Allocation]:
+    """The allocations of one source rate a cell chooses among by exact expected cost.
+
+    EEP: the one equal allocation.  UEP: the section 6.1 optimum and, when it
+    keeps the base layer within the cap, EEP's allocation too.  The optimum
+    maximizes the expected gain with negative ``R_i`` clipped to 0 (a group
+    that makes the decode worse), so its exact expected cost can exceed EEP's;
+    with EEP's allocation among the candidates, UEP's expected cost is never
+    above EEP's wherever EEP meets the cap (UEP's space holds every equal,
+    capped allocation).  An empty list when the source does not fit the block.
+    """
+    out = []
+    allocators = [uep.allocate_equal_protection]
+    if scheme == "UEP":
+        allocators.insert(0, uep.allocate_unequal_protection)
+    for allocate in allocators:
         try:
-            allocate = (
-                uep.allocate_unequal_protection
-                if scheme == "UEP"
-                else uep.allocate_equal_protection
-            )
             alloc = allocate(src.sizes, src.gains, n, packet_size=size, loss_pmf=pmf)
         except SGIError:
             continue  # this source rate does not fit the block
         if not any(alloc.source_rows):
             continue
-        cost = src.expected_cost(alloc.decodable)
-        # UEP keeps the base layer: a source rate whose allocation meets the cap
-        # beats any that cannot (uep drops the cap for a source where no safe w_1
-        # fits; scorpion's one-group SGI then lost its base in 4.5 % of blocks).
-        meets = scheme != "UEP" or 1.0 - alloc.decodable[0] <= uep.DEFAULT_MAX_BASE_LOSS + 1e-12
-        if best is None or (not meets, cost) < best[0]:
-            best = ((not meets, cost), rate, src, alloc)
+        if scheme == "UEP" and allocate is uep.allocate_equal_protection and not _meets_cap(alloc):
+            continue
+        out.append(alloc)
+    return out
+
+
+def _cell(sources, scheme, n, size, pmf, patterns, measure: str = DEFAULT_MEASURE) -> dict:
+    """Choose the source rate and protection of a cell, then simulate its runs."""
+    best = None
+    for rate, src in sources:
+        for alloc in _candidates(src, scheme, n, size, pmf):
+            cost = src.expected_cost(alloc.decodable)
+            # UEP keeps the base layer: a source rate whose allocation meets the cap
+            # beats any that cannot (uep drops the cap for a source where no safe w_1
+            # fits; scorpion's one-group SGI then lost its base in 4.5 % of blocks).
+            meets = scheme != "UEP" or _meets_cap(alloc)
+            if best is None or (not meets, cost) < best[0]:
+                best = ((not meets, cost), rate, src, alloc)
     if best is None:
         return {"scheme": scheme, "n_packets": n, "packet_size": size, "runs": 0}
     (_, cost), rate, src, alloc = best
@@ -645,6 +672,10 @@ def _cell(sources, scheme, n, size, pmf, patterns, measure: str = DEFAULT_MEASUR
         "concealed": concealed / runs,
         "runs": runs,
         "distinct_decodes": len(src.memo),
+        # Run by run (the same loss patterns for every codec and scheme of a cell:
+        # the paired differences of the findings).
+        "run_normal_db": normal.tolist(),
+        "run_dh_db": dh_db.tolist(),
     }
 
 
@@ -679,6 +710,136 @@ def simulate(src: Source, blocks, patterns: np.ndarray) -> dict[str, np.ndarray]
         out["layer1_lost"].append(first_lost)
         out["concealed"].append(hidden)
     return {k: np.asarray(v) for k, v in out.items()}
+
+
+# --------------------------------------------------------------------------- #
+# What any protection could give: the drop target's bound
+
+
+def rd_points(levels: dict, key: str) -> np.ndarray:
+    """A codec's operational rate-distortion points from the study's ``group_levels_db``.
+
+    ``levels`` maps a source rate to ``{"bytes": (l,) group bytes, key: (l + 1,)
+    dB of the decodes of groups 1..i}``; every prefix of every source is a
+    source of its own (send only those groups).  Returns ``(k, 2) float64``
+    rows ``(source bytes, dB)``, ``(0, dB of nothing shown)`` among them.
+    """
+    out = []
+    for level in levels.values():
+        cum = np.concatenate([[0], np.cumsum(level["bytes"])])
+        out += [(float(b), float(q)) for b, q in zip(cum, level[key], strict=True)]
+    return np.asarray(out, dtype=np.float64)
+
+
+def rd_upper_hull(points) -> np.ndarray:
+    """The least concave majorant of ``q(b) = max {dB_j : bytes_j <= b}``, as its vertices.
+
+    ``points`` : ``(k, 2)`` rows ``(bytes, dB)``, one of them at 0 bytes.  A
+    source may always send fewer bytes, so the best quality is non-decreasing
+    in bytes; its concave majorant is the upper hull of the points up to the
+    best one, flat after it.  Returns ``(h, 2)`` vertices, bytes increasing,
+    dB non-decreasing; evaluate with ``np.interp`` (flat beyond the last).
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 2 or not np.any(pts[:, 0] == 0):
+        raise SGIError(f"rate-distortion points must be (k, 2) with one at 0 bytes, got {pts}")
+    pts = pts[np.lexsort((-pts[:, 1], pts[:, 0]))]
+    best = int(np.argmax(pts[:, 1]))  # the first (fewest bytes) of the best quality
+    hull: list[tuple[float, float]] = []
+    for x, y in pts[: best + 1]:
+        if hull and x == hull[-1][0]:
+            continue  # equal bytes: the first kept is the best (sorted by -dB)
+        while len(hull) >= 2:
+            (x0, y0), (x1, y1) = hull[-2], hull[-1]
+            if (y1 - y0) * (x - x0) <= (y - y0) * (x1 - x0):
+                hull.pop()  # (x1, y1) on or below the chord
+            else:
+                break
+        hull.append((float(x), float(y)))
+    return np.asarray(hull)
+
+
+def loss_bound(
+    points, budget_bytes: float, loss: float, loss_pmf=None, packet_size: int | None = None
+) -> dict:
+    """The best mean quality any protection of this source could give at ``loss``.
+
+    *Capacity bound* (``capacity_db``): an ideal erasure code with no loss at
+    all of what it sends, carrying at most the channel's capacity ``(1 - loss)
+    x budget`` source bytes: the concave majorant of the source's own
+    rate-distortion curve (:func:`rd_upper_hull`) there.  *Block bound*
+    (``block_db``, with ``loss_pmf`` over ``0..N`` lost and ``packet_size``
+    ``M``): an ideal embedded source in one block, where the ``N - m``
+    packets that arrive carry ``(N - m) M`` source bytes, ``sum_m p(m)
+    hull((N - m) M)``.  Both bound the mean dB of every scheme whose decode
+    from ``K`` received packets is at most the source's best at ``K M``
+    bytes; the block bound is the tighter (Jensen, the hull being concave,
+    and ``E[N - m] M = (1 - loss) N M <= (1 - loss) x budget`` for a
+    stationary start).  dB in the points' measure.
+    """
+    hull = rd_upper_hull(points)
+    capacity = (1.0 - loss) * budget_bytes
+    out = {"capacity_bytes": capacity, "capacity_db": float(np.interp(capacity, *hull.T))}
+    if loss_pmf is not None:
+        pmf = np.asarray(loss_pmf, dtype=np.float64)
+        received = (pmf.size - 1 - np.arange(pmf.size)) * packet_size
+        out["block_db"] = float(pmf @ np.interp(received, *hull.T))
+    return out
+
+
+#: The paper's drop target: UEP-SGI loses less than this from the first loss rate to the last.
+DROP_TARGET_DB = 0.2
+
+
+def drop_bounds(rows, levels: dict, budgets, losses, burst: float, pixels: int, size: int):
+    """Per codec, budget and measure: the measured UEP drop against what any protection allows.
+
+    ``levels`` is the study's ``group_levels_db``.  ``bound_drop_db`` is the
+    measured UEP figure at the first loss rate minus the capacity bound at the
+    last (:func:`loss_bound`): when it exceeds :data:`DROP_TARGET_DB`, no
+    protection of this source at this budget keeps the first rate's measured
+    figure within the target at the last rate (``target_feasible`` False).
+    ``allocator_gap_db`` is how far the measured figure at the last rate is
+    below the block bound there.
+    """
+    lo, hi = losses[0], losses[-1]
+    out = []
+    for measure in MEASURES:
+        key = "normal_db" if measure == "normal" else "db"
+        cells = in_measure(rows, measure)
+        for name in ("SGI", "GI"):
+            points = rd_points(levels[name], key)
+            for bpp in budgets:
+                budget = _budget(bpp, pixels)
+                n, m = streaming.choose_block(budget, packet_size=size)
+                a, b = (_lookup(cells, name, "UEP", bpp, x) for x in (lo, hi))
+                if not (a and b and a.get("runs") and b.get("runs")):
+                    continue
+                law = {x: GilbertElliott.from_loss_and_burst(x, burst).loss_pmf(n) for x in losses}
+                at_lo, at_hi = (loss_bound(points, budget, x, law[x], m) for x in (lo, hi))
+                bound_drop = a["mean_db"] - at_hi["capacity_db"]
+                out.append(
+                    {
+                        "codec": name,
+                        "bpp": bpp,
+                        "measure": measure,
+                        "budget_bytes": budget,
+                        "loss_first": lo,
+                        "loss_last": hi,
+                        "measured_first_db": a["mean_db"],
+                        "measured_last_db": b["mean_db"],
+                        "measured_drop_db": a["mean_db"] - b["mean_db"],
+                        "capacity_bound_first_db": at_lo["capacity_db"],
+                        "capacity_bound_last_db": at_hi["capacity_db"],
+                        "block_bound_first_db": at_lo["block_db"],
+                        "block_bound_last_db": at_hi["block_db"],
+                        "capacity_bytes_last": at_hi["capacity_bytes"],
+                        "bound_drop_db": bound_drop,
+                        "target_feasible": bound_drop < DROP_TARGET_DB,
+                        "allocator_gap_db": at_hi["block_db"] - b["mean_db"],
+                    }
+                )
+    return out
 
 
 def _write_csv(path, rows) -> None:
@@ -790,14 +951,39 @@ def in_measure(rows, measure: str) -> list[dict]:
     """The cells with ``mean_db`` / ``std_db`` those of ``measure`` (one of :data:`MEASURES`)."""
     key = "normal" if measure == "normal" else "dh"
     return [
-        {**r, "mean_db": r[f"mean_{key}_db"], "std_db": r[f"std_{key}_db"]} if r.get("runs") else r
+        {
+            **r,
+            "mean_db": r[f"mean_{key}_db"],
+            "std_db": r[f"std_{key}_db"],
+            **({"run_db": r[f"run_{key}_db"]} if f"run_{key}_db" in r else {}),
+        }
+        if r.get("runs")
+        else r
         for r in rows
     ]
+
+
+def paired_difference(a: dict, b: dict) -> tuple[float, float]:
+    """``(mean, standard error)`` of ``a - b`` over the runs of two cells of one cell's patterns.
+
+    With the runs' values (``run_db``, in the table's measure) of both and
+    equally many runs, the differences are paired run by run (the cells share
+    their loss patterns: common random numbers) and the standard error is that
+    of the paired differences, ``std(a_k - b_k) / sqrt(runs)``; otherwise the
+    two means are treated as independent, ``hypot(se_a, se_b)``.
+    """
+    ra, rb = a.get("run_db"), b.get("run_db")
+    if ra is not None and rb is not None and len(ra) == len(rb) >= 2:
+        d = np.asarray(ra, float) - np.asarray(rb, float)
+        return float(d.mean()), float(d.std(ddof=1) / math.sqrt(d.size))
+    se = math.hypot(a["std_db"] / math.sqrt(a["runs"]), b["std_db"] / math.sqrt(b["runs"]))
+    return a["mean_db"] - b["mean_db"], se
 
 
 def _findings(rows, budgets, losses) -> dict:
     """The paper's three claims, cell by cell."""
     sgi_above, uep_ge, uep_within_2se, total_codec, total_scheme = [], [], [], 0, 0
+    total_capped = capped_within_2se = 0
     for scheme in SCHEMES:
         for bpp in budgets:
             for loss in losses:
@@ -813,11 +999,12 @@ def _findings(rows, budgets, losses) -> dict:
                 e, u = (_lookup(rows, name, sch, bpp, loss) for sch in SCHEMES)
                 if e and u and e.get("runs") and u.get("runs"):
                     total_scheme += 1
-                    se = math.hypot(
-                        e["std_db"] / math.sqrt(e["runs"]), u["std_db"] / math.sqrt(u["runs"])
-                    )
-                    if u["mean_db"] >= e["mean_db"] - 2 * se:
+                    diff, se = paired_difference(u, e)
+                    eep_meets = e["layer1_loss_probability"] <= uep.DEFAULT_MAX_BASE_LOSS + 1e-12
+                    total_capped += eep_meets
+                    if diff >= -2 * se:
                         uep_within_2se.append([name, bpp, loss])
+                        capped_within_2se += eep_meets
                     if u["mean_db"] >= e["mean_db"]:
                         uep_ge.append([name, bpp, loss])
                     else:
@@ -826,7 +1013,15 @@ def _findings(rows, budgets, losses) -> dict:
                                 "codec": name,
                                 "bpp": bpp,
                                 "loss": loss,
-                                "uep_minus_eep_db": u["mean_db"] - e["mean_db"],
+                                "uep_minus_eep_db": diff,
+                                "paired_se_db": se,
+                                "within_2se": diff >= -2 * se,
+                                # Exactly, from the Gilbert-Elliott law: the risk EEP took.
+                                "eep_layer1_loss_probability": e["layer1_loss_probability"],
+                                "uep_layer1_loss_probability": u["layer1_loss_probability"],
+                                "eep_meets_cap": eep_meets,
+                                "expected_cost_uep_minus_eep": u["expected_cost"]
+                                - e["expected_cost"],
                             }
                         )
     drops = []
@@ -840,6 +1035,9 @@ def _findings(rows, budgets, losses) -> dict:
         "sgi_above_gi_cells": f"{len(sgi_above)}/{total_codec}",
         "uep_at_least_eep_cells": f"{len(uep_ge)}/{total_scheme}",
         "uep_at_least_eep_within_2se_cells": f"{len(uep_within_2se)}/{total_scheme}",
+        # The same among the cells where EEP keeps the base layer within UEP's cap
+        # (elsewhere EEP takes a risk the cap forbids UEP).
+        "uep_at_least_eep_within_2se_where_eep_meets_cap": f"{capped_within_2se}/{total_capped}",
         "layer1_loss_probability_max": {
             f"{name} {scheme}": max(
                 (
