@@ -16,6 +16,16 @@ stdout:
   quantization bits (compression level 10): bytes, p2s RMS, d_r (vertex by
   vertex in Draco's order), and the ratio of our Draco-coded side
   information to it.
+* ``"mode": "side"``: the side information against Draco's whole mesh at
+  the *same* bits per coordinate as ours uses (the honest comparison: the
+  same connectivity, our two image coordinates and flag against Draco's
+  three positions), for the two ways of putting the coordinates on the
+  grid: ``fitted`` (what ``sgi encode --connectivity`` writes,
+  :func:`sgi.codec.connectivity.fit_uv`) and ``rounded`` (the nearest grid
+  point to the map's coordinates, the coding before), each at the fewest
+  bits whose lossless d_r is within 1 % of the map's 32-bit coordinates'
+  (``reference_d_r``): bits, bytes, lossless d_r, Draco's bytes and d_r at
+  those bits, the ratio.
 
 The GI is the one-layer case so that no eigen-solve is needed (the side
 information and the header do not depend on the layer count but for a few
@@ -28,6 +38,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -52,6 +63,57 @@ def _p2s(mesh, vertices, faces) -> float:
     return d["p2s_rms"]
 
 
+def _rounded_side(prepared, bits: int) -> tuple[int, float]:
+    """Bytes and lossless d_r of the map's coordinates rounded to the grid (the old coding)."""
+    mesh, layout = prepared.mesh, prepared.layout
+    n, f = layout.n_vertices, len(mesh.faces)
+    data = connectivity.encode_side(n, mesh.faces, layout.kept, layout.vertex_uv, bits)
+    order, _ = connectivity.draco_order(mesh.unit_vertices, mesh.faces)
+    _, removed, uv = connectivity.decode_side(data, n, f)
+    kept_input = order[np.setdiff1d(np.arange(n), removed)]
+    vertex_uv = np.empty_like(layout.vertex_uv)
+    vertex_uv[np.searchsorted(layout.kept, kept_input)] = uv
+    rounded = codec.Layout(n, mesh.faces, layout.removed, layout.kept, vertex_uv)
+    vertices = replace(prepared, layout=rounded).lossless_reconstruction()
+    return len(data), rms_error(mesh.unit_vertices, vertices)
+
+
+def _draco_mesh(mesh, bits: int) -> tuple[int, float]:
+    """Bytes and d_r (in Draco's order) of DracoPy's whole mesh at ``bits``."""
+    V = mesh.unit_vertices
+    order, draco_faces = connectivity.draco_order(V, mesh.faces)
+    data = connectivity._encode(V, mesh.faces, bits)
+    points, faces = connectivity._decode(data)
+    return len(data), (rms_error(V[order], points) if np.array_equal(faces, draco_faces) else None)
+
+
+def _side_options(prepared, compact) -> dict:
+    V = prepared.mesh.unit_vertices
+    reference = rms_error(V, prepared.lossless_reconstruction())
+    limit = reference * (1 + codec.UV_BITS_TOLERANCE)
+    fitted = {
+        "bits": compact.side.bits,
+        "bytes": len(compact.side.data),
+        "d_r": rms_error(V, compact.lossless_reconstruction()),
+    }
+    for b in codec.UV_BITS:
+        size, d_r = _rounded_side(prepared, b)
+        if d_r <= limit or b == codec.UV_BITS[-1]:
+            rounded = {"bits": b, "bytes": size, "d_r": d_r}
+            break
+    out = {"reference_d_r": reference}
+    for name, option in (("fitted", fitted), ("rounded", rounded)):
+        draco_size, draco_d_r = _draco_mesh(prepared.mesh, option["bits"])
+        option.update(
+            draco_mesh_bytes=draco_size,
+            draco_mesh_d_r=draco_d_r,
+            side_over_draco_same_bits=option["bytes"] / draco_size,
+        )
+        out[name] = option
+    out["fitted_over_rounded_bytes"] = fitted["bytes"] / rounded["bytes"]
+    return out
+
+
 def rows_for(path: Path, bpps, res: int):
     mesh = load_mesh(path)
     t = time.perf_counter()
@@ -61,6 +123,7 @@ def rows_for(path: Path, bpps, res: int):
     base = {"mesh": path.stem, "vertices": mesh.n_vertices, "faces": len(mesh.faces)}
     base["prepare_seconds"] = time.perf_counter() - t
     side = len(compact.side.data)
+    yield {**base, "mode": "side", **_side_options(prepared, compact)}
     draco = {}
     V = mesh.unit_vertices
     order, draco_faces = connectivity.draco_order(V, mesh.faces)

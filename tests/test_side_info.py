@@ -82,7 +82,8 @@ def test_total_budget_counts_every_byte_of_the_file(spot_gi, grid_only):
     encoded = codec.encode_total(compact, total, grid_only, tile_size=None)
     data = bytes(codec.to_container(encoded, grid_only))
     assert abs(len(data) / total - 1) <= 0.05
-    assert encoded.layer_bytes < total - (0 if grid_only else 7000)
+    # The layers get what the side information (spot: about 5 kB) and the header leave.
+    assert encoded.layer_bytes < total - (0 if grid_only else len(compact.side.data))
     header = Container.parse(data).header
     assert header["budget"]["scope"] == "total" and header["budget"]["total_bytes"] == total
 
@@ -138,3 +139,83 @@ def test_encode_defaults_to_a_grid_only_file_of_the_whole_budget(tmp_path):
     proc, _ = _sgi("encode", spot, "-o", tmp_path / "x.sgi", *small)
     assert proc.returncode == 2 and "does not cover" in proc.stderr
     assert not (tmp_path / "x.sgi").exists()
+
+
+def _plane_image(h: int, w: int, tilt: float = 0.0) -> np.ndarray:
+    """``(h, w, 3)``: the image of ``(u, v) -> (u, v, tilt u)`` on the sampler's grid."""
+    u = np.arange(w) / w
+    v = np.arange(h) / (h - 1)
+    uu, vv = np.meshgrid(u, v)
+    return np.stack([uu, vv, tilt * uu], axis=-1)
+
+
+def test_fit_uv_recovers_the_grid_point_nearest_the_sampled_parameter():
+    # A plane: bilinear sampling is exact and isotropic, so the grid point
+    # whose sample is nearest image(uv*) + normal offset is round(uv* q) / q,
+    # whichever start within the trust region the fit is given.
+    rng = np.random.default_rng(0)
+    image = _plane_image(65, 64)
+    bits = 11
+    q = (1 << bits) - 1
+    truth = rng.uniform(0.2, 0.8, size=(500, 2))
+    targets = np.concatenate([truth, rng.normal(0, 0.01, size=(500, 1))], axis=1)
+    start = truth + rng.uniform(-1.5, 1.5, size=(500, 2)) / np.array([64, 64])
+    fitted = connectivity.fit_uv(image, start, targets, bits)
+    assert np.allclose(fitted * q, np.rint(fitted * q), atol=1e-9)
+    assert np.array_equal(np.rint(fitted * q), np.rint(truth * q))
+
+
+def test_fit_uv_never_samples_farther_than_rounding_and_stays_near_the_map(spot_gi):
+    from sgi.codec.geometry_image import sample_bilinear
+
+    mesh, prepared = spot_gi
+    image = prepared.quantized[0].image()
+    uv, targets = prepared.layout.vertex_uv, mesh.unit_vertices[prepared.layout.kept]
+    for bits in (9, 12):
+        q = (1 << bits) - 1
+        fitted = connectivity.fit_uv(image, uv, targets, bits)
+        rounded = np.stack([np.rint(np.mod(uv[:, 0], 1) * q), np.rint(uv[:, 1] * q)], 1) / q
+        err_fit = np.linalg.norm(sample_bilinear(image, fitted) - targets, axis=1)
+        err_round = np.linalg.norm(sample_bilinear(image, rounded) - targets, axis=1)
+        assert np.all(err_fit <= err_round + 1e-15)
+        assert np.sqrt(np.mean(err_fit**2)) < 0.9 * np.sqrt(np.mean(err_round**2))
+        # Within the trust region (plus a grid step), u measured around the cylinder.
+        du = np.abs((fitted[:, 0] - uv[:, 0] + 0.5) % 1.0 - 0.5)
+        dv = np.abs(fitted[:, 1] - uv[:, 1])
+        assert du.max() <= connectivity.FIT_RADIUS_PIXELS / 128 + (connectivity.FIT_WINDOW + 1) / q
+        assert dv.max() <= connectivity.FIT_RADIUS_PIXELS / 127 + (connectivity.FIT_WINDOW + 1) / q
+        assert fitted.min() >= 0.0 and fitted.max() <= 1.0
+
+
+def test_fitted_side_is_smaller_than_rounding_at_no_loss_of_d_r(spot_gi):
+    # Measured truth on spot (GI 128): the old coding rounded the map's
+    # coordinates; the fitted grid points reach the same d_r with fewer bits.
+    mesh, prepared = spot_gi
+    V = mesh.unit_vertices
+    reference = rms_error(V, prepared.lossless_reconstruction())
+    compact = codec.compact_side(prepared)
+    d_r = rms_error(V, compact.lossless_reconstruction())
+    assert d_r <= reference * (1 + codec.UV_BITS_TOLERANCE)
+    layout, n, f = prepared.layout, prepared.layout.n_vertices, len(mesh.faces)
+    order, _ = connectivity.draco_order(V, mesh.faces)
+    for bits in range(compact.side.bits, compact.side.bits + 2):
+        data = connectivity.encode_side(n, mesh.faces, layout.kept, layout.vertex_uv, bits)
+        _, removed, uv = connectivity.decode_side(data, n, f)
+        vertex_uv = np.empty_like(layout.vertex_uv)
+        kept_input = order[np.setdiff1d(np.arange(n), removed)]
+        vertex_uv[np.searchsorted(layout.kept, kept_input)] = uv
+        rounded = codec.Layout(n, mesh.faces, layout.removed, layout.kept, vertex_uv)
+        from dataclasses import replace
+
+        d_rounded = rms_error(V, replace(prepared, layout=rounded).lossless_reconstruction())
+        # Rounding at the chosen bits, and one more, stays above what the fit reached.
+        assert d_rounded > d_r
+        if bits == compact.side.bits:
+            assert abs(len(data) / len(compact.side.data) - 1) < 0.02
+
+
+def test_equal_points_are_made_distinct_for_draco():
+    points = np.array([[0.25, 0.5, 0.0], [0.25, 0.5, 0.0], [0.25, 0.5, 0.0], [0.75, 1.0, 1.0]])
+    out = connectivity._distinct_float32(points)
+    assert len(np.unique(out.astype(np.float32), axis=0)) == 4
+    assert np.allclose(out, points, atol=1e-6) and out.min() >= 0 and out.max() <= 1

@@ -20,9 +20,21 @@ coding of an index attribute on spot).
 
 The cut-disk vertices have no image coordinates; they get the average of
 their neighbours' (a few Jacobi sweeps from their kept neighbours), which
-Draco's predictor codes in a few bits, plus a unique offset below the
-quantization step, so that Draco's merging of points with equal values
-never joins two of them.
+Draco's predictor codes in a few bits.  Points that are equal in float32
+(what Draco reads) are moved apart by a few ulps, so that Draco's merging of
+equal points never joins two of them.
+
+The coordinates are quantized on a fixed grid, ``k / (2**bits - 1)`` (the
+Draco section's origin 0 and range 1), and the encoder chooses each kept
+vertex's grid point by analysis-by-synthesis, :func:`fit_uv`: the point
+near the map's ``(u, v)`` at which the decoder's bilinear sample of the
+image lies nearest the input vertex, rather than the nearest grid point to
+``(u, v)``.  The decoder is unchanged (it reads coordinates and samples);
+the decode is more accurate than with the map's exact coordinates, so fewer
+bits keep the lossless d_r.  Measured on the six shared meshes (GI 256,
+lossless d_r of the map's 32-bit coordinates as reference): rounding needs
+13-14 bits to stay within 1 % of it, the fitted grid points 10-12 bits and
+are 7-30 % below it (``python -m bench.size``).
 """
 
 from __future__ import annotations
@@ -41,6 +53,14 @@ COMPRESSION_LEVEL = 10
 ORDER_BITS = 20
 #: Jacobi sweeps that give the cut-disk vertices their stand-in coordinates.
 _FILL_SWEEPS = 64
+#: How far :func:`fit_uv` may move a vertex from the map's coordinates, in
+#: pixels of the image (so it never jumps to another part of the surface
+#: that passes near the vertex).
+FIT_RADIUS_PIXELS = 2.0
+#: Gauss-Newton steps of the continuous closest-point fit.
+FIT_ITERATIONS = 8
+#: Grid steps searched each way around the rounded continuous fit.
+FIT_WINDOW = 2
 
 
 def _draco():
@@ -49,13 +69,18 @@ def _draco():
     return DracoPy
 
 
-def _encode(points: np.ndarray, faces: np.ndarray, bits: int) -> bytes:
+def _encode(points: np.ndarray, faces: np.ndarray, bits: int, unit_grid: bool = False) -> bytes:
+    """Draco bytes; ``unit_grid``: quantize on ``k / (2**bits - 1)`` (origin 0, range 1)."""
+    grid = {}
+    if unit_grid:
+        grid = {"quantization_origin": np.zeros(3), "quantization_range": 1.0}
     try:
         return _draco().encode(
             np.ascontiguousarray(points, dtype=np.float64),
             np.ascontiguousarray(faces, dtype=np.uint32),
             quantization_bits=int(bits),
             compression_level=COMPRESSION_LEVEL,
+            **grid,
         )
     except Exception as exc:  # DracoPy raises its own exception types
         raise CodecError(f"Draco cannot encode the connectivity: {exc}") from None
@@ -111,9 +136,7 @@ def _adjacency(n: int, faces: np.ndarray) -> sp.csr_matrix:
     return ((a + a.T) > 0).astype(np.float64)
 
 
-def side_points(
-    n: int, faces: np.ndarray, kept: np.ndarray, vertex_uv: np.ndarray, bits: int
-) -> np.ndarray:
+def side_points(n: int, faces: np.ndarray, kept: np.ndarray, vertex_uv: np.ndarray) -> np.ndarray:
     """``(n, 3) float64`` points Draco codes: ``(u, v, 0)`` kept, ``(stand-in, 1)`` cut-disk.
 
     ``kept : (k,) int64`` the cylinder's vertices, ``vertex_uv : (k, 2)`` theirs.
@@ -131,11 +154,115 @@ def side_points(
         uv[removed] = np.mean(vertex_uv, axis=0)
         for _ in range(_FILL_SWEEPS):
             uv[removed] = (adjacency @ uv)[removed] / degree[removed, None]
-        # Distinct inputs, so Draco's merge of equal points never joins two of them.
-        step = 1.0 / ((1 << bits) - 1)
-        offsets = np.arange(1, removed.sum() + 1) / (removed.sum() + 2) * step * 1e-3
-        points[removed, :2] = uv[removed] + offsets[:, None]
-    return points
+        points[removed, :2] = uv[removed]
+    return _distinct_float32(np.clip(points, 0.0, 1.0))
+
+
+def _distinct_float32(points: np.ndarray) -> np.ndarray:
+    """``points`` with rows equal in float32 moved apart by ulps of their first coordinate.
+
+    Draco reads float32 and merges equal points; an ulp is far below any
+    quantization step used here (a grid point stays in its bin).
+    """
+    p = np.asarray(points, dtype=np.float32).copy()
+    for _ in range(64):
+        _, first = np.unique(p, axis=0, return_index=True)
+        duplicate = np.ones(len(p), dtype=bool)
+        duplicate[first] = False
+        if not duplicate.any():
+            return p.astype(np.float64)
+        # Toward the middle, so that the unit grid's range [0, 1] still holds them.
+        toward = np.where(p[duplicate, 0] < 0.5, np.float32(1), np.float32(0))
+        p[duplicate, 0] = np.nextafter(p[duplicate, 0], toward)
+    raise CodecError("cannot make the Draco points distinct")
+
+
+def _sample_with_gradient(image: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bilinear samples ``(k, c)`` of ``image`` at ``uv`` and their ``(k, c, 2)`` d/d(u, v).
+
+    The same interpolation as :func:`sgi.codec.geometry_image.sample_bilinear`
+    (periodic in u, v clipped to [0, 1]).
+    """
+    h, w = image.shape[:2]
+    img = image.reshape(h, w, -1)
+    x = np.mod(uv[:, 0], 1.0) * w
+    y = np.clip(uv[:, 1], 0.0, 1.0) * (h - 1)
+    j0 = np.floor(x).astype(np.int64)
+    i0 = np.minimum(np.floor(y).astype(np.int64), h - 2)
+    fx, fy = (x - j0)[:, None], (y - i0)[:, None]
+    j0 %= w
+    j1 = (j0 + 1) % w
+    a, b, c, d = img[i0, j0], img[i0, j1], img[i0 + 1, j0], img[i0 + 1, j1]
+    value = a * (1 - fx) * (1 - fy) + b * fx * (1 - fy) + c * (1 - fx) * fy + d * fx * fy
+    du = ((b - a) * (1 - fy) + (d - c) * fy) * w
+    dv = ((c - a) * (1 - fx) + (d - b) * fx) * (h - 1)
+    return value, np.stack([du, dv], axis=-1)
+
+
+def fit_uv(image: np.ndarray, vertex_uv: np.ndarray, targets: np.ndarray, bits: int) -> np.ndarray:
+    """Grid coordinates at which the bilinear sample of ``image`` is nearest each target.
+
+    Parameters
+    ----------
+    image : (h, w, 3) float64
+        The image the decoder samples (the composed lossless layers).
+    vertex_uv : (k, 2) float64
+        The map's coordinates of the kept vertices (u periodic, v in [0, 1]).
+    targets : (k, 3) float64
+        The input's vertices, in the image's units.
+    bits : int
+        The grid is ``k / (2**bits - 1)`` per coordinate.
+
+    Returns
+    -------
+    (k, 2) float64 on the grid, u in [0, 1], v in [0, 1].  Each is within
+    :data:`FIT_RADIUS_PIXELS` (plus a grid step) of ``vertex_uv`` and
+    samples no farther from its target than the grid point nearest
+    ``vertex_uv`` does (that point is among the candidates): a few
+    Gauss-Newton steps to the closest point of the bilinear surface, then
+    the best of the grid points around it.
+    """
+    h, w = image.shape[:2]
+    scale = np.array([w, h - 1], dtype=np.float64)
+    radius = FIT_RADIUS_PIXELS / scale
+    uv0 = np.asarray(vertex_uv, dtype=np.float64)
+    targets = np.asarray(targets, dtype=np.float64)
+
+    def error(uv):
+        from sgi.codec.geometry_image import sample_bilinear
+
+        return np.sum((sample_bilinear(image, uv) - targets) ** 2, axis=1)
+
+    uv, best = uv0.copy(), error(uv0)
+    for _ in range(FIT_ITERATIONS):
+        value, jac = _sample_with_gradient(image, uv)
+        residual = value - targets
+        jtj = np.einsum("kci,kcj->kij", jac, jac)
+        jtr = np.einsum("kci,kc->ki", jac, residual)
+        jtj += np.eye(2) * (1e-12 + 1e-9 * np.trace(jtj, axis1=1, axis2=2))[:, None, None]
+        step = -np.linalg.solve(jtj, jtr[..., None])[..., 0]
+        # At most half a pixel a step: the bilinear surface is piecewise.
+        step *= np.minimum(1.0, 0.5 / np.maximum(np.abs(step * scale).max(axis=1), 1e-300))[:, None]
+        trial = np.clip(uv + step, uv0 - radius, uv0 + radius)
+        trial[:, 1] = np.clip(trial[:, 1], 0.0, 1.0)
+        trial_error = error(trial)
+        better = trial_error < best
+        uv[better], best[better] = trial[better], trial_error[better]
+
+    q = (1 << int(bits)) - 1
+    centre = np.rint(np.stack([np.mod(uv[:, 0], 1.0), uv[:, 1]], axis=1) * q).astype(np.int64)
+    rounded = np.rint(np.stack([np.mod(uv0[:, 0], 1.0), uv0[:, 1]], axis=1) * q).astype(np.int64)
+    chosen, best = rounded, error(rounded / q)
+    offsets = range(-FIT_WINDOW, FIT_WINDOW + 1)
+    for du in offsets:
+        for dv in offsets:
+            grid = centre + np.array([du, dv])
+            grid[:, 0] %= q  # k / q with k = q is u = 1 = 0: the neighbours wrap
+            grid[:, 1] = np.clip(grid[:, 1], 0, q)
+            candidate_error = error(grid / q)
+            better = candidate_error < best
+            chosen[better], best[better] = grid[better], candidate_error[better]
+    return chosen / q
 
 
 def encode_side(
@@ -144,7 +271,7 @@ def encode_side(
     """The Draco section: connectivity, image coordinates at ``bits``, the cut-disk flags."""
     if not 2 <= bits <= 30:
         raise CodecError(f"image-coordinate bits must be 2..30, not {bits}")
-    return _encode(side_points(n, faces, kept, vertex_uv, bits), faces, bits)
+    return _encode(side_points(n, faces, kept, vertex_uv), faces, bits, unit_grid=True)
 
 
 def decode_side(data: bytes, n: int, f: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

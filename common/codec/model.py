@@ -123,10 +123,12 @@ COMPOSE_CHUNK_PIXELS = 1 << 16
 SIDE_CODINGS = ("raw", "draco")
 #: Image-coordinate bits the "draco" coding tries (:func:`compact_side`): the
 #: fewest whose lossless reconstruction's d_r is within UV_BITS_TOLERANCE of the
-#: 32-bit one.  Measured on spot (GI 256, lossless d_r 6.742e-4 with 32-bit uv):
-#: 12 bits 7.03e-4 (6,222 B), 13 bits 6.80e-4 (7,280 B), 14 bits 6.761e-4
-#: (8,430 B), 16 bits 6.744e-4 (12,098 B).
-UV_BITS = tuple(range(10, 21))
+#: map's 32-bit coordinates'.  Measured on spot (GI 256, lossless d_r 6.742e-4
+#: with 32-bit uv), grid points fitted (:func:`sgi.codec.connectivity.fit_uv`):
+#: 10 bits 8.52e-4 (4,329 B), 11 bits 6.26e-4 (5,212 B), 12 bits 5.53e-4
+#: (6,171 B), 16 bits 5.27e-4 (11,815 B); rounded, as before: 13 bits 6.80e-4
+#: (7,280 B).  Scorpion's fitted coordinates pass at 9 bits.
+UV_BITS = tuple(range(8, 21))
 UV_BITS_TOLERANCE = 0.01
 #: The header's "param" keys a compact file keeps (the decoder's counts).
 COMPACT_PARAM_KEYS = ("cylinder_vertices", "removed_vertices")
@@ -306,12 +308,13 @@ def compact_side(prepared: PreparedModel, bits: int | None = None) -> PreparedMo
     V = mesh.unit_vertices
     order, draco_faces = connectivity.draco_order(V, mesh.faces)
     reference = rms_error(V, prepared.lossless_reconstruction())
+    # The grid points the decoder samples nearest the input (connectivity.fit_uv).
+    image = compose([q.image() for q in prepared.quantized])
     tries = [bits] if bits is not None else list(UV_BITS)
     best = None
     for b in tries:
-        data = connectivity.encode_side(
-            layout.n_vertices, mesh.faces, layout.kept, layout.vertex_uv, b
-        )
+        fitted = connectivity.fit_uv(image, layout.vertex_uv, V[layout.kept], b)
+        data = connectivity.encode_side(layout.n_vertices, mesh.faces, layout.kept, fitted, b)
         faces, removed, uv = connectivity.decode_side(data, layout.n_vertices, len(mesh.faces))
         if not np.array_equal(faces, draco_faces):
             raise CodecError("Draco traversed the image coordinates differently from the mesh")
