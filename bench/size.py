@@ -1,6 +1,6 @@
 """Every byte of a file (issue 14): total bytes against layer bytes, beside Draco.
 
-``python -m bench.size [--meshes DIR|MESH ...] [--bpp 0.1 0.2 0.4 1] [--res 256]``
+``python -m bench.size [--meshes DIR|MESH ...] [--bpp 0.1 0.2 0.4 1] [--res 256] [--modes ...]``
 
 For every mesh in DIR (default the shared meshes) one JSON line per row on
 stdout:
@@ -114,7 +114,10 @@ def _side_options(prepared, compact) -> dict:
     return out
 
 
-def rows_for(path: Path, bpps, res: int):
+MODES = ("side", "draco_mesh", "grid", "draco", "raw")
+
+
+def rows_for(path: Path, bpps, res: int, modes=MODES):
     mesh = load_mesh(path)
     t = time.perf_counter()
     param = parameterize(mesh.unit_vertices, mesh.faces)
@@ -123,11 +126,12 @@ def rows_for(path: Path, bpps, res: int):
     base = {"mesh": path.stem, "vertices": mesh.n_vertices, "faces": len(mesh.faces)}
     base["prepare_seconds"] = time.perf_counter() - t
     side = len(compact.side.data)
-    yield {**base, "mode": "side", **_side_options(prepared, compact)}
+    if "side" in modes:
+        yield {**base, "mode": "side", **_side_options(prepared, compact)}
     draco = {}
     V = mesh.unit_vertices
     order, draco_faces = connectivity.draco_order(V, mesh.faces)
-    for bits in DRACO_BITS:
+    for bits in DRACO_BITS if "draco_mesh" in modes else ():
         data = connectivity._draco().encode(
             V, mesh.faces.astype(np.uint32), quantization_bits=bits, compression_level=10
         )
@@ -145,26 +149,29 @@ def rows_for(path: Path, bpps, res: int):
             "our_side_bytes": side,
             "side_over_draco": side / len(data),
         }
-    for bpp in bpps:
+    for bpp in bpps if {"grid", "draco", "raw"} & set(modes) else ():
         target = codec.budget_bytes(prepared, bpp=bpp)
         row = {**base, "bpp": bpp, "target_bytes": target}
-        try:
-            enc = codec.encode_total(prepared, target, True, True, tile_size=None)
-            data = bytes(codec.to_container(enc, grid_only=True, compact=True))
-            decoded = codec.decode_container(Container.parse(data))
-            yield {
-                **row,
-                "mode": "grid",
-                "scope": "total",
-                "total_bytes": len(data),
-                "layer_bytes": decoded.layer_bytes,
-                "total_over_layers": len(data) / decoded.layer_bytes,
-                "bits_per_vertex": 8 * len(data) / mesh.n_vertices,
-                "p2s_rms": _p2s(mesh, *grid_mesh(decoded.image)),
-            }
-        except Exception as exc:  # a budget too small is a row, not a crash
-            yield {**row, "mode": "grid", "error": str(exc)}
+        if "grid" in modes:
+            try:
+                enc = codec.encode_total(prepared, target, True, True, tile_size=None)
+                data = bytes(codec.to_container(enc, grid_only=True, compact=True))
+                decoded = codec.decode_container(Container.parse(data))
+                yield {
+                    **row,
+                    "mode": "grid",
+                    "scope": "total",
+                    "total_bytes": len(data),
+                    "layer_bytes": decoded.layer_bytes,
+                    "total_over_layers": len(data) / decoded.layer_bytes,
+                    "bits_per_vertex": 8 * len(data) / mesh.n_vertices,
+                    "p2s_rms": _p2s(mesh, *grid_mesh(decoded.image)),
+                }
+            except Exception as exc:  # a budget too small is a row, not a crash
+                yield {**row, "mode": "grid", "error": str(exc)}
         for mode, prep, compact_file in (("draco", compact, True), ("raw", prepared, False)):
+            if mode not in modes:
+                continue
             try:
                 enc = codec.encode_model(prep, target, None)
                 data = bytes(codec.to_container(enc, compact=compact_file))
@@ -189,6 +196,7 @@ def main(argv=None) -> int:
     parser.add_argument("--meshes", type=Path, nargs="+", default=[SHARED], help="files or dirs")
     parser.add_argument("--bpp", type=float, nargs="+", default=[0.1, 0.2, 0.4, 1.0])
     parser.add_argument("--res", type=int, default=256)
+    parser.add_argument("--modes", nargs="+", choices=MODES, default=list(MODES), help="rows")
     args = parser.parse_args(argv)
     paths = [p for m in args.meshes for p in (sorted(m.glob("*.ply")) if m.is_dir() else [m])]
     paths.sort(key=lambda p: p.stat().st_size)  # the small meshes' rows first
@@ -196,7 +204,7 @@ def main(argv=None) -> int:
         print(f"bench.size: error: no .ply meshes in {args.meshes}", file=sys.stderr)
         return 2
     for path in paths:
-        for row in rows_for(path, args.bpp, args.res):
+        for row in rows_for(path, args.bpp, args.res, args.modes):
             print(json.dumps(row), flush=True)
     return 0
 

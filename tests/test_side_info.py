@@ -212,6 +212,9 @@ def test_fitted_side_is_smaller_than_rounding_at_no_loss_of_d_r(spot_gi):
         assert d_rounded > d_r
         if bits == compact.side.bits:
             assert abs(len(data) / len(compact.side.data) - 1) < 0.02
+    # Issue 14's target, against Draco's whole mesh at the same bits (spot: 0.85).
+    draco_mesh = connectivity._encode(V, mesh.faces, compact.side.bits)
+    assert len(compact.side.data) <= 1.0 * len(draco_mesh)
 
 
 def test_equal_points_are_made_distinct_for_draco():
