@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import csv
 import json
@@ -65,7 +66,8 @@ def test_sweep_bad_arguments_exit_2_with_no_output(tmp_path):
     for bad in (
         ["--loss", "1.5"],
         ["--runs", "0"],
-        ["--model", "no-such-mesh"],
+        ["no-such-mesh"],
+        ["--model", "spot"],  # gone: the mesh is the positional, as in every command
         ["--burst", "0.5"],
         ["--assume-loss", "0.9"],
         ["--assume-loss", "every"],
@@ -369,3 +371,71 @@ def test_grid_only_sweep_protects_each_loss_rate_and_measures_at_the_input_verti
     src, _ = sweep._source(out / "models" / "spot-sgi.sgi", mesh, grid)
     d_h = src.decode(frozenset(range(src.manifest.n_units)))[0]
     assert curvature_db(d_h) == pytest.approx(offline["curvature_db"], abs=1e-4)
+
+
+def test_sweep_takes_the_mesh_as_its_first_argument_and_says_so_for_model(tmp_path):
+    from sgi.tools.studies import sweep
+
+    parser = argparse.ArgumentParser()
+    sweep.register(parser.add_subparsers())
+    args = parser.parse_args(["sweep", "hand-8k", "--out", str(tmp_path)])
+    assert args.mesh == "hand-8k" and args.old_model is None
+    assert parser.parse_args(["sweep", "--out", str(tmp_path)]).mesh == str(DEFAULT_MESH)
+    proc = _sgi("sweep", "--model", "hand-8k", "--out", str(tmp_path / "x"), timeout=120)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "sgi sweep hand-8k --out DIR" in lines[0], proc.stderr
+    assert not (tmp_path / "x").exists()
+
+
+def test_the_sweep_figure_has_one_colour_per_series_error_bars_and_run_counts():
+    from sgi.tools.studies import sweep
+
+    rows = []
+    for protection, base in (("uep", 30.0), ("eep", 29.0)):
+        for loss in (0.02, 0.2):
+            for k, spread in enumerate((-0.5, 0.5, 0.0)):
+                rows.append(
+                    {
+                        "codec": "sgi",
+                        "protection": protection,
+                        "loss": loss,
+                        "run": k,
+                        "quality_db": base - 10 * loss + spread,
+                        "normal_db": base + 3 - 10 * loss + spread,
+                        "layers_used": 3,
+                        "packets_received": 90,
+                        "time_to_first_preview": 1.0 + k,
+                        "time_to_final_quality": 2.0 + k,
+                        "error": "",
+                    }
+                )
+    fig = sweep._figure(rows, [], "spot")
+    try:
+        normal, dh, times = fig.axes
+        for ax in (normal, dh):
+            bars = ax.containers
+            assert len(bars) == 2  # one error-bar series per (codec, protection)
+            for bar in bars:
+                line, _, (segments,) = bar.lines
+                heights = [abs(seg[1][1] - seg[0][1]) / 2 for seg in segments.get_segments()]
+                # Three runs of spread -0.5, 0.5, 0: s.e. = std / sqrt(3) = 0.5 / sqrt(3).
+                assert heights == pytest.approx([0.5 / 3**0.5] * 2)
+        labels = [t.get_text() for t in normal.get_legend().get_texts()]
+        assert labels == ["SGI EEP (3 runs)", "SGI UEP (3 runs)"]
+        # The same colour for a series in every panel, a different one per series.
+        colours = {}
+        for ax in (normal, dh, times):
+            for line in ax.get_lines():
+                label = line.get_label()
+                if label.startswith("_"):
+                    continue
+                series = label.split(" (")[0]
+                colours.setdefault(series, set()).add(line.get_color())
+        assert set(colours) == {"SGI EEP", "SGI UEP"}
+        assert all(len(c) == 1 for c in colours.values())
+        assert colours["SGI EEP"] != colours["SGI UEP"]
+    finally:
+        import matplotlib.pyplot as plt
+
+        plt.close(fig)

@@ -34,6 +34,7 @@ per receiver (its loss rate), and the bytes per run are the one stream's.
 
 from __future__ import annotations
 
+import argparse
 import csv
 import io
 import json
@@ -99,10 +100,13 @@ def register(sub) -> None:
         ),
     )
     p.add_argument(
-        "--model",
+        "mesh",
+        nargs="?",
         default=str(DEFAULT_MESH),
         help="mesh file, or the stem of one in data/ or ../shared/meshes (default: Spot)",
     )
+    # The mesh was --model once; it is the positional now, as in every other command.
+    p.add_argument("--model", dest="old_model", help=argparse.SUPPRESS)
     p.add_argument("--out", required=True, metavar="DIR", help="directory for results and logs")
     p.add_argument(
         "--loss",
@@ -213,12 +217,15 @@ def resolve_model(text: str) -> Path:
         for candidate in sorted(folder.glob(f"{text}.*")) if folder.is_dir() else []:
             return candidate
     bundled = DEFAULT_MESH.parent
-    raise SGIError(
-        f"--model {text!r}: no such file, nor a mesh of that name in {bundled} or {shared}"
-    )
+    raise SGIError(f"mesh {text!r}: no such file, nor a mesh of that name in {bundled} or {shared}")
 
 
 def _check(args) -> None:
+    if args.old_model is not None:
+        raise SGIError(
+            f"--model is gone: the mesh is the first argument "
+            f"(sgi sweep {args.old_model} --out DIR)"
+        )
     args.fanout = args.receivers is not None
     if args.fanout:
         if args.loss is not None:
@@ -409,7 +416,7 @@ def _final_quality(original, client_dir: Path, summary: dict, grid=None, res=())
 
 def run(args):
     _check(args)
-    mesh_path = resolve_model(args.model)
+    mesh_path = resolve_model(args.mesh)
     original = load_mesh(mesh_path)
     stem = mesh_path.stem
     rows: list[dict] = []
@@ -914,47 +921,73 @@ def _table(rows, proxy_stats) -> str:
 
 
 def _plot(path: Path, rows, proxy_stats, mesh_name: str) -> None:
+    """Write ``sweep.png`` (:func:`_figure`)."""
+    import matplotlib.pyplot as plt
+
+    fig = _figure(rows, proxy_stats, mesh_name)
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=110)
+    plt.close(fig)
+    path.write_bytes(buffer.getvalue())
+
+
+def _figure(rows, proxy_stats, mesh_name: str):
+    """The sweep's figure: per (codec, protection) series, the quality in both measures
+    (mean ± standard error over the runs) and the median times against measured loss.
+
+    Each series has one colour in every panel, and its legend entry says how
+    many runs each of its points is over.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
     series: dict[tuple, list] = {}
     for s in _summary(rows, proxy_stats):
         series.setdefault((s["codec"], s["protection"]), []).append(s)
-    for (codec, protection), points in sorted(series.items()):
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for index, ((codec, protection), points) in enumerate(sorted(series.items())):
+        colour = colours[index % len(colours)]
         # Against the loss the proxy measured (the nominal rate where it said nothing).
         loss = [
             100 * (p["loss"] if p["measured_loss"] is None else p["measured_loss"]) for p in points
         ]
-        label = f"{codec.upper()} {protection.upper()}"
-        ax1.errorbar(
-            loss,
-            [p["quality_db"] for p in points],
-            yerr=[p["quality_db_sem"] for p in points],
-            marker="o",
-            capsize=3,
-            label=label,
-        )
+        runs = sorted({p["runs"] for p in points})
+        count = f"{runs[0]}" if len(runs) == 1 else f"{runs[0]}-{runs[-1]}"
+        label = f"{codec.upper()} {protection.upper()} ({count} runs)"
+        for ax, key in zip(axes[:2], ("normal_db", "quality_db"), strict=True):
+            ax.errorbar(
+                loss,
+                [p[key] for p in points],
+                yerr=[p[f"{key}_sem"] for p in points],
+                color=colour,
+                marker="o",
+                capsize=3,
+                label=label,
+            )
         for key, style in (("first_preview", "-o"), ("final_quality", "--s")):
-            ax2.plot(
+            axes[2].plot(
                 loss,
                 [p[f"time_to_{key}_median"] or np.nan for p in points],
                 style,
+                color=colour,
                 label=f"{label}, {key.replace('_', ' ')}",
             )
-    ax1.set(
+    axes[0].set(
+        xlabel="measured loss rate (%)",
+        ylabel="20 log10(pi / RMS normal angle) (dB)",
+        title=f"{mesh_name}: quality, normal angle (mean ± s.e.)",
+    )
+    axes[1].set(
         xlabel="measured loss rate (%)",
         ylabel="10 log10(1/d_H) (dB)",
-        title=f"{mesh_name}: quality",
+        title=f"{mesh_name}: quality, d_H (mean ± s.e.)",
     )
-    ax2.set(xlabel="loss rate (%)", ylabel="seconds from the request", title="medians")
-    for ax in (ax1, ax2):
+    axes[2].set(xlabel="measured loss rate (%)", ylabel="seconds from the request", title="medians")
+    for ax in axes:
         ax.grid(alpha=0.3)
-        ax.legend()
+        ax.legend(fontsize="small")
     fig.tight_layout()
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=110)
-    plt.close(fig)
-    path.write_bytes(buffer.getvalue())
+    return fig
