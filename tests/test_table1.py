@@ -253,3 +253,26 @@ def test_uep_candidates_hold_eep_whenever_it_meets_the_cap():
     assert eep in got and alone in got
     best = min(got, key=lambda a: src.expected_cost(a.decodable))
     assert src.expected_cost(best.decodable) <= src.expected_cost(eep.decodable)
+
+
+def test_the_priority_encoding_bound_by_hand():
+    from sgi.tools.studies.table1 import loss_bound, pet_bound
+
+    # N = 2 packets, P(0, 1, 2 lost) = 0.5, 0.3, 0.2: P(K >= 1) = 0.8, P(K >= 2) = 0.5.
+    points, pmf = [(0, 0), (1, 6), (3, 10)], [0.5, 0.3, 0.2]
+    # One column: 1 byte at w = 1 (6 x 0.8 = 4.8) beats 2 bytes at w = 2 (h(2) = 8, x 0.5).
+    assert pet_bound(points, pmf, 1) == pytest.approx(4.8)
+    # Two columns: w = (1, 2) gives 6 x 0.8 + (h(3) - h(1)) x 0.5 = 6.8, above (1, 1)
+    # (h(2) x 0.8 = 6.4) and (2, 2) (h(4) = 10, x 0.5).
+    assert pet_bound(points, pmf, 2) == pytest.approx(6.8)
+    # The cap: P(0, 1, 2 lost) = 0.6, 0.35, 0.05, the smallest decode 2 bytes, hull
+    # (0, 0)-(3, 10).  Free: w = (1, 2), 10/3 x 0.95 + 20/3 x 0.6 = 7.1667.  Within a
+    # 5 % base loss only w = 1 is safe for the columns below 2 bytes: (1, 1), 20/3 x 0.95.
+    points, pmf = [(0, 0), (2, 6), (3, 10)], [0.6, 0.35, 0.05]
+    assert pet_bound(points, pmf, 2) == pytest.approx(10 / 3 * 0.95 + 20 / 3 * 0.6)
+    assert pet_bound(points, pmf, 2, max_base_loss=0.05) == pytest.approx(20 / 3 * 0.95)
+    # And it never exceeds the block bound (the receiver of K packets gets K M bytes).
+    pmf = GilbertElliott.from_loss_and_burst(0.2, 2.0).loss_pmf(20)
+    points = [(0, 5.0), (300, 15.0), (600, 18.0), (900, 19.0)]
+    block = loss_bound(points, 20 * 48, 0.2, loss_pmf=pmf, packet_size=48)["block_db"]
+    assert pet_bound(points, pmf, 48) <= block + 1e-9

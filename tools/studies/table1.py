@@ -787,6 +787,57 @@ def loss_bound(
     return out
 
 
+def pet_bound(points, loss_pmf, packet_size: int, max_base_loss: float | None = None) -> float:
+    """The best mean quality of unequal protection of an ideal embedded source in one block.
+
+    Priority encoding in one block of ``N`` packets of ``M = packet_size``
+    bytes: column ``c`` (one byte of every packet) carries ``w_c`` source
+    bytes that decode once ``K >= w_c`` packets arrive, whatever ``K`` turns
+    out to be.  With the columns in order of ``w_c`` (non-decreasing: more
+    protected first), ``K`` packets decode the first ``D(K) = sum_{w_c <= K}
+    w_c`` bytes of an embedded source whose quality at ``b`` bytes is the
+    rate-distortion hull (:func:`rd_upper_hull`), and the mean quality is
+    ``h(0) + sum_c (h(B_c) - h(B_{c-1})) P(K >= w_c)`` for ``B_c`` the bytes
+    of columns ``1..c``.  Maximized exactly by dynamic programming over
+    columns with state ``(w_c, B_c)``; at most ``M`` columns.  No scheme that
+    decodes its first ``b_k`` bytes from any ``k`` packets does better (such a
+    scheme obeys the priority-encoding bound, ``sum_k (b_k - b_{k-1}) N / k
+    <= N M``, which these columns meet with equality).  ``max_base_loss``:
+    the bytes of the smallest real decode (the fewest bytes of any point but
+    nothing) go in columns lost with probability at most this, when any level is
+    (the unequal allocation's cap).  ``loss_pmf``: ``(N + 1,)`` law of lost
+    packets.  dB in the points' measure.
+    """
+    hull = rd_upper_hull(points)
+    pts = np.asarray(points, dtype=np.float64)
+    pmf = np.asarray(loss_pmf, dtype=np.float64)
+    n = pmf.size - 1
+    levels = np.arange(1, n + 1)
+    p_decode = np.cumsum(pmf)[n - levels]  # P(K >= w)
+    top = packet_size * n
+    h = np.interp(np.arange(top + 1), *hull.T)
+    safe = np.ones(n, dtype=bool)
+    positive = pts[pts[:, 0] > 0, 0]
+    base = positive.min() if positive.size else 0.0
+    if max_base_loss is not None and np.any(1.0 - p_decode <= max_base_loss + 1e-12):
+        safe = 1.0 - p_decode <= max_base_loss + 1e-12
+    below_base = np.arange(top + 1) < base
+    # run[w - 1, B]: the best value with the last column at level <= w and B bytes.
+    run = np.full((n, top + 1), -np.inf)
+    run[:, 0] = h[0]
+    best = h[0]
+    for _ in range(packet_size):
+        value = np.full((n, top + 1), -np.inf)
+        for i, w in enumerate(levels):
+            v = run[i, : top + 1 - w] + (h[w:] - h[:-w]) * p_decode[i]
+            if not safe[i]:
+                v = np.where(below_base[: top + 1 - w], -np.inf, v)
+            value[i, w:] = v
+        best = max(best, float(value.max()))
+        run = np.maximum.accumulate(value, axis=0)
+    return best
+
+
 #: The paper's drop target: UEP-SGI loses less than this from the first loss rate to the last.
 DROP_TARGET_DB = 0.2
 
@@ -818,6 +869,7 @@ def drop_bounds(rows, levels: dict, budgets, losses, burst: float, pixels: int, 
                 law = {x: GilbertElliott.from_loss_and_burst(x, burst).loss_pmf(n) for x in losses}
                 at_lo, at_hi = (loss_bound(points, budget, x, law[x], m) for x in (lo, hi))
                 bound_drop = a["mean_db"] - at_hi["capacity_db"]
+                pet = {x: pet_bound(points, law[x], m, uep.DEFAULT_MAX_BASE_LOSS) for x in (lo, hi)}
                 out.append(
                     {
                         "codec": name,
@@ -837,6 +889,12 @@ def drop_bounds(rows, levels: dict, budgets, losses, burst: float, pixels: int, 
                         "bound_drop_db": bound_drop,
                         "target_feasible": bound_drop < DROP_TARGET_DB,
                         "allocator_gap_db": at_hi["block_db"] - b["mean_db"],
+                        # Unequal protection of an ideal embedded source, the cap kept.
+                        "pet_bound_first_db": pet[lo],
+                        "pet_bound_last_db": pet[hi],
+                        "pet_bound_drop_db": a["mean_db"] - pet[hi],
+                        "target_feasible_pet": a["mean_db"] - pet[hi] < DROP_TARGET_DB,
+                        "pet_gap_db": pet[hi] - b["mean_db"],
                     }
                 )
     return out
