@@ -535,25 +535,27 @@ def run(args):
                         rows.append(row)
                 progress(bi * len(losses) + li + 1, cells, f"{bpp:g} bpp, {loss:.0%} loss")
         progress.done(f"{len(rows)} cells")
+        # Per codec and source rate: 10 log10(1/D_i) of the decodes of groups 1..i, i = 0..l.
+        group_levels = {
+            name: {
+                f"{r:g}": {
+                    "bytes": list(s.sizes),
+                    "db": [curvature_db(d) for d in s.levels],
+                    "normal_db": [normal_db(a) for a in s.levels_normal],
+                }
+                for r, s in sources[name]
+            }
+            for name in sources
+        }
+        bounds = drop_bounds(
+            rows, group_levels, budgets, losses, args.burst, pixels, args.packet_size
+        )
         _write_csv(scratch / "table1.csv", rows)
-        table = _markdown(rows, budgets, losses, args)
+        table = _markdown(rows, budgets, losses, args) + _bounds_markdown(bounds)
         (scratch / "table1.md").write_text(table)
-        _plot(scratch / "table1.png", rows, budgets, losses, str(args.mesh), args.measure)
+        _plot(scratch / "table1.png", rows, budgets, losses, str(args.mesh), args.measure, bounds)
     findings = _findings(rows, budgets, losses)
     by_measure = {m: _findings(in_measure(rows, m), budgets, losses) for m in MEASURES}
-    # Per codec and source rate: 10 log10(1/D_i) of the decodes of groups 1..i, i = 0..l.
-    group_levels = {
-        name: {
-            f"{r:g}": {
-                "bytes": list(s.sizes),
-                "db": [curvature_db(d) for d in s.levels],
-                "normal_db": [normal_db(a) for a in s.levels_normal],
-            }
-            for r, s in sources[name]
-        }
-        for name in sources
-    }
-    bounds = drop_bounds(rows, group_levels, budgets, losses, args.burst, pixels, args.packet_size)
     print(table, file=sys.stderr)
     return {
         "mesh": args.mesh,
@@ -963,13 +965,47 @@ def _markdown(rows, budgets, losses, args) -> str:
     return "\n".join(out)
 
 
+def _bounds_markdown(bounds) -> str:
+    """The drop target's bounds (:func:`drop_bounds`) as a table: measure, codec, budget."""
+    if not bounds:
+        return ""
+    lo, hi = bounds[0]["loss_first"], bounds[0]["loss_last"]
+    out = [
+        f"Drop {lo:.0%} -> {hi:.0%} under UEP against what protection could give at {hi:.0%} "
+        f"(target < {DROP_TARGET_DB} dB): capacity = the rate-distortion hull at (1 - loss) x "
+        "budget, no loss of what is sent; ideal UEP = the best unequal protection of an ideal "
+        "embedded source in the same block, base cap kept. Bound drop = measured at "
+        f"{lo:.0%} - bound at {hi:.0%}.",
+        "",
+        f"| measure | codec | bpp | measured {lo:.0%} | measured {hi:.0%} | drop | capacity "
+        f"{hi:.0%} | bound drop | ideal UEP {lo:.0%} | ideal UEP {hi:.0%} | bound drop |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for b in bounds:
+        out.append(
+            f"| {b['measure']} | {b['codec']} | {b['bpp']:.2f} | {b['measured_first_db']:.2f} | "
+            f"{b['measured_last_db']:.2f} | {b['measured_drop_db']:.2f} | "
+            f"{b['capacity_bound_last_db']:.2f} | {b['bound_drop_db']:.2f} | "
+            f"{b['pet_bound_first_db']:.2f} | {b['pet_bound_last_db']:.2f} | "
+            f"{b['pet_bound_drop_db']:.2f} |"
+        )
+    return "\n".join(out) + "\n"
+
+
 MEASURE_LABELS = {
     "normal": "20 log10(pi / normal angle)",
     "d_H": "10 log10(1/d_H)",
 }
 
 
-def _plot(path, rows, budgets, losses, mesh_name, measure: str = DEFAULT_MEASURE) -> None:
+def _plot(
+    path, rows, budgets, losses, mesh_name, measure: str = DEFAULT_MEASURE, bounds=()
+) -> None:
+    """Mean quality against loss, one panel per budget, standard-error bars.
+
+    ``bounds`` (:func:`drop_bounds`): the SGI's best unequal protection of an
+    ideal embedded source at the first and last loss rate, dotted.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -996,6 +1032,15 @@ def _plot(path, rows, budgets, losses, mesh_name, measure: str = DEFAULT_MEASURE
             ax.errorbar(
                 xs, ys, yerr=se, fmt=style, capsize=2, label=f"{name} {scheme} ({runs} runs)"
             )
+        for b in bounds:
+            if b["codec"] == "SGI" and b["bpp"] == bpp and b["measure"] == measure:
+                ax.plot(
+                    [100 * b["loss_first"], 100 * b["loss_last"]],
+                    [b["pet_bound_first_db"], b["pet_bound_last_db"]],
+                    ":",
+                    color="0.4",
+                    label="SGI bound: ideal UEP, same block",
+                )
         ax.set(title=f"{bpp:.2f} bpp", xlabel="packet loss (%)")
         ax.grid(alpha=0.3)
     axes[0].set_ylabel(f"mean {MEASURE_LABELS[measure]} (dB)")
