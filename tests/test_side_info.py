@@ -152,17 +152,23 @@ def _plane_image(h: int, w: int, tilt: float = 0.0) -> np.ndarray:
 def test_fit_uv_recovers_the_grid_point_nearest_the_sampled_parameter():
     # A plane: bilinear sampling is exact and isotropic, so the grid point
     # whose sample is nearest image(uv*) + normal offset is round(uv* q) / q,
-    # whichever start within the trust region the fit is given.
+    # from any start within the trust region (1.5 of its 2 pixels here;
+    # vertices 25 pixels apart, so a quarter edge does not bind).
     rng = np.random.default_rng(0)
-    image = _plane_image(65, 64)
+    image = _plane_image(129, 128)
     bits = 11
     q = (1 << bits) - 1
-    truth = rng.uniform(0.2, 0.8, size=(500, 2))
-    targets = np.concatenate([truth, rng.normal(0, 0.01, size=(500, 1))], axis=1)
-    start = truth + rng.uniform(-1.5, 1.5, size=(500, 2)) / np.array([64, 64])
-    fitted = connectivity.fit_uv(image, start, targets, bits)
-    assert np.allclose(fitted * q, np.rint(fitted * q), atol=1e-9)
-    assert np.array_equal(np.rint(fitted * q), np.rint(truth * q))
+    ij = np.stack(np.meshgrid(np.arange(4), np.arange(4), indexing="ij"), -1).reshape(-1, 2)
+    cells = [(4 * i + j, 4 * i + j + 1, 4 * i + j + 5) for i in range(3) for j in range(3)]
+    cells += [(a, c, c - 1) for a, _, c in cells]
+    faces = np.array(cells)
+    for _ in range(10):
+        truth = 0.2 + ij * 0.2 + rng.uniform(-1, 1, size=(16, 2)) / 128
+        targets = np.concatenate([truth, rng.normal(0, 0.01, size=(16, 1))], axis=1)
+        start = truth + rng.uniform(-1.5, 1.5, size=(16, 2)) / 128
+        fitted = connectivity.fit_uv(image, start, targets, bits, faces, np.arange(16))
+        assert np.allclose(fitted * q, np.rint(fitted * q), atol=1e-9)
+        assert np.array_equal(np.rint(fitted * q), np.rint(truth * q))
 
 
 def test_fit_uv_never_samples_farther_than_rounding_and_stays_near_the_map(spot_gi):
@@ -173,18 +179,29 @@ def test_fit_uv_never_samples_farther_than_rounding_and_stays_near_the_map(spot_
     uv, targets = prepared.layout.vertex_uv, mesh.unit_vertices[prepared.layout.kept]
     for bits in (9, 12):
         q = (1 << bits) - 1
-        fitted = connectivity.fit_uv(image, uv, targets, bits)
+        layout = prepared.layout
+        fitted = connectivity.fit_uv(image, uv, targets, bits, mesh.faces, layout.kept)
         rounded = np.stack([np.rint(np.mod(uv[:, 0], 1) * q), np.rint(uv[:, 1] * q)], 1) / q
         err_fit = np.linalg.norm(sample_bilinear(image, fitted) - targets, axis=1)
         err_round = np.linalg.norm(sample_bilinear(image, rounded) - targets, axis=1)
         assert np.all(err_fit <= err_round + 1e-15)
-        assert np.sqrt(np.mean(err_fit**2)) < 0.9 * np.sqrt(np.mean(err_round**2))
+        # Measured on spot at GI 128: 0.92 of rounding at 9 bits.
+        assert np.sqrt(np.mean(err_fit**2)) < 0.95 * np.sqrt(np.mean(err_round**2))
         # Within the trust region (plus a grid step), u measured around the cylinder.
         du = np.abs((fitted[:, 0] - uv[:, 0] + 0.5) % 1.0 - 0.5)
         dv = np.abs(fitted[:, 1] - uv[:, 1])
         assert du.max() <= connectivity.FIT_RADIUS_PIXELS / 128 + (connectivity.FIT_WINDOW + 1) / q
         assert dv.max() <= connectivity.FIT_RADIUS_PIXELS / 127 + (connectivity.FIT_WINDOW + 1) / q
         assert fitted.min() >= 0.0 and fitted.max() <= 1.0
+        # No face of the cylinder flips or shrinks below FIT_MIN_AREA of the map's
+        # unless all its vertices are rounded (as the old coding had them).
+        local = connectivity._cylinder_faces(mesh.faces, layout.kept)
+        reference = connectivity._signed_areas(uv, local)
+        area = connectivity._signed_areas(fitted, local) * np.sign(reference)
+        small = area < connectivity.FIT_MIN_AREA * np.abs(reference)
+        moved = np.any(np.abs(fitted - rounded) > 0.5 / q, axis=1)
+        assert not moved[local[small]].any()
+        assert moved.mean() > 0.2  # measured: a quarter of the vertices at 9 bits
 
 
 def test_fitted_side_is_smaller_than_rounding_at_no_loss_of_d_r(spot_gi):

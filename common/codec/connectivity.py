@@ -59,8 +59,13 @@ _FILL_SWEEPS = 64
 FIT_RADIUS_PIXELS = 2.0
 #: Gauss-Newton steps of the continuous closest-point fit.
 FIT_ITERATIONS = 8
+#: ... and at most this fraction of its shortest edge in the map.
+FIT_EDGE_FRACTION = 0.25
 #: Grid steps searched each way around the rounded continuous fit.
 FIT_WINDOW = 2
+#: A face whose fitted area in the map falls below this share of the map's
+#: (or flips) sends its vertices back to the grid point nearest the map's.
+FIT_MIN_AREA = 0.5
 
 
 def _draco():
@@ -199,7 +204,33 @@ def _sample_with_gradient(image: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray
     return value, np.stack([du, dv], axis=-1)
 
 
-def fit_uv(image: np.ndarray, vertex_uv: np.ndarray, targets: np.ndarray, bits: int) -> np.ndarray:
+def _wrapped(d: np.ndarray) -> np.ndarray:
+    """u differences around the cylinder, in [-0.5, 0.5)."""
+    return (d + 0.5) % 1.0 - 0.5
+
+
+def _signed_areas(uv: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """``(f,)`` signed areas of ``faces`` (rows of ``uv``) in the periodic rectangle."""
+    a, b, c = uv[faces[:, 0]], uv[faces[:, 1]], uv[faces[:, 2]]
+    e1 = np.stack([_wrapped(b[:, 0] - a[:, 0]), b[:, 1] - a[:, 1]], axis=1)
+    e2 = np.stack([_wrapped(c[:, 0] - a[:, 0]), c[:, 1] - a[:, 1]], axis=1)
+    return 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+
+
+def _cylinder_faces(faces: np.ndarray, kept: np.ndarray) -> np.ndarray:
+    """The faces of only kept vertices, as rows of the kept vertices (``kept`` ascending)."""
+    inside = np.isin(faces, kept).all(axis=1)
+    return np.searchsorted(kept, faces[inside])
+
+
+def fit_uv(
+    image: np.ndarray,
+    vertex_uv: np.ndarray,
+    targets: np.ndarray,
+    bits: int,
+    faces: np.ndarray,
+    kept: np.ndarray,
+) -> np.ndarray:
     """Grid coordinates at which the bilinear sample of ``image`` is nearest each target.
 
     Parameters
@@ -212,21 +243,33 @@ def fit_uv(image: np.ndarray, vertex_uv: np.ndarray, targets: np.ndarray, bits: 
         The input's vertices, in the image's units.
     bits : int
         The grid is ``k / (2**bits - 1)`` per coordinate.
+    faces : (f, 3) int64, kept : (k,) int64 ascending
+        The input's faces and the input indices of ``vertex_uv``'s rows.
 
     Returns
     -------
-    (k, 2) float64 on the grid, u in [0, 1], v in [0, 1].  Each is within
-    :data:`FIT_RADIUS_PIXELS` (plus a grid step) of ``vertex_uv`` and
-    samples no farther from its target than the grid point nearest
-    ``vertex_uv`` does (that point is among the candidates): a few
-    Gauss-Newton steps to the closest point of the bilinear surface, then
-    the best of the grid points around it.
+    (k, 2) float64 on the grid, u in [0, 1], v in [0, 1].
+
+    A few Gauss-Newton steps to the closest point of the bilinear surface,
+    then the best of the grid points around it and the grid point nearest
+    ``vertex_uv`` (so no vertex samples farther from its target than
+    rounding would).  A vertex moves at most :data:`FIT_RADIUS_PIXELS` and
+    :data:`FIT_EDGE_FRACTION` of its shortest edge in the map; a vertex of a
+    face whose map area would flip or shrink below :data:`FIT_MIN_AREA` of
+    the map's goes back to rounding (closest points may otherwise collapse
+    thin triangles, whose cotangents the curvature error d_H divides by).
     """
     h, w = image.shape[:2]
     scale = np.array([w, h - 1], dtype=np.float64)
-    radius = FIT_RADIUS_PIXELS / scale
     uv0 = np.asarray(vertex_uv, dtype=np.float64)
     targets = np.asarray(targets, dtype=np.float64)
+    local = _cylinder_faces(np.asarray(faces, dtype=np.int64), np.asarray(kept, dtype=np.int64))
+    edges = np.concatenate([local[:, [0, 1]], local[:, [1, 2]], local[:, [2, 0]]])
+    d = uv0[edges[:, 0]] - uv0[edges[:, 1]]
+    length = np.hypot(_wrapped(d[:, 0]), d[:, 1])
+    shortest = np.full(len(uv0), np.inf)
+    np.minimum.at(shortest, edges.ravel(), np.repeat(length, 2))
+    radius = np.minimum(FIT_RADIUS_PIXELS / scale, FIT_EDGE_FRACTION * shortest[:, None])
 
     def error(uv):
         from sgi.codec.geometry_image import sample_bilinear
@@ -252,16 +295,27 @@ def fit_uv(image: np.ndarray, vertex_uv: np.ndarray, targets: np.ndarray, bits: 
     q = (1 << int(bits)) - 1
     centre = np.rint(np.stack([np.mod(uv[:, 0], 1.0), uv[:, 1]], axis=1) * q).astype(np.int64)
     rounded = np.rint(np.stack([np.mod(uv0[:, 0], 1.0), uv0[:, 1]], axis=1) * q).astype(np.int64)
-    chosen, best = rounded, error(rounded / q)
+    chosen, best = rounded.copy(), error(rounded / q)
     offsets = range(-FIT_WINDOW, FIT_WINDOW + 1)
     for du in offsets:
         for dv in offsets:
             grid = centre + np.array([du, dv])
             grid[:, 0] %= q  # k / q with k = q is u = 1 = 0: the neighbours wrap
             grid[:, 1] = np.clip(grid[:, 1], 0, q)
+            move = grid / q - uv0
+            within = np.all(np.abs(np.stack([_wrapped(move[:, 0]), move[:, 1]], 1)) <= radius, 1)
             candidate_error = error(grid / q)
-            better = candidate_error < best
+            better = (candidate_error < best) & within
             chosen[better], best[better] = grid[better], candidate_error[better]
+    # Faces that flip or collapse send their vertices back to rounding.
+    reference = _signed_areas(uv0, local)
+    for _ in range(16):
+        area = _signed_areas(chosen / q, local) * np.sign(reference)
+        bad = local[area < FIT_MIN_AREA * np.abs(reference)].ravel()
+        bad = bad[np.any(chosen[bad] != rounded[bad], axis=1)]
+        if not bad.size:
+            break
+        chosen[bad] = rounded[bad]
     return chosen / q
 
 

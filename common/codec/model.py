@@ -313,7 +313,9 @@ def compact_side(prepared: PreparedModel, bits: int | None = None) -> PreparedMo
     tries = [bits] if bits is not None else list(UV_BITS)
     best = None
     for b in tries:
-        fitted = connectivity.fit_uv(image, layout.vertex_uv, V[layout.kept], b)
+        fitted = connectivity.fit_uv(
+            image, layout.vertex_uv, V[layout.kept], b, mesh.faces, layout.kept
+        )
         data = connectivity.encode_side(layout.n_vertices, mesh.faces, layout.kept, fitted, b)
         faces, removed, uv = connectivity.decode_side(data, layout.n_vertices, len(mesh.faces))
         if not np.array_equal(faces, draco_faces):
