@@ -119,6 +119,9 @@ def test_the_drop_bounds_and_the_paired_comparison(study):
         )
         assert b["target_feasible"] == (b["bound_drop_db"] < 0.2)
         assert b["capacity_bytes_last"] == pytest.approx(0.8 * b["budget_bytes"])
+        # Nothing shown scores below every decode in the normal measure (not so in d_H).
+        assert b["nothing_is_best"] is False or b["measure"] == "d_H"
+        assert b["pet_bound_last_db"] <= b["block_bound_last_db"] + 1e-9
     for c in result["cells"]:
         assert len(c["run_normal_db"]) == len(c["run_dh_db"]) == RUNS
         assert np.mean(c["run_dh_db"]) == pytest.approx(c["mean_dh_db"])

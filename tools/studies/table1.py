@@ -853,7 +853,11 @@ def drop_bounds(rows, levels: dict, budgets, losses, burst: float, pixels: int, 
     protection of this source at this budget keeps the first rate's measured
     figure within the target at the last rate (``target_feasible`` False).
     ``allocator_gap_db`` is how far the measured figure at the last rate is
-    below the block bound there.
+    below the block bound there; ``pet_*`` the same against :func:`pet_bound`
+    (the best unequal protection of an ideal embedded source in the cell's
+    block), which no forward-only priority encoding of the block can beat.
+    ``nothing_is_best``: the measure scores nothing shown at least as well as
+    every decode (d_H can), so the bounds are nothing's figure.
     """
     lo, hi = losses[0], losses[-1]
     out = []
@@ -897,6 +901,9 @@ def drop_bounds(rows, levels: dict, budgets, losses, burst: float, pixels: int, 
                         "pet_bound_drop_db": a["mean_db"] - pet[hi],
                         "target_feasible_pet": a["mean_db"] - pet[hi] < DROP_TARGET_DB,
                         "pet_gap_db": pet[hi] - b["mean_db"],
+                        # d_H can score nothing shown above every decode: then every
+                        # bound is nothing's figure, and says nothing about protection.
+                        "nothing_is_best": bool(points[:, 1].max() <= points[0, 1]),
                     }
                 )
     return out
