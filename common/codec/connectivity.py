@@ -32,9 +32,15 @@ image lies nearest the input vertex, rather than the nearest grid point to
 ``(u, v)``.  The decoder is unchanged (it reads coordinates and samples);
 the decode is more accurate than with the map's exact coordinates, so fewer
 bits keep the lossless d_r.  Measured on the six shared meshes (GI 256,
-lossless d_r of the map's 32-bit coordinates as reference): rounding needs
-13-14 bits to stay within 1 % of it, the fitted grid points 10-12 bits and
-are 7-30 % below it (``python -m bench.size``).
+``python -m bench.size --modes side``; the reference is the lossless d_r
+with the map's 32-bit coordinates): rounding needs 12-14 bits to stay
+within 1 % of it, the fitted grid points 10-12 bits, 23-34 % fewer bytes,
+at a d_r 0.1-19 % below it.  Other codings measured on spot at 11 bits:
+compression levels 7/8/9 against 10 (this one) +9/+9/+3 %; the flag as a
+generic attribute +2 %, no flag at all +0.7 % (it costs nothing); the
+coordinates as Draco texture coordinates beside 4- or 6-bit positions
+(Draco refuses constant positions) +42/+37 %; Draco already wraps the
+predictions across the u seam (a period of exactly 2**bits steps: +0.1 %).
 """
 
 from __future__ import annotations
