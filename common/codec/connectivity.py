@@ -35,7 +35,7 @@ bits keep the lossless d_r.  Measured on the six shared meshes (GI 256,
 ``python -m bench.size --modes side``; the reference is the lossless d_r
 with the map's 32-bit coordinates): rounding needs 12-14 bits to stay
 within 1 % of it, the fitted grid points 10-12 bits, 23-34 % fewer bytes,
-at a d_r 0.1-19 % below it.  Other codings measured on spot at 11 bits:
+at a d_r from 19 % below it (koala) to 0.15 % above (nefertiti).  Other codings measured on spot at 11 bits:
 compression levels 7/8/9 against 10 (this one) +9/+9/+3 %; the flag as a
 generic attribute +2 %, no flag at all +0.7 % (it costs nothing); the
 coordinates as Draco texture coordinates beside 4- or 6-bit positions
