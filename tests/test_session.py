@@ -810,6 +810,31 @@ def _forward_only_run(model, drop=frozenset(), deadline=30.0, client_repair=Fals
     return net, client, sent
 
 
+class _From:
+    """Every datagram index from ``first`` on (a ``drop`` for :func:`_forward_only_run`)."""
+
+    def __init__(self, first: int):
+        self.first = first
+
+    def __contains__(self, i: int) -> bool:
+        return i >= self.first
+
+
+def _full_pass(model, **config) -> list[bytes]:
+    """Every datagram of a whole forward-only pass, in send order.
+
+    A lossless client closes once it has every unit, which cuts the parity rows
+    still deferred (issue 18: blocks a block cannot keep at the loss target
+    are split, so more of them have parity); this one loses every data
+    datagram, so the server sends the pass to its end.  Forward only and not
+    adaptive, a lossy run sends the same datagrams in the same order.
+    """
+    _, _, lossless = _forward_only_run(model, **config)
+    first = next(i for i, d in enumerate(lossless) if isinstance(wire.parse_datagram(d), wire.Data))
+    _, _, sent = _forward_only_run(model, drop=_From(first), **config)
+    return sent
+
+
 def _data_blocks(sent: list[bytes]) -> dict[int, list[tuple[int, wire.Data]]]:
     """Data datagrams by block number: ``[(send index, packet), ...]``."""
     blocks: dict[int, list] = {}
@@ -862,7 +887,7 @@ def _lossy_plan(model):
     One block lost whole (not the last, so its gap is seen), and the first
     packet of another whose every run survives the loss of one packet.
     """
-    _, _, reference = _forward_only_run(model, n_packets=4)
+    reference = _full_pass(model, n_packets=4)
     blocks = _data_blocks(reference)
     numbers = sorted(blocks)
     assert len(numbers) >= 3
@@ -979,7 +1004,7 @@ def test_forward_only_a_lost_one_datagram_manifest_is_asked_for_and_sent_again(g
 
 def test_forward_only_keeps_the_units_whose_rows_arrived_in_a_block_short_of_w(coded_model):
     container, model = coded_model
-    _, _, reference = _forward_only_run(model, n_packets=8)
+    reference = _full_pass(model, n_packets=8)
     blocks = _data_blocks(reference)
     from sgi.transport.streaming import block_plan, surviving_units
 

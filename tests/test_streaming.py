@@ -410,16 +410,24 @@ def test_the_stream_sends_side_information_as_units_protected_like_the_base_laye
         have = np.ones(manifest.n_units, dtype=bool)
         have[lost] = False
         assert streaming.layers_complete(manifest, have) == 0
-    # In the stream's block the side units come first, with the base layer's protection
-    # at least: no more source rows than layer 1's main header (UEP's constraint 1).
+    # In the stream's blocks the side units come first, with the base layer's protection
+    # at least: no more source rows than layer 1's main header where a block holds both
+    # (UEP's constraint 1).  A block that cannot keep them all at the loss target leaves
+    # the rest (side units first) to the next (issue 18).
     n, m = 64, 1100
+    header = int(manifest.layer_units(0)[0])
     for key in ((0.1, 2.0), (0.02, 1.0), (0.3, 4.0)):
-        block = streaming.build_block(model, range(len(model.units)), n, m, key)
-        assert block.unit_ids[: ids.size] == tuple(ids.tolist())
-        rows = dict(zip(block.unit_ids, block.source_rows, strict=True))
-        header = int(manifest.layer_units(0)[0])
-        assert header in rows and max(rows[int(u)] for u in ids) <= rows[header]
-        assert all(rows[header] <= w for w in block.source_rows[ids.size :])
+        pending, order = list(range(len(model.units))), []
+        while pending:
+            block = streaming.build_block(model, pending, n, m, key)
+            order += block.unit_ids
+            rows = dict(zip(block.unit_ids, block.source_rows, strict=True))
+            if header in rows:
+                side_rows = [rows[int(u)] for u in ids if int(u) in rows]
+                assert max(side_rows, default=0) <= rows[header]
+                assert all(rows[header] <= rows[u] for u in rows if u > header)
+            pending = [u for u in pending if u not in block.unit_ids]
+        assert order[: ids.size] == ids.tolist()
 
 
 @pytest.fixture(scope="module")
@@ -572,3 +580,134 @@ def test_a_block_is_as_short_as_the_channel_allows():
         assert 2 < n < 32
     # A channel no block of 32 is enough for: 32.
     assert streaming.block_packets(30 * m, 32, m, GilbertElliott.from_loss_and_burst(0.2, 2)) == 32
+
+
+def _credited_brute_force(sizes, gains, deferred, n, m, pmf, base_cap=None):
+    """Best ``(value, w)`` of ``sum_i R_i F(N - w_i) + D_s F(N - w_s)`` (``s`` the top
+    unit sent) over every prefix and every non-decreasing ``w``, by enumeration; with
+    ``base_cap``, ``w_1`` lost with probability at most that (when one such fits)."""
+    from itertools import combinations_with_replacement
+
+    cdf = np.cumsum(pmf)
+    safe = [w for w in range(1, n + 1) if -(-sizes[0] // w) <= m]
+    if base_cap is not None and any(1 - cdf[n - w] <= base_cap + 1e-12 for w in safe):
+        safe = [w for w in safe if 1 - cdf[n - w] <= base_cap + 1e-12]
+    best, arg = 0.0, ()
+    for s in range(1, len(sizes) + 1):
+        for w in combinations_with_replacement(range(1, n + 1), s):  # non-decreasing
+            if w[0] not in safe or sum(-(-sizes[i] // w[i]) for i in range(s)) > m:
+                continue
+            value = sum(gains[i] * cdf[n - w[i]] for i in range(s))
+            value += deferred[s - 1] * cdf[n - w[-1]]
+            if value > best + 1e-12:
+                best, arg = value, w
+    return best, arg
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_the_allocation_with_deferred_credit_is_the_brute_force_optimum(seed):
+    # uep.allocate_unequal_protection(deferred=D): a block that stops at unit s is
+    # worth its expected gain plus D_s F(N - w_s).  Checked against enumeration.
+    rng = np.random.default_rng(seed)
+    units = int(rng.integers(2, 5))
+    n = int(rng.integers(3, 8))
+    sizes = rng.integers(1, 30, units).tolist()
+    gains = rng.uniform(0.1, 1.0, units).tolist()
+    deferred = rng.uniform(0.0, 1.5, units).tolist()
+    deferred[-1] = 0.0
+    m = int(rng.integers(max(-(-sizes[0] // n), 1), sum(sizes) + 2))
+    channel = GilbertElliott.from_loss_and_burst(float(rng.uniform(0.05, 0.4)), 2.0)
+    pmf = channel.loss_pmf(n)
+    alloc = uep.allocate_unequal_protection(
+        sizes, gains, n, packet_size=m, loss_pmf=pmf, max_base_loss=None, deferred=deferred
+    )
+    sent = [w for w in alloc.source_rows if w]
+    value = alloc.expected_gain + (deferred[len(sent) - 1] * alloc.decodable[len(sent) - 1])
+    best, _ = _credited_brute_force(sizes, gains, deferred, n, m, pmf)
+    assert value == pytest.approx(best, rel=1e-9)
+    # No credit: the plain optimum, as before.
+    plain = uep.allocate_unequal_protection(
+        sizes, gains, n, packet_size=m, loss_pmf=pmf, max_base_loss=None
+    )
+    assert plain.expected_gain == pytest.approx(
+        _credited_brute_force(sizes, gains, [0.0] * units, n, m, pmf)[0], rel=1e-9
+    )
+
+
+def _one_layer_model(sizes):
+    """A model of one layer of units of these sizes, gains shared by bytes (as the stream's)."""
+    units = tuple(streaming.Unit(0, i, bytes([i % 251]) * s) for i, s in enumerate(sizes))
+    gains = np.asarray(sizes, float) / sum(sizes)
+    return streaming.StreamableModel("x", units, gains, b"", 1)
+
+
+def _stream(model, key, equal, most=8, m=100):
+    """The first pass's blocks for ``key`` and its expected gain (blocks independent)."""
+    pending, blocks, gain = list(range(len(model.units))), [], 0.0
+    channel = streaming.channel_of(key)
+    while pending:
+        block = streaming.build_block(model, pending, most, m, key, equal)
+        blocks.append(block)
+        pmf = channel.loss_pmf(block.packets.shape[0])
+        dec = uep.decodable_probabilities(block.source_rows, pmf)
+        gain += float(model.gains[list(block.unit_ids)] @ dec)
+        pending = [u for u in pending if u not in block.unit_ids]
+    return blocks, gain
+
+
+@pytest.mark.parametrize("equal", [False, True])
+def test_a_block_that_cannot_keep_its_units_at_the_target_defers_some(equal):
+    # Issue 18: a header of 10 bytes and eight units of 60 (one layer), blocks of at
+    # most 8 packets of 100 bytes, 20 % loss in bursts of 2.  All nine in one block
+    # need 5 of its 8 rows, lost with probability 1 - F(3) > 5 % (block_packets cannot
+    # meet 0.5 % within 8).  build_block counted a unit it left out as lost although
+    # the next block carries it, so it sent all nine there (w up to 6, F(2) = 0.75);
+    # the first block should be the optimum that credits what the rest gets later.
+    sizes = [10] + [60] * 8
+    model = _one_layer_model(sizes)
+    key = (0.2, 2.0)
+    channel = streaming.channel_of(key)
+    pmf8 = channel.loss_pmf(8)
+    cdf = np.cumsum(pmf8)
+    assert 1 - cdf[8 - 5] > 0.05
+    assert not streaming.meets_loss_target(sum(sizes), 8, 100, channel)
+    first = streaming.build_block(model, range(9), 8, 100, key, equal)
+    assert 0 < len(first.unit_ids) < 9
+    # What the rest gets later: a block of its own, as block_packets sizes it.
+    later = streaming.deferred_gains(model.sizes, model.gains, 8, 100, channel)
+    for i in range(8):
+        rest = sum(sizes[i + 1 :])
+        n = streaming.block_packets(rest, 8, 100, channel)
+        q = np.cumsum(channel.loss_pmf(n))[n - -(-rest // 100)]
+        assert later[i] == pytest.approx(q * rest / sum(sizes))
+    assert later[-1] == 0.0
+    # The first block is the credited optimum, by enumeration.
+    if equal:
+        # s units at the smallest common w whose columns fit in 100.
+        options = []
+        for s in range(1, 10):
+            w = min(w for w in range(1, 9) if sum(-(-x // w) for x in sizes[:s]) <= 100)
+            options.append((cdf[8 - w] * (model.gains[:s].sum() + later[s - 1]), s))
+        assert len(first.unit_ids) == max(options)[1]
+    else:
+        cap = uep.DEFAULT_MAX_BASE_LOSS  # build_block keeps each block's first unit
+        _, w = _credited_brute_force(sizes, list(model.gains), list(later), 8, 100, pmf8, cap)
+        assert len(first.unit_ids) == len(w)
+    # And the whole stream is worth more than the one block that sent all nine.
+    blocks, gain = _stream(model, key, equal)
+    assert sorted(u for b in blocks for u in b.unit_ids) == list(range(9))
+    assert gain > float(model.gains.sum()) * cdf[8 - 5] + 0.05
+
+
+def test_a_block_that_meets_the_target_defers_nothing():
+    # At 2 % loss in blocks of up to 16 packets the six units meet the target in one
+    # block (of block_packets' length): a unit left out would cost a block more, so
+    # nothing is credited and the block is the plain optimum, all six in it.
+    model = _one_layer_model([100] * 6)
+    key = (0.02, 2.0)
+    channel = streaming.channel_of(key)
+    n = streaming.block_packets(600, 16, 100, channel)
+    assert n < 16 and streaming.meets_loss_target(600, n, 100, channel)
+    for equal in (False, True):
+        blocks, _ = _stream(model, key, equal, most=16)
+        assert [b.unit_ids for b in blocks] == [tuple(range(6))]

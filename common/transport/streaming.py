@@ -71,7 +71,11 @@ from sgi.files import write_atomic
 from sgi.records import field, pack_map, unpack_map
 from sgi.transport import fec, wire
 from sgi.transport.channel import GilbertElliott
-from sgi.transport.uep import allocate_equal_protection, allocate_unequal_protection
+from sgi.transport.uep import (
+    DEFERRED_TIE,
+    allocate_equal_protection,
+    allocate_unequal_protection,
+)
 
 #: Manifest format, bumped when a client of the previous one could not read it.
 #: 3: side information as units inside the blocks; the header without what the
@@ -115,8 +119,9 @@ MAX_PACKET_SIZE = 65507
 DEFAULT_TARGET_PACKETS = 48
 #: Format of the files :meth:`BlockCache.save` writes; bumped when the packet
 #: layout changes (2: units of a run laid out together; 3: packets no longer than
-#: their columns, the units of a block consecutive).
-BLOCK_FILE_VERSION = 3
+#: their columns, the units of a block consecutive; 4: build_block defers the units a
+#: block cannot keep at the loss target, so cached blocks of 3 are another stream).
+BLOCK_FILE_VERSION = 4
 #: Unit ``tile`` of a main header, and of a piece of side information.
 HEADER_TILE = -1
 SIDE_TILE = -2
@@ -879,6 +884,55 @@ def level_protection(source_rows: Sequence[int], loss_pmf: np.ndarray) -> list[i
     ]
 
 
+def meets_loss_target(
+    total: int, n_packets: int, packet_size: int, channel: GilbertElliott
+) -> bool:
+    """Whether ``total`` bytes in ``n_packets`` packets of ``packet_size`` are lost with
+    probability at most :data:`BLOCK_LOSS_TARGET` on ``channel`` (all their source rows
+    needed)."""
+    k = max(1, -(-int(total) // int(packet_size)))
+    if k > n_packets:
+        return False
+    return bool(np.cumsum(channel.loss_pmf(n_packets))[n_packets - k] >= 1.0 - BLOCK_LOSS_TARGET)
+
+
+def deferred_gains(
+    sizes: np.ndarray, gains: np.ndarray, n_packets: int, packet_size: int, channel: GilbertElliott
+) -> np.ndarray:
+    """``(u,)``: what the units after unit ``i`` bring if a block stops at ``i``.
+
+    Parameters
+    ----------
+    sizes : (u,) int
+        Bytes of a block's candidate units, in order (one layer's, consecutive).
+    gains : (u,) float
+        Their ``R``.
+    n_packets, packet_size : int
+        The most packets a block may have, and ``M``.
+    channel : GilbertElliott
+
+    Returns
+    -------
+    (u,) float64
+        ``D_i = q_i * sum_{j > i} R_j``, with ``q_i`` the probability that the
+        units after ``i`` arrive in a block of their own: the
+        :func:`block_packets` of their bytes, of which their ``k = ceil(S / M)``
+        source rows are needed (``>= 1 - BLOCK_LOSS_TARGET`` when a block that
+        long is allowed).  ``D`` of the last unit is 0.
+    """
+    sizes = np.asarray(sizes, dtype=np.int64)
+    out = np.zeros(sizes.size)
+    tails = np.cumsum(sizes[::-1])[::-1]  # tails[i]: bytes of units i..
+    tail_gains = np.cumsum(np.asarray(gains, float)[::-1])[::-1]
+    for i in range(sizes.size - 1):
+        total = int(tails[i + 1])
+        k = -(-total // int(packet_size))
+        n = block_packets(total, n_packets, packet_size, channel)
+        q = float(np.cumsum(channel.loss_pmf(n))[n - k]) if k <= n else 0.0
+        out[i] = q * float(tail_gains[i + 1])
+    return out
+
+
 def build_block(
     model: StreamableModel,
     candidates: Sequence[int],
@@ -897,7 +951,13 @@ def build_block(
 
     The allocation is UEP's exact optimum for the channel ``key`` (or EEP
     with ``equal``) over as many candidates as could fit with no parity at
-    all; it sends a prefix of them.  Raises :class:`AllocationError` if not
+    all; it sends a prefix of them.  When those candidates need more than
+    ``n_packets`` to be lost with probability <= :data:`BLOCK_LOSS_TARGET`
+    (:func:`meets_loss_target`), the units it leaves out count at what the
+    next block gives them (:func:`deferred_gains`), not as lost: a layer of
+    22 source rows in a block of 32 at 20 % loss decodes with probability
+    0.88 only, and sending part of it with more parity here and the rest in
+    a block of its own is worth more.  Raises :class:`AllocationError` if not
     even the first fits (cannot happen for units up to ``N * M`` bytes).
     """
     sizes_all, units = model.sizes, model.units
@@ -924,11 +984,19 @@ def build_block(
     sizes = sizes_all[ids]
     gains = model.gains[ids]
     channel = channel_of(key)
-    n_packets = block_packets(int(sizes.sum()), n_packets, packet_size, channel)
+    most = n_packets
+    n_packets = block_packets(int(sizes.sum()), most, packet_size, channel)
+    if meets_loss_target(int(sizes.sum()), n_packets, packet_size, channel):
+        # The block's own rule prices its parity: the units fit it at the target, and
+        # any left out are as good as lost (a block more would cost more than it adds).
+        later = np.zeros(len(ids))
+    else:
+        later = deferred_gains(sizes, gains, most, packet_size, channel)
     if equal:
         # EEP: one w for the whole block.  Over every prefix of the candidates the
         # smallest w that fits is the best for that prefix; keep the prefix whose
-        # expected gain F(N - w) * sum R is largest (the UEP objective, EEP's means).
+        # expected gain F(N - w) * (sum R + what the rest gets later) is largest
+        # (the UEP objective, EEP's means); ties to the longest.
         alloc, best = None, -1.0
         for end in range(len(ids), 0, -1):
             try:
@@ -937,14 +1005,15 @@ def build_block(
                 )
             except AllocationError:
                 continue
-            if trial.expected_gain > best:
-                alloc, best = trial, trial.expected_gain
+            value = trial.expected_gain + later[end - 1] * trial.decodable[-1]
+            if value > best + DEFERRED_TIE * float(gains.sum()):
+                alloc, best = trial, value
         if alloc is None:
             raise AllocationError(f"unit {ids[0]} of {sizes[0]} bytes does not fit a block")
         w = list(alloc.source_rows) + [0] * (len(ids) - len(alloc.source_rows))
     else:
         alloc = allocate_unequal_protection(
-            sizes, gains, n_packets, packet_size=packet_size, channel=channel
+            sizes, gains, n_packets, packet_size=packet_size, channel=channel, deferred=later
         )
         pmf = channel.loss_pmf(n_packets)
         w = level_protection(least_protection(alloc.source_rows, pmf), pmf)

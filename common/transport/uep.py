@@ -44,6 +44,9 @@ from sgi.transport.fec import MAX_PACKETS, columns_needed
 #: budget allows (issue 13: losing layer 1 shows nothing at all, which no
 #: expected-gain trade-off should accept more often than this).
 DEFAULT_MAX_BASE_LOSS = 0.005
+#: With ``deferred`` credits, a prefix of fewer layers replaces a longer one only if it
+#: is better by more than this share of the gains (rounding is not a reason to defer).
+DEFERRED_TIE = 1e-9
 
 
 @dataclass(frozen=True)
@@ -166,6 +169,7 @@ def allocate_unequal_protection(
     channel: GilbertElliott | None = None,
     loss_pmf: np.ndarray | None = None,
     max_base_loss: float | None = DEFAULT_MAX_BASE_LOSS,
+    deferred: Sequence[float] | None = None,
 ) -> Allocation:
     """The exact UEP optimum of section 6.1 for one block.
 
@@ -191,6 +195,13 @@ def allocate_unequal_protection(
         the budget (else the constraint is dropped and the allocation's
         ``decodable[0]`` says what the base layer gets).  ``None``: the plain
         optimum.
+    deferred : (l,) float, optional
+        ``D_i >= 0``: what the layers above ``i`` bring if they are left to a
+        later block (their gains there, times the chance it delivers them).
+        An allocation whose top sent layer is ``i`` is then worth
+        ``expected_gain + D_i * F(N - w_i)`` (they count only above decoded
+        layers), and ties go to the most layers.  None: layers left out are
+        lost (``D = 0``), ties to the fewest.
 
     Returns
     -------
@@ -206,6 +217,11 @@ def allocate_unequal_protection(
         layer_sizes, gains, n_packets, packet_size, budget_bytes, channel, loss_pmf
     )
     n, layers = n_packets, sizes.size
+    credit = np.zeros(layers) if deferred is None else np.asarray(deferred, dtype=np.float64)
+    if credit.shape != (layers,) or not np.all(np.isfinite(credit)) or np.any(credit < 0):
+        raise AllocationError(f"need {layers} finite deferred gains >= 0, got {credit.tolist()}")
+    # With credits a shorter prefix must win by more than rounding: ties to the most layers.
+    tie = 0.0 if deferred is None else -DEFERRED_TIE * float(r.sum() + credit.max())
     cdf = np.cumsum(pmf)
     w_all = np.arange(1, n + 1)
     base_allowed = np.ones(n, dtype=bool)
@@ -228,9 +244,10 @@ def allocate_unequal_protection(
             if c0 <= budget and (i or base_allowed[w - 1]):
                 v[w - 1, c0:] = gain[w - 1] + prefix_best[w - 1, : budget + 1 - c0]
         values.append(v)
-        top = int(np.argmax(v[:, budget]))
-        if v[top, budget] > best_value:
-            best_value, best_layers, best_w = float(v[top, budget]), i + 1, top + 1
+        stop_here = v[:, budget] + credit[i] * cdf[n - w_all]
+        top = int(np.argmax(stop_here))
+        if stop_here[top] > best_value + (tie if best_layers else 0.0):
+            best_value, best_layers, best_w = float(stop_here[top]), i + 1, top + 1
         # Running maximum over w' <= w, with the argument for backtracking.
         arg = np.zeros((n, budget + 1), dtype=np.int64)
         running = v[0].copy()
@@ -254,7 +271,10 @@ def allocate_unequal_protection(
         if i:
             w = int(prefix_arg[i - 1][w - 1, c]) + 1
     allocation = _allocation(w_opt, sizes, r, n, pmf)
-    if best_layers and not np.isclose(allocation.expected_gain, best_value, rtol=1e-12, atol=0):
+    credited = allocation.expected_gain
+    if best_layers:
+        credited += credit[best_layers - 1] * allocation.decodable[best_layers - 1]
+    if best_layers and not np.isclose(credited, best_value, rtol=1e-12, atol=0):
         raise AssertionError("UEP backtracking lost the optimum")  # an internal bug, never input
     return allocation
 
