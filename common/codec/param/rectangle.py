@@ -15,7 +15,9 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from sgi.codec import constants
+from sgi.codec.param.coarse import CarryError, carry_uv, relax, repair_folds
 from sgi.codec.param.cut import CUT_AXES, CutMesh, cut_disks
+from sgi.codec.param.decimate import decimate_cylinder
 from sgi.codec.param.flow import FlowResult, IntrinsicTriangulation, ricci_flow
 from sgi.codec.param.isometric import minimize_isometric
 from sgi.codec.param.layout import layout_faces
@@ -46,6 +48,15 @@ AUTO_ACCEPT_STRETCH = 1.6
 #: tests of the codec are measured on spot's stretch map (test_side_info's
 #: side-information bound fails with the phase) and need re-measuring first.
 ISOMETRIC_ABOVE_STRETCH = 1.15
+
+
+#: Meshes of more vertices than this are parameterized on a decimated copy
+#: (:func:`parameterize`'s ``coarse_vertices``).  See :data:`COARSE_VERTICES`.
+COARSE_ABOVE_VERTICES = 80_000
+#: Vertices of that copy.
+COARSE_VERTICES = 30_000
+#: Jacobi sweeps of :func:`~sgi.codec.param.coarse.relax` on a carried map.
+RELAX_SWEEPS = 3
 
 
 def canonical_annulus(uv: np.ndarray, modulus: float) -> np.ndarray:
@@ -84,7 +95,12 @@ class Parameterization:
     axis : the cut axis the ends came from (``"given"`` for explicit ends).
     energy : the isometric phase's symmetric Dirichlet energy (at least 4;
         nan for the maps without the phase), see
-        :func:`~sgi.codec.param.isometric.isometric_energy`.
+        :func:`~sgi.codec.param.isometric.isometric_energy`.  Of the coarse
+        copy's map when there is one.
+    coarse_vertices : vertices of the decimated copy the map was computed
+        on and carried from (0: computed on the mesh itself; the flow's
+        record and the modulus are then the copy's).
+    repaired_vertices : vertices the carried map moved to undo folds.
     """
 
     cut: CutMesh
@@ -98,6 +114,8 @@ class Parameterization:
     stretch: float = float("nan")
     axis: str = "pca"
     energy: float = float("nan")
+    coarse_vertices: int = 0
+    repaired_vertices: int = 0
 
     @property
     def conformal_uv(self) -> np.ndarray:
@@ -116,6 +134,7 @@ def parameterize(
     tol: float = constants.RICCI_CURVATURE_TOL,
     progress: Progress | None = None,
     map: str = constants.DEFAULT_MAP,
+    coarse_vertices: int | None = COARSE_VERTICES,
 ) -> Parameterization:
     """Cut, flatten and map a closed genus-0 mesh to the periodic rectangle.
 
@@ -130,14 +149,25 @@ def parameterize(
     the map of least stretch.  ``cut_area=None`` is the map's own default
     (:data:`~sgi.codec.constants.CUT_AREA_BY_MAP`); with it, ``"auto"`` also
     tries the principal axis at the conformal map's larger cut.
+    ``coarse_vertices``: on a mesh of more than :data:`COARSE_ABOVE_VERTICES`
+    vertices, every map is computed on a copy of the cut cylinder decimated
+    to about this many vertices and carried to the full one
+    (:mod:`~sgi.codec.param.coarse`); None computes it on the full mesh.
     Raises :class:`ParameterizationError` if the cuts, the flow or the
     stretch minimization fail, with the reason, and if the map folds a face.
     """
     if map not in MAPS:
         raise ParameterizationError(f"map must be one of {', '.join(MAPS)}, not {map!r}")
+    if coarse_vertices and len(vertices) > COARSE_ABOVE_VERTICES:
+        try:
+            args = (ends, cut_area, axis, tol, progress, map, coarse_vertices)
+            return _coarse(vertices, faces, *args)
+        except CarryError as exc:  # the full mesh's own map, slower but never folded
+            if progress is not None:
+                progress.note(f"{exc}: mapping all {len(vertices)} vertices")
     if map == "isometric":
         start = time.perf_counter()
-        param = parameterize(vertices, faces, ends, cut_area, axis, tol, progress, "stretch")
+        param = parameterize(vertices, faces, ends, cut_area, axis, tol, progress, "stretch", None)
         if param.stretch <= ISOMETRIC_ABOVE_STRETCH:
             return replace(param, seconds=time.perf_counter() - start)
         return _isometric(param, vertices, start, progress)
@@ -148,11 +178,43 @@ def parameterize(
     start = time.perf_counter()
     cut = cut_disks(vertices, faces, ends, cut_area, axis)
     V = vertices[cut.kept]
-    F = cut.faces
+    strip = _map_cylinder(V, cut.faces, cut.loops, tol, progress, map)
+    return Parameterization(
+        cut=cut,
+        vertex_uv=strip.vertex_uv,
+        face_uv=strip.face_uv,
+        modulus=strip.modulus,
+        flow=strip.flow,
+        seconds=time.perf_counter() - start,
+        boundary_straightness=strip.straightness,
+        map=map,
+        stretch=strip.stretch,
+        axis=axis if ends is None else "given",
+    )
+
+
+@dataclass
+class _Strip:
+    """A cut cylinder's map of the strip: what :class:`Parameterization` holds but the cut."""
+
+    vertex_uv: np.ndarray
+    face_uv: np.ndarray
+    modulus: float
+    flow: FlowResult
+    straightness: float
+    stretch: float
+
+
+def _map_cylinder(V, F, loops, tol, progress, map) -> _Strip:
+    """Ricci flow, layout and (``map="stretch"``) the stretch map of a cut cylinder.
+
+    ``V : (n, 3)``, ``F : (m, 3)``, ``loops`` its two boundary loops, the
+    one to go on v = 0 first.
+    """
     n = len(V)
     intrinsic = IntrinsicTriangulation(F, vertices=V)
     target = np.full(n, 2 * np.pi)
-    target[np.concatenate(cut.loops)] = np.pi
+    target[np.concatenate(loops)] = np.pi
     flow = ricci_flow(intrinsic, target, tol=tol, progress=progress)
     if not flow.converged:
         raise ParameterizationError(
@@ -163,7 +225,7 @@ def parameterize(
     P = abs(period)
     corners = corners * (np.conj(period) / P) / P  # period 1 along +x
     Fi = intrinsic.faces
-    loop0, loop1 = cut.loops
+    loop0, loop1 = loops
     vy = np.bincount(Fi.ravel(), weights=corners.imag.ravel(), minlength=n)
     vy /= np.bincount(Fi.ravel(), minlength=n)
     if vy[loop0].mean() > vy[loop1].mean():
@@ -183,22 +245,11 @@ def parameterize(
     vertex_uv[loop1, 1] = 1.0
     face_uv = unwrap_faces(vertex_uv, F)
     if map == "stretch":
-        vertex_uv, figure = minimize_stretch(V, F, cut.loops, vertex_uv, face_uv)
+        vertex_uv, figure = minimize_stretch(V, F, loops, vertex_uv, face_uv)
         face_uv = unwrap_faces(vertex_uv, F)
     else:
         figure = balanced_stretch(V, F, face_uv)
-    return Parameterization(
-        cut=cut,
-        vertex_uv=vertex_uv,
-        face_uv=face_uv,
-        modulus=modulus,
-        flow=flow,
-        seconds=time.perf_counter() - start,
-        boundary_straightness=straightness,
-        map=map,
-        stretch=figure,
-        axis=axis if ends is None else "given",
-    )
+    return _Strip(vertex_uv, face_uv, modulus, flow, straightness, figure)
 
 
 def _isometric(param: Parameterization, vertices, start: float, progress) -> Parameterization:
@@ -231,7 +282,7 @@ def _least_stretch(vertices, faces, cut_area, tol, progress, map) -> Parameteriz
     best, errors = None, []
     for axis, area in candidates:
         try:
-            param = parameterize(vertices, faces, None, area, axis, tol, progress, map)
+            param = parameterize(vertices, faces, None, area, axis, tol, progress, map, None)
         except ParameterizationError as exc:
             errors.append(f"{axis}: {exc}")
             continue
@@ -242,6 +293,83 @@ def _least_stretch(vertices, faces, cut_area, tol, progress, map) -> Parameteriz
     if best is None:
         raise ParameterizationError("no cut axis gives a map: " + "; ".join(errors))
     return replace(best, seconds=time.perf_counter() - start)
+
+
+def _coarse(vertices, faces, ends, cut_area, axis, tol, progress, map, target) -> Parameterization:
+    """:func:`parameterize` on a decimated copy of the cut cylinder, carried to the full one.
+
+    The cut is the full mesh's (its loops are the copy's, see
+    :func:`~sgi.codec.param.decimate.decimate_cylinder`); the axis search,
+    the flow, the stretch map and the isometric phase run on the copy of
+    about ``target`` vertices, as :func:`parameterize` runs them on a mesh
+    of that size; :func:`~sgi.codec.param.coarse.carry_uv` and
+    :func:`~sgi.codec.param.coarse.repair_folds` give the full map.
+    """
+    start = time.perf_counter()
+    strip_map = "conformal" if map == "conformal" else "stretch"
+    area = constants.CUT_AREA_BY_MAP[map] if cut_area is None else cut_area
+    if axis == "auto" and ends is None:
+        candidates = [(a, area) for a in CUT_AXES]
+        if cut_area is None:  # as _least_stretch
+            candidates.append((CUT_AXES[0], constants.DEFAULT_CUT_AREA))
+    else:
+        candidates = [(axis, area)]
+    best, errors = None, []
+    for cut_axis, cut_fraction in candidates:
+        try:
+            cut = cut_disks(vertices, faces, ends, cut_fraction, cut_axis)
+            V = vertices[cut.kept]
+            kept, coarse_faces = decimate_cylinder(V, cut.faces, target)
+            index = np.full(len(V), -1, np.int64)
+            index[kept] = np.arange(len(kept))
+            loops = (index[cut.loops[0]], index[cut.loops[1]])
+            strip = _map_cylinder(V[kept], coarse_faces, loops, tol, progress, strip_map)
+        except ParameterizationError as exc:
+            if len(candidates) == 1:
+                raise
+            errors.append(f"{cut_axis}: {exc}")
+            continue
+        if best is None or strip.stretch < best[0].stretch:
+            best = (strip, cut, kept, coarse_faces, loops, cut_axis)
+        if best[0].stretch <= AUTO_ACCEPT_STRETCH:
+            break
+    if best is None:
+        raise ParameterizationError("no cut axis gives a map: " + "; ".join(errors))
+    strip, cut, kept, coarse_faces, loops, cut_axis = best
+    V = vertices[cut.kept]
+    vertex_uv = carry_uv(V, kept, coarse_faces, strip.face_uv)
+    if RELAX_SWEEPS:
+        vertex_uv = relax(
+            V, cut.faces, cut.loops, vertex_uv, unwrap_faces(vertex_uv, cut.faces), RELAX_SWEEPS
+        )
+    vertex_uv, moved = repair_folds(
+        V, cut.faces, cut.loops, vertex_uv, unwrap_faces(vertex_uv, cut.faces)
+    )
+    face_uv = unwrap_faces(vertex_uv, cut.faces)
+    energy, chosen = float("nan"), strip_map
+    if map == "isometric" and strip.stretch > ISOMETRIC_ABOVE_STRETCH:
+        # On the full mesh: carried, the phase's anisotropic map folds where
+        # the copy's faces are coarse (armadillo at half its vertices: every
+        # vertex moved to undo folds, GI-512 d_r 7.6e-4 against 4.3e-4).
+        vertex_uv, energy = minimize_isometric(
+            V, cut.faces, cut.loops, vertex_uv, face_uv, progress=progress
+        )
+        face_uv, chosen = unwrap_faces(vertex_uv, cut.faces), "isometric"
+    return Parameterization(
+        cut=cut,
+        vertex_uv=vertex_uv,
+        face_uv=face_uv,
+        modulus=strip.modulus,
+        flow=strip.flow,
+        seconds=time.perf_counter() - start,
+        boundary_straightness=strip.straightness,
+        map=chosen,
+        stretch=balanced_stretch(V, cut.faces, face_uv),
+        axis=cut_axis if ends is None else "given",
+        energy=energy,
+        coarse_vertices=len(kept),
+        repaired_vertices=moved,
+    )
 
 
 def unwrap_faces(vertex_uv: np.ndarray, faces: np.ndarray) -> np.ndarray:
