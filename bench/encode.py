@@ -34,8 +34,10 @@ of its own with a fresh eigenpair cache and one BLAS thread: its wall time,
 CPU time (user + system, from ``wait4``: on a loaded machine the honest
 figure), peak RSS, the encode's own stage times, the low-pass summary (m_i,
 the tolerances reached, the filter's degrees or the eigenfunctions) and the
-load average before and after.  The issue-17 target: at 560k vertices, eps
-0.04 / 0.01, at most 120 s and 4 GiB.
+load average before and after.  ``exact`` is the reference pipeline (the
+exact eigenbasis, the map computed on every vertex) and runs first; with
+both, the new path's ``speedup_over_exact`` (wall and CPU, same run).  The
+issue-17 target: at 560k vertices, eps 0.04 / 0.01, at most 120 s and 4 GiB.
 """
 
 from __future__ import annotations
@@ -161,7 +163,12 @@ def whole_encode(mesh: Path, eps, method: str, scratch: Path) -> dict:
     import subprocess
 
     out = scratch / f"{mesh.stem}-{method}.sgi"
-    argv = [sys.executable, "-m", "sgi.tools.cli", "encode", str(mesh), "-o", str(out)]
+    # "exact" is the reference pipeline: the exact eigenbasis and the map
+    # computed on every vertex (no decimated copy, issue 17).
+    full_map = "import sgi.codec.param.rectangle as r; r.COARSE_ABOVE_VERTICES = 1 << 62; "
+    start_cli = "import sys; from sgi.tools.cli import main; sys.exit(main())"
+    argv = [sys.executable, "-c", (full_map if method == "exact" else "") + start_cli]
+    argv += ["encode", str(mesh), "-o", str(out)]
     argv += ["--eps", *map(str, eps), "--lowpass", method, "--json"]
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
     env["SGI_CACHE_DIR"] = str(scratch / f"cache-{method}-{time.monotonic_ns()}")
@@ -200,6 +207,8 @@ def main_subdivided(args) -> None:
     from bench.lowpass import load_subdivided
 
     results = []
+    if "exact" in args.lowpass:  # the long one first, so a ratio is of one run
+        args.lowpass = ["exact", *[m for m in args.lowpass if m != "exact"]]
     with tempfile.TemporaryDirectory(prefix="bench-encode-") as tmp:
         scratch = Path(tmp)
         for k in args.subdivide:
@@ -226,6 +235,18 @@ def main_subdivided(args) -> None:
                         and entry["peak_rss_gib_max"] * 2**30 <= WHOLE_TARGET_BYTES
                     )
                 results.append(entry)
+            by_method = {
+                r["method"]: r for r in results if r["subdivide"] == k and "cpu_median" in r
+            }
+            if {"exact", "filter"} <= by_method.keys():
+                exact, new = by_method["exact"], by_method["filter"]
+                new["speedup_over_exact"] = {
+                    "wall": exact["wall_median"] / new["wall_median"],
+                    "cpu": exact["cpu_median"] / new["cpu_median"],
+                }
+                print(
+                    f"bench.encode: x{k} exact / new: {new['speedup_over_exact']}", file=sys.stderr
+                )
     print(json.dumps({"mesh": args.mesh, "eps": args.eps, "results": results}, indent=1))
 
 
