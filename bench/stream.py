@@ -337,7 +337,8 @@ def _schedule_cost(container_path: Path, sessions: int, rate: float, apart: floa
     }
 
 
-def _warm_render_seconds(model: Path, repeats: int = 5) -> float:
+def _warm_render_times(model: Path, repeats: int = 5) -> list[float]:
+    """Seconds of ``repeats`` warm 640 x 480 renders of ``model`` (after one cold one)."""
     from sgi.codec.mesh import load_mesh
     from sgi.render import render_mesh
 
@@ -348,7 +349,7 @@ def _warm_render_seconds(model: Path, repeats: int = 5) -> float:
         t0 = time.perf_counter()
         render_mesh(mesh.unit_vertices, mesh.faces, size=(640, 480))
         times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+    return times
 
 
 # --------------------------------------------------------------------------- main
@@ -409,6 +410,10 @@ def _first_preview(mesh: Path, container_path: Path, args, rate: float, work: Pa
         first = asyncio.run(_first_layer_bytes(fast_addr, name))
     finally:
         _stop(fast)
+    # The warm render, the limit's largest term, timed before and after the client's
+    # run (its median over both): on a loaded machine a render's time drifts by tens
+    # of percent within a minute, and the client's render lies between the two.
+    renders = _warm_render_times(mesh)
     log = work / f"{name}-paced.log"
     paced, paced_addr = _server(models, args.rate, log, cache, extra)
     try:
@@ -426,7 +431,9 @@ def _first_preview(mesh: Path, container_path: Path, args, rate: float, work: Pa
         _stop(paced)
     (session,) = _session_lines(log) or [{}]
     summary = json.loads((out / "summary.json").read_text()) if proc.returncode == 0 else {}
-    render = _warm_render_seconds(mesh)
+    stages = _first_preview_stages(out) if proc.returncode == 0 else {}
+    renders += _warm_render_times(mesh)
+    render = float(np.median(renders))
     rtt = first["rtt"] or 0.0
     transmission = figures["first_refinement_bytes"] * 8 / rate
     limit = transmission + rtt + render
@@ -442,8 +449,11 @@ def _first_preview(mesh: Path, container_path: Path, args, rate: float, work: Pa
         "transmission_seconds": transmission,
         "rtt_seconds": rtt,
         "warm_render_seconds": render,
+        "warm_render_before_after": [float(np.median(renders[:5])), float(np.median(renders[5:]))],
         "limit_seconds": limit,
         "ratio": None if not ttfp else ttfp / limit,
+        # The client's first preview in stages (seconds): what its progress line times.
+        "first_preview_stages": stages,
         "target": 1.5,
         "met": bool(ttfp and ttfp / limit <= 1.5 and figures["base_layer_bytes"] <= 4096),
         # The old limit's numerator: every byte until layer 1 decoded, manifest included.
@@ -453,6 +463,29 @@ def _first_preview(mesh: Path, container_path: Path, args, rate: float, work: Pa
         "stream_bits_per_input_vertex": None if not sent else sent * 8 / figures["input_vertices"],
         "stream_target": 1.1,
         "assume_loss": args.assume_loss,
+    }
+
+
+def _first_preview_stages(out: Path) -> dict:
+    """The client's first refinement in stages, from its first progress line.
+
+    ``until_decode`` is the time from the request until its decode began
+    (the base layer's bytes, one round trip, the client's wait for them), then
+    ``decode``, ``render`` (the offscreen render alone) and ``png`` (encoded
+    and on disk): they add up to ``time_to_first_preview``.
+    """
+    lines = (out / "progress.jsonl").read_text().splitlines()
+    if not lines:
+        return {}
+    first = json.loads(lines[0])
+    decode, render = first.get("decode_seconds", 0.0), first.get("render_seconds", 0.0)
+    png = first.get("png_seconds", 0.0)
+    total = first.get("preview_seconds") or 0.0
+    return {
+        "until_decode": total - decode - render - png,
+        "decode": decode,
+        "render": render,
+        "png": png,
     }
 
 

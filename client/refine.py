@@ -81,6 +81,10 @@ class Refinement:
     ``seconds`` counts from the request to the moment the files were on disk,
     ``preview_seconds`` to the moment the render was (so a render's cost is
     part of both, as it is for a person watching); without renders the two agree.
+    The stages behind ``preview_seconds``: ``decode_seconds`` (the caller's),
+    ``render_seconds`` (the offscreen render alone) and ``png_seconds`` (its
+    PNG encoded and on disk); what is left of it is the time until the
+    refinement's units were there, and its wait for the writer.
     """
 
     index: int
@@ -99,6 +103,7 @@ class Refinement:
     glb: str | None = None
     decode_seconds: float = 0.0
     render_seconds: float = 0.0
+    png_seconds: float = 0.0
     extra: dict = field(default_factory=dict)
 
     def to_json(self) -> dict:
@@ -212,7 +217,7 @@ class RefinementWriter:
             vertices = decoded.normalization.from_unit(decoded.vertices)
             names: dict[str, str | None] = {"png": None, "ply": None, "glb": None}
             png = None
-            render_seconds = 0.0
+            render_seconds = png_seconds = 0.0
             preview_seconds = None
             if self.render_size is not None:
                 from sgi.render import render_mesh
@@ -224,12 +229,14 @@ class RefinementWriter:
                     size=self.render_size,
                     view_direction=self.view_direction,
                 )
+                t1 = time.perf_counter()
+                render_seconds = t1 - t0
                 png = encode_png(np.asarray(rgb, np.uint8), level=PNG_LEVEL)
-                render_seconds = time.perf_counter() - t0
                 names["png"] = f"{stem}.png"
                 write_atomic(self.out_dir / names["png"], png)
                 write_atomic(self.out_dir / "latest.png", png)
                 preview_seconds = time.monotonic() - self.started
+                png_seconds = time.perf_counter() - t1
             if self.meshes or final:
                 for suffix in ("ply", "glb"):
                     names[suffix] = f"{stem}.{suffix}"
@@ -245,6 +252,7 @@ class RefinementWriter:
                 final=bool(final),
                 decode_seconds=float(decode_seconds),
                 render_seconds=render_seconds,
+                png_seconds=png_seconds,
                 extra=dict(extra or {}),
                 **{k: int(v) for k, v in counters.items()},
                 **names,

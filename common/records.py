@@ -9,6 +9,7 @@ malformed document is reported, never a traceback.
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Mapping
 
 import msgpack
@@ -35,6 +36,47 @@ def unpack_map(data: bytes, error: type[SGIError], what: str, **limits) -> dict:
 def pack_map(value: Mapping) -> bytes:
     """Inverse of :func:`unpack_map`: ``bytes`` stay binary, ``str`` stays text."""
     return msgpack.packb(dict(value), use_bin_type=True)
+
+
+_DOUBLE = msgpack.Packer(use_bin_type=True)
+_FLOAT32 = struct.Struct(">f")
+_SINGLE = msgpack.Packer(use_bin_type=True, use_single_float=True)
+
+
+def _single_exact(x: float) -> bool:
+    try:
+        return _FLOAT32.unpack(_FLOAT32.pack(x))[0] == x
+    except OverflowError:  # beyond float32's range
+        return False
+
+
+def pack_map_compact(value: Mapping) -> bytes:
+    """:func:`pack_map` with every float that float32 holds exactly written as float32.
+
+    Standard msgpack (5 bytes a float instead of 9), read by any msgpack
+    reader, :func:`unpack_map` included, as the same float64 values: a header
+    whose ranges were rounded to float32 when they were made costs half the
+    bytes and decodes identically.  Other floats stay float64.
+    """
+    out = bytearray()
+
+    def put(x) -> None:
+        if isinstance(x, Mapping):
+            out.extend(_DOUBLE.pack_map_header(len(x)))
+            for k, v in x.items():
+                put(k)
+                put(v)
+        elif isinstance(x, list | tuple):
+            out.extend(_DOUBLE.pack_array_header(len(x)))
+            for v in x:
+                put(v)
+        elif isinstance(x, float) and _single_exact(x):
+            out.extend(_SINGLE.pack(x))
+        else:
+            out.extend(_DOUBLE.pack(x))
+
+    put(dict(value))
+    return bytes(out)
 
 
 def field(record: Mapping, key: str, kind, where: str, error: type[SGIError]):

@@ -26,7 +26,9 @@ from sgi.transport.wire import DEFAULT_MAX_DATAGRAM, MAX_MODEL_NAME, MAX_UDP_PAY
 #: Version of the on-disk encode and block caches; bump when the encode options change
 #: meaning or the blocks' layout changes.  2: the normal objective is the corresponding-
 #: face estimate (eee9399), and blocks follow layers with their parity deferred (ee6e6b5).
-CACHE_VERSION = 2
+#: 3: layer ranges and the mesh's centre and scale rounded to float32 at encode, manifest
+#: version 4 and wire protocol 2 (issue 14).
+CACHE_VERSION = 3
 #: Characters of a model's name kept in its cache files' names (the digest keeps them apart).
 CACHE_NAME_CHARS = 64
 #: Seconds an encode child has to end after SIGTERM before it is killed.

@@ -67,6 +67,8 @@ def test_each_refinement_leaves_render_meshes_and_a_progress_line(decodes, tmp_p
     assert summary["refinements"] == 2 and summary["final_layers_used"] == 2
     assert summary["time_to_first_preview"] == lines[0]["preview_seconds"]
     assert all(x["preview_seconds"] <= x["seconds"] for x in lines)
+    # The preview's stages are timed apart: the render, then its PNG on disk.
+    assert all(x["render_seconds"] > 0 and x["png_seconds"] > 0 for x in lines)
     assert summary["time_to_final_quality"] == lines[1]["seconds"]
     assert not list((tmp_path / "out").glob(".*tmp*"))
 

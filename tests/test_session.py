@@ -271,7 +271,7 @@ def test_client_state_is_bounded_against_a_hostile_server(coded_model):
     client.receive_datagram(bytes(wire.Challenge(9, b"c" * 20)), None, 0.0)
     # Data before any manifest is buffered up to a cap.
     for seq in range(MAX_EARLY_PACKETS + 300):
-        data = wire.Data(9, seq, 0, seq % 60000, 0, 16, 0, 1, 1, ((1, 1),), b"x" * 300)
+        data = wire.Data(9, seq, seq % 60000, 0, 16, 0, 1, 1, ((1, 1),), b"x" * 300)
         client.receive_datagram(bytes(data), None, 0.1)
     assert len(client._early) == MAX_EARLY_PACKETS
     # A manifest larger than the client accepts, and oversize datagrams, are dropped.
@@ -461,12 +461,11 @@ def test_loss_meter_counts_gaps_as_bursts():
 
 
 def test_manifest_parse_refuses_inconsistent_tables(coded_model):
-    import msgpack
-
     from sgi.errors import ProtocolError
+    from sgi.transport.streaming import manifest_document, pack_manifest
 
     _, model = coded_model
-    raw = msgpack.unpackb(model.manifest, raw=False)
+    raw = manifest_document(model.manifest)
     Manifest.parse(model.manifest)
     for mutate in (
         lambda m: m.update(version=MANIFEST_VERSION + 1),
@@ -478,10 +477,10 @@ def test_manifest_parse_refuses_inconsistent_tables(coded_model):
         lambda m: m.setdefault("side", []).append(["uv", -1]),
         lambda m: m.update(units=[]),
     ):
-        broken = msgpack.unpackb(model.manifest, raw=False)
+        broken = manifest_document(model.manifest)
         mutate(broken)
         with pytest.raises(ProtocolError):
-            Manifest.parse(msgpack.packb(broken, use_bin_type=True))
+            Manifest.parse(pack_manifest(broken))
     assert raw["name"] == "spot"
 
 

@@ -6,6 +6,8 @@ they cut and lay out identically.
 
 from __future__ import annotations
 
+import re
+
 import msgpack
 import numpy as np
 import pytest
@@ -252,8 +254,14 @@ def test_corrupt_packets_count_as_lost(sgi_container):
 
 def test_manifest_round_trip_and_validation(sgi_container):
     model, manifest = _cut(sgi_container, side_units=True)
-    raw = msgpack.unpackb(model.manifest, raw=False)
+    raw = streaming.manifest_document(model.manifest)
     assert raw["version"] == streaming.MANIFEST_VERSION and raw["name"] == "spot"
+    # On the wire the keys are letters: the document's, the header's and the mesh's.
+    wire_keys = msgpack.unpackb(model.manifest, raw=False)
+    assert set(wire_keys) <= set(streaming.MANIFEST_KEYS.values())
+    assert set(wire_keys["h"]) <= set(streaming.MANIFEST_HEADER_KEYS.values())
+    assert set(wire_keys["h"]["m"]) <= set(streaming.MANIFEST_MESH_KEYS.values())
+    assert streaming.pack_manifest(raw) == model.manifest
     assert np.array_equal(manifest.unit_sizes, model.sizes)
     assert manifest.unit_layers.tolist() == [u.layer for u in model.units]
     assert manifest.unit_tiles.tolist() == [u.tile for u in model.units]
@@ -261,9 +269,24 @@ def test_manifest_round_trip_and_validation(sgi_container):
     assert manifest.container_version == sgi_container.version
 
     def mutated(change):
+        d = streaming.manifest_document(model.manifest)
+        change(d)
+        return streaming.pack_manifest(d)
+
+    def mutated_on_the_wire(change):
         d = msgpack.unpackb(model.manifest, raw=False)
         change(d)
         return msgpack.packb(d, use_bin_type=True)
+
+    for change, message in [
+        (lambda d: d.update(units=d.pop("u")), "manifest: document key 'units' must be written"),
+        (lambda d: d["h"].update(kind="sgi"), "manifest: header key 'kind' must be written 'k'"),
+        (lambda d: d["h"]["m"].update(scale=1.0), "manifest: mesh key 'scale' must be written"),
+        # A version-3 manifest (long keys): refused by its version, not by a key.
+        (lambda d: d.update(version=3), "manifest version 3, this reader knows 4"),
+    ]:
+        with pytest.raises(ProtocolError, match="^" + re.escape(message)):
+            streaming.Manifest.parse(mutated_on_the_wire(change))
 
     cases = [
         lambda d: d.update(version=streaming.MANIFEST_VERSION + 1),
@@ -308,7 +331,7 @@ def test_manifest_round_trip_and_validation(sgi_container):
     # Seeded fuzz: random single-value mutations parse or raise ProtocolError, nothing else.
     rng = np.random.default_rng(0)
     for _ in range(300):
-        d = msgpack.unpackb(model.manifest, raw=False)
+        d = streaming.manifest_document(model.manifest)
         layer = d["units"][rng.integers(len(d["units"]))]
         if rng.random() < 0.5:
             sizes = layer[1]
@@ -317,7 +340,7 @@ def test_manifest_round_trip_and_validation(sgi_container):
             entry = d["side"][rng.integers(len(d["side"]))]
             entry[1] = int(rng.integers(-3, 1 << 30))
         try:
-            streaming.Manifest.parse(msgpack.packb(d, use_bin_type=True))
+            streaming.Manifest.parse(streaming.pack_manifest(d))
         except ProtocolError:
             pass
 
@@ -447,7 +470,7 @@ def test_a_grid_only_stream_has_a_one_datagram_manifest_and_decodes_as_the_file(
     # What the decoder does not read stays home; what it reads is the file's.
     header = manifest.header
     # Layer entries travel as [w, h, min, max] and come back as the file's maps.
-    raw = msgpack.unpackb(model.manifest, raw=False)
+    raw = streaming.manifest_document(model.manifest)
     assert all(isinstance(e, list) and len(e) == 4 for e in raw["header"]["layers"])
     assert "side" not in raw and "inline" not in raw
     for entry, mine in zip(grid_container.header["layers"], header["layers"], strict=True):
@@ -456,6 +479,13 @@ def test_a_grid_only_stream_has_a_one_datagram_manifest_and_decodes_as_the_file(
         assert key not in header
     assert "hash" not in header["mesh"]
     assert header["mesh"]["center"] == grid_container.header["mesh"]["center"]
+    # Ranges, centre and scale are float32 values (rounded at encode): 5 bytes each on
+    # the wire instead of 9, read back as the file's float64 values exactly.
+    floats = [*header["mesh"]["center"], header["mesh"]["scale"]]
+    floats += [x for e in grid_container.header["layers"] for k in ("min", "max") for x in e[k]]
+    assert all(float(np.float32(x)) == x for x in floats)
+    as_float64 = msgpack.packb(msgpack.unpackb(model.manifest, raw=False), use_bin_type=True)
+    assert len(as_float64) - len(model.manifest) == 4 * len(floats)
     everything = {u: unit.data for u, unit in enumerate(model.units)}
     partial = streaming.decode_units(manifest, everything)
     reference = codec.decode_container(grid_container)
@@ -524,7 +554,7 @@ def test_a_grid_only_layer_not_sent_costs_the_manifest_nothing(spot):
     enc = codec.encode_model(prepared, 2400, TILE, split=[1.0, 0.0, 0.0])
     container = codec.to_container(enc, grid_only=True)
     model, manifest = _cut(container, side_units=True)
-    raw = msgpack.unpackb(model.manifest, raw=False)
+    raw = streaming.manifest_document(model.manifest)
     assert raw["header"]["layers"][1:] == [None, None] and raw["units"][1:] == [None, None]
     assert manifest.header["layers"][1] == streaming.UNSENT_LAYER
     everything = {u: unit.data for u, unit in enumerate(model.units)}

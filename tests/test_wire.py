@@ -23,7 +23,7 @@ SAMPLES = [
     wire.Request.padded(CID, "spot", 1200, 1000, repair=False),
     wire.Echo(CID, b"\x01" * 20, "spot", 900, repair=False),
     wire.ManifestChunk(CID, 3, 10, 11_000, b"manifest bytes"),
-    wire.Data(CID, 77, 0, 5, 2, 16, 40, 1, 2, ((3, 4), (2, 9)), bytes(range(100))),
+    wire.Data(CID, 77, 5, 2, 16, 40, 1, 2, ((3, 4), (2, 9)), bytes(range(100))),
     wire.Report(CID, 100, 25, 125, 0.25, 2.5, (1, 7), (40, 41, 42)),  # f32-exact
     wire.Report(CID, 0, 0, 0, 0.0, 0.0),
     wire.Close(CID, wire.CloseReason.DEADLINE, "deadline"),
@@ -34,20 +34,22 @@ SAMPLES = [
 
 def test_header_layout_is_the_documented_one():
     data = bytes(wire.CloseAck(CID))
-    # magic, version 1, type 8, flags 0, reserved 0, connection id, length 0, CRC-32.
-    assert data[:16] == b"SG\x01\x08\x00\x00" + CID.to_bytes(8, "big") + b"\x00\x00"
-    assert data[16:] == struct.pack(">I", zlib.crc32(data[:16]))
-    assert len(data) == wire.OVERHEAD == 20
+    # magic, version 2, type 8, flags 0, connection id, CRC-32: no length, no reserved byte.
+    assert data[:13] == b"SG\x02\x08\x00" + CID.to_bytes(8, "big")
+    assert data[13:] == struct.pack(">I", zlib.crc32(data[:13]))
+    assert len(data) == wire.OVERHEAD == 17
+    # The payload is what lies between the header and the CRC.
+    error = bytes(wire.Error(CID, 4, "x"))
+    assert error[13:-4] == b"\x00\x04x" and len(error) == wire.OVERHEAD + 3
 
 
 def test_golden_data_packet():
-    packet = wire.Data(CID, 0x01020304, 7, 0x0A0B, 2, 16, 0x0102, 1, 3, ((5, 4),), b"\xaa\xbb")
+    packet = wire.Data(CID, 0x01020304, 0x0A0B, 2, 16, 0x0102, 1, 3, ((5, 4),), b"\xaa\xbb")
     body = (
-        b"SG\x01\x05\x00\x00"
+        b"SG\x02\x05\x00"
         + CID.to_bytes(8, "big")
-        + struct.pack(">H", 15 + 3 + 2)
-        # sequence, stream, block, index, packets, first unit, layers 1..3, one run
-        + bytes.fromhex("01020304 0007 0a0b 02 10 0102 01 03 01")
+        # sequence, block, index, packets, first unit, layers 1..3, one run
+        + bytes.fromhex("01020304 0a0b 02 10 0102 01 03 01")
         + bytes.fromhex("0005 04")  # the run: 5 units at w = 4
         + b"\xaa\xbb"
     )
@@ -57,7 +59,7 @@ def test_golden_data_packet():
 
 
 def test_block_template_stamped_per_session_is_that_session_s_packet():
-    packet = wire.Data(0, 0, 0, 0, 5, 16, 0x0102, 1, 3, ((5, 4),), bytes(range(256)) * 3)
+    packet = wire.Data(0, 0, 0, 5, 16, 0x0102, 1, 3, ((5, 4),), bytes(range(256)) * 3)
     template = packet.template()
     for cid, sequence, block in ((CID, 1, 0), (1, 0xFFFFFFFF, 0xFFFF), ((1 << 64) - 1, 77, 3)):
         expected = replace(packet, connection_id=cid, sequence=sequence, block=block)
@@ -103,7 +105,7 @@ def test_every_truncation_and_extension_raises(packet):
     for n in range(len(data)):
         with pytest.raises(ProtocolError):
             wire.parse_datagram(data[:n])
-    with pytest.raises(ProtocolError, match="header says"):
+    with pytest.raises(ProtocolError, match="CRC mismatch"):
         wire.parse_datagram(data + b"\0")
 
 
@@ -114,7 +116,7 @@ def _reframe(data: bytes) -> bytes:
 
 
 def _with_payload(ptype: int, payload: bytes) -> bytes:
-    head = wire.HEADER.pack(wire.MAGIC, wire.PROTOCOL_VERSION, ptype, 0, 0, CID, len(payload))
+    head = wire.HEADER.pack(wire.MAGIC, wire.PROTOCOL_VERSION, ptype, 0, CID)
     return head + payload + struct.pack(">I", zlib.crc32(head + payload))
 
 
@@ -126,7 +128,9 @@ def test_invalid_variants_have_exact_messages():
     cases.append((_reframe(bytes(bad)), "not an SGI datagram (bad magic)"))
     bad = bytearray(good)
     bad[2] = 9
-    cases.append((_reframe(bytes(bad)), "protocol version 9 is not supported (1)"))
+    cases.append((_reframe(bytes(bad)), "protocol version 9 is not supported (2)"))
+    old = b"SG\x01\x08\x00\x00" + CID.to_bytes(8, "big") + b"\x00\x00"  # version 1's CLOSE_ACK
+    cases.append((old + struct.pack(">I", zlib.crc32(old)), "protocol version 1 is not supported"))
     bad = bytearray(good)
     bad[3] = 99
     cases.append((_reframe(bytes(bad)), "unknown datagram type 99"))
@@ -134,19 +138,16 @@ def test_invalid_variants_have_exact_messages():
     bad[4] = 1
     cases.append((_reframe(bytes(bad)), "unknown flags 0x01"))
     bad = bytearray(good)
-    bad[5] = 1
-    cases.append((_reframe(bytes(bad)), "reserved header byte is not zero"))
-    bad = bytearray(good)
     bad[-1] ^= 1
     cases.append((bytes(bad), "CRC mismatch: the datagram is corrupt"))
-    cases.append((b"\0" * 5, "datagram of 5 bytes is shorter than 20"))
+    cases.append((b"\0" * 5, "datagram of 5 bytes is shorter than 17"))
     # Field checks behind a valid CRC.
     data_type = wire.PacketType.DATA
-    head = struct.pack(">IHHBBHBBB", 1, 0, 0, 20, 16, 0, 1, 1, 1)
+    head = struct.pack(">IHBBHBBB", 1, 0, 20, 16, 0, 1, 1, 1)
     cases.append(
         (_with_payload(data_type, head + b"\x00\x01\x04x"), "data: packet 20 of a 16-packet block")
     )
-    head = struct.pack(">IHHBBHBBB", 1, 0, 0, 0, 16, 0, 1, 1, 2)
+    head = struct.pack(">IHBBHBBB", 1, 0, 0, 16, 0, 1, 1, 2)
     cases.append(
         (
             _with_payload(data_type, head + b"\x00\x01\x09\x00\x01\x04x"),
@@ -214,9 +215,9 @@ def test_request_metadata_is_checked():
 
 def test_writers_refuse_what_the_parser_would():
     for packet in [
-        wire.Data(CID, 0, 0, 0, 0, 16, 0, 1, 1, ((1, 17),), b"x"),
-        wire.Data(CID, 0, 0, 0, 0, 16, 0, 2, 1, ((1, 1),), b"x"),
-        wire.Data(CID, 0, 0, 0, 0, 16, 0, 1, 1, (), b"x"),
+        wire.Data(CID, 0, 0, 0, 16, 0, 1, 1, ((1, 17),), b"x"),
+        wire.Data(CID, 0, 0, 0, 16, 0, 2, 1, ((1, 1),), b"x"),
+        wire.Data(CID, 0, 0, 0, 16, 0, 1, 1, (), b"x"),
         wire.Report(CID, 1, 1, 1, 1.5, 1.0),
         wire.ManifestChunk(CID, 0, 1, 5, b"too long"),
         wire.Challenge(CID, b"x" * 65),
@@ -255,11 +256,10 @@ def test_fuzz_parses_or_raises_protocol_error():
             for _ in range(int(rng.integers(1, 4))):
                 base[int(rng.integers(0, len(base) - 4))] ^= 1 << int(rng.integers(0, 8))
             data = _reframe(bytes(base))
-        elif kind == 2:  # truncate the payload, CRC and length fixed
-            cut = int(rng.integers(16, len(base) - 3))
-            body = bytearray(base[:cut])
-            struct.pack_into(">H", body, 14, cut - 16)
-            data = bytes(body) + struct.pack(">I", zlib.crc32(bytes(body)))
+        elif kind == 2:  # truncate the payload, CRC fixed
+            cut = int(rng.integers(wire.HEADER.size, len(base) - 3))
+            body = bytes(base[:cut])
+            data = body + struct.pack(">I", zlib.crc32(body))
         else:  # pure noise
             data = rng.integers(0, 256, int(rng.integers(0, 200)), dtype=np.uint8).tobytes()
         try:
@@ -275,13 +275,13 @@ def test_layout_sizes_are_the_lengths_of_real_datagrams():
     """wire's size functions against the byte counts of datagrams it writes."""
     for runs in range(1, wire.MAX_RUNS + 1):
         plan = tuple((1, 2) for _ in range(runs))
-        packet = wire.Data(CID, 0, 0, 0, 0, 16, 0, 1, 1, plan, b"r" * 37)
+        packet = wire.Data(CID, 0, 0, 0, 16, 0, 1, 1, plan, b"r" * 37)
         assert len(bytes(packet)) == wire.data_header_size(runs) + 37
     for max_datagram in (256, 400, 1200, wire.MAX_UDP_PAYLOAD):
         # The longest row with the most runs fills the datagram exactly.
         row = wire.data_row_size(max_datagram)
         plan = tuple((1, 2) for _ in range(wire.MAX_RUNS))
-        packet = wire.Data(CID, 0, 0, 0, 0, 16, 0, 1, 1, plan, b"r" * row)
+        packet = wire.Data(CID, 0, 0, 0, 16, 0, 1, 1, plan, b"r" * row)
         assert len(bytes(packet)) == max_datagram
         step = wire.manifest_chunk_size(max_datagram)
         chunk = wire.ManifestChunk(CID, 0, 1, wire.MAX_MANIFEST_BYTES, b"m" * step)
@@ -292,14 +292,18 @@ def test_layout_sizes_are_the_lengths_of_real_datagrams():
         full = wire.Report(CID, 0, 0, 0, 0.0, 0.0, chunks, units)
         assert max_datagram - 1 <= len(bytes(full)) <= max_datagram
         over = wire.Report(CID, 0, 0, 0, 0.0, 0.0, chunks, units + (0,))
-        assert len(bytes(over)) > max_datagram
+        if max_datagram < wire.MAX_UDP_PAYLOAD:
+            assert len(bytes(over)) > max_datagram
+        else:  # no datagram is written longer than one UDP carries
+            with pytest.raises(ProtocolError, match="exceeds"):
+                bytes(over)
 
 
 def test_a_plan_of_more_than_max_runs_is_refused_both_ways():
     plan = tuple((1, 2) for _ in range(wire.MAX_RUNS + 1))
     with pytest.raises(ProtocolError, match=f"need 1..{wire.MAX_RUNS}"):
-        bytes(wire.Data(CID, 0, 0, 0, 0, 16, 0, 1, 1, plan, b"x"))
-    head = struct.pack(">IHHBBHBBB", 1, 0, 0, 0, 16, 0, 1, 1, len(plan))
+        bytes(wire.Data(CID, 0, 0, 0, 16, 0, 1, 1, plan, b"x"))
+    head = struct.pack(">IHBBHBBB", 1, 0, 0, 16, 0, 1, 1, len(plan))
     runs = b"".join(struct.pack(">HB", 1, 2) for _ in plan)
     with pytest.raises(ProtocolError, match=f"data: {len(plan)} runs, need 1..{wire.MAX_RUNS}"):
         wire.parse_datagram(_with_payload(wire.PacketType.DATA, head + runs + b"x"))
@@ -311,7 +315,7 @@ def test_forward_only_flag_is_a_key_only_when_set():
     # Without the flag a request is byte for byte what it was before the key existed.
     old_meta = msgpack.packb({"model": "spot", "datagram": 1200})
     plain = bytes(wire.Request(CID, "spot", 1200))
-    assert plain[16:-4] == struct.pack(">H", len(old_meta)) + old_meta
+    assert plain[wire.HEADER.size : -4] == struct.pack(">H", len(old_meta)) + old_meta
     assert wire.parse_datagram(plain).repair is True
     forward = wire.Request.padded(CID, "spot", 1200, 1200, repair=False)
     data = bytes(forward)

@@ -14,6 +14,11 @@ Layout (big-endian)::
                   [name, length, CRC-32] for every section, in file order
     24 + H  P     the sections, back to back
 
+The header's floats that float32 holds exactly (the layers' ranges and the
+mesh's centre and scale are rounded so when they are made) are written as
+msgpack float32, 4 bytes and a tag instead of 8 (standard msgpack: every
+version's reader reads the same values, so the format version is unchanged).
+
 The file must be exactly ``24 + H + P`` bytes.  Every length is checked
 against the buffer before anything is read, the header and every section
 carry a CRC-32, and every failure raises :class:`~common.errors.ContainerError`
@@ -87,7 +92,7 @@ class Container:
                 raise ContainerError(f"section {name!r} must be named by a str and hold bytes")
             table.append([name, len(body), zlib.crc32(body)])
         try:
-            header = records.pack_map({**self.header, "sections": table})
+            header = records.pack_map_compact({**self.header, "sections": table})
         except (TypeError, ValueError, OverflowError) as exc:
             raise ContainerError(f"header cannot be written as msgpack: {exc}") from None
         payload = b"".join(bytes(b) for b in self.sections.values())

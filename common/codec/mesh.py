@@ -27,6 +27,10 @@ from sgi.files import MESH_SUFFIXES, write_atomic
 DEFAULT_MESH = Path(__file__).resolve().parents[1] / "data" / "spot.ply"
 
 
+#: Most a float32 centre may move the normalized box, as a share of its size.
+CENTER_SHIFT = 2.0**-20
+
+
 @dataclass(frozen=True)
 class Normalization:
     """The similarity that takes input units to the unit cube and back.
@@ -45,7 +49,24 @@ class Normalization:
         extent = float((hi - lo).max())
         if not extent > 0:
             raise MeshError("mesh has zero extent: all vertices coincide")
-        return cls(tuple(float(c) for c in (lo + hi) / 2), 1.0 / extent)
+        center = (lo + hi) / 2
+        # As float32 values, which the header stores in 4 bytes each
+        # (sgi.records.pack_map_compact): the centre the nearest, unless that moves
+        # the box by more than CENTER_SHIFT of its size (a small mesh far from the
+        # origin keeps float64); the scale the largest float32 that keeps the box
+        # inside the unit cube about that centre.
+        with np.errstate(over="ignore", invalid="ignore"):
+            center32 = center.astype(np.float32).astype(np.float64)
+            if np.all(np.abs(center32 - center) <= CENTER_SHIFT * extent):
+                center = center32
+            half = float(np.maximum(hi - center, center - lo).max())
+            scale = 0.5 / half
+            scale32 = np.float32(scale)
+            if float(scale32) > scale:
+                scale32 = np.nextafter(scale32, np.float32(0))
+        if np.isfinite(scale32) and scale32 > 0:
+            scale = float(scale32)
+        return cls(tuple(float(c) for c in center), float(scale))
 
     def to_unit(self, points: np.ndarray) -> np.ndarray:
         """Input units -> unit cube. ``points : (..., 3) float64``."""

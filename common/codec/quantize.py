@@ -12,7 +12,8 @@ a value inside the range is at most half a step, ``(high_c - low_c) / 65535 / 2`
 A constant channel (``high_c == low_c``) quantizes to 0 and comes back exact.
 
 The range travels as a *range header*, ``{"min": [c floats], "max": [c floats]}``,
-the form the ``.sgi`` container and the stream manifest store.
+the form the ``.sgi`` container and the stream manifest store; an image's own
+range is widened to float32 values (:func:`float32_outward`), 4 bytes each there.
 """
 
 from __future__ import annotations
@@ -23,13 +24,44 @@ from sgi.errors import CodecError
 
 #: Largest quantized value: 16 bits per channel.
 QUANT_MAX = 65535
+#: Most :func:`float32_outward` may widen a range, as a share of its span (a
+#: sixteenth of a quantization step).
+RANGE_WIDENING = 2.0**-20
 
 
 def channel_range(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(low, high)``, each ``(c,) float64``: the per-channel min and max of ``(..., c)``."""
+    """``(low, high)``, each ``(c,) float64``: the per-channel min and max of ``(..., c)``,
+    widened to the nearest float32 values outside (:func:`float32_outward`)."""
     flat = np.asarray(values, dtype=np.float64)
     flat = flat.reshape(-1, flat.shape[-1])
-    return flat.min(axis=0), flat.max(axis=0)
+    return float32_outward(flat.min(axis=0), flat.max(axis=0))
+
+
+def float32_outward(low: np.ndarray, high: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``[low, high]`` (each ``(c,) float64``) widened to float32 values: low down, high up.
+
+    A range header of float32 values is written in half the bytes
+    (:func:`sgi.records.pack_map_compact`) and read back as the same float64
+    values, so the file and the stream decode identically.  The range grows
+    by at most one float32 step at each end.  A channel keeps its float64
+    range when that would widen it by more than :data:`RANGE_WIDENING` of its
+    span (a narrow range far from zero), when it is constant (``low == high``)
+    or beyond float32's range.
+    """
+    low, high = np.asarray(low, np.float64), np.asarray(high, np.float64)
+    with np.errstate(over="ignore", invalid="ignore"):
+        lo32, hi32 = low.astype(np.float32), high.astype(np.float32)
+        lo32 = np.where(
+            lo32.astype(np.float64) > low, np.nextafter(lo32, np.float32(-np.inf)), lo32
+        )
+        hi32 = np.where(
+            hi32.astype(np.float64) < high, np.nextafter(hi32, np.float32(np.inf)), hi32
+        )
+        widening = (low - lo32.astype(np.float64)) + (hi32.astype(np.float64) - high)
+        keep = (low == high) | ~np.isfinite(lo32) | ~np.isfinite(hi32)
+        keep |= ~(widening <= RANGE_WIDENING * (high - low))
+    low = np.where(keep, low, lo32.astype(np.float64))
+    return low, np.where(keep, high, hi32.astype(np.float64))
 
 
 def quantize_values(values: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:

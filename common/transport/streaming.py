@@ -14,8 +14,9 @@ simulates it, so both measure the same thing:
   exactly the pixels of the original.
 * **Manifest.**  What a client needs besides the units: the container header,
   the side sections (connectivity, image coordinates, cut-disk values), the unit
-  table (layer, tile, bytes).  A msgpack map (:data:`MANIFEST_VERSION`), sent
-  reliably in chunks before the data.
+  table (layer, tile, bytes).  A msgpack map with one-letter keys
+  (:data:`MANIFEST_VERSION`, :func:`pack_manifest`), sent reliably in chunks
+  before the data.
 * **Blocks.**  A block protects a sequence of units in ``N`` packets of ``M``
   bytes (:mod:`sgi.transport.fec`), with ``w`` source rows per unit.  Consecutive
   units with equal ``w`` form a *run*; a run's units, concatenated, are laid out
@@ -68,7 +69,7 @@ from sgi.errors import (
     SGIError,
 )
 from sgi.files import write_atomic
-from sgi.records import field, pack_map, unpack_map
+from sgi.records import field, pack_map_compact, unpack_map
 from sgi.transport import fec, wire
 from sgi.transport.channel import GilbertElliott
 from sgi.transport.uep import (
@@ -78,10 +79,33 @@ from sgi.transport.uep import (
 )
 
 #: Manifest format, bumped when a client of the previous one could not read it.
-#: 3: side information as units inside the blocks; the header without what the
-#: decoder does not read; the unit table per layer (2: the units of a run laid
-#: out together, partial recovery).
-MANIFEST_VERSION = 3
+#: 4: one-letter keys (:data:`MANIFEST_KEYS`) and float32 values written as such
+#: (spot's grid-only manifest 300 -> 170 bytes); 3: side information as units
+#: inside the blocks; the header without what the decoder does not read; the unit
+#: table per layer (2: the units of a run laid out together, partial recovery).
+MANIFEST_VERSION = 4
+#: The manifest's keys as the wire writes them, by level: the document's, its
+#: header's and the header's mesh's (keys not listed travel as they are; none
+#: may be one of these letters).  The keys cost a third of a grid-only manifest.
+MANIFEST_KEYS = {
+    "version": "v",
+    "name": "n",
+    "format": "f",
+    "header": "h",
+    "units": "u",
+    "side": "s",
+    "inline": "i",
+}
+MANIFEST_HEADER_KEYS = {
+    "kind": "k",
+    "layers": "l",
+    "mesh": "m",
+    "grid_only": "g",
+    "compact": "c",
+    "param": "p",
+    "side": "s",
+}
+MANIFEST_MESH_KEYS = {"center": "c", "scale": "s", "vertices": "v", "faces": "f"}
 #: A side section is cut into units of at most this many bytes (equal pieces): a
 #: unit must fit a block, and the small blocks of the session tests hold 2.9 kB.
 SIDE_UNIT_BYTES = 1024
@@ -209,7 +233,7 @@ class StreamableModel:
     @property
     def input_vertices(self) -> int | None:
         """Vertices of the mesh it was coded from (the header's), None if it does not say."""
-        mesh = unpack_map(self.manifest, ProtocolError, "manifest")["header"].get("mesh")
+        mesh = manifest_document(self.manifest)["header"].get("mesh")
         count = mesh.get("vertices") if isinstance(mesh, dict) else None
         return count if isinstance(count, int) and count > 0 else None
 
@@ -297,7 +321,7 @@ class StreamableModel:
             manifest["side"] = [[s, len(container.sections[s])] for s in side_names]
         if inline:
             manifest["inline"] = inline
-        return cls(name, tuple(units), np.asarray(gains), pack_map(manifest), n_layers)
+        return cls(name, tuple(units), np.asarray(gains), pack_manifest(manifest), n_layers)
 
 
 def side_section_names(container: Container) -> list[str]:
@@ -389,6 +413,56 @@ def _read_header(header: dict, sent: Sequence[bool]) -> dict:
 # --------------------------------------------------------------------------- manifest
 
 
+def _renamed(record: dict, keys: Mapping[str, str], where: str) -> dict:
+    taken = set(keys.values())
+    for k in record:
+        if k in taken:
+            raise SGIError(f"manifest: {where} key {k!r} is one of the wire's short keys")
+    return {keys.get(k, k): v for k, v in record.items()}
+
+
+def _restored(record: dict, keys: Mapping[str, str], where: str) -> dict:
+    long_of = {short: k for k, short in keys.items()}
+    out = {}
+    for k, v in record.items():
+        if k in keys:  # one encoding of each manifest: a long key is not read
+            raise ProtocolError(f"manifest: {where} key {k!r} must be written {keys[k]!r}")
+        out[long_of.get(k, k)] = v
+    return out
+
+
+def pack_manifest(document: Mapping) -> bytes:
+    """A manifest document (long keys, as :meth:`StreamableModel.from_container` builds
+    it) as the wire's bytes: the keys of :data:`MANIFEST_KEYS` and its header's and
+    mesh's shortened, float32-exact floats in 4 bytes (:func:`sgi.records.pack_map_compact`)."""
+    out = _renamed(dict(document), MANIFEST_KEYS, "document")
+    header = out.get("h")
+    if isinstance(header, dict):
+        header = _renamed(header, MANIFEST_HEADER_KEYS, "header")
+        if isinstance(header.get("m"), dict):
+            header["m"] = _renamed(header["m"], MANIFEST_MESH_KEYS, "mesh")
+        out["h"] = header
+    return pack_map_compact(out)
+
+
+def manifest_document(data: bytes) -> dict:
+    """Inverse of :func:`pack_manifest`: the document with its long keys, unchecked
+    beyond that (:meth:`Manifest.parse` checks it); :class:`ProtocolError` for bytes
+    that are not a manifest map, or a key written long."""
+    raw = unpack_map(data, ProtocolError, "manifest")
+    if "version" in raw:  # a version-3 manifest, or older
+        version = f"{raw['version']!r:.20}"
+        raise ProtocolError(f"manifest version {version}, this reader knows {MANIFEST_VERSION}")
+    out = _restored(raw, MANIFEST_KEYS, "document")
+    header = out.get("header")
+    if isinstance(header, dict):
+        header = _restored(header, MANIFEST_HEADER_KEYS, "header")
+        if isinstance(header.get("mesh"), dict):
+            header["mesh"] = _restored(header["mesh"], MANIFEST_MESH_KEYS, "mesh")
+        out["header"] = header
+    return out
+
+
 def _is_int(x) -> bool:
     return isinstance(x, int) and not isinstance(x, bool)
 
@@ -465,7 +539,7 @@ class Manifest:
     @classmethod
     def parse(cls, data: bytes, max_unit_bytes: int = 1 << 28) -> Manifest:
         """Check a manifest from the wire; :class:`ProtocolError` on anything off."""
-        raw = unpack_map(data, ProtocolError, "manifest")
+        raw = manifest_document(data)
         version = field(raw, "version", int, "manifest", ProtocolError)
         if version != MANIFEST_VERSION:
             raise ProtocolError(f"manifest version {version}, this reader knows {MANIFEST_VERSION}")
@@ -771,7 +845,6 @@ class Block:
             n, runs, first = self.packets.shape[0], self.runs, self.unit_ids[0]
             cache[key] = tuple(
                 wire.Data(
-                    0,
                     0,
                     0,
                     0,

@@ -7,15 +7,15 @@ Every datagram is (big-endian)::
     2       1     protocol version (PROTOCOL_VERSION)
     3       1     type (PacketType)
     4       1     flags (per type; unknown bits must be zero)
-    5       1     reserved, zero
-    6       8     connection id, chosen by the client
-    14      2     payload length L
-    16      L     payload (per type, below)
-    16 + L  4     CRC-32 (zlib's) of bytes 0 .. 16 + L
+    5       8     connection id, chosen by the client
+    13      L     payload (per type, below)
+    13 + L  4     CRC-32 (zlib's) of bytes 0 .. 13 + L
 
-so a datagram is exactly ``20 + L`` bytes.  :func:`parse_datagram` checks the
-length before it reads a field, then the magic, version, type, reserved byte
-and CRC, then the type's payload, and raises :class:`~sgi.errors.ProtocolError`
+so a datagram of ``n`` bytes has a payload of ``L = n - 17``: UDP says how long a
+datagram is, so the header does not (version 1 repeated it in a u16, with a
+reserved byte: 3 bytes a datagram, 0.4 % of a small model's stream).
+:func:`parse_datagram` checks the length before it reads a field, then the
+magic, version, type and CRC, then the type's payload, and raises :class:`~sgi.errors.ProtocolError`
 with an exact message for the first fault: a corrupt datagram is an erasure
 for the session, never wrong geometry.  ``bytes(parse_datagram(b)) == b`` for
 every datagram this module writes.
@@ -33,7 +33,7 @@ Payloads (``meta`` is a msgpack map, length-prefixed with a u16):
   ``repair`` key: the echo, not the request, opens the session).
 * MANIFEST: u16 chunk index, u16 chunk count, u32 manifest length, u32 sequence
   (shared with DATA, so the client measures loss from the first datagram), chunk bytes.
-* DATA: u32 sequence, u16 stream, u16 block, u8 index, u8 packets in the
+* DATA: u32 sequence, u16 block, u8 index, u8 packets in the
   block, u16 first unit, u8 first layer, u8 last layer, u8 run count, then
   that many runs (u16 units, u8 source rows ``w``), then the packet's row of
   the block (see :mod:`sgi.transport.streaming`).
@@ -64,14 +64,16 @@ except ImportError:  # pragma: no cover - zlib-ng is a declared dependency
     from zlib import crc32
 
 MAGIC = b"SG"
-#: Bump when a peer of the previous version could not read the new datagrams.
-PROTOCOL_VERSION = 1
+#: Bump when a peer of the previous version could not read the new datagrams
+#: (2: no payload length, no reserved byte; DATA without the u16 stream number,
+#: always 0 and read by no client: 5 bytes less a data datagram, 38 -> 33 with one run).
+PROTOCOL_VERSION = 2
 #: Default largest datagram either side sends (bytes, headers and CRC included):
 #: below every path's MTU without fragmentation, as QUIC's 1200.
 DEFAULT_MAX_DATAGRAM = 1200
 #: The largest a UDP payload can be over IPv4; nothing longer is ever parsed.
 MAX_UDP_PAYLOAD = 65507
-HEADER = struct.Struct(">2sBBBBQH")
+HEADER = struct.Struct(">2sBBBQ")
 CRC = struct.Struct(">I")
 #: Bytes of framing around a payload.
 OVERHEAD = HEADER.size + CRC.size
@@ -80,7 +82,7 @@ MAX_MODEL_NAME = 200
 #: Longest cookie (the server's own are 20 bytes).
 MAX_COOKIE = 64
 _U16 = struct.Struct(">H")
-_DATA = struct.Struct(">IHHBBHBBB")
+_DATA = struct.Struct(">IHBBHBBB")
 _RUN = struct.Struct(">HB")
 _MANIFEST = struct.Struct(">HHII")
 _MANIFEST_SEQUENCE_AT = HEADER.size + _MANIFEST.size - 4  # the chunk head's last field
@@ -156,10 +158,14 @@ class ErrorCode(IntEnum):
     BAD_REQUEST = 4
 
 
+#: The longest payload a datagram carries.
+MAX_PAYLOAD = MAX_UDP_PAYLOAD - OVERHEAD
+
+
 def _frame(ptype: int, connection_id: int, payload: bytes, flags: int = 0) -> bytes:
-    if len(payload) > 0xFFFF:
-        raise ProtocolError(f"payload of {len(payload)} bytes exceeds 65535")
-    head = HEADER.pack(MAGIC, PROTOCOL_VERSION, ptype, flags, 0, connection_id, len(payload))
+    if len(payload) > MAX_PAYLOAD:
+        raise ProtocolError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD}")
+    head = HEADER.pack(MAGIC, PROTOCOL_VERSION, ptype, flags, connection_id)
     body = head + payload
     return body + CRC.pack(crc32(body))
 
@@ -169,9 +175,9 @@ _SEQUENCE_AT = HEADER.size  # the data payload starts with the sequence number
 
 
 _CONNECTION_ID = struct.Struct(">Q")
-_CONNECTION_ID_AT = 6  # after magic, version, type, flags and the reserved byte
+_CONNECTION_ID_AT = 5  # after magic, version, type and flags
 _BLOCK = struct.Struct(">H")
-_BLOCK_AT = HEADER.size + 6  # after the data payload's sequence and stream
+_BLOCK_AT = HEADER.size + 4  # after the data payload's sequence
 
 
 def stamp_data(template: bytes, connection_id: int, sequence: int, block: int) -> bytearray:
@@ -421,16 +427,15 @@ class Data:
     them each recoverable from any ``w`` packets of the block, and so on.
     ``first_layer``/``last_layer`` (1-based) are the model layers those units
     belong to.  ``sequence`` numbers every manifest and data datagram of the
-    session, for the client's loss measurement.  ``stream`` names the coded
-    version of the model the blocks carry (always 0 today: the server offers
-    one budget per model; a server with several would number them here).
-    ``block`` counts the session's blocks modulo 65536.
+    session, for the client's loss measurement.  ``block`` counts the
+    session's blocks modulo 65536.  (Version 1 also carried a stream number,
+    always 0, for a server that would offer several codings of a model: such
+    a server would name them in the request and the manifest instead.)
     """
 
     TYPE: ClassVar[PacketType] = PacketType.DATA
     connection_id: int
     sequence: int
-    stream: int
     block: int
     index: int
     n_packets: int
@@ -445,7 +450,6 @@ class Data:
         self._check()
         head = _DATA.pack(
             self.sequence,
-            self.stream,
             self.block,
             self.index,
             self.n_packets,
@@ -474,8 +478,8 @@ class Data:
     def _check(self) -> None:
         if not 0 <= self.sequence < 1 << 32:
             raise ProtocolError(f"data: sequence {self.sequence} does not fit 32 bits")
-        if not (0 <= self.stream <= 0xFFFF and 0 <= self.block <= 0xFFFF):
-            raise ProtocolError(f"data: stream {self.stream} or block {self.block} out of range")
+        if not 0 <= self.block <= 0xFFFF:
+            raise ProtocolError(f"data: block {self.block} out of range")
         if not 1 <= self.n_packets <= 255 or not 0 <= self.index < self.n_packets:
             raise ProtocolError(f"data: packet {self.index} of a {self.n_packets}-packet block")
         if not 1 <= self.first_layer <= self.last_layer <= 255:
@@ -497,9 +501,9 @@ class Data:
 
     @classmethod
     def _parse(cls, cid: int, flags: int, r: _Reader) -> Data:
-        seq, stream, block, index, n, first, lo, hi, nruns = r.unpack(_DATA, "data header")
+        seq, block, index, n, first, lo, hi, nruns = r.unpack(_DATA, "data header")
         runs = tuple(r.unpack(_RUN, f"run {i}") for i in range(nruns))
-        packet = cls(cid, seq, stream, block, index, n, first, lo, hi, runs, r.rest())
+        packet = cls(cid, seq, block, index, n, first, lo, hi, runs, r.rest())
         packet._check()
         return packet
 
@@ -640,15 +644,12 @@ def parse_datagram(data: bytes) -> Packet:
         raise ProtocolError(f"datagram of {len(view)} bytes is shorter than {OVERHEAD}")
     if len(view) > MAX_UDP_PAYLOAD:
         raise ProtocolError(f"datagram of {len(view)} bytes exceeds {MAX_UDP_PAYLOAD}")
-    magic, version, ptype, flags, reserved, cid, length = HEADER.unpack_from(view)
+    magic, version, ptype, flags, cid = HEADER.unpack_from(view)
     if magic != MAGIC:
         raise ProtocolError("not an SGI datagram (bad magic)")
     if version != PROTOCOL_VERSION:
         raise ProtocolError(f"protocol version {version} is not supported ({PROTOCOL_VERSION})")
-    if HEADER.size + length + CRC.size != len(view):
-        raise ProtocolError(
-            f"datagram is {len(view)} bytes, its header says {HEADER.size + length + CRC.size}"
-        )
+    length = len(view) - OVERHEAD
     (crc,) = CRC.unpack_from(view, HEADER.size + length)
     if crc32(view[: HEADER.size + length]) != crc:
         raise ProtocolError("CRC mismatch: the datagram is corrupt")
@@ -656,8 +657,6 @@ def parse_datagram(data: bytes) -> Packet:
         raise ProtocolError(f"unknown datagram type {ptype}")
     if flags:
         raise ProtocolError(f"unknown flags 0x{flags:02x}")
-    if reserved:
-        raise ProtocolError("reserved header byte is not zero")
     cls = _TYPES[PacketType(ptype)]
     reader = _Reader(view[HEADER.size : HEADER.size + length], cls.__name__.lower())
     return cls._parse(cid, flags, reader)

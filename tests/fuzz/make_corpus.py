@@ -155,7 +155,7 @@ def main(argv=None) -> int:
     _write(CORPUS / "datagram", whole)
 
     # The sessions: client 100's datagrams each way, in order, cut to fit 60 kB.
-    mine = [d for d in captured if int.from_bytes(d[6:14], "big") == 100]
+    mine = [d for d in captured if int.from_bytes(d[5:13], "big") == 100]
     down = [d for d in mine if d[3] in (2, 4, 5, 7, 8, 9)]
     up = [d for d in mine if d[3] in (1, 3, 6, 7, 8)]
     for name, seq in (("client_session", down), ("server_endpoint", up)):

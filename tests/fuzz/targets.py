@@ -106,9 +106,8 @@ def _framed(ptype_name: str) -> Callable[[bytes], None]:
         from sgi.transport import wire
 
         ptype = wire.PacketType[ptype_name]
-        body = wire.HEADER.pack(wire.MAGIC, wire.PROTOCOL_VERSION, ptype, 0, 0, 7, 0)
-        payload = payload[: wire.MAX_UDP_PAYLOAD - wire.OVERHEAD]
-        body = body[:-2] + struct.pack(">H", len(payload)) + payload
+        body = wire.HEADER.pack(wire.MAGIC, wire.PROTOCOL_VERSION, ptype, 0, 7)
+        body += payload[: wire.MAX_UDP_PAYLOAD - wire.OVERHEAD]
         _roundtrip(wire.parse_datagram(body + struct.pack(">I", zlib.crc32(body))))
 
     run.__name__ = ptype_name.lower()
@@ -117,8 +116,9 @@ def _framed(ptype_name: str) -> Callable[[bytes], None]:
 
 def frame_payload(datagram_bytes: bytes) -> bytes:
     """A datagram's payload (for seeding the per-type targets from captured datagrams)."""
-    (length,) = struct.unpack_from(">H", datagram_bytes, 14)
-    return datagram_bytes[16 : 16 + length]
+    from sgi.transport import wire
+
+    return datagram_bytes[wire.HEADER.size : -wire.CRC.size]
 
 
 # --------------------------------------------------------------------------- manifest
@@ -294,11 +294,13 @@ def records_input(records: list[tuple[int, bytes]]) -> bytes:
 
 def _fix_datagram(flags: int, datagram: bytes, cid: int) -> bytes:
     """Unless ``flags`` says not to: the session's connection id and a valid CRC."""
-    if len(datagram) < 20:
+    from sgi.transport import wire
+
+    if len(datagram) < wire.OVERHEAD:
         return datagram
     body = bytearray(datagram[:-4])
     if not flags & 1:
-        body[6:14] = cid.to_bytes(8, "big")
+        body[5:13] = cid.to_bytes(8, "big")  # wire's connection id field
     if not flags & 2:
         return bytes(body) + zlib.crc32(body).to_bytes(4, "big")
     return bytes(body) + datagram[-4:]
