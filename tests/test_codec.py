@@ -594,3 +594,38 @@ def test_trailing_junk_is_refused_from_the_prefix_without_reading_the_file(encod
     rc, _, err, peak_mb = run_measured(sgi_command("decode", path, "-o", tmp_path / "out.ply"))
     assert rc == 2 and "has trailing bytes" in err, err
     assert peak_mb < 150, peak_mb  # the file was 276 MB of RSS before the check came first
+
+
+def test_a_sampled_split_search_measures_exactly_its_sample(prepared, monkeypatch):
+    # Above SPLIT_SAMPLE_ABOVE vertices the candidates are measured on a seeded
+    # sample: its d_r and d_H must be those of the whole decode at the sampled
+    # vertices (their stars make the Laplacian rows exact), and the model keeps
+    # the whole decode of the chosen split.
+    p = prepared["sgi"]
+    monkeypatch.setattr(codec, "SPLIT_SAMPLE_ABOVE", 0)
+    monkeypatch.setattr(codec, "SPLIT_SAMPLE_VERTICES", 800)
+    patch, faces, rows = codec._split_sample(p.mesh.faces, p.mesh.n_vertices)
+    sampled = patch[rows]
+    assert len(sampled) == 800 and np.isin(p.mesh.faces, patch).any(axis=1).sum() >= len(faces)
+    enc = codec.encode_model(p, codec.budget_bytes(p, bpp=1.0), TILE, split_steps=2)
+    V = p.mesh.unit_vertices
+    from sgi.codec.metrics import laplacian_coordinates
+
+    reference = laplacian_coordinates(V, p.mesh.faces)
+    for tried in enc.search.tried:
+        shares = tried["split"]
+        encs = [
+            None if s == 0 else codec.jp2k.encode_lossy(q.pixels, int(round(s * enc.target_bytes)))
+            for q, s in zip(p.quantized, shares, strict=True)
+        ]
+        if shares == enc.split:
+            encs = enc.encodings
+        whole = codec._decoded_vertices(p, encs)
+        part = codec._decoded_vertices(p, encs, patch)
+        np.testing.assert_array_equal(part, whole[patch])
+        if shares != enc.split:
+            continue
+        assert tried["d_r"] == pytest.approx(rms_error(V[sampled], whole[sampled]), rel=1e-12)
+        lap = laplacian_coordinates(whole, p.mesh.faces)
+        assert tried["d_H"] == pytest.approx(rms_error(reference[sampled], lap[sampled]), rel=1e-9)
+        np.testing.assert_array_equal(enc.vertices, whole)

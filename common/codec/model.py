@@ -75,6 +75,7 @@ from sgi.codec.mesh import Mesh, Normalization
 from sgi.codec.metrics import (
     compare,
     corresponding_normal_rms,
+    laplacian_coordinates,
     mean_curvature_error,
     rms_error,
     surface_distance,
@@ -97,6 +98,15 @@ DEFAULT_OBJECTIVE = "normal"
 #: Samples a side for the sampled objectives in the split search (seeded 0, so
 #: every candidate is measured at the same points of the original).
 OBJECTIVE_SAMPLES = 5000
+#: Meshes of more vertices than this have the split search's candidates measured
+#: on a seeded sample (seed 0) of :data:`SPLIT_SAMPLE_VERTICES` vertices and
+#: their stars (:func:`_split_sample`): d_r and d_H at the sampled vertices
+#: (their stars make their Laplacians exact), the normal angle on their star
+#: faces.  Every candidate is measured at the same sample, so the search's
+#: cost no longer grows with the mesh; the chosen split's vertices are then
+#: decoded whole.
+SPLIT_SAMPLE_ABOVE = 60_000
+SPLIT_SAMPLE_VERTICES = 20_000
 #: Image coordinates are 32-bit fixed point: 16 bits moved armadillo's vertices in its
 #: thin limbs (squeezed into a few pixels) far enough to fold triangles (lossless GI
 #: 512: d_H 3.7e7 with 16-bit uv, 3.19e-3 with 32-bit or exact uv, 3.25e-3 float32).
@@ -577,8 +587,33 @@ def encode_model(
     if objective not in OBJECTIVES:
         raise CodecError(f"objective must be one of {OBJECTIVES}, not {objective!r}")
     search = SplitSearch(steps, objective, progressive=progressive)
-    V = prepared.mesh.unit_vertices
-    faces = prepared.mesh.faces
+    sample = _split_sample(prepared.mesh.faces, prepared.mesh.n_vertices)
+    if sample is None:
+        V, faces = prepared.mesh.unit_vertices, prepared.mesh.faces
+
+        def decode(encs):
+            return _decoded_vertices(prepared, encs)
+
+        def figures(vertices):
+            d_h = mean_curvature_error(V, vertices, faces)
+            value = d_h if objective == "d_H" else split_objective(objective, V, vertices, faces)
+            return value, d_h, rms_error(V, vertices)
+
+    else:
+        patch, faces, rows = sample
+        V = prepared.mesh.unit_vertices[patch]
+        reference_laplacian = laplacian_coordinates(V, faces)[rows]
+
+        def decode(encs):
+            return _decoded_vertices(prepared, encs, patch)
+
+        def figures(vertices):
+            d_h = rms_error(reference_laplacian, laplacian_coordinates(vertices, faces)[rows])
+            d_r = rms_error(V[rows], vertices[rows])
+            if objective in ("d_H", "d_r"):
+                return (d_h if objective == "d_H" else d_r), d_h, d_r
+            return split_objective(objective, V, vertices, faces), d_h, d_r
+
     cache: dict[tuple[int, float], jp2k.LossyEncoding | str] = {}
 
     def encoding(k: int, share: float):
@@ -616,8 +651,8 @@ def encode_model(
         for k in range(1, n_layers):
             key = tuple(round(x, 9) for x in shares[:k])
             if key not in prefix_values:
-                prefix = _decoded_vertices(prepared, [*encs[:k], *([None] * (n_layers - k))])
-                prefix_values[key] = split_objective(objective, V, prefix, faces)
+                prefix = decode([*encs[:k], *([None] * (n_layers - k))])
+                prefix_values[key] = figures(prefix)[0]
             values.append(prefix_values[key])
         values.append(final)
         return all(a > b for a, b in zip(values, values[1:], strict=False))
@@ -638,10 +673,8 @@ def encode_model(
         if reason is not None:
             search.failed.append({"split": list(shares), "reason": reason})
             continue
-        vertices = _decoded_vertices(prepared, encs)
-        d_h = mean_curvature_error(V, vertices, faces)
-        d_r = rms_error(V, vertices)
-        value = d_h if objective == "d_H" else split_objective(objective, V, vertices, faces)
+        vertices = decode(encs)
+        value, d_h, d_r = figures(vertices)
         total = sum(len(e.codestream) for e in encs if e is not None)
         search.tried.append(
             {"split": list(shares), "d_H": d_h, "d_r": d_r, objective: value, "bytes": total}
@@ -662,6 +695,8 @@ def encode_model(
         first = search.failed[0]["reason"] if search.failed else "no split"
         raise CodecError(f"no split of {target_bytes} bytes between the layers codes: {first}")
     _, _, shares, encs, vertices = best
+    if sample is not None:
+        vertices = _decoded_vertices(prepared, encs)
     total = sum(len(e.codestream) for e in encs if e is not None)
     if abs(total / target_bytes - 1.0) > JP2K_RATE_TOLERANCE:
         raise CodecError(
@@ -670,14 +705,43 @@ def encode_model(
     return EncodedModel(prepared, int(target_bytes), tile_size, shares, encs, vertices, search)
 
 
-def _decoded_vertices(prepared: PreparedModel, encs) -> np.ndarray:
+def _decoded_vertices(prepared: PreparedModel, encs, which: np.ndarray | None = None) -> np.ndarray:
+    """``(n, 3)``: the input vertices the layers ``encs`` decode to (``which``: only those,
+    ``(k,)`` ascending input indices, ``(k, 3)``)."""
     images = [
         None if e is None else q.image(e.decoded)
         for q, e in zip(prepared.quantized, encs, strict=True)
     ]
     removed = [q.removed_values() for q in prepared.quantized]
-    vertices, _ = reconstruct_vertices(prepared.layout, images, removed)
-    return vertices
+    if which is None:
+        vertices, _ = reconstruct_vertices(prepared.layout, images, removed)
+        return vertices
+    layout = prepared.layout
+    image = compose(images)
+    out = np.empty((len(which), 3))
+    rank = np.searchsorted(layout.kept, which)
+    is_kept = layout.kept[np.minimum(rank, len(layout.kept) - 1)] == which
+    out[is_kept] = sample_bilinear(image, layout.vertex_uv[rank[is_kept]])
+    present = sum(r for r, im in zip(removed, images, strict=True) if im is not None)
+    out[~is_kept] = present[np.searchsorted(layout.removed, which[~is_kept])]
+    return out
+
+
+def _split_sample(faces: np.ndarray, n: int):
+    """The split search's sample of a mesh above :data:`SPLIT_SAMPLE_ABOVE` vertices (else None).
+
+    Returns ``(patch (p,), patch_faces (f, 3), rows (s,))``: the input indices
+    of the sampled vertices' star vertices (ascending), the star faces
+    indexing ``patch``, and the sampled vertices' positions in ``patch``.
+    """
+    if n <= SPLIT_SAMPLE_ABOVE:
+        return None
+    chosen = np.zeros(n, bool)
+    chosen[np.random.default_rng(0).choice(n, SPLIT_SAMPLE_VERTICES, replace=False)] = True
+    star_faces = faces[chosen[faces].any(axis=1)]
+    patch = np.unique(star_faces)
+    rows = np.flatnonzero(chosen[patch])
+    return patch, np.searchsorted(patch, star_faces), rows
 
 
 # --------------------------------------------------------------------------- #
