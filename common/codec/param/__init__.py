@@ -46,6 +46,14 @@ Note on the paper's last step: it writes ``psi(z) = |z| + i arg z``; the
 conformal map from an annulus to a rectangle is ``log z = log|z| + i arg z``
 (``|z|`` is not conformal).  We use ``log``.
 
+Large meshes.  Above :data:`~sgi.codec.param.rectangle.COARSE_ABOVE_VERTICES`
+vertices the flow and the stretch map run on a copy of the cut cylinder
+decimated to about 30k vertices (a subset of its vertices, its loops and
+topology kept) and the map is carried back by closest-point projection, three
+mean-value sweeps and a fold repair; the isometric phase, where it runs,
+runs on the full mesh.  Nefertiti subdivided to 140k: lossless GI-512 d_r
+1.287e-4 on every vertex against 1.336e-4 carried, 32.6 s against 8.8 s CPU.
+
 Layout.  Each face is placed in its own frame from its flat edge lengths;
 the rigid motions between neighbouring faces are composed along a spanning
 tree of the dual graph by pointer doubling (no Python loop over faces).  On
@@ -57,6 +65,8 @@ The package, one step per module: :mod:`~sgi.codec.param.cut` (the cuts),
 :mod:`~sgi.codec.param.layout` (faces in the plane),
 :mod:`~sgi.codec.param.stretch` (the stretch-minimizing map of the strip),
 :mod:`~sgi.codec.param.isometric` (its direction-aware, flip-free last phase),
+:mod:`~sgi.codec.param.decimate` (a coarse copy of a large cut cylinder),
+:mod:`~sgi.codec.param.coarse` (that copy's map carried to the full mesh),
 :mod:`~sgi.codec.param.rectangle` (the strip, the annulus and
 :func:`parameterize`, the whole pipeline) and
 :mod:`~sgi.codec.param.quality` (the measures).  The names below are its
