@@ -19,6 +19,7 @@ from sgi.codec.layers import (
     upsample,
 )
 from sgi.codec.param import parameterize
+from sgi.codec.quantize import float32_outward
 from sgi.codec.spectrum import manifold_harmonics
 from sgi.errors import SpectrumError
 
@@ -191,7 +192,10 @@ def test_quantize_layer_covers_image_and_carried_values_with_one_range():
     image = rng.normal(size=(5, 6, 3))
     carried = rng.normal(scale=3.0, size=(4, 3))  # outside the image's range
     q = quantize_layer(image, carried)
-    np.testing.assert_array_equal(q.low, np.minimum(image.min((0, 1)), carried.min(0)))
+    # The range of both, widened to float32 values (issue 14: 4 bytes each in the header).
+    low = np.minimum(image.min((0, 1)), carried.min(0))
+    high = np.maximum(image.max((0, 1)), carried.max(0))
+    np.testing.assert_array_equal((q.low, q.high), float32_outward(low, high))
     assert np.all(np.abs(q.image() - image) <= q.step / 2 + 1e-15)
     assert np.all(np.abs(q.removed_values() - carried) <= q.step / 2 + 1e-15)
     assert q.pixels.dtype == np.uint16 and q.removed.dtype == np.uint16
