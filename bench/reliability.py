@@ -15,6 +15,10 @@ Checks, each against a real component:
   (S = 1024, 2048: the grid mesh written), decoded by ``sgi decode`` in a
   fresh process: exit status, its one line, peak RSS.  Target: <= 256 MB;
   a layer above 1024 x 1024 pixels (``sgi encode --res``'s limit) refused.
+* ``client_memory`` -- ``sgi-client`` with its renders (PNG and GLB) on,
+  fetching Spot encoded with a 1024 x 1024 top layer (grid-only, about
+  52 kB) from a real ``sgi-server``: peak RSS of the client and the server.
+  Target: <= 256 MB each.
 * ``amplification`` -- a real ``sgi-server`` over UDP on loopback.  Spoofed
   sources: 64 sockets each send one REQUEST (padded as the client pads it)
   and never echo; bytes the server sent each of them over bytes each sent.
@@ -37,7 +41,12 @@ Checks, each against a real component:
   truth (:func:`client_run_problems`).  Target: none, and no crash.
 * ``flood`` -- a real client's time to the first preview (median of 3)
   without and during a flood from one process (64 sockets, padded
-  REQUESTs, forged ECHOs, junk, as fast as it sends).  Target: <= 2x.
+  REQUESTs, forged ECHOs, junk, as fast as it sends), and beside the same
+  process sending to a socket nobody reads (a decoy: the core the flood
+  takes from the client on one machine, with no work for the server); the
+  server's CPU per flood datagram it received (microseconds, over 3 s of
+  flood alone).  The flood has a core to itself, as an attacker's machine
+  would be (:func:`flood_cpus`).  Target: <= 2x.
 * ``orphans`` -- kill -9 of a parent that has children (a child the tool
   starts through ``sgi.tools.launch``, ``sgi-server``'s start-up encode,
   ``sgi-server --workers 2``, ``sgi demo``'s server, proxy and client):
@@ -75,6 +84,7 @@ if str(TESTS) not in sys.path:
 CHECKS = (
     "fuzz",
     "declared_size",
+    "client_memory",
     "amplification",
     "sessions_per_address",
     "loss",
@@ -183,6 +193,64 @@ def check_declared_size(files: dict[str, Path]) -> None:
                     "target_mb": 256,
                 }
             )
+
+
+# --------------------------------------------------------------------------- the client's memory
+
+#: ``sgi encode`` of Spot with a 1024 x 1024 top layer (the largest ``--res``
+#: allows), grid-only as it writes by default: about 52 kB.
+BIG_ENCODE = ["--res", "256", "512", "1024", "--bpp", "0.4", "--tile-size", "64", "--quiet"]
+
+
+def vm_peak_mb(pid: int) -> float:
+    """The peak resident set of a live process so far (VmHWM, MB)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def check_client_memory(folder: Path, cache: Path) -> None:
+    """``sgi-client`` with its renders on, fetching a 1024 x 1024 grid-only model.
+
+    Peak RSS of the client (a fresh process under :func:`peak_rss.run_measured`)
+    and of the server, the file's size, and how the client ended.
+    """
+    from peak_rss import run_measured
+    from stream_helpers import SPOT
+
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "spot-1024.sgi"
+    subprocess.run(
+        [sys.executable, "-m", "sgi.tools.cli", "encode", str(SPOT), "-o", str(path), *BIG_ENCODE],
+        check=True,
+        timeout=1800,
+    )
+    proc, server = start_server(folder, cache)
+    try:
+        with tempfile.TemporaryDirectory() as scratch:
+            argv = client_argv(server, Path(scratch) / "out", 120.0, model="spot-1024")
+            argv.remove("--no-render")
+            rc, out, err, peak = run_measured(argv, timeout=600)
+            summary = json.loads(out.strip().splitlines()[-1]) if out.strip() else {}
+        server_peak = vm_peak_mb(proc.pid)
+    finally:
+        stop(proc)
+    emit(
+        {
+            "check": "client_memory",
+            "file_bytes": path.stat().st_size,
+            "top_layer": "1024x1024",
+            "render": True,
+            "exit": rc,
+            "status": summary.get("status"),
+            "refinements": summary.get("refinements"),
+            "message": err.strip().splitlines()[-1][:200] if err.strip() else "",
+            "client_peak_rss_mb": round(peak, 1),
+            "server_peak_rss_mb": round(server_peak, 1),
+            "target_mb": 256,
+        }
+    )
 
 
 # --------------------------------------------------------------------------- a real server
@@ -778,61 +846,157 @@ while True:
         pass
     i += 1
     if i % 20000 == 0:
-        print(sent / (time.monotonic() - t0), flush=True)
+        print(sent, time.monotonic() - t0, flush=True)
 """
+#: Seconds of flood alone over which the server's CPU per flood datagram is measured.
+FLOOD_CPU_WINDOW = 3.0
 
 
-def _first_preview(server: tuple, runs: int, deadline: float = 30.0) -> list[float | None]:
+def flood_cpus() -> tuple[set[int], set[int]] | None:
+    """``(served, flood)``: the cores of the server and its clients, and the flood's.
+
+    A flood comes from other machines: on one host its sender would take a
+    core from the client it slows, which no server can help.  With two cores
+    or more the flood gets its own (the last) and the rest serve; None on
+    one core (nothing pinned).
+    """
+    cores = sorted(os.sched_getaffinity(0))
+    return (set(cores[:-1]), {cores[-1]}) if len(cores) >= 2 else None
+
+
+def _pinned(cores: set[int] | None):
+    return None if cores is None else (lambda: os.sched_setaffinity(0, cores))
+
+
+def _start_flood(target: tuple, cores: set[int] | None = None) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-c", FLOOD_SCRIPT, target[0], str(target[1])],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        preexec_fn=_pinned(cores),
+    )
+
+
+def _flood_count(flood: subprocess.Popen) -> tuple[int, float]:
+    """The flood's next progress line: datagrams sent so far, seconds since it started."""
+    sent, seconds = (flood.stdout.readline() or "0 nan").split()
+    return int(sent), float(seconds)
+
+
+def cpu_seconds(pid: int) -> float:
+    """User and system CPU time of ``pid`` so far (seconds, from /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _server_cost(proc: subprocess.Popen, port: int, flood: subprocess.Popen) -> dict:
+    """The server's CPU per flood datagram it received, over the flood's next few seconds."""
+    sent0, t0 = _flood_count(flood)
+    cpu0, drops0 = cpu_seconds(proc.pid), udp_drops(port) or 0
+    sent1, t1 = sent0, t0
+    while t1 - t0 < FLOOD_CPU_WINDOW:
+        sent1, t1 = _flood_count(flood)
+    cpu1, drops1 = cpu_seconds(proc.pid), udp_drops(port) or 0
+    received = max(sent1 - sent0 - (drops1 - drops0), 1)
+    return {
+        "flood_datagrams_per_s": round((sent1 - sent0) / (t1 - t0)),
+        "server_cpu_fraction": round((cpu1 - cpu0) / (t1 - t0), 3),
+        "server_us_per_flood_datagram": round(1e6 * (cpu1 - cpu0) / received, 2),
+        "kernel_drop_fraction": round((drops1 - drops0) / max(sent1 - sent0, 1), 4),
+    }
+
+
+def _first_preview(server: tuple, runs: int, deadline: float = 30.0, cores=None) -> list:
+    """Each run's time to the first preview (seconds), or how it ended when it had none."""
     times = []
     for _ in range(runs):
         with tempfile.TemporaryDirectory() as scratch:
             out = Path(scratch) / "out"
             run = subprocess.run(
-                client_argv(server, out, deadline), capture_output=True, text=True, timeout=300
+                client_argv(server, out, deadline),
+                capture_output=True,
+                text=True,
+                timeout=300,
+                preexec_fn=_pinned(cores),
             )
             lines = run.stdout.strip().splitlines()
             summary = json.loads(lines[-1]) if lines else {}
-            times.append(summary.get("time_to_first_preview"))
+            first = summary.get("time_to_first_preview")
+            ended = summary.get("end") or (run.stderr.strip().splitlines() or ["?"])[-1][:120]
+            times.append(first if first is not None else f"exit {run.returncode}: {ended}")
     return times
 
 
-def check_flood(models: Path, cache: Path, runs: int = 3) -> None:
-    """Time to the first preview of a real client, without and then during a flood."""
+def check_flood(models: Path, cache: Path, runs: int = 5) -> None:
+    """Time to the first preview of a real client: without, beside a decoy, during a flood.
+
+    The flood runs on a core of its own, the server and its clients on the
+    others (:func:`flood_cpus`).  The decoy is the same flood process sent
+    to a socket nobody reads: what the flood costs the client with no work
+    for the server (the kernel's, the other processes' on the machine).  The
+    three kinds of run take turns, ``runs`` rounds, so that a machine whose
+    load drifts (other work on it) weighs on each alike.
+    """
+    pins = flood_cpus()
+    served, flooding = pins if pins is not None else (None, None)
     proc, server = start_server(models, cache)
-    flood = None
+    if served is not None:
+        os.sched_setaffinity(proc.pid, served)  # before its worker threads start
+    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sink.bind(("127.0.0.1", 0))
+    quiet, beside_decoy, flooded, rates = [], [], [], {"decoy": [], "flood": []}
+    sender = None
     try:
-        quiet = _first_preview(server, runs)
-        flood = subprocess.Popen(
-            [sys.executable, "-c", FLOOD_SCRIPT, server[0], str(server[1])],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.DEVNULL,
-            text=True,
-        )
-        rate = float(flood.stdout.readline() or "nan")
-        flooded = _first_preview(server, runs)
+        sender = _start_flood(server, flooding)
+        cost = _server_cost(proc, server[1], sender)
+        sender.kill()
+        sender.wait()
+        for _ in range(runs):
+            quiet += _first_preview(server, 1, cores=served)
+            for kind, target, times in (
+                ("decoy", sink.getsockname(), beside_decoy),
+                ("flood", server, flooded),
+            ):
+                sender = _start_flood(target, flooding)
+                sent0, t0 = _flood_count(sender)
+                times += _first_preview(server, 1, cores=served)
+                sender.kill()
+                # Its last progress line (the ones before it wait unread in the pipe).
+                last = (sender.communicate()[0].strip().splitlines() or [f"{sent0} {t0}"])[-1]
+                sent1, t1 = int(last.split()[0]), float(last.split()[1])
+                rates[kind].append((sent1 - sent0) / max(t1 - t0, 1e-9))
         alive = proc.poll() is None
     finally:
-        if flood is not None:
-            flood.kill()
-            flood.wait()
+        if sender is not None and sender.poll() is None:
+            sender.kill()
+            sender.wait()
+        sink.close()
         stop(proc)
+    cost["flood_datagrams_per_s"] = round(float(np.median(rates["flood"])))
+    decoy_rate = round(float(np.median(rates["decoy"])))
 
     def median(xs):
-        xs = [x for x in xs if x is not None]
+        xs = [x for x in xs if isinstance(x, float)]
         return float(np.median(xs)) if xs else None
 
-    q, f = median(quiet), median(flooded)
+    q, d, f = median(quiet), median(beside_decoy), median(flooded)
     emit(
         {
             "check": "flood_first_preview",
             "runs": runs,
             "without_s": quiet,
+            "beside_decoy_s": beside_decoy,
             "with_s": flooded,
             "median_without_s": q,
+            "median_beside_decoy_s": d,
             "median_with_s": f,
             "ratio": None if q is None or f is None else round(f / q, 2),
-            "flood_datagrams_per_s": round(rate),
+            "ratio_over_decoy": None if d is None or f is None else round(f / d, 2),
+            "decoy_datagrams_per_s": decoy_rate,
+            **cost,
             "server_alive": alive,
+            "cores_served_flood": None if pins is None else [sorted(c) for c in pins],
             "target_ratio": 2.0,
         }
     )
@@ -1054,6 +1218,8 @@ def main(argv=None) -> int:
         if "declared_size" in checks:
             grid = encode_spot_grid_only(scratch / "grid-only")
             check_declared_size({"sgi": sgi_path, "grid_only": grid})
+        if "client_memory" in checks:
+            check_client_memory(scratch / "big", cache)
         if "amplification" in checks:
             check_amplification(models, cache)
         if "sessions_per_address" in checks:

@@ -168,6 +168,10 @@ class StreamClient:
         self._refining: asyncio.Task | None = None
         self._refine_again = False
         self._warm: asyncio.Task | None = None
+        # What the last decode of every unit received found: (units, slices
+        # concealed, layers used, layers complete), so the summary need not
+        # decode the whole model a second time (a 1024 x 1024 grid: 100 MB).
+        self._decoded_all: tuple[int, int, int, int] | None = None
         #: Every byte of every datagram that arrived (manifest, data with parity, control).
         self.bytes_received = 0
 
@@ -260,6 +264,13 @@ class StreamClient:
             from sgi.transport.streaming import decode_units
 
             partial = await asyncio.to_thread(decode_units, s.manifest, units)
+            if len(units) == len(s.units):
+                self._decoded_all = (
+                    len(units),
+                    partial.slices_concealed,
+                    partial.layers_used,
+                    partial.layers_complete,
+                )
             if self.writer is None:
                 self.writer = self.make_writer()
             better = partial.layers_complete > self._refined_layers
@@ -296,6 +307,9 @@ class StreamClient:
                         "final": record.final,
                     }
                     self.preview.publish_jpeg(jpeg, size, info, self.writer.glb_path(record))
+            # This refinement's mesh and picture go before the next one is decoded:
+            # two at once were a 1024 x 1024 grid's peak twice over.
+            partial = png = None
             if final or not self._refine_again:
                 return
 
@@ -310,20 +324,28 @@ class StreamClient:
         if s.manifest is not None and (last is None or not last.final) and not self.disk_error:
             # The final refinement: everything, exact or concealed, marked final.
             await self._refine(final=True)
-        from sgi.transport.streaming import decode_units
+        concealed = layers_used = layers_complete = 0
+        if s.manifest is not None:
+            if self._decoded_all is not None and self._decoded_all[0] == len(s.units):
+                _, concealed, layers_used, layers_complete = self._decoded_all
+            else:
+                from sgi.transport.streaming import decode_units
 
-        partial = decode_units(s.manifest, dict(s.units)) if s.manifest is not None else None
+                partial = decode_units(s.manifest, dict(s.units))
+                concealed, layers_used = partial.slices_concealed, partial.layers_used
+                layers_complete = partial.layers_complete
+                partial = None
         closed = self.stream_closed
         totals = {
             "model": s.model,
             **s.counters(),
-            "slices_concealed": 0 if partial is None else partial.slices_concealed,
+            "slices_concealed": concealed,
             "units_received": len(s.units),
             "units_total": 0 if s.manifest is None else s.manifest.n_units,
             # How each unit ended: arrived whole, recovered by FEC, concealed, missing.
-            **s.unit_fates(0 if partial is None else partial.layers_used),
+            **s.unit_fates(layers_used),
             "repair": s.repair,
-            "layers_complete": 0 if partial is None else partial.layers_complete,
+            "layers_complete": layers_complete,
             "layers_total": 0 if s.manifest is None else len(s.manifest.sent_layers),
             "complete": s.complete,
             "end": None if closed is None else closed.reason,

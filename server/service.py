@@ -12,6 +12,7 @@ kept: a server's memory does not grow with the sessions it has served.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import errno
 import json
 import socket
@@ -41,6 +42,11 @@ _SEGMENT_SIZE = struct.Struct("=H")
 SEND_STALL_TIMEOUT = 1.0
 #: Datagrams read at once after each one awaited (issue 15's soak).
 MAX_DRAIN = 256
+#: Kernel receive buffer asked for (capped at net.core.rmem_max): while the
+#: loop waits for a core on a loaded host, a flood of small datagrams filled
+#: the default 208 KiB in a few milliseconds and the kernel dropped clients'
+#: requests and reports with it (issue 15); 4 MiB is a few hundred of them.
+RECEIVE_BUFFER_BYTES = 4 * 1024 * 1024
 
 
 def gso_runs(
@@ -236,6 +242,8 @@ class StreamServer:
         except OSError as exc:
             reason = exc.strerror or str(exc)
             raise SGIError(f"cannot listen on {host}:{port}: {reason}") from None
+        with contextlib.suppress(OSError):
+            sock.socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
         self.address = sock.sockname[:2]
         if started is not None and not started.done():
             started.set_result(self.address)

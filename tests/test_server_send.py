@@ -208,3 +208,29 @@ def test_the_log_line_and_the_summary_say_what_the_stream_cost(tmp_path):
         "bits_per_input_vertex": round(5000 * 8 / 2562, 3),
     }
     assert stream_bytes(None, 40)["layer_bytes"] is None
+
+
+def test_the_server_asks_the_kernel_for_a_receive_buffer_a_flood_does_not_fill_at_once():
+    """Issue 15: the default 208 KiB held a few milliseconds of a flood; clients' datagrams
+    were dropped with it while the loop waited for a core."""
+    from pathlib import Path
+
+    from sgi.server.service import RECEIVE_BUFFER_BYTES, StreamServer
+    from sgi.transport.session.server import ServerEndpoint
+
+    # Linux doubles what it is asked for (bookkeeping), up to twice rmem_max.
+    cap = int(Path("/proc/sys/net/core/rmem_max").read_text())
+    server = StreamServer(ServerEndpoint({}))
+
+    async def run():
+        started = asyncio.get_running_loop().create_future()
+        serving = asyncio.create_task(server.serve("127.0.0.1", 0, started))
+        await started
+        while server.sender is None:
+            await asyncio.sleep(0.01)
+        size = server.sender.sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        server.stop()
+        await serving
+        return size
+
+    assert asyncio.run(run()) >= 2 * min(RECEIVE_BUFFER_BYTES, cap)

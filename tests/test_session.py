@@ -682,6 +682,7 @@ def test_reports_without_progress_expire_a_session_and_progress_keeps_it(coded_m
     t = 0.0
     while t < 3 * timeout:
         t += 2.0  # a REPORT every 2 s, as the issue's attacker sent them
+        endpoint.compute_wanted_blocks()  # as the server does, off its loop
         endpoint.handle_timer(t)
         sent = endpoint.sessions[2].sequence if 2 in endpoint.sessions else 0
         for cid, addr, received in ((1, idle, 0), (2, busy, sent)):
@@ -707,6 +708,7 @@ def test_a_report_claiming_more_than_was_sent_is_no_progress(coded_model):
     addr = ("10.9.2.1", 1)
     _open(endpoint, addr, 1, 0.0)
     for k in range(1, 12):
+        endpoint.compute_wanted_blocks()
         endpoint.handle_timer(2.0 * k)
         liar = wire.Report(1, (1 << 31) + k, 0, (1 << 31) + k, 0.0, 1.0)
         endpoint.receive_datagram(bytes(liar), addr, 2.0 * k)
@@ -714,6 +716,94 @@ def test_a_report_claiming_more_than_was_sent_is_no_progress(coded_model):
     assert 1 not in endpoint.sessions
     reasons = [e.reason for e in iter(endpoint.next_event, None) if isinstance(e, SessionClosed)]
     assert reasons == ["no progress"]
+
+
+def _no_progress_run(endpoint, addr, cid, start, end, step=2.0, compute=True):
+    """The endpoint driven by its timers from ``start`` to ``end`` (s), a report showing
+    nothing received every ``step`` s; ``compute``: the blocks wanted are computed at once.
+
+    Returns the CLOSEs sent, with when."""
+    closes, t, report_at = [], start, start + step
+    while t < end:
+        if compute:
+            endpoint.compute_wanted_blocks()
+        due = endpoint.get_timer()
+        t = min(report_at, end) if due is None else min(max(due, t), report_at, end)
+        endpoint.handle_timer(t)
+        if t == report_at:
+            endpoint.receive_datagram(bytes(wire.Report(cid, 0, 0, 0, 0.0, 1.0)), addr, t)
+            report_at += step
+        closes += [(t, p) for p in _answers(endpoint, t) if isinstance(p, wire.Close)]
+    return closes
+
+
+def test_the_progress_timer_stands_still_while_the_server_computes_a_block(coded_model):
+    """Issue 15: "no progress" closed sessions whose next block the server had not computed."""
+    _, model = coded_model
+    endpoint = ServerEndpoint({"spot": model}, ServerConfig(**CONFIG), b"s" * 32)
+    addr = ("10.9.2.7", 1)
+    _open(endpoint, addr, 3, 0.0)
+    session = endpoint.sessions[3]
+    timeout = endpoint.config.progress_timeout
+    # Nothing computes the block the session waits for after its manifest (0.4 s
+    # at 100 kB/s): three timeouts pass, reports showing nothing new, and it stays.
+    assert _no_progress_run(endpoint, addr, 3, 0.0, 3 * timeout, compute=False) == []
+    assert 3 in endpoint.sessions and session.waiting_for_block
+    assert session.state is ServerState.SENDING and session.sequence > 0
+    waited_from = session._block_wait_since
+    assert 0.0 < waited_from < 1.0
+    # Once the blocks come, the rest of the timeout runs: the session is closed when
+    # the progress deadline, moved on by the wait, has passed, and not before.
+    t = 3 * timeout
+    closes = _no_progress_run(endpoint, addr, 3, t, t + 2 * timeout)
+    assert not session.waiting_for_block and 3 not in endpoint.sessions
+    ((closed_at, close),) = closes
+    assert close.message == "no progress"
+    # The wait ended at t; a later block's computing may pause the timer again (the
+    # blocks here are computed at once, so by less than a step of the loop).
+    assert t + timeout - waited_from - 1e-9 <= closed_at < t + timeout
+    # The same session, its blocks computed from the start, is closed at the timeout.
+    endpoint = ServerEndpoint({"spot": model}, ServerConfig(**CONFIG), b"s" * 32)
+    _open(endpoint, addr, 4, 0.0)
+    ((closed_at, close),) = _no_progress_run(endpoint, addr, 4, 0.0, 3 * timeout)
+    assert close.message == "no progress" and closed_at == timeout
+
+
+def test_an_address_without_a_session_is_read_at_the_handshake_rate(coded_model):
+    from sgi.transport.session.server import HANDSHAKE_BURST, HANDSHAKE_RATE
+
+    _, model = coded_model
+    endpoint = ServerEndpoint({"spot": model}, ServerConfig(**CONFIG), b"s" * 32)
+    flooder, other = ("10.9.4.1", 7), ("10.9.4.1", 8)
+    for i in range(1000):  # one socket: 1000 requests at once
+        endpoint.receive_datagram(bytes(wire.Request.padded(i, "spot", 1200, 400)), flooder, 0.0)
+    challenges = [p for p in _answers(endpoint, 0.0) if isinstance(p, wire.Challenge)]
+    assert len(challenges) == HANDSHAKE_BURST and endpoint.limited == 1000 - HANDSHAKE_BURST
+    # Its allowance refills at the rate; another socket of the host has its own.
+    for i in range(100):
+        endpoint.receive_datagram(bytes(wire.Request.padded(i, "spot", 1200, 400)), flooder, 1.0)
+    assert len(_answers(endpoint, 1.0)) == HANDSHAKE_RATE
+    _open(endpoint, other, 5, 1.0)
+    assert 5 in endpoint.sessions
+    # A session's datagrams are never limited, and the other types of no session
+    # are dropped unread (no address state made for them).
+    limited, dropped = endpoint.limited, endpoint.dropped
+    for k in range(100):
+        endpoint.receive_datagram(bytes(wire.Report(5, 0, 0, 0, 0.0, 1.0)), other, 1.0)
+        report = bytes(wire.Report(600 + k, 0, 0, 0, 0.0, 1.0))
+        endpoint.receive_datagram(report, ("10.9.4.2", k), 1.0)
+    assert endpoint.limited == limited and endpoint.dropped == dropped + 100
+    assert not any(a[0] == "10.9.4.2" for a in endpoint._unvalidated)
+
+
+def test_a_turn_sends_the_sessions_datagrams_before_answers_to_new_addresses(coded_model):
+    _, model = coded_model
+    endpoint = ServerEndpoint({"spot": model}, ServerConfig(**CONFIG), b"s" * 32)
+    _open(endpoint, ("10.9.6.1", 1), 1, 0.0)  # its manifest is queued, not yet sent
+    request = bytes(wire.Request.padded(2, "spot", 1200, 400))
+    endpoint.receive_datagram(request, ("10.9.6.2", 1), 0.0)
+    order = [type(wire.parse_datagram(d)) for d, _ in endpoint.datagrams_to_send(0.0)]
+    assert order[-1] is wire.Challenge and wire.ManifestChunk in order[:-1]
 
 
 def test_a_replayed_echo_opens_no_second_session(coded_model):

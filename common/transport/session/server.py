@@ -3,9 +3,11 @@
 :class:`ServerEndpoint` owns one server socket's worth of clients: it answers
 requests statelessly (a cookie challenge, at most
 :data:`AMPLIFICATION_FACTOR` times the bytes received from an address not yet
-validated), creates a :class:`ServerSession` for each validated echo, and
-schedules the sessions on a timer heap.  A :class:`ServerSession` sends the
-manifest, then the model's units in FEC blocks paced by a
+validated, and only as many a second as :data:`HANDSHAKE_RATE`: a flood's
+datagrams beyond that are turned away on their header, unread), creates a
+:class:`ServerSession` for each validated echo, and schedules the sessions
+on a timer heap.  A :class:`ServerSession` sends the manifest, then the
+model's units in FEC blocks paced by a
 :class:`~sgi.transport.session.pacing.TokenBucket`, protected for the loss its
 client reports, then repair rounds for what the client still lacks, then
 closes.  A forward-only session (``ServerConfig.repair`` False, or a request
@@ -41,6 +43,13 @@ AMPLIFICATION_FACTOR = 3
 MAX_UNVALIDATED_ADDRESSES = 4096
 #: Pre-validation answers queued at most (more are dropped, as a full socket would).
 MAX_PENDING_REPLIES = 1024
+#: Datagrams of no session (REQUEST, ECHO, CLOSE) read from one address: a burst
+#: of this many, then this many a second; the rest are dropped before their CRC
+#: is checked.  A client's handshake, its retries and fresh challenges included,
+#: is a few; a flood from one socket is thousands a second, and each would cost
+#: a parse, an HMAC and a send.
+HANDSHAKE_BURST = 8
+HANDSHAKE_RATE = 8.0
 DEFAULT_MAX_SESSIONS = 256
 #: Sessions one host (an IPv4 address, an IPv6 /64) may hold at once: one process
 #: with many sockets is one host, and cannot take every slot.
@@ -74,6 +83,17 @@ MIN_ADAPT_PACKETS = 16
 #: client has every unit before any parity and its CLOSE cuts the parity off.
 #: Well below the client's open blocks (64), so none is given up for waiting.
 PARITY_WINDOW = 8
+
+
+#: The datagram types an address without a session may send (the rest are dropped unread).
+_NO_SESSION_TYPES = frozenset(
+    {wire.PacketType.REQUEST, wire.PacketType.ECHO, wire.PacketType.CLOSE}
+)
+#: Where the connection id is among ``wire.HEADER``'s fields (after magic, version
+#: and type), found from a datagram wire writes: the layout stays wire's.
+_CID_FIELD = wire.HEADER.unpack_from(bytes(wire.CloseAck(0x5347495F43494421))).index(
+    0x5347495F43494421
+)
 
 
 def first_pass_order(blocks, window: int = PARITY_WINDOW) -> list[tuple[int, int]]:
@@ -285,6 +305,9 @@ class ServerSession:
         self._close_code = wire.CloseReason.COMPLETE
         self._close_tries = 0
         self._wake_at: float | None = None
+        # Since when the session has had nothing to send but a block the server is
+        # computing (None: it is not waiting): the progress timer stands still then.
+        self._block_wait_since: float | None = None
 
     def _enter(self, state: ServerState) -> None:
         if state is not self.state:
@@ -483,7 +506,41 @@ class ServerSession:
 
         Not while manifest chunks wait: they go first anyway, and a block loaded
         later is protected for the channel the client reported meanwhile.
+        Then note whether the session now waits for a block being computed.
         """
+        self._provide(now)
+        self._note_block_wait(now)
+
+    def _note_block_wait(self, now: float) -> None:
+        """Start or end a wait for a server-side block: the progress timer is paused during one.
+
+        Waiting: nothing to send (no control datagram, no row) but a block the
+        cache does not have yet.  The peer cannot progress then, through no
+        fault of its own; at the wait's end the progress deadline moves on by
+        its length.  Only such a wait pauses the timer: a peer whose reports
+        show nothing new while the server has datagrams for it (or has sent
+        them all) is still held to the deadline, or reports alone would hold a
+        slot again.
+        """
+        waiting = (
+            self.state is ServerState.SENDING
+            and not self._control
+            and not self._data
+            and (key := self.wanted_block()) is not None
+            and self.cache.get(key) is None
+        )
+        if waiting and self._block_wait_since is None:
+            self._block_wait_since = now
+        elif not waiting and self._block_wait_since is not None:
+            self.last_progress += max(0.0, now - self._block_wait_since)
+            self._block_wait_since = None
+
+    @property
+    def waiting_for_block(self) -> bool:
+        """Whether the session waits for a block being computed (its progress timer paused)."""
+        return self._block_wait_since is not None
+
+    def _provide(self, now: float) -> None:
         if self._queued_chunks:
             return
         key = self.wanted_block()
@@ -549,6 +606,7 @@ class ServerSession:
                 break
         self.bytes_sent += sum(map(len, out))
         self.packets_sent += len(out)
+        self._note_block_wait(now)  # the last chunk or row may have left just now
         return out
 
     def _send_control(self, out: list[bytes], now: float) -> bool:
@@ -626,14 +684,14 @@ class ServerSession:
         """When (seconds) :meth:`handle_timer` or :meth:`datagrams_to_send` is due; None: never.
 
         The earliest of the idle timeout, the progress timeout (not while
-        closing), the bucket holding a full datagram (if anything waits to be
-        sent), the next CLOSE retry, and the end of the wait for a report
-        after a pass.
+        closing, nor while waiting for a block being computed), the bucket
+        holding a full datagram (if anything waits to be sent), the next
+        CLOSE retry, and the end of the wait for a report after a pass.
         """
         if self.state is ServerState.CLOSED:
             return self.bucket.when(self.max_datagram) if self._control else None
         times = [self.last_heard + self.config.idle_timeout]
-        if self.state is not ServerState.CLOSING:
+        if self.state is not ServerState.CLOSING and self._block_wait_since is None:
             times.append(self.last_progress + self.config.progress_timeout)
         if self._control:
             times.append(self.bucket.when(self.max_datagram))
@@ -663,6 +721,7 @@ class ServerSession:
             return
         if (
             self.state is not ServerState.CLOSING
+            and self._block_wait_since is None
             and now >= self.last_progress + self.config.progress_timeout
         ):
             # Heard from, but nothing more received: a held slot, not a stream.  One
@@ -735,6 +794,7 @@ class ServerEndpoint:
         self._replies: deque[tuple[bytes, Address]] = deque()
         self._events: deque[Event] = deque()
         self.dropped = 0  # datagrams that did not parse or had no session
+        self.limited = 0  # datagrams of no session beyond their address's allowance
         self.refused = 0  # answers withheld by the amplification limit
         # Scheduling.  ``_due_at[cid]`` is a session's timer as last computed, with
         # one valid ``(due, order, cid)`` entry in the heap ``_timers`` (others with
@@ -757,19 +817,41 @@ class ServerEndpoint:
         :meth:`batches_to_send` afterwards: the answer may be ready.
         """
         self._clock = max(self._clock, now)
-        try:
-            packet = wire.parse_datagram(data)
-        except ProtocolError:
+        # The cheapest checks first (a flood costs what turning it away costs):
+        # the length, magic and version, then a session's datagrams are parsed
+        # for it; of the rest only the types that may open or end one, and only
+        # as many as the address's handshake allowance, get a CRC check and a parse.
+        if not wire.OVERHEAD <= len(data) <= wire.MAX_UDP_PAYLOAD:
             self.dropped += 1
             return
-        cid = packet.connection_id
+        head = wire.HEADER.unpack_from(data)
+        magic, version, ptype, cid = head[0], head[1], head[2], head[_CID_FIELD]
+        if magic != wire.MAGIC or version != wire.PROTOCOL_VERSION:
+            self.dropped += 1
+            return
         session = self.sessions.get(cid)
         if session is not None:
             if session.address != addr:
                 self.dropped += 1  # no migration: another address cannot speak for it
                 return
+            try:
+                packet = wire.parse_datagram(data)
+            except ProtocolError:
+                self.dropped += 1
+                return
             session.receive(packet, now)
             self._touched[cid] = None
+            return
+        if ptype not in _NO_SESSION_TYPES:
+            self.dropped += 1  # a session's datagram, and no such session
+            return
+        if not self._admit(addr, now):
+            self.limited += 1
+            return
+        try:
+            packet = wire.parse_datagram(data)
+        except ProtocolError:
+            self.dropped += 1
             return
         if isinstance(packet, wire.Request):
             self._count_received(addr, len(data))
@@ -826,12 +908,30 @@ class ServerEndpoint:
         while used and next(iter(used.values())) < now:
             used.popitem(last=False)
 
+    def _address(self, addr: Address, now: float) -> list:
+        """``[received, sent, allowance]`` of an address without a session, made most recent.
+
+        ``allowance`` a :class:`TokenBucket` of datagrams (:data:`HANDSHAKE_BURST`,
+        :data:`HANDSHAKE_RATE`).  The least recent of more than
+        :data:`MAX_UNVALIDATED_ADDRESSES` addresses is forgotten.
+        """
+        known = self._unvalidated
+        entry = known.get(addr)
+        if entry is None:
+            entry = [0, 0, TokenBucket(HANDSHAKE_RATE, HANDSHAKE_BURST, now)]
+            known[addr] = entry
+            while len(known) > MAX_UNVALIDATED_ADDRESSES:
+                known.popitem(last=False)
+        else:
+            known.move_to_end(addr)
+        return entry
+
+    def _admit(self, addr: Address, now: float) -> bool:
+        """Whether one more datagram of no session from ``addr`` is read (its allowance)."""
+        return self._address(addr, now)[2].take(1, now)
+
     def _count_received(self, addr: Address, size: int) -> None:
-        counts = self._unvalidated.pop(addr, None) or [0, 0]
-        counts[0] += size
-        self._unvalidated[addr] = counts
-        while len(self._unvalidated) > MAX_UNVALIDATED_ADDRESSES:
-            self._unvalidated.popitem(last=False)
+        self._address(addr, self._clock)[0] += size
 
     def _reply(self, packet: wire.Packet, addr: Address) -> None:
         data = bytes(packet)
@@ -877,10 +977,11 @@ class ServerEndpoint:
     def batches_to_send(self, now: float) -> Iterator[tuple[list[bytes], Address]]:
         """What may leave at ``now`` (seconds, paced), as ``(datagrams, address)`` per peer.
 
-        Answers to unvalidated addresses come first, then each session's
-        datagrams together, so that an adapter can hand a group to the kernel
-        in one call (UDP segmentation offload); sending the groups' datagrams
-        one by one in this order is the same stream.  A generator: a session's
+        Each session's datagrams together, so that an adapter can hand a group
+        to the kernel in one call (UDP segmentation offload), then the answers
+        to addresses without a session (the streams already served come before
+        new-address work); sending the groups' datagrams one by one in this
+        order is the same stream.  A generator: a session's
         datagrams are stamped when the caller asks for them, so one session's
         are in memory at a time, and the caller may wait between groups (a
         session touched meanwhile is visited again by the next call).  Call
@@ -888,9 +989,6 @@ class ServerEndpoint:
         a wanted block has been computed.
         """
         self._clock = max(self._clock, now)
-        while self._replies:
-            data, addr = self._replies.popleft()
-            yield [data], addr
         self._collect_due(now)
         self._wake_waiting()
         visit = list(self._touched)
@@ -907,6 +1005,9 @@ class ServerEndpoint:
             if session.forgettable:
                 closed.append(cid)
         self._forget(now, closed)
+        while self._replies:
+            data, addr = self._replies.popleft()
+            yield [data], addr
 
     def datagrams_to_send(self, now: float) -> list[tuple[bytes, Address]]:
         """:meth:`batches_to_send` as a list of ``(datagram, address)`` pairs."""
