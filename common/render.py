@@ -25,6 +25,12 @@ import numpy as np
 #: (azimuth, elevation) in degrees of the default view: a three-quarter view
 #: from the front and a little above of a model that faces -z, as Spot does.
 DEFAULT_VIEW = (30.0, 20.0)
+#: Degrees the three-quarter view turns from the model's front (:func:`front_view`).
+THREE_QUARTER_TURN = 30.0
+#: Angles (degrees, 0..180) of the vertical mirror planes :func:`front_azimuth` tries.
+SYMMETRY_STEP = 2.0
+#: Vertices :func:`front_azimuth` uses at most (evenly strided) for the mirror search.
+SYMMETRY_SAMPLES = 2000
 #: Share of the frame's narrower side the model's projection spans.
 FILL = 0.9
 #: Vertical field of view of the camera, radians.
@@ -42,6 +48,91 @@ def view_direction(azimuth: float, elevation: float) -> np.ndarray:
     """
     a, e = np.radians(azimuth), np.radians(elevation)
     return np.array([np.sin(a) * np.cos(e), np.sin(e), -np.cos(a) * np.cos(e)])
+
+
+def _face_normals_areas(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    cross = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    double_area = np.linalg.norm(cross, axis=1)
+    return cross / np.maximum(double_area, 1e-300)[:, None], double_area / 2
+
+
+def mirror_plane_angle(vertices: np.ndarray) -> float:
+    """Degrees (0..180) of the vertical plane the model is most nearly mirror-symmetric about.
+
+    The plane holds the up axis (y) and the bounding box's centre; its normal
+    is ``(cos t, 0, sin t)``.  For each t in steps of :data:`SYMMETRY_STEP`
+    the vertices (at most :data:`SYMMETRY_SAMPLES`) are reflected across it
+    and the mean distance of a reflected vertex to its nearest vertex is
+    measured: the least wins.  ``vertices`` (n, 3) float64.
+    """
+    from scipy.spatial import cKDTree
+
+    V = np.asarray(vertices, float)
+    V = V[:: max(1, len(V) // SYMMETRY_SAMPLES)]
+    P = V - (V.min(axis=0) + V.max(axis=0)) / 2
+    tree = cKDTree(P)
+    best = None
+    for t in np.arange(0.0, 180.0, SYMMETRY_STEP):
+        normal = np.array([np.cos(np.radians(t)), 0.0, np.sin(np.radians(t))])
+        reflected = P - 2.0 * np.outer(P @ normal, normal)
+        miss = float(tree.query(reflected)[0].mean())
+        if best is None or miss < best[0]:
+            best = (miss, float(t))
+    return best[1]
+
+
+def surface_detail(vertices: np.ndarray, faces: np.ndarray, direction: np.ndarray) -> float:
+    """How much surface detail faces ``direction``: the normal variation seen from there.
+
+    Each vertex's variation is ``1 - |sum of its faces' area-weighted
+    normals| / (sum of their areas)`` (0 where the surface is flat, larger at
+    creases, eyes, fingers); a face's is the mean of its corners'.  The
+    result is their mean over the faces, each weighted by its area times
+    ``max(0, n . direction)`` (how much of it a camera there sees), a number
+    in [0, 1] without units.  ``direction`` (3,) unit.
+    """
+    V = np.asarray(vertices, float)
+    F = np.asarray(faces, np.int64)
+    n, area = _face_normals_areas(V, F)
+    summed = np.zeros_like(V)
+    np.add.at(summed, F.ravel(), np.repeat(n * area[:, None], 3, axis=0))
+    weight = np.zeros(len(V))
+    np.add.at(weight, F.ravel(), np.repeat(area, 3))
+    variation = 1.0 - np.linalg.norm(summed, axis=1) / np.maximum(weight, 1e-300)
+    seen = area * np.clip(n @ np.asarray(direction, float), 0.0, None)
+    return float((seen * variation[F].mean(axis=1)).sum() / max(seen.sum(), 1e-300))
+
+
+def front_azimuth(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Azimuth in degrees (as :func:`view_direction`) of the model's front, found from its shape.
+
+    A figure's front lies in its mirror plane (:func:`mirror_plane_angle`: a
+    face, a bust, an animal are nearly symmetric left to right), at one of
+    the plane's two horizontal ends; of the two, the front is the end whose
+    visible surface has more detail (:func:`surface_detail`: a face against
+    the back of a head, claws against a tail's root).  Measured on the six
+    shared meshes (y up): the mirror plane is x = const for all six (hand:
+    weakly), and the rule picks -z for Spot (detail 0.0170 against 0.0160)
+    and +z for the koala, scorpion, armadillo and Nefertiti (0.034 / 0.021,
+    0.057 / 0.052, 0.028 / 0.017, 0.0104 / 0.0070): each one's face; the
+    hand's palm and back tie (0.0055 / 0.0054).
+    """
+    t = np.radians(mirror_plane_angle(vertices))
+    along = np.array([-np.sin(t), 0.0, np.cos(t)])  # horizontal, in the mirror plane
+    ends = [along, -along]
+    details = [surface_detail(vertices, faces, d) for d in ends]
+    x, _, z = ends[int(np.argmax(details))]
+    # view_direction(a, 0) = (sin a, 0, -cos a)
+    return float(np.degrees(np.arctan2(x, -z)) % 360.0)
+
+
+def front_view(vertices: np.ndarray, faces: np.ndarray) -> tuple[float, float]:
+    """``(azimuth, elevation)`` degrees: a three-quarter view of the model's front, from above.
+
+    :func:`front_azimuth` turned by :data:`THREE_QUARTER_TURN`, at the
+    elevation of :data:`DEFAULT_VIEW` (for Spot it is :data:`DEFAULT_VIEW`).
+    """
+    return (front_azimuth(vertices, faces) + THREE_QUARTER_TURN) % 360.0, DEFAULT_VIEW[1]
 
 
 def parse_view(text: str) -> tuple[float, float]:

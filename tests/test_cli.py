@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 
@@ -138,3 +139,69 @@ def test_sgi_encode_o_dash_writes_the_model_to_stdout(tmp_path):
     assert list(tmp_path.iterdir()) == [tmp_path / "a.sgi"]
     refused = sgi(*args, "-o", "-", "--json")
     assert refused.returncode == 2 and refused.stdout == ""
+
+
+def _report_cases():
+    """``(argv, the report's first line starts with, marks)`` of every command that reports."""
+    from sgi.codec.mesh import DEFAULT_MESH
+
+    mesh, model = str(DEFAULT_MESH), str(DEFAULT_MESH.with_suffix(".sgi"))
+    slow = pytest.mark.slow
+    return [
+        pytest.param(["param", mesh], f"{mesh}: 0 flipped triangles", id="param"),
+        pytest.param(["gi", mesh, "--res", "64"], f"{mesh}: 64 x 64 16-bit GI", id="gi"),
+        pytest.param(
+            ["encode", mesh, "--gi", "--res", "64", "-o", "{tmp}/a.sgi"],
+            "{tmp}/a.sgi: GI [64x64",
+            id="encode",
+        ),
+        pytest.param(
+            ["decode", model, "-o", "{tmp}/a.ply"], "{tmp}/a.ply: 16386 vertices", id="decode"
+        ),
+        pytest.param(
+            ["render", model, "--size", "64", "48", "-o", "{tmp}/a.png"],
+            "{tmp}/a.png: 64 x 48 render",
+            id="render",
+        ),
+        pytest.param(
+            ["spectrum", mesh, "--m", "40"],
+            f"{mesh}: 2930 vertices, 40 eigenfunctions",
+            id="spectrum",
+            marks=slow,
+        ),
+        pytest.param(["eval", mesh, model], f"{model}: grid-only", id="eval", marks=slow),
+    ]
+
+
+@pytest.mark.parametrize(("argv", "first"), _report_cases())
+def test_every_command_reports_on_stdout_and_keeps_stderr_for_progress(argv, first, tmp_path):
+    # Issue 16: reports on stdout (`sgi X > report.txt`), progress and logs on stderr;
+    # with --json the JSON object alone is on stdout and no text report anywhere.
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    first = first.replace("{tmp}", str(tmp_path))
+    proc = sgi(*argv)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.startswith(first), proc.stdout
+    assert first not in proc.stderr
+    for line in proc.stderr.splitlines():  # progress lines only: "stage: ..."
+        assert line.split(":")[0] in {"ricci flow", "eigen-solve", "jpeg 2000"}, line
+    proc = sgi(*argv, "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert isinstance(json.loads(proc.stdout), dict)
+    assert first not in proc.stderr
+
+
+def test_every_command_that_encodes_has_the_one_default_budget():
+    # Issue 16: --bpp defaulted to 0.4 (encode), 2 (sgi-server), 4 (sweep) and 12 (demo).
+    # The studies that tabulate the paper's budgets take lists (table1, rd): no default
+    # budget of a run, so they are not counted here.
+    from sgi.codec.constants import DEFAULT_BPP
+    from sgi.server.cli import build_parser as server_parser
+
+    found = {}
+    for words, parser in [*_parsers(), (("sgi-server",), server_parser())]:
+        for action in parser._actions:
+            if "--bpp" in action.option_strings and action.nargs is None:
+                found[" ".join(words)] = action.default
+    assert set(found) >= {"encode", "sweep", "demo", "sgi-server"}, found
+    assert all(value == DEFAULT_BPP for value in found.values()), found

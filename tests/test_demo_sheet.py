@@ -140,3 +140,18 @@ def test_the_demo_checks_its_view_and_turntable_before_anything_starts(tmp_path)
         assert proc.returncode == 2, proc.stderr
         assert message in proc.stderr.strip().splitlines()[-1]
         assert not out.exists()
+
+
+def test_the_demo_looks_at_the_front_of_its_mesh_unless_told(tmp_path):
+    # Issue 16: the renders find the model's front; Spot's is the default view.
+    import trimesh
+
+    from sgi.codec.mesh import DEFAULT_MESH, save_mesh
+    from sgi.render import DEFAULT_VIEW, front_view
+    from sgi.tools.studies.demo import demo_view
+
+    assert demo_view(DEFAULT_MESH) == DEFAULT_VIEW
+    cone = trimesh.creation.cone(radius=1.0, height=2.0, sections=24)
+    V, F = np.asarray(cone.vertices, float), np.asarray(cone.faces, np.int64)
+    save_mesh(tmp_path / "cone.ply", V, F)
+    assert demo_view(tmp_path / "cone.ply") == pytest.approx(front_view(V, F), abs=1e-6)

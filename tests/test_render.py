@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import trimesh
@@ -216,3 +218,60 @@ def test_sgi_render_o_dash_writes_the_png_to_stdout(tmp_path, capsysbinary):
     assert main(["render", "--size", "40", "32", "-o", "-"]) == 0
     assert capsysbinary.readouterr().out == (tmp_path / "a.png").read_bytes()
     assert list(tmp_path.iterdir()) == [tmp_path / "a.png"]
+
+
+# Issue 16: renders that find the model's front.  What each shared mesh's front
+# is was read off renders of it from azimuths 0, 90, 180 and 270 (y up): Spot
+# looks towards -z (azimuth 0), the koala, the scorpion (claws), the armadillo
+# and Nefertiti towards +z (180).  The hand's palm and back are both fronts.
+FRONTS = {"spot": 0.0, "koala-4k": 180.0, "scorpion-6k": 180.0, "armadillo-15k": 180.0}
+
+
+def angle_between(a: float, b: float) -> float:
+    return abs((a - b + 180.0) % 360.0 - 180.0)
+
+
+@pytest.mark.parametrize(
+    "name", [n if n == "spot" else pytest.param(n, marks=pytest.mark.slow) for n in sorted(FRONTS)]
+)
+def test_the_front_is_found_on_the_shared_meshes_and_turns_with_the_model(name, load_shared):
+    from sgi.render import SYMMETRY_STEP, front_azimuth, front_view
+
+    mesh = load_shared(name)
+    V, F = mesh.unit_vertices, mesh.faces
+    assert angle_between(front_azimuth(V, F), FRONTS[name]) <= 2 * SYMMETRY_STEP
+    azimuth, elevation = front_view(V, F)
+    assert angle_between(azimuth, FRONTS[name] + 30.0) <= 2 * SYMMETRY_STEP
+    assert elevation == DEFAULT_VIEW[1]
+    # Turned by 70 degrees about y (a direction at azimuth a goes to a + 70), the
+    # model's front is found 70 degrees further round: the rule reads the shape,
+    # not the axes.
+    turned = turned_about_y(V, -70.0, (V.min(axis=0) + V.max(axis=0)) / 2)
+    assert angle_between(front_azimuth(turned, F), FRONTS[name] + 70.0) <= 2 * SYMMETRY_STEP
+
+
+def test_sgi_render_without_a_view_looks_at_the_front_and_a_view_overrides_it(tmp_path, capsys):
+    from sgi.codec.mesh import DEFAULT_MESH
+    from sgi.tools.cli import main
+
+    out = tmp_path / "a.png"
+    assert main(["render", str(DEFAULT_MESH), "--size", "64", "48", "-o", str(out), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["view"] == list(DEFAULT_VIEW)
+    argv = ["render", str(DEFAULT_MESH), "--size", "64", "48", "-o", str(out), "--view=-5,10"]
+    assert main([*argv, "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["view"] == [-5.0, 10.0]
+
+
+@pytest.mark.slow
+def test_sgi_render_finds_the_koalas_front_on_its_plus_z_side(tmp_path, capsys):
+    from conftest import shared_mesh_path
+
+    from sgi.tools.cli import main
+
+    out = tmp_path / "a.png"
+    koala = str(shared_mesh_path("koala-4k"))
+    assert main(["render", koala, "--size", "64", "48", "-o", str(out), "--json"]) == 0
+    assert angle_between(json.loads(capsys.readouterr().out)["view"][0], 210.0) <= 4.0
+    argv = ["render", koala, "--size", "64", "48", "-o", str(out), "--view=-5,10", "--json"]
+    assert main(argv) == 0
+    assert json.loads(capsys.readouterr().out)["view"] == [-5.0, 10.0]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+
 from sgi.codec.mesh import DEFAULT_MESH
 from sgi.errors import SGIError
 
@@ -20,6 +22,18 @@ def add_mesh_arguments(parser) -> None:
         help="first merge duplicate vertices, drop degenerate and repeated faces and unused "
         "vertices, and fill small holes; say what was done",
     )
+
+
+def print_report(text: str, *, stdout_has_data: bool = False) -> None:
+    """A command's human-readable report: on stdout, so ``sgi X ... > report.txt`` keeps it.
+
+    The one convention of every ``sgi`` command: the report (what a run
+    produced and measured) goes to stdout, progress and logs to stderr.  A
+    command that writes its output file to stdout (``-o -``) passes
+    ``stdout_has_data`` and the report goes to stderr instead; with ``--json``
+    the JSON object is the report and a command prints no text one.
+    """
+    print(text, file=sys.stderr if stdout_has_data else sys.stdout, flush=True)
 
 
 def add_cache_argument(parser) -> None:

@@ -11,6 +11,7 @@ from sgi.codec.geometry_image import grid_mesh
 from sgi.codec.mesh import ply_bytes, save_mesh
 from sgi.errors import SGIError
 from sgi.files import MESH_SUFFIXES
+from sgi.tools.arguments import print_report
 from sgi.tools.encode import check_output_file
 
 
@@ -93,9 +94,9 @@ def run(args):
         "faces": int(len(F)),
     }
     if not args.json:
-        print(
+        print_report(
             f"{out}: {result['vertices']} vertices, {result['faces']} faces from "
             f"{decoded.layers_used} of {result['layers']} layers ({w} x {h})",
-            file=sys.stderr,
+            stdout_has_data=to_stdout,
         )
     return result

@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 from sgi.codec import model as codec
-from sgi.codec.constants import FILE_TILE_SIZE
+from sgi.codec.constants import DEFAULT_BPP, FILE_TILE_SIZE
 from sgi.codec.container import Container
 from sgi.codec.laplacian import MASS_KINDS
 from sgi.codec.lowpass import low_pass_layers
@@ -19,8 +19,9 @@ from sgi.errors import SGIError, SpectrumError
 from sgi.files import write_atomic
 from sgi.progress import Progress
 from sgi.tools import catalog
-from sgi.tools.arguments import add_cache_argument, parse_size, size_tokens
+from sgi.tools.arguments import add_cache_argument, parse_size, print_report, size_tokens
 from sgi.tools.param import add_cut_arguments, parameterize_from_args
+from sgi.tools.ticker import ticking
 
 #: How the layers' low-pass reconstructions M_i are computed.  "exact": the
 #: manifold-harmonic basis truncated at m_i (the paper's definition);
@@ -100,8 +101,10 @@ def register(sub) -> None:
     budget.add_argument(
         "--bpp",
         type=float,
-        help="bits per pixel of the highest-resolution layer (default 0.4): of the whole file "
-        "with --budget-scope total, of the layer codestreams with --budget-scope layers",
+        default=DEFAULT_BPP,
+        help=f"bits per pixel of the highest-resolution layer (default {DEFAULT_BPP:g}, every "
+        "command's): of the whole file with --budget-scope total, of the layer codestreams "
+        "with --budget-scope layers",
     )
     budget.add_argument(
         "--bytes", type=int, help="byte budget: the whole file, or the layers (--budget-scope)"
@@ -199,7 +202,9 @@ def register(sub) -> None:
     )
     p.add_argument("--mass", choices=MASS_KINDS, default="barycentric", help="lumped mass matrix")
     add_cache_argument(p)
-    p.add_argument("--quiet", action="store_true", help="no progress or report on stderr")
+    p.add_argument(
+        "--quiet", action="store_true", help="no progress (stderr) and no report (stdout)"
+    )
     catalog.add_arguments(p)
     p.set_defaults(func=run)
 
@@ -332,16 +337,17 @@ def run(args):
         t = time.perf_counter()
         tolerances = args.eps
         if method == "exact":
-            progress = Progress("eigen-solve", enabled=not quiet)
-            basis = harmonics_for_tolerances(
-                mesh,
-                tolerances,
-                m_max=args.m_max,
-                mass=args.mass,
-                cache_dir=args.cache_dir,
-                progress=progress,
-            )
-            progress.done(f"{basis.size} eigenpairs" + (" (cached)" if basis.cached else ""))
+            with ticking("eigen-solve", enabled=not quiet) as progress:
+                basis = harmonics_for_tolerances(
+                    mesh,
+                    tolerances,
+                    m_max=args.m_max,
+                    mass=args.mass,
+                    cache_dir=args.cache_dir,
+                    progress=progress,
+                )
+                cached = " (cached)" if basis.cached else ""
+                progress.done(f"{basis.size} eigenpairs{cached}")
             stages["eigen_solve"] = time.perf_counter() - t
         else:
             progress = Progress("low-pass filter", enabled=not quiet)
@@ -362,9 +368,7 @@ def run(args):
         prepared = codec.compact_side(prepared, args.uv_bits)
         stages["side_information"] = time.perf_counter() - t
     compact = args.connectivity != "raw"
-    target = codec.budget_bytes(
-        prepared, bpp=None if args.bytes else (args.bpp or 0.4), nbytes=args.bytes
-    )
+    target = codec.budget_bytes(prepared, bpp=None if args.bytes else args.bpp, nbytes=args.bytes)
     t = time.perf_counter()
     progress = Progress("jpeg 2000", enabled=not quiet)
     options = {
@@ -411,8 +415,8 @@ def run(args):
     result["bytes_by_part"] = file_breakdown(container)
     result["lowpass"] = lowpass_summary(method, basis)
     result["seconds"] = stages
-    if not quiet:
-        print(describe(result), file=sys.stderr)
+    if not quiet and not getattr(args, "json", False):
+        print_report(describe(result), stdout_has_data=to_stdout)
     if to_stdout:  # only once the file has decoded and been measured
         sys.stdout.buffer.write(data)
         sys.stdout.flush()

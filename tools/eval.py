@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import os
-import sys
 
 from sgi.codec import model as codec
 from sgi.codec.mesh import load_mesh
+from sgi.tools.arguments import print_report
 from sgi.tools.decode import decode_file
 from sgi.tools.encode import grid_surface_figures
 
@@ -66,15 +66,14 @@ def run(args):
         "vertex_order": decoded.vertex_order,
     }
     if not args.json and decoded.grid_only:
-        print(
+        print_report(
             f"{args.model}: grid-only; grid mesh to ORIGINAL point-to-surface RMS "
             f"{figures['p2s_rms']:.4e}, Hausdorff {figures['hausdorff']:.4e} (unit cube), "
             f"{layer_bytes} layer bytes, {total} file bytes "
-            f"({result['bits_per_vertex']:.2f} bits per input vertex)",
-            file=sys.stderr,
+            f"({result['bits_per_vertex']:.2f} bits per input vertex)"
         )
     elif not args.json:
-        print(
+        print_report(
             f"{args.model}: d_r {figures['d_r']:.4e} (PSNR {figures['psnr_db']:.2f} dB), "
             f"d_H {figures['d_H']:.4e} ({figures['curvature_db']:.2f} dB), {layer_bytes} layer "
             f"bytes, {total} file bytes ({result['bits_per_vertex']:.2f} bits per input vertex)"
@@ -82,7 +81,6 @@ def run(args):
                 f", {result['bpp']:.3f} bpp of layers, {result['total_bpp']:.3f} in all"
                 if result["bpp"] is not None
                 else ""
-            ),
-            file=sys.stderr,
+            )
         )
     return result

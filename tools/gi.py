@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import io
-import sys
 
 import numpy as np
 
@@ -13,7 +12,7 @@ from sgi.codec.metrics import compare
 from sgi.codec.png import encode_png
 from sgi.errors import SGIError
 from sgi.files import write_atomic
-from sgi.tools.arguments import parse_size, size_tokens
+from sgi.tools.arguments import parse_size, print_report, size_tokens
 from sgi.tools.param import add_cut_arguments, parameterize_from_args, prepare_out_dir
 
 
@@ -88,9 +87,8 @@ def run(args):
         names = ("gi.png", "normals.png", "grid.ply", "sideinfo.npz")
         result["files"] = [str(out / n) for n in names]
     if not args.json:
-        print(
+        print_report(
             f"{args.mesh}: {width} x {height} 16-bit GI, d_r {errors['d_r']:.3e} "
-            f"({errors['psnr_db']:.1f} dB), d_H {errors['d_H']:.3e}",
-            file=sys.stderr,
+            f"({errors['psnr_db']:.1f} dB), d_H {errors['d_H']:.3e}"
         )
     return result

@@ -302,3 +302,44 @@ def run_all(commands: Sequence[Command], parallel: int = 1) -> list[Outcome]:
         for proc, _ in running.values():
             stop(proc)
     return outcomes  # type: ignore[return-value]  (every slot is filled by now)
+
+
+def fork_repeating(action, every: float, stream=None) -> int:
+    """Fork a child that calls ``action()`` every ``every`` seconds until it is killed; its pid.
+
+    For :mod:`sgi.tools.ticker`, whose bar must be redrawn while this
+    process is blocked in a call that holds the GIL (no thread of it can
+    run).  The child ignores SIGINT (Ctrl-C is the parent's, which then ends
+    it with :func:`end_repeating`), dies with the parent even after SIGKILL
+    (``PR_SET_PDEATHSIG``), runs nothing but ``action`` and leaves by
+    ``os._exit`` (no cleanup of the parent's state).  ``stream`` is flushed
+    first, so nothing buffered is written twice.
+    """
+    preexec = die_with_parent()
+    if stream is not None:
+        stream.flush()
+    pid = os.fork()
+    if pid == 0:
+        try:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+            if preexec is not None:
+                preexec()
+            while True:
+                time.sleep(every)
+                action()
+        finally:
+            os._exit(0)
+    return pid
+
+
+def end_repeating(pid: int) -> None:
+    """SIGKILL the child of :func:`fork_repeating` and reap it (gone already: nothing to do)."""
+    try:
+        os.kill(pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    try:
+        os.waitpid(pid, 0)
+    except ChildProcessError:
+        pass

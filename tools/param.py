@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +12,7 @@ from sgi.codec.param import CUT_AXES, MAPS, Parameterization, parameterize, qual
 from sgi.errors import SGIError
 from sgi.files import check_output_dir
 from sgi.progress import Progress
-from sgi.tools.arguments import add_mesh_arguments
+from sgi.tools.arguments import add_mesh_arguments, print_report
 
 
 def add_cut_arguments(p) -> None:
@@ -198,12 +197,11 @@ def run(args):
         result["files"] = [str(out / name) for name in names]
     if not args.json:
         q = result
-        print(
+        print_report(
             f"{args.mesh}: {q['flipped_triangles']} flipped triangles, quasi-conformal ratio "
             f"mean {q['quasi_conformal']['mean']:.4f} max {q['quasi_conformal']['max']:.3f}, "
             f"area log ratio p5 {q['area_log_ratio']['p5']:.2f} p95 "
             f"{q['area_log_ratio']['p95']:.2f}, modulus {q['modulus']:.4f}, "
-            f"{q['newton_iterations']} Newton steps in {q['seconds']:.2f} s",
-            file=sys.stderr,
+            f"{q['newton_iterations']} Newton steps in {q['seconds']:.2f} s"
         )
     return result

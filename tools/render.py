@@ -19,8 +19,8 @@ from sgi.codec.png import encode_png
 from sgi.errors import SGIError
 from sgi.files import write_atomic
 from sgi.quantities import argument_type
-from sgi.render import DEFAULT_VIEW, parse_view
-from sgi.tools.arguments import add_mesh_arguments
+from sgi.render import DEFAULT_VIEW, THREE_QUARTER_TURN, parse_view
+from sgi.tools.arguments import add_mesh_arguments, print_report
 from sgi.tools.decode import decode_file, output_mesh
 from sgi.tools.encode import check_output_file
 
@@ -61,11 +61,12 @@ def register(sub) -> None:
     p.add_argument(
         "--view",
         type=argument_type(parse_view, "view"),
-        default=DEFAULT_VIEW,
+        default=None,
         metavar="AZ,EL",
         help="camera azimuth and elevation in degrees, azimuth 0 facing the model's -z side "
-        f"(Spot's face), 90 its +x side (default {DEFAULT_VIEW[0]:g},{DEFAULT_VIEW[1]:g}: "
-        "a three-quarter front view)",
+        "(Spot's face), 90 its +x side (default: a three-quarter view of the model's front, "
+        f"found from its shape, {THREE_QUARTER_TURN:g} degrees round from the front at "
+        f"elevation {DEFAULT_VIEW[1]:g}; for Spot {DEFAULT_VIEW[0]:g},{DEFAULT_VIEW[1]:g})",
     )
     p.add_argument(
         "--turntable",
@@ -159,13 +160,15 @@ def run(args):
             raise SGIError("--upto-layer and --grid apply to .sgi files only")
         mesh = load_mesh(args.mesh, repair_mesh=args.repair)
         V, F, kind = mesh.vertices, mesh.faces, "mesh"
-    from sgi.render import render_mesh, render_turntable, view_direction
+    from sgi.render import front_view, render_mesh, render_turntable, view_direction
+
+    view = tuple(args.view) if args.view is not None else front_view(V, F)
 
     try:
         if args.turntable is not None:
-            frames = render_turntable(V, F, args.turntable, (w, h), *args.view)
+            frames = render_turntable(V, F, args.turntable, (w, h), *view)
         else:
-            pixels = render_mesh(V, F, size=(w, h), view_direction=view_direction(*args.view))
+            pixels = render_mesh(V, F, size=(w, h), view_direction=view_direction(*view))
     except ImportError as exc:
         raise SGIError(f"offscreen rendering is not available: {exc}") from None
     if to_stdout:
@@ -173,14 +176,20 @@ def run(args):
         sys.stdout.flush()
         print(f"-: {w} x {h} render of {args.mesh} on stdout", file=sys.stderr)
         return None
-    result = {"input": args.mesh, "kind": kind, "output": str(out), "size": [w, h]}
+    result = {
+        "input": args.mesh,
+        "kind": kind,
+        "output": str(out),
+        "size": [w, h],
+        "view": [round(float(x), 6) for x in view],
+    }
     if args.turntable is not None:
-        result |= {"view": list(args.view), **write_turntable(frames, out)}
+        result |= write_turntable(frames, out)
         shown = f"{out}: {args.turntable}-frame turntable of {args.mesh}, {w} x {h}, frames "
         shown += f"{result['frames'][0]} ... {Path(result['frames'][-1]).name}"
     else:
         write_atomic(out, encode_png(pixels))
         shown = f"{out}: {w} x {h} render of {args.mesh}"
     if not args.json:
-        print(shown, file=sys.stderr)
+        print_report(shown)
     return result

@@ -17,7 +17,8 @@ from sgi.codec.spectrum import coefficient_magnitudes, harmonics_for_tolerances,
 from sgi.errors import SGIError
 from sgi.files import check_output_dir, staged_output
 from sgi.progress import Progress
-from sgi.tools.arguments import add_cache_argument, add_mesh_arguments
+from sgi.tools.arguments import add_cache_argument, add_mesh_arguments, print_report
+from sgi.tools.ticker import ticking
 
 
 def register(sub) -> None:
@@ -64,7 +65,9 @@ def register(sub) -> None:
     add_cache_argument(p)
     p.add_argument("--no-cache", action="store_true", help="always solve; write no cache entry")
     p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
-    p.add_argument("--quiet", action="store_true", help="no progress or report on stderr")
+    p.add_argument(
+        "--quiet", action="store_true", help="no progress (stderr) and no report (stdout)"
+    )
     p.set_defaults(func=run)
 
 
@@ -124,16 +127,17 @@ def run(args):
         progress.note(f"repair: {action}")
     if args.m is not None and args.m > mesh.n_vertices:
         raise SGIError(f"--m {args.m} exceeds the mesh's {mesh.n_vertices} vertices")
-    basis = harmonics_for_tolerances(
-        mesh,
-        sorted(set(args.eps), reverse=True),
-        m_max=args.m,
-        mass=args.mass,
-        cache_dir=args.cache_dir,
-        use_cache=not args.no_cache,
-        progress=progress,
-    )
-    progress.done("from cache" if basis.cached else f"{basis.size} eigenpairs")
+    with ticking("eigen-solve", enabled=not quiet) as progress:
+        basis = harmonics_for_tolerances(
+            mesh,
+            sorted(set(args.eps), reverse=True),
+            m_max=args.m,
+            mass=args.mass,
+            cache_dir=args.cache_dir,
+            use_cache=not args.no_cache,
+            progress=progress,
+        )
+        progress.done("from cache" if basis.cached else f"{basis.size} eigenpairs")
     report = {"mesh": args.mesh, "mass": args.mass, **spectrum_report(mesh, basis, args.eps)}
 
     if args.out:
@@ -169,7 +173,7 @@ def run(args):
 
 
 def _print_report(report, warnings_only: bool = False) -> None:
-    """The report on stderr; with ``--json`` only what needs the user's attention."""
+    """The report on stdout; with ``--json`` only warnings, on stderr."""
     if warnings_only:
         for lv in report["tolerances"]:
             if lv["m"] is None:
@@ -204,4 +208,4 @@ def _print_report(report, warnings_only: bool = False) -> None:
         )
     if "out" in report:
         lines.append(f"  wrote {len(report['files'])} files to {report['out']}")
-    print("\n".join(lines), file=sys.stderr)
+    print_report("\n".join(lines))

@@ -90,3 +90,21 @@ JP2K_DEFAULT_TILE_SIZE = 128
 #: slices that loss conceals need several tiles per layer, and 256 would make
 #: every 256 x 256 layer a single slice.
 FILE_TILE_SIZE = 0
+
+#: The one default budget of every command that encodes (``sgi encode``,
+#: ``sgi-server``, ``sgi sweep``, ``sgi demo``): bits per pixel of the
+#: highest-resolution layer (``--bpp``; what it counts, the whole file or the
+#: layers, is each command's ``--budget-scope``).  Chosen by encoding the
+#: shared meshes with the server's defaults (64/64/128 layers, 32-pixel tiles,
+#: the layers' budget, --objective normal --progressive) at 2, 4 and 12 bpp
+#: and measuring each refinement's point-to-surface RMS to the original
+#: (``sgi eval --upto-layer 1, 2, 3``; 1e-3 of the unit cube).  At 2 bpp the
+#: third refinement is within 6 % of the second on every mesh measured (Spot
+#: 3.81 -> 3.64, scorpion 7.88 -> 7.83), a step no one sees; at 4 the
+#: scorpion's still is (4.83 -> 4.75); at 12 each step is at least twice as
+#: close as the one before (Spot 7.64 -> 1.67 -> 0.57, koala 6.10 -> 1.60 ->
+#: 0.55, scorpion 12.8 -> 4.55 -> 2.16; every mesh in the issue-16 report).
+#: At 12 bpp Spot's stream is 24.6 kB of layers, about 90 of the demo's
+#: 400-byte datagrams, enough for 5 % loss to show (``sgi demo``, seed 6:
+#: 4.9 % measured), so the demo needs no budget of its own.
+DEFAULT_BPP = 12.0

@@ -11,10 +11,11 @@ a summary on stdout.
 
 What it is set up to show (measured on Spot):
 
-- Refinement in steps: the model is encoded at 12 bits per top-layer pixel
-  (:data:`DEMO_BPP`; at the server's 1 bpp the split search codes only the
-  base layer) in FEC blocks of 8 packets (:data:`DEMO_BLOCK_PACKETS`), so
-  its three layers travel in separate blocks and each is decoded on its own.
+- Refinement in steps: the model is encoded at every command's default
+  budget, 12 bits per top-layer pixel (:data:`sgi.codec.constants.DEFAULT_BPP`,
+  which is chosen so that each of three refinements is visibly better on
+  every shared mesh) in FEC blocks of 8 packets (:data:`DEMO_BLOCK_PACKETS`),
+  so its three layers travel in separate blocks and each is decoded on its own.
 - Loss that happens: the grid-only stream (about 25 kB of layers, no side
   information) in datagrams of at most 400 bytes (:data:`DEMO_DATAGRAM`), about
   95 packets at 64 kbit/s over about 4-5 s; with the proxy's seed 6 at 5 % its
@@ -53,18 +54,19 @@ import socket
 import sys
 from pathlib import Path
 
+from sgi.codec.constants import DEFAULT_BPP
 from sgi.codec.mesh import DEFAULT_MESH, load_mesh
 from sgi.errors import SGIError
 from sgi.files import check_output_dir, write_atomic
 from sgi.quantities import argument_type, parse_duration, parse_rate
-from sgi.render import DEFAULT_VIEW, parse_view
+from sgi.render import DEFAULT_VIEW, front_view, parse_view
 from sgi.tools import launch
 from sgi.tools.studies.sweep import resolve_model
 
 #: Seconds the client may run past its --deadline (and the preview's linger) before it is stopped.
 CLIENT_TIMEOUT_MARGIN = 120.0
-#: Budget of the served model: bits per top-layer pixel (three layers on Spot).
-DEMO_BPP = 12.0
+#: Budget of the served model: every command's default (no budget of its own).
+DEMO_BPP = DEFAULT_BPP
 #: The layers' shares of the budget: the split of least d_H the server's search finds
 #: for Spot at :data:`DEMO_BPP` (18 layer encodes, about 5 s of a 2-core machine's
 #: cold start, 6 of its 24 s), fixed so a first run codes 3 layers instead.
@@ -139,9 +141,9 @@ def register(sub) -> None:
         "--bpp",
         type=float,
         default=DEMO_BPP,
-        help=f"budget of the served model, layer bits per top-layer pixel (default {DEMO_BPP:g}:"
-        " on Spot at the server's 64/64/128 layers the split search then keeps all three "
-        "layers; at 1 bpp it codes only the base)",
+        help="budget of the served model, layer bits per top-layer pixel (default "
+        f"{DEMO_BPP:g}, every command's: on Spot at the server's 64/64/128 layers three "
+        "refinements, each at least twice as close to the original as the one before)",
     )
     p.add_argument(
         "--split",
@@ -175,10 +177,11 @@ def register(sub) -> None:
     p.add_argument(
         "--view",
         type=argument_type(parse_view, "view"),
-        default=DEFAULT_VIEW,
+        default=None,
         metavar="AZ,EL",
-        help="the renders' camera azimuth and elevation in degrees, as sgi render's (default "
-        f"{DEFAULT_VIEW[0]:g},{DEFAULT_VIEW[1]:g}: a three-quarter view of Spot's face)",
+        help="the renders' camera azimuth and elevation in degrees, as sgi render's (default: "
+        "a three-quarter view of the model's front, found from its shape as sgi render does; "
+        f"{DEFAULT_VIEW[0]:g},{DEFAULT_VIEW[1]:g} for Spot)",
     )
     p.add_argument(
         "--turntable",
@@ -330,6 +333,8 @@ def run(args):
     linger = parse_duration(args.preview_linger)
     parse_rate(args.rate)  # the server would refuse it only after its encode
     mesh = resolve_model(args.mesh)
+    if args.view is None:
+        args.view = demo_view(mesh)
     out = check_output_dir(args.out)
     port = None if args.no_preview else _free_preview_port(args.preview_port)
     out.mkdir(parents=True, exist_ok=True)
@@ -350,6 +355,19 @@ def run(args):
 def _say(text: str, args) -> None:
     """A line of the summary: stdout, or stderr when stdout carries --json."""
     print(text, file=sys.stderr if args.json else sys.stdout, flush=True)
+
+
+def demo_view(mesh: Path) -> tuple[float, float]:
+    """The renders' view when ``--view`` is not given: a three-quarter view of the mesh's front.
+
+    :func:`sgi.render.front_view` of the mesh; for the bundled Spot that is
+    :data:`~sgi.render.DEFAULT_VIEW` (tests/test_render.py checks it), which
+    the demo takes without measuring again.
+    """
+    if mesh.resolve() == DEFAULT_MESH.resolve():
+        return DEFAULT_VIEW
+    loaded = load_mesh(mesh)
+    return front_view(loaded.vertices, loaded.faces)
 
 
 def _run(args, mesh, out, logs, models, port, deadline, linger):
