@@ -126,6 +126,17 @@ def test_the_drop_bounds_and_the_paired_comparison(study):
         assert len(c["run_normal_db"]) == len(c["run_dh_db"]) == RUNS
         assert np.mean(c["run_dh_db"]) == pytest.approx(c["mean_dh_db"])
     for found in result["findings_by_measure"].values():
+        # In expectation (the allocation's own objective) UEP never loses to an EEP
+        # that keeps the base layer within the cap.
+        ge = sum(
+            cells[(c, "UEP", b, x)]["expected_cost"] <= e["expected_cost"] + 1e-9
+            for (c, s, b, x), e in cells.items()
+            if s == "EEP" and e.get("runs")
+        )
+        assert found["uep_expected_at_least_eep_cells"].split("/")[0] == str(ge)
+        for (c, s, b, x), e in cells.items():
+            if s == "EEP" and e.get("runs") and e["layer1_loss_probability"] <= 0.005:
+                assert cells[(c, "UEP", b, x)]["expected_cost"] <= e["expected_cost"] + 1e-9
         for v in found["uep_below_eep"]:
             e = cells[(v["codec"], "EEP", v["bpp"], v["loss"])]
             assert v["eep_layer1_loss_probability"] == e["layer1_loss_probability"]

@@ -64,7 +64,6 @@ from __future__ import annotations
 import csv
 import io
 import math
-import sys
 import time
 
 import numpy as np
@@ -556,7 +555,8 @@ def run(args):
         _plot(scratch / "table1.png", rows, budgets, losses, str(args.mesh), args.measure, bounds)
     findings = _findings(rows, budgets, losses)
     by_measure = {m: _findings(in_measure(rows, m), budgets, losses) for m in MEASURES}
-    print(table, file=sys.stderr)
+    if not args.json:  # the report: stdout (issue 16); the JSON is one with --json
+        print(table)
     return {
         "mesh": args.mesh,
         "out": str(args.out),
@@ -1093,7 +1093,7 @@ def paired_difference(a: dict, b: dict) -> tuple[float, float]:
 def _findings(rows, budgets, losses) -> dict:
     """The paper's three claims, cell by cell."""
     sgi_above, uep_ge, uep_within_2se, total_codec, total_scheme = [], [], [], 0, 0
-    total_capped = capped_within_2se = 0
+    total_capped = capped_within_2se = expected_ge = 0
     for scheme in SCHEMES:
         for bpp in budgets:
             for loss in losses:
@@ -1115,6 +1115,9 @@ def _findings(rows, budgets, losses) -> dict:
                     if diff >= -2 * se:
                         uep_within_2se.append([name, bpp, loss])
                         capped_within_2se += eep_meets
+                    # Exactly, in the allocation's objective (the cell's measure in dB by
+                    # default): rare losses 100 runs may not sample still count here.
+                    expected_ge += u["expected_cost"] <= e["expected_cost"] + 1e-9
                     if u["mean_db"] >= e["mean_db"]:
                         uep_ge.append([name, bpp, loss])
                     else:
@@ -1148,6 +1151,8 @@ def _findings(rows, budgets, losses) -> dict:
         # The same among the cells where EEP keeps the base layer within UEP's cap
         # (elsewhere EEP takes a risk the cap forbids UEP).
         "uep_at_least_eep_within_2se_where_eep_meets_cap": f"{capped_within_2se}/{total_capped}",
+        # UEP's exact expected cost at most EEP's, from the Gilbert-Elliott law.
+        "uep_expected_at_least_eep_cells": f"{expected_ge}/{total_scheme}",
         "layer1_loss_probability_max": {
             f"{name} {scheme}": max(
                 (
