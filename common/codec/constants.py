@@ -101,9 +101,11 @@ FILE_TILE_SIZE = 0
 #: (``sgi eval --upto-layer 1, 2, 3``; 1e-3 of the unit cube).  At 2 bpp the
 #: third refinement is within 6 % of the second on every mesh measured (Spot
 #: 3.81 -> 3.64, scorpion 7.88 -> 7.83), a step no one sees; at 4 the
-#: scorpion's still is (4.83 -> 4.75); at 12 each step is at least twice as
-#: close as the one before (Spot 7.64 -> 1.67 -> 0.57, koala 6.10 -> 1.60 ->
-#: 0.55, scorpion 12.8 -> 4.55 -> 2.16; every mesh in the issue-16 report).
+#: scorpion's still is (4.83 -> 4.75; armadillo 3.30 -> 2.77); at 12 each
+#: step is at least twice as close as the one before on all six (Spot 7.64 ->
+#: 1.67 -> 0.57, koala 6.10 -> 1.60 -> 0.55, scorpion 12.8 -> 4.55 -> 2.16,
+#: hand 13.1 -> 1.66 -> 0.37, armadillo 7.68 -> 2.89 -> 1.17, Nefertiti 10.3
+#: -> 1.04 -> 0.41).
 #: At 12 bpp Spot's stream is 24.6 kB of layers, about 90 of the demo's
 #: 400-byte datagrams, enough for 5 % loss to show (``sgi demo``, seed 6:
 #: 4.9 % measured), so the demo needs no budget of its own.

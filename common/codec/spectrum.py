@@ -31,6 +31,7 @@ from sgi.codec import eigen
 from sgi.codec.laplacian import MASS_KINDS, stiffness_matrix, vertex_areas
 from sgi.codec.mesh import Mesh
 from sgi.errors import SpectrumError
+from sgi.progress import expect
 
 #: Bump when the basis computed for the same inputs would change.
 CACHE_FORMAT = 1
@@ -167,6 +168,32 @@ def _store(path: Path, values, vectors, mass) -> None:
     files.write_atomic(path, buffer.getvalue())
 
 
+#: Side of the solve :func:`dense_solve_seconds` times to calibrate its n^3 model.
+DENSE_CALIBRATION_N = 500
+
+
+def dense_solve_seconds(n: int, calibration_n: int = DENSE_CALIBRATION_N) -> float:
+    """Estimated seconds of the dense ``n x n`` symmetric eigen-solve, from a timed small one.
+
+    LAPACK's divide and conquer (``eigh(driver="evd")``) costs about c n^3;
+    c is measured now, on this machine at its current load, by solving a
+    seeded random ``calibration_n``-square matrix (after a tiny warm-up solve
+    that starts BLAS's threads).  A rough figure for a progress bar, not a
+    measurement: on a loaded machine the small solve's overheads weigh more.
+    """
+    import scipy.linalg
+
+    k = max(2, min(n, calibration_n))
+    rng = np.random.default_rng(0)
+    warm = rng.standard_normal((16, 16))
+    scipy.linalg.eigh(warm + warm.T, driver="evd")
+    a = rng.standard_normal((k, k))
+    a = a + a.T
+    start = time.perf_counter()
+    scipy.linalg.eigh(a, driver="evd", overwrite_a=True)
+    return (time.perf_counter() - start) * (n / k) ** 3
+
+
 def solve_harmonics(
     vertices: np.ndarray,
     faces: np.ndarray,
@@ -195,7 +222,7 @@ def solve_harmonics(
         import scipy.linalg
 
         if progress is not None:
-            progress(0, m, f"dense solve of all {n} eigenpairs")
+            expect(progress, dense_solve_seconds(n), m, f"dense solve of all {n} eigenpairs")
 
         # The paper's symmetric form D^{-1/2} K D^{-1/2}; its eigenvectors y
         # give H = D^{-1/2} y, M-orthonormal.

@@ -333,8 +333,6 @@ def run(args):
     linger = parse_duration(args.preview_linger)
     parse_rate(args.rate)  # the server would refuse it only after its encode
     mesh = resolve_model(args.mesh)
-    if args.view is None:
-        args.view = demo_view(mesh)
     out = check_output_dir(args.out)
     port = None if args.no_preview else _free_preview_port(args.preview_port)
     out.mkdir(parents=True, exist_ok=True)
@@ -416,6 +414,8 @@ def _run(args, mesh, out, logs, models, port, deadline, linger):
         client_argv = launch.python_module("sgi.client.cli") + ["--server", netem.first["listen"]]
         client_argv += ["--model", mesh.stem, "--out", str(out), "--deadline", args.deadline]
         client_argv += ["--datagram", str(DEMO_DATAGRAM)]
+        if args.view is None:  # once the server has read the mesh (it reports a bad one)
+            args.view = demo_view(mesh)
         client_argv += [f"--view={args.view[0]!r},{args.view[1]!r}"]  # = : an azimuth may be < 0
         if port is not None:
             client_argv += ["--preview-port", str(port), "--preview-linger", args.preview_linger]
