@@ -30,7 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
-from sgi.codec.mesh import save_mesh
+from sgi.client.glb import glb_bytes
+from sgi.codec.geometry_image import grid_faces
+from sgi.codec.mesh import Normalization, ply_bytes
 from sgi.codec.model import DecodedModel
 from sgi.codec.png import encode_png
 from sgi.files import write_atomic
@@ -47,6 +49,81 @@ DEFAULT_RENDER_SIZE = (640, 480)
 #: and level 6 took 0.52 s of a 640 x 480 render where level 1 took 0.18 s
 #: (measured on the loaded 2-core machine, for a third more bytes).
 PNG_LEVEL = 1
+#: The most image samples a render draws of a grid-only decode.  The full grid
+#: of a 1024 x 1024 model (2M faces) took pyrender/OSMesa 584 MB more, a 512 x 512
+#: one about 200 MB (trimesh's smooth normals; issue 15).  Spot fills 73,475 of a
+#: 640 x 480 frame's pixels; against the full grid's picture its strided subgrids
+#: (/tmp/clientmem/quality.py) keep the silhouette's IoU at 0.99977 (512^2),
+#: 0.99789 (256^2, 132k faces) and 0.99023 (128^2), with 0.11 %, 0.59 % and 2.0 %
+#: of those pixels more than 16 levels off.  256^2 is 1.8 faces a covered pixel.
+RENDER_GRID_SAMPLES = 256 * 256
+#: Rows a chunk when the vertices are carried to the input's units.
+CHUNK_ROWS = 1 << 16
+
+
+def render_grid(
+    decoded: DecodedModel, max_samples: int = RENDER_GRID_SAMPLES
+) -> tuple[np.ndarray, np.ndarray]:
+    """The mesh a render draws of ``decoded``: ``(vertices (k, 3) unit cube, faces (f, 3))``.
+
+    A grid-only decode of more than ``max_samples`` image samples is drawn as
+    the closed grid mesh of a strided subgrid: every s-th row and column of
+    the ``h x w`` image, s the least stride that leaves at most about
+    ``max_samples``, plus the last row (where the mesh's cap closes) and the
+    decode's own two cap centres.  Every other decode is drawn whole.
+    """
+    if not decoded.grid_only:
+        return decoded.vertices, decoded.faces
+    h, w = decoded.image.shape[:2]
+    if h * w <= max_samples:
+        return decoded.vertices, decoded.faces
+    s = int(np.ceil(np.sqrt(h * w / max_samples)))
+    rows = np.arange(0, h, s)
+    if rows[-1] != h - 1:
+        rows = np.append(rows, h - 1)
+    cols = np.arange(0, w, s)  # the seam welds the last column to column 0
+    hr, wc = len(rows), len(cols)
+    vertices = np.empty((hr * wc + 2, 3))
+    vertices[: hr * wc] = decoded.image[rows][:, cols].reshape(hr * wc, 3)
+    vertices[hr * wc :] = decoded.vertices[h * w : h * w + 2]
+    return vertices, grid_faces(wc, hr)
+
+
+def release_freed_memory() -> None:
+    """Hand the C heap's free pages back to the system (glibc's ``malloc_trim``; else nothing).
+
+    Arrays under glibc's mmap threshold (it grows to 32 MB after the first
+    large free) come from the heap, and a freed render's or mesh file's pages
+    stayed resident: the next refinement's decode then grew the process past
+    them (issue 15).  Trimming after each refinement lets it reuse them.
+    """
+    global _libc
+    if _libc is None:
+        import ctypes
+        import ctypes.util
+
+        try:
+            _libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+            _libc.malloc_trim.argtypes = [ctypes.c_size_t]
+        except (OSError, AttributeError):
+            _libc = False
+    if _libc:
+        _libc.malloc_trim(0)
+
+
+_libc = None
+
+
+def input_units(normalization: Normalization, vertices: np.ndarray) -> np.ndarray:
+    """``(n, 3) float32``: unit-cube ``vertices`` in the input's units, a chunk of rows at a time.
+
+    The meshes store float32; carrying all of a 1024 x 1024 grid at once took
+    a float64 copy and a temporary (48 MB) where this takes the result (12 MB).
+    """
+    out = np.empty((len(vertices), 3), np.float32)
+    for a in range(0, len(vertices), CHUNK_ROWS):
+        out[a : a + CHUNK_ROWS] = normalization.from_unit(vertices[a : a + CHUNK_ROWS])
+    return out
 
 
 def one_layer_more(manifest, units: Mapping[int, bytes], refined_layers: int) -> tuple[dict, bool]:
@@ -214,7 +291,6 @@ class RefinementWriter:
         with _RENDER_LOCK:
             index = len(self.refinements) + 1
             stem = f"refine-{index:02d}"
-            vertices = decoded.normalization.from_unit(decoded.vertices)
             names: dict[str, str | None] = {"png": None, "ply": None, "glb": None}
             png = None
             render_seconds = png_seconds = 0.0
@@ -223,12 +299,15 @@ class RefinementWriter:
                 from sgi.render import render_mesh
 
                 t0 = time.perf_counter()
+                drawn, drawn_faces = render_grid(decoded)
                 rgb = render_mesh(
-                    decoded.vertices,
-                    decoded.faces,
+                    drawn,
+                    drawn_faces,
                     size=self.render_size,
                     view_direction=self.view_direction,
                 )
+                drawn = drawn_faces = None
+                release_freed_memory()
                 t1 = time.perf_counter()
                 render_seconds = t1 - t0
                 png = encode_png(np.asarray(rgb, np.uint8), level=PNG_LEVEL)
@@ -238,9 +317,14 @@ class RefinementWriter:
                 preview_seconds = time.monotonic() - self.started
                 png_seconds = time.perf_counter() - t1
             if self.meshes or final:
-                for suffix in ("ply", "glb"):
+                # One float32 copy in the input's units serves both files; each
+                # file's buffer is freed before the next is filled (issue 15).
+                vertices = input_units(decoded.normalization, decoded.vertices)
+                for suffix, to_bytes in (("ply", ply_bytes), ("glb", glb_bytes)):
                     names[suffix] = f"{stem}.{suffix}"
-                    save_mesh(self.out_dir / names[suffix], vertices, decoded.faces)
+                    write_atomic(self.out_dir / names[suffix], to_bytes(vertices, decoded.faces))
+                vertices = None
+                release_freed_memory()
             seconds = time.monotonic() - self.started
             record = Refinement(
                 index=index,
