@@ -157,7 +157,7 @@ def bench_mesh(path: str, m_banded: int, bpp: float) -> dict:
 WHOLE_TARGET_SECONDS, WHOLE_TARGET_BYTES = 120.0, 4 << 30
 
 
-def whole_encode(mesh: Path, eps, method: str, scratch: Path) -> dict:
+def whole_encode(mesh: Path, eps, method: str, scratch: Path, bpp: float | None = None) -> dict:
     """One ``sgi encode`` child: wall, CPU and peak RSS (wait4), and its JSON report."""
     import os
     import subprocess
@@ -170,6 +170,8 @@ def whole_encode(mesh: Path, eps, method: str, scratch: Path) -> dict:
     argv = [sys.executable, "-c", (full_map if method == "exact" else "") + start_cli]
     argv += ["encode", str(mesh), "-o", str(out)]
     argv += ["--eps", *map(str, eps), "--lowpass", method, "--json"]
+    if bpp is not None:  # else the command's default (12 since fa1c861; 0.4 before)
+        argv += ["--bpp", str(bpp)]
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
     env["SGI_CACHE_DIR"] = str(scratch / f"cache-{method}-{time.monotonic_ns()}")
     load = os.getloadavg()
@@ -220,7 +222,7 @@ def main_subdivided(args) -> None:
             for method in args.lowpass:
                 runs = []
                 for _ in range(args.repeat):
-                    run = whole_encode(path, args.eps, method, scratch)
+                    run = whole_encode(path, args.eps, method, scratch, args.whole_bpp)
                     print(f"bench.encode: x{k} {method}: {run}", file=sys.stderr, flush=True)
                     runs.append(run)
                 ok = [r for r in runs if "wall_seconds" in r]
@@ -265,6 +267,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--eps", type=float, nargs="+", default=[0.04, 0.01])
     parser.add_argument("--lowpass", nargs="+", choices=("filter", "exact"), default=["filter"])
     parser.add_argument("--repeat", type=int, default=1, help="runs per mesh and method")
+    parser.add_argument(
+        "--whole-bpp",
+        type=float,
+        help="--subdivide: the encode's --bpp (default: sgi encode's own default)",
+    )
     args = parser.parse_args(argv)
     if args.subdivide:
         main_subdivided(args)
