@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 from sgi import __version__
+from sgi.codec.constants import DEFAULT_BPP
 from sgi.errors import SGIError
 from sgi.files import MESH_SUFFIXES, cache_dir
 from sgi.parent_death import die_with_parent
@@ -71,9 +72,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--bpp",
         type=float,
-        default=2.0,
-        help="budget of meshes encoded at start, bits per top-layer pixel (default 2.0: at "
-        "1.0 the 32-pixel tiles' headers leave no split of Spot that refines in three steps)",
+        default=DEFAULT_BPP,
+        help="budget of meshes encoded at start, layer bits per top-layer pixel (default "
+        f"{DEFAULT_BPP:g}, every command's: three refinements, each visibly better)",
     )
     p.add_argument(
         "--res",

@@ -28,7 +28,6 @@ from __future__ import annotations
 import csv
 import io
 import math
-import sys
 import time
 
 import numpy as np
@@ -348,7 +347,8 @@ def run(args):
         "rows": rows,
         **summary,
     }
-    print(_table(rows), file=sys.stderr)
+    if not args.json:  # the report: stdout (issue 16); the JSON is one with --json
+        print(_table(rows))
     return result
 
 

@@ -45,6 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sgi.codec.constants import DEFAULT_BPP
 from sgi.codec.mesh import DEFAULT_MESH, load_mesh
 from sgi.codec.metrics import compare
 from sgi.errors import SGIError
@@ -139,8 +140,8 @@ def register(sub) -> None:
     p.add_argument(
         "--bpp",
         type=float,
-        default=4.0,
-        help="layer bits per top-layer pixel (default 4: Spot's SGI keeps its three layers)",
+        default=DEFAULT_BPP,
+        help=f"layer bits per top-layer pixel (default {DEFAULT_BPP:g}, every command's)",
     )
     p.add_argument(
         "--res",
@@ -519,11 +520,11 @@ def run(args):
             s.update(_agreement(simulated, groups[(s["codec"], s["protection"], s["loss"])], src))
         comparison = _comparison(summary)
         (Path(args.out) / "comparison.md").write_text(comparison)
-        if not args.json:
-            print(comparison, file=sys.stderr)
+        if not args.json:  # the report: stdout (issue 16)
+            print(comparison)
     if not args.json:
-        print(table, file=sys.stderr)
-        print(f"sweep: results in {args.out}", file=sys.stderr)
+        print(table)
+        print(f"sweep: results in {args.out}")
     return {"out": str(args.out), "model": str(mesh_path), "settings": summary}
 
 
