@@ -63,6 +63,7 @@ import asyncio_dgram
 import numpy as np
 
 from sgi.client.cli import run_session
+from sgi.codec.constants import DEFAULT_BPP
 from sgi.codec.mesh import DEFAULT_MESH
 from sgi.quantities import parse_rate
 from sgi.transport import wire
@@ -496,7 +497,12 @@ def main(argv=None) -> int:
     )
     p.add_argument("--clients", type=int, default=50, help="concurrent paced clients (50)")
     p.add_argument("--rate", default="2Mbit", help="pacing of the paced clients (2Mbit)")
-    p.add_argument("--bpp", type=float, default=2.0, help="budget of the served model (2)")
+    p.add_argument(
+        "--bpp",
+        type=float,
+        default=DEFAULT_BPP,
+        help=f"budget of the served model (sgi-server's {DEFAULT_BPP:g})",
+    )
     p.add_argument("--res", nargs="+", default=["64", "64", "128"], help="its layer resolutions")
     p.add_argument("--model", default=str(DEFAULT_MESH), help="mesh to serve (bundled Spot)")
     p.add_argument(

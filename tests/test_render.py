@@ -275,3 +275,19 @@ def test_sgi_render_finds_the_koalas_front_on_its_plus_z_side(tmp_path, capsys):
     argv = ["render", koala, "--size", "64", "48", "-o", str(out), "--view=-5,10", "--json"]
     assert main(argv) == 0
     assert json.loads(capsys.readouterr().out)["view"] == [-5.0, 10.0]
+
+
+def test_sgi_render_size_takes_the_res_form(tmp_path):
+    """``--size`` reads N or WxH as ``--res`` does (and the old ``W H`` pair); bad sizes exit 2."""
+    from PIL import Image
+
+    from sgi.tools.cli import main
+
+    for argv, expected in ((["48x40"], (48, 40)), (["40"], (40, 40)), (["48", "40"], (48, 40))):
+        out = tmp_path / f"{'-'.join(argv)}.png"
+        assert main(["render", "--size", *argv, "-o", str(out)]) == 0
+        with Image.open(out) as picture:
+            assert picture.size == expected
+    for bad in (["8x40"], ["40x5000"], ["40x"], ["1", "2", "3"]):
+        assert main(["render", "--size", *bad, "-o", str(tmp_path / "no.png")]) == 2
+    assert not (tmp_path / "no.png").exists()

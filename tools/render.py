@@ -20,7 +20,7 @@ from sgi.errors import SGIError
 from sgi.files import write_atomic
 from sgi.quantities import argument_type
 from sgi.render import DEFAULT_VIEW, THREE_QUARTER_TURN, parse_view
-from sgi.tools.arguments import add_mesh_arguments, print_report
+from sgi.tools.arguments import add_mesh_arguments, parse_size, print_report, size_tokens
 from sgi.tools.decode import decode_file, output_mesh
 from sgi.tools.encode import check_output_file
 
@@ -50,11 +50,10 @@ def register(sub) -> None:
     )
     p.add_argument(
         "--size",
-        type=int,
-        nargs=2,
-        default=(800, 800),
-        metavar=("W", "H"),
-        help="picture size in pixels (default 800 800)",
+        nargs="+",
+        default=["800x800"],
+        metavar="N|WxH",
+        help="picture size in pixels, N (square) or WxH, the form --res takes (default 800x800)",
     )
     p.add_argument("--upto-layer", type=int, metavar="I", help=".sgi: decode layers 1..I only")
     p.add_argument("--grid", action="store_true", help=".sgi: render the image's grid mesh")
@@ -148,9 +147,13 @@ def run(args):
         out = check_output_file(args.output)
     elif not to_stdout:
         out = check_output_file(args.output, ".png")
-    w, h = args.size
-    if not (16 <= w <= 4096 and 16 <= h <= 4096):
-        raise SGIError(f"--size must be 16..4096 pixels a side, not {w} x {h}")
+    tokens = size_tokens(args.size)
+    if len(tokens) != 1:
+        raise SGIError(f"--size takes one N or WxH, not {' '.join(args.size)}")
+    try:
+        w, h = parse_size(tokens[0], 16, 4096)
+    except SGIError as e:
+        raise SGIError(str(e).replace("--res", "--size", 1)) from None
     if is_sgi_file(args.mesh) or Path(args.mesh).suffix.lower() == ".sgi":
         decoded = decode_file(args.mesh, args.upto_layer)
         V, F = output_mesh(decoded, args.grid)
