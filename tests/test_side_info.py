@@ -7,6 +7,7 @@ import pytest
 
 from sgi.codec import connectivity, jp2k
 from sgi.codec import model as codec
+from sgi.codec.constants import DEFAULT_BPP
 from sgi.codec.container import COMPACT_VERSION, Container
 from sgi.codec.metrics import rms_error
 from sgi.codec.param import parameterize
@@ -117,7 +118,7 @@ def test_encode_defaults_to_a_grid_only_file_of_the_whole_budget(tmp_path):
     proc, enc = _sgi("encode", spot, "--gi", "--res", 128, "-o", grid, "--json", "--quiet")
     assert proc.returncode == 0, proc.stderr
     assert enc["grid_only"] and enc["budget_scope"] == "total" and enc["format_version"] == 3
-    budget = round(0.4 * 128 * 128 / 8)
+    budget = round(DEFAULT_BPP * 128 * 128 / 8)  # the one default budget
     assert enc["budget_bytes"] == budget and abs(enc["total_bytes"] / budget - 1) <= 0.05
     assert enc["total_bytes"] == grid.stat().st_size
     assert enc["bits_per_vertex"] == pytest.approx(8 * enc["total_bytes"] / 2930)
