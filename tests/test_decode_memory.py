@@ -153,11 +153,11 @@ def test_declared_sizes_decode_under_256_mb_or_are_refused_in_one_line(container
         path.write_bytes(declared_size_file(data, side, layer=2))
         assert path.stat().st_size < 64 << 10
         out = tmp_path / f"out-{side}.ply"
-        rc, _, err, peak_mb = run_measured(sgi_command("decode", path, "-o", out))
+        rc, report, err, peak_mb = run_measured(sgi_command("decode", path, "-o", out))
         if refused:
             assert rc == 2 and not out.exists(), err
             assert err.strip().count("\n") == 0 and "4194304 pixels" in err, err
         else:
             assert rc == 0, err
-            assert f"{side * side + 2} vertices" in err
+            assert f"{side * side + 2} vertices" in report  # the report is on stdout
         assert peak_mb < 256, (side, peak_mb)

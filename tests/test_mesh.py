@@ -235,7 +235,7 @@ def test_validation_is_scale_free(scale):
 
     from conftest import icosphere
 
-    from sgi.codec.mesh import analyze, mesh_from_arrays
+    from sgi.codec.mesh import CENTER_SHIFT, analyze, mesh_from_arrays
 
     V, F = icosphere(2)
     with warnings.catch_warnings():
@@ -244,7 +244,11 @@ def test_validation_is_scale_free(scale):
         assert report.ok, report.problems  # it was 161 duplicates at 1e154, 320 degenerate at 1e-90
         assert report.duplicate_vertices == 0 and report.degenerate_faces == 0
         mesh = mesh_from_arrays(V * scale, F)
-    np.testing.assert_allclose(mesh.unit_vertices, mesh_from_arrays(V, F).unit_vertices, atol=1e-12)
+    # The centre and scale are rounded to float32 where that moves the box by at
+    # most CENTER_SHIFT of its size (632e661), so the unit vertices agree to that.
+    np.testing.assert_allclose(
+        mesh.unit_vertices, mesh_from_arrays(V, F).unit_vertices, rtol=0, atol=2 * CENTER_SHIFT
+    )
 
 
 def test_an_unused_vertex_is_refused_in_obj_as_in_ply_and_repair_removes_it(tmp_path):

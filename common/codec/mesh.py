@@ -62,9 +62,12 @@ class Normalization:
             half = float(np.maximum(hi - center, center - lo).max())
             scale = 0.5 / half
             scale32 = np.float32(scale)
-            if float(scale32) > scale:
+            if np.isfinite(scale32) and float(scale32) > scale:
                 scale32 = np.nextafter(scale32, np.float32(0))
-        if np.isfinite(scale32) and scale32 > 0:
+        # A scale beyond float32's range (a mesh of extent 1e-90 or 1e154), or a
+        # subnormal one that float32 holds only roughly, keeps its float64 value.
+        close = abs(float(scale32) - scale) <= CENTER_SHIFT * scale
+        if np.isfinite(scale32) and scale32 > 0 and close:
             scale = float(scale32)
         return cls(tuple(float(c) for c in center), float(scale))
 
