@@ -395,9 +395,15 @@ def test_the_cheap_normal_objective_picks_the_split_the_sampled_one_picks_on_spo
     from bench.objective import mesh_row
     from tests.conftest import shared_mesh_path
 
+    # Since the float32 ranges (632e661) the two best splits are 0.54 % apart
+    # in the sampled angle (0.0949 at 0.875/0.125, 0.0954 at 1/0), less than
+    # the sampling's own spread (the 1,000-sample angle and d_H pick 1/0, as the
+    # cheap one does): so the cheap choice must score within 1 % of the sampled best.
     row = mesh_row(shared_mesh_path("spot"))
     assert len(row["splits"]) == 8
-    assert row["chosen"]["normal_faces"] == row["chosen"]["normal_full"]
+    full = row["values"]["normal_full"]
+    chosen = row["splits"].index(row["chosen"]["normal_faces"])
+    assert full[chosen] <= 1.01 * min(full)
     assert row["chosen_progressive"]["normal_faces"] == row["chosen_progressive"]["normal_full"]
     assert row["kendall_tau_vs_full"]["normal_faces"] >= 0.9
 
