@@ -94,7 +94,11 @@ def test_a_model_is_served_while_another_still_encodes_on_two_dask_workers(tmp_p
     models.mkdir()
     V, F = icosphere(2)  # 162 vertices: encodes in seconds
     write_mesh(models / "pebble.obj", V * [1.0, 0.7, 0.5], F)
-    (models / "spot.ply").write_bytes(SPOT.read_bytes())  # 2,930 vertices: far longer
+    # 2,930 vertices: far longer, and stretched 1 % so that no eigenpairs an
+    # earlier test cached for spot itself make it quick (CI at b33f496 served
+    # spot first).
+    spot = trimesh.load(SPOT, process=False)
+    write_mesh(models / "spot.ply", spot.vertices * [1.0, 1.0, 1.01], spot.faces)
     torus = trimesh.creation.torus(1.0, 0.35, major_sections=24, minor_sections=12)
     write_mesh(models / "torus.ply", torus.vertices, torus.faces)  # genus 1: refused
     proc = _start(models, tmp_path / "cache", "--encode-workers", "2")
