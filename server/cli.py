@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 from sgi import __version__
-from sgi.codec.constants import DEFAULT_BPP
+from sgi.codec.constants import DEFAULT_BASE_BYTES, DEFAULT_BPP
 from sgi.errors import SGIError
 from sgi.files import MESH_SUFFIXES, cache_dir
 from sgi.parent_death import die_with_parent
@@ -97,6 +97,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="fix the layers' shares of the budget for meshes encoded at start "
         "(default: the split of least normal-angle error among those where every layer "
         "refines the one below, sgi encode --objective normal --progressive)",
+    )
+    p.add_argument(
+        "--base-bytes",
+        type=argument_type(number_in(int, 64, 1 << 24), "base layer cap"),
+        default=DEFAULT_BASE_BYTES,
+        metavar="N",
+        help="the most bytes of layer 1 for meshes encoded at start: the first preview waits "
+        f"for all of it (default {DEFAULT_BASE_BYTES}; sgi encode --base-bytes)",
     )
     p.add_argument(
         "--datagram",
@@ -232,6 +240,7 @@ def _encode_options(args) -> list[str]:
     options += ["--budget-scope", "layers"]
     # The stream's split: three refinements, each better in the normal-angle measure.
     options += ["--objective", "normal", "--progressive"]
+    options += ["--base-bytes", str(args.base_bytes)]
     if args.split is not None:
         options += ["--split", *map(str, args.split)]
     if getattr(args, "repair", False):

@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 from sgi.codec import model as codec
-from sgi.codec.constants import DEFAULT_BPP, FILE_TILE_SIZE
+from sgi.codec.constants import DEFAULT_BASE_BYTES, DEFAULT_BPP, FILE_TILE_SIZE
 from sgi.codec.container import Container
 from sgi.codec.laplacian import MASS_KINDS
 from sgi.codec.lowpass import low_pass_layers
@@ -155,6 +155,15 @@ def register(sub) -> None:
         "to the plain best, and says so, when none does)",
     )
     p.add_argument(
+        "--base-bytes",
+        type=int,
+        default=None,
+        metavar="N",
+        help="the most bytes layer 1 may take: the search clips layer 1's share to fit "
+        f"(sgi-server passes {DEFAULT_BASE_BYTES}, so a stream's first preview waits for at "
+        "most that; default: no cap)",
+    )
+    p.add_argument(
         "--lowpass",
         choices=LOWPASS_METHODS,
         default="auto",
@@ -297,6 +306,8 @@ def _check_args(args) -> None:
         raise SGIError(f"--tile-size must be >= 0, not {args.tile_size}")
     if args.split_steps < 1 or args.split_steps > 32:
         raise SGIError(f"--split-steps must be 1..32, not {args.split_steps}")
+    if args.base_bytes is not None and args.base_bytes < 1:
+        raise SGIError(f"--base-bytes must be positive, not {args.base_bytes}")
     if args.bytes is not None and args.bytes < 1:
         raise SGIError(f"--bytes must be positive, not {args.bytes}")
     if args.bpp is not None and not (math.isfinite(args.bpp) and args.bpp > 0):
@@ -378,6 +389,7 @@ def run(args):
         "progress": progress,
         "objective": args.objective,
         "progressive": args.progressive,
+        "base_bytes": args.base_bytes,
     }
     if args.budget_scope == "total":
         encoded = codec.encode_total(prepared, target, grid_only, compact, **options)

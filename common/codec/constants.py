@@ -110,3 +110,9 @@ FILE_TILE_SIZE = 0
 #: 400-byte datagrams, enough for 5 % loss to show (``sgi demo``, seed 6:
 #: 4.9 % measured), so the demo needs no budget of its own.
 DEFAULT_BPP = 12.0
+#: The most bytes a stream's base layer (layer 1's codestream) gets: the first
+#: preview waits for all of it (issue 14: <= 4 KB, about 16 ms at 2 Mbit/s).
+#: At :data:`DEFAULT_BPP` the split search gave Spot's layer 1 a quarter of the
+#: 24.6 kB (6.1 kB) and every shared mesh 6.1-6.2 kB; ``sgi-server`` passes this
+#: cap to its encodes (``sgi encode --base-bytes``), which clips layer 1's share.
+DEFAULT_BASE_BYTES = 4096

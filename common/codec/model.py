@@ -497,6 +497,35 @@ def _splits(layers: int, steps: int) -> list[tuple[int, ...]]:
     return out
 
 
+def cap_base_share(
+    candidates: Sequence[tuple[float, ...]], base_bytes: int, target_bytes: int
+) -> list[tuple[float, ...]]:
+    """The splits ``candidates`` (shares adding up to 1) with layer 1 at most ``base_bytes``.
+
+    Layer 1's share is clipped to ``base_bytes / (1 + JP2K_RATE_TOLERANCE) /
+    target_bytes``, so that its codestream, rate-checked within the tolerance,
+    cannot pass ``base_bytes``; what is taken off goes to the other layers in
+    proportion to their shares (all to layer 2 when they had none).  Clipped
+    splits that coincide are kept once, in the order first seen.  Raises
+    :class:`CodecError` for ``base_bytes < 1``.
+    """
+    if base_bytes < 1:
+        raise CodecError(f"the base layer's cap must be >= 1 byte, got {base_bytes}")
+    cap = base_bytes / (1.0 + JP2K_RATE_TOLERANCE) / target_bytes
+    out: dict[tuple[float, ...], None] = {}
+    for shares in candidates:
+        shares = tuple(float(x) for x in shares)
+        if shares[0] > cap and len(shares) > 1:
+            rest = np.asarray(shares[1:])
+            if rest.sum() > 0:
+                rest = rest * (1.0 - cap) / rest.sum()
+            else:
+                rest = np.eye(len(rest))[0] * (1.0 - cap)
+            shares = (cap, *(float(x) for x in rest))
+        out.setdefault(tuple(round(x, 9) for x in shares), None)
+    return list(out)
+
+
 def split_objective(
     objective: str, reference: np.ndarray, vertices: np.ndarray, faces: np.ndarray
 ) -> float:
@@ -544,6 +573,7 @@ def encode_model(
     layer_fractions: Sequence[float] = (1.0,),
     objective: str = DEFAULT_OBJECTIVE,
     progressive: bool = False,
+    base_bytes: int | None = None,
 ) -> EncodedModel:
     """Code every layer to its share of ``target_bytes`` and pick the split of least ``objective``.
 
@@ -556,6 +586,12 @@ def encode_model(
     the least final ``objective`` among them wins.  When no split of the
     search qualifies the plain best is kept and ``search.progressive_met`` is
     False.
+
+    ``base_bytes``: the most bytes layer 1's codestream may have (a stream's
+    first preview waits for all of it; issue 14 asks for <= 4 KB, see
+    :data:`sgi.codec.constants.DEFAULT_BASE_BYTES`).  Every searched split
+    whose layer 1 would get more is clipped (:func:`cap_base_share`); a fixed
+    ``split`` is taken as given.
 
     ``layer_fractions`` gives every layer's codestream JPEG 2000 quality layers
     (cumulative byte shares, see :func:`sgi.codec.jp2k.encode_lossy`), each coded
@@ -584,6 +620,8 @@ def encode_model(
             raise CodecError(f"split steps must be >= 1, got {split_steps}")
         steps = split_steps
         candidates = [tuple(p / steps for p in parts) for parts in _splits(n_layers, steps)]
+        if base_bytes is not None:
+            candidates = cap_base_share(candidates, base_bytes, target_bytes)
     if objective not in OBJECTIVES:
         raise CodecError(f"objective must be one of {OBJECTIVES}, not {objective!r}")
     search = SplitSearch(steps, objective, progressive=progressive)

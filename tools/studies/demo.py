@@ -67,10 +67,11 @@ from sgi.tools.studies.sweep import resolve_model
 CLIENT_TIMEOUT_MARGIN = 120.0
 #: Budget of the served model: every command's default (no budget of its own).
 DEMO_BPP = DEFAULT_BPP
-#: The layers' shares of the budget: the split of least d_H the server's search finds
-#: for Spot at :data:`DEMO_BPP` (18 layer encodes, about 5 s of a 2-core machine's
-#: cold start, 6 of its 24 s), fixed so a first run codes 3 layers instead.
-DEMO_SPLIT = (0.25, 0.25, 0.5)
+#: The layers' shares of the budget: the split the server's search finds for Spot
+#: at :data:`DEMO_BPP` (least normal-angle error among the progressive splits,
+#: layer 1 clipped to DEFAULT_BASE_BYTES: 3,934 of 24,298 bytes; 39 layer encodes,
+#: 18 s of a 2-core machine), fixed so a first run codes 3 layers instead.
+DEMO_SPLIT = (0.158730159, 0.28042328, 0.560846561)
 #: Packets per FEC block: small, so each layer is recovered on its own.
 DEMO_BLOCK_PACKETS = 8
 #: The client's largest datagram: the grid-only stream (no side information since
