@@ -372,10 +372,16 @@ def _mesh_path(token: str) -> Path:
 
 
 def _encode(mesh: Path, out: Path, args) -> None:
-    """The mesh coded as ``sgi-server`` codes it (grid-only, ``--bpp`` of the layers)."""
-    argv = [sys.executable, "-m", "sgi.tools.cli", "encode", str(mesh), "-o", str(out)]
-    argv += ["--res", *args.res, "--bpp", str(args.bpp), "--tile-size", "32", "--quiet"]
-    argv += ["--budget-scope", "layers"]
+    """The mesh coded as ``sgi-server`` codes it: its own encode options (grid-only,
+    ``--bpp`` of the layers, the progressive split, the base layer's cap)."""
+    from sgi.server.cli import _encode_options
+    from sgi.server.cli import build_parser as server_parser
+
+    served = server_parser().parse_args(
+        ["--models", str(mesh.parent), "--res", *args.res, "--bpp", str(args.bpp)]
+    )
+    argv = [sys.executable, "-m", "sgi.tools.cli", "encode", str(mesh), "-o", str(out), "--quiet"]
+    argv += _encode_options(served)
     subprocess.run(argv, check=True, capture_output=True)
 
 
