@@ -35,7 +35,8 @@ bits keep the lossless d_r.  Measured on the six shared meshes (GI 256,
 ``python -m bench.size --modes side``; the reference is the lossless d_r
 with the map's 32-bit coordinates): rounding needs 12-14 bits to stay
 within 1 % of it, the fitted grid points 10-12 bits, 23-34 % fewer bytes,
-at a d_r from 19 % below it (koala) to 0.15 % above (nefertiti).  Other codings measured on spot at 11 bits:
+at a d_r from 19 % below it (koala) to 0.15 % above (nefertiti).  Other
+codings measured on spot at 11 bits:
 compression levels 7/8/9 against 10 (this one) +9/+9/+3 %; the flag as a
 generic attribute +2 %, no flag at all +0.7 % (it costs nothing); the
 coordinates as Draco texture coordinates beside 4- or 6-bit positions
@@ -48,6 +49,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
+from sgi.codec.geometry_image import bilinear_cell
 from sgi.errors import CodecError, ContainerError
 
 #: Draco's slowest, smallest setting (valence edgebreaker).
@@ -192,17 +194,11 @@ def _sample_with_gradient(image: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray
     """Bilinear samples ``(k, c)`` of ``image`` at ``uv`` and their ``(k, c, 2)`` d/d(u, v).
 
     The same interpolation as :func:`sgi.codec.geometry_image.sample_bilinear`
-    (periodic in u, v clipped to [0, 1]).
+    (periodic in u, v clipped to [0, 1]; the cell from ``bilinear_cell``).
     """
     h, w = image.shape[:2]
     img = image.reshape(h, w, -1)
-    x = np.mod(uv[:, 0], 1.0) * w
-    y = np.clip(uv[:, 1], 0.0, 1.0) * (h - 1)
-    j0 = np.floor(x).astype(np.int64)
-    i0 = np.minimum(np.floor(y).astype(np.int64), h - 2)
-    fx, fy = (x - j0)[:, None], (y - i0)[:, None]
-    j0 %= w
-    j1 = (j0 + 1) % w
+    i0, j0, j1, fx, fy = bilinear_cell(h, w, uv)
     a, b, c, d = img[i0, j0], img[i0, j1], img[i0 + 1, j0], img[i0 + 1, j1]
     value = a * (1 - fx) * (1 - fy) + b * fx * (1 - fy) + c * (1 - fx) * fy + d * fx * fy
     du = ((b - a) * (1 - fy) + (d - c) * fy) * w

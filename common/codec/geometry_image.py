@@ -165,13 +165,15 @@ def resample(param: Parameterization, signal: np.ndarray, width: int, height: in
 # Image -> mesh
 
 
-def sample_bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """Bilinear samples of ``image : (h, w, c)`` at ``uv : (k, 2)``, periodic in u.
+def bilinear_cell(h: int, w: int, uv: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The image cell of every point ``uv : (k, 2)`` on an ``h x w`` image, and its weights.
 
-    Returns ``(k, c)``.  u in [0, 1) maps to columns (wrapping from w-1 to
-    0), v in [0, 1] to rows 0 .. h-1.
+    Returns ``(i0, j0, j1, fx, fy)``: the cell's top row ``i0 (k,)`` (its
+    bottom is ``i0 + 1``), left and right columns ``j0, j1 (k,)`` (periodic in
+    u: column w-1's right neighbour is 0), and the point's fractions across it
+    ``fx, fy (k, 1)`` in [0, 1].  u in [0, 1) maps to columns, v in [0, 1]
+    (clipped) to rows 0 .. h-1.
     """
-    h, w = image.shape[:2]
     x = np.mod(uv[:, 0], 1.0) * w
     y = np.clip(uv[:, 1], 0.0, 1.0) * (h - 1)
     j0 = np.floor(x).astype(np.int64)
@@ -179,6 +181,17 @@ def sample_bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
     fx, fy = (x - j0)[:, None], (y - i0)[:, None]
     j0 %= w
     j1 = (j0 + 1) % w
+    return i0, j0, j1, fx, fy
+
+
+def sample_bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Bilinear samples of ``image : (h, w, c)`` at ``uv : (k, 2)``, periodic in u.
+
+    Returns ``(k, c)``.  u in [0, 1) maps to columns (wrapping from w-1 to
+    0), v in [0, 1] to rows 0 .. h-1 (:func:`bilinear_cell`).
+    """
+    h, w = image.shape[:2]
+    i0, j0, j1, fx, fy = bilinear_cell(h, w, uv)
     i1 = i0 + 1
     img = image.reshape(h, w, -1)
     out = (
