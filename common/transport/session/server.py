@@ -809,6 +809,15 @@ class ServerEndpoint:
 
     # ------------------------------------------------------------ input
 
+    def _parse_or_drop(self, data: bytes):
+        """``data`` parsed (:func:`sgi.transport.wire.parse_datagram`), or None and counted in
+        ``dropped`` when it does not parse."""
+        try:
+            return wire.parse_datagram(data)
+        except ProtocolError:
+            self.dropped += 1
+            return None
+
     def receive_datagram(self, data: bytes, addr: Address, now: float) -> None:
         """One datagram ``data`` from ``addr``, arrived at ``now`` (seconds).
 
@@ -834,10 +843,8 @@ class ServerEndpoint:
             if session.address != addr:
                 self.dropped += 1  # no migration: another address cannot speak for it
                 return
-            try:
-                packet = wire.parse_datagram(data)
-            except ProtocolError:
-                self.dropped += 1
+            packet = self._parse_or_drop(data)
+            if packet is None:
                 return
             session.receive(packet, now)
             self._touched[cid] = None
@@ -848,10 +855,8 @@ class ServerEndpoint:
         if not self._admit(addr, now):
             self.limited += 1
             return
-        try:
-            packet = wire.parse_datagram(data)
-        except ProtocolError:
-            self.dropped += 1
+        packet = self._parse_or_drop(data)
+        if packet is None:
             return
         if isinstance(packet, wire.Request):
             self._count_received(addr, len(data))
