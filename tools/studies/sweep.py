@@ -45,7 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sgi.codec.constants import DEFAULT_BPP
+from sgi.codec.constants import DEFAULT_BASE_BYTES, DEFAULT_BPP
 from sgi.codec.mesh import DEFAULT_MESH, load_mesh
 from sgi.codec.metrics import compare
 from sgi.errors import SGIError
@@ -290,8 +290,10 @@ def _encode(mesh_path: Path, out: Path, args, gi: bool, log_dir: Path, twin: Pat
     if not args.grid_only:
         streamed += ["--connectivity", "raw"]  # the streamed file keeps the input's mesh
     elif not gi:
-        # sgi-server's own encode (server.cli._encode_options): three refinements.
+        # sgi-server's own encode (server.cli._encode_options): three refinements,
+        # the first of at most DEFAULT_BASE_BYTES.
         streamed += ["--objective", "normal", "--progressive"]
+        streamed += ["--base-bytes", str(DEFAULT_BASE_BYTES)]
     if launch.run(launch.Command(streamed + ["--json"], log)).returncode != 0:
         raise SGIError(f"encoding {out.name} failed; see {log}")
     if twin is None:
