@@ -99,6 +99,14 @@ QUANTILES = (0.05, 0.5, 0.95)
 #: The soak: at least this many sessions, this many at a time, for --soak-minutes.
 SOAK_SESSIONS = 200
 SOAK_AT_ONCE = 50
+#: Seconds the soak's proxy keeps a silent client's flow.  Every soak session
+#: is a new client port, up to about 170 a second at the start; at the proxy's
+#: default of 60 s its 1,024-flow table filled with finished clients within
+#: 10 s and refused newcomers (10-minute soak at 59909f2, idle machine: 1,718
+#: of 12,194 sessions "no answer from the server", 17,811 datagrams refused by
+#: the proxy, 0 dropped by the server).  A live session sends a REPORT every
+#: 2 s, so 10 s of silence is a client that has ended.
+SOAK_PROXY_IDLE = 10.0
 
 
 def emit(line: dict) -> None:
@@ -574,7 +582,8 @@ def check_soak(
     )
     netem = subprocess.Popen(
         [sys.executable, "-m", "sgi.netem.cli", "--listen", "127.0.0.1:0"]
-        + ["--upstream", f"{server[0]}:{server[1]}", "--loss", "0.05", "--burst", "2"],
+        + ["--upstream", f"{server[0]}:{server[1]}", "--loss", "0.05", "--burst", "2"]
+        + ["--idle-timeout", f"{SOAK_PROXY_IDLE:g}s"],
         stdout=subprocess.PIPE,
         stderr=subprocess.DEVNULL,
         text=True,
