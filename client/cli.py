@@ -5,7 +5,11 @@ asyncio adapter (an asyncio-dgram socket, the session's timer) plus the work
 around it: every time another layer is complete the received units are
 decoded (:func:`common.streaming.decode_units`) and handed to
 :class:`client.refine.RefinementWriter` (render PNG, PLY and GLB, a
-``progress.jsonl`` line), in a worker thread so the socket keeps being read.
+``progress.jsonl`` line), in a worker thread so the socket keeps being read;
+the renders are drawn by a child process started before the request
+(:mod:`client.render_worker`), so the renderer's memory and CPU are not the
+event loop's.  A child that dies or hangs costs the renders only: the run
+ends with its meshes and summary and exit status 1 (``render_error``).
 At the deadline, or when the server closes the stream, whatever has arrived is
 decoded with the missing slices concealed, and ``summary.json`` is written.
 
@@ -30,6 +34,7 @@ import time
 import asyncio_dgram
 
 from sgi import __version__
+from sgi.client.render_worker import peak_rss_mb
 from sgi.errors import SGIError
 from sgi.files import check_output_dir
 from sgi.quantities import argument_type, number_in, parse_duration, parse_host_port
@@ -110,8 +115,10 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-#: Exit statuses: a final mesh written; nothing decoded (or the output could
-#: not be written); the server refused the request or the input was bad.
+#: Exit statuses: a final mesh written (and every render asked for); nothing
+#: decoded, or the output could not be written, or renders are missing (the
+#: render child died or hung: the meshes and summary are there, the summary's
+#: ``render_error`` says why); the server refused the request or the input was bad.
 EXIT_OK, EXIT_FAILED, EXIT_REFUSED = 0, 1, 2
 
 
@@ -178,7 +185,7 @@ class StreamClient:
     async def run(self, server: tuple[str, int]) -> dict:
         loop = asyncio.get_running_loop()
         # The decoder's imports while the request and the manifest travel (the
-        # renderer is warmed by client.refine.warm_up_renderer).
+        # renderer is warmed in its own process, client.render_worker).
         self._warm = asyncio.create_task(asyncio.to_thread(_import_decoder))
         sock = await asyncio_dgram.connect(server)
         receiver = asyncio.create_task(self._receive(sock, loop))
@@ -357,6 +364,8 @@ class StreamClient:
             "error": self.error,
             "disk_error": self.disk_error,
             **stream_bytes(s.manifest, self.bytes_received),
+            # This process's alone; the render child's is render_worker_peak_rss_mb.
+            "client_peak_rss_mb": round(peak_rss_mb(), 1),
         }
         refinements = self.writer.refinements if self.writer is not None else []
         totals["status"] = _status(totals, bool(refinements) and self.disk_error is None)
@@ -404,6 +413,12 @@ def exit_status(summary: dict, session) -> tuple[int, str | None]:
     if summary.get("final_mesh") is None:
         why = session.close_reason or "the stream ended"
         return EXIT_FAILED, f"nothing decoded: the stream stopped after the manifest ({why})"
+    if summary.get("render_error"):
+        missing = summary.get("renders_missing")
+        return EXIT_FAILED, (
+            f"{missing} of {summary.get('refinements')} refinements have no render: "
+            f"{summary['render_error']} (the meshes and the summary are written)"
+        )
     return EXIT_OK, None
 
 
@@ -414,7 +429,25 @@ def _import_decoder() -> None:
 
 
 async def run(args) -> int:
-    from sgi.client.refine import RefinementWriter, wait_for_renderer, warm_up_renderer
+    """The client's run; its render child (none with ``--no-render``) is reaped on every way out."""
+    renderer = None
+    t0 = time.monotonic()
+    if not args.no_render:
+        from sgi.client.render_worker import RenderWorker
+
+        # The render child starts first, from this thread (the parent-death
+        # signal follows the thread that forked) and before any other thread.
+        renderer = RenderWorker().start()
+    try:
+        return await _run(args, renderer, t0)
+    finally:
+        if renderer is not None:
+            renderer.close()  # at most CLOSE_GRACE s, and only on the way out
+
+
+async def _run(args, renderer, t0: float) -> int:
+    from sgi.client.refine import RefinementWriter
+    from sgi.client.render_worker import RenderWorkerError
     from sgi.transport.session.client import ClientSession
 
     log = (lambda t: None) if args.quiet else (lambda t: print(t, file=sys.stderr, flush=True))
@@ -426,18 +459,18 @@ async def run(args) -> int:
         preview = PreviewServer(args.preview_host, args.preview_port, view=args.view)
         await preview.start()
         log(f"preview on http://{args.preview_host}:{preview.address[1]}/")
-    t0 = time.monotonic()
-    if not args.no_render:
-        # The renderer's start (pyrender's import, the first OSMesa context: about
-        # 2 s, ten renders' worth) is paid before the request, as a viewer has its
-        # renderer up before it asks for a model; summary.json says how long.
-        warm_up_renderer()
+    # The renderer's start (its child's pyrender import and first OSMesa context:
+    # about 2 s, ten renders' worth) is paid before the request, as a viewer has
+    # its renderer up before it asks for a model; summary.json says how long.
     # So is the decoder's import (the codec, glymur, OpenJPEG: ~0.5 s cold): a
     # 4 kB base layer arrives in 20 ms at 2 Mbit/s, and the first preview waited
     # for the import instead (issue 14).
     await asyncio.to_thread(_import_decoder)
-    if not args.no_render:
-        await asyncio.to_thread(wait_for_renderer)
+    if renderer is not None:
+        try:
+            await asyncio.to_thread(renderer.wait_ready)
+        except RenderWorkerError as exc:  # the run goes on without renders; the summary says so
+            log(f"sgi-client: error: {exc}")
     startup = time.monotonic() - t0
     started = loop.time()
     request_time = time.monotonic()
@@ -449,6 +482,7 @@ async def run(args) -> int:
             render_size=None if args.no_render else (640, 480),
             startup_seconds=startup,
             view_direction=tuple(view_direction(*args.view)),
+            renderer=renderer,
         )
 
     session = ClientSession(

@@ -4,7 +4,8 @@ A refinement is one decode of what has arrived so far (a layer newly
 recovered, or the deadline reached with concealed slices).  For each one
 :class:`RefinementWriter` writes, into the output directory,
 
-- ``refine-NN.png``: an offscreen render (pyrender over OSMesa);
+- ``refine-NN.png``: an offscreen render (pyrender over OSMesa), drawn by the
+  render child of :mod:`client.render_worker`;
 - ``refine-NN.ply`` and ``refine-NN.glb``: the decoded mesh in the input's units;
 - one line of ``progress.jsonl``: time since the request, layers complete,
   packets received / lost / recovered, slices concealed, the files written;
@@ -14,8 +15,11 @@ time to the first preview and the time to the final quality.
 
 Every file is written to a temporary name and renamed, so a reader (a
 browser, a sweep script) never sees half a PNG or half a JSON line.  The
-work is blocking (rendering is about 0.1 s a frame): call it through
-``asyncio.to_thread`` from an event loop.
+work is blocking (a render is about 0.1-0.3 s a frame, waited for on a pipe
+with the GIL released): call it through ``asyncio.to_thread`` from an event
+loop.  A render child that dies or hangs costs the renders, not the run: the
+meshes and progress lines go on, and the summary says how many renders are
+missing and why.
 """
 
 from __future__ import annotations
@@ -31,10 +35,10 @@ from pathlib import Path
 import numpy as np
 
 from sgi.client.glb import glb_bytes
+from sgi.client.render_worker import RenderWorker, RenderWorkerError, release_freed_memory
 from sgi.codec.geometry_image import grid_faces
 from sgi.codec.mesh import Normalization, ply_bytes
 from sgi.codec.model import DecodedModel
-from sgi.codec.png import encode_png
 from sgi.files import write_atomic
 
 #: Counters a refinement reports; the session supplies them (missing ones are 0).
@@ -45,10 +49,6 @@ COUNTERS = (
     "slices_concealed",
 )
 DEFAULT_RENDER_SIZE = (640, 480)
-#: zlib level of the renders' PNGs: the first preview is on disk after its PNG,
-#: and level 6 took 0.52 s of a 640 x 480 render where level 1 took 0.18 s
-#: (measured on the loaded 2-core machine, for a third more bytes).
-PNG_LEVEL = 1
 #: The most image samples a render draws of a grid-only decode.  The full grid
 #: of a 1024 x 1024 model (2M faces) took pyrender/OSMesa 584 MB more, a 512 x 512
 #: one about 200 MB (trimesh's smooth normals; issue 15).  Spot fills 73,475 of a
@@ -87,31 +87,6 @@ def render_grid(
     vertices[: hr * wc] = decoded.image[rows][:, cols].reshape(hr * wc, 3)
     vertices[hr * wc :] = decoded.vertices[h * w : h * w + 2]
     return vertices, grid_faces(wc, hr)
-
-
-def release_freed_memory() -> None:
-    """Hand the C heap's free pages back to the system (glibc's ``malloc_trim``; else nothing).
-
-    Arrays under glibc's mmap threshold (it grows to 32 MB after the first
-    large free) come from the heap, and a freed render's or mesh file's pages
-    stayed resident: the next refinement's decode then grew the process past
-    them (issue 15).  Trimming after each refinement lets it reuse them.
-    """
-    global _libc
-    if _libc is None:
-        import ctypes
-        import ctypes.util
-
-        try:
-            _libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-            _libc.malloc_trim.argtypes = [ctypes.c_size_t]
-        except (OSError, AttributeError):
-            _libc = False
-    if _libc:
-        _libc.malloc_trim(0)
-
-
-_libc = None
 
 
 def input_units(normalization: Normalization, vertices: np.ndarray) -> np.ndarray:
@@ -159,9 +134,12 @@ class Refinement:
     ``preview_seconds`` to the moment the render was (so a render's cost is
     part of both, as it is for a person watching); without renders the two agree.
     The stages behind ``preview_seconds``: ``decode_seconds`` (the caller's),
-    ``render_seconds`` (the offscreen render alone) and ``png_seconds`` (its
-    PNG encoded and on disk); what is left of it is the time until the
-    refinement's units were there, and its wait for the writer.
+    ``render_seconds`` (the render child's offscreen render, with the mesh's
+    trip down the pipe and the PNG's back) and ``png_seconds`` (the PNG's
+    encode in the child and its files on disk here); what is left of it is
+    the time until the refinement's units were there, and its wait for the
+    writer.  ``render_error`` says why a refinement that should have had a
+    render has none (``png`` is then None).
     """
 
     index: int
@@ -181,48 +159,13 @@ class Refinement:
     decode_seconds: float = 0.0
     render_seconds: float = 0.0
     png_seconds: float = 0.0
+    render_error: str | None = None
     extra: dict = field(default_factory=dict)
 
     def to_json(self) -> dict:
         record = asdict(self)
         record.update(record.pop("extra"))
         return record
-
-
-# One OSMesa context at a time: refinements may come from worker threads.
-_RENDER_LOCK = threading.Lock()
-_warm_up: threading.Thread | None = None
-
-
-def _render_triangle() -> None:
-    from sgi.render import render_mesh
-
-    with _RENDER_LOCK:
-        try:
-            triangle = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-            render_mesh(triangle, np.array([[0, 1, 2]]), size=(8, 8))
-        except Exception:  # the real render reports the same fault, with its context
-            pass
-
-
-def warm_up_renderer() -> None:
-    """Import pyrender and make a first OSMesa context, in a thread, once per process.
-
-    That costs about 2 s, ten renders' worth: a client pays it while the first
-    layer is in flight rather than after it arrived.  The first real render
-    waits for it.
-    """
-    global _warm_up
-    with _RENDER_LOCK:
-        if _warm_up is None:
-            _warm_up = threading.Thread(target=_render_triangle, daemon=True)
-            _warm_up.start()
-
-
-def wait_for_renderer() -> None:
-    """Block until :func:`warm_up_renderer`'s thread is done (at once if none was started)."""
-    if _warm_up is not None:
-        _warm_up.join()
 
 
 class RefinementWriter:
@@ -240,6 +183,10 @@ class RefinementWriter:
     view_direction : camera direction, as in :func:`common.render.render_mesh`.
     startup_seconds : what the client spent before the request (the renderer's
         start), reported in the summary.
+    renderer : the :class:`~client.render_worker.RenderWorker` that draws the
+        renders (the client's, started before its request).  Without one, a
+        writer with a ``render_size`` starts its own and closes it in
+        :meth:`finish` (or :meth:`close`).
     """
 
     def __init__(
@@ -250,6 +197,7 @@ class RefinementWriter:
         meshes: bool = True,
         view_direction: tuple[float, float, float] = (0.0, 0.0, 1.0),
         startup_seconds: float = 0.0,
+        renderer: RenderWorker | None = None,
     ):
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
@@ -259,10 +207,16 @@ class RefinementWriter:
         self.view_direction = view_direction
         self.startup_seconds = float(startup_seconds)
         self.refinements: list[Refinement] = []
+        #: The first render failure's message (None while every render came), and
+        #: how many refinements have no render because of one.
+        self.render_error: str | None = None
+        self.renders_missing = 0
         self.progress_path = self.out_dir / "progress.jsonl"
         self.progress_path.write_text("")
-        if render_size is not None:
-            warm_up_renderer()
+        self._owns_renderer = renderer is None and render_size is not None
+        self.renderer = RenderWorker().start() if self._owns_renderer else renderer
+        # Refinements may come from worker threads; one writes at a time.
+        self._lock = threading.Lock()
 
     def write(
         self,
@@ -273,7 +227,7 @@ class RefinementWriter:
         decode_seconds: float = 0.0,
         extra: Mapping | None = None,
     ) -> tuple[Refinement, bytes | None]:
-        """Write one refinement; returns its record and the PNG bytes (None without renders).
+        """Write one refinement; returns its record and the PNG bytes (None without a render).
 
         Parameters
         ----------
@@ -283,39 +237,43 @@ class RefinementWriter:
             ``packets_recovered`` and ``slices_concealed``.
         final : the last refinement of the run (its meshes are always written).
         extra : more fields for the progress line (plain JSON values).
+
+        A render that fails (:class:`~client.render_worker.RenderWorkerError`)
+        leaves the refinement without a PNG and its reason in the record's
+        ``render_error``; the meshes and the progress line are written all the same.
         """
         counters = dict(counters or {})
         unknown = set(counters) - set(COUNTERS)
         if unknown:
             raise ValueError(f"unknown counters {sorted(unknown)}; known: {COUNTERS}")
-        with _RENDER_LOCK:
+        with self._lock:
             index = len(self.refinements) + 1
             stem = f"refine-{index:02d}"
             names: dict[str, str | None] = {"png": None, "ply": None, "glb": None}
-            png = None
+            png = render_error = None
             render_seconds = png_seconds = 0.0
             preview_seconds = None
             if self.render_size is not None:
-                from sgi.render import render_mesh
-
                 t0 = time.perf_counter()
                 drawn, drawn_faces = render_grid(decoded)
-                rgb = render_mesh(
-                    drawn,
-                    drawn_faces,
-                    size=self.render_size,
-                    view_direction=self.view_direction,
-                )
+                try:
+                    frame = self.renderer.render(
+                        drawn, drawn_faces, self.render_size, self.view_direction
+                    )
+                except RenderWorkerError as exc:
+                    frame, render_error = None, str(exc)
+                    self.render_error = self.render_error or render_error
+                    self.renders_missing += 1
                 drawn = drawn_faces = None
-                release_freed_memory()
                 t1 = time.perf_counter()
-                render_seconds = t1 - t0
-                png = encode_png(np.asarray(rgb, np.uint8), level=PNG_LEVEL)
-                names["png"] = f"{stem}.png"
-                write_atomic(self.out_dir / names["png"], png)
-                write_atomic(self.out_dir / "latest.png", png)
-                preview_seconds = time.monotonic() - self.started
-                png_seconds = time.perf_counter() - t1
+                if frame is not None:
+                    render_seconds = t1 - t0 - frame.png_seconds
+                    png = frame.png
+                    names["png"] = f"{stem}.png"
+                    write_atomic(self.out_dir / names["png"], png)
+                    write_atomic(self.out_dir / "latest.png", png)
+                    preview_seconds = time.monotonic() - self.started
+                    png_seconds = frame.png_seconds + time.perf_counter() - t1
             if self.meshes or final:
                 # One float32 copy in the input's units serves both files; each
                 # file's buffer is freed before the next is filled (issue 15).
@@ -337,6 +295,7 @@ class RefinementWriter:
                 decode_seconds=float(decode_seconds),
                 render_seconds=render_seconds,
                 png_seconds=png_seconds,
+                render_error=render_error,
                 extra=dict(extra or {}),
                 **{k: int(v) for k, v in counters.items()},
                 **names,
@@ -350,6 +309,11 @@ class RefinementWriter:
         """Where ``record``'s GLB is (None if none was written), e.g. for the live preview."""
         return None if record.glb is None else self.out_dir / record.glb
 
+    def close(self) -> None:
+        """End the render child if this writer started it (else nothing); idempotent."""
+        if self._owns_renderer and self.renderer is not None:
+            self.renderer.close()
+
     def finish(self, totals: Mapping) -> dict:
         """Write ``summary.json`` and return it.
 
@@ -357,9 +321,12 @@ class RefinementWriter:
         whether the deadline cut the run short, ...).  The summary adds the
         time to the first preview (the first refinement's render on disk) and
         to the final quality (the last refinement's files on disk), both in
-        seconds from the request, and ``startup_seconds``.
+        seconds from the request, and ``startup_seconds``; with renders, the
+        first render failure (``render_error``, None if none), how many
+        refinements have no render (``renders_missing``) and the render
+        child's peak RSS in MiB (``render_worker_peak_rss_mb``).
         """
-        with _RENDER_LOCK:
+        with self._lock:
             first = self.refinements[0] if self.refinements else None
             last = self.refinements[-1] if self.refinements else None
             summary = {
@@ -371,6 +338,11 @@ class RefinementWriter:
                 "final_layers_used": None if last is None else last.layers_used,
                 "final_mesh": None if last is None else last.ply,
             }
+            if self.render_size is not None:
+                summary["render_error"] = self.render_error
+                summary["renders_missing"] = self.renders_missing
+                summary["render_worker_peak_rss_mb"] = self.renderer.peak_rss_mb
+            self.close()
             write_atomic(
                 self.out_dir / "summary.json", (json.dumps(summary, indent=2) + "\n").encode()
             )

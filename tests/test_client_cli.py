@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
 import resource
+import signal
 import subprocess
 import sys
 import threading
@@ -91,7 +93,9 @@ class ServerThread:
         self._thread.join(10)
 
 
-def _client(port: int, out: Path, deadline: str = "60s", fsize: int | None = None):
+def _client(
+    port: int, out: Path, deadline: str = "60s", fsize: int | None = None, render: bool = False
+):
     limit = None
     if fsize is not None:
 
@@ -100,7 +104,8 @@ def _client(port: int, out: Path, deadline: str = "60s", fsize: int | None = Non
 
     return subprocess.Popen(
         [sys.executable, "-m", "sgi.client.cli", "--server", f"{LOOPBACK}:{port}"]
-        + ["--model", "spot", "--out", str(out), "--deadline", deadline, "--no-render"],
+        + ["--model", "spot", "--out", str(out), "--deadline", deadline]
+        + ([] if render else ["--no-render"]),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -198,3 +203,51 @@ def test_a_full_disk_ends_the_run_cleanly_with_a_summary(coded, tmp_path):
     assert not summary["deadline_reached"]  # the stream was ended at once, not waited out
     on_disk = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert on_disk["disk_error"] == summary["disk_error"]
+
+
+@pytest.mark.slow  # about 6 s on the loaded machine: the child's start and a render per layer
+def test_a_client_with_renders_has_a_png_per_refinement_from_its_render_child(coded, tmp_path):
+    _, model = coded
+    server = ServerThread(_endpoint(model))
+    try:
+        rc, summary, err = _finish(_client(server.address[1], tmp_path / "out", render=True))
+    finally:
+        server.kill()
+    assert rc == 0, err
+    assert summary["status"] == "complete" and summary["refinements"] >= 2
+    assert summary["render_error"] is None and summary["renders_missing"] == 0
+    lines = [json.loads(x) for x in (tmp_path / "out" / "progress.jsonl").read_text().splitlines()]
+    assert len(lines) == summary["refinements"]
+    for line in lines:
+        assert (tmp_path / "out" / line["png"]).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert line["render_seconds"] > 0 and line["preview_seconds"] <= line["seconds"]
+    # Each process's own peak: the renderer's memory is the child's (issue 15).
+    assert 30 < summary["client_peak_rss_mb"] < 1024
+    assert 30 < summary["render_worker_peak_rss_mb"] < 1024
+
+
+def test_a_render_child_killed_at_start_costs_the_renders_and_says_so(coded, tmp_path):
+    from bench.reliability import descendants
+
+    _, model = coded
+    server = ServerThread(_endpoint(model))
+    try:
+        proc = _client(server.address[1], tmp_path / "out", render=True)
+        end = time.monotonic() + 60
+        while not (children := descendants(proc.pid)) and time.monotonic() < end:
+            time.sleep(0.02)
+        (child,) = children
+        assert "sgi.client.render_worker" in children[child]
+        os.kill(child, signal.SIGKILL)
+        rc, summary, err = _finish(proc)
+    finally:
+        server.kill()
+    # The stream and the meshes are whole; the renders the user asked for are not.
+    assert rc == 1, err
+    assert summary["status"] == "complete" and summary["final_mesh"] is not None
+    assert (tmp_path / "out" / summary["final_mesh"]).stat().st_size > 0
+    assert "killed by SIGKILL" in summary["render_error"]
+    assert summary["renders_missing"] == summary["refinements"] >= 1
+    assert not list((tmp_path / "out").glob("*.png"))
+    assert f"{summary['refinements']} of {summary['refinements']} refinements have no render" in err
+    assert descendants(proc.pid) == {}

@@ -59,8 +59,10 @@ IO_MODULES = frozenset(
 IO_SUBMODULES = frozenset({"concurrent.futures"})
 ADAPTERS = ("sgi.server", "sgi.client", "sgi.netem")
 TOOL = "sgi.tools"
-#: The modules that may start processes.
-PROCESS_STARTERS = frozenset({"sgi.tools.launch", "sgi.server.cli"})
+#: The modules that may start processes.  ``sgi.client.render_worker``: the
+#: client's renders run in a child of their own, so the renderer's memory and
+#: CPU are not the client's (issues 14 and 15).
+PROCESS_STARTERS = frozenset({"sgi.tools.launch", "sgi.server.cli", "sgi.client.render_worker"})
 #: Functions of ``os`` that start a process (or replace this one).
 OS_PROCESS_FUNCTIONS = frozenset(
     {
