@@ -221,8 +221,11 @@ def vm_peak_mb(pid: int) -> float:
 def check_client_memory(folder: Path, cache: Path) -> None:
     """``sgi-client`` with its renders on, fetching a 1024 x 1024 grid-only model.
 
-    Peak RSS of the client (a fresh process under :func:`peak_rss.run_measured`)
-    and of the server, the file's size, and how the client ended.
+    Peak RSS of the client and of its render child, each as its own process
+    reports it in the summary (``getrusage``), their max, the whole tree's
+    (a fresh process under :func:`peak_rss.run_measured`: the largest of the
+    client and the child it reaped) and the server's; the file's size, and
+    how the client ended.  Target: every process within 256 MB.
     """
     from peak_rss import run_measured
     from stream_helpers import SPOT
@@ -244,6 +247,11 @@ def check_client_memory(folder: Path, cache: Path) -> None:
         server_peak = vm_peak_mb(proc.pid)
     finally:
         stop(proc)
+    client_peak = summary.get("client_peak_rss_mb")
+    worker_peak = summary.get("render_worker_peak_rss_mb")
+    worker_peak = None if worker_peak is None else round(worker_peak, 1)
+    peaks = [p for p in (client_peak, worker_peak) if p is not None]
+    max_peak = max(peaks) if len(peaks) == 2 else None
     emit(
         {
             "check": "client_memory",
@@ -254,9 +262,13 @@ def check_client_memory(folder: Path, cache: Path) -> None:
             "status": summary.get("status"),
             "refinements": summary.get("refinements"),
             "message": err.strip().splitlines()[-1][:200] if err.strip() else "",
-            "client_peak_rss_mb": round(peak, 1),
+            "client_peak_rss_mb": client_peak,
+            "render_worker_peak_rss_mb": worker_peak,
+            "max_process_peak_rss_mb": max_peak,
+            "tree_peak_rss_mb": round(peak, 1),
             "server_peak_rss_mb": round(server_peak, 1),
             "target_mb": 256,
+            "met": max_peak is not None and max_peak <= 256 and server_peak <= 256,
         }
     )
 

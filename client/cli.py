@@ -433,11 +433,12 @@ async def run(args) -> int:
     renderer = None
     t0 = time.monotonic()
     if not args.no_render:
+        from sgi.client.refine import DEFAULT_RENDER_SIZE
         from sgi.client.render_worker import RenderWorker
 
         # The render child starts first, from this thread (the parent-death
         # signal follows the thread that forked) and before any other thread.
-        renderer = RenderWorker().start()
+        renderer = RenderWorker(size=DEFAULT_RENDER_SIZE).start()
     try:
         return await _run(args, renderer, t0)
     finally:
@@ -446,7 +447,7 @@ async def run(args) -> int:
 
 
 async def _run(args, renderer, t0: float) -> int:
-    from sgi.client.refine import RefinementWriter
+    from sgi.client.refine import DEFAULT_RENDER_SIZE, RefinementWriter
     from sgi.client.render_worker import RenderWorkerError
     from sgi.transport.session.client import ClientSession
 
@@ -479,7 +480,7 @@ async def _run(args, renderer, t0: float) -> int:
         return RefinementWriter(
             args.out,
             started=request_time,
-            render_size=None if args.no_render else (640, 480),
+            render_size=None if args.no_render else DEFAULT_RENDER_SIZE,
             startup_seconds=startup,
             view_direction=tuple(view_direction(*args.view)),
             renderer=renderer,

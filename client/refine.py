@@ -214,7 +214,7 @@ class RefinementWriter:
         self.progress_path = self.out_dir / "progress.jsonl"
         self.progress_path.write_text("")
         self._owns_renderer = renderer is None and render_size is not None
-        self.renderer = RenderWorker().start() if self._owns_renderer else renderer
+        self.renderer = RenderWorker(size=render_size).start() if self._owns_renderer else renderer
         # Refinements may come from worker threads; one writes at a time.
         self._lock = threading.Lock()
 

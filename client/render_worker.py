@@ -8,9 +8,10 @@ Reed-Solomon decoding) while later layers arrived.  So the client starts
 this module as a child when it starts (:class:`RenderWorker`), before its
 request, and every refinement's render is a request to it:
 ``(vertices (k, 3) float32 unit cube, faces (f, 3) int32, size, view)`` in,
-the PNG out (encoded in the child, the bytes a pipe carries are then a
-seventh of the RGB frame's and the zlib work is off the client's cores'
-busier process).
+the PNG out (encoded in the child: the pipe then carries a seventh of the
+RGB frame's bytes, and the zlib work is not the client's).  The child keeps
+one renderer, its OSMesa context and compiled shaders from render to render
+(:class:`Painter`): a render then costs a quarter to a half of a fresh one.
 
 The protocol is one frame per message over the child's stdin and stdout::
 
@@ -66,6 +67,15 @@ RENDER_TIMEOUT = 30.0
 #: and level 6 took 0.52 s of a 640 x 480 render where level 1 took 0.18 s
 #: (measured on the loaded 2-core machine, for a third more bytes).
 PNG_LEVEL = 1
+#: MiB the child may grow past its resident size once warm (about 221 MB)
+#: before it replaces its kept renderer after a reply (:meth:`Painter.renew`):
+#: a kept renderer grows by each render (issue 15: no process above 256 MB).
+RENEW_GROWTH_MB = 8.0
+#: Faces above which a request is drawn with a fresh renderer, the kept one
+#: deleted first: a kept context and its last scene are about 12 MB that a
+#: 132k-face render (256^2 samples of a 1024^2 grid, about 50 MB on its own)
+#: would add to its peak.
+KEEP_FACES_MAX = 65_536
 #: Seconds :meth:`RenderWorker.close` waits for the child to leave after its stdin closed.
 CLOSE_GRACE = 5.0
 
@@ -173,6 +183,15 @@ def release_freed_memory() -> None:
 _libc = None
 
 
+def rss_mb() -> float:
+    """This process's resident set size now, MiB (Linux ``/proc/self/statm``; else 0)."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except (OSError, ValueError, IndexError):
+        return 0.0
+
+
 def peak_rss_mb() -> float:
     """This process's peak resident set size so far, MiB (Linux reports KiB)."""
     import resource
@@ -199,6 +218,8 @@ class RenderWorker:
     ----------
     render_timeout : seconds one render may take before the child counts as hung.
     start_timeout : seconds the child may take to be ready.
+    size : (width, height) of the renders to come, in pixels: the child warms
+        its renderer up at that size (any size can be asked for later).
 
     :meth:`start` must be called from a thread that lives as long as the
     process (the main thread): the kernel's parent-death signal follows the
@@ -207,8 +228,12 @@ class RenderWorker:
     """
 
     def __init__(
-        self, render_timeout: float = RENDER_TIMEOUT, start_timeout: float = START_TIMEOUT
+        self,
+        render_timeout: float = RENDER_TIMEOUT,
+        start_timeout: float = START_TIMEOUT,
+        size: tuple[int, int] = (640, 480),
     ):
+        self.size = (int(size[0]), int(size[1]))
         self.render_timeout = float(render_timeout)
         self.start_timeout = float(start_timeout)
         self.proc: subprocess.Popen | None = None
@@ -233,7 +258,7 @@ class RenderWorker:
         self._started = time.monotonic()
         try:
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "sgi.client.render_worker"],
+                [sys.executable, "-m", "sgi.client.render_worker", *map(str, self.size)],
                 stdin=subprocess.PIPE,
                 stdout=subprocess.PIPE,
                 stderr=None,  # the child's warnings and tracebacks go to the client's stderr
@@ -401,26 +426,91 @@ def _read_exact(stream, n: int) -> bytes | None:
     return bytes(buf)
 
 
-def _render_png(vertices, faces, size, view) -> tuple[bytes, float, float]:
-    from sgi.codec.png import encode_png
-    from sgi.render import render_mesh
+class Painter:
+    """The child's renderer: one pyrender ``OffscreenRenderer`` kept from render to render.
 
-    t0 = time.perf_counter()
-    rgb = render_mesh(vertices, faces, size=size, view_direction=view)
-    t1 = time.perf_counter()
-    png = encode_png(np.asarray(rgb, np.uint8), level=PNG_LEVEL)
-    return png, t1 - t0, time.perf_counter() - t1
+    A kept renderer keeps its OSMesa context and compiled shaders: a 640 x
+    480 render of Spot took 0.03 s where a fresh renderer's (what
+    :func:`sgi.render.render_mesh` makes by default) took 0.13 s, with the
+    same pixels.  But a kept context grows: about 3 MB a render of an 8k-face
+    mesh, 10-30 MB of a 132k-face one (llvmpipe's; deleting the renderer gives
+    it all back).  So :meth:`renew` replaces it, between requests, once the
+    process has grown by :data:`RENEW_GROWTH_MB` since it was warm; a request
+    of another size replaces it too, and one of more than
+    :data:`KEEP_FACES_MAX` faces is drawn by a fresh renderer.
+    """
+
+    def __init__(self, size: tuple[int, int]):
+        self.size = tuple(size)
+        self.renderer = None
+        #: Renderers made after the first (each one a fresh context's cost).
+        self.renewals = 0
+        #: Resident MiB after the first warm-up (None before it).
+        self.warm_rss_mb: float | None = None
+
+    def paint(self, vertices, faces, size, view) -> tuple[bytes, float, float]:
+        """``(PNG, render seconds, PNG seconds)`` of the mesh, as ``render_mesh`` draws it."""
+        from sgi.codec.png import encode_png
+        from sgi.render import render_mesh
+
+        t0 = time.perf_counter()
+        if len(faces) > KEEP_FACES_MAX:
+            self._drop()
+            rgb = render_mesh(vertices, faces, size=size, view_direction=view)
+        else:
+            if tuple(size) != self.size or self.renderer is None:
+                self._make(size)
+            rgb = render_mesh(
+                vertices, faces, size=size, view_direction=view, renderer=self.renderer
+            )
+        t1 = time.perf_counter()
+        png = encode_png(np.asarray(rgb, np.uint8), level=PNG_LEVEL)
+        return png, t1 - t0, time.perf_counter() - t1
+
+    def warm(self) -> None:
+        """Make the renderer and draw a triangle with it (the shaders compiled)."""
+        triangle = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], np.float32)
+        self.paint(triangle, np.array([[0, 1, 2]], np.int32), self.size, (0.0, 0.0, 1.0))
+        if self.warm_rss_mb is None:
+            self.warm_rss_mb = rss_mb()
+
+    def renew(self) -> bool:
+        """A warm new renderer if there is none or the process grew past the bound; whether made."""
+        grown = rss_mb() > (self.warm_rss_mb or 0.0) + RENEW_GROWTH_MB
+        if self.renderer is not None and not grown:
+            return False
+        self._drop()
+        self.warm()
+        self.renewals += 1
+        return True
+
+    def _drop(self) -> None:
+        if self.renderer is not None:
+            self.renderer.delete()
+            self.renderer = None
+            release_freed_memory()
+
+    def _make(self, size) -> None:
+        from sgi.render import pyrender_module
+
+        self._drop()
+        self.size = tuple(size)
+        self.renderer = pyrender_module().OffscreenRenderer(*self.size)
 
 
-def serve(requests, replies) -> int:
+def serve(requests, replies, warm_size: tuple[int, int] = (640, 480)) -> int:
     """The child's loop: warm up, answer ready, then render every request until EOF.
 
     ``requests`` is a binary stream with ``readinto``; ``replies`` a binary
-    file object.  Returns the exit status (0 at EOF, 1 on a broken frame).
+    file object.  The warm-up draws a triangle with the kept renderer of
+    ``warm_size`` (the client's renders' size), so the first real render
+    finds its context and shaders made; after each reply the renderer is
+    renewed if the process has grown (:meth:`Painter.renew`).  Returns the
+    exit status (0 at EOF, 1 on a broken frame or a renderer that cannot start).
     """
-    triangle = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], np.float32)
+    painter = Painter(warm_size)
     try:
-        _render_png(triangle, np.array([[0, 1, 2]], np.int32), (8, 8), (0.0, 0.0, 1.0))
+        painter.warm()
         ready = {"ok": True, "peak_rss_mb": peak_rss_mb()}
     except Exception as exc:  # reported to the client, which goes on without renders
         ready = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
@@ -443,7 +533,7 @@ def serve(requests, replies) -> int:
             return 1
         try:
             vertices, faces, size, view = parse_request(header, body)
-            png, render_seconds, png_seconds = _render_png(vertices, faces, size, view)
+            png, render_seconds, png_seconds = painter.paint(vertices, faces, size, view)
             reply = {"ok": True, "render_seconds": render_seconds, "png_seconds": png_seconds}
         except Exception as exc:  # one bad mesh: say so, stay up for the next
             png, reply = b"", {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
@@ -453,14 +543,22 @@ def serve(requests, replies) -> int:
         replies.write(pack_frame(reply, png))
         replies.flush()
         png = None
+        try:  # while the client decodes its next layer
+            painter.renew()
+        except Exception as exc:  # the next request makes one, or reports why it cannot
+            print(f"sgi render worker: cannot renew the renderer: {exc}", file=sys.stderr)
+            painter.renderer = None
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
+    """``python -m sgi.client.render_worker [WIDTH HEIGHT]``: the child, warmed up at that size."""
+    args = sys.argv[1:] if argv is None else argv
+    warm_size = (int(args[0]), int(args[1])) if len(args) == 2 else (640, 480)
     # The frames go to the real stdout; anything a library prints goes to stderr.
     replies = os.fdopen(os.dup(1), "wb")
     os.dup2(2, 1)
     sys.stdout = sys.stderr
-    return serve(sys.stdin.buffer, replies)
+    return serve(sys.stdin.buffer, replies, warm_size)
 
 
 if __name__ == "__main__":

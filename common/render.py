@@ -201,6 +201,11 @@ def _pyrender():
     return pyrender
 
 
+def pyrender_module():
+    """The ``pyrender`` module, imported for OSMesa (for a caller that keeps a renderer)."""
+    return _pyrender()
+
+
 def checkerboard_texture(size: int = 64, squares: int = 2) -> np.ndarray:
     """``(size, size, 3) uint8``: a squares x squares checker, light and dark."""
     cell = size // squares
@@ -221,6 +226,7 @@ def render_mesh(
     view_direction: tuple[float, float, float] = (0.0, 0.0, 1.0),
     up: tuple[float, float, float] = (0.0, 1.0, 0.0),
     frame: np.ndarray | None = None,
+    renderer=None,
 ) -> np.ndarray:
     """Render a triangle mesh offscreen; returns ``(height, width, 3) uint8``.
 
@@ -240,6 +246,10 @@ def render_mesh(
     frame : (k, 3) float64, the points the camera frames instead of
         ``vertices`` (the same camera and lights for two meshes: frame both
         on one of them).
+    renderer : a ``pyrender.OffscreenRenderer`` of ``size`` to draw with, kept
+        afterwards (a long-lived process's: its context and compiled shaders
+        made a 640 x 480 render of Spot 0.03 s instead of 0.13 s, the same
+        pixels); None makes one and deletes it.
     """
     (pixels,) = render_views(
         vertices,
@@ -252,6 +262,7 @@ def render_mesh(
         extra=extra,
         up=up,
         frame=frame,
+        renderer=renderer,
     )
     return pixels
 
@@ -267,6 +278,7 @@ def render_views(
     extra: list[tuple[np.ndarray, np.ndarray, tuple]] | None = None,
     up: tuple[float, float, float] = (0.0, 1.0, 0.0),
     frame: np.ndarray | None = None,
+    renderer=None,
 ) -> list[np.ndarray]:
     """One scene seen from several directions: a ``(height, width, 3) uint8`` picture each.
 
@@ -283,7 +295,9 @@ def render_views(
     camera = scene.add(pyrender.PerspectiveCamera(yfov=YFOV, aspectRatio=width / height))
     key = scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=2.6))
     fill = scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=1.0))
-    renderer = pyrender.OffscreenRenderer(width, height)
+    kept = renderer is not None
+    if not kept:
+        renderer = pyrender.OffscreenRenderer(width, height)
     pictures = []
     try:
         for direction in directions:
@@ -298,7 +312,8 @@ def render_views(
             color, _ = renderer.render(scene)
             pictures.append(np.array(color[..., :3], np.uint8))
     finally:
-        renderer.delete()
+        if not kept:
+            renderer.delete()
     return pictures
 
 
