@@ -317,11 +317,19 @@ class RenderWorker:
         return Frame(body, float(header["render_seconds"]), float(header["png_seconds"]))
 
     def close(self) -> None:
-        """End the child (stdin closed, then SIGKILL after :data:`CLOSE_GRACE`) and reap it."""
+        """End the child (stdin closed, then SIGKILL after :data:`CLOSE_GRACE`) and reap it.
+
+        A render in progress in another thread (a Ctrl-C mid-render) is not
+        waited for: the child is killed, and that render fails at once.
+        """
         proc = self.proc
         if proc is None:
             return
-        with self._lock:
+        if not self._lock.acquire(timeout=0.5):
+            if proc.poll() is None:
+                proc.kill()
+            self._lock.acquire()
+        try:
             if proc.returncode is None:
                 try:
                     proc.stdin.close()
@@ -339,6 +347,8 @@ class RenderWorker:
                     pass
             if self.error is None:
                 self.error = "the render worker was closed"
+        finally:
+            self._lock.release()
 
     def __enter__(self) -> RenderWorker:
         return self

@@ -317,6 +317,37 @@ def render_views(
     return pictures
 
 
+def _smooth_mesh(pyrender, V: np.ndarray, F: np.ndarray):
+    """``pyrender.Mesh.from_trimesh(Trimesh(V, F), smooth=True)``'s mesh, without the Trimesh.
+
+    The same angle-weighted vertex normals (trimesh's own functions) and
+    pyrender's default material, from float32 arrays: a Trimesh of the
+    client's 132k-face renders kept 30 MB of caches (triangles, face normals,
+    a sparse incidence) through the render (issue 15).  Measured on that
+    mesh at 640 x 480: no pixel more than one level off.
+    """
+    from trimesh.geometry import weighted_vertex_normals
+    from trimesh.triangles import angles
+
+    positions = np.asarray(V, np.float32)
+    indices = np.asarray(F, np.uint32)
+    corners = positions[indices]
+    face_normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    face_normals /= np.maximum(np.linalg.norm(face_normals, axis=1), 1e-30)[:, None]
+    normals = weighted_vertex_normals(len(positions), indices, face_normals, angles(corners))
+    corners = face_normals = None
+    material = pyrender.MetallicRoughnessMaterial(
+        alphaMode="BLEND",
+        baseColorFactor=[0.3, 0.3, 0.3, 1.0],
+        metallicFactor=0.2,
+        roughnessFactor=0.8,
+    )
+    primitive = pyrender.Primitive(
+        positions=positions, normals=normals.astype(np.float32), indices=indices, material=material
+    )
+    return pyrender.Mesh([primitive])
+
+
 def _scene(pyrender, vertices, faces, corner_uv, texture, vertex_colors, extra):
     """The pyrender scene of the mesh (and ``extra``) on white, with ambient light only."""
     import trimesh
@@ -341,10 +372,11 @@ def _scene(pyrender, vertices, faces, corner_uv, texture, vertex_colors, extra):
         prim.normals = normals[F].reshape(-1, 3).astype(np.float32)
         sampler = prim.material.baseColorTexture.sampler
         sampler.wrapS = sampler.wrapT = 10497  # GL_REPEAT
+    elif vertex_colors is None:
+        mesh = _smooth_mesh(pyrender, V, F)
     else:
         tm = trimesh.Trimesh(V, F, process=False)
-        if vertex_colors is not None:
-            tm.visual.vertex_colors = vertex_colors
+        tm.visual.vertex_colors = vertex_colors
         mesh = pyrender.Mesh.from_trimesh(tm, smooth=True)
     scene.add(mesh)
     for ev, ef, rgb in extra or []:

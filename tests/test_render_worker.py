@@ -186,6 +186,24 @@ def test_the_child_dies_with_a_client_killed_by_sigkill(tmp_path):
     assert result["alive_after_s"] is not None
 
 
+def test_a_client_interrupted_by_ctrl_c_ends_and_reaps_its_child(tmp_path):
+    from bench.reliability import _alive, descendants
+
+    argv = [sys.executable, "-m", "sgi.client.cli", "--server", "127.0.0.1:9", "--model", "m"]
+    argv += ["--out", str(tmp_path / "out"), "--deadline", "60s", "--quiet"]
+    client = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    end = time.monotonic() + 60
+    while not (children := descendants(client.pid)) and time.monotonic() < end:
+        time.sleep(0.02)
+    (child,) = children
+    time.sleep(0.5)  # the child in its warm-up, the client awaiting it
+    client.send_signal(signal.SIGINT)  # what a terminal's Ctrl-C sends the client (not the
+    _, stderr = client.communicate(timeout=60)  # child: it runs in a process group of its own)
+    assert client.returncode == 130, stderr
+    assert "Traceback" not in stderr
+    assert not _alive(child)
+
+
 # --------------------------------------------------------------------------- the writer's truth
 
 
