@@ -9,7 +9,14 @@ from stream_helpers import Network, synthetic_container
 from sgi.codec import model as codec
 from sgi.transport import wire
 from sgi.transport.channel import GilbertElliott
-from sgi.transport.session.client import MAX_EARLY_PACKETS, ClientSession, LossMeter
+from sgi.transport.session.client import (
+    INITIAL_RTO,
+    MAX_EARLY_PACKETS,
+    MAX_RTO,
+    MAX_TRIES,
+    ClientSession,
+    LossMeter,
+)
 from sgi.transport.session.events import SessionClosed, StreamClosed, UnitsRecovered
 from sgi.transport.session.server import (
     AMPLIFICATION_FACTOR,
@@ -302,8 +309,11 @@ def test_client_gives_up_on_a_silent_server():
     assert client.state is ClientState.CLOSED and client.close_reason == "no answer from the server"
     requests = [wire.parse_datagram(d) for d in sent]
     assert all(isinstance(p, wire.Request) and len(bytes(p)) == 1200 for p in requests)
-    assert 3 <= len(requests) <= 8
-    assert now < 15.0  # backoff bounded by MAX_RTO
+    # MAX_TRIES requests, the waits doubling from INITIAL_RTO up to MAX_RTO.
+    assert len(requests) == MAX_TRIES
+    waits = [min(INITIAL_RTO * 2**k, MAX_RTO) for k in range(MAX_TRIES)]
+    assert now == pytest.approx(sum(waits))
+    assert now < 30.0  # a silent server is given up within half a minute
 
 
 def test_deadline_with_a_server_that_stops_sending(coded_model):

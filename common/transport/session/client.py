@@ -40,9 +40,15 @@ DEFAULT_REPORT_INTERVAL = 0.25
 MAX_OPEN_BLOCKS = 64
 MAX_EARLY_PACKETS = 2048
 #: The client's first retransmission timeout (doubling up to MAX_RTO), and tries.
+#: A lossy channel in bursts loses tries together: a Gilbert-Elliott chain
+#: advances one packet a try, so at 20 % loss in bursts of 2 a failed round
+#: trip is followed by another about 65 % of the time.  With 8 tries (about
+#: 12 s) 2 of 100 forward-only sweep clients on Spot got no answer (estimate
+#: 0.36 x 0.65^7 = 1.8 %); 16 (about 28 s) put it near 0.36 x 0.65^15 = 6e-4.
+#: A dead server is still found sooner by its ICMP error while streaming.
 INITIAL_RTO = 0.3
 MAX_RTO = 2.0
-MAX_TRIES = 8
+MAX_TRIES = 16
 #: Tries of a CLOSE that is not acknowledged, either side.
 CLOSE_TRIES = 3
 #: A stream whose server says nothing for this many round trips, and at least
