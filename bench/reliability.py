@@ -107,6 +107,13 @@ SOAK_AT_ONCE = 50
 #: the proxy, 0 dropped by the server).  A live session sends a REPORT every
 #: 2 s, so 10 s of silence is a client that has ended.
 SOAK_PROXY_IDLE = 10.0
+#: Flows the soak's proxy holds at once.  New client ports arrive at up to
+#: about 170 a second at the start (61 a second on average), each held
+#: SOAK_PROXY_IDLE after its last datagram: about 1,700 at the peak, over the
+#: default 1,024 (10-minute soak, 2026-12-22 02:03 UTC, idle machine: 49 refused
+#: at moments, 54 of 36,598 sessions "no answer from the server").  4,096 is
+#: 400 new ports a second; the proxy raises its descriptor limit to match.
+SOAK_PROXY_FLOWS = 4096
 
 
 def emit(line: dict) -> None:
@@ -595,7 +602,7 @@ def check_soak(
     netem = subprocess.Popen(
         [sys.executable, "-m", "sgi.netem.cli", "--listen", "127.0.0.1:0"]
         + ["--upstream", f"{server[0]}:{server[1]}", "--loss", "0.05", "--burst", "2"]
-        + ["--idle-timeout", f"{SOAK_PROXY_IDLE:g}s"],
+        + ["--idle-timeout", f"{SOAK_PROXY_IDLE:g}s", "--max-flows", str(SOAK_PROXY_FLOWS)],
         stdout=subprocess.PIPE,
         stderr=subprocess.DEVNULL,
         text=True,
