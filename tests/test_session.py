@@ -877,6 +877,38 @@ def test_ended_sessions_leave_no_state_behind(coded_model):
     assert len(endpoint._used_cookies) <= endpoint.config.cookie_lifetime / 0.1 + 1
 
 
+def test_addresses_of_finished_sessions_are_forgotten_after_a_cookie_lifetime(coded_model):
+    # Issue 15's soak: each client's retried CLOSE (its ack lost) or late REQUEST
+    # reaches a server whose session is already gone and gives its address an
+    # entry of no session; those stayed until MAX_UNVALIDATED_ADDRESSES of them.
+    _, model = coded_model
+    endpoint = ServerEndpoint(
+        {"spot": model}, ServerConfig(**CONFIG, cookie_lifetime=2.0), b"s" * 32
+    )
+    step, lifetime = 0.1, endpoint.config.cookie_lifetime
+    sizes = []
+    for k in range(300):  # 30 s of clients, a new port each, one after another
+        t = step * k
+        addr = ("10.9.6.1", 20000 + k)
+        _open(endpoint, addr, k, t)
+        endpoint.datagrams_to_send(t)
+        close = bytes(wire.Close(k, wire.CloseReason.COMPLETE, ""))
+        endpoint.receive_datagram(close, addr, t)
+        endpoint.datagrams_to_send(t)
+        endpoint.handle_timer(t + 0.02)  # the ack, when the pacing lets it go
+        endpoint.datagrams_to_send(t + 0.02)
+        assert k not in endpoint.sessions
+        endpoint.receive_datagram(close, addr, t + 0.03)  # the retry: ack again
+        (ack,) = _answers(endpoint, t + 0.03)
+        assert isinstance(ack, wire.CloseAck) and ack.connection_id == k
+        sizes.append(len(endpoint._unvalidated))
+    # Bounded by the clients of the last lifetime (20), not by all 300 of them.
+    assert max(sizes) <= lifetime / step + 2
+    assert min(sizes[-100:]) >= lifetime / step - 2
+    assert ("10.9.6.1", 20000 + 299) in endpoint._unvalidated
+    assert ("10.9.6.1", 20000) not in endpoint._unvalidated
+
+
 # ---------------------------------------------------------------- forward-only (issue 18)
 
 

@@ -41,6 +41,12 @@ from sgi.transport.streaming import Block, BlockCache, StreamableModel, channel_
 AMPLIFICATION_FACTOR = 3
 #: Addresses whose unvalidated byte counts the server remembers (least recent dropped).
 MAX_UNVALIDATED_ADDRESSES = 4096
+#: An address without a session unheard for this many cookie lifetimes is forgotten:
+#: no cookie it was given is valid by then and its allowance is full again, so
+#: nothing it can do depends on the entry.  Without it every finished session's
+#: address stayed (a retried CLOSE or REQUEST of a session already gone made a
+#: new entry) until the table held MAX_UNVALIDATED_ADDRESSES of them (issue 15's soak).
+UNVALIDATED_LIFETIMES = 1.0
 #: Pre-validation answers queued at most (more are dropped, as a full socket would).
 MAX_PENDING_REPLIES = 1024
 #: Datagrams of no session (REQUEST, ECHO, CLOSE) read from one address: a burst
@@ -917,12 +923,15 @@ class ServerEndpoint:
         """``[received, sent, allowance]`` of an address without a session, made most recent.
 
         ``allowance`` a :class:`TokenBucket` of datagrams (:data:`HANDSHAKE_BURST`,
-        :data:`HANDSHAKE_RATE`).  The least recent of more than
-        :data:`MAX_UNVALIDATED_ADDRESSES` addresses is forgotten.
+        :data:`HANDSHAKE_RATE`).  Addresses not admitted for
+        :data:`UNVALIDATED_LIFETIMES` cookie lifetimes are forgotten first
+        (:meth:`_expire_unvalidated`), then the least recent of more than
+        :data:`MAX_UNVALIDATED_ADDRESSES`.
         """
         known = self._unvalidated
         entry = known.get(addr)
         if entry is None:
+            self._expire_unvalidated(now)
             entry = [0, 0, TokenBucket(HANDSHAKE_RATE, HANDSHAKE_BURST, now)]
             known[addr] = entry
             while len(known) > MAX_UNVALIDATED_ADDRESSES:
@@ -930,6 +939,20 @@ class ServerEndpoint:
         else:
             known.move_to_end(addr)
         return entry
+
+    def _expire_unvalidated(self, now: float) -> None:
+        """Forget addresses without a session whose allowance was last drawn on long ago.
+
+        The table is in order of use, so the stale ones are at its front; an
+        entry's allowance stamp is when it was last admitted (seconds).
+        """
+        known = self._unvalidated
+        horizon = now - UNVALIDATED_LIFETIMES * self.config.cookie_lifetime
+        while known:
+            oldest = next(iter(known.values()))
+            if oldest[2].stamp >= horizon:
+                break
+            known.popitem(last=False)
 
     def _admit(self, addr: Address, now: float) -> bool:
         """Whether one more datagram of no session from ``addr`` is read (its allowance)."""
