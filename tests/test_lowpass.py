@@ -196,16 +196,18 @@ def test_two_level_layers_meet_each_eps_on_every_vertex_and_stay_near_the_one_le
     V, F = bumpy_sphere(5)  # 10,242 vertices
     mesh = mesh_from_arrays(V, F)
     X = mesh.unit_vertices
-    eps = [0.04, 0.02]
+    eps = [0.08, 0.02]  # 0.08: the floor of a 2.5k space (0.0113) is within 0.2 of it
     fine = lowpass.low_pass_layers(mesh, eps, coarse=0)
     two = lowpass.low_pass_layers(mesh, eps, coarse=5000)
-    assert fine.coarse_vertices is None and 4000 <= two.coarse_vertices <= 6000
-    assert two.lambda_max < 0.2 * fine.lambda_max
+    assert fine.coarse_vertices is None and 4000 <= two.coarse_vertices[-1] <= 6000
+    # The larger eps ran on a smaller space (its floor allows it), of a lower bound.
+    assert lowpass.COARSE_MIN <= two.coarse_vertices[0] < two.coarse_vertices[-1]
+    assert two.lambda_maxes[0] < two.lambda_maxes[-1] == two.lambda_max < 0.2 * fine.lambda_max
     for i, e in enumerate(eps):
         # The tolerance rule holds on the mesh's own vertices, measured afresh.
         worst = np.linalg.norm(X - two.reconstructions[i], axis=1).max()
         assert worst <= e and worst == pytest.approx(two.max_residuals[i], rel=1e-12)
-        # Near the same layer (measured: 0.10 eps at eps 0.02), its count (Weyl) within 15 %.
+        # Near the same layer (measured: 0.061 / 0.10 eps), its count (Weyl) within 15 %.
         assert rms_error(two.reconstructions[i], fine.reconstructions[i]) <= 0.15 * e
         assert abs(two.counts[i] - fine.counts[i]) <= 0.15 * fine.counts[i]
 

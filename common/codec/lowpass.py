@@ -45,7 +45,6 @@ by ``tests/test_lowpass.py`` and ``python -m bench.lowpass``.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from collections.abc import Sequence
@@ -102,12 +101,33 @@ COARSE_VERTICES = 40_000
 #: floor below which no eps is met on the coarse space.
 COARSE_RADIUS = 1.8
 COARSE_NEIGHBOURS = 24
+#: A coarse function whose ``K_c,ii / m_c,i`` exceeds this many times the
+#: median is dropped (once; kept if a vertex would be left uncovered).
+#: Nefertiti subdivided once, 40k functions: two above (13.1x, 4.4x), and
+#: without them the spectrum bound fell from 3.77e5 to 2.04e5, the eps 0.01
+#: filter's degree from 397 to 286, its d_r to the exact layer from 0.068 to
+#: 0.065 eps (the floor the same, 3.69e-3).  At 2.5 the pruned space had new
+#: outliers (bound 8.9e5).
+COARSE_STIFFNESS = 4.0
 #: The coarse space is used when the coordinates' projection on it lies
 #: within this share of the smallest eps of every vertex; else one twice as
 #: large is tried, up to :data:`COARSE_SHARE` of the vertices, and then the
 #: mesh itself.
 COARSE_FLOOR = 0.6
 COARSE_SHARE = 0.5
+#: Each larger eps takes the smallest space, the next smaller eps's halved
+#: down to :data:`COARSE_MIN` functions, whose projection is within this
+#: share of that eps of every vertex: its filter's degree falls as
+#: sqrt(lambda_max) and each product with the space.  Nefertiti subdivided
+#: once at eps 0.04, d_r to the exact layer (m = 27) over eps, by the space
+#: (floor over eps): 40k 0.054 (0.09), 20k 0.069 (0.11), 10k 0.065 (0.16),
+#: 5k 0.102 (0.21), 2.5k 0.108 (0.31), 1.25k 0.159 (0.45); the filter took
+#: 14.6 s on 40k, 1.2 s on 10k.
+COARSE_FLOOR_SHRINK = 0.2
+COARSE_MIN = 1000
+#: The coarse projection's relative residual (its distance to the vertices,
+#: the floor, is what matters: ~1e-3 against a solve's 1e-8).
+PROJECTION_RTOL = 1e-8
 
 
 @dataclass(frozen=True)
@@ -122,12 +142,14 @@ class LowPassReconstruction:
     reconstructions : (l-1, n, 3) float64, the M_i.
     max_residuals : (l-1,) float64, ``max_v |x_v - M_i x_v|`` (each <= eps_i).
     degrees : the polynomial degree of each final filter.
-    lambda_max : the bound on the spectrum the polynomials are mapped to.
+    lambda_max : the bound on the spectrum the polynomials are mapped to
+        (the two-level form: the largest of ``lambda_maxes``).
     seconds : wall time of the search and the counts.
-    coarse_vertices : functions of the coarse space the filter ran on (the
-        two-level form; cutoffs and lambda_max are its operator's, counts
-        Weyl's estimate ``area lambda_c / (4 pi)``), or None when it ran on
-        the mesh itself.
+    coarse_vertices : per layer, the functions of the coarse space its filter
+        ran on (the two-level form; cutoffs are its operator's, counts Weyl's
+        estimate ``area lambda_c / (4 pi)``, never fewer than the layer
+        above's), or None when the filter ran on the mesh itself.
+    lambda_maxes : per layer, the bound of its coarse space (None: one level).
     """
 
     tolerances: list[float]
@@ -138,7 +160,8 @@ class LowPassReconstruction:
     degrees: list[int]
     lambda_max: float
     seconds: float = 0.0
-    coarse_vertices: int | None = None
+    coarse_vertices: list[int] | None = None
+    lambda_maxes: list[float] | None = None
 
 
 # --------------------------------------------------------------------------- #
@@ -251,6 +274,9 @@ def chebyshev_filter(
     with ``A~ = 2 A / lambda_max - I``.  One three-term recurrence serves all
     J (they differ only in their coefficients): ``max degree`` sparse
     products, the vectors combined ``BLOCK`` at a time by one matrix product.
+    The recurrence runs on each column apart (contiguous vectors): SciPy's
+    product with several columns at once took 7.6 ms a product on a 40k
+    coarse operator (60 nonzeros a row) against 4.4 ms for three single ones.
     """
     signal = np.asarray(signal, dtype=np.float64)
     n, c = signal.shape
@@ -260,26 +286,30 @@ def chebyshev_filter(
     for j, a in enumerate(coefficients):
         C[j, : len(a)] = a
     B = sp.csr_matrix(sp.diags(2.0 / (lambda_max * mass)) @ K - sp.identity(n, format="csr"))
-    out = np.zeros((J, n * c))
-    block = np.empty((BLOCK, n * c))
-    previous, current = None, signal
-    filled, start = 0, 0
-    for k in range(degree + 1):
-        if k == 0:
-            vector = signal
-        elif k == 1:
-            vector = B @ signal
-        else:
-            vector = 2.0 * (B @ current) - previous
-        if k >= 1:
-            previous, current = current, vector
-        block[filled] = vector.ravel()
-        filled += 1
-        if filled == BLOCK or k == degree:
-            out += C[:, start : start + filled] @ block[:filled]
-            start += filled
-            filled = 0
-    return out.reshape(J, n, c)
+    out = np.zeros((J, c, n))
+    block = np.empty((BLOCK, n))
+    for col in range(c):
+        x = np.ascontiguousarray(signal[:, col])
+        previous, current = None, x
+        filled, start = 0, 0
+        for k in range(degree + 1):
+            if k == 0:
+                vector = x
+            elif k == 1:
+                vector = B @ x
+            else:
+                vector = B @ current
+                vector *= 2.0
+                vector -= previous
+            if k >= 1:
+                previous, current = current, vector
+            block[filled] = vector
+            filled += 1
+            if filled == BLOCK or k == degree:
+                out[:, col] += C[:, start : start + filled] @ block[:filled]
+                start += filled
+                filled = 0
+    return out.transpose(0, 2, 1).copy()
 
 
 # --------------------------------------------------------------------------- #
@@ -461,6 +491,15 @@ def low_pass_to_tolerances(
 # Two levels: the search on a coarse space, the residuals on the mesh
 
 
+def _first_in_each_cell(V: np.ndarray, h: float) -> np.ndarray:
+    """The index of the first vertex in each occupied cell of the grid of side h (any order)."""
+    cell = np.floor(V / h).astype(np.int64)
+    cell -= cell.min(axis=0)
+    extent = cell.max(axis=0) + 1
+    key = (cell[:, 0] * extent[1] + cell[:, 1]) * extent[2] + cell[:, 2]
+    return np.unique(key, return_index=True)[1]
+
+
 def coarse_space(
     vertices: np.ndarray, K: sp.spmatrix, mass: np.ndarray, target: int
 ) -> tuple[sp.csr_matrix, sp.csr_matrix, np.ndarray]:
@@ -482,28 +521,47 @@ def coarse_space(
     Parameters: vertices (N, 3) unit cube; K (N, N) stiffness; mass (N,).
     Returns ``(P (N, n) csr, K_c (n, n) csr, m_c (n,))``.
     """
-    from scipy.spatial import cKDTree
-
     V = np.asarray(vertices, dtype=np.float64)
     area = float(mass.sum())
     h = math.sqrt(area / target)
     for _ in range(4):
-        _, picked = np.unique(np.floor(V / h).astype(np.int64), axis=0, return_index=True)
-        h *= math.sqrt(len(picked) / target)
-    _, picked = np.unique(np.floor(V / h).astype(np.int64), axis=0, return_index=True)
-    samples = V[np.sort(picked)]
+        h *= math.sqrt(len(_first_in_each_cell(V, h)) / target)
+    samples = V[np.sort(_first_in_each_cell(V, h))]
     r = COARSE_RADIUS * h
+    K = sp.csr_matrix(K)
+    P = _partition_of_unity(V, samples, r)
+    Kc = sp.csr_matrix(P.T @ K @ P)
+    mc = np.asarray(P.T @ mass, dtype=np.float64)
+    # A function far stiffer than the rest (over a sliver of the mesh, say)
+    # sets lambda_max alone: without it the rest cover its vertices.
+    stiffness = Kc.diagonal() / mc
+    stiff = stiffness > COARSE_STIFFNESS * np.median(stiffness)
+    if stiff.any():
+        pruned = _partition_of_unity(V, samples[~stiff], r)
+        if pruned is not None:
+            P = pruned
+            Kc = sp.csr_matrix(P.T @ K @ P)
+            mc = np.asarray(P.T @ mass, dtype=np.float64)
+    return P, Kc, mc
+
+
+def _partition_of_unity(V: np.ndarray, samples: np.ndarray, r: float) -> sp.csr_matrix | None:
+    """``(N, n)``: Wendland's functions of radius r at the samples, normalized at every
+    vertex (None if some vertex has no sample within r)."""
+    from scipy.spatial import cKDTree
+
     distance, nearest = cKDTree(samples).query(V, k=COARSE_NEIGHBOURS, distance_upper_bound=r)
     inside = np.isfinite(distance)
     q = np.where(inside, distance / r, 1.0)
     weight = np.where(inside, (1.0 - q) ** 4 * (4.0 * q + 1.0), 0.0)
-    weight /= weight.sum(axis=1, keepdims=True)
+    total = weight.sum(axis=1, keepdims=True)
+    if not np.all(total > 0):
+        return None
+    weight /= total
     rows = np.broadcast_to(np.arange(len(V))[:, None], inside.shape)
-    P = sp.csr_matrix(
+    return sp.csr_matrix(
         (weight[inside], (rows[inside], nearest[inside])), shape=(len(V), len(samples))
     )
-    Kc = sp.csr_matrix(P.T @ sp.csr_matrix(K) @ P)
-    return P, Kc, np.asarray(P.T @ mass, dtype=np.float64)
 
 
 def coarse_projection(
@@ -511,19 +569,23 @@ def coarse_projection(
 ) -> np.ndarray:
     """``(n, c)``: the L2 (mass) projection of a fine signal ``(N, c)`` on the coarse space.
 
-    ``(P^T M P) y = P^T M x`` by conjugate gradients from the lumped answer
+    ``(P^T M P) y = P^T M x`` by conjugate gradients (Jacobi-preconditioned,
+    to a relative residual of :data:`PROJECTION_RTOL`) from the lumped answer
     ``P^T M x / m_c``.  Measured on the bumpy sphere (10,242 vertices) on
     2,500 functions: within 0.0115 of every vertex (RMS 0.0027) against
-    0.0150 (0.0049) for the lumped one.
+    0.0150 (0.0049) for the lumped one.  (Unpreconditioned, a 40k space of
+    nefertiti subdivided once took its 1,000 iterations a column without
+    reaching 1e-10; with Jacobi's 381 reach 1e-8.)
     """
     import scipy.sparse.linalg as spla
 
     G = sp.csr_matrix(P.T @ sp.diags(mass) @ P)
     rhs = P.T @ (mass[:, None] * signal)
     start = rhs / coarse_mass[:, None]
+    jacobi = sp.diags(1.0 / G.diagonal())
     return np.stack(
         [
-            spla.cg(G, rhs[:, k], x0=start[:, k], rtol=1e-10, maxiter=1000)[0]
+            spla.cg(G, rhs[:, k], x0=start[:, k], rtol=PROJECTION_RTOL, maxiter=2000, M=jacobi)[0]
             for k in range(rhs.shape[1])
         ],
         axis=1,
@@ -557,26 +619,56 @@ def low_pass_layers(
     areas = vertex_areas(V, mesh.faces, mass)
     eps = check_tolerances(tolerances)
     start = time.perf_counter()
+    built: dict[int, tuple] = {}
+
+    def space(size: int) -> tuple:
+        """``(P, K_c, m_c, X_c, floor)`` of a coarse space of about ``size`` functions."""
+        if size not in built:
+            P, Kc, mc = coarse_space(V, K, areas, size)
+            Xc = coarse_projection(P, areas, V, mc)
+            # How far the projection is from the vertices: no M_i on the space is nearer.
+            floor = float(np.linalg.norm(V - P @ Xc, axis=1).max())
+            built[size] = (P, Kc, mc, Xc, floor)
+        return built[size]
+
     while coarse and coarse <= COARSE_SHARE * mesh.n_vertices:
-        P, Kc, mc = coarse_space(V, K, areas, coarse)
-        Xc = coarse_projection(P, areas, V, mc)
-        # How far the projection is from the vertices: no M_i on the space is nearer.
-        floor = float(np.linalg.norm(V - P @ Xc, axis=1).max())
-        if floor <= COARSE_FLOOR * eps[-1]:
+        if space(coarse)[4] <= COARSE_FLOOR * eps[-1]:
             break
         if progress is not None:
+            _, _, mc, _, floor = space(coarse)
             progress(0, len(ROUNDS), f"a coarse space of {len(mc)} is {floor:.3g} away: finer")
         coarse *= 2
     else:
         coarse = 0
-    if coarse:
+    if not coarse:
+        return low_pass_to_tolerances(
+            K, areas, V, tolerances, sharpness=sharpness, progress=progress
+        )
+    # A larger eps takes a smaller space: its floor may be higher, and the
+    # filter's degree (sqrt(lambda_max / lambda_c)) and every product fall.
+    sizes = [coarse] * len(eps)
+    for i in range(len(eps) - 2, -1, -1):
+        size, floor = sizes[i + 1], space(sizes[i + 1])[4]
+        halvings = 0  # predicted: the floor grows about sqrt(2) a halving
+        while (
+            size >> (halvings + 1) >= COARSE_MIN
+            and floor * 2.0 ** ((halvings + 1) / 2) <= COARSE_FLOOR_SHRINK * eps[i]
+        ):
+            halvings += 1
+        while halvings and space(size >> halvings)[4] > COARSE_FLOOR_SHRINK * eps[i]:
+            halvings -= 1
+        sizes[i] = size >> halvings
+    parts = []
+    for size in sorted(set(sizes), reverse=True):
+        P, Kc, mc, Xc, _ = space(size)
+        mine = [e for e, s in zip(eps, sizes, strict=True) if s == size]
         if progress is not None:
-            progress(0, len(ROUNDS), f"coarse space: {len(mc)} functions")
+            progress(0, len(ROUNDS), f"eps {mine}: coarse space of {len(mc)} functions")
         found = low_pass_to_tolerances(
             Kc,
             mc,
             Xc,
-            tolerances,
+            mine,
             sharpness=sharpness,
             # Sylvester's count on the coarse operator counts spurious modes too
             # (nearly equal neighbouring functions, a lumped mass: 11,493 below
@@ -587,7 +679,20 @@ def low_pass_layers(
             prolongation=P,
             target=V,
         )
-        return dataclasses.replace(
-            found, coarse_vertices=len(mc), seconds=time.perf_counter() - start
-        )
-    return low_pass_to_tolerances(K, areas, V, tolerances, sharpness=sharpness, progress=progress)
+        parts.append((found, len(mc)))
+    layers = [(p, k, n) for p, n in parts for k in range(len(p.tolerances))]
+    layers.sort(key=lambda layer: -layer[0].tolerances[layer[1]])
+    # Weyl's counts of cutoffs on different spaces: never fewer than the layer above's.
+    counts = np.maximum.accumulate([p.counts[k] for p, k, _ in layers]).tolist()
+    return LowPassReconstruction(
+        tolerances=eps,
+        cutoffs=np.array([p.cutoffs[k] for p, k, _ in layers]),
+        counts=[int(c) for c in counts],
+        reconstructions=np.stack([p.reconstructions[k] for p, k, _ in layers]),
+        max_residuals=np.array([p.max_residuals[k] for p, k, _ in layers]),
+        degrees=[p.degrees[k] for p, k, _ in layers],
+        lambda_max=max(p.lambda_max for p, _ in parts),
+        seconds=time.perf_counter() - start,
+        coarse_vertices=[n for _, _, n in layers],
+        lambda_maxes=[p.lambda_max for p, _, _ in layers],
+    )
