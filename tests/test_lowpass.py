@@ -191,6 +191,23 @@ def test_the_coarse_space_is_a_partition_of_unity_with_galerkins_operator():
     assert lowpass.spectrum_bound(Kc, mc) < 0.2 * lowpass.spectrum_bound(K, mass)
 
 
+def test_the_stiffest_coarse_functions_are_dropped_and_the_rest_cover_every_vertex(monkeypatch):
+    V, F = bumpy_sphere(4)
+    K, mass = stiffness_matrix(V, F), vertex_areas(V, F)
+    monkeypatch.setattr(lowpass, "COARSE_STIFFNESS", np.inf)
+    P, Kc, mc = lowpass.coarse_space(V, K, mass, 400)
+    ratio = Kc.diagonal() / mc
+    monkeypatch.setattr(lowpass, "COARSE_STIFFNESS", 1.1)  # a low bar, so some are over it
+    stiff = np.count_nonzero(ratio > 1.1 * np.median(ratio))
+    assert 0 < stiff < 0.5 * len(mc)
+    P2, Kc2, mc2 = lowpass.coarse_space(V, K, mass, 400)
+    assert P2.shape == (len(V), len(mc) - stiff)
+    np.testing.assert_allclose(P2.sum(axis=1).A1, 1.0, atol=1e-12)
+    assert mc2.sum() == pytest.approx(mass.sum(), rel=1e-12)
+    f = np.random.default_rng(0).standard_normal(P2.shape[1])
+    assert f @ (Kc2 @ f) == pytest.approx((P2 @ f) @ (K @ (P2 @ f)), rel=1e-10)  # Galerkin's
+
+
 @pytest.mark.slow
 def test_two_level_layers_meet_each_eps_on_every_vertex_and_stay_near_the_one_level_ones():
     V, F = bumpy_sphere(5)  # 10,242 vertices

@@ -35,6 +35,13 @@ products, and no eigenvector is ever formed.  How it is done:
 * The count.  The header records m_i: the number of eigenvalues below the
   cutoff is the number of negative pivots of ``K - lambda_c M`` (Sylvester's
   law of inertia, :func:`sgi.codec.eigen.count_below`), one sparse LDL^T.
+* Large meshes (:func:`low_pass_layers`, above :data:`COARSE_ABOVE`
+  vertices).  The search runs on a coarse space of smooth functions
+  (:func:`coarse_space`), each eps on the smallest space whose projection
+  of the coordinates leaves room for it (a larger eps: a smaller space, a
+  lower lambda_max, so a lower degree and cheaper products), and each M_i,
+  prolonged, is measured against eps on every vertex of the mesh.  Its
+  count is then Weyl's estimate.
 
 The filter is not an ideal projection: the components in its transition band
 are partly kept.  Each M_i meets its eps by construction (the search
@@ -91,6 +98,9 @@ BLOCK = 32
 #: grows as n^1.5: nefertiti subdivided once (140k vertices, lambda_max
 #: 3.4e7) at eps 0.04 / 0.01 needed degrees 8533 / 3414.  The layers' cutoffs
 #: lie far below what the coarse space resolves (m = 29 / 1384 of its 40k).
+#: :data:`COARSE_VERTICES` is the smallest eps's first space (40k against 20k
+#: there at eps 0.01, after pruning: d_r to the exact layer 0.065 against
+#: 0.099 eps, filter 4.7 against 2.1 s CPU).
 COARSE_ABOVE = 80_000
 COARSE_VERTICES = 40_000
 #: The coarse functions' support radius over the sampling grid's side, and the
@@ -516,7 +526,9 @@ def coarse_space(
     ``m_c = P^T m``.  Unlike a decimated mesh (quadric collapses leave
     slivers: nefertiti subdivided once and decimated to 40k vertices had a
     spectrum bound of 1.8e14 against 6.4e7 on the mesh), the functions are
-    as smooth as r allows, so the bound is about ``1 / r^2`` (3.8e5 there).
+    as smooth as r allows, so the bound is about ``1 / r^2`` (2.0e5 there,
+    once the functions over :data:`COARSE_STIFFNESS` are dropped: 3.8e5
+    with them).
 
     Parameters: vertices (N, 3) unit cube; K (N, N) stiffness; mass (N,).
     Returns ``(P (N, n) csr, K_c (n, n) csr, m_c (n,))``.
