@@ -232,8 +232,7 @@ def allocate_unequal_protection(
             base_allowed = safe
     # Row w - 1 of each table is for w_i = w.
     prefix_best = np.zeros((n, budget + 1))  # max_{w' <= w} V_{i-1}[w', c]
-    prefix_arg: list[np.ndarray] = []
-    values: list[np.ndarray] = []
+    prefix_arg: list[np.ndarray] = []  # uint8: w - 1 < N <= 255 (a table per layer, kept)
     best_value, best_layers, best_w = 0.0, 0, 0
     for i in range(layers):
         cost = -(-sizes[i] // w_all)
@@ -243,15 +242,14 @@ def allocate_unequal_protection(
             c0 = int(cost[w - 1])
             if c0 <= budget and (i or base_allowed[w - 1]):
                 v[w - 1, c0:] = gain[w - 1] + prefix_best[w - 1, : budget + 1 - c0]
-        values.append(v)
         stop_here = v[:, budget] + credit[i] * cdf[n - w_all]
         top = int(np.argmax(stop_here))
         if stop_here[top] > best_value + (tie if best_layers else 0.0):
             best_value, best_layers, best_w = float(stop_here[top]), i + 1, top + 1
         # Running maximum over w' <= w, with the argument for backtracking.
-        arg = np.zeros((n, budget + 1), dtype=np.int64)
+        arg = np.zeros((n, budget + 1), dtype=np.uint8)
         running = v[0].copy()
-        running_arg = np.zeros(budget + 1, dtype=np.int64)
+        running_arg = np.zeros(budget + 1, dtype=np.uint8)
         prefix_best = np.empty_like(v)
         prefix_best[0] = running
         for w in range(1, n):
