@@ -77,10 +77,12 @@ def test_the_strided_render_is_the_full_grid_s_picture_but_for_edge_pixels():
     assert off < 0.02, off
 
 
-#: The slow test's bound: the client measured 348 MB on this model (spot's
-#: 1024^2 file: 389 MB, from 1002 MB).  256 MB is not met: the renderer's
-#: start alone (trimesh, pyrender, an OSMesa context) is about 220 MB.
-CLIENT_PEAK_MB = 400
+#: The slow test's bound, issue 15's target for every process: the client
+#: with its renders in-process measured 348 MB on this model (spot's 1024^2
+#: file: 351-389 MB, from 1002 MB); with them in a child of their own
+#: (client/render_worker.py) the client and the child each stay below it
+#: (spot's file: 234 and 245 MB).
+CLIENT_PEAK_MB = 256
 
 
 @pytest.mark.slow
@@ -112,4 +114,12 @@ def test_a_client_rendering_a_1024_grid_from_a_5_kb_file_stays_under_its_bound(t
     finally:
         stop(proc)
     assert 1024 * 1024 > RENDER_GRID_SAMPLES
+    # The tree's peak (the largest of the client and the child it reaped) and each one's own.
     assert peak_mb < CLIENT_PEAK_MB, peak_mb
+    assert summary["render_error"] is None and summary["renders_missing"] == 0
+    assert summary["client_peak_rss_mb"] < CLIENT_PEAK_MB, summary["client_peak_rss_mb"]
+    worker_mb = summary["render_worker_peak_rss_mb"]
+    assert (
+        worker_mb < CLIENT_PEAK_MB
+        and abs(max(worker_mb, summary["client_peak_rss_mb"]) - peak_mb) < 5
+    )
