@@ -23,9 +23,10 @@ Three measurements in one run, each against a baseline taken in the same run:
    for ``--model`` or every one of ``--meshes``; the limit is the base
    layer's bytes (the units the first refinement needs: layer 1's, and the
    side information's when the file has any) at ``--rate``, plus one round
-   trip (the request's challenge, measured here) and one warm render of the
-   decoded model, timed here (issue 14: not the manifest, which used to be
-   most of it).  Target: within 1.5 x, with a base layer of at most 4 kB.
+   trip (the request's challenge, measured here) and one warm render of what
+   the client draws first (the base layer's decode, with a kept renderer as
+   the client's render child keeps one), timed here (issue 14: not the
+   manifest, which used to be most of it).  Target: within 1.5 x, with a base layer of at most 4 kB.
    Beside it, what the stream cost: the manifest, the layers, and every
    byte the server sent the real client (manifest and all datagrams with the
    FEC's parity, the server's log line) over the layer bytes and per input
@@ -338,18 +339,31 @@ def _schedule_cost(container_path: Path, sessions: int, rate: float, apart: floa
     }
 
 
-def _warm_render_times(model: Path, repeats: int = 5) -> list[float]:
-    """Seconds of ``repeats`` warm 640 x 480 renders of ``model`` (after one cold one)."""
-    from sgi.codec.mesh import load_mesh
-    from sgi.render import render_mesh
+def _warm_render_times(container_path: Path, repeats: int = 5) -> list[float]:
+    """Seconds of ``repeats`` warm 640 x 480 renders of the first preview (after one cold one).
 
-    mesh = load_mesh(model)
-    render_mesh(mesh.unit_vertices, mesh.faces, size=(640, 480))  # cold start
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        render_mesh(mesh.unit_vertices, mesh.faces, size=(640, 480))
-        times.append(time.perf_counter() - t0)
+    What the client draws first: the model decoded from its base layer alone
+    (``decode_container(upto_layer=1)``, for a grid-only model the grid mesh,
+    strided as ``client.refine.render_grid`` strides it).  Warm as the
+    client's render child is warm: one kept renderer (its OSMesa context and
+    compiled shaders), as ``sgi.client.render_worker`` keeps one.
+    """
+    from sgi.client.refine import render_grid
+    from sgi.codec.container import read_container
+    from sgi.codec.model import decode_container
+    from sgi.render import pyrender_module, render_mesh
+
+    vertices, faces = render_grid(decode_container(read_container(container_path), upto_layer=1))
+    renderer = pyrender_module().OffscreenRenderer(640, 480)
+    try:
+        render_mesh(vertices, faces, size=(640, 480), renderer=renderer)  # cold
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            render_mesh(vertices, faces, size=(640, 480), renderer=renderer)
+            times.append(time.perf_counter() - t0)
+    finally:
+        renderer.delete()
     return times
 
 
@@ -420,7 +434,7 @@ def _first_preview(mesh: Path, container_path: Path, args, rate: float, work: Pa
     # The warm render, the limit's largest term, timed before and after the client's
     # run (its median over both): on a loaded machine a render's time drifts by tens
     # of percent within a minute, and the client's render lies between the two.
-    renders = _warm_render_times(mesh)
+    renders = _warm_render_times(container_path)
     log = work / f"{name}-paced.log"
     paced, paced_addr = _server(models, args.rate, log, cache, extra)
     try:
@@ -439,7 +453,7 @@ def _first_preview(mesh: Path, container_path: Path, args, rate: float, work: Pa
     (session,) = _session_lines(log) or [{}]
     summary = json.loads((out / "summary.json").read_text()) if proc.returncode == 0 else {}
     stages = _first_preview_stages(out) if proc.returncode == 0 else {}
-    renders += _warm_render_times(mesh)
+    renders += _warm_render_times(container_path)
     render = float(np.median(renders))
     rtt = first["rtt"] or 0.0
     transmission = figures["first_refinement_bytes"] * 8 / rate
