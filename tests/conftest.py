@@ -46,6 +46,52 @@ def cache_dir(tmp_path, monkeypatch):
     return path
 
 
+@pytest.fixture(scope="session")
+def dask_scheduler(tmp_path_factory):
+    """The address ``tcp://127.0.0.1:PORT`` of a ``dask scheduler`` with two ``dask worker``
+    processes (one thread each), as the compose profile runs them, started once for the
+    session's ``--scheduler`` tests and stopped at its end.
+
+    The workers' eigenpair and encode caches are a folder of their own
+    (``SGI_CACHE_DIR``), empty at the start; their scratch space is another.
+    """
+    import json
+    import subprocess
+    import sys
+    import time
+
+    dask = Path(sys.executable).with_name("dask")
+    if not dask.exists():
+        pytest.skip("no dask command next to this interpreter")
+    root = tmp_path_factory.mktemp("dask-cluster")
+    info = root / "scheduler.json"
+    env = {**os.environ, "SGI_CACHE_DIR": str(root / "cache")}
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL, "env": env, "cwd": root}
+    scheduler = [dask, "scheduler", "--host", "127.0.0.1", "--port", "0"]
+    started = [subprocess.Popen([*scheduler, "--scheduler-file", info, "--no-dashboard"], **quiet)]
+    try:
+        deadline = time.monotonic() + 120
+        while not info.exists() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        address = json.loads(info.read_text())["address"]
+        for _ in range(2):
+            worker = [dask, "worker", address, "--nthreads", "1", "--no-dashboard"]
+            started.append(subprocess.Popen(worker, **quiet))
+        from distributed import Client
+
+        with Client(address, timeout=60) as client:
+            client.wait_for_workers(2, timeout=180)
+        yield address
+    finally:
+        for p in reversed(started):
+            p.terminate()
+        for p in reversed(started):
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
 def icosphere(subdivisions: int) -> tuple[np.ndarray, np.ndarray]:
     """Unit sphere mesh ``(V (n, 3), F (m, 3))`` with outward orientation."""
     import trimesh

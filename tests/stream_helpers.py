@@ -7,6 +7,7 @@ command line (:func:`encode_spot`).
 
 from __future__ import annotations
 
+import copy
 import heapq
 import itertools
 import subprocess
@@ -57,6 +58,10 @@ def grid_only_copy(container):
     return Container({**container.header, "grid_only": True}, layers, GRID_ONLY_VERSION)
 
 
+#: :func:`synthetic_container`'s one encoding per test process, and its containers.
+_SYNTHETIC: dict = {}
+
+
 def synthetic_container(cache_dir: Path, grid_only: bool = False):
     """A 3-layer SGI coded in memory, as :data:`SPOT_ENCODE` codes Spot.
 
@@ -65,7 +70,23 @@ def synthetic_container(cache_dir: Path, grid_only: bool = False):
     tolerances 0.04 and 0.01, 32-pixel tiles, 2 bits per top-layer pixel,
     split 0.4/0.3/0.3.  Returns the :class:`~sgi.codec.container.Container`,
     with the original connectivity's side information unless ``grid_only``.
+
+    The encode is deterministic, so it runs once per test process (about 10 s
+    of CPU; the first caller's ``cache_dir`` holds its eigenpairs) and each
+    call gets its own deep copy of the container: no caller sees another's
+    changes to it.
     """
+    from sgi.codec import model as codec
+
+    if "encoded" not in _SYNTHETIC:
+        _SYNTHETIC["encoded"] = _encode_synthetic(cache_dir)
+    if grid_only not in _SYNTHETIC:
+        _SYNTHETIC[grid_only] = codec.to_container(_SYNTHETIC["encoded"], grid_only=grid_only)
+    return copy.deepcopy(_SYNTHETIC[grid_only])
+
+
+def _encode_synthetic(cache_dir: Path):
+    """The :class:`~sgi.codec.model.EncodedModel` of :func:`synthetic_container`."""
     import numpy as np
     import trimesh
 
@@ -84,8 +105,7 @@ def synthetic_container(cache_dir: Path, grid_only: bool = False):
     resolutions = [(64, 64), (64, 64), (128, 128)]
     prepared = codec.prepare_model(mesh, param, resolutions, basis, [0.04, 0.01])
     budget = codec.budget_bytes(prepared, bpp=2.0)
-    encoded = codec.encode_model(prepared, budget, 32, split=[0.4, 0.3, 0.3])
-    return codec.to_container(encoded, grid_only=grid_only)
+    return codec.encode_model(prepared, budget, 32, split=[0.4, 0.3, 0.3])
 
 
 @dataclass
@@ -146,8 +166,8 @@ class Network:
                     c.handle_timer(self.now)
         raise AssertionError(f"no end after {max_steps} steps (t = {self.now})")
 
-    def _flush(self) -> None:
-        now = self.now
+    def _send_down(self, now: float) -> None:
+        """The endpoint's datagrams for the clients, each kept or lost by ``lose_down``."""
         for data, addr in self.endpoint.datagrams_to_send(now):
             i, self.sent_down = self.sent_down, self.sent_down + 1
             self.bytes_down += len(data)
@@ -155,6 +175,10 @@ class Network:
                 heapq.heappush(
                     self._queue, (now + self.latency, next(self._order), "client", data, addr)
                 )
+
+    def _flush(self) -> None:
+        now = self.now
+        self._send_down(now)
         for c in self.clients:
             for data in c.datagrams_to_send(now):
                 i, self.sent_up = self.sent_up, self.sent_up + 1
@@ -168,13 +192,7 @@ class Network:
                     )
                     heapq.heappush(self._queue, item)
         if self.endpoint.compute_wanted_blocks():
-            for data, addr in self.endpoint.datagrams_to_send(now):
-                i, self.sent_down = self.sent_down, self.sent_down + 1
-                self.bytes_down += len(data)
-                if self.lose_down is None or not self.lose_down(i):
-                    heapq.heappush(
-                        self._queue, (now + self.latency, next(self._order), "client", data, addr)
-                    )
+            self._send_down(now)
         for c in self.clients:
             while (event := c.next_event()) is not None:
                 self.client_events[id(c)].append((now, event))

@@ -332,64 +332,13 @@ def test_a_task_reports_a_refused_mesh_by_the_catalogs_path(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_real_scheduler_and_its_workers_encode_the_catalog(catalog_dir, tmp_path):
+def test_a_real_scheduler_and_its_workers_encode_the_catalog(catalog_dir, dask_scheduler, tmp_path):
     """``--scheduler``: a ``dask scheduler`` and two ``dask worker`` processes, as the
     compose profile runs them (here on 127.0.0.1), given the catalog as bytes."""
-    dask = Path(sys.executable).with_name("dask")
-    if not dask.exists():
-        pytest.skip("no dask command next to this interpreter")
-    info = tmp_path / "scheduler.json"
-    common = ["--no-dashboard"]
+    address = dask_scheduler
     env = {**os.environ, "SGI_CACHE_DIR": str(tmp_path / "cache")}
-    started = [
-        subprocess.Popen(
-            [
-                dask,
-                "scheduler",
-                "--host",
-                "127.0.0.1",
-                "--port",
-                "0",
-                "--scheduler-file",
-                info,
-                *common,
-            ],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-            env=env,
-        )
-    ]
-    try:
-        deadline = time.monotonic() + 120
-        while not info.exists() and time.monotonic() < deadline:
-            time.sleep(0.2)
-        address = json.loads(info.read_text())["address"]
-        for _ in range(2):
-            started.append(
-                subprocess.Popen(
-                    [dask, "worker", address, "--nthreads", "1", *common],
-                    stdout=subprocess.DEVNULL,
-                    stderr=subprocess.DEVNULL,
-                    env=env,
-                    cwd=tmp_path,
-                )
-            )
-        from distributed import Client
-
-        with Client(address, timeout=60) as client:
-            client.wait_for_workers(2, timeout=180)
-        out = tmp_path / "out"
-        proc = sgi(
-            "encode", catalog_dir, "-o", out, "--scheduler", address, *SMALL, "--json", env=env
-        )
-    finally:
-        for p in reversed(started):
-            p.terminate()
-        for p in reversed(started):
-            try:
-                p.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                p.kill()
+    out = tmp_path / "out"
+    proc = sgi("encode", catalog_dir, "-o", out, "--scheduler", address, *SMALL, "--json", env=env)
     assert proc.returncode == 1, proc.stderr
     assert f"3 meshes on {address} (2 workers now)" in proc.stderr
     status = {r["name"]: r["status"] for r in map(json.loads, proc.stdout.splitlines())}

@@ -228,16 +228,12 @@ def test_the_worker_task_reports_a_refused_mesh_in_one_line(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.timeout(900)
-def test_a_real_scheduler_and_two_workers_encode_the_servers_folder(tmp_path):
+def test_a_real_scheduler_and_two_workers_encode_the_servers_folder(tmp_path, dask_scheduler):
     """``--scheduler ADDRESS``: a ``dask scheduler`` and two ``dask worker`` processes on
     127.0.0.1; every good mesh of the folder is encoded there and served, the torus skipped."""
-    import os
-
     import trimesh
 
-    dask = Path(sys.executable).with_name("dask")
-    if not dask.exists():
-        pytest.skip("no dask command next to this interpreter")
+    address = dask_scheduler
     models = tmp_path / "models"
     models.mkdir()
     V, F = icosphere(2)
@@ -245,34 +241,8 @@ def test_a_real_scheduler_and_two_workers_encode_the_servers_folder(tmp_path):
     write_mesh(models / "bean.obj", V * [1.0, 0.5, 0.4], F)
     torus = trimesh.creation.torus(1.0, 0.35, major_sections=24, minor_sections=12)
     write_mesh(models / "torus.ply", torus.vertices, torus.faces)
-    info = tmp_path / "scheduler.json"
-    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL, "cwd": tmp_path}
-    env = dict(os.environ)
-    started = [
-        subprocess.Popen(
-            [dask, "scheduler", "--host", LOOPBACK, "--port", "0", "--scheduler-file", info]
-            + ["--no-dashboard"],
-            env=env,
-            **quiet,
-        )
-    ]
-    proc = None
+    proc = _start(models, tmp_path / "cache", "--scheduler", address)
     try:
-        deadline = time.monotonic() + 120
-        while not info.exists() and time.monotonic() < deadline:
-            time.sleep(0.2)
-        address = json.loads(info.read_text())["address"]
-        for _ in range(2):
-            started.append(
-                subprocess.Popen(
-                    [dask, "worker", address, "--nthreads", "1", "--no-dashboard"], env=env, **quiet
-                )
-            )
-        from distributed import Client
-
-        with Client(address, timeout=60) as client:
-            client.wait_for_workers(2, timeout=180)
-        proc = _start(models, tmp_path / "cache", "--scheduler", address)
         err = Lines(proc.stderr)
         listening = json.loads(proc.stdout.readline() or "{}")
         assert listening, "\n".join(err.lines)
@@ -284,14 +254,6 @@ def test_a_real_scheduler_and_two_workers_encode_the_servers_folder(tmp_path):
                 assert "served" in err.wait_for(f"{name}.obj: encoded", 600)
             assert _stream(port, name, tmp_path / f"out-{name}")["complete"]
     finally:
-        if proc is not None:
-            proc.send_signal(signal.SIGTERM)
-            proc.communicate(timeout=60)
-        for p in reversed(started):
-            p.terminate()
-        for p in reversed(started):
-            try:
-                p.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        proc.send_signal(signal.SIGTERM)
+        proc.communicate(timeout=60)
     assert proc.returncode == 0
