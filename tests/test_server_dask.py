@@ -241,7 +241,10 @@ def test_a_real_scheduler_and_two_workers_encode_the_servers_folder(tmp_path, da
     write_mesh(models / "bean.obj", V * [1.0, 0.5, 0.4], F)
     torus = trimesh.creation.torus(1.0, 0.35, major_sections=24, minor_sections=12)
     write_mesh(models / "torus.ply", torus.vertices, torus.faces)
-    proc = _start(models, tmp_path / "cache", "--scheduler", address)
+    # What is tested is where the encodes run, not their fidelity: 2 bpp at a fixed split
+    # (no split search) instead of the server's 12 bpp default.
+    small = ["--bpp", "2", "--split", "0.4", "0.3", "0.3"]
+    proc = _start(models, tmp_path / "cache", "--scheduler", address, *small)
     try:
         err = Lines(proc.stderr)
         listening = json.loads(proc.stdout.readline() or "{}")
