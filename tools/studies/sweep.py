@@ -349,15 +349,25 @@ class GridMeasure:
         """The input vertices from a client's grid mesh (unit cube) of ``layers_used`` layers.
 
         ``res`` are the layers' sides (square layers): the grid of layer k has
-        ``res[k-1]**2 + 2`` vertices (the two cap centres last).
+        ``res[k-1]**2 + 2`` vertices (the two cap centres last).  The grid is
+        the top contributing layer's, which is not always layer
+        ``layers_used`` (the count of layers that contributed): a layer whose
+        header was lost is skipped and a higher one still composes on the
+        base (hand-8k at 2 %: a 128 x 128 grid with 2 layers used).  So the
+        layer is the highest at least ``layers_used`` whose side the grid has;
+        its few cut-disk vertices then come from the twin's layers 1..that one,
+        the skipped layer's values included.
         """
-        side = int(res[layers_used - 1])
-        if len(unit_vertices) != side * side + 2:
+        n = len(unit_vertices)
+        fits = [k for k in range(layers_used, len(res) + 1) if int(res[k - 1]) ** 2 + 2 == n]
+        if not fits:
             raise SGIError(
-                f"a grid mesh of {len(unit_vertices)} vertices is not layer {layers_used}'s "
-                f"{side} x {side} grid"
+                f"a grid mesh of {n} vertices is no layer's grid from layer {layers_used} up "
+                f"(sides {', '.join(map(str, res))})"
             )
-        return self.vertices(unit_vertices[: side * side].reshape(side, side, 3), layers_used)
+        top = fits[-1] if int(res[layers_used - 1]) ** 2 + 2 != n else layers_used
+        side = int(res[top - 1])
+        return self.vertices(unit_vertices[: side * side].reshape(side, side, 3), top)
 
 
 def _measures(original, unit: np.ndarray) -> dict:
