@@ -447,6 +447,7 @@ def lowpass_summary(method: str | None, basis) -> dict | None:
         "degrees": basis.degrees,
         "max_residuals": basis.max_residuals.tolist(),
         "lambda_max": basis.lambda_max,
+        "coarse_vertices": basis.coarse_vertices,  # per layer (None: on the mesh itself)
     }
 
 
