@@ -78,6 +78,8 @@ def child(args) -> None:
             "cutoffs": found.cutoffs.tolist(),
             "degrees": found.degrees,
             "lambda_max": found.lambda_max,
+            "coarse_vertices": found.coarse_vertices,
+            "lambda_maxes": found.lambda_maxes,
         }
     seconds = time.perf_counter() - start
     reached = np.linalg.norm(X[None] - recon, axis=2).max(axis=1)
