@@ -79,9 +79,21 @@ def test_lumped_mass_sums_to_area_and_is_positive(load_shared, kind):
     assert areas.sum() == pytest.approx(total.sum(), rel=1e-12)
 
 
-def test_sphere_eigenvalues_approach_l_l_plus_1():
-    V, F = icosphere(4)  # 2562 vertices: dense solve
-    values, vectors, mass = solve_harmonics(V, F, 49)
+@pytest.fixture(scope="module")
+def sphere_dense():
+    """``(V, F, values (120,), vectors (2562, 120), mass)`` of the 2,562-vertex icosphere.
+
+    Solved densely (every eigenpair, then the first m kept), so the first 49
+    are bit for bit what ``solve_harmonics(V, F, 49)`` gives: one solve for
+    the two tests that use it.
+    """
+    V, F = icosphere(4)
+    return (V, F, *solve_harmonics(V, F, 120))
+
+
+def test_sphere_eigenvalues_approach_l_l_plus_1(sphere_dense):
+    V, F, values, vectors, mass = sphere_dense  # 2562 vertices: dense solve
+    values, vectors = values[:49], vectors[:, :49]
     np.testing.assert_allclose(vectors.T @ (mass[:, None] * vectors), np.eye(49), atol=1e-8)
     for ell in range(7):
         group = values[ell**2 : (ell + 1) ** 2]  # multiplicity 2l + 1
@@ -96,12 +108,11 @@ def test_sphere_eigenvalues_approach_l_l_plus_1():
     assert np.abs(coarse - 42).max() > np.abs(values[36:49] - 42).max()
 
 
-def test_banded_solver_splits_clusters_correctly():
+def test_banded_solver_splits_clusters_correctly(sphere_dense):
     """Bands far narrower than the sphere's multiplicities still give every eigenpair once."""
-    V, F = icosphere(4)
+    V, F, dense, _, _ = sphere_dense
     K = stiffness_matrix(V, F)
     mass = vertex_areas(V, F)
-    dense = solve_harmonics(V, F, 120)[0]
     values, vectors, bands = banded_eigenpairs(K, mass, 120, band=12)
     assert len(bands) > 8
     np.testing.assert_allclose(values, dense, rtol=1e-9, atol=1e-9)
