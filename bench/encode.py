@@ -36,8 +36,10 @@ figure), peak RSS, the encode's own stage times, the low-pass summary (m_i,
 the tolerances reached, the filter's degrees or the eigenfunctions) and the
 load average before and after.  ``exact`` is the reference pipeline (the
 exact eigenbasis, the map computed on every vertex) and runs first; with
-both, the new path's ``speedup_over_exact`` (wall and CPU, same run).  The
-issue-17 target: at 560k vertices, eps 0.04 / 0.01, at most 120 s and 4 GiB.
+both, the new path's ``speedup_over_exact`` (wall and CPU, same run) and
+``meets_speedup_target`` (CPU, :data:`SPEEDUP_TARGET`).  The issue-17
+targets: at 560k vertices, eps 0.04 / 0.01, at most 120 s and 4 GiB; at 140k
+10x faster than the exact path (measured 12.1x CPU, 34.6 s against 417.3 s).
 """
 
 from __future__ import annotations
@@ -153,8 +155,10 @@ def bench_mesh(path: str, m_banded: int, bpp: float) -> dict:
     }
 
 
-#: The issue-17 target of the whole encode at 560k vertices.
+#: The issue-17 targets: the whole encode at 560k vertices, and the new path
+#: at 140k this many times faster than the exact one (CPU, the same run).
 WHOLE_TARGET_SECONDS, WHOLE_TARGET_BYTES = 120.0, 4 << 30
+SPEEDUP_TARGET = 10.0
 
 
 def whole_encode(mesh: Path, eps, method: str, scratch: Path, bpp: float | None = None) -> dict:
@@ -246,6 +250,9 @@ def main_subdivided(args) -> None:
                     "wall": exact["wall_median"] / new["wall_median"],
                     "cpu": exact["cpu_median"] / new["cpu_median"],
                 }
+                new["meets_speedup_target"] = (
+                    exact["cpu_median"] >= SPEEDUP_TARGET * new["cpu_median"]
+                )
                 print(
                     f"bench.encode: x{k} exact / new: {new['speedup_over_exact']}", file=sys.stderr
                 )
