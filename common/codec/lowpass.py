@@ -670,9 +670,11 @@ def low_pass_layers(
         while halvings and space(size >> halvings)[4] > COARSE_FLOOR_SHRINK * eps[i]:
             halvings -= 1
         sizes[i] = size >> halvings
+    for size in [s for s in built if s not in sizes]:
+        del built[size]  # tried and not taken
     parts = []
     for size in sorted(set(sizes), reverse=True):
-        P, Kc, mc, Xc, _ = space(size)
+        P, Kc, mc, Xc, _ = built.pop(size)
         mine = [e for e, s in zip(eps, sizes, strict=True) if s == size]
         if progress is not None:
             progress(0, len(ROUNDS), f"eps {mine}: coarse space of {len(mc)} functions")
