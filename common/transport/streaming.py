@@ -1124,19 +1124,83 @@ def build_block(
     return Block(tuple(ids), tuple(int(x) for x in w), packets)
 
 
-class BlockCache:
-    """Blocks by (units, channel key, EEP?), least recently used first out.
+#: Bytes of blocks (``Block.packets``) one server keeps, every model and datagram size
+#: together (issue 15: 256 MB a process).  What honest streams use is far below: the
+#: largest first pass served, nefertiti-35k's at 1,200-byte datagrams, is about 1 MB
+#: of blocks; 64 MiB holds the first passes at several channels of a few dozen such
+#: models, and 256 sessions' blocks in flight (256 x 32 x 1,200 B = 9.4 MiB) with room.
+DEFAULT_BLOCK_CACHE_BYTES = 64 << 20
 
-    Safe for one adapter thread computing blocks while the event loop reads:
-    every access is one C-level :class:`~collections.OrderedDict` operation (atomic
-    under the GIL), and a lookup that races an eviction is a miss.
+
+class BlockBudget:
+    """One byte budget for the blocks of many :class:`BlockCache`, least recently used first out.
+
+    ``limit`` in bytes (of ``Block.packets``).  The order of use is one
+    :class:`~collections.OrderedDict` of ``(cache, key) -> bytes`` shared by
+    every cache, so a block of one model or datagram size can push out another's.
+    Blocks are computed in worker threads while the event loop reads; every
+    access is one C-level operation on that dict (atomic under the GIL), the
+    byte count is summed in one C-level pass over it (no running total that two
+    threads could update at once), and an eviction that races a lookup or
+    another eviction is a miss or a no-op.  The block just added is never
+    evicted, so a cache always holds the block its session waits for.
     """
 
-    def __init__(self, model: StreamableModel, n_packets: int, packet_size: int, limit: int = 512):
+    def __init__(self, limit: int = DEFAULT_BLOCK_CACHE_BYTES):
+        self.limit = int(limit)
+        self._order: OrderedDict[tuple, int] = OrderedDict()
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the blocks kept (of those whose eviction has not raced their insertion)."""
+        return sum(self._order.values())
+
+    def __len__(self) -> int:
+        return len(self._order)
+
+    def touch(self, cache: BlockCache, key: tuple) -> None:
+        with contextlib.suppress(KeyError):  # evicted meanwhile
+            self._order.move_to_end((cache, key))
+
+    def add(self, cache: BlockCache, key: tuple, nbytes: int) -> None:
+        """Count a block ``cache`` now holds under ``key``, then evict down to the limit."""
+        self._order[(cache, key)] = int(nbytes)
+        self.touch(cache, key)  # a stale entry for the key keeps its place otherwise
+        total = self.nbytes
+        while total > self.limit and len(self._order) > 1:
+            try:
+                (owner, old), size = self._order.popitem(last=False)
+            except KeyError:  # emptied by another thread
+                break
+            if (owner, old) == (cache, key):  # raced to the front: keep the newest
+                self._order[(owner, old)] = size
+                break
+            owner._blocks.pop(old, None)
+            total -= size
+
+
+class BlockCache:
+    """Blocks by (units, channel key, EEP?), under a byte budget (:class:`BlockBudget`).
+
+    ``budget`` is shared by every cache of a server (least recently used out
+    first across them all); None gives the cache one of its own, of
+    :data:`DEFAULT_BLOCK_CACHE_BYTES`.  Safe for adapter threads computing
+    blocks while the event loop reads: every access is one C-level
+    :class:`~collections.OrderedDict` operation (atomic under the GIL), and a
+    lookup that races an eviction is a miss.
+    """
+
+    def __init__(
+        self,
+        model: StreamableModel,
+        n_packets: int,
+        packet_size: int,
+        budget: BlockBudget | None = None,
+    ):
         self.model = model
         self.n_packets = n_packets
         self.packet_size = packet_size
-        self.limit = limit
+        self.budget = BlockBudget() if budget is None else budget
         self._blocks: OrderedDict[tuple, Block] = OrderedDict()
         self.computed = 0
 
@@ -1147,9 +1211,15 @@ class BlockCache:
     def get(self, key: tuple) -> Block | None:
         block = self._blocks.get(key)
         if block is not None:
-            with contextlib.suppress(KeyError):  # evicted meanwhile
-                self._blocks.move_to_end(key)
+            self.budget.touch(self, key)
         return block
+
+    def _keep(self, key: tuple, block: Block) -> Block:
+        """Keep ``block`` unless another thread kept one for ``key`` first; the one kept."""
+        kept = self._blocks.setdefault(key, block)
+        if kept is block:
+            self.budget.add(self, key, block.packets.nbytes)
+        return kept
 
     def compute(self, key: tuple) -> Block:
         """Build (off the event loop: this is the UEP search and the RS encode) and keep."""
@@ -1161,11 +1231,7 @@ class BlockCache:
             self.model, candidates, self.n_packets, self.packet_size, channel, equal
         )
         self.computed += 1
-        self._blocks[key] = block
-        while len(self._blocks) > self.limit:
-            with contextlib.suppress(KeyError):
-                self._blocks.popitem(last=False)
-        return block
+        return self._keep(key, block)
 
     def save(self, path) -> int:
         """Write every cached block to ``path`` (``.npz``, atomically); returns how many."""
@@ -1215,7 +1281,7 @@ class BlockCache:
         except (OSError, ValueError, KeyError, TypeError):
             return 0
         for key, block in blocks:
-            self._blocks[key] = block
+            self._keep(key, block)
         return len(blocks)
 
 

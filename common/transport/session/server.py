@@ -27,7 +27,7 @@ import math
 import os
 from collections import OrderedDict, deque
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from sgi.errors import ProtocolError, SGIError
 from sgi.transport import wire
@@ -35,7 +35,14 @@ from sgi.transport.session.client import DEFAULT_REPORT_INTERVAL
 from sgi.transport.session.events import Address, Event, SessionClosed, SessionStarted
 from sgi.transport.session.pacing import SLACK, TokenBucket
 from sgi.transport.session.state import SERVER_TRANSITIONS, ServerState, transition
-from sgi.transport.streaming import Block, BlockCache, StreamableModel, channel_key
+from sgi.transport.streaming import (
+    DEFAULT_BLOCK_CACHE_BYTES,
+    Block,
+    BlockBudget,
+    BlockCache,
+    StreamableModel,
+    channel_key,
+)
 
 #: RFC 9000 section 8: before validation, at most this many bytes per byte received.
 AMPLIFICATION_FACTOR = 3
@@ -147,7 +154,10 @@ class ServerConfig:
     session forward-only (a client may ask for that itself); ``max_sessions`` in all and
     ``max_sessions_per_host`` from one host (:func:`host_key`);
     ``idle_timeout`` (nothing heard), ``progress_timeout`` (nothing new
-    received by the peer, by its reports) and ``cookie_lifetime`` in seconds.
+    received by the peer, by its reports) and ``cookie_lifetime`` in seconds;
+    ``block_cache_bytes`` bounds the blocks kept by every :class:`ServedModel`
+    made with this config, all models and datagram sizes together
+    (``block_budget``, least recently used out first).
     """
 
     rate: float = 2e6 / 8
@@ -164,6 +174,8 @@ class ServerConfig:
     progress_timeout: float = DEFAULT_PROGRESS_TIMEOUT
     burst_datagrams: int = 4
     cookie_lifetime: float = 10.0
+    block_cache_bytes: int = DEFAULT_BLOCK_CACHE_BYTES
+    block_budget: BlockBudget = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if not 2 <= self.n_packets <= 255:
@@ -174,6 +186,12 @@ class ServerConfig:
             raise SGIError(f"rate must be positive, got {self.rate}")
         if not 1 <= self.max_sessions_per_host:
             raise SGIError(f"sessions per host must be 1 or more, not {self.max_sessions_per_host}")
+        if self.block_cache_bytes < self.n_packets * self.max_datagram:
+            raise SGIError(
+                f"the block cache must hold a block ({self.n_packets * self.max_datagram} bytes), "
+                f"not {self.block_cache_bytes}"
+            )
+        self.block_budget = BlockBudget(self.block_cache_bytes)
 
 
 def host_key(address: Address) -> str:
@@ -202,7 +220,11 @@ def served_datagram_size(asked: int, largest: int) -> int:
 
 
 class ServedModel:
-    """A model and the caches of its blocks, one per datagram size."""
+    """A model and the caches of its blocks, one per datagram size.
+
+    Every cache draws on ``config.block_budget``: the blocks of all the models
+    served with one config stay within ``config.block_cache_bytes`` together.
+    """
 
     def __init__(self, model: StreamableModel, config: ServerConfig):
         self.model, self.config = model, config
@@ -213,7 +235,10 @@ class ServedModel:
         """The cache of blocks for datagrams of ``max_datagram`` bytes (``wire.data_row_size``)."""
         if max_datagram not in self._caches:
             self._caches[max_datagram] = BlockCache(
-                self.model, self.config.n_packets, wire.data_row_size(max_datagram)
+                self.model,
+                self.config.n_packets,
+                wire.data_row_size(max_datagram),
+                self.config.block_budget,
             )
         return self._caches[max_datagram]
 
