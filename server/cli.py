@@ -188,6 +188,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="concurrent sessions from one host at most (an IPv4 address, an IPv6 /64; default 4)",
     )
     p.add_argument(
+        "--block-cache-mb",
+        type=argument_type(number_in(int, 1, 65536), "MiB"),
+        default=64,
+        help="protected blocks kept, every model and datagram size together, in MiB "
+        "(default 64; per process with --workers)",
+    )
+    p.add_argument(
         "--cache-dir",
         type=Path,
         default=cache_dir("encodes"),
@@ -808,6 +815,7 @@ def _server_config(args):
         repair=not args.no_repair,
         max_sessions=args.max_sessions,
         max_sessions_per_host=args.max_sessions_per_host,
+        block_cache_bytes=args.block_cache_mb << 20,
     )
 
 

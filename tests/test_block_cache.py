@@ -155,3 +155,16 @@ def test_a_budget_smaller_than_a_block_is_refused():
     with pytest.raises(SGIError, match="block cache"):
         ServerConfig(**CONFIG, block_cache_bytes=8 * 1200 - 1)
     assert ServerConfig(**CONFIG).block_budget is not ServerConfig(**CONFIG).block_budget
+
+
+def test_sgi_server_takes_the_budget_in_mib(tmp_path):
+    from sgi.server.cli import _server_config, build_parser
+    from sgi.transport.streaming import DEFAULT_BLOCK_CACHE_BYTES
+
+    parser = build_parser()
+    default = _server_config(parser.parse_args(["--models", str(tmp_path)]))
+    assert default.block_cache_bytes == default.block_budget.limit == DEFAULT_BLOCK_CACHE_BYTES
+    args = parser.parse_args(["--models", str(tmp_path), "--block-cache-mb", "3"])
+    assert _server_config(args).block_budget.limit == 3 * 2**20
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--models", str(tmp_path), "--block-cache-mb", "0"])

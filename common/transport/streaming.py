@@ -1125,10 +1125,12 @@ def build_block(
 
 
 #: Bytes of blocks (``Block.packets``) one server keeps, every model and datagram size
-#: together (issue 15: 256 MB a process).  What honest streams use is far below: the
-#: largest first pass served, nefertiti-35k's at 1,200-byte datagrams, is about 1 MB
-#: of blocks; 64 MiB holds the first passes at several channels of a few dozen such
-#: models, and 256 sessions' blocks in flight (256 x 32 x 1,200 B = 9.4 MiB) with room.
+#: together (issue 15: 256 MB a process).  Measured (1,200-byte datagrams, 32 packets,
+#: the prior channel): a first pass is 47 KiB of blocks for spot, 76 KiB for
+#: nefertiti-35k and armadillo-15k, 322 KiB for hand-8k unfiltered (147 kB of layers),
+#: so 64 MiB holds some 200 first passes of the largest (every size at a dozen
+#: channels) and 256 sessions' blocks in flight (256 x 32 x 1,200 B = 9.4 MiB).  Per
+#: size and model, 512 blocks each, spot alone had reached 111 MiB (16 sizes).
 DEFAULT_BLOCK_CACHE_BYTES = 64 << 20
 
 
