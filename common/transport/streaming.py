@@ -1138,24 +1138,29 @@ class BlockBudget:
     """One byte budget for the blocks of many :class:`BlockCache`, least recently used first out.
 
     ``limit`` in bytes (of ``Block.packets``).  The order of use is one
-    :class:`~collections.OrderedDict` of ``(cache, key) -> bytes`` shared by
-    every cache, so a block of one model or datagram size can push out another's.
-    Blocks are computed in worker threads while the event loop reads; every
-    access is one C-level operation on that dict (atomic under the GIL), the
-    byte count is summed in one C-level pass over it (no running total that two
-    threads could update at once), and an eviction that races a lookup or
-    another eviction is a miss or a no-op.  The block just added is never
-    evicted, so a cache always holds the block its session waits for.
+    :class:`~collections.OrderedDict` of ``(cache, key)`` shared by every cache,
+    so a block of one model or datagram size can push out another's; the bytes
+    are in a plain dict beside it.  Blocks are computed in worker threads while
+    the event loop reads: every access is one C-level dict operation (atomic
+    under the GIL), the byte count is summed in one C-level pass (no running
+    total that two threads could update at once; 10,000 blocks, 64 MiB of the
+    smallest, sum in about 0.1 ms against milliseconds to compute one), and an
+    eviction that races a lookup or another eviction is a miss or a no-op.  An
+    evictor drops the order entry, then the bytes, then the block; an inserter
+    keeps the block, then its bytes, then its order entry: a block kept is
+    counted.  The block just added is never evicted, so a cache always holds
+    the block its session waits for.
     """
 
     def __init__(self, limit: int = DEFAULT_BLOCK_CACHE_BYTES):
         self.limit = int(limit)
-        self._order: OrderedDict[tuple, int] = OrderedDict()
+        self._order: OrderedDict[tuple, None] = OrderedDict()
+        self._sizes: dict[tuple, int] = {}
 
     @property
     def nbytes(self) -> int:
-        """Bytes of the blocks kept (of those whose eviction has not raced their insertion)."""
-        return sum(self._order.values())
+        """Bytes of the blocks kept."""
+        return sum(self._sizes.values())
 
     def __len__(self) -> int:
         return len(self._order)
@@ -1166,19 +1171,21 @@ class BlockBudget:
 
     def add(self, cache: BlockCache, key: tuple, nbytes: int) -> None:
         """Count a block ``cache`` now holds under ``key``, then evict down to the limit."""
-        self._order[(cache, key)] = int(nbytes)
+        entry = (cache, key)
+        self._sizes[entry] = int(nbytes)
+        self._order[entry] = None
         self.touch(cache, key)  # a stale entry for the key keeps its place otherwise
         total = self.nbytes
         while total > self.limit and len(self._order) > 1:
             try:
-                (owner, old), size = self._order.popitem(last=False)
+                oldest, _ = self._order.popitem(last=False)
             except KeyError:  # emptied by another thread
                 break
-            if (owner, old) == (cache, key):  # raced to the front: keep the newest
-                self._order[(owner, old)] = size
+            if oldest == entry:  # raced to the front: keep the newest
+                self._order[entry] = None
                 break
-            owner._blocks.pop(old, None)
-            total -= size
+            total -= self._sizes.pop(oldest, 0)
+            oldest[0]._blocks.pop(oldest[1], None)
 
 
 class BlockCache:
