@@ -233,11 +233,15 @@ def test_a_render_child_killed_at_start_costs_the_renders_and_says_so(coded, tmp
     server = ServerThread(_endpoint(model))
     try:
         proc = _client(server.address[1], tmp_path / "out", render=True)
+        # Until the child has exec'd its command line is empty (seen once in a loaded run).
         end = time.monotonic() + 60
-        while not (children := descendants(proc.pid)) and time.monotonic() < end:
+        workers = []
+        while not workers and time.monotonic() < end:
+            found = descendants(proc.pid)
+            workers = [pid for pid, cmd in found.items() if "sgi.client.render_worker" in cmd]
             time.sleep(0.02)
-        (child,) = children
-        assert "sgi.client.render_worker" in children[child]
+        (child,) = workers
+        assert len(descendants(proc.pid)) == 1  # the render child is the client's one child
         os.kill(child, signal.SIGKILL)
         rc, summary, err = _finish(proc)
     finally:
