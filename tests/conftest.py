@@ -3,12 +3,22 @@
 from __future__ import annotations
 
 import os
+import signal
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
+
+# The tests of Ctrl-C (a service stopped by SIGINT, an interrupted client) need
+# children that can receive it.  A suite started in the background by a shell
+# without job control (`nohup ./scripts/test.sh &`) inherits SIGINT ignored, and
+# every child it starts would keep it ignored across exec (at 74d2102: three
+# tests of tools.launch ended by SIGTERM, one client ran to its own end).  A
+# handler of our own is reset to the default across exec, as in a terminal.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 SHARED_MESHES = Path(os.environ.get("SGI_SHARED_MESHES", REPO.parent / "shared" / "meshes"))
 SPOT = REPO / "common" / "data" / "spot.ply"
 
