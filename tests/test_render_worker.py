@@ -182,7 +182,9 @@ def test_the_child_dies_with_a_client_killed_by_sigkill(tmp_path):
     result = orphans_after_kill(
         parent, lambda c: any("sgi.client.render_worker" in x for x in c.values())
     )
-    assert result["children"] == 1 and result["survivors"] == [], result
+    # The render child, and at moments a short-lived helper of its own (PyOpenGL's
+    # library lookup runs ldconfig: CI at ee5980e caught two): none outlives the client.
+    assert result["children"] >= 1 and result["survivors"] == [], result
     assert result["alive_after_s"] is not None
 
 
